@@ -64,8 +64,9 @@ def _in_process(model_path: Path, shape: Path, repeat: int, folder: Path) -> dic
         steps.setdefault(name, []).append(seconds)
 
     for i in range(repeat + 1):
-        from explain.explanation import explain_shape, summary_text
-        from reports.explanation_page import write_explanation_files
+        from xpoint.explain.explanation import explain_shape, summary_text
+        from xpoint.reports.explanation_page import write_explanation_files
+
         from xpoint.checkpoint import load_model
         from xpoint.data.shapes import load_shape
 
@@ -87,9 +88,13 @@ def _in_process(model_path: Path, shape: Path, repeat: int, folder: Path) -> dic
         t0 = time.perf_counter()
         write_explanation_files(expl, folder / f"out{i}")
         add("write_explanation_files (png+html)", time.perf_counter() - t0)
-    return {name: {"cold": values[0],
-                   "warm_median": statistics.median(values[1:]) if len(values) > 1 else None}
-            for name, values in steps.items()}
+    return {
+        name: {
+            "cold": values[0],
+            "warm_median": statistics.median(values[1:]) if len(values) > 1 else None,
+        }
+        for name, values in steps.items()
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,25 +117,32 @@ def main(argv: list[str] | None = None) -> int:
             "python -c pass": _wall([py, "-c", "pass"], args.repeat),
             "python -c 'import torch'": _wall([py, "-c", "import torch"], args.repeat),
             "xpoint explain --json": _wall(explain, args.repeat),
-            "xpoint explain --json, OMP_NUM_THREADS=1": _wall(explain, args.repeat,
-                                                              OMP_NUM_THREADS="1"),
+            "xpoint explain --json, OMP_NUM_THREADS=1": _wall(
+                explain, args.repeat, OMP_NUM_THREADS="1"
+            ),
         }
         steps = _in_process(model, shape, args.repeat, folder)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     import torch
 
-    report = {"model": str(args.model or f"untrained {args.preset}, projected"),
-              "torch_threads": torch.get_num_threads(),
-              "shape_points": args.points if args.shape is None else None,
-              "cpus": os.cpu_count(), "load_average_1min": load,
-              "whole_process_s": {k: {"median": statistics.median(v), "min": min(v)}
-                                  for k, v in whole.items()},
-              "in_process_s": steps}
+    report = {
+        "model": str(args.model or f"untrained {args.preset}, projected"),
+        "torch_threads": torch.get_num_threads(),
+        "shape_points": args.points if args.shape is None else None,
+        "cpus": os.cpu_count(),
+        "load_average_1min": load,
+        "whole_process_s": {
+            k: {"median": statistics.median(v), "min": min(v)} for k, v in whole.items()
+        },
+        "in_process_s": steps,
+    }
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"model: {report['model']}; cpus {report['cpus']}, torch threads in process "
-          f"{report['torch_threads']}, load average {load:.1f}")
+    print(
+        f"model: {report['model']}; cpus {report['cpus']}, torch threads in process "
+        f"{report['torch_threads']}, load average {load:.1f}"
+    )
     print(f"{'whole process':<40} {'median s':>9} {'min s':>8}")
     for name, v in report["whole_process_s"].items():
         print(f"{name:<40} {v['median']:>9.3f} {v['min']:>8.3f}")

@@ -97,8 +97,13 @@ def _build(job: Job):
     from xpoint.config import ModelConfig
     from xpoint.models.registry import create_backbone
 
-    cfg = ModelConfig(backbone=job.backbone, width=job.width, knn=job.knn,
-                      feature_dim=job.feature_dim, prototypes=job.model == "proto")
+    cfg = ModelConfig(
+        backbone=job.backbone,
+        width=job.width,
+        knn=job.knn,
+        feature_dim=job.feature_dim,
+        prototypes=job.model == "proto",
+    )
     if job.model == "backbone":
         return create_backbone(cfg)
     from xpoint.models import build_model
@@ -125,8 +130,9 @@ def run_job(job: Job) -> dict[str, Any]:
     device = resolve_device(job.device)
     model = _build(job).to(device)
     g = torch.Generator().manual_seed(job.seed)
-    direction = torch.nn.functional.normalize(torch.randn(job.batch, job.points, 3, generator=g),
-                                              dim=-1)
+    direction = torch.nn.functional.normalize(
+        torch.randn(job.batch, job.points, 3, generator=g), dim=-1
+    )
     xyz = (direction * torch.rand(job.batch, job.points, 1, generator=g) ** (1 / 3)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
     training = job.mode == "train"
@@ -176,29 +182,33 @@ def run_job(job: Job) -> dict[str, Any]:
     if job.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA]
-                                               if device.type == "cuda" else [])
+        activities = [ProfilerActivity.CPU] + (
+            [ProfilerActivity.CUDA] if device.type == "cuda" else []
+        )
         with profile(activities=activities) as prof:
             step()
         sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
         result["profile"] = prof.key_averages().table(sort_by=sort, row_limit=job.profile)
     times.sort()
-    result.update({
-        "iterations": len(times),
-        "best_s": times[0],
-        "median_s": times[len(times) // 2],
-        "flops_per_shape": counter.get_total_flops() / job.batch,
-        "peak_mb": peak_mb,
-        "parameters": sum(p.numel() for p in model.parameters()),
-    })
+    result.update(
+        {
+            "iterations": len(times),
+            "best_s": times[0],
+            "median_s": times[len(times) // 2],
+            "flops_per_shape": counter.get_total_flops() / job.batch,
+            "peak_mb": peak_mb,
+            "parameters": sum(p.numel() for p in model.parameters()),
+        }
+    )
     return result
 
 
 # ----------------------------------------------------------------- matmul peak
 
 
-def matmul_gflops(seconds: float, threads: int | None, device_spec: str, size: int = 2048,
-                  chunk: float = 0.25) -> float:
+def matmul_gflops(
+    seconds: float, threads: int | None, device_spec: str, size: int = 2048, chunk: float = 0.25
+) -> float:
     """The best float32 ``torch.mm`` rate (GFLOP/s) over chunks of `chunk` seconds."""
     import torch
 
@@ -240,8 +250,7 @@ def _spawn(job: Job, allocator: str, omp_wait_policy: str) -> dict[str, Any]:
     if omp_wait_policy != "default":
         env["OMP_WAIT_POLICY"] = omp_wait_policy.upper()
     payload = json.dumps(job.__dict__)
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", payload, "--allocator",
-           allocator]
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", payload, "--allocator", allocator]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
@@ -267,14 +276,34 @@ def _rows(results: list[tuple[Job, dict[str, Any]]], peak: float) -> list[list[s
         rate = job.batch / r["best_s"]
         gflop = r["flops_per_shape"] / 1e9
         achieved = gflop * rate
-        rows.append(head + [f"{rate:.2f}", f"{r['best_s'] * 1e3:.0f}",
-                            f"{r['median_s'] * 1e3:.0f}", f"{gflop:.2f}", f"{achieved:.1f}",
-                            f"{100 * achieved / peak:.1f}", f"{r['peak_mb']:.0f}"])
+        rows.append(
+            head
+            + [
+                f"{rate:.2f}",
+                f"{r['best_s'] * 1e3:.0f}",
+                f"{r['median_s'] * 1e3:.0f}",
+                f"{gflop:.2f}",
+                f"{achieved:.1f}",
+                f"{100 * achieved / peak:.1f}",
+                f"{r['peak_mb']:.0f}",
+            ]
+        )
     return rows
 
 
-_HEADER = ["backbone", "model", "B", "mode", "shapes/s", "best ms", "median ms",
-           "GFLOP/shape", "GFLOP/s", "% mm peak", "peak MB"]
+_HEADER = [
+    "backbone",
+    "model",
+    "B",
+    "mode",
+    "shapes/s",
+    "best ms",
+    "median ms",
+    "GFLOP/shape",
+    "GFLOP/s",
+    "% mm peak",
+    "peak MB",
+]
 
 
 def _print_table(rows: list[list[str]], markdown: bool) -> None:
@@ -295,40 +324,71 @@ def _csv(text: str, cast=str) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backbones", default=",".join(DEFAULT_BACKBONES),
-                   help="comma-separated backbone names (default: %(default)s)")
-    p.add_argument("--models", default=None,
-                   help="comma-separated of backbone, proto, baseline (default: all three "
-                        "when xpoint.models.build_model exists, else backbone)")
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--backbones",
+        default=",".join(DEFAULT_BACKBONES),
+        help="comma-separated backbone names (default: %(default)s)",
+    )
+    p.add_argument(
+        "--models",
+        default=None,
+        help="comma-separated of backbone, proto, baseline (default: all three "
+        "when xpoint.models.build_model exists, else backbone)",
+    )
     p.add_argument("--batch-sizes", default="1,8,16", help="default: %(default)s")
     p.add_argument("--modes", default="infer,train", help="default: %(default)s")
     p.add_argument("--points", type=int, default=2048, help="N (default: %(default)s)")
-    p.add_argument("--seconds", type=float, default=5.0,
-                   help="timed seconds per measurement, after 2 warm-up steps (at least 3 "
-                        "iterations; default: %(default)s)")
-    p.add_argument("--repeat", type=int, default=1,
-                   help="fresh-process runs per configuration, the best is kept "
-                        "(default: %(default)s)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=5.0,
+        help="timed seconds per measurement, after 2 warm-up steps (at least 3 "
+        "iterations; default: %(default)s)",
+    )
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="fresh-process runs per configuration, the best is kept (default: %(default)s)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu, cuda[:i] (default: auto)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch threads (default: torch's choice)")
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch threads (default: torch's choice)"
+    )
     p.add_argument("--width", type=float, default=1.0, help="model.width (default: 1.0)")
     p.add_argument("--knn", type=int, default=20, help="DGCNN's k (default: 20)")
     p.add_argument("--feature-dim", type=int, default=128, help="D (default: 128)")
-    p.add_argument("--allocator", choices=("tuned", "system"), default="tuned",
-                   help="see the module docstring (default: tuned)")
-    p.add_argument("--omp-wait-policy", choices=("default", "passive", "active"),
-                   default="default",
-                   help="OMP_WAIT_POLICY of the workers: passive threads sleep between "
-                        "parallel regions instead of spinning, which is much faster when "
-                        "other processes share the cores (default: leave it unset)")
-    p.add_argument("--mm-seconds", type=float, default=3.0,
-                   help="seconds of matmul timing, before and after the runs (default: 3)")
-    p.add_argument("--profile", type=int, default=0, metavar="ROWS",
-                   help="also profile one step of each configuration (torch.profiler) and "
-                        "print its top ROWS operators by self time")
+    p.add_argument(
+        "--allocator",
+        choices=("tuned", "system"),
+        default="tuned",
+        help="see the module docstring (default: tuned)",
+    )
+    p.add_argument(
+        "--omp-wait-policy",
+        choices=("default", "passive", "active"),
+        default="default",
+        help="OMP_WAIT_POLICY of the workers: passive threads sleep between "
+        "parallel regions instead of spinning, which is much faster when "
+        "other processes share the cores (default: leave it unset)",
+    )
+    p.add_argument(
+        "--mm-seconds",
+        type=float,
+        default=3.0,
+        help="seconds of matmul timing, before and after the runs (default: 3)",
+    )
+    p.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="ROWS",
+        help="also profile one step of each configuration (torch.profiler) and "
+        "print its top ROWS operators by self time",
+    )
     p.add_argument("--markdown", action="store_true", help="print a Markdown table")
     p.add_argument("--json", default=None, help="also write the raw results to this file")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -342,19 +402,36 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    models = _csv(args.models) if args.models else (
-        ["backbone", "proto", "baseline"] if _build_model_available() else ["backbone"])
+    models = (
+        _csv(args.models)
+        if args.models
+        else (["backbone", "proto", "baseline"] if _build_model_available() else ["backbone"])
+    )
     unknown = sorted(set(models) - {"backbone", "proto", "baseline"})
     if unknown:
         p.error(f"--models: unknown {', '.join(unknown)}")
     if any(m != "backbone" for m in models) and not _build_model_available():
         p.error("--models proto/baseline need xpoint.models.build_model")
-    jobs = [Job(backbone=b, model=m, batch=bs, mode=mode, points=args.points,
-                seconds=args.seconds, device=args.device, threads=args.threads,
-                width=args.width, knn=args.knn, feature_dim=args.feature_dim,
-                profile=args.profile)
-            for b in _csv(args.backbones) for m in models for bs in _csv(args.batch_sizes, int)
-            for mode in _csv(args.modes)]
+    jobs = [
+        Job(
+            backbone=b,
+            model=m,
+            batch=bs,
+            mode=mode,
+            points=args.points,
+            seconds=args.seconds,
+            device=args.device,
+            threads=args.threads,
+            width=args.width,
+            knn=args.knn,
+            feature_dim=args.feature_dim,
+            profile=args.profile,
+        )
+        for b in _csv(args.backbones)
+        for m in models
+        for bs in _csv(args.batch_sizes, int)
+        for mode in _csv(args.modes)
+    ]
 
     peak_before = matmul_gflops(args.mm_seconds, args.threads, args.device)
     results = []
@@ -362,29 +439,39 @@ def main(argv: list[str] | None = None) -> int:
         best: dict[str, Any] | None = None
         for _ in range(max(1, args.repeat)):
             r = _spawn(job, args.allocator, args.omp_wait_policy)
-            if best is None or ("error" not in r and ("error" in best
-                                                      or r["best_s"] < best["best_s"])):
+            if best is None or (
+                "error" not in r and ("error" in best or r["best_s"] < best["best_s"])
+            ):
                 best = r
         assert best is not None
         results.append((job, best))
-        print(f"# {job.backbone} {job.model} B={job.batch} {job.mode}: "
-              + (best.get("error") or f"{job.batch / best['best_s']:.2f} shapes/s"),
-              file=sys.stderr, flush=True)
+        print(
+            f"# {job.backbone} {job.model} B={job.batch} {job.mode}: "
+            + (best.get("error") or f"{job.batch / best['best_s']:.2f} shapes/s"),
+            file=sys.stderr,
+            flush=True,
+        )
     peak_after = matmul_gflops(args.mm_seconds, args.threads, args.device)
     peak = max(peak_before, peak_after)
 
     threads = next((r["threads"] for _, r in results if "threads" in r), None)
     device = next((r["device"] for _, r in results if "device" in r), args.device)
-    print(f"# torch {torch.__version__}, device {device}, threads {threads}, "
-          f"allocator {args.allocator}, OMP_WAIT_POLICY {args.omp_wait_policy}, "
-          f"N={args.points}, width {args.width}, k {args.knn}, "
-          f"D {args.feature_dim}")
-    print(f"# float32 matmul (2048x2048 torch.mm): {peak_before:.0f} GFLOP/s before, "
-          f"{peak_after:.0f} after the runs; the % column uses {peak:.0f}")
+    print(
+        f"# torch {torch.__version__}, device {device}, threads {threads}, "
+        f"allocator {args.allocator}, OMP_WAIT_POLICY {args.omp_wait_policy}, "
+        f"N={args.points}, width {args.width}, k {args.knn}, "
+        f"D {args.feature_dim}"
+    )
+    print(
+        f"# float32 matmul (2048x2048 torch.mm): {peak_before:.0f} GFLOP/s before, "
+        f"{peak_after:.0f} after the runs; the % column uses {peak:.0f}"
+    )
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     if load:
-        print(f"# load average at the end: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
-              f"on {os.cpu_count()} CPUs")
+        print(
+            f"# load average at the end: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+            f"on {os.cpu_count()} CPUs"
+        )
     _print_table(_rows(results, peak), args.markdown)
     errors = sorted({r["error"] for _, r in results if "error" in r})
     for message in errors:
@@ -396,9 +483,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         from xpoint.io import write_json
 
-        write_json(args.json, {"matmul_gflops": peak, "allocator": args.allocator,
-                               "omp_wait_policy": args.omp_wait_policy,
-                               "results": [{**job.__dict__, **r} for job, r in results]})
+        write_json(
+            args.json,
+            {
+                "matmul_gflops": peak,
+                "allocator": args.allocator,
+                "omp_wait_policy": args.omp_wait_policy,
+                "results": [{**job.__dict__, **r} for job, r in results],
+            },
+        )
     return 0
 
 

@@ -58,19 +58,22 @@ def _split(folder: Path, model: Path, shapes: int, seed: int) -> Path:
         r = 0.3 + 0.2 * rng.random()
         coords[s] = np.stack([r * np.cos(t), y, r * np.sin(t)], 1)
         u = rng.uniform(-np.pi / 2, np.pi / 2, handle.sum())
-        coords[s, handle] = np.stack([r + 0.25 * np.cos(u), 0.25 * np.sin(u),
-                                      0.04 * rng.normal(size=handle.sum())], 1)
-        labels[s, handle, 0] = 1.0   # grasp
+        coords[s, handle] = np.stack(
+            [r + 0.25 * np.cos(u), 0.25 * np.sin(u), 0.04 * rng.normal(size=handle.sum())], 1
+        )
+        labels[s, handle, 0] = 1.0  # grasp
         labels[s, ~handle, 7] = 1.0  # wrap_grasp
-    return write_dataset(folder / "val.h5", coords, labels, [f"v{i}" for i in range(shapes)],
-                         ["Mug"] * shapes)
+    return write_dataset(
+        folder / "val.h5", coords, labels, [f"v{i}" for i in range(shapes)], ["Mug"] * shapes
+    )
 
 
 def _figure_time(model: Path, data: Path, repeat: int = 3) -> dict[str, Any]:
     """Median wall and CPU seconds of `render_explanation_png` for the first shape, per panel."""
-    from explain.explanation import explain_shape
-    from reports.figures import render_explanation_png
-    from reports.report import list_shapes, load_source
+    from xpoint.explain.explanation import explain_shape
+    from xpoint.reports.figures import render_explanation_png
+    from xpoint.reports.report import list_shapes, load_source
+
     from xpoint.checkpoint import load_model
 
     net, ckpt = load_model(model)
@@ -89,9 +92,15 @@ def _figure_time(model: Path, data: Path, repeat: int = 3) -> dict[str, Any]:
             walls.append(render_explanation_png(expl, Path(tmp) / f"e{i}.png"))
             cpus.append(time.process_time() - c0)
     wall, cpu = sorted(walls)[repeat // 2], sorted(cpus)[repeat // 2]
-    return {"points": int(len(expl.points)), "affordance_rows": affordances, "panels": panels,
-            "wall_s": wall, "cpu_s": cpu, "wall_per_panel_s": wall / panels,
-            "cpu_per_panel_s": cpu / panels}
+    return {
+        "points": int(len(expl.points)),
+        "affordance_rows": affordances,
+        "panels": panels,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "wall_per_panel_s": wall / panels,
+        "cpu_per_panel_s": cpu / panels,
+    }
 
 
 def _run(cmd: list[str]) -> tuple[float, dict[str, Any]]:
@@ -110,8 +119,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, default=None, help="a checkpoint to report with")
     parser.add_argument("--data", type=Path, default=None, help="an .h5 split or shape folder")
     parser.add_argument("--preset", default="cpu-small", help="preset of the built model")
-    parser.add_argument("--points", type=int, default=2048,
-                        help="points per shape of the built model and split (default 2048)")
+    parser.add_argument(
+        "--points",
+        type=int,
+        default=2048,
+        help="points per shape of the built model and split (default 2048)",
+    )
     parser.add_argument("--shapes", type=int, default=12, help="shapes per run (--limit)")
     parser.add_argument("--workers", type=int, default=2, help="K of the parallel runs")
     parser.add_argument("--seed", type=int, default=0)
@@ -122,48 +135,82 @@ def main(argv: list[str] | None = None) -> int:
         folder = Path(tmp)
         model = args.model or projected_model(folder, args.preset, args.seed, args.points)
         data = args.data or _split(folder, model, args.shapes, args.seed)
-        base = [sys.executable, "-m", "xpoint", "report", str(model), "--data", str(data),
-                "--limit", str(args.shapes), "-q"]
-        configs = [("PNG + HTML, 1 worker", []), ("HTML only (--no-png), 1 worker", ["--no-png"]),
-                   (f"PNG + HTML, {args.workers} workers", ["--workers", str(args.workers)]),
-                   (f"HTML only, {args.workers} workers", ["--no-png", "--workers",
-                                                           str(args.workers)])]
+        base = [
+            sys.executable,
+            "-m",
+            "xpoint",
+            "report",
+            str(model),
+            "--data",
+            str(data),
+            "--limit",
+            str(args.shapes),
+            "-q",
+        ]
+        configs = [
+            ("PNG + HTML, 1 worker", []),
+            ("HTML only (--no-png), 1 worker", ["--no-png"]),
+            (f"PNG + HTML, {args.workers} workers", ["--workers", str(args.workers)]),
+            (f"HTML only, {args.workers} workers", ["--no-png", "--workers", str(args.workers)]),
+        ]
         rows = []
         for i, (name, extra) in enumerate(configs):
             out = folder / f"report{i}"
             cmd = [*base, "--out", str(out), *extra]
             wall, summary = _run(cmd)
-            rows.append({"config": name, "command": " ".join(["xpoint", *cmd[3:]]),
-                         "shapes": summary["shapes"], "rendered": summary["rendered"],
-                         "wall_s": wall, "shapes_per_s": summary["rendered"] / wall,
-                         "in_process_s": summary["seconds"],
-                         "explain_s": summary["explain_seconds"]})
+            rows.append(
+                {
+                    "config": name,
+                    "command": " ".join(["xpoint", *cmd[3:]]),
+                    "shapes": summary["shapes"],
+                    "rendered": summary["rendered"],
+                    "wall_s": wall,
+                    "shapes_per_s": summary["rendered"] / wall,
+                    "in_process_s": summary["seconds"],
+                    "explain_s": summary["explain_seconds"],
+                }
+            )
         figure = _figure_time(model, data)
         wall, summary = _run([*base, "--out", str(folder / "report0")])
-        rows.append({"config": "resumed (all done), 1 worker", "command": "same as the first",
-                     "shapes": summary["shapes"], "rendered": summary["rendered"],
-                     "wall_s": wall, "shapes_per_s": None, "in_process_s": summary["seconds"],
-                     "explain_s": summary["explain_seconds"]})
-    result = {"machine": f"{platform.processor() or platform.machine()}, "
-                         f"{os.cpu_count()} CPUs, {platform.platform()}",
-              "load_average_1min": os.getloadavg()[0], "model": str(args.model or
-                                                                   f"untrained {args.preset}"),
-              "rows": rows, "explanation_png": figure}
+        rows.append(
+            {
+                "config": "resumed (all done), 1 worker",
+                "command": "same as the first",
+                "shapes": summary["shapes"],
+                "rendered": summary["rendered"],
+                "wall_s": wall,
+                "shapes_per_s": None,
+                "in_process_s": summary["seconds"],
+                "explain_s": summary["explain_seconds"],
+            }
+        )
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} CPUs, {platform.platform()}",
+        "load_average_1min": os.getloadavg()[0],
+        "model": str(args.model or f"untrained {args.preset}"),
+        "rows": rows,
+        "explanation_png": figure,
+    }
     if args.json:
         json.dump(result, sys.stdout, indent=2)
         print()
         return 0
-    print(f"{result['machine']}; load average {result['load_average_1min']:.1f}; model "
-          f"{result['model']}; {args.shapes} shapes")
+    print(
+        f"{result['machine']}; load average {result['load_average_1min']:.1f}; model "
+        f"{result['model']}; {args.shapes} shapes"
+    )
     print("| configuration | shapes/s | wall s | of which explaining s |")
     print("|---|---:|---:|---:|")
     for r in rows:
         rate = "–" if r["shapes_per_s"] is None else f"{r['shapes_per_s']:.2f}"
         print(f"| {r['config']} | {rate} | {r['wall_s']:.1f} | {r['explain_s']:.1f} |")
     f = result["explanation_png"]
-    print(f"explanation.png of one {f['points']}-point shape ({f['affordance_rows']} affordance "
-          f"rows, {f['panels']} panels): {f['wall_s']:.2f} s wall, {f['cpu_s']:.2f} s CPU; "
-          f"{f['wall_per_panel_s']:.3f} s wall / {f['cpu_per_panel_s']:.3f} s CPU per panel")
+    print(
+        f"explanation.png of one {f['points']}-point shape ({f['affordance_rows']} affordance "
+        f"rows, {f['panels']} panels): {f['wall_s']:.2f} s wall, {f['cpu_s']:.2f} s CPU; "
+        f"{f['wall_per_panel_s']:.3f} s wall / {f['cpu_per_panel_s']:.3f} s CPU per panel"
+    )
     return 0
 
 

@@ -3,10 +3,10 @@
 Public API (imported lazily, so `import explain` and `xpoint --help` do not load torch):
 
 - `project_prototypes(model, dataset, ...) -> ProjectionResult`, `apply_projection(ckpt, result)`
-  (`explain.projection`)
+  (`xpoint.explain.projection`)
 - `explain_shape(model, ckpt, shape, ...) -> Explanation`, `summary_text(expl)`
-  (`explain.explanation`)
-- `Explanation`, `TrainingExample` (`explain.types`)
+  (`xpoint.explain.explanation`)
+- `Explanation`, `TrainingExample` (`xpoint.explain.types`)
 """
 
 from __future__ import annotations
@@ -15,14 +15,14 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "ProjectionResult": "explain.projection",
-    "apply_projection": "explain.projection",
-    "fit_truncated_normal": "explain.refit",
-    "project_prototypes": "explain.projection",
-    "explain_shape": "explain.explanation",
-    "summary_text": "explain.explanation",
-    "Explanation": "explain.types",
-    "TrainingExample": "explain.types",
+    "ProjectionResult": "xpoint.explain.projection",
+    "apply_projection": "xpoint.explain.projection",
+    "fit_truncated_normal": "xpoint.explain.refit",
+    "project_prototypes": "xpoint.explain.projection",
+    "explain_shape": "xpoint.explain.explanation",
+    "summary_text": "xpoint.explain.explanation",
+    "Explanation": "xpoint.explain.types",
+    "TrainingExample": "xpoint.explain.types",
 }
 
 __all__ = sorted(_EXPORTS)

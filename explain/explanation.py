@@ -76,17 +76,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from xpoint.explain.familiarity import DEFAULT_FAMILIARITY_THRESHOLD, familiarity_threshold
+from xpoint.explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
 
-from explain.familiarity import DEFAULT_FAMILIARITY_THRESHOLD, familiarity_threshold
-from explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
 from xpoint.errors import CheckpointError, UsageError
 
 SENTENCE_EXAMPLES = 3
 """How many training objects the sentence names."""
 
-_VERBS = {"openable": "open", "layable": "lay", "sittable": "sit", "pourable": "pour",
-          "pushable": "push", "wrap_grasp": "wrap-grasp"}
+_VERBS = {
+    "openable": "open",
+    "layable": "lay",
+    "sittable": "sit",
+    "pourable": "pour",
+    "pushable": "push",
+    "wrap_grasp": "wrap-grasp",
+}
 
 
 def affordance_verb(name: str) -> str:
@@ -121,12 +127,12 @@ def _num_points(ckpt: Mapping[str, Any]) -> int:
     try:
         return int(ckpt["config"]["data"]["num_points"])
     except (KeyError, TypeError, ValueError):
-        raise CheckpointError(f"{ckpt.get('path', 'checkpoint')}: its config has no "
-                              f"data.num_points") from None
+        raise CheckpointError(
+            f"{ckpt.get('path', 'checkpoint')}: its config has no data.num_points"
+        ) from None
 
 
-def _resolve_shape(shape: Any, index: int | None
-                   ) -> tuple[Any, str, str | None, int | None]:
+def _resolve_shape(shape: Any, index: int | None) -> tuple[Any, str, str | None, int | None]:
     """(LoadedShape, format, path, h5 index) from a LoadedShape, an array or a path."""
     from xpoint.data.shapes import LoadedShape, load_shape, split_h5_index
 
@@ -156,12 +162,17 @@ def _training_examples(record: Mapping[str, Any] | None) -> list[TrainingExample
         return []
     out = []
     for ex in record.get("examples", []):
-        out.append(TrainingExample(
-            shape_id=str(ex["shape_id"]), category=str(ex["category"]),
-            activation=float(ex["activation"]), point_index=int(ex["point_index"]),
-            coords=np.asarray(ex["coords"].float().numpy(), dtype=np.float32),
-            heatmap=np.asarray(ex["heatmap"].float().numpy(), dtype=np.float32),
-            patch=np.asarray(ex["patch"].numpy(), dtype=np.int64)))
+        out.append(
+            TrainingExample(
+                shape_id=str(ex["shape_id"]),
+                category=str(ex["category"]),
+                activation=float(ex["activation"]),
+                point_index=int(ex["point_index"]),
+                coords=np.asarray(ex["coords"].float().numpy(), dtype=np.float32),
+                heatmap=np.asarray(ex["heatmap"].float().numpy(), dtype=np.float32),
+                patch=np.asarray(ex["patch"].numpy(), dtype=np.int64),
+            )
+        )
     return out
 
 
@@ -200,12 +211,18 @@ def _forward(model: Any, prep: Any, device: Any) -> _Forward:
         return t.detach().cpu().double().numpy()
 
     return _Forward(
-        prep=prep, logits=np64(out.logits[0]), act=np64(out.activations[0]),
+        prep=prep,
+        logits=np64(out.logits[0]),
+        act=np64(out.activations[0]),
         sim=np64(similarity),
         probs=prep.to_original(probs.float().cpu().numpy()).astype(np.float32),
         predicted=prep.to_original(predicted.cpu().numpy(), fill=NO_LABEL_INDEX).astype(np.int64),
-        weight=np64(model.head.weight), bias=np64(model.head.bias), mu=np64(protos.mu),
-        sigma=np64(protos.sigma), proto_class=protos.prototype_class.detach().cpu().numpy())
+        weight=np64(model.head.weight),
+        bias=np64(model.head.bias),
+        mu=np64(protos.mu),
+        sigma=np64(protos.sigma),
+        proto_class=protos.prototype_class.detach().cpu().numpy(),
+    )
 
 
 def _covered(fw: _Forward, a: int, task: str) -> np.ndarray:
@@ -218,8 +235,9 @@ def _covered(fw: _Forward, a: int, task: str) -> np.ndarray:
     return covered
 
 
-def _rank_prototypes(fw: _Forward, c: int, rows: np.ndarray, contribution: np.ndarray
-                     ) -> np.ndarray:
+def _rank_prototypes(
+    fw: _Forward, c: int, rows: np.ndarray, contribution: np.ndarray
+) -> np.ndarray:
     """Class-specific: c's own prototypes by peak activation over `rows`; shared (or a class
     without prototypes): all prototypes by contribution."""
     own = np.flatnonzero(fw.proto_class == c)
@@ -229,9 +247,17 @@ def _rank_prototypes(fw: _Forward, c: int, rows: np.ndarray, contribution: np.nd
     return own[np.argsort(-peak, kind="stable")]
 
 
-def _prototype_entry(model: Any, fw: _Forward, j: int, c: int, covered: np.ndarray,
-                     contribution: np.ndarray, evidence: float, record: Mapping[str, Any] | None,
-                     examples: list[TrainingExample]) -> dict[str, Any]:
+def _prototype_entry(
+    model: Any,
+    fw: _Forward,
+    j: int,
+    c: int,
+    covered: np.ndarray,
+    contribution: np.ndarray,
+    evidence: float,
+    record: Mapping[str, Any] | None,
+    examples: list[TrainingExample],
+) -> dict[str, Any]:
     """The JSON entry of prototype j for the affordance of logit column c."""
     rows = fw.prep.nearest_sample[covered]
     local = fw.act[rows, j]
@@ -251,16 +277,30 @@ def _prototype_entry(model: Any, fw: _Forward, j: int, c: int, covered: np.ndarr
         "projected": bool(record is not None and record.get("projected")),
         "source": _source_json(record),
         "training_examples": [
-            {"shape_id": ex.shape_id, "category": ex.category, "activation": ex.activation,
-             "point_index": ex.point_index, "patch_size": int(ex.patch.size)}
-            for ex in examples],
+            {
+                "shape_id": ex.shape_id,
+                "category": ex.category,
+                "activation": ex.activation,
+                "point_index": ex.point_index,
+                "patch_size": int(ex.patch.size),
+            }
+            for ex in examples
+        ],
     }
 
 
-def _affordance_entry(model: Any, fw: _Forward, a: int, covered: np.ndarray, top_k: int,
-                      familiar: np.ndarray, records: Mapping[int, Mapping[str, Any]],
-                      labels: np.ndarray | None, heatmaps: dict[int, np.ndarray],
-                      examples: dict[int, list[TrainingExample]]) -> dict[str, Any]:
+def _affordance_entry(
+    model: Any,
+    fw: _Forward,
+    a: int,
+    covered: np.ndarray,
+    top_k: int,
+    familiar: np.ndarray,
+    records: Mapping[int, Mapping[str, Any]],
+    labels: np.ndarray | None,
+    heatmaps: dict[int, np.ndarray],
+    examples: dict[int, list[TrainingExample]],
+) -> dict[str, Any]:
     """The JSON entry of affordance a; fills `heatmaps` and `examples` for its prototypes."""
     c = a  # the logit of affordance a is column a in both tasks
     rows = fw.prep.nearest_sample[covered]  # the model point behind each covered original point
@@ -271,8 +311,11 @@ def _affordance_entry(model: Any, fw: _Forward, a: int, covered: np.ndarray, top
     for j in chosen:
         heatmaps[j] = fw.prep.to_original(fw.act[:, j]).astype(np.float32)
         examples[j] = _training_examples(records.get(j))
-        entries.append(_prototype_entry(model, fw, j, c, covered, contribution, evidence,
-                                        records.get(j), examples[j]))
+        entries.append(
+            _prototype_entry(
+                model, fw, j, c, covered, contribution, evidence, records.get(j), examples[j]
+            )
+        )
     entry: dict[str, Any] = {
         "name": AFFORDANCES[a],
         "class_index": c,
@@ -294,10 +337,20 @@ def _affordance_entry(model: Any, fw: _Forward, a: int, covered: np.ndarray, top
     return entry
 
 
-def explain_shape(model: Any, ckpt: Mapping[str, Any], shape: Any, *, name: str | None = None,
-                  index: int | None = None, top_k: int = 3, device: Any = "cpu",
-                  min_fraction: float = 0.02, familiarity: float | None = None,
-                  remove_outliers: bool = False, seed: int = 0) -> Explanation:
+def explain_shape(
+    model: Any,
+    ckpt: Mapping[str, Any],
+    shape: Any,
+    *,
+    name: str | None = None,
+    index: int | None = None,
+    top_k: int = 3,
+    device: Any = "cpu",
+    min_fraction: float = 0.02,
+    familiarity: float | None = None,
+    remove_outliers: bool = False,
+    seed: int = 0,
+) -> Explanation:
     """Explain the model's affordance prediction for one shape (see the module docstring).
 
     Args:
@@ -336,8 +389,9 @@ def explain_shape(model: Any, ckpt: Mapping[str, Any], shape: Any, *, name: str 
 
     t0 = time.perf_counter()
     num_points = _num_points(ckpt)
-    prep = preprocess(loaded.points, num_points=num_points, remove_outliers=remove_outliers,
-                      seed=seed, path=path)
+    prep = preprocess(
+        loaded.points, num_points=num_points, remove_outliers=remove_outliers, seed=seed, path=path
+    )
     timing["preprocess"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -360,8 +414,11 @@ def explain_shape(model: Any, ckpt: Mapping[str, Any], shape: Any, *, name: str 
         covered = _covered(fw, a, model.task)
         if covered.sum() == 0 or covered.sum() / m <= min_fraction:
             continue
-        affordances.append(_affordance_entry(model, fw, a, covered, top_k, familiar, records,
-                                             loaded.labels, heatmaps, examples))
+        affordances.append(
+            _affordance_entry(
+                model, fw, a, covered, top_k, familiar, records, loaded.labels, heatmaps, examples
+            )
+        )
     affordances.sort(key=lambda e: (-e["points"], e["class_index"]))
     obj_name = name or _default_name(loaded, path)
     for entry in affordances:
@@ -373,19 +430,27 @@ def explain_shape(model: Any, ckpt: Mapping[str, Any], shape: Any, *, name: str 
         "schema": SCHEMA,
         "version": SCHEMA_VERSION,
         "input": {
-            "path": path, "name": obj_name, "format": fmt,
+            "path": path,
+            "name": obj_name,
+            "format": fmt,
             "index": index if fmt == "h5" else None,
-            "shape_id": loaded.shape_id, "category": loaded.category,
-            "original_points": m, "finite_points": n_finite, "model_points": num_points,
-            "centroid": [float(v) for v in prep.centroid], "scale": float(prep.scale),
+            "shape_id": loaded.shape_id,
+            "category": loaded.category,
+            "original_points": m,
+            "finite_points": n_finite,
+            "model_points": num_points,
+            "centroid": [float(v) for v in prep.centroid],
+            "scale": float(prep.scale),
             "has_labels": loaded.labels is not None,
         },
         "model": _model_info(model, ckpt),
-        "prediction": {"classes": {CLASS_NAMES[i]: int(counts[i]) for i in range(len(counts))
-                                   if counts[i]}},
+        "prediction": {
+            "classes": {CLASS_NAMES[i]: int(counts[i]) for i in range(len(counts)) if counts[i]}
+        },
         "affordances": affordances,
         "familiarity": {
-            "threshold": threshold, "threshold_source": threshold_source,
+            "threshold": threshold,
+            "threshold_source": threshold_source,
             "measure": "max over prototypes of exp(log p - log p_max)",
             "unfamiliar_points": unfamiliar,
             "unfamiliar_fraction": unfamiliar / n_finite if n_finite else 0.0,
@@ -395,9 +460,16 @@ def explain_shape(model: Any, ckpt: Mapping[str, Any], shape: Any, *, name: str 
     timing["explain"] = time.perf_counter() - t0
     data["provenance"]["timing_s"] = {k: round(v, 6) for k, v in timing.items()}
     labels = np.asarray(loaded.labels, dtype=np.float32) if loaded.labels is not None else None
-    expl = Explanation(data=data, points=np.asarray(loaded.points), probabilities=fw.probs,
-                       predicted=fw.predicted, familiar=familiar, heatmaps=heatmaps,
-                       examples=examples, labels=labels)
+    expl = Explanation(
+        data=data,
+        points=np.asarray(loaded.points),
+        probabilities=fw.probs,
+        predicted=fw.predicted,
+        familiar=familiar,
+        heatmaps=heatmaps,
+        examples=examples,
+        labels=labels,
+    )
     data["summary"] = summary_text(expl)
     return expl
 
@@ -406,23 +478,32 @@ def _source_json(rec: Mapping[str, Any] | None) -> dict[str, Any] | None:
     src = (rec or {}).get("source")
     if not src:
         return None
-    return {"shape_id": src["shape_id"], "category": src["category"],
-            "point_index": int(src["point_index"])}
+    return {
+        "shape_id": src["shape_id"],
+        "category": src["category"],
+        "point_index": int(src["point_index"]),
+    }
 
 
 def _sentence(obj_name: str, entry: Mapping[str, Any], projected: bool) -> str:
     verb = affordance_verb(str(entry["name"]))
     head = f"This {obj_name} can {verb}"
     if not projected:
-        return (f"{head} (score {entry['score']:.2f}, {100 * entry['fraction']:.0f}% of its "
-                f"points); the model is not projected, so it has no training objects to show.")
+        return (
+            f"{head} (score {entry['score']:.2f}, {100 * entry['fraction']:.0f}% of its "
+            f"points); the model is not projected, so it has no training objects to show."
+        )
     protos = entry["prototypes"]
     examples = protos[0]["training_examples"] if protos else []
     if not examples:
-        return (f"{head} (score {entry['score']:.2f}); its most active prototype has no "
-                f"training objects (it had no candidate points in the projection set).")
-    listed = ", ".join(f"{ex['category']} {ex['shape_id']} (activation {ex['activation']:.3g})"
-                       for ex in examples[:SENTENCE_EXAMPLES])
+        return (
+            f"{head} (score {entry['score']:.2f}); its most active prototype has no "
+            f"training objects (it had no candidate points in the projection set)."
+        )
+    listed = ", ".join(
+        f"{ex['category']} {ex['shape_id']} (activation {ex['activation']:.3g})"
+        for ex in examples[:SENTENCE_EXAMPLES]
+    )
     return f"{head} like these training objects: {listed}."
 
 
@@ -431,28 +512,39 @@ def summary_text(expl: Explanation) -> str:
     d = expl.data
     inp, mod, fam = d["input"], d["model"], d["familiarity"]
     state = "projected" if mod["projected"] else "not projected"
-    lines = [f"{inp['path'] or inp['name']}: {inp['original_points']} points -> "
-             f"{inp['model_points']} model points ({mod['backbone']}, {mod['task']}, "
-             f"{mod['num_prototypes']} prototypes, {state})"]
+    lines = [
+        f"{inp['path'] or inp['name']}: {inp['original_points']} points -> "
+        f"{inp['model_points']} model points ({mod['backbone']}, {mod['task']}, "
+        f"{mod['num_prototypes']} prototypes, {state})"
+    ]
     if not d["affordances"]:
-        lines.append(f"No affordance covers more than the minimum fraction of the points; "
-                     f"the model predicts {_top_class(d)} for most of them.")
+        lines.append(
+            f"No affordance covers more than the minimum fraction of the points; "
+            f"the model predicts {_top_class(d)} for most of them."
+        )
     for entry in d["affordances"]:
         lines.append(entry["sentence"])
-        lines.append(f"  {entry['name']}: {entry['points']} points "
-                     f"({100 * entry['fraction']:.1f}%), score {entry['score']:.2f}, "
-                     f"mean logit {entry['logit']:.3g} = bias {entry['bias']:.3g} + prototypes, "
-                     f"unfamiliar {100 * entry['unfamiliar_fraction']:.1f}%")
+        lines.append(
+            f"  {entry['name']}: {entry['points']} points "
+            f"({100 * entry['fraction']:.1f}%), score {entry['score']:.2f}, "
+            f"mean logit {entry['logit']:.3g} = bias {entry['bias']:.3g} + prototypes, "
+            f"unfamiliar {100 * entry['unfamiliar_fraction']:.1f}%"
+        )
         for proto in entry["prototypes"]:
-            share = "" if proto["share"] is None else \
-                f" ({100 * proto['share']:+.0f}% of the evidence)"
-            lines.append(f"    prototype {proto['prototype']} ({proto['class']}): activation "
-                         f"{proto['activation']:.3g}, contribution {proto['contribution']:+.3g}"
-                         f"{share}, weight {proto['weight']:+.2f}, mu {proto['mu']:.2f}, "
-                         f"sigma {proto['sigma']:.2f}")
-    lines.append(f"Familiarity: {100 * fam['unfamiliar_fraction']:.1f}% of the points are "
-                 f"unfamiliar (no prototype's normalised similarity reaches "
-                 f"{fam['threshold']:.3g}, {fam['threshold_source']}).")
+            share = (
+                "" if proto["share"] is None else f" ({100 * proto['share']:+.0f}% of the evidence)"
+            )
+            lines.append(
+                f"    prototype {proto['prototype']} ({proto['class']}): activation "
+                f"{proto['activation']:.3g}, contribution {proto['contribution']:+.3g}"
+                f"{share}, weight {proto['weight']:+.2f}, mu {proto['mu']:.2f}, "
+                f"sigma {proto['sigma']:.2f}"
+            )
+    lines.append(
+        f"Familiarity: {100 * fam['unfamiliar_fraction']:.1f}% of the points are "
+        f"unfamiliar (no prototype's normalised similarity reaches "
+        f"{fam['threshold']:.3g}, {fam['threshold_source']})."
+    )
     return "\n".join(lines)
 
 

@@ -65,14 +65,19 @@ def histogram_record(hist: Tensor) -> dict[str, Any]:
     for q in (0.001, 0.01, 0.05, 0.1, 0.25, 0.5):
         b = min(int(torch.searchsorted(cdf, torch.tensor(q, dtype=cdf.dtype))), _LOGQ_BINS - 1)
         quantiles[str(q)] = 0.0 if b == 0 else math.exp(_LOGQ_LOW + b * width)
-    return {"points": int(total), "quantiles": quantiles, "quantile": FAMILIARITY_QUANTILE,
-            "threshold": quantiles[str(FAMILIARITY_QUANTILE)],
-            "rule": "a point is familiar when its best normalised similarity is at least the "
-                    f"projection set's {FAMILIARITY_QUANTILE:g} quantile"}
+    return {
+        "points": int(total),
+        "quantiles": quantiles,
+        "quantile": FAMILIARITY_QUANTILE,
+        "threshold": quantiles[str(FAMILIARITY_QUANTILE)],
+        "rule": "a point is familiar when its best normalised similarity is at least the "
+        f"projection set's {FAMILIARITY_QUANTILE:g} quantile",
+    }
 
 
-def familiarity_threshold(ckpt: Mapping[str, Any], familiarity: float | None = None
-                          ) -> tuple[float, str]:
+def familiarity_threshold(
+    ckpt: Mapping[str, Any], familiarity: float | None = None
+) -> tuple[float, str]:
     """The threshold an explanation uses and where it came from (module docstring).
 
     Returns:
@@ -84,10 +89,17 @@ def familiarity_threshold(ckpt: Mapping[str, Any], familiarity: float | None = N
         return float(familiarity), "argument"
     recorded = (ckpt.get("projection") or {}).get("familiarity") or {}
     if recorded.get("threshold") is not None:
-        return float(recorded["threshold"]), (f"projection set quantile "
-                                              f"{recorded.get('quantile', 0.01):g}")
+        return float(recorded["threshold"]), (
+            f"projection set quantile {recorded.get('quantile', 0.01):g}"
+        )
     return DEFAULT_FAMILIARITY_THRESHOLD, "default"
 
 
-__all__ = ["DEFAULT_FAMILIARITY_THRESHOLD", "FAMILIARITY_QUANTILE", "add_to_histogram",
-           "empty_histogram", "familiarity_threshold", "histogram_record"]
+__all__ = [
+    "DEFAULT_FAMILIARITY_THRESHOLD",
+    "FAMILIARITY_QUANTILE",
+    "add_to_histogram",
+    "empty_histogram",
+    "familiarity_threshold",
+    "histogram_record",
+]

@@ -74,16 +74,15 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+from xpoint.explain.familiarity import add_to_histogram, empty_histogram, histogram_record
+from xpoint.explain.refit import REFITS, Refit, RefitStatistics
+from xpoint.explain.topk import RunningTopK
 
-from explain.familiarity import add_to_histogram, empty_histogram, histogram_record
-from explain.refit import REFITS, Refit, RefitStatistics
-from explain.topk import RunningTopK
 from xpoint.errors import UsageError
 
 log = logging.getLogger("xpoint")
 
 PROJECTION_VERSION = 1
-
 
 
 # -- candidates, batches ------------------------------------------------------------------------
@@ -118,19 +117,22 @@ def _loader(dataset: Any, batch_size: int, shuffle: bool = False, seed: int = 0)
     from torch.utils.data import DataLoader
 
     generator = torch.Generator().manual_seed(seed) if shuffle else None
-    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=0,
-                      generator=generator)
+    return DataLoader(
+        dataset, batch_size=batch_size, shuffle=shuffle, num_workers=0, generator=generator
+    )
 
 
-def _batches(model: Any, dataset: Any, batch_size: int, device: Any, desc: str,
-             progress: bool) -> Iterable[tuple[Tensor, Tensor, Any]]:
+def _batches(
+    model: Any, dataset: Any, batch_size: int, device: Any, desc: str, progress: bool
+) -> Iterable[tuple[Tensor, Tensor, Any]]:
     """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order."""
     from xpoint.progress import progress as progress_bar
 
     dtype = next(model.parameters()).dtype
     loader = _loader(dataset, batch_size)
-    iterable = progress_bar(loader, desc=desc, total=len(loader), unit="batch") if progress \
-        else loader
+    iterable = (
+        progress_bar(loader, desc=desc, total=len(loader), unit="batch") if progress else loader
+    )
     start = 0
     for batch in iterable:
         xyz = batch["points"].to(device=device, dtype=dtype)
@@ -189,8 +191,9 @@ class ProjectionResult:
         return dict(self.record.get("metrics", {}))
 
 
-def _patch(coords: np.ndarray, heat: np.ndarray, centre: int, fraction: float,
-           size: int) -> np.ndarray:
+def _patch(
+    coords: np.ndarray, heat: np.ndarray, centre: int, fraction: float, size: int
+) -> np.ndarray:
     """The patch around `centre`: points with heat >= fraction * heat[centre], the `size` nearest.
 
     Args:
@@ -206,13 +209,15 @@ def _patch(coords: np.ndarray, heat: np.ndarray, centre: int, fraction: float,
     return order[strong][:size].astype(np.int32)
 
 
-def _metrics(model: Any, dataset: Any, batch_size: int, device: Any,
-             progress: bool) -> dict[str, Any]:
+def _metrics(
+    model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
+) -> dict[str, Any]:
     from xpoint.evaluate import evaluate_model
 
     was_training = model.training
-    metrics = evaluate_model(model, dataset, batch_size=batch_size, device=device,
-                             progress=progress)
+    metrics = evaluate_model(
+        model, dataset, batch_size=batch_size, device=device, progress=progress
+    )
     model.train(was_training)
     return _plain(metrics)
 
@@ -234,12 +239,23 @@ def _plain(obj: Any) -> Any:
 
 def headline(metrics: Mapping[str, Any]) -> dict[str, float]:
     """The four headline numbers of a metrics dict (mIoU, mAP, mAUC, MSE_mean) that it has."""
-    return {key: float(metrics[key]) for key in ("mIoU", "mAP", "mAUC", "MSE_mean")
-            if key in metrics and metrics[key] is not None}
+    return {
+        key: float(metrics[key])
+        for key in ("mIoU", "mAP", "mAUC", "MSE_mean")
+        if key in metrics and metrics[key] is not None
+    }
 
 
-def _finetune_head(model: Any, dataset: Any, epochs: int, batch_size: int, device: Any,
-                   lr: float, seed: int, progress: bool) -> list[float]:
+def _finetune_head(
+    model: Any,
+    dataset: Any,
+    epochs: int,
+    batch_size: int,
+    device: Any,
+    lr: float,
+    seed: int,
+    progress: bool,
+) -> list[float]:
     """Train `model.head` alone on CE + Dice for `epochs`; returns the mean loss per epoch."""
     from xpoint.config import LossConfig
     from xpoint.losses import total_loss
@@ -254,8 +270,11 @@ def _finetune_head(model: Any, dataset: Any, epochs: int, batch_size: int, devic
     model.eval()  # batch-norm statistics of the frozen backbone stay as they are
     for epoch in range(epochs):
         loader = _loader(dataset, batch_size, shuffle=True, seed=seed + epoch)
-        iterable = progress_bar(loader, desc=f"head epoch {epoch + 1}", total=len(loader),
-                                unit="batch") if progress else loader
+        iterable = (
+            progress_bar(loader, desc=f"head epoch {epoch + 1}", total=len(loader), unit="batch")
+            if progress
+            else loader
+        )
         total, count = 0.0, 0
         for batch in iterable:
             xyz = batch["points"].to(device=device, dtype=dtype)
@@ -293,8 +312,9 @@ class _Sources:
     has_candidates: Tensor
 
 
-def _pass_before(model: Any, dataset: Any, k: int, keep_maps: bool, batch_size: int,
-                 device: Any, progress: bool) -> tuple[RunningTopK, RunningTopK]:
+def _pass_before(
+    model: Any, dataset: Any, k: int, keep_maps: bool, batch_size: int, device: Any, progress: bool
+) -> tuple[RunningTopK, RunningTopK]:
     """Pass 1: per prototype the max-cosine candidate (with its feature and activation) and the
     top-k candidates by activation, with the model as it is."""
     protos = model.prototypes
@@ -302,13 +322,21 @@ def _pass_before(model: Any, dataset: Any, k: int, keep_maps: bool, batch_size: 
     here = _stats_device(device)
     near = RunningTopK(p, 1, vector_dim=protos.dim, extras=("activation",), device=here)
     best = RunningTopK(p, k, map_points=n if keep_maps else 0, device=here)
-    for index, labels, out in _batches(model, dataset, batch_size, device, "projection: before",
-                                       progress):
+    for index, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: before", progress
+    ):
         mask = candidate_mask(labels, protos.prototype_class, model.task)
-        near.update(out.cosine.masked_fill(~mask, -math.inf), index, vectors=out.features,
-                    extras={"activation": out.activations})
-        best.update(out.log_density.masked_fill(~mask, -math.inf), index,
-                    maps=out.activations if keep_maps else None)
+        near.update(
+            out.cosine.masked_fill(~mask, -math.inf),
+            index,
+            vectors=out.features,
+            extras={"activation": out.activations},
+        )
+        best.update(
+            out.log_density.masked_fill(~mask, -math.inf),
+            index,
+            maps=out.activations if keep_maps else None,
+        )
     return near, best
 
 
@@ -317,17 +345,35 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
     push, only name the best case as the source)."""
     has = best.shape[:, 0] >= 0
     if not push:
-        return _Sources(best.shape[:, 0].clone(), best.point[:, 0].clone(),
-                        torch.full_like(best.value[:, 0], math.nan), best.value[:, 0].exp(), has)
+        return _Sources(
+            best.shape[:, 0].clone(),
+            best.point[:, 0].clone(),
+            torch.full_like(best.value[:, 0], math.nan),
+            best.value[:, 0].exp(),
+            has,
+        )
     for j in torch.nonzero(has).flatten().tolist():
         protos.set_anchor(j, near.vectors[j, 0].to(protos.anchor_param.dtype))
-    return _Sources(near.shape[:, 0].clone(), near.point[:, 0].clone(), near.value[:, 0].clone(),
-                    near.extras["activation"][:, 0].clone(), has)
+    return _Sources(
+        near.shape[:, 0].clone(),
+        near.point[:, 0].clone(),
+        near.value[:, 0].clone(),
+        near.extras["activation"][:, 0].clone(),
+        has,
+    )
 
 
-def _pass_refit(model: Any, dataset: Any, refit: str, old_anchors: Tensor,
-                start: tuple[Tensor, Tensor], has_candidates: Tensor, batch_size: int,
-                device: Any, progress: bool) -> tuple[dict[int, dict[str, Any]], int]:
+def _pass_refit(
+    model: Any,
+    dataset: Any,
+    refit: str,
+    old_anchors: Tensor,
+    start: tuple[Tensor, Tensor],
+    has_candidates: Tensor,
+    batch_size: int,
+    device: Any,
+    progress: bool,
+) -> tuple[dict[int, dict[str, Any]], int]:
     """Pass 2: refit (mu, sigma) of every pushed prototype; returns the fit records and the
     bytes the statistics held."""
     from xpoint.models.prototypes import truncated_normal_log_pdf, untruncated_log_kernel
@@ -338,8 +384,9 @@ def _pass_refit(model: Any, dataset: Any, refit: str, old_anchors: Tensor,
     anchors = old_anchors.to(here).double()
     mu, sigma = start[0].to(here), start[1].to(here)
     log_density = truncated_normal_log_pdf if protos.truncated else untruncated_log_kernel
-    for _, labels, out in _batches(model, dataset, batch_size, device, "projection: refit",
-                                   progress):
+    for _, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: refit", progress
+    ):
         mask = candidate_mask(labels, protos.prototype_class, model.task)
         # the model already has the new anchors: the old prototypes' view of these points is
         # recomputed from the features with the old anchors and (mu, sigma)
@@ -349,9 +396,12 @@ def _pass_refit(model: Any, dataset: Any, refit: str, old_anchors: Tensor,
         stats.update(mask, old_log, out.cosine)
     fits = {}
     for j in torch.nonzero(has_candidates).flatten().tolist():
-        mu, sigma, fits[j] = stats.fit(j, (float(start[0][j]), float(start[1][j])),
-                                       sigma_min=float(protos.sigma_min),
-                                       truncated=protos.truncated)
+        mu, sigma, fits[j] = stats.fit(
+            j,
+            (float(start[0][j]), float(start[1][j])),
+            sigma_min=float(protos.sigma_min),
+            truncated=protos.truncated,
+        )
         protos.set_mu_sigma(j, mu, sigma)
     return fits, stats.nbytes()
 
@@ -370,23 +420,32 @@ class _After:
         return self.top.nbytes() + sum(t.numel() * t.element_size() for t in extra)
 
 
-def _pass_after(model: Any, dataset: Any, k: int, sources: _Sources, batch_size: int,
-                device: Any, progress: bool) -> _After:
+def _pass_after(
+    model: Any,
+    dataset: Any,
+    k: int,
+    sources: _Sources,
+    batch_size: int,
+    device: Any,
+    progress: bool,
+) -> _After:
     """Pass 3: with the projected prototypes, the top-k cases with their heatmaps, the heatmap and
     activation at each source, and the familiarity histogram."""
     protos = model.prototypes
     p, n = protos.num_prototypes, _num_points(dataset)
     here = _stats_device(device)
-    after = _After(RunningTopK(p, k, map_points=n, device=here),
-                   torch.zeros((p, n), dtype=torch.float32, device=here),
-                   torch.full((p,), math.nan, dtype=torch.float64, device=here),
-                   empty_histogram(here))
+    after = _After(
+        RunningTopK(p, k, map_points=n, device=here),
+        torch.zeros((p, n), dtype=torch.float32, device=here),
+        torch.full((p,), math.nan, dtype=torch.float64, device=here),
+        empty_histogram(here),
+    )
     source_shape = sources.shape.to(here)
-    for index, labels, out in _batches(model, dataset, batch_size, device, "projection: after",
-                                       progress):
+    for index, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: after", progress
+    ):
         mask = candidate_mask(labels, protos.prototype_class, model.task)
-        after.top.update(out.log_density.masked_fill(~mask, -math.inf), index,
-                         maps=out.activations)
+        after.top.update(out.log_density.masked_fill(~mask, -math.inf), index, maps=out.activations)
         add_to_histogram(after.familiarity, protos, out.log_density)
         hit = source_shape.view(1, p) == index.view(-1, 1)  # (B, P)
         for b, j in torch.nonzero(hit).tolist():
@@ -395,12 +454,14 @@ def _pass_after(model: Any, dataset: Any, k: int, sources: _Sources, batch_size:
     return after
 
 
-def _pass_familiarity(model: Any, dataset: Any, batch_size: int, device: Any,
-                      progress: bool) -> Tensor:
+def _pass_familiarity(
+    model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
+) -> Tensor:
     """The familiarity histogram alone (for `push=False`, where nothing else changes)."""
     hist = empty_histogram(_stats_device(device))
-    for _, _, out in _batches(model, dataset, batch_size, device, "projection: familiarity",
-                              progress):
+    for _, _, out in _batches(
+        model, dataset, batch_size, device, "projection: familiarity", progress
+    ):
         add_to_histogram(hist, model.prototypes, out.log_density)
     return hist
 
@@ -419,33 +480,47 @@ class _ShapeCache:
     def __getitem__(self, i: int) -> dict[str, Any]:
         if i not in self._shapes:
             sample = self.dataset[i]
-            self._shapes[i] = {"coords": np.asarray(sample["points"], dtype=np.float32),
-                               "shape_id": str(sample["shape_id"]),
-                               "category": str(sample["category"])}
+            self._shapes[i] = {
+                "coords": np.asarray(sample["points"], dtype=np.float32),
+                "shape_id": str(sample["shape_id"]),
+                "category": str(sample["category"]),
+            }
         return self._shapes[i]
 
 
-def _case(shapes: _ShapeCache, si: int, pi: int, heat: np.ndarray, fraction: float,
-          size: int) -> dict[str, Any]:
+def _case(
+    shapes: _ShapeCache, si: int, pi: int, heat: np.ndarray, fraction: float, size: int
+) -> dict[str, Any]:
     """One training case: its shape (float16 coordinates), heatmap and patch."""
     shape = shapes[si]
-    return {"shape_index": si, "shape_id": shape["shape_id"], "category": shape["category"],
-            "point_index": pi,
-            "coords": torch.from_numpy(shape["coords"]).to(torch.float16),
-            "heatmap": torch.from_numpy(heat).to(torch.float16),
-            "patch": torch.from_numpy(_patch(shape["coords"], heat, pi, fraction, size))}
+    return {
+        "shape_index": si,
+        "shape_id": shape["shape_id"],
+        "category": shape["category"],
+        "point_index": pi,
+        "coords": torch.from_numpy(shape["coords"]).to(torch.float16),
+        "heatmap": torch.from_numpy(heat).to(torch.float16),
+        "patch": torch.from_numpy(_patch(shape["coords"], heat, pi, fraction, size)),
+    }
 
 
-def _prototype_records(model: Any, dataset: Any, before: RunningTopK, sources: _Sources,
-                       after: _After | None, start: tuple[Tensor, Tensor],
-                       fits: dict[int, dict[str, Any]], pushed: bool, patch_fraction: float,
-                       patch_size: int) -> list[dict[str, Any]]:
+def _prototype_records(
+    model: Any,
+    dataset: Any,
+    before: RunningTopK,
+    sources: _Sources,
+    after: _After | None,
+    start: tuple[Tensor, Tensor],
+    fits: dict[int, dict[str, Any]],
+    pushed: bool,
+    patch_fraction: float,
+    patch_size: int,
+) -> list[dict[str, Any]]:
     """One record per prototype (see `project_prototypes`)."""
     protos = model.prototypes
     top = after.top if after is not None else before
     source_heat = (after.source_heat if after is not None else before.maps[:, 0]).cpu()
-    source_act = (after.source_activation if after is not None
-                  else sources.activation_before).cpu()
+    source_act = (after.source_activation if after is not None else sources.activation_before).cpu()
     value, shape, point = top.value.cpu(), top.shape.cpu(), top.point.cpu()
     maps = top.maps.cpu()
     mu, sigma = protos.mu.detach().cpu().double(), protos.sigma.detach().cpu().double()
@@ -454,34 +529,53 @@ def _prototype_records(model: Any, dataset: Any, before: RunningTopK, sources: _
     for j in range(protos.num_prototypes):
         c = int(protos.prototype_class[j])
         rec: dict[str, Any] = {
-            "prototype": j, "class_index": c, "class_name": _class_name(model, c),
+            "prototype": j,
+            "class_index": c,
+            "class_name": _class_name(model, c),
             "projected": bool(pushed and sources.has_candidates[j]),
-            "mu_before": float(start[0][j]), "sigma_before": float(start[1][j]),
-            "mu_after": float(mu[j]), "sigma_after": float(sigma[j]),
+            "mu_before": float(start[0][j]),
+            "sigma_before": float(start[1][j]),
+            "mu_after": float(mu[j]),
+            "sigma_after": float(sigma[j]),
             "best_activation_before": _exp(before.value[j, 0]),
             "best_activation_after": _exp(value[j, 0]),
             "activation_before": _finite(sources.activation_before[j]),
             "activation_after": _finite(source_act[j]),
-            "fit": fits.get(j), "source": None, "examples": [],
+            "fit": fits.get(j),
+            "source": None,
+            "examples": [],
         }
         if bool(sources.has_candidates[j]):
             pi = int(sources.point[j])
-            rec["source"] = _case(shapes, int(sources.shape[j]), pi, source_heat[j].numpy(),
-                                  patch_fraction, patch_size)
+            rec["source"] = _case(
+                shapes,
+                int(sources.shape[j]),
+                pi,
+                source_heat[j].numpy(),
+                patch_fraction,
+                patch_size,
+            )
             rec["source"]["cosine_before"] = _finite(sources.cosine_before[j])
         for r in range(top.k):
             if int(shape[j, r]) < 0:
                 break
-            case = _case(shapes, int(shape[j, r]), int(point[j, r]), maps[j, r].numpy(),
-                         patch_fraction, patch_size)
+            case = _case(
+                shapes,
+                int(shape[j, r]),
+                int(point[j, r]),
+                maps[j, r].numpy(),
+                patch_fraction,
+                patch_size,
+            )
             case["activation"] = _exp(value[j, r])
             rec["examples"].append(case)
         records.append(rec)
     return records
 
 
-def _validate(model: Any, dataset: Any, top_k: int, batch_size: int, refit: str,
-              patch_fraction: float) -> None:
+def _validate(
+    model: Any, dataset: Any, top_k: int, batch_size: int, refit: str, patch_fraction: float
+) -> None:
     if getattr(model, "prototypes", None) is None:
         raise UsageError("this model has no prototypes (a baseline): there is nothing to project")
     if top_k < 1:
@@ -496,12 +590,23 @@ def _validate(model: Any, dataset: Any, top_k: int, batch_size: int, refit: str,
         raise UsageError("the projection set is empty")
 
 
-def project_prototypes(model: Any, dataset: Any, *, top_k: int = 5, batch_size: int = 16,
-                       device: Any = "cpu", push: bool = True, refit: Refit = "cap",
-                       patch_fraction: float = 0.5, patch_size: int | None = None,
-                       finetune_head_epochs: int = 0, finetune_lr: float = 1e-3,
-                       val_dataset: Any = None, seed: int = 0,
-                       progress: bool = True) -> ProjectionResult:
+def project_prototypes(
+    model: Any,
+    dataset: Any,
+    *,
+    top_k: int = 5,
+    batch_size: int = 16,
+    device: Any = "cpu",
+    push: bool = True,
+    refit: Refit = "cap",
+    patch_fraction: float = 0.5,
+    patch_size: int | None = None,
+    finetune_head_epochs: int = 0,
+    finetune_lr: float = 1e-3,
+    val_dataset: Any = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> ProjectionResult:
     """Project every prototype onto training points (see the module docstring for the method).
 
     The model is changed in place (anchors, mu, sigma and, with fine-tuning, the head) and left in
@@ -553,8 +658,10 @@ def project_prototypes(model: Any, dataset: Any, *, top_k: int = 5, batch_size: 
     model.eval()
     num_points = _num_points(dataset)
     patch_size = int(patch_size or math.ceil(0.05 * num_points))
-    start = (protos.mu.detach().cpu().double().clone(),
-             protos.sigma.detach().cpu().double().clone())
+    start = (
+        protos.mu.detach().cpu().double().clone(),
+        protos.sigma.detach().cpu().double().clone(),
+    )
     old_anchors = protos.anchors.detach().clone()
     passes: list[str] = []
 
@@ -571,8 +678,17 @@ def project_prototypes(model: Any, dataset: Any, *, top_k: int = 5, batch_size: 
     after: _After | None = None
     if push:
         if refit != "keep":
-            fits, held = _pass_refit(model, dataset, refit, old_anchors, start,
-                                     sources.has_candidates, batch_size, device, progress)
+            fits, held = _pass_refit(
+                model,
+                dataset,
+                refit,
+                old_anchors,
+                start,
+                sources.has_candidates,
+                batch_size,
+                device,
+                progress,
+            )
             passes.append("refit")
             state_bytes = max(state_bytes, held)
         after = _pass_after(model, dataset, top_k, sources, batch_size, device, progress)
@@ -588,27 +704,44 @@ def project_prototypes(model: Any, dataset: Any, *, top_k: int = 5, batch_size: 
 
     head_losses: list[float] = []
     if finetune_head_epochs > 0:
-        head_losses = _finetune_head(model, dataset, int(finetune_head_epochs), batch_size,
-                                     device, finetune_lr, seed, progress)
+        head_losses = _finetune_head(
+            model,
+            dataset,
+            int(finetune_head_epochs),
+            batch_size,
+            device,
+            finetune_lr,
+            seed,
+            progress,
+        )
         if val_dataset is not None:
             metrics["finetuned"] = _metrics(model, val_dataset, batch_size, device, progress)
-            log.info("validation after head fine-tuning: %s",
-                     _fmt(headline(metrics["finetuned"])))
+            log.info("validation after head fine-tuning: %s", _fmt(headline(metrics["finetuned"])))
 
-    records = _prototype_records(model, dataset, before, sources, after, start, fits, push,
-                                 patch_fraction, patch_size)
+    records = _prototype_records(
+        model, dataset, before, sources, after, start, fits, push, patch_fraction, patch_size
+    )
     has = sources.has_candidates.cpu()
     record: dict[str, Any] = {
         "format_version": PROJECTION_VERSION,
         "created": now_iso(),
-        "settings": {"top_k": int(top_k), "batch_size": int(batch_size), "push": bool(push),
-                     "refit": refit if push else "keep",
-                     "source_rule": "max_cosine" if push else "max_activation",
-                     "patch_fraction": float(patch_fraction), "patch_size": patch_size,
-                     "finetune_head_epochs": int(finetune_head_epochs),
-                     "finetune_lr": float(finetune_lr), "seed": int(seed)},
-        "projection_set": {"shapes": len(dataset), "points": num_points,
-                           "path": str(getattr(dataset, "path", "")) or None},
+        "settings": {
+            "top_k": int(top_k),
+            "batch_size": int(batch_size),
+            "push": bool(push),
+            "refit": refit if push else "keep",
+            "source_rule": "max_cosine" if push else "max_activation",
+            "patch_fraction": float(patch_fraction),
+            "patch_size": patch_size,
+            "finetune_head_epochs": int(finetune_head_epochs),
+            "finetune_lr": float(finetune_lr),
+            "seed": int(seed),
+        },
+        "projection_set": {
+            "shapes": len(dataset),
+            "points": num_points,
+            "path": str(getattr(dataset, "path", "")) or None,
+        },
         "prototypes": records,
         "duplicates": _duplicates(sources.shape.cpu(), sources.point.cpu(), has),
         "unprojected": [j for j in range(protos.num_prototypes) if not bool(has[j])],
@@ -619,9 +752,15 @@ def project_prototypes(model: Any, dataset: Any, *, top_k: int = 5, batch_size: 
     top = after.top if after is not None else before
     model.eval()
     state = {name: t.detach().cpu().clone() for name, t in model.state_dict().items()}
-    return ProjectionResult(record=record, state_dict=state, top_shape=top.shape.cpu(),
-                            top_point=top.point.cpu(), top_activation=top.value.cpu().exp(),
-                            state_bytes=int(state_bytes), passes=passes)
+    return ProjectionResult(
+        record=record,
+        state_dict=state,
+        top_shape=top.shape.cpu(),
+        top_point=top.point.cpu(),
+        top_activation=top.value.cpu().exp(),
+        state_bytes=int(state_bytes),
+        passes=passes,
+    )
 
 
 def _exp(log_value: Tensor | float) -> float | None:
@@ -656,16 +795,19 @@ def apply_projection(ckpt: Mapping[str, Any], result: ProjectionResult) -> dict[
     out = with_projection(ckpt, copy.copy(result.record), result.state_dict)
     metrics = dict(out.get("metrics") or {})
     if result.record.get("metrics"):
-        metrics["projection"] = {stage: headline(m)
-                                 for stage, m in result.record["metrics"].items()}
+        metrics["projection"] = {
+            stage: headline(m) for stage, m in result.record["metrics"].items()
+        }
     out["metrics"] = metrics
     return out
 
 
 def summary_lines(record: Mapping[str, Any]) -> list[str]:
     """Human-readable lines for `xpoint project`: per prototype, duplicates, metrics."""
-    lines = [f"{'proto':>5}  {'class':<12} {'source':<28} {'point':>5}  {'act before':>10} "
-             f"{'act after':>10}  {'mu':>13}  {'sigma':>13}"]
+    lines = [
+        f"{'proto':>5}  {'class':<12} {'source':<28} {'point':>5}  {'act before':>10} "
+        f"{'act after':>10}  {'mu':>13}  {'sigma':>13}"
+    ]
     for rec in record["prototypes"]:
         src = rec["source"]
         where = f"{src['category']} {src['shape_id']}" if src else "(no candidates)"
@@ -674,13 +816,22 @@ def summary_lines(record: Mapping[str, Any]) -> list[str]:
             f"{rec['prototype']:>5}  {rec['class_name']:<12} {where[:28]:<28} {point:>5}  "
             f"{_num(rec['activation_before']):>10} {_num(rec['activation_after']):>10}  "
             f"{rec['mu_before']:6.3f}>{rec['mu_after']:6.3f}  "
-            f"{rec['sigma_before']:6.3f}>{rec['sigma_after']:6.3f}")
+            f"{rec['sigma_before']:6.3f}>{rec['sigma_after']:6.3f}"
+        )
     dups = record.get("duplicates") or []
-    lines.append("duplicates: " + ("; ".join(", ".join(map(str, g)) for g in dups)
-                                   if dups else "none (every prototype has its own source point)"))
+    lines.append(
+        "duplicates: "
+        + (
+            "; ".join(", ".join(map(str, g)) for g in dups)
+            if dups
+            else "none (every prototype has its own source point)"
+        )
+    )
     if record.get("unprojected"):
-        lines.append("not projected (no candidate points in the set): "
-                     + ", ".join(map(str, record["unprojected"])))
+        lines.append(
+            "not projected (no candidate points in the set): "
+            + ", ".join(map(str, record["unprojected"]))
+        )
     for stage, metrics in (record.get("metrics") or {}).items():
         lines.append(f"validation {stage:<9} {_fmt(headline(metrics))}")
     return lines
@@ -690,5 +841,12 @@ def _num(value: float | None) -> str:
     return "-" if value is None else f"{value:.4g}"
 
 
-__all__ = ["PROJECTION_VERSION", "ProjectionResult", "apply_projection",
-           "candidate_mask", "headline", "project_prototypes", "summary_lines"]
+__all__ = [
+    "PROJECTION_VERSION",
+    "ProjectionResult",
+    "apply_projection",
+    "candidate_mask",
+    "headline",
+    "project_prototypes",
+    "summary_lines",
+]

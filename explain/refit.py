@@ -40,12 +40,14 @@ def _log_normal_cdf_difference(upper: float, lower: float) -> float:
         upper, lower = -lower, -upper
     log_v, log_u = float(log_ndtr(upper)), float(log_ndtr(lower))
     diff = min(log_u - log_v, -1e-300)
-    return log_v + (math.log(-math.expm1(diff)) if diff > -math.log(2.0)
-                    else math.log1p(-math.exp(diff)))
+    return log_v + (
+        math.log(-math.expm1(diff)) if diff > -math.log(2.0) else math.log1p(-math.exp(diff))
+    )
 
 
-def truncated_normal_nll(mu: float, sigma: float, count: float, total: float,
-                         total_sq: float) -> float:
+def truncated_normal_nll(
+    mu: float, sigma: float, count: float, total: float, total_sq: float
+) -> float:
     """Mean negative log-likelihood of N(mu, sigma^2) truncated to [-1, 1] from sufficient stats.
 
     With n = count, S1 = sum s, S2 = sum s^2:
@@ -57,8 +59,9 @@ def truncated_normal_nll(mu: float, sigma: float, count: float, total: float,
     return quad + math.log(sigma) + 0.5 * math.log(2.0 * math.pi) + log_z
 
 
-def fit_truncated_normal(count: float, total: float, total_sq: float, sigma_min: float,
-                         sigma_max: float = SIGMA_MAX) -> tuple[float, float]:
+def fit_truncated_normal(
+    count: float, total: float, total_sq: float, sigma_min: float, sigma_max: float = SIGMA_MAX
+) -> tuple[float, float]:
     """Maximum-likelihood (mu, sigma) of a normal truncated to [-1, 1], mu in [-1, 1].
 
     Args:
@@ -85,17 +88,24 @@ def fit_truncated_normal(count: float, total: float, total_sq: float, sigma_min:
     def objective(theta: np.ndarray) -> float:
         return truncated_normal_nll(float(theta[0]), float(theta[1]), count, total, total_sq)
 
-    best = minimize(objective, np.array([mu0, sigma0]), method="L-BFGS-B",
-                    bounds=[(-1.0, 1.0), (sigma_min, sigma_max)], options=_TIGHT)
+    best = minimize(
+        objective,
+        np.array([mu0, sigma0]),
+        method="L-BFGS-B",
+        bounds=[(-1.0, 1.0), (sigma_min, sigma_max)],
+        options=_TIGHT,
+    )
     mu, sigma = (float(v) for v in best.x)
     if not (math.isfinite(mu) and math.isfinite(sigma)) or objective(best.x) > objective(
-            np.array([mu0, sigma0])):
+        np.array([mu0, sigma0])
+    ):
         return mu0, sigma0
     return mu, sigma
 
 
-def _log_density_and_grad(x: np.ndarray, mu: float, sigma: float, truncated: bool
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _log_density_and_grad(
+    x: np.ndarray, mu: float, sigma: float, truncated: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The prototype layer's log activation at cosines x, and its derivatives in mu and sigma.
 
     Truncated: log p = -(x - mu)^2 / (2 sigma^2) - log sigma - log(2 pi)/2 - log Z, with
@@ -112,24 +122,29 @@ def _log_density_and_grad(x: np.ndarray, mu: float, sigma: float, truncated: boo
     log_z = _log_normal_cdf_difference(b, a)
     phi_a = math.exp(-0.5 * a * a - 0.5 * math.log(2.0 * math.pi) - log_z)  # phi(a) / Z
     phi_b = math.exp(-0.5 * b * b - 0.5 * math.log(2.0 * math.pi) - log_z)
-    log_p = -0.5 * d * d / (sigma * sigma) - math.log(sigma) - 0.5 * math.log(2.0 * math.pi) \
-        - log_z
+    log_p = -0.5 * d * d / (sigma * sigma) - math.log(sigma) - 0.5 * math.log(2.0 * math.pi) - log_z
     d_mu = d / (sigma * sigma) - (phi_a - phi_b) / sigma
-    d_sigma = d * d / sigma ** 3 - 1.0 / sigma - (a * phi_a - b * phi_b) / sigma
+    d_sigma = d * d / sigma**3 - 1.0 / sigma - (a * phi_a - b * phi_b) / sigma
     return log_p, d_mu, d_sigma
 
 
-def activation_density(x: np.ndarray, mu: float, sigma: float, truncated: bool = True
-                       ) -> np.ndarray:
+def activation_density(
+    x: np.ndarray, mu: float, sigma: float, truncated: bool = True
+) -> np.ndarray:
     """The prototype layer's activation at cosines x for (mu, sigma), float64 (NumPy)."""
-    return np.exp(_log_density_and_grad(np.asarray(x, dtype=np.float64), mu, sigma,
-                                        truncated)[0])
+    return np.exp(_log_density_and_grad(np.asarray(x, dtype=np.float64), mu, sigma, truncated)[0])
 
 
-def fit_activation_match(counts: Tensor, sums: Tensor, sum_sq: float, start: tuple[float, float],
-                         sigma_min: float, truncated: bool = True, sigma_max: float = SIGMA_MAX,
-                         mu_bounds: tuple[float, float] = (-1.0, 1.0)
-                         ) -> tuple[float, float, float, float]:
+def fit_activation_match(
+    counts: Tensor,
+    sums: Tensor,
+    sum_sq: float,
+    start: tuple[float, float],
+    sigma_min: float,
+    truncated: bool = True,
+    sigma_max: float = SIGMA_MAX,
+    mu_bounds: tuple[float, float] = (-1.0, 1.0),
+) -> tuple[float, float, float, float]:
     """(mu, sigma) whose density best reproduces a prototype's old activations at new cosines.
 
     Minimises sum_i (p(s'_i; mu, sigma) - a_i)^2 over the points i of the projection set, where
@@ -165,8 +180,7 @@ def fit_activation_match(counts: Tensor, sums: Tensor, sum_sq: float, start: tup
     n, y = counts_np[keep], sums_np[keep]
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        log_p, d_mu, d_sigma = _log_density_and_grad(x, float(theta[0]), float(theta[1]),
-                                                     truncated)
+        log_p, d_mu, d_sigma = _log_density_and_grad(x, float(theta[0]), float(theta[1]), truncated)
         p = np.exp(log_p)
         value = float((n * p * p - 2.0 * y * p).sum())
         dp = 2.0 * (n * p - y) * p  # d value / d log p
@@ -176,8 +190,9 @@ def fit_activation_match(counts: Tensor, sums: Tensor, sum_sq: float, start: tup
         return math.sqrt(max(value + sum_sq, 0.0) / n_total)
 
     def clip(mu: float, sigma: float) -> np.ndarray:
-        return np.array([min(max(mu, mu_bounds[0]), mu_bounds[1]),
-                         min(max(sigma, sigma_min), sigma_max)])
+        return np.array(
+            [min(max(mu, mu_bounds[0]), mu_bounds[1]), min(max(sigma, sigma_min), sigma_max)]
+        )
 
     start_value = objective(np.array([start[0], max(start[1], 1e-6)]))[0]
     starts = [clip(*start)]
@@ -188,8 +203,14 @@ def fit_activation_match(counts: Tensor, sums: Tensor, sum_sq: float, start: tup
         starts.append(clip(mean, std))
     best_theta, best_value = starts[0], objective(starts[0])[0]
     for theta0 in starts:
-        res = minimize(objective, theta0, jac=True, method="L-BFGS-B",
-                       bounds=[mu_bounds, (sigma_min, sigma_max)], options=_TIGHT)
+        res = minimize(
+            objective,
+            theta0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[mu_bounds, (sigma_min, sigma_max)],
+            options=_TIGHT,
+        )
         value = objective(res.x)[0]
         if math.isfinite(value) and value < best_value:
             best_theta, best_value = res.x, value
@@ -213,8 +234,9 @@ class RefitStatistics:
 
     def __init__(self, mode: str, num_prototypes: int, device: Any = "cpu") -> None:
         if mode not in ("cap", "match", "owned", "class"):
-            raise ValueError(f"RefitStatistics: mode must be cap, match, owned or class, got "
-                             f"{mode!r}")
+            raise ValueError(
+                f"RefitStatistics: mode must be cap, match, owned or class, got {mode!r}"
+            )
         self.mode = mode
         p = int(num_prototypes)
         self.num_prototypes = p
@@ -228,8 +250,11 @@ class RefitStatistics:
 
     def nbytes(self) -> int:
         """Bytes held (independent of the number of points seen)."""
-        held = [self.counts, self.sums, self.sum_sq] if self.mode in ("cap", "match") \
+        held = (
+            [self.counts, self.sums, self.sum_sq]
+            if self.mode in ("cap", "match")
             else [self.moments]
+        )
         return sum(t.numel() * t.element_size() for t in held)
 
     @torch.no_grad()
@@ -262,8 +287,9 @@ class RefitStatistics:
         self.moments[:, 1] += (weight * s).sum((0, 1))
         self.moments[:, 2] += (weight * s * s).sum((0, 1))
 
-    def fit(self, j: int, start: tuple[float, float], sigma_min: float,
-            truncated: bool = True) -> tuple[float, float, dict[str, Any]]:
+    def fit(
+        self, j: int, start: tuple[float, float], sigma_min: float, truncated: bool = True
+    ) -> tuple[float, float, dict[str, Any]]:
         """The refitted (mu, sigma) of prototype j and a record of the fit.
 
         `start` (the old (mu, sigma)) is returned unchanged when there is nothing to fit (no
@@ -277,10 +303,23 @@ class RefitStatistics:
             rows = slice(j * MATCH_BINS, (j + 1) * MATCH_BINS)
             counts, sums = self.counts[rows].cpu(), self.sums[rows].cpu()
             mu, sigma, err, err_keep = fit_activation_match(
-                counts, sums, float(self.sum_sq[j]), start, sigma_min=sigma_min,
-                truncated=truncated, mu_bounds=(1.0, 1.0) if self.mode == "cap" else (-1.0, 1.0))
-            return mu, sigma, {"points": int(counts.sum()), "rmse_activation": err,
-                               "rmse_activation_keep": err_keep}
+                counts,
+                sums,
+                float(self.sum_sq[j]),
+                start,
+                sigma_min=sigma_min,
+                truncated=truncated,
+                mu_bounds=(1.0, 1.0) if self.mode == "cap" else (-1.0, 1.0),
+            )
+            return (
+                mu,
+                sigma,
+                {
+                    "points": int(counts.sum()),
+                    "rmse_activation": err,
+                    "rmse_activation_keep": err_keep,
+                },
+            )
         n, s1, s2 = (float(v) for v in self.moments[j])
         mean = s1 / n if n else math.nan
         std = math.sqrt(max(s2 / n - mean * mean, 0.0)) if n else math.nan
@@ -291,6 +330,13 @@ class RefitStatistics:
         return mu, sigma, record
 
 
-__all__ = ["MATCH_BINS", "REFITS", "Refit", "RefitStatistics", "activation_density",
-           "fit_activation_match",
-           "fit_truncated_normal", "truncated_normal_nll"]
+__all__ = [
+    "MATCH_BINS",
+    "REFITS",
+    "Refit",
+    "RefitStatistics",
+    "activation_density",
+    "fit_activation_match",
+    "fit_truncated_normal",
+    "truncated_normal_nll",
+]

@@ -19,19 +19,35 @@ class RunningTopK:
     shapes fed in dataset order the result is the top-k of (value desc, shape index asc).
     """
 
-    def __init__(self, num_prototypes: int, k: int, *, map_points: int = 0, vector_dim: int = 0,
-                 extras: Sequence[str] = (), device: Any = "cpu") -> None:
+    def __init__(
+        self,
+        num_prototypes: int,
+        k: int,
+        *,
+        map_points: int = 0,
+        vector_dim: int = 0,
+        extras: Sequence[str] = (),
+        device: Any = "cpu",
+    ) -> None:
         p = int(num_prototypes)
         self.k = int(k)
         self.value = torch.full((p, self.k), -math.inf, dtype=torch.float64, device=device)
         self.shape = torch.full((p, self.k), -1, dtype=torch.long, device=device)
         self.point = torch.full((p, self.k), -1, dtype=torch.long, device=device)
-        self.maps = (torch.zeros((p, self.k, map_points), dtype=torch.float32, device=device)
-                     if map_points else None)
-        self.vectors = (torch.zeros((p, self.k, vector_dim), dtype=torch.float64, device=device)
-                        if vector_dim else None)
-        self.extras = {name: torch.full((p, self.k), math.nan, dtype=torch.float64,
-                                        device=device) for name in extras}
+        self.maps = (
+            torch.zeros((p, self.k, map_points), dtype=torch.float32, device=device)
+            if map_points
+            else None
+        )
+        self.vectors = (
+            torch.zeros((p, self.k, vector_dim), dtype=torch.float64, device=device)
+            if vector_dim
+            else None
+        )
+        self.extras = {
+            name: torch.full((p, self.k), math.nan, dtype=torch.float64, device=device)
+            for name in extras
+        }
 
     def nbytes(self) -> int:
         """Bytes held by the state (independent of how many shapes were seen)."""
@@ -39,8 +55,15 @@ class RunningTopK:
         tensors += [t for t in (self.maps, self.vectors) if t is not None]
         return sum(t.numel() * t.element_size() for t in tensors)
 
-    def update(self, scores: Tensor, shape_index: Tensor, *, maps: Tensor | None = None,
-               vectors: Tensor | None = None, extras: Mapping[str, Tensor] | None = None) -> None:
+    def update(
+        self,
+        scores: Tensor,
+        shape_index: Tensor,
+        *,
+        maps: Tensor | None = None,
+        vectors: Tensor | None = None,
+        extras: Mapping[str, Tensor] | None = None,
+    ) -> None:
         """Merge one batch.
 
         Args:
@@ -56,11 +79,14 @@ class RunningTopK:
         best, arg = scores.max(dim=1)  # (B, P): first maximal point of each shape
         valid = best > -math.inf
         cand_value = best.T  # (P, B)
-        cand_shape = torch.where(valid.T, shape_index.to(self.shape.device).view(1, b).expand(p, b),
-                                 torch.full_like(arg.T, -1))
+        cand_shape = torch.where(
+            valid.T,
+            shape_index.to(self.shape.device).view(1, b).expand(p, b),
+            torch.full_like(arg.T, -1),
+        )
         cand_point = torch.where(valid.T, arg.T, torch.full_like(arg.T, -1))
         all_value = torch.cat([self.value, cand_value], dim=1)  # (P, K + B)
-        order = torch.sort(all_value, dim=1, descending=True, stable=True).indices[:, :self.k]
+        order = torch.sort(all_value, dim=1, descending=True, stable=True).indices[:, : self.k]
         self.value = all_value.gather(1, order)
         self.shape = torch.cat([self.shape, cand_shape], 1).gather(1, order)
         self.point = torch.cat([self.point, cand_point], 1).gather(1, order)

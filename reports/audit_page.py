@@ -1,4 +1,4 @@
-"""audit.html (and audit.csv / audit.json) from an `explain.audit.AuditResult`.
+"""audit.html (and audit.csv / audit.json) from an `xpoint.explain.audit.AuditResult`.
 
     paths = write_audit_files(result, Path("model.audit"))
     # {"csv": .../audit.csv, "json": .../audit.json, "html": .../audit.html}
@@ -27,14 +27,26 @@ CAP_COLOR = "#c2410c"
 RING_COLOR = "#1d4ed8"
 
 _TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
-    ("prototype", "j"), ("affordance", "class"), ("kind", "kind"), ("purity", "purity"),
-    ("best_affordance", "looks at"), ("best_purity", "best purity"),
-    ("part_purity", "part purity"), ("effective_support", "eff. points"),
+    ("prototype", "j"),
+    ("affordance", "class"),
+    ("kind", "kind"),
+    ("purity", "purity"),
+    ("best_affordance", "looks at"),
+    ("best_purity", "best purity"),
+    ("part_purity", "part purity"),
+    ("effective_support", "eff. points"),
     ("few_points", "few points"),
-    ("specificity", "specificity"), ("consistency", "consistency"),
-    ("stability_jitter", "stab. jitter"), ("stability_resample", "stab. resample"),
-    ("stability_rotation", "stab. rotation"), ("mu", "μ"), ("sigma", "σ"), ("wins", "wins"),
-    ("duplicate_of", "dup. of"), ("suppression_drop_mIoU", "Δ mIoU"), ("top_shape", "top shape"),
+    ("specificity", "specificity"),
+    ("consistency", "consistency"),
+    ("stability_jitter", "stab. jitter"),
+    ("stability_resample", "stab. resample"),
+    ("stability_rotation", "stab. rotation"),
+    ("mu", "μ"),
+    ("sigma", "σ"),
+    ("wins", "wins"),
+    ("duplicate_of", "dup. of"),
+    ("suppression_drop_mIoU", "Δ mIoU"),
+    ("top_shape", "top shape"),
 )
 """Columns of the page's prototype table (the CSV has them all) and their headings."""
 
@@ -143,28 +155,58 @@ tr.xp-flag td { background: #fff4db; }
 """
 
 DEFINITIONS: tuple[tuple[str, str], ...] = (
-    ("support R_j(x)", "the k = round(support_fraction × N) points of shape x where prototype j "
-     "is most activated (ties to the lower index)."),
-    ("region G_a(x)", "multi-label: points with ground-truth score ≥ 0.5 for a; multi-class: "
-     "points whose class by the No Label rule is a."),
-    ("purity", "mean over j's top-K shapes (by max activation) of |R_j ∩ G_c(j)| / |R_j|; "
-     "'looks at' is the class maximising the same mean, 'best purity' its value."),
-    ("part purity", "max over part ids of the mean share of R_j on that part (NaN without "
-     "part ids)."),
-    ("eff. points", "mean over the top-K shapes of (Σ act)² / Σ act²: 1 means the prototype fires "
-     "on a single point; 'few points' flags values below a quarter of k."),
-    ("specificity", "w_c(j),j / Σ_c |w_c,j| of the head column; shared prototypes: the largest "
-     "class's share."),
-    ("consistency", "share of the shapes holding ≥ k/2 points of c(j) where ≥ half of R_j lies in "
-     "G_c(j); consistent when ≥ 0.8."),
-    ("stability", "mean Jaccard of R_j before / after jitter (σ 0.01, clip 0.05), a 75 % random "
-     "resample, or a 10° rotation about up, over the same shapes."),
-    ("dead / wins", "wins = points where j has the largest activation of all prototypes; dead = "
-     "never wins."),
-    ("duplicates", "same projected source point, or cosine > 0.95 with |Δμ| < 0.05 and "
-     "|Δ log σ| < 0.1 (defaults); redundant = Σ (cluster size − 1)."),
-    ("deletion / insertion", "points predicted as a, removed (re-running the model) or inserted "
-     "in order of prototype evidence vs a random order; area = mean gap, positive = faithful."),
+    (
+        "support R_j(x)",
+        "the k = round(support_fraction × N) points of shape x where prototype j "
+        "is most activated (ties to the lower index).",
+    ),
+    (
+        "region G_a(x)",
+        "multi-label: points with ground-truth score ≥ 0.5 for a; multi-class: "
+        "points whose class by the No Label rule is a.",
+    ),
+    (
+        "purity",
+        "mean over j's top-K shapes (by max activation) of |R_j ∩ G_c(j)| / |R_j|; "
+        "'looks at' is the class maximising the same mean, 'best purity' its value.",
+    ),
+    (
+        "part purity",
+        "max over part ids of the mean share of R_j on that part (NaN without part ids).",
+    ),
+    (
+        "eff. points",
+        "mean over the top-K shapes of (Σ act)² / Σ act²: 1 means the prototype fires "
+        "on a single point; 'few points' flags values below a quarter of k.",
+    ),
+    (
+        "specificity",
+        "w_c(j),j / Σ_c |w_c,j| of the head column; shared prototypes: the largest class's share.",
+    ),
+    (
+        "consistency",
+        "share of the shapes holding ≥ k/2 points of c(j) where ≥ half of R_j lies in "
+        "G_c(j); consistent when ≥ 0.8.",
+    ),
+    (
+        "stability",
+        "mean Jaccard of R_j before / after jitter (σ 0.01, clip 0.05), a 75 % random "
+        "resample, or a 10° rotation about up, over the same shapes.",
+    ),
+    (
+        "dead / wins",
+        "wins = points where j has the largest activation of all prototypes; dead = never wins.",
+    ),
+    (
+        "duplicates",
+        "same projected source point, or cosine > 0.95 with |Δμ| < 0.05 and "
+        "|Δ log σ| < 0.1 (defaults); redundant = Σ (cluster size − 1).",
+    ),
+    (
+        "deletion / insertion",
+        "points predicted as a, removed (re-running the model) or inserted "
+        "in order of prototype evidence vs a random order; area = mean gap, positive = faithful.",
+    ),
     ("Δ mIoU", "drop of mIoU on the audit data when j's head column is zeroed."),
 )
 
@@ -191,7 +233,7 @@ def _pyplot() -> Any:
 def purity_figure(table: Any, min_purity: float | None = None) -> Any:
     """Purity of every prototype grouped by its class: a bar per class (mean), a dot per
     prototype (hollow = dead). Returns the matplotlib figure."""
-    from reports.figures import AFFORDANCE_COLORS
+    from xpoint.reports.figures import AFFORDANCE_COLORS
 
     plt = _pyplot()
     names = [n for n in CLASS_NAMES if n in set(table["affordance"])]
@@ -206,13 +248,24 @@ def purity_figure(table: Any, min_purity: float | None = None) -> Any:
             ax.bar(x, np.nanmean(values), color=color, alpha=0.35, width=0.7)
         offsets = x + rng.uniform(-0.22, 0.22, size=len(values))
         dead = rows["dead"].to_numpy(dtype=bool)
-        ax.scatter(offsets[~dead], values[~dead], color=color, edgecolor="#1d2230", s=26,
-                   zorder=3)
-        ax.scatter(offsets[dead], values[dead], facecolor="white", edgecolor=color, s=26,
-                   zorder=3, label="dead" if x == 0 and dead.any() else None)
+        ax.scatter(offsets[~dead], values[~dead], color=color, edgecolor="#1d2230", s=26, zorder=3)
+        ax.scatter(
+            offsets[dead],
+            values[dead],
+            facecolor="white",
+            edgecolor=color,
+            s=26,
+            zorder=3,
+            label="dead" if x == 0 and dead.any() else None,
+        )
     if min_purity is not None:
-        ax.axhline(min_purity, color="#b91c1c", linestyle="--", linewidth=1,
-                   label=f"--min-purity {min_purity:g}")
+        ax.axhline(
+            min_purity,
+            color="#b91c1c",
+            linestyle="--",
+            linewidth=1,
+            label=f"--min-purity {min_purity:g}",
+        )
     ax.set_xticks(range(len(names)), names, rotation=40, ha="right")
     ax.set_ylim(-0.03, 1.03)
     ax.set_ylabel("purity")
@@ -231,8 +284,15 @@ def mu_sigma_figure(table: Any, cap_mu: float = 0.9) -> Any:
     dead = table["dead"].to_numpy(dtype=bool)
     for kind, color in (("cap", CAP_COLOR), ("ring", RING_COLOR)):
         rows = (table["kind"] == kind).to_numpy()
-        ax.scatter(mu[rows & ~dead], sigma[rows & ~dead], color=color, s=28,
-                   label=f"{kind}s ({int(rows.sum())})", edgecolor="white", linewidth=0.5)
+        ax.scatter(
+            mu[rows & ~dead],
+            sigma[rows & ~dead],
+            color=color,
+            s=28,
+            label=f"{kind}s ({int(rows.sum())})",
+            edgecolor="white",
+            linewidth=0.5,
+        )
         if (rows & dead).any():
             ax.scatter(mu[rows & dead], sigma[rows & dead], color=color, marker="x", s=30)
     ax.axvline(cap_mu, color="#5d6475", linestyle=":", linewidth=1)
@@ -267,8 +327,9 @@ def faithfulness_figure(faithfulness: Mapping[str, Any]) -> Any:
         area = curve["area"]
         area_text = "n/a" if area is None or not math.isfinite(area) else f"{area:+.3f}"
         ax.set_title(f"{kind} (area {area_text})", fontsize=10)
-        ax.set_xlabel("fraction of the covered points " + ("removed" if kind == "deletion"
-                                                            else "present"))
+        ax.set_xlabel(
+            "fraction of the covered points " + ("removed" if kind == "deletion" else "present")
+        )
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean predicted probability")
     axes[0].legend(fontsize=8, loc="best")
@@ -294,49 +355,69 @@ def _num(value: Any, digits: int = 3) -> str:
 
 def _is_num(value: Any) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_))
+        value, (bool, np.bool_)
+    )
 
 
-def audit_context(table: Any, summary: Mapping[str, Any], title: str | None = None
-                  ) -> dict[str, Any]:
+def audit_context(
+    table: Any, summary: Mapping[str, Any], title: str | None = None
+) -> dict[str, Any]:
     """The template variables of audit.html (plots rendered to data URIs)."""
     import json
 
+    from xpoint.reports.viewer import nan_to_none
+
     import xpoint
-    from reports.viewer import nan_to_none
 
     thresholds = summary.get("thresholds") or []
     limits = {t["name"]: t["threshold"] for t in thresholds}
     options = summary.get("options", {})
     plots = [
-        {"title": "Purity per affordance", "src": _png(purity_figure(table,
-                                                                     limits.get("min_purity"))),
-         "caption": "Bars: the mean purity of the class's prototypes; dots: one per prototype "
-                    "(hollow = dead)."},
-        {"title": "(μ, σ) of the prototypes: caps and rings",
-         "src": _png(mu_sigma_figure(table, options.get("cap_mu", 0.9))),
-         "caption": f"Caps have μ ≥ {options.get('cap_mu', 0.9)} (the density peaks at the "
-                    "anchor); rings have smaller μ (they fire at a fixed angle from it). "
-                    "x = dead."},
+        {
+            "title": "Purity per affordance",
+            "src": _png(purity_figure(table, limits.get("min_purity"))),
+            "caption": "Bars: the mean purity of the class's prototypes; dots: one per prototype "
+            "(hollow = dead).",
+        },
+        {
+            "title": "(μ, σ) of the prototypes: caps and rings",
+            "src": _png(mu_sigma_figure(table, options.get("cap_mu", 0.9))),
+            "caption": f"Caps have μ ≥ {options.get('cap_mu', 0.9)} (the density peaks at the "
+            "anchor); rings have smaller μ (they fire at a fixed angle from it). "
+            "x = dead.",
+        },
     ]
     faith = summary.get("faithfulness")
     if faith and faith["overall"]["pairs"]:
-        plots.append({"title": "Deletion and insertion", "src": _png(faithfulness_figure(faith)),
-                      "caption": f"Over {faith['overall']['pairs']} (shape, affordance) pairs: "
-                                 "the mean probability of the affordance on the covered points "
-                                 "that remain (deletion) or were inserted (insertion)."})
+        plots.append(
+            {
+                "title": "Deletion and insertion",
+                "src": _png(faithfulness_figure(faith)),
+                "caption": f"Over {faith['overall']['pairs']} (shape, affordance) pairs: "
+                "the mean probability of the affordance on the covered points "
+                "that remain (deletion) or were inserted (insertion).",
+            }
+        )
     per_faith = (faith or {}).get("per_affordance", {})
     affordances = []
     for name, row in (summary.get("per_affordance") or {}).items():
         f = per_faith.get(name)
-        affordances.append({**row, "name": name,
-                            "deletion": f["deletion"]["area"] if f else None,
-                            "insertion": f["insertion"]["area"] if f else None})
+        affordances.append(
+            {
+                **row,
+                "name": name,
+                "deletion": f["deletion"]["area"] if f else None,
+                "insertion": f["insertion"]["area"] if f else None,
+            }
+        )
     rows = []
     for record in table.to_dict("records"):
-        flag = bool(record.get("dead")) or bool(record.get("few_points")) \
-            or record.get("duplicate_of", -1) not in (-1, None) \
+        flag = (
+            bool(record.get("dead"))
+            or bool(record.get("few_points"))
+            or record.get("duplicate_of", -1) not in (-1, None)
             or (_is_num(record.get("purity")) and record["purity"] < 0.5)
+        )
         cells = []
         for col, _ in _TABLE_COLUMNS:
             value = record.get(col)
@@ -346,15 +427,20 @@ def audit_context(table: Any, summary: Mapping[str, Any], title: str | None = No
         rows.append({"flag": flag, "cells": cells})
     data = summary.get("data", {})
     model = summary.get("model", {})
-    subtitle = (f"{model.get('num_prototypes', '?')} prototypes ({model.get('task', '?')}) on "
-                f"{data.get('shapes', '?')} shapes of {data.get('points_per_shape', '?')} points")
+    subtitle = (
+        f"{model.get('num_prototypes', '?')} prototypes ({model.get('task', '?')}) on "
+        f"{data.get('shapes', '?')} shapes of {data.get('points_per_shape', '?')} points"
+    )
     metrics = summary.get("metrics") or {}
     counts = list((summary.get("counts") or {}).items())
     means = [(f"model {k} on the audit data", v) for k, v in metrics.items()]
     means += [("consistency score (share consistent)", summary.get("consistency_score"))]
     means += [(f"mean {k}", v) for k, v in (summary.get("means") or {}).items()]
-    provenance = {"provenance": summary.get("provenance"), "options": options,
-                  "threshold_options": summary.get("threshold_options")}
+    provenance = {
+        "provenance": summary.get("provenance"),
+        "options": options,
+        "threshold_options": summary.get("threshold_options"),
+    }
     return {
         "title": title or "xpoint prototype audit",
         "subtitle": subtitle,
@@ -383,8 +469,7 @@ def render_audit_html(table: Any, summary: Mapping[str, Any], title: str | None 
     """
     import jinja2
     from markupsafe import Markup
-
-    from reports.viewer import page_css
+    from xpoint.reports.viewer import page_css
 
     env = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined)
     env.filters["num"] = _num
@@ -392,12 +477,13 @@ def render_audit_html(table: Any, summary: Mapping[str, Any], title: str | None 
     return env.from_string(_TEMPLATE).render(css=Markup(page_css()), **context)
 
 
-def write_audit_files(result: Any, out_dir: str | Path, title: str | None = None
-                      ) -> dict[str, Path]:
+def write_audit_files(
+    result: Any, out_dir: str | Path, title: str | None = None
+) -> dict[str, Path]:
     """Write audit.csv, audit.json and audit.html into `out_dir` (each file atomically).
 
     Args:
-        result: an `explain.audit.AuditResult`.
+        result: an `xpoint.explain.audit.AuditResult`.
         out_dir: the folder (created if missing).
         title: the page title.
 

@@ -31,10 +31,21 @@ from xpoint.errors import XPointError
 CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser")
 """Where Debian (and Ubuntu) put Chromium; `XPOINT_CHROMIUM` overrides."""
 
-BASE_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-              "--disable-background-networking", "--disable-component-update", "--disable-sync",
-              "--disable-quic", "--disable-extensions", "--disable-dev-shm-usage",
-              "--hide-scrollbars", "--mute-audio", "--no-default-browser-check")
+BASE_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-quic",
+    "--disable-extensions",
+    "--disable-dev-shm-usage",
+    "--hide-scrollbars",
+    "--mute-audio",
+    "--no-default-browser-check",
+)
 
 _CANVAS = re.compile(r"<canvas\b[^>]*>", re.IGNORECASE)
 _DRAWN = re.compile(r'data-drawn-points="(\d+)"')
@@ -78,16 +89,25 @@ def find_chromium() -> Path | None:
 def _run(args: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
     exe = find_chromium()
     if exe is None:
-        raise BrowserError("Chromium not found (install Debian's `chromium`, or set "
-                           "XPOINT_CHROMIUM); xpoint never downloads a browser")
+        raise BrowserError(
+            "Chromium not found (install Debian's `chromium`, or set "
+            "XPOINT_CHROMIUM); xpoint never downloads a browser"
+        )
     with tempfile.TemporaryDirectory(prefix="xpoint-chromium-") as profile:
         cmd = [str(exe), *BASE_FLAGS, f"--user-data-dir={profile}", *args]
         try:
-            return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
-                                  errors="replace", env={**os.environ, "HOME": profile})
+            return subprocess.run(
+                cmd,
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+                errors="replace",
+                env={**os.environ, "HOME": profile},
+            )
         except subprocess.TimeoutExpired:
-            raise BrowserError(f"Chromium did not finish within {timeout:g} s "
-                               f"({' '.join(args[-1:])})") from None
+            raise BrowserError(
+                f"Chromium did not finish within {timeout:g} s ({' '.join(args[-1:])})"
+            ) from None
 
 
 def _url(path: Path) -> str:
@@ -117,14 +137,19 @@ def parse_dom(dom: str) -> PageCheck:
         drawn.append(int(m.group(1)) if m else -1)
     title = _TITLE.search(dom)
     box = _ERRORS.search(dom)
-    errors = [line for line in html.unescape(box.group(1)).splitlines() if line.strip()] \
-        if box else []
-    return PageCheck(drawn=drawn, console_errors=errors,
-                     title=html.unescape(title.group(1)).strip() if title else "")
+    errors = (
+        [line for line in html.unescape(box.group(1)).splitlines() if line.strip()] if box else []
+    )
+    return PageCheck(
+        drawn=drawn,
+        console_errors=errors,
+        title=html.unescape(title.group(1)).strip() if title else "",
+    )
 
 
-def check_page(path: str | os.PathLike[str], timeout: float = 30.0,
-               budget_ms: int = 5000) -> PageCheck:
+def check_page(
+    path: str | os.PathLike[str], timeout: float = 30.0, budget_ms: int = 5000
+) -> PageCheck:
     """Load `path` in headless Chromium and report what its viewers drew and any errors.
 
     Args:
@@ -133,28 +158,51 @@ def check_page(path: str | os.PathLike[str], timeout: float = 30.0,
         budget_ms: the virtual-time budget the page's scripts get before the DOM is dumped.
     """
     url = _url(Path(path))
-    proc = _run(["--enable-logging=stderr", "--v=0", "--window-size=1280,1600",
-                 f"--virtual-time-budget={budget_ms}", "--dump-dom", url], timeout)
+    proc = _run(
+        [
+            "--enable-logging=stderr",
+            "--v=0",
+            "--window-size=1280,1600",
+            f"--virtual-time-budget={budget_ms}",
+            "--dump-dom",
+            url,
+        ],
+        timeout,
+    )
     if proc.returncode != 0 and not proc.stdout.strip():
-        raise BrowserError(f"Chromium failed on {path} (exit {proc.returncode}): "
-                           f"{_last_line(proc.stderr)}")
+        raise BrowserError(
+            f"Chromium failed on {path} (exit {proc.returncode}): {_last_line(proc.stderr)}"
+        )
     check = parse_dom(proc.stdout)
     check.console_errors += console_errors_from_log(proc.stderr)
     return check
 
 
-def screenshot(path: str | os.PathLike[str], png_path: str | os.PathLike[str],
-               size: tuple[int, int] = (1280, 2000), timeout: float = 30.0,
-               budget_ms: int = 5000) -> Path:
+def screenshot(
+    path: str | os.PathLike[str],
+    png_path: str | os.PathLike[str],
+    size: tuple[int, int] = (1280, 2000),
+    timeout: float = 30.0,
+    budget_ms: int = 5000,
+) -> Path:
     """Save a PNG screenshot of the page at `size` (width, height) in CSS pixels."""
     url = _url(Path(path))
     out = Path(png_path).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
-    proc = _run([f"--window-size={size[0]},{size[1]}", f"--virtual-time-budget={budget_ms}",
-                 f"--screenshot={out}", url], timeout)
+    proc = _run(
+        [
+            f"--window-size={size[0]},{size[1]}",
+            f"--virtual-time-budget={budget_ms}",
+            f"--screenshot={out}",
+            url,
+        ],
+        timeout,
+    )
     if not out.is_file():
-        raise BrowserError(f"Chromium wrote no screenshot of {path} (exit {proc.returncode}): "
-                           f"{_last_line(proc.stderr)}")
+        raise BrowserError(
+            f"Chromium wrote no screenshot of {path} (exit {proc.returncode}): "
+            f"{_last_line(proc.stderr)}"
+        )
     return out
 
 

@@ -11,7 +11,7 @@ has `<`, `>` and `&` written as \\u escapes so it cannot close the block.
 
 The page sections (an overview viewer with every map of the input, one card per predicted
 affordance with its prototypes' table, heatmaps and training examples, and the JSON) are also used
-by the shape pages of `xpoint report` (`reports.report`), through `explanation_context`.
+by the shape pages of `xpoint report` (`xpoint.reports.report`), through `explanation_context`.
 """
 
 from __future__ import annotations
@@ -26,8 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from markupsafe import Markup
-
-from reports.viewer import (
+from xpoint.reports.viewer import (
     Layer,
     nan_to_none,
     page_css,
@@ -35,18 +34,19 @@ from reports.viewer import (
     viewer_config_block,
     viewer_js,
 )
+
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
 
 if TYPE_CHECKING:  # pragma: no cover
     import jinja2
-
-    from explain.types import Explanation
+    from xpoint.explain.types import Explanation
 
 MAX_EXAMPLE_VIEWERS = 3
 """Interactive training-example viewers per prototype (the table lists them all)."""
 
 
 # ---------------------------------------------------------------------------- templates
+
 
 def _num(value: Any, digits: int = 3) -> str:
     """Jinja filter: a short number; '–' for None and NaN."""
@@ -78,9 +78,13 @@ def environment() -> jinja2.Environment:
     """The Jinja2 environment of every xpoint page: package templates, autoescape on."""
     import jinja2
 
-    env = jinja2.Environment(loader=jinja2.PackageLoader("reports", "templates"),
-                             autoescape=True, undefined=jinja2.StrictUndefined,
-                             trim_blocks=False, lstrip_blocks=False)
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader("reports", "templates"),
+        autoescape=True,
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=False,
+        lstrip_blocks=False,
+    )
     env.filters["num"] = _num
     env.filters["pct"] = _pct
     return env
@@ -100,9 +104,18 @@ def render_page(template: str, *, assets_href: str | None = None, **context: Any
     js = viewer_js()
     if "</script" in js.lower():  # would end the inline block early
         raise RuntimeError("viewer.js must not contain '</script'")
-    return environment().get_template(template).render(
-        assets_href=assets_href, css=Markup(page_css()), js=Markup(js),
-        viewer_config=viewer_config_block(), version=xpoint.__version__, **context)
+    return (
+        environment()
+        .get_template(template)
+        .render(
+            assets_href=assets_href,
+            css=Markup(page_css()),
+            js=Markup(js),
+            viewer_config=viewer_config_block(),
+            version=xpoint.__version__,
+            **context,
+        )
+    )
 
 
 def png_data_uri(path: str | Path) -> str:
@@ -117,12 +130,13 @@ def json_text(data: Mapping[str, Any]) -> str:
 
 # ---------------------------------------------------------------------------- context
 
+
 def _label(name: str) -> str:
     return name.replace("_", " ")
 
 
 def _color(name: str) -> str:
-    from reports.figures import AFFORDANCE_COLORS
+    from xpoint.reports.figures import AFFORDANCE_COLORS
 
     try:
         return AFFORDANCE_COLORS[CLASS_NAMES.index(name)]
@@ -134,11 +148,12 @@ def input_layers(expl: Explanation) -> dict[str, Layer]:
     """Every map of the input for its overview viewer: predicted affordance, ground truth (when
     known), each predicted affordance's probability, each reported prototype's heatmap (unfamiliar
     points crossed) and the familiarity mask."""
-    from reports.figures import label_classes
+    from xpoint.reports.figures import label_classes
 
     unfamiliar = ~np.asarray(expl.familiar, dtype=bool)
-    layers: dict[str, Layer] = {"predicted affordance": Layer(np.asarray(expl.predicted),
-                                                              "affordance")}
+    layers: dict[str, Layer] = {
+        "predicted affordance": Layer(np.asarray(expl.predicted), "affordance")
+    }
     if expl.labels is not None:
         layers["ground truth"] = Layer(label_classes(expl.labels), "affordance")
     seen: set[int] = set()
@@ -147,17 +162,23 @@ def input_layers(expl: Explanation) -> dict[str, Layer]:
         if name in AFFORDANCES:
             col = AFFORDANCES.index(name)
             layers[f"probability of {_label(name)}"] = Layer(
-                np.asarray(expl.probabilities)[:, col], "heatmap", vmin=0.0, vmax=1.0)
+                np.asarray(expl.probabilities)[:, col], "heatmap", vmin=0.0, vmax=1.0
+            )
         for proto in aff.get("prototypes") or []:
             j = int(proto["prototype"])
             if j in seen or j not in expl.heatmaps:
                 continue
             seen.add(j)
             layers[f"prototype {j} ({_label(name)}) activation"] = Layer(
-                np.asarray(expl.heatmaps[j]), "heatmap", mark=unfamiliar, mark_style="cross",
-                vmin=0.0)
-    layers["familiarity"] = Layer(unfamiliar, "mask",
-                                  labels=("familiar", "unfamiliar: no prototype active"))
+                np.asarray(expl.heatmaps[j]),
+                "heatmap",
+                mark=unfamiliar,
+                mark_style="cross",
+                vmin=0.0,
+            )
+    layers["familiarity"] = Layer(
+        unfamiliar, "mask", labels=("familiar", "unfamiliar: no prototype active")
+    )
     return layers
 
 
@@ -177,9 +198,13 @@ def _kv_rows(d: Mapping[str, Any], keys: list[tuple[str, str]]) -> list[tuple[st
     return rows
 
 
-def explanation_context(expl: Explanation, *, prefix: str = "v",
-                        affordance_png: Callable[[int], str | None] | None = None,
-                        max_example_viewers: int = MAX_EXAMPLE_VIEWERS) -> dict[str, Any]:
+def explanation_context(
+    expl: Explanation,
+    *,
+    prefix: str = "v",
+    affordance_png: Callable[[int], str | None] | None = None,
+    max_example_viewers: int = MAX_EXAMPLE_VIEWERS,
+) -> dict[str, Any]:
     """What the `_explanation.html.j2` macros draw, as plain values and viewer Markup.
 
     Args:
@@ -201,8 +226,9 @@ def explanation_context(expl: Explanation, *, prefix: str = "v",
     for i, aff in enumerate(data.get("affordances") or []):
         aname = str(aff.get("name", ""))
         protos = []
-        contributions = [abs(float(p.get("contribution") or 0.0))
-                         for p in aff.get("prototypes") or []]
+        contributions = [
+            abs(float(p.get("contribution") or 0.0)) for p in aff.get("prototypes") or []
+        ]
         top = max(contributions + [1e-12])
         for p in aff.get("prototypes") or []:
             j = int(p["prototype"])
@@ -210,62 +236,114 @@ def explanation_context(expl: Explanation, *, prefix: str = "v",
             input_viewer = Markup("")
             if heat is not None:
                 input_viewer = viewer_block(
-                    f"{prefix}-a{i}-p{j}-input", points,
-                    {f"prototype {j} activation": Layer(np.asarray(heat), "heatmap",
-                                                        mark=unfamiliar, mark_style="cross",
-                                                        vmin=0.0),
-                     "predicted affordance": Layer(np.asarray(expl.predicted), "affordance")},
+                    f"{prefix}-a{i}-p{j}-input",
+                    points,
+                    {
+                        f"prototype {j} activation": Layer(
+                            np.asarray(heat),
+                            "heatmap",
+                            mark=unfamiliar,
+                            mark_style="cross",
+                            vmin=0.0,
+                        ),
+                        "predicted affordance": Layer(np.asarray(expl.predicted), "affordance"),
+                    },
                     title=f"on this {name}: a={_num(p.get('activation'))}",
-                    coords_from=main_id, css_class="xp-small")
+                    coords_from=main_id,
+                    css_class="xp-small",
+                )
             viewers = []
             for k, ex in enumerate(expl.examples.get(j, [])[:max_example_viewers]):
                 patch = np.zeros(len(ex.coords), dtype=bool)
                 patch[np.asarray(ex.patch, dtype=np.int64)] = True
-                viewers.append(viewer_block(
-                    f"{prefix}-a{i}-p{j}-e{k}", np.asarray(ex.coords, dtype=np.float32),
-                    {f"prototype {j} activation": Layer(np.asarray(ex.heatmap), "heatmap",
-                                                        mark=patch, vmin=0.0),
-                     "patch": Layer(patch, "mask", labels=("shape", "prototype's patch"))},
-                    title=f"{ex.category} {ex.shape_id} · a={_num(ex.activation)}",
-                    css_class="xp-small"))
-            protos.append({**p, "bar": round(100 * abs(float(p.get("contribution") or 0.0))
-                                             / top, 1),
-                           "training_examples": list(p.get("training_examples") or []),
-                           "input_viewer": input_viewer, "example_viewers": viewers,
-                           "examples_total": len(expl.examples.get(j, []))})
-        affordances.append({
-            "name": aname, "label": _label(aname), "color": _color(aname),
-            "score": aff.get("score"), "points": aff.get("points"),
-            "fraction": aff.get("fraction"), "iou": aff.get("iou"),
-            "unfamiliar_fraction": aff.get("unfamiliar_fraction"),
-            "sentence": str(aff.get("sentence") or ""), "prototypes": protos,
-            "png": affordance_png(i) if affordance_png else None,
-        })
+                viewers.append(
+                    viewer_block(
+                        f"{prefix}-a{i}-p{j}-e{k}",
+                        np.asarray(ex.coords, dtype=np.float32),
+                        {
+                            f"prototype {j} activation": Layer(
+                                np.asarray(ex.heatmap), "heatmap", mark=patch, vmin=0.0
+                            ),
+                            "patch": Layer(patch, "mask", labels=("shape", "prototype's patch")),
+                        },
+                        title=f"{ex.category} {ex.shape_id} · a={_num(ex.activation)}",
+                        css_class="xp-small",
+                    )
+                )
+            protos.append(
+                {
+                    **p,
+                    "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1),
+                    "training_examples": list(p.get("training_examples") or []),
+                    "input_viewer": input_viewer,
+                    "example_viewers": viewers,
+                    "examples_total": len(expl.examples.get(j, [])),
+                }
+            )
+        affordances.append(
+            {
+                "name": aname,
+                "label": _label(aname),
+                "color": _color(aname),
+                "score": aff.get("score"),
+                "points": aff.get("points"),
+                "fraction": aff.get("fraction"),
+                "iou": aff.get("iou"),
+                "unfamiliar_fraction": aff.get("unfamiliar_fraction"),
+                "sentence": str(aff.get("sentence") or ""),
+                "prototypes": protos,
+                "png": affordance_png(i) if affordance_png else None,
+            }
+        )
     text = json_text(data)
-    input_rows = _kv_rows(inp, [("path", "file"), ("format", "format"),
-                                ("category", "category"), ("shape_id", "shape id"),
-                                ("original_points", "points"), ("model_points", "model points"),
-                                ("centroid", "centroid"), ("scale", "scale")])
-    model_rows = _kv_rows(model, [("path", "file"), ("sha256", "sha256"),
-                                  ("backbone", "backbone"), ("task", "task"),
-                                  ("num_prototypes", "prototypes"), ("projected", "projected")])
-    model_rows += _kv_rows(fam, [("threshold", "familiarity threshold"),
-                                 ("threshold_source", "threshold from")])
+    input_rows = _kv_rows(
+        inp,
+        [
+            ("path", "file"),
+            ("format", "format"),
+            ("category", "category"),
+            ("shape_id", "shape id"),
+            ("original_points", "points"),
+            ("model_points", "model points"),
+            ("centroid", "centroid"),
+            ("scale", "scale"),
+        ],
+    )
+    model_rows = _kv_rows(
+        model,
+        [
+            ("path", "file"),
+            ("sha256", "sha256"),
+            ("backbone", "backbone"),
+            ("task", "task"),
+            ("num_prototypes", "prototypes"),
+            ("projected", "projected"),
+        ],
+    )
+    model_rows += _kv_rows(
+        fam, [("threshold", "familiarity threshold"), ("threshold_source", "threshold from")]
+    )
     return {
-        "name": name, "points": int(points.shape[0]),
+        "name": name,
+        "points": int(points.shape[0]),
         "model_name": Path(str(model.get("path") or "model")).name,
         "projected": bool(model.get("projected")),
-        "unfamiliar_fraction": fam.get("unfamiliar_fraction",
-                                       float(unfamiliar.mean()) if len(unfamiliar) else None),
-        "affordances": affordances, "main_viewer": main_viewer,
-        "input_rows": input_rows, "model_rows": model_rows,
+        "unfamiliar_fraction": fam.get(
+            "unfamiliar_fraction", float(unfamiliar.mean()) if len(unfamiliar) else None
+        ),
+        "affordances": affordances,
+        "main_viewer": main_viewer,
+        "input_rows": input_rows,
+        "model_rows": model_rows,
         "schema": f"{data.get('schema', 'xpoint.explanation')} v"
-                  f"{data.get('version', data.get('schema_version', '?'))}",
-        "json_text": text, "json_kb": max(1, round(len(text.encode('utf-8')) / 1024)),
+        f"{data.get('version', data.get('schema_version', '?'))}",
+        "json_text": text,
+        "json_kb": max(1, round(len(text.encode("utf-8")) / 1024)),
     }
 
 
 # ---------------------------------------------------------------------------- the three files
+
 
 def render_explanation_html(expl: Explanation, figure_src: str | None = None) -> str:
     """The self-contained explanation page.
@@ -274,12 +352,14 @@ def render_explanation_html(expl: Explanation, figure_src: str | None = None) ->
         figure_src: the explanation PNG as an image src (a data URI), or None to leave it out.
     """
     ex = explanation_context(expl, prefix="v")
-    return render_page("explanation.html.j2", title=f"{ex['name']}: xpoint explanation",
-                       ex=ex, figure=figure_src)
+    return render_page(
+        "explanation.html.j2", title=f"{ex['name']}: xpoint explanation", ex=ex, figure=figure_src
+    )
 
 
-def write_explanation_files(expl: Explanation, out_dir: str | Path, *, png: bool = True,
-                            dpi: int = 100) -> dict[str, Path]:
+def write_explanation_files(
+    expl: Explanation, out_dir: str | Path, *, png: bool = True, dpi: int = 100
+) -> dict[str, Path]:
     """Write explanation.json, explanation.png (unless `png=False`) and explanation.html.
 
     Each file is written atomically; `out_dir` is created when missing (refusing to overwrite is
@@ -288,7 +368,8 @@ def write_explanation_files(expl: Explanation, out_dir: str | Path, *, png: bool
     Returns:
         {"json": path, "png": path, "html": path} (no "png" when `png=False`).
     """
-    from reports.figures import render_explanation_png
+    from xpoint.reports.figures import render_explanation_png
+
     from xpoint.io import write_text
 
     out = Path(out_dir)

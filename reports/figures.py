@@ -27,8 +27,7 @@ from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure, SubFigure
-
-    from explain.types import Explanation, TrainingExample
+    from xpoint.explain.types import Explanation, TrainingExample
 
 AFFORDANCE_COLORS: tuple[str, ...] = (
     "#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4",
@@ -59,7 +58,7 @@ def hex_to_rgb(color: str) -> tuple[float, float, float]:
     c = color.lstrip("#")
     if len(c) != 6:
         raise ValueError(f"expected a #rrggbb colour, got {color!r}")
-    return tuple(int(c[i:i + 2], 16) / 255.0 for i in (0, 2, 4))  # type: ignore[return-value]
+    return tuple(int(c[i : i + 2], 16) / 255.0 for i in (0, 2, 4))  # type: ignore[return-value]
 
 
 def affordance_rgb(classes: np.ndarray) -> np.ndarray:
@@ -122,13 +121,22 @@ def _as_mask(sel: np.ndarray | Sequence[int] | None, m: int, name: str) -> np.nd
     return mask
 
 
-def render_cloud(ax: Axes, points: np.ndarray, values: np.ndarray | None = None,
-                 colors: np.ndarray | None = None, cmap: Any = None,
-                 vmin: float | None = None, vmax: float | None = None, size: float = 4.0,
-                 view: tuple[float, float] = DEFAULT_VIEW,
-                 highlight: np.ndarray | Sequence[int] | None = None,
-                 unfamiliar: np.ndarray | None = None, depth_shade: float = 0.35,
-                 max_points: int | None = DEFAULT_MAX_POINTS, seed: int = 0) -> Any:
+def render_cloud(
+    ax: Axes,
+    points: np.ndarray,
+    values: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+    cmap: Any = None,
+    vmin: float | None = None,
+    vmax: float | None = None,
+    size: float = 4.0,
+    view: tuple[float, float] = DEFAULT_VIEW,
+    highlight: np.ndarray | Sequence[int] | None = None,
+    unfamiliar: np.ndarray | None = None,
+    depth_shade: float = 0.35,
+    max_points: int | None = DEFAULT_MAX_POINTS,
+    seed: int = 0,
+) -> Any:
     """Draw a point cloud into a plain 2D axes as an orthographic 3D view.
 
     Points are sorted far to near (painter's order), far points are faded towards white by up
@@ -173,24 +181,45 @@ def render_cloud(ax: Axes, points: np.ndarray, values: np.ndarray | None = None,
         rgba = rgba.copy()
         rgba[:, :3] = rgba[:, :3] * (1.0 - fade[:, None]) + fade[:, None]
 
-    base = ax.scatter(cam[:, 0], cam[:, 1], c=rgba, s=size, linewidths=0, marker="o",
-                      rasterized=False)
+    base = ax.scatter(
+        cam[:, 0], cam[:, 1], c=rgba, s=size, linewidths=0, marker="o", rasterized=False
+    )
     if unf is not None:
         sel = unf[keep][order]
         if sel.any():
-            ax.scatter(cam[sel, 0], cam[sel, 1], s=size * 2.0, marker="x", linewidths=0.6,
-                       c=UNFAMILIAR_COLOR, alpha=0.75)
+            ax.scatter(
+                cam[sel, 0],
+                cam[sel, 1],
+                s=size * 2.0,
+                marker="x",
+                linewidths=0.6,
+                c=UNFAMILIAR_COLOR,
+                alpha=0.75,
+            )
     if hi is not None:
         sel = hi[keep][order]
         if sel.any():
-            ax.scatter(cam[sel, 0], cam[sel, 1], c=rgba[sel], s=size * 3.0, marker="o",
-                       edgecolors=PATCH_COLOR, linewidths=0.5)
+            ax.scatter(
+                cam[sel, 0],
+                cam[sel, 1],
+                c=rgba[sel],
+                s=size * 3.0,
+                marker="o",
+                edgecolors=PATCH_COLOR,
+                linewidths=0.5,
+            )
     _frame(ax, cam)
     return base
 
 
-def _point_colors(m: int, values: np.ndarray | None, colors: np.ndarray | None, cmap: Any,
-                  vmin: float | None, vmax: float | None) -> np.ndarray:
+def _point_colors(
+    m: int,
+    values: np.ndarray | None,
+    colors: np.ndarray | None,
+    cmap: Any,
+    vmin: float | None,
+    vmax: float | None,
+) -> np.ndarray:
     """(M, 4) RGBA from explicit colours, values through a colour map, or grey."""
     if colors is not None:
         col = np.asarray(colors, dtype=np.float64)
@@ -227,17 +256,34 @@ def _frame(ax: Axes, cam: np.ndarray) -> None:
     ax.set_axis_off()
 
 
-def affordance_legend(ax: Axes, classes: Sequence[int], loc: str = "center left",
-                      fontsize: float = 8.0, **kwargs: Any) -> Any:
+def affordance_legend(
+    ax: Axes, classes: Sequence[int], loc: str = "center left", fontsize: float = 8.0, **kwargs: Any
+) -> Any:
     """A legend of the affordance colours of `classes` (indices into CLASS_NAMES)."""
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], marker="o", linestyle="", markersize=6,
-                      markerfacecolor=AFFORDANCE_COLORS[c], markeredgewidth=0,
-                      label=CLASS_NAMES[c].replace("_", " "))
-               for c in classes]
-    return ax.legend(handles=handles, loc=loc, fontsize=fontsize, frameon=False,
-                     handletextpad=0.3, borderaxespad=0.0, **kwargs)
+    handles = [
+        Line2D(
+            [],
+            [],
+            marker="o",
+            linestyle="",
+            markersize=6,
+            markerfacecolor=AFFORDANCE_COLORS[c],
+            markeredgewidth=0,
+            label=CLASS_NAMES[c].replace("_", " "),
+        )
+        for c in classes
+    ]
+    return ax.legend(
+        handles=handles,
+        loc=loc,
+        fontsize=fontsize,
+        frameon=False,
+        handletextpad=0.3,
+        borderaxespad=0.0,
+        **kwargs,
+    )
 
 
 def present_classes(*predictions: np.ndarray) -> list[int]:
@@ -258,8 +304,8 @@ def label_classes(labels: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- explanation rows
 
-_PANEL = 2.5          # inches per panel
-_ROW_TITLE = 0.75     # inches above each row for its title
+_PANEL = 2.5  # inches per panel
+_ROW_TITLE = 0.75  # inches above each row for its title
 _TITLE_SIZE = 9.5
 _CAPTION_SIZE = 8.0
 
@@ -276,8 +322,7 @@ def _new_figure(width: float, height: float) -> Figure:
 
 def _caption(ax: Axes, text: str, width: int = 34) -> None:
     # an explicit y skips matplotlib's automatic title placement (half the drawing time)
-    ax.set_title("\n".join(textwrap.wrap(text, width)) or " ", fontsize=_CAPTION_SIZE, pad=2,
-                 y=1.0)
+    ax.set_title("\n".join(textwrap.wrap(text, width)) or " ", fontsize=_CAPTION_SIZE, pad=2, y=1.0)
 
 
 def _row_axes(sub: Any, columns: int, title: str) -> np.ndarray:
@@ -285,13 +330,24 @@ def _row_axes(sub: Any, columns: int, title: str) -> np.ndarray:
     lines = textwrap.wrap(title, 26 * columns) or [""]
     if len(lines) > 2:
         lines = [lines[0], textwrap.shorten(" ".join(lines[1:]), 26 * columns, placeholder=" …")]
-    sub.suptitle("\n".join(lines), fontsize=_TITLE_SIZE, x=0.012, ha="left", y=0.99,
-                 va="top", fontweight="bold", color="#222222")
+    sub.suptitle(
+        "\n".join(lines),
+        fontsize=_TITLE_SIZE,
+        x=0.012,
+        ha="left",
+        y=0.99,
+        va="top",
+        fontweight="bold",
+        color="#222222",
+    )
     row_height = float(sub.bbox.height) / float(sub.dpi)  # inches, figure or subfigure
     top = 1.0 - (0.08 + 0.17 * len(lines) + 0.32) / row_height
-    return sub.subplots(1, columns, squeeze=False,
-                        gridspec_kw={"left": 0.01, "right": 0.99, "bottom": 0.02,
-                                     "top": top, "wspace": 0.06})[0]
+    return sub.subplots(
+        1,
+        columns,
+        squeeze=False,
+        gridspec_kw={"left": 0.01, "right": 0.99, "bottom": 0.02, "top": top, "wspace": 0.06},
+    )[0]
 
 
 def draw_prediction_row(sub: Figure | SubFigure, expl: Explanation, columns: int) -> None:
@@ -308,14 +364,21 @@ def draw_prediction_row(sub: Figure | SubFigure, expl: Explanation, columns: int
     classes = [pred]
     _hide_all(axes)
     panels: list[tuple[str, dict[str, Any]]] = [
-        ("predicted affordance", {"colors": affordance_rgb(pred)})]
+        ("predicted affordance", {"colors": affordance_rgb(pred)})
+    ]
     if expl.labels is not None:
         gt = label_classes(expl.labels)
         classes.append(gt)
         panels.append(("ground truth", {"colors": affordance_rgb(gt)}))
-    panels.append(("familiarity: crosses where no prototype is active",
-                   {"colors": np.tile([*hex_to_rgb(HEAT_STOPS[0]), 1.0], (len(pred), 1)),
-                    "unfamiliar": unfamiliar}))
+    panels.append(
+        (
+            "familiarity: crosses where no prototype is active",
+            {
+                "colors": np.tile([*hex_to_rgb(HEAT_STOPS[0]), 1.0], (len(pred), 1)),
+                "unfamiliar": unfamiliar,
+            },
+        )
+    )
     panels = panels[: max(columns - 1, 1)]
     for ax, (title, kwargs) in zip(axes, panels):
         ax.set_visible(True)
@@ -328,8 +391,9 @@ def draw_prediction_row(sub: Figure | SubFigure, expl: Explanation, columns: int
         affordance_legend(legend_ax, present_classes(*classes), ncols=1)
 
 
-def draw_affordance_row(sub: Figure | SubFigure, expl: Explanation, affordance: dict[str, Any],
-                        columns: int) -> None:
+def draw_affordance_row(
+    sub: Figure | SubFigure, expl: Explanation, affordance: dict[str, Any], columns: int
+) -> None:
     """One predicted affordance: its top prototype's heatmap beside that prototype's examples.
 
     Args:
@@ -343,26 +407,49 @@ def draw_affordance_row(sub: Figure | SubFigure, expl: Explanation, affordance: 
     ax0.set_visible(True)
     if not protos:
         ax0.set_axis_off()
-        ax0.text(0.5, 0.5, "no prototype of this affordance", ha="center", va="center",
-                 fontsize=_CAPTION_SIZE, transform=ax0.transAxes)
+        ax0.text(
+            0.5,
+            0.5,
+            "no prototype of this affordance",
+            ha="center",
+            va="center",
+            fontsize=_CAPTION_SIZE,
+            transform=ax0.transAxes,
+        )
         return
     top = protos[0]
     j = int(top["prototype"])
     heat = expl.heatmaps.get(j)
     if heat is None:
         heat = np.zeros(len(expl.points))
-    render_cloud(ax0, expl.points, values=heat, unfamiliar=~np.asarray(expl.familiar, bool),
-                 size=_size(len(expl.points)), vmin=0.0)
-    _caption(ax0, f"prototype {j} on the input: a={_num(top.get('activation'))}, "
-                  f"contribution {_num(top.get('contribution'))}")
+    render_cloud(
+        ax0,
+        expl.points,
+        values=heat,
+        unfamiliar=~np.asarray(expl.familiar, bool),
+        size=_size(len(expl.points)),
+        vmin=0.0,
+    )
+    _caption(
+        ax0,
+        f"prototype {j} on the input: a={_num(top.get('activation'))}, "
+        f"contribution {_num(top.get('contribution'))}",
+    )
     examples = list(expl.examples.get(j, []))[: columns - 1]
     if not examples:
         ax = axes[1] if columns > 1 else ax0
         ax.set_visible(True)
         ax.set_axis_off()
-        ax.text(0.5, 0.5, "no training examples\n(the model is not projected)",
-                ha="center", va="center", fontsize=_CAPTION_SIZE, color="#555555",
-                transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "no training examples\n(the model is not projected)",
+            ha="center",
+            va="center",
+            fontsize=_CAPTION_SIZE,
+            color="#555555",
+            transform=ax.transAxes,
+        )
         return
     for ax, ex in zip(axes[1:], examples):
         ax.set_visible(True)
@@ -373,8 +460,14 @@ def draw_example(ax: Axes, example: TrainingExample) -> None:
     """A training example: its shape with the prototype's heatmap, the patch outlined."""
     coords = np.asarray(example.coords, dtype=np.float64)
     heat = np.asarray(example.heatmap, dtype=np.float64)
-    render_cloud(ax, coords, values=heat, highlight=np.asarray(example.patch, dtype=np.int64),
-                 size=_size(len(coords)), vmin=0.0)
+    render_cloud(
+        ax,
+        coords,
+        values=heat,
+        highlight=np.asarray(example.patch, dtype=np.int64),
+        size=_size(len(coords)),
+        vmin=0.0,
+    )
     _caption(ax, f"{example.category} {example.shape_id} (a={_num(example.activation)})")
 
 
@@ -400,6 +493,7 @@ def _num(x: Any) -> str:
 
 # ---------------------------------------------------------------------------- whole figures
 
+
 def explanation_figure(expl: Explanation, max_examples: int = 3) -> Figure:
     """The explanation as one figure: a prediction row, then one row per predicted affordance.
 
@@ -419,8 +513,15 @@ def explanation_figure(expl: Explanation, max_examples: int = 3) -> Figure:
     else:
         ax = subs[1].subplots()
         ax.set_axis_off()
-        ax.text(0.5, 0.5, "no affordance predicted on this shape", ha="center", va="center",
-                fontsize=_TITLE_SIZE, transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "no affordance predicted on this shape",
+            ha="center",
+            va="center",
+            fontsize=_TITLE_SIZE,
+            transform=ax.transAxes,
+        )
     return fig
 
 
@@ -432,8 +533,9 @@ def save_figure(fig: Figure, path: str | os.PathLike[str], dpi: int = 100) -> No
         fig.savefig(tmp, format="png", dpi=dpi, facecolor="white")
 
 
-def render_explanation_png(expl: Explanation, path: str | os.PathLike[str], dpi: int = 100,
-                           max_examples: int = 3) -> float:
+def render_explanation_png(
+    expl: Explanation, path: str | os.PathLike[str], dpi: int = 100, max_examples: int = 3
+) -> float:
     """Write `explanation.png`: the input by predicted affordance, then per predicted affordance
     its top prototype's heatmap on the input (unfamiliar points crossed) beside the training
     patches that prototype was projected onto.
@@ -446,8 +548,7 @@ def render_explanation_png(expl: Explanation, path: str | os.PathLike[str], dpi:
     return time.perf_counter() - t0
 
 
-def render_prediction_png(expl: Explanation, path: str | os.PathLike[str],
-                          dpi: int = 100) -> None:
+def render_prediction_png(expl: Explanation, path: str | os.PathLike[str], dpi: int = 100) -> None:
     """Prediction, ground truth (when known) and familiarity with the affordance legend."""
     columns = 4 if expl.labels is not None else 3
     fig = _new_figure(columns * _PANEL, _PANEL + _ROW_TITLE)
@@ -455,9 +556,13 @@ def render_prediction_png(expl: Explanation, path: str | os.PathLike[str],
     save_figure(fig, path, dpi=dpi)
 
 
-def render_affordance_png(expl: Explanation, affordance: dict[str, Any],
-                          path: str | os.PathLike[str], max_examples: int = 3,
-                          dpi: int = 100) -> None:
+def render_affordance_png(
+    expl: Explanation,
+    affordance: dict[str, Any],
+    path: str | os.PathLike[str],
+    max_examples: int = 3,
+    dpi: int = 100,
+) -> None:
     """One affordance row (heatmap + training patches) as a PNG."""
     columns = 1 + max_examples
     fig = _new_figure(columns * _PANEL, _PANEL + _ROW_TITLE)
@@ -465,17 +570,30 @@ def render_affordance_png(expl: Explanation, affordance: dict[str, Any],
     save_figure(fig, path, dpi=dpi)
 
 
-def render_values_png(points: np.ndarray, path: str | os.PathLike[str], title: str,
-                      values: np.ndarray | None = None, colors: np.ndarray | None = None,
-                      highlight: np.ndarray | Sequence[int] | None = None,
-                      unfamiliar: np.ndarray | None = None, dpi: int = 100,
-                      colorbar: bool = False) -> None:
+def render_values_png(
+    points: np.ndarray,
+    path: str | os.PathLike[str],
+    title: str,
+    values: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+    highlight: np.ndarray | Sequence[int] | None = None,
+    unfamiliar: np.ndarray | None = None,
+    dpi: int = 100,
+    colorbar: bool = False,
+) -> None:
     """A single panel (one cloud, one map) as a PNG: heatmaps, familiarity, prototypes."""
     fig = _new_figure(_PANEL * (1.25 if colorbar else 1.0), _PANEL + 0.3)
     ax = fig.add_axes((0.02, 0.02, 0.76 if colorbar else 0.96, 0.84))
-    render_cloud(ax, points, values=values, colors=colors, highlight=highlight,
-                      unfamiliar=unfamiliar, size=_size(len(points)),
-                      vmin=0.0 if values is not None else None)
+    render_cloud(
+        ax,
+        points,
+        values=values,
+        colors=colors,
+        highlight=highlight,
+        unfamiliar=unfamiliar,
+        size=_size(len(points)),
+        vmin=0.0 if values is not None else None,
+    )
     _caption(ax, title, 30)
     if colorbar and values is not None:
         import matplotlib.cm as mcm
@@ -484,7 +602,8 @@ def render_values_png(points: np.ndarray, path: str | os.PathLike[str], title: s
         vals = np.asarray(values, dtype=np.float64)
         hi = float(np.nanmax(vals)) if vals.size else 1.0
         cax = fig.add_axes((0.82, 0.15, 0.04, 0.6))
-        fig.colorbar(mcm.ScalarMappable(Normalize(0.0, hi if hi > 0 else 1.0), heat_cmap()),
-                     cax=cax)
+        fig.colorbar(
+            mcm.ScalarMappable(Normalize(0.0, hi if hi > 0 else 1.0), heat_cmap()), cax=cax
+        )
         cax.tick_params(labelsize=6)
     save_figure(fig, path, dpi=dpi)

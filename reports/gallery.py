@@ -21,7 +21,7 @@ MARKER = "done.json"
 
 
 def _color(c: int) -> str:
-    from reports.figures import AFFORDANCE_COLORS
+    from xpoint.reports.figures import AFFORDANCE_COLORS
 
     return AFFORDANCE_COLORS[c]
 
@@ -45,29 +45,42 @@ def prototype_gallery(model: Any, ckpt: Mapping[str, Any]) -> list[dict[str, Any
     sigma = protos.sigma.detach().double().cpu().numpy()
     cls = protos.prototype_class.detach().cpu().numpy()
     names = list(getattr(model, "class_names", CLASS_NAMES))
-    records = {int(r["prototype"]): r for r in
-               ((ckpt.get("projection") or {}).get("prototypes") or [])}
+    records = {
+        int(r["prototype"]): r for r in ((ckpt.get("projection") or {}).get("prototypes") or [])
+    }
     gallery = []
     for j in range(int(mu.shape[0])):
         rec = records.get(j) or {}
         c = int(cls[j])
         entry: dict[str, Any] = {
-            "prototype": j, "class": names[c] if 0 <= c < len(names) else "shared",
+            "prototype": j,
+            "class": names[c] if 0 <= c < len(names) else "shared",
             "color": _color(c if 0 <= c < len(CLASS_NAMES) else NO_LABEL_INDEX),
-            "mu": float(mu[j]), "sigma": float(sigma[j]),
+            "mu": float(mu[j]),
+            "sigma": float(sigma[j]),
             "projected": bool(rec.get("projected")),
             "activation": rec.get("best_activation_after"),
-            "examples": [{"shape_id": str(e["shape_id"]), "category": str(e["category"]),
-                          "activation": float(e["activation"]),
-                          "point_index": int(e["point_index"])}
-                         for e in rec.get("examples") or []],
-            "source": None, "patch_coords": None, "patch_heat": None, "patch_index": None,
+            "examples": [
+                {
+                    "shape_id": str(e["shape_id"]),
+                    "category": str(e["category"]),
+                    "activation": float(e["activation"]),
+                    "point_index": int(e["point_index"]),
+                }
+                for e in rec.get("examples") or []
+            ],
+            "source": None,
+            "patch_coords": None,
+            "patch_heat": None,
+            "patch_index": None,
         }
         shown = rec.get("source") or ((rec.get("examples") or [None])[0])
         if shown is not None and shown.get("coords") is not None:
-            entry["source"] = {"shape_id": str(shown["shape_id"]),
-                               "category": str(shown["category"]),
-                               "point_index": int(shown["point_index"])}
+            entry["source"] = {
+                "shape_id": str(shown["shape_id"]),
+                "category": str(shown["category"]),
+                "point_index": int(shown["point_index"]),
+            }
             entry["patch_coords"] = _tensor_np(shown["coords"], np.float32)
             entry["patch_heat"] = _tensor_np(shown["heatmap"], np.float32)
             entry["patch_index"] = _tensor_np(shown["patch"], np.int64)
@@ -76,18 +89,23 @@ def prototype_gallery(model: Any, ckpt: Mapping[str, Any]) -> list[dict[str, Any
 
 
 def _gallery_png(args: tuple[Path, dict[str, Any]]) -> str:
-    from reports.figures import render_values_png
+    from xpoint.reports.figures import render_values_png
 
     path, entry = args
     src = entry["source"]
-    render_values_png(entry["patch_coords"], path,
-                      f"{src['category']} {src['shape_id']}, point {src['point_index']}",
-                      values=entry["patch_heat"], highlight=entry["patch_index"])
+    render_values_png(
+        entry["patch_coords"],
+        path,
+        f"{src['category']} {src['shape_id']}, point {src['point_index']}",
+        values=entry["patch_heat"],
+        highlight=entry["patch_index"],
+    )
     return path.name
 
 
-def render_gallery(out: Path, gallery: list[dict[str, Any]], png: bool, model_sha: str,
-                    pool: cf.Executor | None) -> None:
+def render_gallery(
+    out: Path, gallery: list[dict[str, Any]], png: bool, model_sha: str, pool: cf.Executor | None
+) -> None:
     """prototypes/prototype-<j>.png for every projected prototype (skipped when up to date)."""
     from xpoint.io import write_json
 
@@ -97,8 +115,9 @@ def render_gallery(out: Path, gallery: list[dict[str, Any]], png: bool, model_sh
     if not png or not todo:
         return
     try:
-        if json.loads(marker.read_text(encoding="utf-8")).get("model_sha256") == model_sha \
-                and all((folder / f"prototype-{e['prototype']}.png").is_file() for e in todo):
+        if json.loads(marker.read_text(encoding="utf-8")).get("model_sha256") == model_sha and all(
+            (folder / f"prototype-{e['prototype']}.png").is_file() for e in todo
+        ):
             return
     except (OSError, ValueError):
         pass
@@ -114,11 +133,12 @@ def render_gallery(out: Path, gallery: list[dict[str, Any]], png: bool, model_sh
 
 
 def gallery_cards(gallery: list[dict[str, Any]], png: bool) -> Iterator[dict[str, Any]]:
-    from reports.viewer import Layer, viewer_block
+    from xpoint.reports.viewer import Layer, viewer_block
 
     for e in gallery:
-        card = {k: v for k, v in e.items() if k not in ("patch_coords", "patch_heat",
-                                                        "patch_index")}
+        card = {
+            k: v for k, v in e.items() if k not in ("patch_coords", "patch_heat", "patch_index")
+        }
         card["label"] = str(e["class"]).replace("_", " ")
         card["img"] = None
         card["viewer"] = None
@@ -129,9 +149,14 @@ def gallery_cards(gallery: list[dict[str, Any]], png: bool) -> Iterator[dict[str
                 mask = np.zeros(len(e["patch_coords"]), dtype=bool)
                 mask[e["patch_index"]] = True
                 card["viewer"] = viewer_block(
-                    f"g-{e['prototype']}", e["patch_coords"],
-                    {"activation": Layer(e["patch_heat"], "heatmap", mark=mask, vmin=0.0),
-                     "patch": Layer(mask, "mask", labels=("shape", "patch"))},
+                    f"g-{e['prototype']}",
+                    e["patch_coords"],
+                    {
+                        "activation": Layer(e["patch_heat"], "heatmap", mark=mask, vmin=0.0),
+                        "patch": Layer(mask, "mask", labels=("shape", "patch")),
+                    },
                     title=f"{e['source']['category']} {e['source']['shape_id']}",
-                    max_points=1024, css_class="xp-small")
+                    max_points=1024,
+                    css_class="xp-small",
+                )
         yield card

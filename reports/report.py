@@ -25,7 +25,7 @@ the parent holds torch threads) with at most `2 * workers` shapes in flight.
 
 **Metrics** (labelled data): each shape's per-sample benchmark metrics are stored in its
 `done.json` and combined for the index as `xpoint.metrics.affordancenet_metrics` would
-(`reports.report_metrics`). They describe the shapes of the report (`limit` included).
+(`xpoint.reports.report_metrics`). They describe the shapes of the report (`limit` included).
 """
 
 from __future__ import annotations
@@ -45,14 +45,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from xpoint.reports.gallery import gallery_cards, prototype_gallery, render_gallery
+from xpoint.reports.report_metrics import aggregate_metrics, shape_metrics
 
-from reports.gallery import gallery_cards, prototype_gallery, render_gallery
-from reports.report_metrics import aggregate_metrics, shape_metrics
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
 from xpoint.errors import DataError, UsageError, XPointError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from explain.types import Explanation
+    from xpoint.explain.types import Explanation
 
 log = logging.getLogger("xpoint")
 
@@ -62,6 +62,7 @@ _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
 # ---------------------------------------------------------------------------- shapes
+
 
 @dataclass(frozen=True)
 class ShapeSource:
@@ -103,8 +104,15 @@ def _h5_sources(path: Path, used: set[str], prefix: str = "") -> list[ShapeSourc
         count = int(f["coords"].shape[0])
         ids = [str(x) for x in f["shape_id"].asstr()[:]]
         cats = [str(x) for x in f["category"].asstr()[:]]
-    return [ShapeSource(_unique(safe_id(f"{prefix}{i:05d}-{cats[i]}-{ids[i]}"), used),
-                        f"{cats[i]} {ids[i]}", path, i) for i in range(count)]
+    return [
+        ShapeSource(
+            _unique(safe_id(f"{prefix}{i:05d}-{cats[i]}-{ids[i]}"), used),
+            f"{cats[i]} {ids[i]}",
+            path,
+            i,
+        )
+        for i in range(count)
+    ]
 
 
 def list_shapes(data: str | os.PathLike[str], limit: int | None = None) -> list[ShapeSource]:
@@ -125,9 +133,13 @@ def list_shapes(data: str | os.PathLike[str], limit: int | None = None) -> list[
             raise DataError(f"{path}: --data must be an .h5 split or a folder of shape files")
         shapes = _h5_sources(path, used)
     else:
-        files = sorted(p for p in path.iterdir()
-                       if p.is_file() and not p.name.startswith(".")
-                       and p.suffix.lower() in SUPPORTED_EXTENSIONS)
+        files = sorted(
+            p
+            for p in path.iterdir()
+            if p.is_file()
+            and not p.name.startswith(".")
+            and p.suffix.lower() in SUPPORTED_EXTENSIONS
+        )
         if not files:
             raise DataError(f"{path}: holds no shape files ({' '.join(SUPPORTED_EXTENSIONS)})")
         stems = [p.stem.lower() for p in files]
@@ -154,6 +166,7 @@ def load_source(src: ShapeSource) -> Any:
 
 # ---------------------------------------------------------------------------- one shape
 
+
 @dataclass
 class ShapeJob:
     """Everything a worker needs to render one shape (picklable)."""
@@ -170,19 +183,24 @@ class ShapeJob:
 
 def _shape_row(job: ShapeJob) -> dict[str, Any]:
     """The shape's line in the index."""
-    from reports.figures import label_classes
+    from xpoint.reports.figures import label_classes
 
     expl = job.expl
     data = expl.data
     pred = np.asarray(expl.predicted)
     row: dict[str, Any] = {
-        "key": job.source.key, "label": job.source.label, "href": f"shapes/{job.source.key}.html",
+        "key": job.source.key,
+        "label": job.source.label,
+        "href": f"shapes/{job.source.key}.html",
         "category": data.get("input", {}).get("category"),
         "points": int(pred.shape[0]),
         "unfamiliar_fraction": (data.get("familiarity") or {}).get("unfamiliar_fraction"),
-        "affordances": [{"name": a["name"], "fraction": a.get("fraction"),
-                         "score": a.get("score")} for a in data.get("affordances") or []],
-        "agreement": None, "mean_aiou": None,
+        "affordances": [
+            {"name": a["name"], "fraction": a.get("fraction"), "score": a.get("score")}
+            for a in data.get("affordances") or []
+        ],
+        "agreement": None,
+        "mean_aiou": None,
     }
     if expl.labels is not None and pred.size:
         row["agreement"] = float((label_classes(expl.labels) == pred).mean())
@@ -194,7 +212,7 @@ def _shape_row(job: ShapeJob) -> dict[str, Any]:
 
 def _truth_rows(expl: Explanation, metrics: Mapping[str, Any] | None) -> list[dict[str, Any]]:
     """Prediction vs ground truth per affordance present in either (labelled shapes)."""
-    from reports.figures import label_classes
+    from xpoint.reports.figures import label_classes
 
     if expl.labels is None:
         return []
@@ -206,17 +224,23 @@ def _truth_rows(expl: Explanation, metrics: Mapping[str, Any] | None) -> list[di
         if not t.any() and not p.any():
             continue
         union = int((t | p).sum())
-        rows.append({"name": name, "color": _color(c), "truth": int(t.sum()),
-                     "predicted": int(p.sum()), "iou": int((t & p).sum()) / union if union
-                     else None,
-                     "AP": metrics["AP"][c] if metrics else None,
-                     "AUC": metrics["AUC"][c] if metrics else None,
-                     "aIoU": metrics["aIoU"][c] if metrics else None})
+        rows.append(
+            {
+                "name": name,
+                "color": _color(c),
+                "truth": int(t.sum()),
+                "predicted": int(p.sum()),
+                "iou": int((t & p).sum()) / union if union else None,
+                "AP": metrics["AP"][c] if metrics else None,
+                "AUC": metrics["AUC"][c] if metrics else None,
+                "aIoU": metrics["aIoU"][c] if metrics else None,
+            }
+        )
     return rows
 
 
 def _color(c: int) -> str:
-    from reports.figures import AFFORDANCE_COLORS
+    from xpoint.reports.figures import AFFORDANCE_COLORS
 
     return AFFORDANCE_COLORS[c]
 
@@ -226,8 +250,9 @@ def render_shape(job: ShapeJob) -> dict[str, Any]:
 
     Runs in a worker process (or in-process with one worker).
     """
-    from reports.explanation_page import explanation_context, json_text, render_page
-    from reports.figures import render_affordance_png, render_prediction_png
+    from xpoint.reports.explanation_page import explanation_context, json_text, render_page
+    from xpoint.reports.figures import render_affordance_png, render_prediction_png
+
     from xpoint.io import write_json, write_text
 
     t0 = time.perf_counter()
@@ -251,19 +276,33 @@ def render_shape(job: ShapeJob) -> dict[str, Any]:
         if old.name not in keep:
             old.unlink()
     ex = explanation_context(expl, prefix="v", affordance_png=pngs.get)
-    html = render_page("report_shape.html.j2", assets_href="../assets",
-                       title=f"{src.label}: xpoint report", ex=ex, source=src,
-                       prediction_png=prediction_png,
-                       truth_rows=_truth_rows(expl, job.metrics),
-                       json_href=f"{src.key}/explanation.json")
+    html = render_page(
+        "report_shape.html.j2",
+        assets_href="../assets",
+        title=f"{src.label}: xpoint report",
+        ex=ex,
+        source=src,
+        prediction_png=prediction_png,
+        truth_rows=_truth_rows(expl, job.metrics),
+        json_href=f"{src.key}/explanation.json",
+    )
     write_text(job.out / "shapes" / f"{src.key}.html", html)
     row = _shape_row(job)
     row["render_s"] = time.perf_counter() - t0
     row["explain_s"] = job.explain_s
-    write_json(folder / SHAPE_MARKER, {
-        "format": f"{REPORT_FORMAT}.shape", "key": src.key, "source": src.describe(),
-        "model_sha256": job.model_sha256, "top_k": job.top_k, "png": job.png,
-        "row": row, "metrics": job.metrics})
+    write_json(
+        folder / SHAPE_MARKER,
+        {
+            "format": f"{REPORT_FORMAT}.shape",
+            "key": src.key,
+            "source": src.describe(),
+            "model_sha256": job.model_sha256,
+            "top_k": job.top_k,
+            "png": job.png,
+            "row": row,
+            "metrics": job.metrics,
+        },
+    )
     return row
 
 
@@ -277,15 +316,26 @@ def read_marker(out: Path, src: ShapeSource) -> dict[str, Any] | None:
     return marker if isinstance(marker, dict) else None
 
 
-def _is_done(marker: Mapping[str, Any] | None, src: ShapeSource, model_sha: str, top_k: int,
-             png: bool, out: Path) -> bool:
-    return bool(marker) and marker.get("model_sha256") == model_sha \
-        and marker.get("source") == src.describe() and marker.get("top_k") == top_k \
-        and (bool(marker.get("png")) or not png) \
+def _is_done(
+    marker: Mapping[str, Any] | None,
+    src: ShapeSource,
+    model_sha: str,
+    top_k: int,
+    png: bool,
+    out: Path,
+) -> bool:
+    return (
+        bool(marker)
+        and marker.get("model_sha256") == model_sha
+        and marker.get("source") == src.describe()
+        and marker.get("top_k") == top_k
+        and (bool(marker.get("png")) or not png)
         and (out / "shapes" / f"{src.key}.html").is_file()
+    )
 
 
 # ---------------------------------------------------------------------------- the report
+
 
 @dataclass
 class ReportSummary:
@@ -303,12 +353,18 @@ class ReportSummary:
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-friendly dict (the command prints it)."""
-        return {"out": str(self.out), "index": str(self.index), "shapes": self.total,
-                "rendered": self.rendered, "skipped": self.skipped, "failed": self.failed,
-                "seconds": round(self.seconds, 3),
-                "explain_seconds": round(self.explain_seconds, 3),
-                "mIoU": None if not self.metrics else _finite_or_none(self.metrics["mIoU"]),
-                "mAP": None if not self.metrics else _finite_or_none(self.metrics["mAP"])}
+        return {
+            "out": str(self.out),
+            "index": str(self.index),
+            "shapes": self.total,
+            "rendered": self.rendered,
+            "skipped": self.skipped,
+            "failed": self.failed,
+            "seconds": round(self.seconds, 3),
+            "explain_seconds": round(self.explain_seconds, 3),
+            "mIoU": None if not self.metrics else _finite_or_none(self.metrics["mIoU"]),
+            "mAP": None if not self.metrics else _finite_or_none(self.metrics["mAP"]),
+        }
 
 
 def _finite_or_none(v: Any) -> float | None:
@@ -320,12 +376,15 @@ def _check_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: --out exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "report.json").is_file():
-        raise UsageError(f"{out}: --out is a non-empty folder that is not an xpoint report; "
-                         f"choose a new or empty folder")
+        raise UsageError(
+            f"{out}: --out is a non-empty folder that is not an xpoint report; "
+            f"choose a new or empty folder"
+        )
 
 
 def _write_assets(out: Path) -> None:
-    from reports.viewer import page_css, viewer_js
+    from xpoint.reports.viewer import page_css, viewer_js
+
     from xpoint.io import write_text
 
     for name, text in (("style.css", page_css()), ("viewer.js", viewer_js())):
@@ -337,16 +396,26 @@ def _write_assets(out: Path) -> None:
 def _executor(workers: int) -> cf.Executor | None:
     if workers <= 1:
         return None
-    return cf.ProcessPoolExecutor(max_workers=workers,
-                                  mp_context=multiprocessing.get_context("spawn"))
+    return cf.ProcessPoolExecutor(
+        max_workers=workers, mp_context=multiprocessing.get_context("spawn")
+    )
 
 
-def build_report(model_path: str | os.PathLike[str], data: str | os.PathLike[str],
-                 out: str | os.PathLike[str], *, limit: int | None = None, workers: int = 1,
-                 overwrite: bool = False, png: bool = True, top_k: int = 3,
-                 device: Any = "cpu", seed: int = 0,
-                 explain: Callable[..., Explanation] | None = None,
-                 command: str | None = None) -> ReportSummary:
+def build_report(
+    model_path: str | os.PathLike[str],
+    data: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    limit: int | None = None,
+    workers: int = 1,
+    overwrite: bool = False,
+    png: bool = True,
+    top_k: int = 3,
+    device: Any = "cpu",
+    seed: int = 0,
+    explain: Callable[..., Explanation] | None = None,
+    command: str | None = None,
+) -> ReportSummary:
     """Explain every shape of `data` with the model and write the report into `out`.
 
     Args:
@@ -360,7 +429,7 @@ def build_report(model_path: str | os.PathLike[str], data: str | os.PathLike[str
         top_k: prototypes reported per affordance.
         device: where the model runs.
         seed: seeds resampling of shapes with fewer points than the model.
-        explain: the explanation function (default `explain.explanation.explain_shape`).
+        explain: the explanation function (default `xpoint.explain.explanation.explain_shape`).
         command: the command line, for the provenance.
 
     Returns:
@@ -388,7 +457,7 @@ def build_report(model_path: str | os.PathLike[str], data: str | os.PathLike[str
     # (measured: a third of the PNG time).
     gc.freeze()
     if explain is None:
-        from explain.explanation import explain_shape as explain
+        from xpoint.explain.explanation import explain_shape as explain
     out.mkdir(parents=True, exist_ok=True)
     _write_assets(out)
 
@@ -404,8 +473,9 @@ def build_report(model_path: str | os.PathLike[str], data: str | os.PathLike[str
         nonlocal rendered
         if not pending:
             return
-        done, _ = cf.wait(list(pending), return_when=cf.FIRST_COMPLETED if block
-                          else cf.ALL_COMPLETED)
+        done, _ = cf.wait(
+            list(pending), return_when=cf.FIRST_COMPLETED if block else cf.ALL_COMPLETED
+        )
         for fut in done:
             job = pending.pop(fut)
             rows[job.source.key] = fut.result()
@@ -423,8 +493,9 @@ def build_report(model_path: str | os.PathLike[str], data: str | os.PathLike[str
             try:
                 t0 = time.perf_counter()
                 loaded = load_source(src)
-                expl = explain(model, ckpt, loaded, index=src.index, top_k=top_k,
-                               device=device, seed=seed)
+                expl = explain(
+                    model, ckpt, loaded, index=src.index, top_k=top_k, device=device, seed=seed
+                )
                 dt = time.perf_counter() - t0
             except XPointError as exc:
                 log.warning("report: %s: %s", src.label, exc)
@@ -448,36 +519,64 @@ def build_report(model_path: str | os.PathLike[str], data: str | os.PathLike[str
             pool.shutdown(wait=True, cancel_futures=True)
 
     ordered = [rows[s.key] for s in shapes if s.key in rows]
-    metrics = aggregate_metrics([metrics_rows[s.key] for s in shapes
-                                 if metrics_rows.get(s.key)])
+    metrics = aggregate_metrics([metrics_rows[s.key] for s in shapes if metrics_rows.get(s.key)])
     info = {
-        "format": REPORT_FORMAT, "version": 1,
-        "model": {"path": str(model_path), "sha256": model_sha,
-                  "task": getattr(model, "task", None),
-                  "num_prototypes": int(model.prototypes.num_prototypes)
-                  if model.prototypes is not None else 0,
-                  "projected": ckpt.get("projection") is not None,
-                  "config": ckpt.get("config"), "versions": ckpt.get("versions"),
-                  "created": ckpt.get("created"), "metrics": _headline(ckpt.get("metrics"))},
-        "data": {"path": str(data), "shapes": len(shapes), "limit": limit,
-                 "labelled": metrics is not None, "provenance": _data_provenance(data)},
-        "settings": {"top_k": top_k, "png": png, "workers": workers, "device": str(device),
-                     "seed": seed},
+        "format": REPORT_FORMAT,
+        "version": 1,
+        "model": {
+            "path": str(model_path),
+            "sha256": model_sha,
+            "task": getattr(model, "task", None),
+            "num_prototypes": int(model.prototypes.num_prototypes)
+            if model.prototypes is not None
+            else 0,
+            "projected": ckpt.get("projection") is not None,
+            "config": ckpt.get("config"),
+            "versions": ckpt.get("versions"),
+            "created": ckpt.get("created"),
+            "metrics": _headline(ckpt.get("metrics")),
+        },
+        "data": {
+            "path": str(data),
+            "shapes": len(shapes),
+            "limit": limit,
+            "labelled": metrics is not None,
+            "provenance": _data_provenance(data),
+        },
+        "settings": {
+            "top_k": top_k,
+            "png": png,
+            "workers": workers,
+            "device": str(device),
+            "seed": seed,
+        },
         "provenance": provenance(command=command or "report"),
-        "run": {"rendered": rendered, "skipped": skipped, "failed": failed,
-                "seconds": time.perf_counter() - t_start, "explain_seconds": explain_s},
+        "run": {
+            "rendered": rendered,
+            "skipped": skipped,
+            "failed": failed,
+            "seconds": time.perf_counter() - t_start,
+            "explain_seconds": explain_s,
+        },
         "metrics": metrics,
         "shapes": ordered,
     }
-    from reports.viewer import nan_to_none
+    from xpoint.reports.viewer import nan_to_none
 
     write_json(out / "report.json", nan_to_none(info))
     index = out / "index.html"
     _write_index(index, info, gallery, png)
-    summary = ReportSummary(out=out, index=index, total=len(shapes), rendered=rendered,
-                            skipped=skipped, failed=failed,
-                            seconds=time.perf_counter() - t_start, explain_seconds=explain_s,
-                            metrics=metrics)
+    summary = ReportSummary(
+        out=out,
+        index=index,
+        total=len(shapes),
+        rendered=rendered,
+        skipped=skipped,
+        failed=failed,
+        seconds=time.perf_counter() - t_start,
+        explain_seconds=explain_s,
+        metrics=metrics,
+    )
     return summary
 
 
@@ -503,9 +602,11 @@ def _headline(metrics: Any) -> dict[str, Any] | None:
     return keep or None
 
 
-def _write_index(path: Path, info: dict[str, Any], gallery: list[dict[str, Any]],
-                 png: bool) -> None:
-    from reports.explanation_page import render_page
+def _write_index(
+    path: Path, info: dict[str, Any], gallery: list[dict[str, Any]], png: bool
+) -> None:
+    from xpoint.reports.explanation_page import render_page
+
     from xpoint.io import write_text
 
     metrics = info["metrics"]
@@ -513,16 +614,22 @@ def _write_index(path: Path, info: dict[str, Any], gallery: list[dict[str, Any]]
     if metrics:
         for c, name in enumerate(AFFORDANCES):
             m = metrics["per_class"][name]
-            metric_rows.append({"name": name, "label": name.replace("_", " "),
-                                "color": _color(c), **m})
-    html = render_page("report_index.html.j2", assets_href="assets",
-                       title=f"xpoint report: {Path(info['model']['path']).name}", info=info,
-                       metrics=metrics, metric_rows=metric_rows,
-                       gallery=list(gallery_cards(gallery, png)),
-                       config_text=json.dumps(info["model"]["config"], indent=2, default=str),
-                       data_provenance_text=json.dumps(info["data"]["provenance"], indent=2,
-                                                       default=str)
-                       if info["data"]["provenance"] else None,
-                       shapes=info["shapes"], colors=dict(zip(CLASS_NAMES, map(_color,
-                                                              range(len(CLASS_NAMES))))))
+            metric_rows.append(
+                {"name": name, "label": name.replace("_", " "), "color": _color(c), **m}
+            )
+    html = render_page(
+        "report_index.html.j2",
+        assets_href="assets",
+        title=f"xpoint report: {Path(info['model']['path']).name}",
+        info=info,
+        metrics=metrics,
+        metric_rows=metric_rows,
+        gallery=list(gallery_cards(gallery, png)),
+        config_text=json.dumps(info["model"]["config"], indent=2, default=str),
+        data_provenance_text=json.dumps(info["data"]["provenance"], indent=2, default=str)
+        if info["data"]["provenance"]
+        else None,
+        shapes=info["shapes"],
+        colors=dict(zip(CLASS_NAMES, map(_color, range(len(CLASS_NAMES))))),
+    )
     write_text(path, html)

@@ -19,7 +19,7 @@ import numpy as np
 from xpoint.affordances import AFFORDANCES
 
 if TYPE_CHECKING:  # pragma: no cover
-    from explain.types import Explanation
+    from xpoint.explain.types import Explanation
 
 _METRIC_KEYS = ("AP", "AUC", "aIoU")
 
@@ -40,16 +40,18 @@ def shape_metrics(expl: Explanation) -> dict[str, Any] | None:
     if not ok.any():
         return None
     per = per_sample_metrics(probs[ok][None], labels[ok][None])
-    out: dict[str, Any] = {k: [None if math.isnan(v) else float(v) for v in per[k][0]]
-                           for k in _METRIC_KEYS}
+    out: dict[str, Any] = {
+        k: [None if math.isnan(v) else float(v) for v in per[k][0]] for k in _METRIC_KEYS
+    }
     out["positives"] = [int(v) for v in per["positives"][0]]
     out["squared_error"] = [float(v) for v in per["squared_error"]]
     out["points"] = int(ok.sum())
     return out
 
 
-def aggregate_metrics(rows: Sequence[Mapping[str, Any]],
-                      names: Sequence[str] = AFFORDANCES) -> dict[str, Any] | None:
+def aggregate_metrics(
+    rows: Sequence[Mapping[str, Any]], names: Sequence[str] = AFFORDANCES
+) -> dict[str, Any] | None:
     """Combine `shape_metrics` of several shapes as `affordancenet_metrics` would on them
     stacked: per class the mean over the shapes where it is present, MSE over all points, then
     plain means over the classes that have a value.
@@ -71,14 +73,23 @@ def aggregate_metrics(rows: Sequence[Mapping[str, Any]],
     present = (np.array([r["positives"] for r in rows]) > 0).sum(axis=0)
     sq = np.array([r["squared_error"] for r in rows], dtype=np.float64).sum(axis=0)
     mse = sq / float(sum(int(r["points"]) for r in rows))
-    per_class = {names[c]: {"AP": float(per_key["AP"][c]), "AUC": float(per_key["AUC"][c]),
-                            "aIoU": float(per_key["aIoU"][c]), "MSE": float(mse[c]),
-                            "samples": int(present[c])} for c in range(a)}
+    per_class = {
+        names[c]: {
+            "AP": float(per_key["AP"][c]),
+            "AUC": float(per_key["AUC"][c]),
+            "aIoU": float(per_key["aIoU"][c]),
+            "MSE": float(mse[c]),
+            "samples": int(present[c]),
+        }
+        for c in range(a)
+    }
     return {
         "per_class": per_class,
-        "mAP": _nanmean_all(per_key["AP"]), "mAUC": _nanmean_all(per_key["AUC"]),
+        "mAP": _nanmean_all(per_key["AP"]),
+        "mAUC": _nanmean_all(per_key["AUC"]),
         "mIoU": _nanmean_all(per_key["aIoU"]),
-        "MSE_sum": float(mse.sum()), "MSE_mean": float(mse.mean()),
+        "MSE_sum": float(mse.sum()),
+        "MSE_mean": float(mse.mean()),
         "skipped_classes": [names[c] for c in range(a) if present[c] == 0],
         "num_samples": len(rows),
     }

@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 from markupsafe import Markup, escape
+from xpoint.reports.figures import AFFORDANCE_COLORS, DEFAULT_VIEW, HEAT_STOPS
 
-from reports.figures import AFFORDANCE_COLORS, DEFAULT_VIEW, HEAT_STOPS
 from xpoint.affordances import CLASS_NAMES
 
 KINDS = ("affordance", "heatmap", "mask")
@@ -73,10 +73,14 @@ def json_for_script(obj: Any) -> str:
     """JSON that is safe inside `<script type="application/json">`: `<`, `>`, `&` and the
     JavaScript line separators are written as \\u escapes (so `</script>` cannot close the
     block), and NaN/inf become null (valid JSON)."""
-    text = json.dumps(nan_to_none(obj), ensure_ascii=False, separators=(",", ":"),
-                      allow_nan=False)
-    for ch, rep in (("<", "\\u003c"), (">", "\\u003e"), ("&", "\\u0026"),
-                    ("\u2028", "\\u2028"), ("\u2029", "\\u2029")):
+    text = json.dumps(nan_to_none(obj), ensure_ascii=False, separators=(",", ":"), allow_nan=False)
+    for ch, rep in (
+        ("<", "\\u003c"),
+        (">", "\\u003e"),
+        ("&", "\\u0026"),
+        ("\u2028", "\\u2028"),
+        ("\u2029", "\\u2029"),
+    ):
         text = text.replace(ch, rep)
     return text
 
@@ -96,8 +100,12 @@ def nan_to_none(obj: Any) -> Any:
     return obj
 
 
-def _layer(name: str, spec: Layer | tuple[Any, str], n: int, keep: np.ndarray | None,
-           ) -> dict[str, Any]:
+def _layer(
+    name: str,
+    spec: Layer | tuple[Any, str],
+    n: int,
+    keep: np.ndarray | None,
+) -> dict[str, Any]:
     layer = spec if isinstance(spec, Layer) else Layer(np.asarray(spec[0]), spec[1])
     if layer.kind not in KINDS:
         raise ValueError(f"layer {name!r}: kind must be one of {KINDS}, got {layer.kind!r}")
@@ -109,10 +117,16 @@ def _layer(name: str, spec: Layer | tuple[Any, str], n: int, keep: np.ndarray | 
     out: dict[str, Any] = {"name": str(name), "kind": layer.kind}
     if layer.kind == "heatmap":
         finite = values[np.isfinite(values)]
-        lo = float(layer.vmin) if layer.vmin is not None else min(0.0, float(finite.min())
-                                                                    if finite.size else 0.0)
-        hi = float(layer.vmax) if layer.vmax is not None else (float(finite.max())
-                                                                if finite.size else 1.0)
+        lo = (
+            float(layer.vmin)
+            if layer.vmin is not None
+            else min(0.0, float(finite.min()) if finite.size else 0.0)
+        )
+        hi = (
+            float(layer.vmax)
+            if layer.vmax is not None
+            else (float(finite.max()) if finite.size else 1.0)
+        )
         out["vmin"], out["vmax"] = lo, (hi if hi > lo else lo + 1.0)
         values = np.nan_to_num(values, nan=lo, posinf=hi, neginf=lo)
     elif layer.kind == "mask":
@@ -133,10 +147,15 @@ def _layer(name: str, spec: Layer | tuple[Any, str], n: int, keep: np.ndarray | 
     return out
 
 
-def viewer_block(viewer_id: str, points: np.ndarray,
-                 layers: dict[str, Layer | tuple[Any, str]], title: str = "",
-                 max_points: int = MAX_VIEWER_POINTS, css_class: str = "",
-                 coords_from: str | None = None) -> Markup:
+def viewer_block(
+    viewer_id: str,
+    points: np.ndarray,
+    layers: dict[str, Layer | tuple[Any, str]],
+    title: str = "",
+    max_points: int = MAX_VIEWER_POINTS,
+    css_class: str = "",
+    coords_from: str | None = None,
+) -> Markup:
     """The HTML of one interactive viewer (a `<figure class="xp-viewer">`).
 
     Args:
@@ -185,22 +204,29 @@ def viewer_block(viewer_id: str, points: np.ndarray,
         f'</canvas><div class="xp-tip" hidden></div></div>'
         f'<div class="xp-legend"></div>'
         f'<script type="application/json" class="xp-data">{json_for_script(payload)}</script>'
-        f'</figure>'
+        f"</figure>"
     )
     return Markup(html)
 
 
 def viewer_config() -> dict[str, Any]:
     """The page-wide viewer settings: palette and class names, heat stops, initial view."""
-    return {"classes": list(CLASS_NAMES), "palette": list(AFFORDANCE_COLORS),
-            "heat": list(HEAT_STOPS), "view": list(DEFAULT_VIEW), "background": "#ffffff",
-            "mask": [HEAT_STOPS[0], "#d7301f"]}
+    return {
+        "classes": list(CLASS_NAMES),
+        "palette": list(AFFORDANCE_COLORS),
+        "heat": list(HEAT_STOPS),
+        "view": list(DEFAULT_VIEW),
+        "background": "#ffffff",
+        "mask": [HEAT_STOPS[0], "#d7301f"],
+    }
 
 
 def viewer_config_block() -> Markup:
     """`<script type="application/json" id="xp-viewer-config">`: once per page."""
-    return Markup('<script type="application/json" id="xp-viewer-config">'
-                  f"{json_for_script(viewer_config())}</script>")
+    return Markup(
+        '<script type="application/json" id="xp-viewer-config">'
+        f"{json_for_script(viewer_config())}</script>"
+    )
 
 
 @cache

@@ -55,8 +55,9 @@ def _plain(obj: Any) -> Any:
     if isinstance(obj, bool):
         return bool(obj)
     if isinstance(obj, Mapping):
-        return {(_plain(k) if isinstance(k, (str, int)) else str(k)): _plain(v)
-                for k, v in obj.items()}
+        return {
+            (_plain(k) if isinstance(k, (str, int)) else str(k)): _plain(v) for k, v in obj.items()
+        }
     if isinstance(obj, (list, tuple)):
         return [_plain(v) for v in obj]
     if isinstance(obj, str):
@@ -68,23 +69,31 @@ def _plain(obj: Any) -> Any:
     if isinstance(obj, os.PathLike):
         return os.fspath(obj)
     if type(obj).__module__ == "numpy":
-        return obj.item() if hasattr(obj, "item") and getattr(obj, "ndim", 0) == 0 \
-            else obj.tolist()
+        return obj.item() if hasattr(obj, "item") and getattr(obj, "ndim", 0) == 0 else obj.tolist()
     return obj
 
 
 def _cpu_state_dict(model: Any) -> dict[str, Any]:
     """The model's state dict with every tensor detached, contiguous and on the CPU."""
-    return {name: tensor.detach().to("cpu").contiguous().clone()
-            for name, tensor in model.state_dict().items()}
+    return {
+        name: tensor.detach().to("cpu").contiguous().clone()
+        for name, tensor in model.state_dict().items()
+    }
 
 
-def build_checkpoint(model: Any, cfg: Any, *, metrics: Mapping[str, Any] | None = None,
-                     provenance: Mapping[str, Any] | None = None, optimizer: Any = None,
-                     scheduler: Any = None, epoch: int | None = None,
-                     rng_state: Mapping[str, Any] | None = None,
-                     projection: Mapping[str, Any] | None = None,
-                     extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def build_checkpoint(
+    model: Any,
+    cfg: Any,
+    *,
+    metrics: Mapping[str, Any] | None = None,
+    provenance: Mapping[str, Any] | None = None,
+    optimizer: Any = None,
+    scheduler: Any = None,
+    epoch: int | None = None,
+    rng_state: Mapping[str, Any] | None = None,
+    projection: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
     """Assemble the checkpoint dict for `model` (an `XPointNet`) built from `cfg` (a `Config`).
 
     `optimizer` and `scheduler` are objects with `state_dict()`; `epoch` is the number of
@@ -139,27 +148,37 @@ def write_checkpoint_dict(path: str | os.PathLike[str], ckpt: Mapping[str, Any])
         raise CheckpointError(f"{path}: refusing to write a dict that is not an xpoint checkpoint")
     missing = [key for key in REQUIRED_KEYS if key not in ckpt]
     if missing:
-        raise CheckpointError(f"{path}: refusing to write a checkpoint without "
-                              f"{', '.join(missing)}")
+        raise CheckpointError(
+            f"{path}: refusing to write a checkpoint without {', '.join(missing)}"
+        )
     data = {key: value for key, value in ckpt.items() if key != "path"}
     with atomic_path(path) as tmp:
         torch.save(data, tmp)
         try:  # prove it reads back the safe way before it replaces anything
             torch.load(tmp, map_location="cpu", weights_only=True)
         except Exception as exc:
-            raise CheckpointError(f"{path}: the checkpoint holds objects that weights_only "
-                                  f"loading refuses ({_refusal_reason(str(exc))}); store only "
-                                  f"tensors and primitives") from None
+            raise CheckpointError(
+                f"{path}: the checkpoint holds objects that weights_only "
+                f"loading refuses ({_refusal_reason(str(exc))}); store only "
+                f"tensors and primitives"
+            ) from None
     return path
 
 
-def save_checkpoint(path: str | os.PathLike[str], model: Any, cfg: Any, *,
-                    metrics: Mapping[str, Any] | None = None,
-                    provenance: Mapping[str, Any] | None = None, optimizer: Any = None,
-                    scheduler: Any = None, epoch: int | None = None,
-                    rng_state: Mapping[str, Any] | None = None,
-                    projection: Mapping[str, Any] | None = None,
-                    extra: Mapping[str, Any] | None = None) -> Path:
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    model: Any,
+    cfg: Any,
+    *,
+    metrics: Mapping[str, Any] | None = None,
+    provenance: Mapping[str, Any] | None = None,
+    optimizer: Any = None,
+    scheduler: Any = None,
+    epoch: int | None = None,
+    rng_state: Mapping[str, Any] | None = None,
+    projection: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> Path:
     """Write `model` and its `cfg` to `path` atomically as an xpoint checkpoint.
 
     See `build_checkpoint` for the arguments and the module docstring for the layout.
@@ -167,9 +186,18 @@ def save_checkpoint(path: str | os.PathLike[str], model: Any, cfg: Any, *,
     Returns:
         `path`.
     """
-    ckpt = build_checkpoint(model, cfg, metrics=metrics, provenance=provenance,
-                            optimizer=optimizer, scheduler=scheduler, epoch=epoch,
-                            rng_state=rng_state, projection=projection, extra=extra)
+    ckpt = build_checkpoint(
+        model,
+        cfg,
+        metrics=metrics,
+        provenance=provenance,
+        optimizer=optimizer,
+        scheduler=scheduler,
+        epoch=epoch,
+        rng_state=rng_state,
+        projection=projection,
+        extra=extra,
+    )
     return write_checkpoint_dict(path, ckpt)
 
 
@@ -185,8 +213,9 @@ def _safe_torch_load(path: Path) -> Any:
     if not path.is_file():
         raise CheckpointError(f"{path}: refuses to load: no such file")
     if not _looks_like_torch_file(path):
-        raise CheckpointError(f"{path}: refuses to load: not a torch file (neither a zip "
-                              f"archive nor a pickle)")
+        raise CheckpointError(
+            f"{path}: refuses to load: not a torch file (neither a zip archive nor a pickle)"
+        )
     try:
         with warnings.catch_warnings():  # e.g. "unexpected pickle protocol": we refuse anyway
             warnings.simplefilter("ignore")
@@ -194,18 +223,24 @@ def _safe_torch_load(path: Path) -> Any:
     except pickle.UnpicklingError as exc:
         text = str(exc)
         if "weights only" not in text.lower() and "weights_only" not in text.lower():
-            raise CheckpointError(f"{path}: refuses to load: not a torch file "
-                                  f"({_first_line(text)})") from None
-        raise CheckpointError(f"{path}: refuses to load: the safe (weights_only) unpickler "
-                              f"rejects it; it may hold code that would run on loading "
-                              f"({_refusal_reason(text)})") from None
+            raise CheckpointError(
+                f"{path}: refuses to load: not a torch file ({_first_line(text)})"
+            ) from None
+        raise CheckpointError(
+            f"{path}: refuses to load: the safe (weights_only) unpickler "
+            f"rejects it; it may hold code that would run on loading "
+            f"({_refusal_reason(text)})"
+        ) from None
     except (KeyError, EOFError):  # the legacy reader's "magic number" lookup of a non-torch file
-        raise CheckpointError(f"{path}: refuses to load: not a torch file (neither a zip "
-                              f"archive nor a legacy torch pickle)") from None
+        raise CheckpointError(
+            f"{path}: refuses to load: not a torch file (neither a zip "
+            f"archive nor a legacy torch pickle)"
+        ) from None
     except (RuntimeError, OSError, ValueError, AttributeError, ImportError, TypeError) as exc:
-        raise CheckpointError(f"{path}: refuses to load: not a readable torch file "
-                              f"({type(exc).__name__}: {_first_line(str(exc)).split('. ')[0]})"
-                              ) from None
+        raise CheckpointError(
+            f"{path}: refuses to load: not a readable torch file "
+            f"({type(exc).__name__}: {_first_line(str(exc)).split('. ')[0]})"
+        ) from None
 
 
 def _looks_like_torch_file(path: Path) -> bool:
@@ -237,8 +272,10 @@ def _migrate(ckpt: dict[str, Any], path: Path) -> dict[str, Any]:
     if isinstance(version, bool) or not isinstance(version, int) or version < 1:
         raise CheckpointError(f"{path}: invalid format_version {version!r}")
     if version > FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {version} is newer than this xpoint "
-                              f"supports ({FORMAT_VERSION}); upgrade xpoint")
+        raise CheckpointError(
+            f"{path}: checkpoint format {version} is newer than this xpoint "
+            f"supports ({FORMAT_VERSION}); upgrade xpoint"
+        )
     while version < FORMAT_VERSION:
         step = _MIGRATIONS.get(version)
         if step is None:
@@ -249,8 +286,9 @@ def _migrate(ckpt: dict[str, Any], path: Path) -> dict[str, Any]:
     return ckpt
 
 
-def load_checkpoint(path: str | os.PathLike[str], *,
-                    allow_resume_state: bool = False) -> dict[str, Any]:
+def load_checkpoint(
+    path: str | os.PathLike[str], *, allow_resume_state: bool = False
+) -> dict[str, Any]:
     """Read an xpoint checkpoint safely (`weights_only=True`, on the CPU).
 
     Args:
@@ -268,18 +306,24 @@ def load_checkpoint(path: str | os.PathLike[str], *,
     path = Path(path)
     obj = _safe_torch_load(path)
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-        what = "a dict without a 'format' key" if isinstance(obj, dict) and "format" not in obj \
-            else f"format {obj.get('format')!r}" if isinstance(obj, dict) \
+        what = (
+            "a dict without a 'format' key"
+            if isinstance(obj, dict) and "format" not in obj
+            else f"format {obj.get('format')!r}"
+            if isinstance(obj, dict)
             else f"a {type(obj).__name__}"
-        raise CheckpointError(f"{path}: not an xpoint checkpoint (found {what}; expected "
-                              f"format {FORMAT!r})")
+        )
+        raise CheckpointError(
+            f"{path}: not an xpoint checkpoint (found {what}; expected format {FORMAT!r})"
+        )
     ckpt = _migrate(obj, path)
     missing = [key for key in REQUIRED_KEYS if key not in ckpt]
     if missing:
         raise CheckpointError(f"{path}: damaged xpoint checkpoint: missing {', '.join(missing)}")
     if not isinstance(ckpt["config"], dict) or not isinstance(ckpt["state_dict"], dict):
-        raise CheckpointError(f"{path}: damaged xpoint checkpoint: config and state_dict must "
-                              f"be dicts")
+        raise CheckpointError(
+            f"{path}: damaged xpoint checkpoint: config and state_dict must be dicts"
+        )
     if not allow_resume_state:
         for key in RESUME_KEYS:
             ckpt.pop(key, None)
@@ -297,12 +341,14 @@ def checkpoint_config(ckpt: Mapping[str, Any]) -> Any:
     try:
         return from_dict(ckpt["config"])
     except UsageError as exc:
-        raise CheckpointError(f"{ckpt.get('path', 'checkpoint')}: its config is invalid: "
-                              f"{exc}") from None
+        raise CheckpointError(
+            f"{ckpt.get('path', 'checkpoint')}: its config is invalid: {exc}"
+        ) from None
 
 
-def load_model(path_or_ckpt: str | os.PathLike[str] | Mapping[str, Any],
-               device: Any = "cpu") -> tuple[Any, dict[str, Any]]:
+def load_model(
+    path_or_ckpt: str | os.PathLike[str] | Mapping[str, Any], device: Any = "cpu"
+) -> tuple[Any, dict[str, Any]]:
     """Rebuild the model a checkpoint describes and load its weights (strict).
 
     Args:
@@ -328,8 +374,10 @@ def load_model(path_or_ckpt: str | os.PathLike[str] | Mapping[str, Any],
         model.load_state_dict(ckpt["state_dict"], strict=True)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()
-        raise CheckpointError(f"{where}: weights do not fit the model its config describes "
-                              f"({' '.join(line.strip() for line in first[:3])})") from None
+        raise CheckpointError(
+            f"{where}: weights do not fit the model its config describes "
+            f"({' '.join(line.strip() for line in first[:3])})"
+        ) from None
     if not isinstance(device, torch.device):
         device = resolve_device(str(device))
     model.to(device)
@@ -351,8 +399,11 @@ def _metrics_summary(metrics: Mapping[str, Any]) -> dict[str, Any]:
         out["before_projection"] = _metrics_summary(before)
     stages = metrics.get("projection")
     if isinstance(stages, Mapping):
-        out["projection"] = {stage: {key: m[key] for key in keys if key in m}
-                             for stage, m in stages.items() if isinstance(m, Mapping)}
+        out["projection"] = {
+            stage: {key: m[key] for key in keys if key in m}
+            for stage, m in stages.items()
+            if isinstance(m, Mapping)
+        }
     return out
 
 
@@ -375,7 +426,8 @@ def checkpoint_info(path: str | os.PathLike[str]) -> dict[str, Any]:
     parameters = 0  # floating-point tensors except BatchNorm statistics (integer buffers skip)
     for name, tensor in state.items():
         if getattr(tensor, "is_floating_point", lambda: False)() and not name.endswith(
-                ("running_mean", "running_var")):
+            ("running_mean", "running_var")
+        ):
             parameters += int(tensor.numel())
     prototypes = 0
     if cfg.model.prototypes:
@@ -406,8 +458,11 @@ def checkpoint_info(path: str | os.PathLike[str]) -> dict[str, Any]:
     return to_jsonable(info)
 
 
-def with_projection(ckpt: Mapping[str, Any], projection: Mapping[str, Any],
-                    state_dict: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def with_projection(
+    ckpt: Mapping[str, Any],
+    projection: Mapping[str, Any],
+    state_dict: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
     """A copy of `ckpt` carrying `projection` (and, if given, the projected weights).
 
     For `xpoint project`: the projection record (JSON-like plus tensors) replaces any earlier
@@ -419,8 +474,10 @@ def with_projection(ckpt: Mapping[str, Any], projection: Mapping[str, Any],
     out = {key: value for key, value in ckpt.items() if key not in RESUME_KEYS and key != "path"}
     out["projection"] = dict(projection)
     if state_dict is not None:
-        out["state_dict"] = {name: tensor.detach().to("cpu").contiguous().clone()
-                             for name, tensor in state_dict.items()}
+        out["state_dict"] = {
+            name: tensor.detach().to("cpu").contiguous().clone()
+            for name, tensor in state_dict.items()
+        }
         old = dict(out.get("metrics") or {})
         if old:
             earlier = old.pop("before_projection", None)  # projecting a projected model
@@ -428,20 +485,33 @@ def with_projection(ckpt: Mapping[str, Any], projection: Mapping[str, Any],
     return out
 
 
-def replace_projection(path: str | os.PathLike[str], projection: Mapping[str, Any],
-                       state_dict: Mapping[str, Any] | None = None,
-                       out: str | os.PathLike[str] | None = None) -> Path:
+def replace_projection(
+    path: str | os.PathLike[str],
+    projection: Mapping[str, Any],
+    state_dict: Mapping[str, Any] | None = None,
+    out: str | os.PathLike[str] | None = None,
+) -> Path:
     """Load `path`, attach `projection` (and weights) with `with_projection`, save atomically.
 
     Writes to `out` when given, else replaces `path`. Returns the written path.
     """
     ckpt = load_checkpoint(path)
-    return write_checkpoint_dict(out if out is not None else path,
-                                 with_projection(ckpt, projection, state_dict))
+    return write_checkpoint_dict(
+        out if out is not None else path, with_projection(ckpt, projection, state_dict)
+    )
 
 
 __all__ = [
-    "FORMAT", "FORMAT_VERSION", "RESUME_KEYS", "build_checkpoint", "checkpoint_config",
-    "checkpoint_info", "load_checkpoint", "load_model", "replace_projection", "save_checkpoint",
-    "with_projection", "write_checkpoint_dict",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "RESUME_KEYS",
+    "build_checkpoint",
+    "checkpoint_config",
+    "checkpoint_info",
+    "load_checkpoint",
+    "load_model",
+    "replace_projection",
+    "save_checkpoint",
+    "with_projection",
+    "write_checkpoint_dict",
 ]

@@ -127,8 +127,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu-small": {
         "model": {"backbone": "pointnet2_ssg", "width": 0.5, "feature_dim": 64},
         "data": {"num_points": 512},
-        "train": {"epochs": 16, "batch_size": 16, "lr": 2e-3, "eval_batch_size": 32,
-                  "scheduler": "cosine"},
+        "train": {
+            "epochs": 16,
+            "batch_size": 16,
+            "lr": 2e-3,
+            "eval_batch_size": 32,
+            "scheduler": "cosine",
+        },
         "augment": {"jitter": 0.01},
     },
 }
@@ -147,8 +152,9 @@ def from_dict(data: dict[str, Any], cls: type = Config, where: str = "config") -
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(data) - known)
     if unknown:
-        raise UsageError(f"{where}: unknown key(s) {', '.join(unknown)}; "
-                         f"expected {', '.join(sorted(known))}")
+        raise UsageError(
+            f"{where}: unknown key(s) {', '.join(unknown)}; expected {', '.join(sorted(known))}"
+        )
     values = {}
     for name, value in data.items():
         tp = hints[name]
@@ -244,8 +250,11 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def resolve_config(preset: str | None = None, config_file: str | Path | None = None,
-                   overrides: list[str] | tuple[str, ...] = ()) -> Config:
+def resolve_config(
+    preset: str | None = None,
+    config_file: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> Config:
     """Defaults < preset < config file < `--set` overrides, validated."""
     data = to_dict(Config())
     if preset is not None:
@@ -267,7 +276,19 @@ def dump_yaml(cfg: Config) -> str:
 
 
 __all__ = [
-    "AugmentConfig", "Config", "DataConfig", "LossConfig", "ModelConfig", "PRESETS",
-    "TrainConfig", "deep_merge", "dump_yaml", "from_dict", "load_yaml", "parse_override",
-    "replace", "resolve_config", "to_dict",
+    "AugmentConfig",
+    "Config",
+    "DataConfig",
+    "LossConfig",
+    "ModelConfig",
+    "PRESETS",
+    "TrainConfig",
+    "deep_merge",
+    "dump_yaml",
+    "from_dict",
+    "load_yaml",
+    "parse_override",
+    "replace",
+    "resolve_config",
+    "to_dict",
 ]

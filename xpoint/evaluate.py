@@ -22,14 +22,19 @@ from typing import Any
 from xpoint.affordances import AFFORDANCES, NO_LABEL
 
 TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
-    ("mIoU", "aIoU"), ("mAP", "AP"), ("mAUC", "AUC"), ("MSE", "MSE"))
+    ("mIoU", "aIoU"),
+    ("mAP", "AP"),
+    ("mAUC", "AUC"),
+    ("MSE", "MSE"),
+)
 """(column title, key in a per-class metrics dict), in the paper's order."""
 
 _AVERAGE_KEYS = {"aIoU": "mIoU", "AP": "mAP", "AUC": "mAUC", "MSE": "MSE_mean"}
 
 
-def predict(model: Any, dataset: Any, *, batch_size: int = 16, device: Any = "cpu",
-            progress: bool = True) -> tuple[Any, Any, dict[str, Any]]:
+def predict(
+    model: Any, dataset: Any, *, batch_size: int = 16, device: Any = "cpu", progress: bool = True
+) -> tuple[Any, Any, dict[str, Any]]:
     """Run `model` over every shape of `dataset`, in order, without gradients.
 
     Args:
@@ -66,8 +71,11 @@ def predict(model: Any, dataset: Any, *, batch_size: int = 16, device: Any = "cp
     model.eval()
     try:
         with torch.inference_mode():
-            batches = _progress(loader, desc="evaluate", total=len(loader), unit="batch") \
-                if progress else loader
+            batches = (
+                _progress(loader, desc="evaluate", total=len(loader), unit="batch")
+                if progress
+                else loader
+            )
             for batch in batches:
                 xyz = batch["points"].to(device, dtype=torch.float32)
                 output = model(xyz)
@@ -89,8 +97,15 @@ def predict(model: Any, dataset: Any, *, batch_size: int = 16, device: Any = "cp
     return torch.cat(scores).numpy(), torch.cat(targets).numpy(), extra
 
 
-def evaluate_model(model: Any, dataset: Any, *, batch_size: int = 16, device: Any = "cpu",
-                   thresholds: str = "code", progress: bool = True) -> dict[str, Any]:
+def evaluate_model(
+    model: Any,
+    dataset: Any,
+    *,
+    batch_size: int = 16,
+    device: Any = "cpu",
+    thresholds: str = "code",
+    progress: bool = True,
+) -> dict[str, Any]:
     """The benchmark's metrics for `model` on `dataset` (see `xpoint.metrics`).
 
     Returns:
@@ -101,8 +116,9 @@ def evaluate_model(model: Any, dataset: Any, *, batch_size: int = 16, device: An
     """
     from xpoint.metrics import affordancenet_metrics, multiclass_no_label_metrics
 
-    scores, targets, extra = predict(model, dataset, batch_size=batch_size, device=device,
-                                     progress=progress)
+    scores, targets, extra = predict(
+        model, dataset, batch_size=batch_size, device=device, progress=progress
+    )
     metrics = dict(affordancenet_metrics(scores, targets, thresholds=thresholds))
     if extra["probs"] is not None:
         metrics["no_label"] = multiclass_no_label_metrics(extra["probs"], targets)
@@ -114,11 +130,15 @@ def evaluate_model(model: Any, dataset: Any, *, batch_size: int = 16, device: An
 
 def headline(metrics: Mapping[str, Any]) -> dict[str, Any]:
     """The averages of a metrics dict: mIoU, mAP, mAUC, MSE_sum, MSE_mean (fractions)."""
-    return {key: metrics[key] for key in ("mIoU", "mAP", "mAUC", "MSE_sum", "MSE_mean")
-            if key in metrics}
+    return {
+        key: metrics[key]
+        for key in ("mIoU", "mAP", "mAUC", "MSE_sum", "MSE_mean")
+        if key in metrics
+    }
 
 
 # --- the self-check of a checkpoint trained on synthetic data -----------------------------------
+
 
 def self_check_dataset(spec: Mapping[str, Any], folder: Any, num_points: int) -> Any:
     """Regenerate the self-check split `spec` describes, write it under `folder`, open it.
@@ -143,19 +163,37 @@ def self_check_dataset(spec: Mapping[str, Any], folder: Any, num_points: int) ->
 
     if spec.get("generator") != "xpoint.data.synth.generate_split":
         raise ValueError(f"unknown self-check generator {spec.get('generator')!r}")
-    split = generate_split(int(spec["shapes"]), seed=int(spec["seed"]), split=str(spec["split"]),
-                           num_points=int(spec["num_points"]), categories=spec.get("categories"))
+    split = generate_split(
+        int(spec["shapes"]),
+        seed=int(spec["seed"]),
+        split=str(spec["split"]),
+        num_points=int(spec["num_points"]),
+        categories=spec.get("categories"),
+    )
     coords = np.ascontiguousarray(split["coords"], dtype=np.float32)
     labels = np.ascontiguousarray(split["labels"], dtype=np.float32)
     digest = hashlib.sha256(coords.tobytes() + labels.tobytes()).hexdigest()
-    path = write_dataset(Path(folder) / "self_check.h5", coords, labels, split["shape_id"],
-                         split["category"], part_id=split.get("part_id"),
-                         provenance={"source": "self-check", **dict(spec)}, overwrite=True)
+    path = write_dataset(
+        Path(folder) / "self_check.h5",
+        coords,
+        labels,
+        split["shape_id"],
+        split["category"],
+        part_id=split.get("part_id"),
+        provenance={"source": "self-check", **dict(spec)},
+        overwrite=True,
+    )
     return ShapeDataset(path, num_points=num_points), digest
 
 
-def self_check_metrics(model: Any, spec: Mapping[str, Any], *, num_points: int,
-                       batch_size: int = 16, device: Any = "cpu") -> dict[str, Any]:
+def self_check_metrics(
+    model: Any,
+    spec: Mapping[str, Any],
+    *,
+    num_points: int,
+    batch_size: int = 16,
+    device: Any = "cpu",
+) -> dict[str, Any]:
     """The model's metrics on the regenerated self-check split (what `best.pt` records).
 
     Returns:
@@ -169,12 +207,17 @@ def self_check_metrics(model: Any, spec: Mapping[str, Any], *, num_points: int,
     with tempfile.TemporaryDirectory(prefix="xpoint-self-check-") as tmp:
         dataset, digest = self_check_dataset(spec, tmp, num_points)
         try:
-            metrics = evaluate_model(model, dataset, batch_size=batch_size, device=device,
-                                     progress=False)
+            metrics = evaluate_model(
+                model, dataset, batch_size=batch_size, device=device, progress=False
+            )
         finally:
             dataset.close()
-    return {"spec": dict(spec), "data_sha256": digest, "num_points": int(num_points),
-            "metrics": to_json(metrics)}
+    return {
+        "spec": dict(spec),
+        "data_sha256": digest,
+        "num_points": int(num_points),
+        "metrics": to_json(metrics),
+    }
 
 
 def _find_self_check_spec(ckpt: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -199,8 +242,14 @@ def _find_self_check_spec(ckpt: Mapping[str, Any]) -> dict[str, Any] | None:
     return self_check_spec(data, cfg)
 
 
-def record_self_check(path: Any, *, out: Any = None, spec: Mapping[str, Any] | None = None,
-                      batch_size: int = 16, device: Any = "cpu") -> dict[str, Any]:
+def record_self_check(
+    path: Any,
+    *,
+    out: Any = None,
+    spec: Mapping[str, Any] | None = None,
+    batch_size: int = 16,
+    device: Any = "cpu",
+) -> dict[str, Any]:
     """Measure a checkpoint's self-check with its current weights and store it in the file.
 
     `xpoint train` does this for `best.pt`; call it again after changing the weights (e.g. after
@@ -230,11 +279,18 @@ def record_self_check(path: Any, *, out: Any = None, spec: Mapping[str, Any] | N
     ckpt = load_checkpoint(path)
     spec = dict(spec) if spec is not None else _find_self_check_spec(ckpt)
     if spec is None:
-        raise CheckpointError(f"{path}: no self-check split recorded or implied (it was not "
-                              f"trained on the synthetic benchmark); pass spec")
+        raise CheckpointError(
+            f"{path}: no self-check split recorded or implied (it was not "
+            f"trained on the synthetic benchmark); pass spec"
+        )
     model, _ = load_model(ckpt, device=device)
-    result = self_check_metrics(model, spec, num_points=checkpoint_config(ckpt).data.num_points,
-                                batch_size=batch_size, device=device)
+    result = self_check_metrics(
+        model,
+        spec,
+        num_points=checkpoint_config(ckpt).data.num_points,
+        batch_size=batch_size,
+        device=device,
+    )
     ckpt["metrics"] = {**(ckpt.get("metrics") or {}), "self_check": result}
     write_checkpoint_dict(out if out is not None else path, ckpt)
     return result
@@ -257,18 +313,25 @@ def verify_self_check(path: Any, *, device: Any = "cpu") -> dict[str, Any]:
     model, ckpt = load_model(path, device=device)
     record = ckpt.get("metrics", {}).get("self_check")
     if not isinstance(record, Mapping):
-        raise CheckpointError(f"{path}: records no self-check (train on synthetic data with "
-                              f"train.self_check > 0)")
-    fresh = self_check_metrics(model, record["spec"], num_points=int(record["num_points"]),
-                               device=device)
-    diffs = [_abs_diff(record["metrics"].get(k), fresh["metrics"].get(k))
-             for k in ("mAP", "mAUC", "mIoU", "MSE_sum")]
+        raise CheckpointError(
+            f"{path}: records no self-check (train on synthetic data with train.self_check > 0)"
+        )
+    fresh = self_check_metrics(
+        model, record["spec"], num_points=int(record["num_points"]), device=device
+    )
+    diffs = [
+        _abs_diff(record["metrics"].get(k), fresh["metrics"].get(k))
+        for k in ("mAP", "mAUC", "mIoU", "MSE_sum")
+    ]
     for name, row in record["metrics"].get("per_class", {}).items():
         other = fresh["metrics"].get("per_class", {}).get(name, {})
         diffs.extend(_abs_diff(row.get(k), other.get(k)) for k in ("AP", "AUC", "aIoU", "MSE"))
-    return {"recorded": headline(record["metrics"]), "recomputed": headline(fresh["metrics"]),
-            "max_abs_diff": max(diffs) if diffs else 0.0,
-            "same_data": fresh["data_sha256"] == record.get("data_sha256")}
+    return {
+        "recorded": headline(record["metrics"]),
+        "recomputed": headline(fresh["metrics"]),
+        "max_abs_diff": max(diffs) if diffs else 0.0,
+        "same_data": fresh["data_sha256"] == record.get("data_sha256"),
+    }
 
 
 def _abs_diff(a: Any, b: Any) -> float:
@@ -282,6 +345,7 @@ def _abs_diff(a: Any, b: Any) -> float:
 
 
 # --- the paper's Table 2 ------------------------------------------------------------------------
+
 
 def _display_name(name: str) -> str:
     """`wrap_grasp` -> `Wrap grasp`, `no_label` -> `No Label` (the paper's spelling)."""
@@ -317,8 +381,11 @@ def _rows(metrics: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     return rows
 
 
-def format_table(metrics: Mapping[str, Any], compare: Mapping[str, Any] | None = None,
-                 names: Sequence[str] = ("Baseline", "Prototypical")) -> str:
+def format_table(
+    metrics: Mapping[str, Any],
+    compare: Mapping[str, Any] | None = None,
+    names: Sequence[str] = ("Baseline", "Prototypical"),
+) -> str:
     """The paper's per-class table (Table 2) as monospaced text.
 
     Rows: the 18 affordances, No Label (when the metrics have it: multi-class models), and
@@ -345,9 +412,11 @@ def format_table(metrics: Mapping[str, Any], compare: Mapping[str, Any] | None =
     labels = [label for label, _ in row_sets[0]]
     if compare is not None:  # a No Label row present in only one of the two dicts
         right_labels = [label for label, _ in row_sets[1]]
-        labels = [label for label in labels if label != "Average"] + \
-            [label for label in right_labels if label not in labels and label != "Average"] + \
-            ["Average"]
+        labels = (
+            [label for label in labels if label != "Average"]
+            + [label for label in right_labels if label not in labels and label != "Average"]
+            + ["Average"]
+        )
     lookups = [dict(rows) for rows in row_sets]
     width = max(len("Affordances"), *(len(label) for label in labels))
     colw = 7
@@ -356,10 +425,18 @@ def format_table(metrics: Mapping[str, Any], compare: Mapping[str, Any] | None =
     if compare is not None:
         block = len(head)
         left, right = str(names[0]), str(names[1])
-        lines.append(" " * width + "  " + left[:block].center(block) + "  "
-                     + right[:block].center(block) + "  " + "Change in".rjust(9))
-        lines.append("Affordances".ljust(width) + "  " + head + "  " + head + "  "
-                     + "mIoU".rjust(9))
+        lines.append(
+            " " * width
+            + "  "
+            + left[:block].center(block)
+            + "  "
+            + right[:block].center(block)
+            + "  "
+            + "Change in".rjust(9)
+        )
+        lines.append(
+            "Affordances".ljust(width) + "  " + head + "  " + head + "  " + "mIoU".rjust(9)
+        )
     else:
         lines.append("Affordances".ljust(width) + "  " + head)
     rule = "-" * len(lines[-1])
@@ -370,8 +447,7 @@ def format_table(metrics: Mapping[str, Any], compare: Mapping[str, Any] | None =
         cells = []
         for lookup in lookups:
             row = lookup.get(label, {})
-            cells.append(" ".join(_cell(row.get(key), key).rjust(colw)
-                                  for _, key in TABLE_COLUMNS))
+            cells.append(" ".join(_cell(row.get(key), key).rjust(colw) for _, key in TABLE_COLUMNS))
         line = label.ljust(width) + "  " + "  ".join(cells)
         if compare is not None:
             a = _number(lookups[0].get(label, {}).get("aIoU"))
@@ -399,12 +475,25 @@ def _footer(models: Sequence[Mapping[str, Any]], names: Sequence[str] | None) ->
         samples = m.get("num_samples", "?")
         mse_sum = _number(m.get("MSE_sum"))
         mse_text = "-" if math.isnan(mse_sum) else f"{mse_sum:.3f}"
-        out.append(f"{prefix}{samples} shapes; MSE summed over classes (benchmark) {mse_text}; "
-                   f"classes without positives (skipped) {skipped_text}")
-    out.append("mIoU/mAP/mAUC in %, MSE as a fraction; on the given split (for "
-               "3D-AffordanceNet: val, the test split is unreleased).")
+        out.append(
+            f"{prefix}{samples} shapes; MSE summed over classes (benchmark) {mse_text}; "
+            f"classes without positives (skipped) {skipped_text}"
+        )
+    out.append(
+        "mIoU/mAP/mAUC in %, MSE as a fraction; on the given split (for "
+        "3D-AffordanceNet: val, the test split is unreleased)."
+    )
     return out
 
 
-__all__ = ["TABLE_COLUMNS", "evaluate_model", "format_table", "headline", "predict",
-           "record_self_check", "self_check_dataset", "self_check_metrics", "verify_self_check"]
+__all__ = [
+    "TABLE_COLUMNS",
+    "evaluate_model",
+    "format_table",
+    "headline",
+    "predict",
+    "record_self_check",
+    "self_check_dataset",
+    "self_check_metrics",
+    "verify_self_check",
+]

@@ -29,8 +29,10 @@ _DICE_CONSTANT = 1.5
 
 def _check_same_shape(a: Tensor, b: Tensor, what: str) -> None:
     if a.shape != b.shape or a.ndim != 3:
-        raise ValueError(f"{what}: expected two (B, N, A) tensors of the same shape, got "
-                         f"{tuple(a.shape)} and {tuple(b.shape)}")
+        raise ValueError(
+            f"{what}: expected two (B, N, A) tensors of the same shape, got "
+            f"{tuple(a.shape)} and {tuple(b.shape)}"
+        )
 
 
 def _dice_terms(p: Tensor, y: Tensor) -> Tensor:
@@ -86,8 +88,10 @@ def multiclass_ce_dice(logits: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
         (ce, dice), two scalars.
     """
     if logits.ndim != 3 or target.shape != logits.shape[:2]:
-        raise ValueError(f"multiclass_ce_dice: logits {tuple(logits.shape)} (B, N, C) and target "
-                         f"{tuple(target.shape)} (B, N) disagree")
+        raise ValueError(
+            f"multiclass_ce_dice: logits {tuple(logits.shape)} (B, N, C) and target "
+            f"{tuple(target.shape)} (B, N) disagree"
+        )
     num_classes = logits.shape[-1]
     ce = F.cross_entropy(logits.reshape(-1, num_classes), target.reshape(-1))
     probs = logits.softmax(-1)
@@ -106,8 +110,10 @@ def _membership(class_target: Tensor, num_classes: int) -> Tensor:
     """
     if class_target.dtype == torch.bool:
         if class_target.ndim != 3 or class_target.shape[-1] != num_classes:
-            raise ValueError(f"class membership mask has shape {tuple(class_target.shape)}, "
-                             f"expected (B, N, {num_classes})")
+            raise ValueError(
+                f"class membership mask has shape {tuple(class_target.shape)}, "
+                f"expected (B, N, {num_classes})"
+            )
         return class_target
     if class_target.ndim != 2:
         raise ValueError(f"class_target has shape {tuple(class_target.shape)}, expected (B, N)")
@@ -125,8 +131,9 @@ def _group_max(activations: Tensor, prototype_class: Tensor, num_classes: int) -
     return init.scatter_reduce(-1, index, activations, reduce="amax", include_self=True)
 
 
-def _prototype_terms(activations: Tensor, class_target: Tensor, prototype_class: Tensor,
-                     num_classes: int, own: bool) -> Tensor:
+def _prototype_terms(
+    activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int, own: bool
+) -> Tensor:
     """The inner part of equations 1 (own=True) and 2 (own=False), averaged.
 
     For every shape i and class a that owns prototypes and is present in shape i:
@@ -138,8 +145,10 @@ def _prototype_terms(activations: Tensor, class_target: Tensor, prototype_class:
     prototype_class = prototype_class.to(activations.device)
     member = _membership(class_target, num_classes).to(activations.device)
     if member.shape[:2] != activations.shape[:2]:
-        raise ValueError(f"activations {tuple(activations.shape)} and class target "
-                         f"{tuple(class_target.shape)} disagree on (B, N)")
+        raise ValueError(
+            f"activations {tuple(activations.shape)} and class target "
+            f"{tuple(class_target.shape)} disagree on (B, N)"
+        )
     groups = _group_max(activations, prototype_class, num_classes)  # (B, N, K + 1)
     if own:
         per_point = groups[..., :num_classes]
@@ -163,8 +172,9 @@ def _prototype_terms(activations: Tensor, class_target: Tensor, prototype_class:
     return per_shape.mean()
 
 
-def cluster_loss(activations: Tensor, class_target: Tensor, prototype_class: Tensor,
-                 num_classes: int) -> Tensor:
+def cluster_loss(
+    activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int
+) -> Tensor:
     """The paper's cluster loss (equation 1), vectorised.
 
     L_clst = -1/|I| sum_i 1/|A_i| sum_{a in A_i} max_{p in P_a} max_{n in Z_{i,a}} phi(z_{i,n}, p)
@@ -187,8 +197,9 @@ def cluster_loss(activations: Tensor, class_target: Tensor, prototype_class: Ten
     return -_prototype_terms(activations, class_target, prototype_class, num_classes, own=True)
 
 
-def separation_loss(activations: Tensor, class_target: Tensor, prototype_class: Tensor,
-                    num_classes: int) -> Tensor:
+def separation_loss(
+    activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int
+) -> Tensor:
     """The paper's separation loss (equation 2), vectorised.
 
     L_sep = 1/|I| sum_i 1/|A_i| sum_{a in A_i} max_{p not in P_a} max_{n in Z_{i,a}} phi(z_{i,n}, p)
@@ -202,8 +213,9 @@ def separation_loss(activations: Tensor, class_target: Tensor, prototype_class: 
     return _prototype_terms(activations, class_target, prototype_class, num_classes, own=False)
 
 
-def total_loss(output: ModelOutput, batch_labels: Tensor, model: XPointNet,
-               weights: LossConfig) -> dict[str, Tensor]:
+def total_loss(
+    output: ModelOutput, batch_labels: Tensor, model: XPointNet, weights: LossConfig
+) -> dict[str, Tensor]:
     """The training objective of `model` on one batch.
 
     Multi-class: CE + Dice (`multiclass_ce_dice`) against `multiclass_targets(labels)` (No Label
@@ -225,8 +237,10 @@ def total_loss(output: ModelOutput, batch_labels: Tensor, model: XPointNet,
     """
     logits = output.logits
     if batch_labels.shape != (*logits.shape[:2], NUM_AFFORDANCES):
-        raise ValueError(f"total_loss: labels have shape {tuple(batch_labels.shape)}, expected "
-                         f"{(*logits.shape[:2], NUM_AFFORDANCES)}")
+        raise ValueError(
+            f"total_loss: labels have shape {tuple(batch_labels.shape)}, expected "
+            f"{(*logits.shape[:2], NUM_AFFORDANCES)}"
+        )
     labels = batch_labels.to(device=logits.device, dtype=logits.dtype)
     if model.task == "multiclass":
         class_target = multiclass_targets(labels)
@@ -241,12 +255,14 @@ def total_loss(output: ModelOutput, batch_labels: Tensor, model: XPointNet,
         if output.activations is None:
             raise ValueError("total_loss: a prototype model's output must carry activations")
         if bool((prototypes.prototype_class >= 0).any()):
-            args = (output.activations, class_target, prototypes.prototype_class,
-                    model.num_classes)
+            args = (output.activations, class_target, prototypes.prototype_class, model.num_classes)
             terms["cluster"] = cluster_loss(*args)
             terms["separation"] = separation_loss(*args)
-            total = total + weights.cluster * terms["cluster"] \
+            total = (
+                total
+                + weights.cluster * terms["cluster"]
                 + weights.separation * terms["separation"]
+            )
         else:
             zero = logits.new_zeros(())
             terms["cluster"] = zero

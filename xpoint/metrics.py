@@ -76,8 +76,11 @@ _ROW_SHIFT = 34
 """Row offsets in the packed keys: keys of row r lie in [r 2^34 - 2^33, r 2^34)."""
 
 
-def _column_metrics(scores: np.ndarray, labels: np.ndarray, grid: np.ndarray,
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _column_metrics(
+    scores: np.ndarray,
+    labels: np.ndarray,
+    grid: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """AP, AUC, aIoU and positive count of each row ("column" of one sample and class).
 
     Each score is packed with its label into one int64 key, ~((bits << 1) | label) + row 2^34, so a
@@ -124,8 +127,10 @@ def _column_metrics(scores: np.ndarray, labels: np.ndarray, grid: np.ndarray,
     # aIoU: points >= thr form a prefix of each row; IoU = TP / (P + FP)
     thr_keys = ~(_ordered_bits(_float32_at_least(grid)) << 1)  # label 0 sorts last in its group
     queries = thr_keys[None, :] + offsets
-    count = np.searchsorted(keys.reshape(-1), queries.reshape(-1), side="right").reshape(
-        m, -1) - np.arange(m, dtype=np.int64)[:, None] * n
+    count = (
+        np.searchsorted(keys.reshape(-1), queries.reshape(-1), side="right").reshape(m, -1)
+        - np.arange(m, dtype=np.int64)[:, None] * n
+    )
     tp_thr = np.where(count > 0, np.take_along_axis(tp, np.maximum(count - 1, 0), axis=1), 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         ap = ap / positives
@@ -147,8 +152,11 @@ def _nanmean(values: np.ndarray, axis: int) -> np.ndarray:
         return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
-def per_sample_metrics(scores: Any, targets: Any, thresholds: Thresholds = "code",
-                       ) -> dict[str, np.ndarray]:
+def per_sample_metrics(
+    scores: Any,
+    targets: Any,
+    thresholds: Thresholds = "code",
+) -> dict[str, np.ndarray]:
     """The per-(sample, class) AP, AUC and aIoU of the benchmark, before any averaging.
 
     Args:
@@ -191,8 +199,9 @@ def _class_mean(values: np.ndarray) -> float:
     return float(_nanmean(values, axis=0))
 
 
-def affordancenet_metrics(scores: Any, targets: Any, thresholds: Thresholds = "code",
-                          names: Sequence[str] = AFFORDANCES) -> dict[str, Any]:
+def affordancenet_metrics(
+    scores: Any, targets: Any, thresholds: Thresholds = "code", names: Sequence[str] = AFFORDANCES
+) -> dict[str, Any]:
     """The benchmark's metrics of `scores` against `targets` (module docstring), as fractions.
 
     Args:
@@ -224,8 +233,13 @@ def affordancenet_metrics(scores: Any, targets: Any, thresholds: Thresholds = "c
     auc_c = _nanmean(per["AUC"], axis=0)
     iou_c = _nanmean(per["aIoU"], axis=0)
     per_class = {
-        name: {"AP": float(ap_c[c]), "AUC": float(auc_c[c]), "aIoU": float(iou_c[c]),
-               "MSE": float(mse[c]), "samples": int(present[c])}
+        name: {
+            "AP": float(ap_c[c]),
+            "AUC": float(auc_c[c]),
+            "aIoU": float(iou_c[c]),
+            "MSE": float(mse[c]),
+            "samples": int(present[c]),
+        }
         for c, name in enumerate(names)
     }
     return {
@@ -242,8 +256,11 @@ def affordancenet_metrics(scores: Any, targets: Any, thresholds: Thresholds = "c
     }
 
 
-def multiclass_no_label_metrics(probs19: Any, labels: Any, thresholds: Thresholds = "code",
-                                ) -> dict[str, Any]:
+def multiclass_no_label_metrics(
+    probs19: Any,
+    labels: Any,
+    thresholds: Thresholds = "code",
+) -> dict[str, Any]:
     """The paper's No Label row: AP, AUC, aIoU and MSE of the No Label probability.
 
     Its target is 1 where the multi-class target is No Label (no affordance reaches 0.5), else 0.

@@ -17,12 +17,20 @@ def set_quiet(quiet: bool) -> None:
     _quiet = quiet
 
 
-def progress(iterable: Iterable[T], desc: str = "", total: int | None = None,
-             unit: str = "it") -> Iterable[T]:
+def progress(
+    iterable: Iterable[T], desc: str = "", total: int | None = None, unit: str = "it"
+) -> Iterable[T]:
     """Wrap `iterable` in a tqdm bar on stderr when a person is watching."""
     if _quiet or not sys.stderr.isatty():
         return iterable
     from tqdm.auto import tqdm
 
-    return tqdm(iterable, desc=desc, total=total, unit=unit, file=sys.stderr, leave=False,
-                dynamic_ncols=True)
+    return tqdm(
+        iterable,
+        desc=desc,
+        total=total,
+        unit=unit,
+        file=sys.stderr,
+        leave=False,
+        dynamic_ncols=True,
+    )

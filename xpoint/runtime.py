@@ -76,8 +76,11 @@ def now_iso() -> str:
 
 def provenance(**extra: Any) -> dict[str, Any]:
     """A provenance record: versions, creation time, host platform, plus `extra`."""
-    record: dict[str, Any] = {"created": now_iso(), "versions": versions(),
-                              "platform": platform.platform()}
+    record: dict[str, Any] = {
+        "created": now_iso(),
+        "versions": versions(),
+        "platform": platform.platform(),
+    }
     for key, value in extra.items():
         record[key] = str(value) if isinstance(value, Path) else value
     return record

@@ -43,8 +43,10 @@ def tiny_config(task: Task = "multiclass", prototypes: bool = True, **overrides:
     """
     unknown = sorted(set(overrides) - set(_SECTIONS) - {"seed"})
     if unknown:
-        raise TypeError(f"tiny_config: unknown override(s) {', '.join(unknown)}; expected "
-                        f"{', '.join(_SECTIONS)} (dicts) or seed")
+        raise TypeError(
+            f"tiny_config: unknown override(s) {', '.join(unknown)}; expected "
+            f"{', '.join(_SECTIONS)} (dicts) or seed"
+        )
     data = deep_merge(to_dict(Config()), TINY_OVERRIDES)
     data["model"] = {**data["model"], "task": task, "prototypes": bool(prototypes)}
     for section in _SECTIONS:
@@ -55,9 +57,14 @@ def tiny_config(task: Task = "multiclass", prototypes: bool = True, **overrides:
     return from_dict(data)
 
 
-def make_synthetic_split(tmp_dir: str | os.PathLike[str], n_train: int = 16, n_val: int = 8,
-                         num_points: int = 128, seed: int = 0,
-                         categories: list[str] | None = None) -> Path:
+def make_synthetic_split(
+    tmp_dir: str | os.PathLike[str],
+    n_train: int = 16,
+    n_val: int = 8,
+    num_points: int = 128,
+    seed: int = 0,
+    categories: list[str] | None = None,
+) -> Path:
     """Write a small synthetic benchmark (`train.h5`, `val.h5`) into `tmp_dir/synth`.
 
     Uses `xpoint.data.synth.write_benchmark`, so the shapes carry known affordance regions.
@@ -68,13 +75,25 @@ def make_synthetic_split(tmp_dir: str | os.PathLike[str], n_train: int = 16, n_v
     from xpoint.data.synth import write_benchmark
 
     out = Path(tmp_dir) / "synth"
-    write_benchmark(out, n_train=n_train, n_val=n_val, num_points=num_points, seed=seed,
-                    categories=categories, overwrite=True)
+    write_benchmark(
+        out,
+        n_train=n_train,
+        n_val=n_val,
+        num_points=num_points,
+        seed=seed,
+        categories=categories,
+        overwrite=True,
+    )
     return out
 
 
-def make_tiny_checkpoint(path: str | os.PathLike[str], task: Task = "multiclass",
-                         prototypes: bool = True, seed: int = 0, **overrides: Any) -> Path:
+def make_tiny_checkpoint(
+    path: str | os.PathLike[str],
+    task: Task = "multiclass",
+    prototypes: bool = True,
+    seed: int = 0,
+    **overrides: Any,
+) -> Path:
     """Save an untrained tiny model as an xpoint checkpoint (instant; for explain/report tests).
 
     The weights are the seeded initialisation of `tiny_config(task, prototypes, **overrides)`.

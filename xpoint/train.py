@@ -64,8 +64,10 @@ class _Splits:
 
 # --- data ---------------------------------------------------------------------------------------
 
-def holdout_split(categories: Sequence[str], fraction: float,
-                  seed: int) -> tuple[list[int], list[int]]:
+
+def holdout_split(
+    categories: Sequence[str], fraction: float, seed: int
+) -> tuple[list[int], list[int]]:
     """Split shape indices into train and validation, stratified per category.
 
     For every category (in sorted order) its shapes are permuted with one
@@ -111,9 +113,11 @@ def _resolve_data(data: str | os.PathLike[str], cfg: Any) -> _Splits:
         train_file, val_file = path / "train.h5", path / "val.h5"
         missing = [p.name for p in (train_file, val_file) if not p.is_file()]
         if missing:
-            raise DataError(f"{path}: missing {', '.join(missing)} (a data folder holds "
-                            f"train.h5 and val.h5; or pass one .h5 file to hold out "
-                            f"{cfg.data.val_fraction:.0%} for validation)")
+            raise DataError(
+                f"{path}: missing {', '.join(missing)} (a data folder holds "
+                f"train.h5 and val.h5; or pass one .h5 file to hold out "
+                f"{cfg.data.val_fraction:.0%} for validation)"
+            )
         train_indices = val_indices = None
         holdout = None
         if cfg.data.max_train_shapes is not None:
@@ -128,14 +132,21 @@ def _resolve_data(data: str | os.PathLike[str], cfg: Any) -> _Splits:
     categories = ShapeDataset(path).categories
     train_indices, val_indices = holdout_split(categories, cfg.data.val_fraction, cfg.seed)
     if not train_indices or not val_indices:
-        raise DataError(f"{path}: {len(categories)} shapes are too few to hold out a "
-                        f"validation share; give a folder with train.h5 and val.h5")
-    holdout = {"fraction": cfg.data.val_fraction, "seed": cfg.seed, "stratified": "category",
-               "train_shapes": len(train_indices), "val_shapes": len(val_indices)}
+        raise DataError(
+            f"{path}: {len(categories)} shapes are too few to hold out a "
+            f"validation share; give a folder with train.h5 and val.h5"
+        )
+    holdout = {
+        "fraction": cfg.data.val_fraction,
+        "seed": cfg.seed,
+        "stratified": "category",
+        "train_shapes": len(train_indices),
+        "val_shapes": len(val_indices),
+    }
     if cfg.data.max_train_shapes is not None:
-        train_indices = train_indices[:cfg.data.max_train_shapes]
+        train_indices = train_indices[: cfg.data.max_train_shapes]
     if cfg.data.max_val_shapes is not None:
-        val_indices = val_indices[:cfg.data.max_val_shapes]
+        val_indices = val_indices[: cfg.data.max_val_shapes]
     return _Splits(path, path, train_indices, val_indices, holdout)
 
 
@@ -146,11 +157,16 @@ def _datasets(splits: _Splits, cfg: Any) -> tuple[Any, Any, Any, Any]:
     from xpoint.data.h5 import ShapeDataset
     from xpoint.data.transforms import Augmentation
 
-    train_base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points,
-                              transform=Augmentation(cfg.augment), seed=cfg.seed)
+    train_base = ShapeDataset(
+        splits.train_file,
+        num_points=cfg.data.num_points,
+        transform=Augmentation(cfg.augment),
+        seed=cfg.seed,
+    )
     val_base = ShapeDataset(splits.val_file, num_points=cfg.data.num_points, seed=cfg.seed)
-    train_ds = train_base if splits.train_indices is None else Subset(train_base,
-                                                                      splits.train_indices)
+    train_ds = (
+        train_base if splits.train_indices is None else Subset(train_base, splits.train_indices)
+    )
     val_ds = val_base if splits.val_indices is None else Subset(val_base, splits.val_indices)
     if len(train_ds) == 0:
         raise UsageError(f"{splits.train_file}: no training shapes")
@@ -159,18 +175,27 @@ def _datasets(splits: _Splits, cfg: Any) -> tuple[Any, Any, Any, Any]:
     return train_ds, val_ds, train_base, val_base
 
 
-def _data_provenance(splits: _Splits, train_base: Any, val_base: Any, train_len: int,
-                     val_len: int) -> dict[str, Any]:
+def _data_provenance(
+    splits: _Splits, train_base: Any, val_base: Any, train_len: int, val_len: int
+) -> dict[str, Any]:
     """Paths, sha256s, sizes and the data files' own provenance (generator and seed)."""
     from xpoint.runtime import file_sha256
 
     def describe(path: Path, base: Any, used: int) -> dict[str, Any]:
         source = base.provenance
-        keep = {key: source[key] for key in ("source", "generator", "seed", "split",
-                                             "categories", "num_points") if key in source}
-        return {"path": str(path.resolve()), "sha256": file_sha256(path), "shapes": used,
-                "file_shapes": len(base), "file_num_points": base.file_num_points,
-                "source": keep}
+        keep = {
+            key: source[key]
+            for key in ("source", "generator", "seed", "split", "categories", "num_points")
+            if key in source
+        }
+        return {
+            "path": str(path.resolve()),
+            "sha256": file_sha256(path),
+            "shapes": used,
+            "file_shapes": len(base),
+            "file_num_points": base.file_num_points,
+            "source": keep,
+        }
 
     train = describe(splits.train_file, train_base, train_len)
     if splits.holdout is not None:  # one file: val is the held-out share of the same file
@@ -181,6 +206,7 @@ def _data_provenance(splits: _Splits, train_base: Any, val_base: Any, train_len:
 
 
 # --- config and run folder ----------------------------------------------------------------------
+
 
 def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
@@ -212,15 +238,17 @@ def _check_out_dir(out_dir: Path, cfg_dict: dict[str, Any], resume: bool) -> dic
     last = out_dir / "last.pt"
     if resume:
         if not last.is_file():
-            raise UsageError(f"{out_dir}: nothing to resume (no last.pt); start the run "
-                             f"without --resume")
+            raise UsageError(
+                f"{out_dir}: nothing to resume (no last.pt); start the run without --resume"
+            )
         ckpt = load_checkpoint(last, allow_resume_state=True)
         if "optimizer" not in ckpt or "epoch" not in ckpt or "rng" not in ckpt:
             raise UsageError(f"{last}: has no training state to resume from")
         diffs = config_differences(ckpt["config"], cfg_dict)
         if diffs:
-            raise UsageError(f"{out_dir}: cannot resume with a different config ("
-                             + "; ".join(diffs) + ")")
+            raise UsageError(
+                f"{out_dir}: cannot resume with a different config (" + "; ".join(diffs) + ")"
+            )
         return ckpt
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"{out_dir}: exists and is not a folder")
@@ -232,16 +260,18 @@ def _check_out_dir(out_dir: Path, cfg_dict: dict[str, Any], resume: bool) -> dic
                 ckpt = None
             if ckpt is not None and not config_differences(ckpt["config"], cfg_dict):
                 epochs = ckpt.get("epoch", "?")
-                raise UsageError(f"{out_dir}: already holds a run of this config ({epochs} of "
-                                 f"{cfg_dict['train']['epochs']} epochs done); continue it with "
-                                 f"--resume {out_dir}, or choose another --out")
-            raise UsageError(f"{out_dir}: holds a run of a different config; choose another "
-                             f"--out")
+                raise UsageError(
+                    f"{out_dir}: already holds a run of this config ({epochs} of "
+                    f"{cfg_dict['train']['epochs']} epochs done); continue it with "
+                    f"--resume {out_dir}, or choose another --out"
+                )
+            raise UsageError(f"{out_dir}: holds a run of a different config; choose another --out")
         raise UsageError(f"{out_dir}: is not empty; choose a new or empty folder for --out")
     return None
 
 
 # --- RNG state ----------------------------------------------------------------------------------
+
 
 def _rng_state(generator: Any, device: Any) -> dict[str, Any]:
     """Every RNG state training touches, as tensors and primitives (weights_only-safe)."""
@@ -253,10 +283,14 @@ def _rng_state(generator: Any, device: Any) -> dict[str, Any]:
     version, internal, gauss_next = random.getstate()
     state: dict[str, Any] = {
         "torch": torch.get_rng_state(),
-        "numpy": {"kind": str(kind), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
-                  "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-        "python": {"version": int(version), "internal": list(internal),
-                   "gauss_next": gauss_next},
+        "numpy": {
+            "kind": str(kind),
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": {"version": int(version), "internal": list(internal), "gauss_next": gauss_next},
         "loader": generator.get_state(),
     }
     if device.type == "cuda":
@@ -270,8 +304,15 @@ def _restore_rng(state: Mapping[str, Any], generator: Any, device: Any) -> None:
 
     torch.set_rng_state(state["torch"])
     npy = state["numpy"]
-    np.random.set_state((npy["kind"], npy["keys"].numpy().astype(np.uint32), npy["pos"],  # noqa: NPY002
-                         npy["has_gauss"], npy["cached_gaussian"]))
+    np.random.set_state(  # noqa: NPY002 (the legacy global RNG is what users' code seeds)
+        (
+            npy["kind"],
+            npy["keys"].numpy().astype(np.uint32),
+            npy["pos"],
+            npy["has_gauss"],
+            npy["cached_gaussian"],
+        )
+    )
     py = state["python"]
     random.setstate((py["version"], tuple(py["internal"]), py["gauss_next"]))
     generator.set_state(state["loader"])
@@ -280,6 +321,7 @@ def _restore_rng(state: Mapping[str, Any], generator: Any, device: Any) -> None:
 
 
 # --- optimisation -------------------------------------------------------------------------------
+
 
 def make_optimizer(model: Any, train_cfg: Any) -> Any:
     """AdamW (the paper), Adam, or SGD with momentum 0.9, per `cfg.train`."""
@@ -292,8 +334,9 @@ def make_optimizer(model: Any, train_cfg: Any) -> Any:
     if name == "adam":
         return torch.optim.Adam(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     if name == "sgd":
-        return torch.optim.SGD(params, lr=train_cfg.lr, momentum=0.9,
-                               weight_decay=train_cfg.weight_decay)
+        return torch.optim.SGD(
+            params, lr=train_cfg.lr, momentum=0.9, weight_decay=train_cfg.weight_decay
+        )
     raise UsageError(f"train.optimizer {name!r}: choose adamw, adam or sgd")
 
 
@@ -305,7 +348,8 @@ def make_scheduler(optimizer: Any, train_cfg: Any) -> Any:
         return None
     if train_cfg.scheduler == "cosine":
         return torch.optim.lr_scheduler.CosineAnnealingLR(
-            optimizer, T_max=max(1, train_cfg.epochs), eta_min=train_cfg.min_lr)
+            optimizer, T_max=max(1, train_cfg.epochs), eta_min=train_cfg.min_lr
+        )
     raise UsageError(f"train.scheduler {train_cfg.scheduler!r}: choose none or cosine")
 
 
@@ -325,8 +369,9 @@ def _validate_config(cfg: Any) -> None:
         raise UsageError(f"train.grad_clip must be > 0 or null, got {t.grad_clip}")
 
 
-def _train_epoch(model: Any, loader: Any, optimizer: Any, cfg: Any, device: Any, epoch: int,
-                 show_progress: bool) -> dict[str, float]:
+def _train_epoch(
+    model: Any, loader: Any, optimizer: Any, cfg: Any, device: Any, epoch: int, show_progress: bool
+) -> dict[str, float]:
     """One pass over the training loader; the mean of each loss term over the shapes."""
     import torch
 
@@ -337,8 +382,11 @@ def _train_epoch(model: Any, loader: Any, optimizer: Any, cfg: Any, device: Any,
     model.train()
     sums: dict[str, float] = {}
     shapes = 0
-    bar = progress(loader, desc=f"epoch {epoch}/{cfg.train.epochs}", total=len(loader),
-                   unit="batch") if show_progress else loader
+    bar = (
+        progress(loader, desc=f"epoch {epoch}/{cfg.train.epochs}", total=len(loader), unit="batch")
+        if show_progress
+        else loader
+    )
     for step, batch in enumerate(bar):
         xyz = batch["points"].to(device, non_blocking=True)
         labels = batch["labels"].to(device, non_blocking=True)
@@ -346,8 +394,10 @@ def _train_epoch(model: Any, loader: Any, optimizer: Any, cfg: Any, device: Any,
         losses = total_loss(output, labels, model, cfg.loss)
         loss = losses["loss"]
         if not bool(torch.isfinite(loss)):
-            raise XPointError(f"training diverged: the loss is {loss.item()} at epoch {epoch}, "
-                              f"batch {step + 1}; lower train.lr or set train.grad_clip")
+            raise XPointError(
+                f"training diverged: the loss is {loss.item()} at epoch {epoch}, "
+                f"batch {step + 1}; lower train.lr or set train.grad_clip"
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.train.grad_clip is not None:
@@ -390,11 +440,13 @@ def _read_log(path: Path, upto: int) -> list[dict[str, Any]]:
 def _write_log(path: Path, records: list[dict[str, Any]]) -> None:
     from xpoint.io import write_text
 
-    write_text(path, "".join(json.dumps(r, sort_keys=False, allow_nan=False) + "\n"
-                             for r in records))
+    write_text(
+        path, "".join(json.dumps(r, sort_keys=False, allow_nan=False) + "\n" for r in records)
+    )
 
 
 # --- the self-check -----------------------------------------------------------------------------
+
 
 def self_check_spec(data_provenance: Mapping[str, Any], cfg: Any) -> dict[str, Any] | None:
     """The self-check split for data made by the synthetic generator, else None.
@@ -412,26 +464,39 @@ def self_check_spec(data_provenance: Mapping[str, Any], cfg: Any) -> dict[str, A
     seed = source.get("seed")
     if not isinstance(seed, int):
         return None
-    return {"generator": "xpoint.data.synth.generate_split", "shapes": int(cfg.train.self_check),
-            "seed": seed + _SELF_CHECK_SEED_OFFSET, "split": "val",
-            "num_points": int(data_provenance["train"]["file_num_points"]),
-            "categories": source.get("categories")}
+    return {
+        "generator": "xpoint.data.synth.generate_split",
+        "shapes": int(cfg.train.self_check),
+        "seed": seed + _SELF_CHECK_SEED_OFFSET,
+        "split": "val",
+        "num_points": int(data_provenance["train"]["file_num_points"]),
+        "categories": source.get("categories"),
+    }
 
 
 def _record_self_check(best_path: Path, spec: Mapping[str, Any], cfg: Any, device: Any) -> dict:
     """Evaluate best.pt on the self-check split and store spec + metrics in it."""
     from xpoint.evaluate import record_self_check
 
-    return record_self_check(best_path, spec=spec, batch_size=cfg.train.eval_batch_size,
-                             device=device)
+    return record_self_check(
+        best_path, spec=spec, batch_size=cfg.train.eval_batch_size, device=device
+    )
 
 
 # --- the loop -----------------------------------------------------------------------------------
 
-def train(cfg: Any, data: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
-          device: Any = "auto", resume: bool = False, progress: bool = True,
-          command: Sequence[str] | str | None = None,
-          callback: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+
+def train(
+    cfg: Any,
+    data: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    device: Any = "auto",
+    resume: bool = False,
+    progress: bool = True,
+    command: Sequence[str] | str | None = None,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
     """Train the model `cfg` describes on `data`, validating after every epoch.
 
     Args:
@@ -480,9 +545,11 @@ def train(cfg: Any, data: str | os.PathLike[str], out_dir: str | os.PathLike[str
         for split in ("train", "val"):
             want = recorded.get(split, {}).get("sha256")
             if want is not None and want != data_prov[split]["sha256"]:
-                raise DataError(f"{data_prov[split]['path']}: differs from the {split} data the "
-                                f"run in {out_dir} was trained on (sha256 {want[:12]}...); "
-                                f"resume with the same data")
+                raise DataError(
+                    f"{data_prov[split]['path']}: differs from the {split} data the "
+                    f"run in {out_dir} was trained on (sha256 {want[:12]}...); "
+                    f"resume with the same data"
+                )
 
     seed_everything(cfg.seed)
     model = build_model(cfg.model).to(device)
@@ -490,11 +557,16 @@ def train(cfg: Any, data: str | os.PathLike[str], out_dir: str | os.PathLike[str
     scheduler = make_scheduler(optimizer, cfg.train)
     generator = torch.Generator()
     generator.manual_seed(cfg.seed)
-    loader = DataLoader(train_ds, batch_size=cfg.train.batch_size, shuffle=True,
-                        drop_last=len(train_ds) > cfg.train.batch_size,
-                        num_workers=cfg.data.workers, generator=generator,
-                        pin_memory=device.type == "cuda",
-                        persistent_workers=False)
+    loader = DataLoader(
+        train_ds,
+        batch_size=cfg.train.batch_size,
+        shuffle=True,
+        drop_last=len(train_ds) > cfg.train.batch_size,
+        num_workers=cfg.data.workers,
+        generator=generator,
+        pin_memory=device.type == "cuda",
+        persistent_workers=False,
+    )
 
     start_epoch, best_map, best_epoch = 0, None, None
     log_path, config_path = out_dir / "metrics.jsonl", out_dir / "config.yaml"
@@ -516,9 +588,15 @@ def train(cfg: Any, data: str | os.PathLike[str], out_dir: str | os.PathLike[str
     write_text(config_path, dump_yaml(cfg))
     if isinstance(command, (list, tuple)):
         command = " ".join(str(c) for c in command)
-    base_prov = {"data": data_prov, "data_source": str(Path(data).resolve()),
-                 "seed": cfg.seed, "command": command, "device": str(device),
-                 "torch_threads": torch.get_num_threads(), "epochs": cfg.train.epochs}
+    base_prov = {
+        "data": data_prov,
+        "data_source": str(Path(data).resolve()),
+        "seed": cfg.seed,
+        "command": command,
+        "device": str(device),
+        "torch_threads": torch.get_num_threads(),
+        "epochs": cfg.train.epochs,
+    }
 
     for epoch in range(start_epoch + 1, cfg.train.epochs + 1):
         tic = time.perf_counter()
@@ -527,45 +605,77 @@ def train(cfg: Any, data: str | os.PathLike[str], out_dir: str | os.PathLike[str
         losses = _train_epoch(model, loader, optimizer, cfg, device, epoch, progress)
         if scheduler is not None:
             scheduler.step()
-        val_metrics = to_json(evaluate_model(model, val_ds, batch_size=cfg.train.eval_batch_size,
-                                             device=device, progress=progress))
+        val_metrics = to_json(
+            evaluate_model(
+                model,
+                val_ds,
+                batch_size=cfg.train.eval_batch_size,
+                device=device,
+                progress=progress,
+            )
+        )
         val_map = val_metrics.get("mAP")
         improved = _is_better(math.nan if val_map is None else val_map, best_map)
         if improved:
             best_map = val_map if val_map is not None else best_map
             best_epoch = epoch
-        record = {"epoch": epoch, "train": losses,
-                  "val": {**headline(val_metrics),
-                          **({"no_label_aIoU": val_metrics["no_label"].get("aIoU")}
-                             if isinstance(val_metrics.get("no_label"), dict) else {})},
-                  "seconds": round(time.perf_counter() - tic, 3), "lr": lr,
-                  "best": bool(improved)}
+        record = {
+            "epoch": epoch,
+            "train": losses,
+            "val": {
+                **headline(val_metrics),
+                **(
+                    {"no_label_aIoU": val_metrics["no_label"].get("aIoU")}
+                    if isinstance(val_metrics.get("no_label"), dict)
+                    else {}
+                ),
+            },
+            "seconds": round(time.perf_counter() - tic, 3),
+            "lr": lr,
+            "best": bool(improved),
+        }
         provenance = {**base_prov, "epochs_done": epoch}
         metrics = {**val_metrics, "epoch": epoch, "split": "val"}
         if improved:
             save_checkpoint(best_path, model, cfg, metrics=metrics, provenance=provenance)
         records.append(record)
         _write_log(log_path, records)
-        save_checkpoint(last_path, model, cfg, metrics=metrics, provenance=provenance,
-                        optimizer=optimizer, scheduler=scheduler, epoch=epoch,
-                        rng_state=_rng_state(generator, device),
-                        extra={"best_map": best_map, "best_epoch": best_epoch})
-        log.info("epoch %d/%d  loss %.4f  val mAP %.1f mIoU %.1f mAUC %.1f  %.1f s%s",
-                 epoch, cfg.train.epochs, losses.get("loss", math.nan),
-                 100 * _or_nan(val_metrics.get("mAP")), 100 * _or_nan(val_metrics.get("mIoU")),
-                 100 * _or_nan(val_metrics.get("mAUC")), record["seconds"],
-                 "  (best)" if improved else "")
+        save_checkpoint(
+            last_path,
+            model,
+            cfg,
+            metrics=metrics,
+            provenance=provenance,
+            optimizer=optimizer,
+            scheduler=scheduler,
+            epoch=epoch,
+            rng_state=_rng_state(generator, device),
+            extra={"best_map": best_map, "best_epoch": best_epoch},
+        )
+        log.info(
+            "epoch %d/%d  loss %.4f  val mAP %.1f mIoU %.1f mAUC %.1f  %.1f s%s",
+            epoch,
+            cfg.train.epochs,
+            losses.get("loss", math.nan),
+            100 * _or_nan(val_metrics.get("mAP")),
+            100 * _or_nan(val_metrics.get("mIoU")),
+            100 * _or_nan(val_metrics.get("mAUC")),
+            record["seconds"],
+            "  (best)" if improved else "",
+        )
         if callback is not None:
             callback(record)
 
     summary: dict[str, Any] = {
-        "run_dir": str(out_dir), "epochs": cfg.train.epochs,
+        "run_dir": str(out_dir),
+        "epochs": cfg.train.epochs,
         "epochs_done": records[-1]["epoch"] if records else start_epoch,
         "best_epoch": best_epoch,
         "best": next((r["val"] for r in records if r["epoch"] == best_epoch), None),
         "last": records[-1]["val"] if records else None,
         "checkpoints": {"best": str(best_path), "last": str(last_path)},
-        "metrics_log": str(log_path), "config_file": str(config_path),
+        "metrics_log": str(log_path),
+        "config_file": str(config_path),
     }
     spec = self_check_spec(data_prov, cfg)
     if spec is not None and best_path.is_file():
@@ -583,5 +693,12 @@ def _or_nan(value: Any) -> float:
     return math.nan if value is None else float(value)
 
 
-__all__ = ["RESUME_FREE_KEYS", "config_differences", "holdout_split", "make_optimizer",
-           "make_scheduler", "self_check_spec", "train"]
+__all__ = [
+    "RESUME_FREE_KEYS",
+    "config_differences",
+    "holdout_split",
+    "make_optimizer",
+    "make_scheduler",
+    "self_check_spec",
+    "train",
+]

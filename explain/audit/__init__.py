@@ -11,14 +11,14 @@ Modules by concept (each states its definitions in its docstring):
 - `run`: `audit_model(model, dataset, ...) -> AuditResult`.
 """
 
-from explain.audit.faithfulness import (
+from xpoint.explain.audit.faithfulness import (
     curve_area,
     deletion_insertion,
     evidence_scores,
     summarise_curves,
     suppression_drops,
 )
-from explain.audit.purity import (
+from xpoint.explain.audit.purity import (
     activation_energy,
     effective_support,
     part_purity,
@@ -26,28 +26,28 @@ from explain.audit.purity import (
     purity_table,
     support_purity,
 )
-from explain.audit.redundancy import (
+from xpoint.explain.audit.redundancy import (
     anchor_duplicate_pairs,
     duplicate_clusters,
     source_duplicate_pairs,
     win_counts,
 )
-from explain.audit.run import (
+from xpoint.explain.audit.run import (
     TABLE_COLUMNS,
     AuditResult,
     AuditThresholds,
     audit_model,
     check_thresholds,
 )
-from explain.audit.specificity import class_specificity
-from explain.audit.stability import (
+from xpoint.explain.audit.specificity import class_specificity
+from xpoint.explain.audit.stability import (
     PERTURBATIONS,
     StabilityAccumulator,
     consistency_indicator,
     consistency_scores,
     jaccard,
 )
-from explain.audit.support import (
+from xpoint.explain.audit.support import (
     TopKShapes,
     assigned_classes,
     class_masks,
@@ -58,12 +58,37 @@ from explain.audit.support import (
 )
 
 __all__ = [
-    "TABLE_COLUMNS", "AuditResult", "AuditThresholds", "audit_model", "check_thresholds",
-    "PERTURBATIONS", "StabilityAccumulator", "TopKShapes", "activation_energy",
-    "anchor_duplicate_pairs", "assigned_classes", "class_masks", "class_specificity",
-    "consistency_indicator", "consistency_scores", "curve_area", "deletion_insertion",
-    "duplicate_clusters", "effective_support", "evidence_scores", "jaccard", "part_purity",
-    "prototype_purity", "purity_table", "source_duplicate_pairs", "summarise_curves",
-    "support_fractions", "support_indices", "support_mask", "support_purity", "support_size",
-    "suppression_drops", "win_counts",
+    "TABLE_COLUMNS",
+    "AuditResult",
+    "AuditThresholds",
+    "audit_model",
+    "check_thresholds",
+    "PERTURBATIONS",
+    "StabilityAccumulator",
+    "TopKShapes",
+    "activation_energy",
+    "anchor_duplicate_pairs",
+    "assigned_classes",
+    "class_masks",
+    "class_specificity",
+    "consistency_indicator",
+    "consistency_scores",
+    "curve_area",
+    "deletion_insertion",
+    "duplicate_clusters",
+    "effective_support",
+    "evidence_scores",
+    "jaccard",
+    "part_purity",
+    "prototype_purity",
+    "purity_table",
+    "source_duplicate_pairs",
+    "summarise_curves",
+    "support_fractions",
+    "support_indices",
+    "support_mask",
+    "support_purity",
+    "support_size",
+    "suppression_drops",
+    "win_counts",
 ]

@@ -36,8 +36,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from torch import Tensor
-
-from explain.audit import _model
+from xpoint.explain.audit import _model
 
 DELETION_FRACTIONS: tuple[float, ...] = tuple(i / 10 for i in range(10))
 """t of the deletion curve: 0, 0.1, ..., 0.9 of the covered points removed."""
@@ -47,8 +46,13 @@ INSERTION_FRACTIONS: tuple[float, ...] = tuple(i / 10 for i in range(1, 11))
 Evidence = Literal["contribution", "activation"]
 
 
-def evidence_scores(activations: Tensor, weight: Tensor, classes: Sequence[int] | np.ndarray,
-                    affordance: int, mode: Evidence = "contribution") -> Tensor:
+def evidence_scores(
+    activations: Tensor,
+    weight: Tensor,
+    classes: Sequence[int] | np.ndarray,
+    affordance: int,
+    mode: Evidence = "contribution",
+) -> Tensor:
     """Per-point prototype evidence for one affordance.
 
     Args:
@@ -63,8 +67,9 @@ def evidence_scores(activations: Tensor, weight: Tensor, classes: Sequence[int] 
     """
     own = torch.as_tensor(np.asarray(classes) == affordance, device=activations.device)
     if not bool(own.any()):
-        return torch.zeros(activations.shape[:-1], dtype=activations.dtype,
-                           device=activations.device)
+        return torch.zeros(
+            activations.shape[:-1], dtype=activations.dtype, device=activations.device
+        )
     act = activations[..., own]
     if mode == "contribution":
         return act @ weight[affordance, own].to(act.dtype)
@@ -78,19 +83,28 @@ def _descending(scores: np.ndarray) -> np.ndarray:
     return np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
 
 
-def _mean_prob(model: Any, batch: Tensor, positions: Sequence[np.ndarray], affordance: int
-               ) -> list[float]:
+def _mean_prob(
+    model: Any, batch: Tensor, positions: Sequence[np.ndarray], affordance: int
+) -> list[float]:
     """Run `model` on batch (B, n, 3); mean probability of `affordance` at positions[b]."""
     logits, _ = _model.forward(model, batch)
     probs = _model.probabilities(model, logits)[..., affordance].to(torch.float64).cpu().numpy()
     return [float(probs[b, pos].mean()) for b, pos in enumerate(positions)]
 
 
-def deletion_insertion(model: Any, points: Tensor, covered: np.ndarray, evidence: np.ndarray,
-                       affordance: int, rng: np.random.Generator, *, num_random: int = 1,
-                       deletion_fractions: Sequence[float] = DELETION_FRACTIONS,
-                       insertion_fractions: Sequence[float] = INSERTION_FRACTIONS,
-                       max_batch: int = 32) -> dict[str, dict[str, np.ndarray]]:
+def deletion_insertion(
+    model: Any,
+    points: Tensor,
+    covered: np.ndarray,
+    evidence: np.ndarray,
+    affordance: int,
+    rng: np.random.Generator,
+    *,
+    num_random: int = 1,
+    deletion_fractions: Sequence[float] = DELETION_FRACTIONS,
+    insertion_fractions: Sequence[float] = INSERTION_FRACTIONS,
+    max_batch: int = 32,
+) -> dict[str, dict[str, np.ndarray]]:
     """Deletion and insertion curves of one (shape, affordance) pair (module docstring).
 
     Args:
@@ -138,7 +152,7 @@ def deletion_insertion(model: Any, points: Tensor, covered: np.ndarray, evidence
     # points, so the default grids need 10 forward passes per pair, not 20)
     for group in jobs.values():
         for start in range(0, len(group), max_batch):
-            chunk = group[start:start + max_batch]
+            chunk = group[start : start + max_batch]
             batch, positions = [], []
             for _, _, _, keep, tracked in chunk:
                 kept = np.nonzero(keep)[0]  # original order of the kept points
@@ -163,10 +177,11 @@ def curve_area(fractions: Sequence[float], difference: np.ndarray) -> float:
     return area / float(x[-1] - x[0])
 
 
-def summarise_curves(curves: Sequence[dict[str, dict[str, np.ndarray]]],
-                     deletion_fractions: Sequence[float] = DELETION_FRACTIONS,
-                     insertion_fractions: Sequence[float] = INSERTION_FRACTIONS
-                     ) -> dict[str, Any]:
+def summarise_curves(
+    curves: Sequence[dict[str, dict[str, np.ndarray]]],
+    deletion_fractions: Sequence[float] = DELETION_FRACTIONS,
+    insertion_fractions: Sequence[float] = INSERTION_FRACTIONS,
+) -> dict[str, Any]:
     """Average curves of several (shape, affordance) pairs and their areas.
 
     Returns:
@@ -174,8 +189,10 @@ def summarise_curves(curves: Sequence[dict[str, dict[str, np.ndarray]]],
         "insertion": {...}}; curves as lists, areas NaN when `curves` is empty.
     """
     out: dict[str, Any] = {"pairs": len(curves)}
-    for kind, fractions, sign in (("deletion", deletion_fractions, -1.0),
-                                  ("insertion", insertion_fractions, 1.0)):
+    for kind, fractions, sign in (
+        ("deletion", deletion_fractions, -1.0),
+        ("insertion", insertion_fractions, 1.0),
+    ):
         if curves:
             ev = np.mean([c[kind]["evidence"] for c in curves], axis=0)
             rnd = np.mean([c[kind]["random"] for c in curves], axis=0)
@@ -183,16 +200,24 @@ def summarise_curves(curves: Sequence[dict[str, dict[str, np.ndarray]]],
         else:
             ev = rnd = np.full(len(fractions), np.nan)
             area = float("nan")
-        out[kind] = {"fractions": list(map(float, fractions)), "evidence": ev.tolist(),
-                     "random": rnd.tolist(), "area": area}
+        out[kind] = {
+            "fractions": list(map(float, fractions)),
+            "evidence": ev.tolist(),
+            "random": rnd.tolist(),
+            "area": area,
+        }
     return out
 
 
-def suppression_drops(activations: Tensor, logits: Tensor, weight: Tensor, labels: Tensor,
-                      classes: Sequence[int] | np.ndarray,
-                      probabilities: Callable[[Tensor], Tensor],
-                      metrics: Callable[[np.ndarray, np.ndarray], dict[str, Any]] | None = None,
-                      ) -> dict[str, Any]:
+def suppression_drops(
+    activations: Tensor,
+    logits: Tensor,
+    weight: Tensor,
+    labels: Tensor,
+    classes: Sequence[int] | np.ndarray,
+    probabilities: Callable[[Tensor], Tensor],
+    metrics: Callable[[np.ndarray, np.ndarray], dict[str, Any]] | None = None,
+) -> dict[str, Any]:
     """Metric drop when each prototype's head column is zeroed (module docstring).
 
     Args:
@@ -223,8 +248,10 @@ def suppression_drops(activations: Tensor, logits: Tensor, weight: Tensor, label
 
     base = evaluate(logits)
     p = activations.shape[-1]
-    drops = {key: np.full(p, np.nan) for key in ("drop_mIoU", "drop_mAP", "drop_class_aIoU",
-                                                  "drop_class_AP")}
+    drops = {
+        key: np.full(p, np.nan)
+        for key in ("drop_mIoU", "drop_mAP", "drop_class_aIoU", "drop_class_AP")
+    }
     for j in range(p):
         suppressed = logits - activations[..., j, None].to(logits.dtype) * weight[:, j]
         result = evaluate(suppressed)
@@ -233,8 +260,10 @@ def suppression_drops(activations: Tensor, logits: Tensor, weight: Tensor, label
         c = int(classes[j])
         if c < len(AFFORDANCES):
             name = AFFORDANCES[c]
-            drops["drop_class_aIoU"][j] = (base["per_class"][name]["aIoU"]
-                                           - result["per_class"][name]["aIoU"])
-            drops["drop_class_AP"][j] = (base["per_class"][name]["AP"]
-                                         - result["per_class"][name]["AP"])
+            drops["drop_class_aIoU"][j] = (
+                base["per_class"][name]["aIoU"] - result["per_class"][name]["aIoU"]
+            )
+            drops["drop_class_AP"][j] = (
+                base["per_class"][name]["AP"] - result["per_class"][name]["AP"]
+            )
     return {"base": {"mIoU": float(base["mIoU"]), "mAP": float(base["mAP"])}, **drops}

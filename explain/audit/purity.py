@@ -1,6 +1,6 @@
 """Purity of prototypes over their top-K shapes (PIP-Net's purity, adapted to points).
 
-For prototype j with top-K shapes T_j (see `explain.audit.support`) and support R_j(x):
+For prototype j with top-K shapes T_j (see `xpoint.explain.audit.support`) and support R_j(x):
 
 - **purity_j** (label-aligned) = mean over x in T_j of |R_j(x) ∩ G_{c(j)}(x)| / |R_j(x)|:
   the share of its support that lies on its own class's ground truth. 1 = every support point
@@ -39,8 +39,9 @@ def support_purity(support: np.ndarray, region: np.ndarray) -> float:
     return float(np.asarray(region, dtype=bool)[support].mean())
 
 
-def prototype_purity(fractions: np.ndarray, cls: int, valid: np.ndarray | None = None
-                     ) -> tuple[float, int, float]:
+def prototype_purity(
+    fractions: np.ndarray, cls: int, valid: np.ndarray | None = None
+) -> tuple[float, int, float]:
     """Purity, best class and best purity of one prototype.
 
     Args:
@@ -113,8 +114,12 @@ def effective_support(activations: Tensor) -> Tensor:
     return torch.where(den > 0, num / den, torch.full_like(num, float("nan")))
 
 
-def purity_table(fractions: np.ndarray, classes: np.ndarray, valid: np.ndarray,
-                 support_parts: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def purity_table(
+    fractions: np.ndarray,
+    classes: np.ndarray,
+    valid: np.ndarray,
+    support_parts: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """Purity columns of every prototype from its top-K payload.
 
     Args:
@@ -132,9 +137,14 @@ def purity_table(fractions: np.ndarray, classes: np.ndarray, valid: np.ndarray,
     best_purity = np.full(p, np.nan)
     parts = np.full(p, np.nan)
     for j in range(p):
-        purity[j], best_class[j], best_purity[j] = prototype_purity(fractions[j], int(classes[j]),
-                                                                    valid[j])
+        purity[j], best_class[j], best_purity[j] = prototype_purity(
+            fractions[j], int(classes[j]), valid[j]
+        )
         if support_parts is not None:
             parts[j] = part_purity(support_parts[j], valid[j])
-    return {"purity": purity, "best_class": best_class, "best_purity": best_purity,
-            "part_purity": parts}
+    return {
+        "purity": purity,
+        "best_class": best_class,
+        "best_purity": best_purity,
+        "part_purity": parts,
+    }

@@ -29,11 +29,17 @@ DUPLICATE_MU = 0.05
 DUPLICATE_LOG_SIGMA = 0.1
 
 
-def anchor_duplicate_pairs(anchors: np.ndarray, mu: np.ndarray, sigma: np.ndarray, *,
-                           cosine: float = DUPLICATE_COSINE, mu_tol: float = DUPLICATE_MU,
-                           log_sigma_tol: float = DUPLICATE_LOG_SIGMA,
-                           prototype_class: np.ndarray | None = None,
-                           within_class: bool = False) -> list[tuple[int, int]]:
+def anchor_duplicate_pairs(
+    anchors: np.ndarray,
+    mu: np.ndarray,
+    sigma: np.ndarray,
+    *,
+    cosine: float = DUPLICATE_COSINE,
+    mu_tol: float = DUPLICATE_MU,
+    log_sigma_tol: float = DUPLICATE_LOG_SIGMA,
+    prototype_class: np.ndarray | None = None,
+    within_class: bool = False,
+) -> list[tuple[int, int]]:
     """Pairs i < j of prototypes whose (anchor, mu, sigma) all nearly agree.
 
     Args:
@@ -54,8 +60,11 @@ def anchor_duplicate_pairs(anchors: np.ndarray, mu: np.ndarray, sigma: np.ndarra
     p = a.shape[0]
     if m.shape[0] != p or ls.shape[0] != p:
         raise ValueError(f"anchors ({p}), mu ({m.shape[0]}) and sigma ({ls.shape[0]}) disagree")
-    close = ((a @ a.T) > cosine) & (np.abs(m[:, None] - m[None, :]) < mu_tol) \
+    close = (
+        ((a @ a.T) > cosine)
+        & (np.abs(m[:, None] - m[None, :]) < mu_tol)
         & (np.abs(ls[:, None] - ls[None, :]) < log_sigma_tol)
+    )
     if within_class:
         if prototype_class is None:
             raise ValueError("within_class needs prototype_class")
@@ -83,13 +92,17 @@ def source_duplicate_pairs(projection: Mapping[str, Any] | None) -> list[tuple[i
     pairs = set()
     for members in by_source.values():
         members = sorted(set(members))
-        pairs.update((members[x], members[y]) for x in range(len(members))
-                     for y in range(x + 1, len(members)))
+        pairs.update(
+            (members[x], members[y])
+            for x in range(len(members))
+            for y in range(x + 1, len(members))
+        )
     return sorted(pairs)
 
 
-def duplicate_clusters(num_prototypes: int, pairs: Sequence[tuple[int, int]]
-                       ) -> tuple[np.ndarray, list[list[int]]]:
+def duplicate_clusters(
+    num_prototypes: int, pairs: Sequence[tuple[int, int]]
+) -> tuple[np.ndarray, list[list[int]]]:
     """Connected components of the duplicate graph.
 
     Returns:

@@ -6,7 +6,7 @@ support), the consistency indicators, the win counts (dead prototypes), the stab
 perturbations (one extra forward each), and the deletion / insertion curves of the first
 `faithfulness_shapes` shapes. Memory grows with the data only by (S, P) booleans, the
 (S, N, 18) probabilities for the model's metrics and, for the suppression test, the cached
-(S, N, P) activations. The definitions are in the modules of `explain.audit`.
+(S, N, P) activations. The definitions are in the modules of `xpoint.explain.audit`.
 """
 
 from __future__ import annotations
@@ -19,9 +19,8 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from explain.audit import _model
-from explain.audit.faithfulness import (
+from xpoint.explain.audit import _model
+from xpoint.explain.audit.faithfulness import (
     DELETION_FRACTIONS,
     INSERTION_FRACTIONS,
     Evidence,
@@ -30,8 +29,8 @@ from explain.audit.faithfulness import (
     summarise_curves,
     suppression_drops,
 )
-from explain.audit.purity import activation_energy, effective_support, purity_table
-from explain.audit.redundancy import (
+from xpoint.explain.audit.purity import activation_energy, effective_support, purity_table
+from xpoint.explain.audit.redundancy import (
     DUPLICATE_COSINE,
     DUPLICATE_LOG_SIGMA,
     DUPLICATE_MU,
@@ -40,8 +39,8 @@ from explain.audit.redundancy import (
     source_duplicate_pairs,
     win_counts,
 )
-from explain.audit.specificity import class_specificity
-from explain.audit.stability import (
+from xpoint.explain.audit.specificity import class_specificity
+from xpoint.explain.audit.stability import (
     CONSISTENT_THRESHOLD,
     PERTURBATIONS,
     StabilityAccumulator,
@@ -50,7 +49,7 @@ from explain.audit.stability import (
     eligible,
     jaccard,
 )
-from explain.audit.support import (
+from xpoint.explain.audit.support import (
     TopKShapes,
     class_masks,
     support_fractions,
@@ -58,6 +57,7 @@ from explain.audit.support import (
     support_mask,
     support_size,
 )
+
 from xpoint.errors import DataError, UsageError
 
 SCHEMA = "xpoint.audit"
@@ -121,13 +121,41 @@ class AuditResult:
 
 
 TABLE_COLUMNS: tuple[str, ...] = (
-    "prototype", "affordance", "class", "shared", "purity", "best_affordance", "best_purity",
-    "label_aligned", "part_purity", "energy", "effective_support", "few_points", "specificity",
-    "weight_argmax_ok", "consistency", "consistent", "consistency_shapes", "stability_jitter",
-    "stability_resample", "stability_rotation", "indicator_stability_jitter",
-    "indicator_stability_resample", "indicator_stability_rotation", "mu", "sigma", "kind", "dead",
-    "wins", "duplicate_of", "suppression_drop_mIoU", "suppression_drop_mAP",
-    "suppression_drop_class_aIoU", "suppression_drop_class_AP", "top_activation", "top_shape",
+    "prototype",
+    "affordance",
+    "class",
+    "shared",
+    "purity",
+    "best_affordance",
+    "best_purity",
+    "label_aligned",
+    "part_purity",
+    "energy",
+    "effective_support",
+    "few_points",
+    "specificity",
+    "weight_argmax_ok",
+    "consistency",
+    "consistent",
+    "consistency_shapes",
+    "stability_jitter",
+    "stability_resample",
+    "stability_rotation",
+    "indicator_stability_jitter",
+    "indicator_stability_resample",
+    "indicator_stability_rotation",
+    "mu",
+    "sigma",
+    "kind",
+    "dead",
+    "wins",
+    "duplicate_of",
+    "suppression_drop_mIoU",
+    "suppression_drop_mAP",
+    "suppression_drop_class_aIoU",
+    "suppression_drop_class_AP",
+    "top_activation",
+    "top_shape",
     "top_shapes",
 )
 
@@ -154,22 +182,32 @@ def _batches(dataset: Any, batch_size: int, limit: int | None) -> Iterator[dict[
         samples = [dataset[i] for i in range(start, min(start + batch_size, total))]
         for pos, s in enumerate(samples):
             if s.get("labels") is None:
-                raise DataError(f"shape {s.get('shape_id', start + pos)}: the audit needs "
-                                "ground-truth labels and this data has none")
+                raise DataError(
+                    f"shape {s.get('shape_id', start + pos)}: the audit needs "
+                    "ground-truth labels and this data has none"
+                )
         counts = {int(s["points"].shape[0]) for s in samples}
         if len(counts) > 1:
-            raise DataError(f"shapes have different point counts {sorted(counts)}; load the data "
-                            "with a fixed num_points")
+            raise DataError(
+                f"shapes have different point counts {sorted(counts)}; load the data "
+                "with a fixed num_points"
+            )
         n = counts.pop()
         yield {
-            "points": torch.stack([torch.as_tensor(s["points"], dtype=torch.float32)
-                                   for s in samples]),
-            "labels": torch.stack([torch.as_tensor(s["labels"], dtype=torch.float32)
-                                   for s in samples]),
-            "part_id": torch.stack([torch.as_tensor(s["part_id"], dtype=torch.int64)
-                                    if s.get("part_id") is not None
-                                    else torch.full((n,), -1, dtype=torch.int64)
-                                    for s in samples]),
+            "points": torch.stack(
+                [torch.as_tensor(s["points"], dtype=torch.float32) for s in samples]
+            ),
+            "labels": torch.stack(
+                [torch.as_tensor(s["labels"], dtype=torch.float32) for s in samples]
+            ),
+            "part_id": torch.stack(
+                [
+                    torch.as_tensor(s["part_id"], dtype=torch.int64)
+                    if s.get("part_id") is not None
+                    else torch.full((n,), -1, dtype=torch.int64)
+                    for s in samples
+                ]
+            ),
             "index": [int(s.get("index", start + pos)) for pos, s in enumerate(samples)],
             "shape_id": [str(s.get("shape_id", start + pos)) for pos, s in enumerate(samples)],
         }
@@ -181,10 +219,19 @@ def _own(values: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
     return torch.gather(values, -1, idx).squeeze(-1)
 
 
-def _stability_batch(model: Any, points: torch.Tensor, act: torch.Tensor, masks: torch.Tensor,
-                     indicator: torch.Tensor, classes_t: torch.Tensor, fraction: float,
-                     kind: str, kind_id: int, indices: list[int], seed: int
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def _stability_batch(
+    model: Any,
+    points: torch.Tensor,
+    act: torch.Tensor,
+    masks: torch.Tensor,
+    indicator: torch.Tensor,
+    classes_t: torch.Tensor,
+    fraction: float,
+    kind: str,
+    kind_id: int,
+    indices: list[int],
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """Jaccard (B, P) and unchanged indicator (B, P) of one perturbation of one batch."""
     perturb = PERTURBATIONS[kind]
     moved, picks = [], []
@@ -206,8 +253,9 @@ def _stability_batch(model: Any, points: torch.Tensor, act: torch.Tensor, masks:
     return jac.cpu().numpy(), unchanged.cpu().numpy()
 
 
-def check_thresholds(summary: Mapping[str, Any], thresholds: AuditThresholds | None
-                     ) -> list[dict[str, Any]]:
+def check_thresholds(
+    summary: Mapping[str, Any], thresholds: AuditThresholds | None
+) -> list[dict[str, Any]]:
     """Evaluate the requested thresholds against an audit summary.
 
     Returns:
@@ -218,37 +266,61 @@ def check_thresholds(summary: Mapping[str, Any], thresholds: AuditThresholds | N
     means, counts = summary["means"], summary["counts"]
     checks = [
         ("min_purity", thresholds.min_purity, means.get("purity"), lambda v, t: v >= t),
-        ("min_consistency", thresholds.min_consistency, summary.get("consistency_score"),
-         lambda v, t: v >= t),
+        (
+            "min_consistency",
+            thresholds.min_consistency,
+            summary.get("consistency_score"),
+            lambda v, t: v >= t,
+        ),
         ("max_dead", thresholds.max_dead, counts.get("dead"), lambda v, t: v <= t),
-        ("max_duplicates", thresholds.max_duplicates, counts.get("redundant"),
-         lambda v, t: v <= t),
+        ("max_duplicates", thresholds.max_duplicates, counts.get("redundant"), lambda v, t: v <= t),
     ]
     out = []
     for name, limit, value, ok in checks:
         if limit is None:
             continue
         defined = value is not None and not (isinstance(value, float) and math.isnan(value))
-        out.append({"name": name, "value": value if defined else None, "threshold": limit,
-                    "passed": bool(defined and ok(value, limit))})
+        out.append(
+            {
+                "name": name,
+                "value": value if defined else None,
+                "threshold": limit,
+                "passed": bool(defined and ok(value, limit)),
+            }
+        )
     return out
 
 
-def audit_model(model: Any, dataset: Any, *, ckpt: Mapping[str, Any] | None = None,
-                top_k: int = 10, support_fraction: float = 0.05, batch_size: int = 16,
-                device: Any = "cpu", stability: bool = True, faithfulness: bool = True,
-                suppression: bool = True, limit: int | None = None, seed: int = 0,
-                thresholds: AuditThresholds | None = None, faithfulness_shapes: int | None = 16,
-                faithfulness_random: int = 1, faithfulness_min_points: int = 10,
-                evidence: Evidence = "contribution", duplicate_cosine: float = DUPLICATE_COSINE,
-                duplicate_mu: float = DUPLICATE_MU,
-                duplicate_log_sigma: float = DUPLICATE_LOG_SIGMA,
-                duplicates_within_class: bool = False, cap_mu: float = CAP_MU,
-                few_points: float = FEW_POINTS) -> AuditResult:
+def audit_model(
+    model: Any,
+    dataset: Any,
+    *,
+    ckpt: Mapping[str, Any] | None = None,
+    top_k: int = 10,
+    support_fraction: float = 0.05,
+    batch_size: int = 16,
+    device: Any = "cpu",
+    stability: bool = True,
+    faithfulness: bool = True,
+    suppression: bool = True,
+    limit: int | None = None,
+    seed: int = 0,
+    thresholds: AuditThresholds | None = None,
+    faithfulness_shapes: int | None = 16,
+    faithfulness_random: int = 1,
+    faithfulness_min_points: int = 10,
+    evidence: Evidence = "contribution",
+    duplicate_cosine: float = DUPLICATE_COSINE,
+    duplicate_mu: float = DUPLICATE_MU,
+    duplicate_log_sigma: float = DUPLICATE_LOG_SIGMA,
+    duplicates_within_class: bool = False,
+    cap_mu: float = CAP_MU,
+    few_points: float = FEW_POINTS,
+) -> AuditResult:
     """Audit every prototype of `model` on `dataset`.
 
     Args:
-        model: a prototype `XPointNet` (see `explain.audit._model` for what is used).
+        model: a prototype `XPointNet` (see `xpoint.explain.audit._model` for what is used).
         dataset: a sequence of sample dicts with `points` (N, 3), `labels` (N, 18) and optionally
             `part_id` (N,), `index`, `shape_id` — e.g. `xpoint.data.h5.ShapeDataset`.
         ckpt: the checkpoint dict; its "projection" (if any) gives source duplicates.
@@ -263,7 +335,7 @@ def audit_model(model: Any, dataset: Any, *, ckpt: Mapping[str, Any] | None = No
         faithfulness_shapes: deletion / insertion on the first this many shapes (None = all).
         faithfulness_random: random orders per (shape, affordance).
         faithfulness_min_points: skip affordances predicted on fewer points of a shape.
-        evidence: "contribution" or "activation" (see `explain.audit.faithfulness`).
+        evidence: "contribution" or "activation" (see `xpoint.explain.audit.faithfulness`).
         duplicate_cosine, duplicate_mu, duplicate_log_sigma: anchor-duplicate thresholds.
         duplicates_within_class: only pair prototypes of the same class.
         cap_mu: mu at and above which a prototype is a cap, else a ring.
@@ -287,16 +359,30 @@ def audit_model(model: Any, dataset: Any, *, ckpt: Mapping[str, Any] | None = No
     model.to(dev)
     model.eval()
     try:
-        result = _audit(model, dataset, dev, ckpt=ckpt, top_k=top_k,
-                        support_fraction=support_fraction, batch_size=batch_size,
-                        stability=stability, faithfulness=faithfulness, suppression=suppression,
-                        limit=limit, seed=seed, faithfulness_shapes=faithfulness_shapes,
-                        faithfulness_random=faithfulness_random,
-                        faithfulness_min_points=faithfulness_min_points, evidence=evidence,
-                        duplicate_cosine=duplicate_cosine, duplicate_mu=duplicate_mu,
-                        duplicate_log_sigma=duplicate_log_sigma,
-                        duplicates_within_class=duplicates_within_class, cap_mu=cap_mu,
-                        few_points=few_points)
+        result = _audit(
+            model,
+            dataset,
+            dev,
+            ckpt=ckpt,
+            top_k=top_k,
+            support_fraction=support_fraction,
+            batch_size=batch_size,
+            stability=stability,
+            faithfulness=faithfulness,
+            suppression=suppression,
+            limit=limit,
+            seed=seed,
+            faithfulness_shapes=faithfulness_shapes,
+            faithfulness_random=faithfulness_random,
+            faithfulness_min_points=faithfulness_min_points,
+            evidence=evidence,
+            duplicate_cosine=duplicate_cosine,
+            duplicate_mu=duplicate_mu,
+            duplicate_log_sigma=duplicate_log_sigma,
+            duplicates_within_class=duplicates_within_class,
+            cap_mu=cap_mu,
+            few_points=few_points,
+        )
     finally:
         model.train(was_training)
     table, summary = result
@@ -304,20 +390,40 @@ def audit_model(model: Any, dataset: Any, *, ckpt: Mapping[str, Any] | None = No
     summary["threshold_options"] = asdict(thresholds) if thresholds is not None else {}
     summary["passed"] = all(t["passed"] for t in summary["thresholds"])
     summary["provenance"] = provenance(
-        step="audit", data=str(getattr(dataset, "path", type(dataset).__name__)),
+        step="audit",
+        data=str(getattr(dataset, "path", type(dataset).__name__)),
         checkpoint_created=(ckpt or {}).get("created"),
         checkpoint_provenance=_jsonable((ckpt or {}).get("provenance")),
-        device=str(dev))
+        device=str(dev),
+    )
     return AuditResult(table=pd.DataFrame(table, columns=list(TABLE_COLUMNS)), summary=summary)
 
 
-def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, Any] | None,
-           top_k: int, support_fraction: float, batch_size: int, stability: bool,
-           faithfulness: bool, suppression: bool, limit: int | None, seed: int,
-           faithfulness_shapes: int | None, faithfulness_random: int,
-           faithfulness_min_points: int, evidence: Evidence, duplicate_cosine: float,
-           duplicate_mu: float, duplicate_log_sigma: float, duplicates_within_class: bool,
-           cap_mu: float, few_points: float) -> tuple[dict[str, list[Any]], dict[str, Any]]:
+def _audit(
+    model: Any,
+    dataset: Any,
+    dev: torch.device,
+    *,
+    ckpt: Mapping[str, Any] | None,
+    top_k: int,
+    support_fraction: float,
+    batch_size: int,
+    stability: bool,
+    faithfulness: bool,
+    suppression: bool,
+    limit: int | None,
+    seed: int,
+    faithfulness_shapes: int | None,
+    faithfulness_random: int,
+    faithfulness_min_points: int,
+    evidence: Evidence,
+    duplicate_cosine: float,
+    duplicate_mu: float,
+    duplicate_log_sigma: float,
+    duplicates_within_class: bool,
+    cap_mu: float,
+    few_points: float,
+) -> tuple[dict[str, list[Any]], dict[str, Any]]:
     from xpoint.progress import progress
 
     arrays = _model.prototype_arrays(model)
@@ -345,8 +451,12 @@ def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, An
     if total == 0:
         raise DataError("the audit data holds no shapes")
 
-    for batch in progress(_batches(dataset, batch_size, limit), desc="audit",
-                          total=math.ceil(total / batch_size), unit="batch"):
+    for batch in progress(
+        _batches(dataset, batch_size, limit),
+        desc="audit",
+        total=math.ceil(total / batch_size),
+        unit="batch",
+    ):
         points = batch["points"].to(dev)
         labels = batch["labels"].to(dev)
         parts = batch["part_id"].to(dev)
@@ -369,18 +479,33 @@ def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, An
         eligibles.append(elig.cpu().numpy())
         energy = _own(activation_energy(act, masks).to(torch.float32), classes_t)
         sup_parts = torch.gather(parts.unsqueeze(1).expand(-1, p, -1), -1, sup)  # (B, P, k)
-        tracker.update(act.amax(dim=1).cpu().numpy(), np.asarray(batch["index"]), {
-            "fractions": fractions.cpu().numpy(),
-            "parts": sup_parts.to(torch.int32).cpu().numpy(),
-            "energy": energy.cpu().numpy(),
-            "effective": effective_support(act).to(torch.float32).cpu().numpy(),
-        })
+        tracker.update(
+            act.amax(dim=1).cpu().numpy(),
+            np.asarray(batch["index"]),
+            {
+                "fractions": fractions.cpu().numpy(),
+                "parts": sup_parts.to(torch.int32).cpu().numpy(),
+                "energy": energy.cpu().numpy(),
+                "effective": effective_support(act).to(torch.float32).cpu().numpy(),
+            },
+        )
         wins += win_counts(act)
         for i, sid in zip(batch["index"], batch["shape_id"]):
             shape_ids[i] = sid
         for kind_id, kind in enumerate(kinds):
-            jac, same = _stability_batch(model, points, act, masks, indicator, classes_t,
-                                         support_fraction, kind, kind_id, batch["index"], seed)
+            jac, same = _stability_batch(
+                model,
+                points,
+                act,
+                masks,
+                indicator,
+                classes_t,
+                support_fraction,
+                kind,
+                kind_id,
+                batch["index"],
+                seed,
+            )
             stab.add(kind, jac, same, elig.cpu().numpy())
         probs = _model.probabilities(model, logits)
         cached_probs.append(probs.to(torch.float32).cpu())
@@ -399,9 +524,17 @@ def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, An
                         continue
                     ev = evidence_scores(act[pos], weight_t, classes, a, evidence)
                     rng = np.random.default_rng([seed, batch["index"][pos], 1000 + a])
-                    curves.setdefault(a, []).append(deletion_insertion(
-                        model, points[pos], covered, ev.cpu().numpy(), a, rng,
-                        num_random=faithfulness_random))
+                    curves.setdefault(a, []).append(
+                        deletion_insertion(
+                            model,
+                            points[pos],
+                            covered,
+                            ev.cpu().numpy(),
+                            a,
+                            rng,
+                            num_random=faithfulness_random,
+                        )
+                    )
         seen += b
 
     from xpoint.metrics import affordancenet_metrics
@@ -412,28 +545,40 @@ def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, An
     # --- per-prototype columns ----------------------------------------------------------------
     k_final = support_size(num_points or 1, support_fraction)
     valid = tracker.valid
-    pur = purity_table(tracker.payload["fractions"], classes, valid,
-                       tracker.payload["parts"] if has_part else None)
+    pur = purity_table(
+        tracker.payload["fractions"], classes, valid, tracker.payload["parts"] if has_part else None
+    )
     pur["purity"][~present[classes]] = np.nan  # undefined: the data never shows the class
     energy_mean = _masked_mean(tracker.payload["energy"], valid)
     effective_mean = _masked_mean(tracker.payload["effective"], valid)
-    consistency, consistent = consistency_scores(np.concatenate(indicators),
-                                                 np.concatenate(eligibles))
+    consistency, consistent = consistency_scores(
+        np.concatenate(indicators), np.concatenate(eligibles)
+    )
     consistency_shapes = np.concatenate(eligibles).sum(axis=0)
     stab_result = stab.result()
     source_pairs = source_duplicate_pairs((ckpt or {}).get("projection"))
     anchor_pairs = anchor_duplicate_pairs(
-        arrays["anchors"], arrays["mu"], arrays["sigma"], cosine=duplicate_cosine,
-        mu_tol=duplicate_mu, log_sigma_tol=duplicate_log_sigma,
-        prototype_class=arrays["prototype_class"], within_class=duplicates_within_class)
+        arrays["anchors"],
+        arrays["mu"],
+        arrays["sigma"],
+        cosine=duplicate_cosine,
+        mu_tol=duplicate_mu,
+        log_sigma_tol=duplicate_log_sigma,
+        prototype_class=arrays["prototype_class"],
+        within_class=duplicates_within_class,
+    )
     duplicate_of, clusters = duplicate_clusters(p, sorted(set(source_pairs) | set(anchor_pairs)))
     wins_np = wins.numpy()
     supp = None
     if suppression:
-        supp = suppression_drops(torch.cat(cached_act), torch.cat(cached_logits),
-                                 torch.as_tensor(arrays["weight"], dtype=torch.float32),
-                                 labels_all, classes,
-                                 lambda lg: _model.probabilities(model, lg.to(dev)))
+        supp = suppression_drops(
+            torch.cat(cached_act),
+            torch.cat(cached_logits),
+            torch.as_tensor(arrays["weight"], dtype=torch.float32),
+            labels_all,
+            classes,
+            lambda lg: _model.probabilities(model, lg.to(dev)),
+        )
     nan = np.full(p, np.nan)
     kind_col = np.where(arrays["mu"] >= cap_mu, "cap", "ring")
     table: dict[str, list[Any]] = {
@@ -460,10 +605,12 @@ def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, An
         "dead": (wins_np == 0).tolist(),
         "wins": wins_np.astype(int).tolist(),
         "duplicate_of": duplicate_of.astype(int).tolist(),
-        "top_activation": [float(tracker.scores[j, 0]) if valid[j, 0] else math.nan
-                           for j in range(p)],
-        "top_shape": [shape_ids.get(int(tracker.indices[j, 0])) if valid[j, 0] else None
-                      for j in range(p)],
+        "top_activation": [
+            float(tracker.scores[j, 0]) if valid[j, 0] else math.nan for j in range(p)
+        ],
+        "top_shape": [
+            shape_ids.get(int(tracker.indices[j, 0])) if valid[j, 0] else None for j in range(p)
+        ],
         "top_shapes": valid.sum(axis=1).astype(int).tolist(),
     }
     for kind in PERTURBATIONS:
@@ -495,12 +642,28 @@ def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, An
         "duplicate_clusters": len(clusters),
         "redundant": int(sum(len(c) - 1 for c in clusters)),
     }
-    means = {col: mean(col) for col in (
-        "purity", "best_purity", "part_purity", "energy", "effective_support", "specificity",
-        "consistency", "stability_jitter", "stability_resample", "stability_rotation",
-        "indicator_stability_jitter", "indicator_stability_resample",
-        "indicator_stability_rotation", "mu", "sigma", "suppression_drop_mIoU",
-        "suppression_drop_mAP")}
+    means = {
+        col: mean(col)
+        for col in (
+            "purity",
+            "best_purity",
+            "part_purity",
+            "energy",
+            "effective_support",
+            "specificity",
+            "consistency",
+            "stability_jitter",
+            "stability_resample",
+            "stability_rotation",
+            "indicator_stability_jitter",
+            "indicator_stability_resample",
+            "indicator_stability_rotation",
+            "mu",
+            "sigma",
+            "suppression_drop_mIoU",
+            "suppression_drop_mAP",
+        )
+    }
     per_affordance = {}
     for c in sorted(set(classes.tolist())):
         rows = classes == c
@@ -514,34 +677,67 @@ def _audit(model: Any, dataset: Any, dev: torch.device, *, ckpt: Mapping[str, An
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
         "options": {
-            "top_k": top_k, "support_fraction": support_fraction,
-            "support_size": k_final, "few_points": few_points,
-            "batch_size": batch_size, "seed": seed, "limit": limit, "stability": stability,
-            "faithfulness": faithfulness, "suppression": suppression,
-            "faithfulness_shapes": faithfulness_shapes, "faithfulness_random": faithfulness_random,
-            "faithfulness_min_points": faithfulness_min_points, "evidence": evidence,
-            "duplicate_cosine": duplicate_cosine, "duplicate_mu": duplicate_mu,
+            "top_k": top_k,
+            "support_fraction": support_fraction,
+            "support_size": k_final,
+            "few_points": few_points,
+            "batch_size": batch_size,
+            "seed": seed,
+            "limit": limit,
+            "stability": stability,
+            "faithfulness": faithfulness,
+            "suppression": suppression,
+            "faithfulness_shapes": faithfulness_shapes,
+            "faithfulness_random": faithfulness_random,
+            "faithfulness_min_points": faithfulness_min_points,
+            "evidence": evidence,
+            "duplicate_cosine": duplicate_cosine,
+            "duplicate_mu": duplicate_mu,
             "duplicate_log_sigma": duplicate_log_sigma,
-            "duplicates_within_class": duplicates_within_class, "cap_mu": cap_mu,
-            "consistent_threshold": CONSISTENT_THRESHOLD, "gt_threshold": 0.5,
+            "duplicates_within_class": duplicates_within_class,
+            "cap_mu": cap_mu,
+            "consistent_threshold": CONSISTENT_THRESHOLD,
+            "gt_threshold": 0.5,
         },
-        "data": {"shapes": seen, "points_per_shape": num_points, "has_part_id": has_part,
-                 "classes_present": [names[c] for c in np.nonzero(present)[0]]},
-        "model": {"task": "multiclass" if multiclass else "multilabel",
-                  "num_classes": len(names), "num_prototypes": p},
-        "metrics": {"mIoU": base_metrics["mIoU"], "mAP": base_metrics["mAP"],
-                    "mAUC": base_metrics.get("mAUC")},
+        "data": {
+            "shapes": seen,
+            "points_per_shape": num_points,
+            "has_part_id": has_part,
+            "classes_present": [names[c] for c in np.nonzero(present)[0]],
+        },
+        "model": {
+            "task": "multiclass" if multiclass else "multilabel",
+            "num_classes": len(names),
+            "num_prototypes": p,
+        },
+        "metrics": {
+            "mIoU": base_metrics["mIoU"],
+            "mAP": base_metrics["mAP"],
+            "mAUC": base_metrics.get("mAUC"),
+        },
         "means": means,
         "counts": counts,
-        "consistency_score": (counts["consistent"] / counts["consistency_defined"]
-                              if counts["consistency_defined"] else math.nan),
+        "consistency_score": (
+            counts["consistent"] / counts["consistency_defined"]
+            if counts["consistency_defined"]
+            else math.nan
+        ),
         "per_affordance": per_affordance,
-        "duplicates": {"source_pairs": [list(x) for x in source_pairs],
-                       "anchor_pairs": [list(x) for x in anchor_pairs],
-                       "clusters": clusters},
+        "duplicates": {
+            "source_pairs": [list(x) for x in source_pairs],
+            "anchor_pairs": [list(x) for x in anchor_pairs],
+            "clusters": clusters,
+        },
         "faithfulness": _faithfulness_summary(curves, names) if faithfulness else None,
-        "suppression": ({"base": supp["base"], "mean_drop_mIoU": means["suppression_drop_mIoU"],
-                         "mean_drop_mAP": means["suppression_drop_mAP"]} if supp else None),
+        "suppression": (
+            {
+                "base": supp["base"],
+                "mean_drop_mIoU": means["suppression_drop_mIoU"],
+                "mean_drop_mAP": means["suppression_drop_mAP"],
+            }
+            if supp
+            else None
+        ),
     }
     return table, summary
 
@@ -556,12 +752,14 @@ def _masked_mean(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     v = np.where(valid, np.asarray(values, dtype=np.float64), np.nan)
     ok = np.isfinite(v)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(ok.any(axis=1), np.nansum(v, axis=1) / np.maximum(ok.sum(axis=1), 1),
-                        np.nan)
+        return np.where(
+            ok.any(axis=1), np.nansum(v, axis=1) / np.maximum(ok.sum(axis=1), 1), np.nan
+        )
 
 
-def _faithfulness_summary(curves: dict[int, list[dict[str, dict[str, np.ndarray]]]],
-                          names: tuple[str, ...]) -> dict[str, Any]:
+def _faithfulness_summary(
+    curves: dict[int, list[dict[str, dict[str, np.ndarray]]]], names: tuple[str, ...]
+) -> dict[str, Any]:
     everything = [c for a in sorted(curves) for c in curves[a]]
     return {
         "overall": summarise_curves(everything),

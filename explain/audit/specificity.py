@@ -39,7 +39,13 @@ def class_specificity(weight: np.ndarray, prototype_class: np.ndarray) -> dict[s
     own = w[assigned, np.arange(w.shape[1])]
     with np.errstate(invalid="ignore", divide="ignore"):
         spec = np.where(total > 0, own / np.where(total > 0, total, 1.0), np.nan)
-    ok = np.array([bool(argmax[j] == owners[j]) if owners[j] >= 0 else None
-                   for j in range(len(owners))], dtype=object)
-    return {"assigned_class": assigned.astype(np.int64), "specificity": spec,
-            "weight_argmax": argmax.astype(np.int64), "weight_argmax_ok": ok}
+    ok = np.array(
+        [bool(argmax[j] == owners[j]) if owners[j] >= 0 else None for j in range(len(owners))],
+        dtype=object,
+    )
+    return {
+        "assigned_class": assigned.astype(np.int64),
+        "specificity": spec,
+        "weight_argmax": argmax.astype(np.int64),
+        "weight_argmax_ok": ok,
+    }

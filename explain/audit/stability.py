@@ -1,6 +1,6 @@
 """Consistency and stability of prototypes (EvalProtoPNet's metrics, adapted to points).
 
-With support R_j(x) and regions G_a(x) (see `explain.audit.support`), k = |R_j(x)|:
+With support R_j(x) and regions G_a(x) (see `xpoint.explain.audit.support`), k = |R_j(x)|:
 
 - **indicator** o_j(x) = 1 if |R_j(x) ∩ G_{c(j)}(x)| / k >= 1/2, else 0.
 - **eligible shapes** E_j: the audit shapes with |G_{c(j)}(x)| >= ceil(k / 2), i.e. those in
@@ -51,8 +51,9 @@ def eligible(region_size: np.ndarray | Tensor, k: int):
     return region_size >= math.ceil(k / 2)
 
 
-def consistency_scores(indicators: np.ndarray, eligible_mask: np.ndarray,
-                       threshold: float = CONSISTENT_THRESHOLD) -> tuple[np.ndarray, np.ndarray]:
+def consistency_scores(
+    indicators: np.ndarray, eligible_mask: np.ndarray, threshold: float = CONSISTENT_THRESHOLD
+) -> tuple[np.ndarray, np.ndarray]:
     """Consistency of every prototype.
 
     Args:
@@ -86,23 +87,26 @@ def jaccard(a: Tensor, b: Tensor) -> Tensor:
     return torch.where(union > 0, inter / union.clamp(min=1), torch.ones_like(union))
 
 
-def jitter(points: np.ndarray, rng: np.random.Generator, sigma: float = 0.01,
-           clip: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def jitter(
+    points: np.ndarray, rng: np.random.Generator, sigma: float = 0.01, clip: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian jitter, clipped: (points (N, 3) + clip(sigma * n, -clip, clip), arange(N))."""
     noise = np.clip(sigma * rng.standard_normal(points.shape), -clip, clip)
     return (points + noise).astype(points.dtype), np.arange(points.shape[0])
 
 
-def rotation(points: np.ndarray, rng: np.random.Generator, degrees: float = 10.0
-             ) -> tuple[np.ndarray, np.ndarray]:
+def rotation(
+    points: np.ndarray, rng: np.random.Generator, degrees: float = 10.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Rotate (N, 3) by +-`degrees` about the up axis y; returns (rotated, arange(N))."""
     sign = 1.0 if rng.random() < 0.5 else -1.0
     matrix = rotation_about_up(sign * math.radians(degrees))
     return rotate(points, matrix).astype(points.dtype), np.arange(points.shape[0])
 
 
-def resample(points: np.ndarray, rng: np.random.Generator, keep: float = 0.75
-             ) -> tuple[np.ndarray, np.ndarray]:
+def resample(
+    points: np.ndarray, rng: np.random.Generator, keep: float = 0.75
+) -> tuple[np.ndarray, np.ndarray]:
     """A random subset of round(keep * N) points in random order; returns (subset, indices)."""
     n = points.shape[0]
     m = max(1, int(round(keep * n)))
@@ -110,8 +114,11 @@ def resample(points: np.ndarray, rng: np.random.Generator, keep: float = 0.75
     return points[index], index
 
 
-PERTURBATIONS: dict[str, Perturbation] = {"jitter": jitter, "resample": resample,
-                                          "rotation": rotation}
+PERTURBATIONS: dict[str, Perturbation] = {
+    "jitter": jitter,
+    "resample": resample,
+    "rotation": rotation,
+}
 """The stability perturbations by name: (points (N, 3), rng) -> (points~ (n, 3), index (n,))."""
 
 
@@ -128,8 +135,13 @@ class StabilityAccumulator:
         self._same: dict[str, np.ndarray] = {}
         self._count: dict[str, np.ndarray] = {}
 
-    def add(self, kind: str, jaccard_values: np.ndarray, unchanged: np.ndarray,
-            eligible_mask: np.ndarray) -> None:
+    def add(
+        self,
+        kind: str,
+        jaccard_values: np.ndarray,
+        unchanged: np.ndarray,
+        eligible_mask: np.ndarray,
+    ) -> None:
         """Add a batch: jaccard_values, unchanged, eligible_mask all (B, P)."""
         p = self.num_prototypes
         elig = np.asarray(eligible_mask, dtype=bool)
@@ -145,10 +157,12 @@ class StabilityAccumulator:
         for kind, count in self._count.items():
             with np.errstate(invalid="ignore", divide="ignore"):
                 out[kind] = {
-                    "jaccard": np.where(count > 0, self._jaccard[kind] / np.maximum(count, 1),
-                                        np.nan),
-                    "indicator": np.where(count > 0, self._same[kind] / np.maximum(count, 1),
-                                          np.nan),
+                    "jaccard": np.where(
+                        count > 0, self._jaccard[kind] / np.maximum(count, 1), np.nan
+                    ),
+                    "indicator": np.where(
+                        count > 0, self._same[kind] / np.maximum(count, 1), np.nan
+                    ),
                     "shapes": count.astype(np.int64),
                 }
         return out

@@ -97,8 +97,9 @@ def class_masks(labels: Tensor, multiclass: bool, threshold: float = GT_THRESHOL
     return labels >= threshold
 
 
-def assigned_classes(prototype_class: Tensor | np.ndarray, weight: Tensor | np.ndarray
-                     ) -> np.ndarray:
+def assigned_classes(
+    prototype_class: Tensor | np.ndarray, weight: Tensor | np.ndarray
+) -> np.ndarray:
     """c(j): the prototype's class, or argmax_c w_{c,j} for shared prototypes (class -1).
 
     Args:
@@ -128,7 +129,9 @@ def support_fractions(support: Tensor, masks: Tensor) -> Tensor:
     k = support.shape[-1]
     gathered = torch.gather(  # (..., P, k, C): the classes of each support point
         masks.unsqueeze(-3).expand(*masks.shape[:-2], support.shape[-2], *masks.shape[-2:]),
-        -2, support.unsqueeze(-1).expand(*support.shape, masks.shape[-1]))
+        -2,
+        support.unsqueeze(-1).expand(*support.shape, masks.shape[-1]),
+    )
     return gathered.sum(dim=-2, dtype=torch.float64).div(k).to(torch.float32)
 
 
@@ -152,8 +155,9 @@ class TopKShapes:
         self.indices = np.full((self.num_prototypes, 0), -1, dtype=np.int64)
         self.payload: dict[str, np.ndarray] = {}
 
-    def update(self, scores: np.ndarray, shape_index: np.ndarray,
-               payload: Mapping[str, np.ndarray]) -> None:
+    def update(
+        self, scores: np.ndarray, shape_index: np.ndarray, payload: Mapping[str, np.ndarray]
+    ) -> None:
         """Offer a batch of B shapes to every prototype.
 
         Args:

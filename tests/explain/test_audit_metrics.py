@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
-
-from explain.audit import (
+from xpoint.explain.audit import (
     TopKShapes,
     activation_energy,
     anchor_duplicate_pairs,
@@ -35,7 +34,8 @@ from explain.audit import (
     suppression_drops,
     win_counts,
 )
-from explain.audit.stability import eligible, jitter, resample, rotation
+from xpoint.explain.audit.stability import eligible, jitter, resample, rotation
+
 from xpoint.affordances import AFFORDANCES
 
 # --- support sets ------------------------------------------------------------------------------
@@ -103,7 +103,7 @@ def _line_shape(n: int = 20) -> tuple[torch.Tensor, torch.Tensor]:
     """Points 0..n-1; grasp on the first half, contain on the second half."""
     masks = torch.zeros(n, 2, dtype=torch.bool)
     masks[: n // 2, 0] = True
-    masks[n // 2:, 1] = True
+    masks[n // 2 :, 1] = True
     return torch.arange(n, dtype=torch.float64), masks
 
 
@@ -188,9 +188,9 @@ def test_topk_shapes_pads_when_fewer_shapes_are_seen() -> None:
 
 
 def test_class_specificity_of_hand_built_weights() -> None:
-    w = np.array([[2.0, -1.0, 0.5, 0.0],
-                  [-1.0, 3.0, 1.5, 0.0],
-                  [1.0, 0.0, -2.0, 0.0]])  # (C=3, P=4)
+    w = np.array(
+        [[2.0, -1.0, 0.5, 0.0], [-1.0, 3.0, 1.5, 0.0], [1.0, 0.0, -2.0, 0.0]]
+    )  # (C=3, P=4)
     out = class_specificity(w, np.array([0, 0, -1, 1]))
     assert out["specificity"][0] == pytest.approx(2.0 / 4.0)
     assert out["specificity"][1] == pytest.approx(-1.0 / 4.0)  # votes against its own class
@@ -249,17 +249,23 @@ def test_anchor_duplicates_need_close_anchor_mu_and_sigma() -> None:
     # 0~1: all close; 0~2: mu differs; 3: other direction; 4: sigma differs (log 2 > 0.1)
     assert anchor_duplicate_pairs(anchors, mu, sigma) == [(0, 1)]
     assert anchor_duplicate_pairs(anchors, mu, sigma, mu_tol=0.5) == [(0, 1), (0, 2), (1, 2)]
-    assert anchor_duplicate_pairs(anchors, mu, sigma, prototype_class=np.array([0, 1, 0, 0, 0]),
-                                  within_class=True) == []
+    assert (
+        anchor_duplicate_pairs(
+            anchors, mu, sigma, prototype_class=np.array([0, 1, 0, 0, 0]), within_class=True
+        )
+        == []
+    )
 
 
 def test_source_duplicates_from_a_projection_record() -> None:
-    projection = {"prototypes": [
-        {"prototype": 0, "shape_id": "mug_1", "point_index": 7},
-        {"prototype": 1, "shape_id": "mug_2", "point_index": 7},
-        {"prototype": 2, "shape_id": "mug_1", "point_index": 7},
-        {"prototype": 3, "shape_id": "mug_1", "point_index": 7},
-    ]}
+    projection = {
+        "prototypes": [
+            {"prototype": 0, "shape_id": "mug_1", "point_index": 7},
+            {"prototype": 1, "shape_id": "mug_2", "point_index": 7},
+            {"prototype": 2, "shape_id": "mug_1", "point_index": 7},
+            {"prototype": 3, "shape_id": "mug_1", "point_index": 7},
+        ]
+    }
     assert source_duplicate_pairs(projection) == [(0, 2), (0, 3), (2, 3)]
     assert source_duplicate_pairs(None) == []
 
@@ -271,8 +277,9 @@ def test_duplicate_clusters_are_connected_components() -> None:
 
 
 def test_win_counts_find_dead_prototypes() -> None:
-    act = torch.tensor([[[0.9, 0.1, 0.0], [0.2, 0.8, 0.0]],
-                        [[0.5, 0.5, 0.4], [0.1, 0.3, 0.2]]])  # (B=2, N=2, P=3); tie -> lower j
+    act = torch.tensor(
+        [[[0.9, 0.1, 0.0], [0.2, 0.8, 0.0]], [[0.5, 0.5, 0.4], [0.1, 0.3, 0.2]]]
+    )  # (B=2, N=2, P=3); tie -> lower j
     assert win_counts(act).tolist() == [2, 2, 0]
 
 
@@ -368,8 +375,9 @@ def test_deletion_area_is_negative_when_the_evidence_points_the_wrong_way() -> N
     points = _line()
     covered = points[:, 0].numpy() >= 0
     ev = evidence_scores(model.activations(points), weight, np.array([0, 1]), 0).numpy()
-    curves = deletion_insertion(model, points, covered, ev, 0, np.random.default_rng(0),
-                                num_random=4)
+    curves = deletion_insertion(
+        model, points, covered, ev, 0, np.random.default_rng(0), num_random=4
+    )
     summary = summarise_curves([curves])
     assert summary["deletion"]["area"] < -0.05 and summary["insertion"]["area"] < -0.05
 
@@ -402,11 +410,15 @@ def test_suppression_matches_rerunning_the_head_with_a_zeroed_column() -> None:
     def metrics(scores: np.ndarray, targets: np.ndarray) -> dict:
         seen.append(scores)
         mean = float(scores[..., 0].mean())
-        return {"mIoU": mean, "mAP": 2 * mean,
-                "per_class": {a: {"aIoU": mean, "AP": mean} for a in AFFORDANCES}}
+        return {
+            "mIoU": mean,
+            "mAP": 2 * mean,
+            "per_class": {a: {"aIoU": mean, "AP": mean} for a in AFFORDANCES},
+        }
 
-    out = suppression_drops(act, logits, weight, labels, np.array([0, 1, 2, 18]), torch.sigmoid,
-                            metrics)
+    out = suppression_drops(
+        act, logits, weight, labels, np.array([0, 1, 2, 18]), torch.sigmoid, metrics
+    )
     for j in range(p):
         w_j = weight.clone()
         w_j[:, j] = 0
@@ -427,7 +439,8 @@ def test_suppression_with_the_benchmark_metrics_drops_for_a_useful_prototype() -
     bias = torch.full((18,), -4.0, dtype=torch.float64)
     labels = torch.zeros(1, n, 18)
     labels[0, :, 0] = (x > 0).float()
-    out = suppression_drops(act, act @ weight.T + bias, weight, labels, np.array([0, 1]),
-                            torch.sigmoid)
+    out = suppression_drops(
+        act, act @ weight.T + bias, weight, labels, np.array([0, 1]), torch.sigmoid
+    )
     assert out["drop_class_aIoU"][0] > 0.3
     assert out["drop_mIoU"][1] == pytest.approx(0.0)

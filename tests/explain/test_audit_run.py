@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from xpoint.explain.audit import TABLE_COLUMNS, AuditThresholds, audit_model
 
-from explain.audit import TABLE_COLUMNS, AuditThresholds, audit_model
 from xpoint.affordances import CLASS_NAMES
 
 
@@ -24,8 +24,9 @@ class _Out(NamedTuple):
 
 
 class _Prototypes(nn.Module):
-    def __init__(self, anchors: torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor,
-                 owners: torch.Tensor) -> None:
+    def __init__(
+        self, anchors: torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor, owners: torch.Tensor
+    ) -> None:
         super().__init__()
         self.anchors, self.mu, self.sigma = anchors, mu, sigma
         self.register_buffer("prototype_class", owners)
@@ -65,8 +66,16 @@ class LineModel(nn.Module):
 
     def forward(self, xyz: torch.Tensor) -> _Out:
         x = xyz[..., 0]
-        act = torch.stack([torch.exp(5 * x), 3 * torch.exp(-1000 * x * x), torch.exp(-5 * x),
-                           torch.full_like(x, 1e-4), torch.exp(-1e6 * (x - 1) ** 2)], dim=-1)
+        act = torch.stack(
+            [
+                torch.exp(5 * x),
+                3 * torch.exp(-1000 * x * x),
+                torch.exp(-5 * x),
+                torch.full_like(x, 1e-4),
+                torch.exp(-1e6 * (x - 1) ** 2),
+            ],
+            dim=-1,
+        )
         return _Out(act @ self.head.weight.T + self.head.bias, act)
 
     def affordance_probabilities(self, logits: torch.Tensor) -> torch.Tensor:
@@ -83,16 +92,29 @@ def line_shapes(count: int = 6, n: int = 200, seed: int = 0) -> list[dict]:
         labels = np.zeros((n, 18), np.float32)
         labels[:, 0] = (x > 0).astype(np.float32)
         part = np.where(x > 0, 1, 2)
-        shapes.append({"points": torch.as_tensor(pts), "labels": torch.as_tensor(labels),
-                       "part_id": torch.as_tensor(part), "index": i, "shape_id": f"line_{i}",
-                       "category": "Line"})
+        shapes.append(
+            {
+                "points": torch.as_tensor(pts),
+                "labels": torch.as_tensor(labels),
+                "part_id": torch.as_tensor(part),
+                "index": i,
+                "shape_id": f"line_{i}",
+                "category": "Line",
+            }
+        )
     return shapes
 
 
 @pytest.fixture(scope="module")
 def line_audit():
-    return audit_model(LineModel(), line_shapes(), top_k=4, batch_size=4, faithfulness_shapes=3,
-                       thresholds=AuditThresholds(min_purity=0.5, max_dead=0, max_duplicates=1))
+    return audit_model(
+        LineModel(),
+        line_shapes(),
+        top_k=4,
+        batch_size=4,
+        faithfulness_shapes=3,
+        thresholds=AuditThresholds(min_purity=0.5, max_dead=0, max_duplicates=1),
+    )
 
 
 def test_table_has_the_documented_columns(line_audit) -> None:
@@ -173,8 +195,14 @@ def test_faithfulness_and_thresholds_in_the_summary(line_audit) -> None:
 
 
 def test_results_do_not_depend_on_the_batch_size(line_audit) -> None:
-    other = audit_model(LineModel(), line_shapes(), top_k=4, batch_size=1, faithfulness_shapes=3,
-                        thresholds=AuditThresholds(min_purity=0.5, max_dead=0, max_duplicates=1))
+    other = audit_model(
+        LineModel(),
+        line_shapes(),
+        top_k=4,
+        batch_size=1,
+        faithfulness_shapes=3,
+        thresholds=AuditThresholds(min_purity=0.5, max_dead=0, max_duplicates=1),
+    )
     a = line_audit.table.drop(columns=[])
     b = other.table
     for col in TABLE_COLUMNS:
@@ -197,8 +225,9 @@ def test_writes_csv_and_json(line_audit, tmp_path: Path) -> None:
 
 
 def test_disabled_parts_are_absent() -> None:
-    res = audit_model(LineModel(), line_shapes(2), stability=False, faithfulness=False,
-                      suppression=False)
+    res = audit_model(
+        LineModel(), line_shapes(2), stability=False, faithfulness=False, suppression=False
+    )
     assert res.summary["faithfulness"] is None and res.summary["suppression"] is None
     assert res.table["stability_jitter"].isna().all()
     assert res.summary["thresholds"] == [] and res.passed
@@ -236,10 +265,21 @@ def test_constructed_duplicates_on_the_real_model() -> None:
         protos.set_mu_sigma(5, float(protos.mu[2]), float(protos.sigma[2]))
         protos.set_anchor(7, protos.anchors[2].clone())
         protos.set_mu_sigma(7, float(protos.mu[2]) - 0.3, float(protos.sigma[2]))  # other ring
-    res = audit_model(model, line_shapes(2, n=128), stability=False, faithfulness=False,
-                      suppression=False, ckpt={"projection": {"prototypes": [
-                          {"prototype": 10, "shape_id": "a", "point_index": 3},
-                          {"prototype": 11, "shape_id": "a", "point_index": 3}]}})
+    res = audit_model(
+        model,
+        line_shapes(2, n=128),
+        stability=False,
+        faithfulness=False,
+        suppression=False,
+        ckpt={
+            "projection": {
+                "prototypes": [
+                    {"prototype": 10, "shape_id": "a", "point_index": 3},
+                    {"prototype": 11, "shape_id": "a", "point_index": 3},
+                ]
+            }
+        },
+    )
     dup = res.table["duplicate_of"].tolist()
     assert dup[5] == 2 and dup[7] == -1 and dup[11] == 10
     assert [2, 5] in res.summary["duplicates"]["anchor_pairs"]
@@ -251,8 +291,9 @@ def test_dead_prototype_on_the_real_model() -> None:
     protos = model.prototypes
     # a prototype whose density sits at cosine -1 (mu = -1) with a tiny sigma never wins
     protos.set_mu_sigma(4, -1.0, protos.sigma_min + 1e-3)
-    res = audit_model(model, line_shapes(3, n=128), stability=False, faithfulness=False,
-                      suppression=False)
+    res = audit_model(
+        model, line_shapes(3, n=128), stability=False, faithfulness=False, suppression=False
+    )
     assert res.table.loc[4, "dead"] and res.table.loc[4, "wins"] == 0
     assert res.table["wins"].sum() == 3 * 128
     assert res.table["shared"].all()  # multilabel: shared prototypes, class = weight argmax
@@ -269,8 +310,9 @@ def test_corrupted_prototype_loses_purity_on_a_trained_tiny_model(tmp_path: Path
     from xpoint.train import train
 
     torch.manual_seed(0)
-    data = make_synthetic_split(tmp_path, n_train=16, n_val=8, num_points=128, seed=0,
-                                categories=["Mug", "Table"])
+    data = make_synthetic_split(
+        tmp_path, n_train=16, n_val=8, num_points=128, seed=0, categories=["Mug", "Table"]
+    )
     cfg = tiny_config(train={"epochs": 6})
     summary = train(cfg, data, tmp_path / "run", device="cpu", progress=False)
     model, _ = load_model(summary["checkpoints"]["best"], device="cpu")
@@ -300,5 +342,6 @@ def test_corrupted_prototype_loses_purity_on_a_trained_tiny_model(tmp_path: Path
     assert after.loc[j, "purity"] < before.loc[j, "purity"] - 0.3
     assert after.loc[j, "best_affordance"] != before.loc[j, "affordance"]
     others = before.index != j  # the other prototypes are untouched
-    np.testing.assert_array_equal(after.loc[others, "purity"].to_numpy(),
-                                  before.loc[others, "purity"].to_numpy())
+    np.testing.assert_array_equal(
+        after.loc[others, "purity"].to_numpy(), before.loc[others, "purity"].to_numpy()
+    )

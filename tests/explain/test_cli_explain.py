@@ -31,13 +31,17 @@ def _leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if "explanation" in p.name)
 
 
-def test_writes_the_three_files_beside_the_shape(model: Path, tmp_path: Path,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_writes_the_three_files_beside_the_shape(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     shape = _cloud(tmp_path / "mug.npy")
     assert main(["explain", str(model), str(shape), "-q"]) == 0
     out = tmp_path / "mug.explanation"
     assert sorted(p.name for p in out.iterdir()) == [
-        "explanation.html", "explanation.json", "explanation.png"]
+        "explanation.html",
+        "explanation.json",
+        "explanation.png",
+    ]
     text = capsys.readouterr().out
     assert "This mug can" in text and "Familiarity:" in text
     assert "no training objects to show" in text  # the tiny checkpoint is not projected
@@ -47,8 +51,9 @@ def test_writes_the_three_files_beside_the_shape(model: Path, tmp_path: Path,
     assert _leftovers(tmp_path) == ["mug.explanation"]
 
 
-def test_refuses_to_overwrite_without_the_flag(model: Path, tmp_path: Path,
-                                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_refuses_to_overwrite_without_the_flag(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     shape = _cloud(tmp_path / "cup.npy")
     out = tmp_path / "result"
     assert main(["explain", str(model), str(shape), "--out", str(out), "-q"]) == 0
@@ -58,16 +63,33 @@ def test_refuses_to_overwrite_without_the_flag(model: Path, tmp_path: Path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--overwrite" in err[0] and str(out) in err[0]
     assert (out / "explanation.json").stat().st_mtime_ns == stamp
-    assert main(["explain", str(model), str(shape), "--out", str(out), "--overwrite",
-                 "--name", "teacup", "--top-k", "1", "-q"]) == 0
+    assert (
+        main(
+            [
+                "explain",
+                str(model),
+                str(shape),
+                "--out",
+                str(out),
+                "--overwrite",
+                "--name",
+                "teacup",
+                "--top-k",
+                "1",
+                "-q",
+            ]
+        )
+        == 0
+    )
     data = json.loads((out / "explanation.json").read_text())
     assert data["input"]["name"] == "teacup"
     assert all(len(a["prototypes"]) <= 1 for a in data["affordances"])
     assert _leftovers(tmp_path) == []  # "result" holds no "explanation" in its name
 
 
-def test_json_goes_to_stdout_and_files_only_with_out(model: Path, tmp_path: Path,
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_json_goes_to_stdout_and_files_only_with_out(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     shape = _cloud(tmp_path / "bowl.npy")
     assert main(["explain", str(model), str(shape), "--json", "-q"]) == 0
     data = json.loads(capsys.readouterr().out)
@@ -79,12 +101,15 @@ def test_json_goes_to_stdout_and_files_only_with_out(model: Path, tmp_path: Path
     assert (out / "explanation.html").is_file()
 
 
-def test_h5_shape_by_index(model: Path, tmp_path: Path,
-                           capsys: pytest.CaptureFixture[str]) -> None:
+def test_h5_shape_by_index(model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rng = np.random.default_rng(0)
-    h5 = write_dataset(tmp_path / "val.h5", rng.normal(size=(3, 150, 3)).astype(np.float32),
-                       np.zeros((3, 150, 18), np.float32), ["a", "b", "c"],
-                       ["Knife", "Mug", "Bowl"])
+    h5 = write_dataset(
+        tmp_path / "val.h5",
+        rng.normal(size=(3, 150, 3)).astype(np.float32),
+        np.zeros((3, 150, 18), np.float32),
+        ["a", "b", "c"],
+        ["Knife", "Mug", "Bowl"],
+    )
     assert main(["explain", str(model), str(h5), "--index", "1", "--json", "-q"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["input"]["shape_id"] == "b" and data["input"]["index"] == 1
@@ -117,14 +142,23 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
     return cases
 
 
-BAD_SHAPES = ["missing file", "unsupported extension", "empty cloud", "non-finite values",
-              "wrong array shape", "too few points", "not what its extension says (npy)",
-              "not what its extension says (ply)", "not what its extension says (xyz)"]
+BAD_SHAPES = [
+    "missing file",
+    "unsupported extension",
+    "empty cloud",
+    "non-finite values",
+    "wrong array shape",
+    "too few points",
+    "not what its extension says (npy)",
+    "not what its extension says (ply)",
+    "not what its extension says (xyz)",
+]
 
 
 @pytest.mark.parametrize("case", BAD_SHAPES)
-def test_bad_shapes_fail_in_one_line_and_leave_nothing(case: str, model: Path, tmp_path: Path,
-                                                       capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_shapes_fail_in_one_line_and_leave_nothing(
+    case: str, model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     shape, word = _bad_inputs(tmp_path)[case]
     before = sorted(p.name for p in tmp_path.iterdir())
     code = main(["explain", str(model), str(shape), "-q"])
@@ -155,17 +189,33 @@ def _bad_models(tmp: Path) -> dict[str, tuple[Path, str]]:
     cases["not a torch file"] = (tmp / "text.pt", "refuses to load")
     torch.save({"weights": torch.zeros(3)}, tmp / "foreign.pt")
     cases["a foreign torch file"] = (tmp / "foreign.pt", "not an xpoint checkpoint")
-    torch.save({"format": "xpoint.checkpoint", "format_version": 1, "config": {},
-                "state_dict": {}, "payload": _Payload(tmp / "PWNED")}, tmp / "evil.pt",
-               pickle_protocol=2)
+    torch.save(
+        {
+            "format": "xpoint.checkpoint",
+            "format_version": 1,
+            "config": {},
+            "state_dict": {},
+            "payload": _Payload(tmp / "PWNED"),
+        },
+        tmp / "evil.pt",
+        pickle_protocol=2,
+    )
     cases["a checkpoint that would execute code"] = (tmp / "evil.pt", "refuses to load")
     return cases
 
 
-@pytest.mark.parametrize("case", ["missing model", "not a torch file", "a foreign torch file",
-                                  "a checkpoint that would execute code"])
-def test_bad_models_fail_in_one_line_and_leave_nothing(case: str, tmp_path: Path,
-                                                       capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing model",
+        "not a torch file",
+        "a foreign torch file",
+        "a checkpoint that would execute code",
+    ],
+)
+def test_bad_models_fail_in_one_line_and_leave_nothing(
+    case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     models = tmp_path / "models"
     models.mkdir()
     path, word = _bad_models(models)[case]
@@ -181,8 +231,9 @@ def test_bad_models_fail_in_one_line_and_leave_nothing(case: str, tmp_path: Path
     assert _leftovers(tmp_path) == []
 
 
-def test_baseline_model_is_a_usage_error(tmp_path: Path,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_baseline_model_is_a_usage_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     base = make_tiny_checkpoint(tmp_path / "base.pt", prototypes=False)
     shape = _cloud(tmp_path / "mug.npy")
     assert main(["explain", str(base), str(shape), "-q"]) == 2
@@ -191,8 +242,9 @@ def test_baseline_model_is_a_usage_error(tmp_path: Path,
     assert _leftovers(tmp_path) == []
 
 
-def test_bad_flags_are_usage_errors(model: Path, tmp_path: Path,
-                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_flags_are_usage_errors(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     shape = _cloud(tmp_path / "mug.npy")
     assert main(["explain", str(model), str(shape), "--top-k", "0"]) == 2
     assert main(["explain", str(model), str(shape), "--index", "1"]) == 1  # not an .h5
@@ -207,10 +259,10 @@ def test_verbose_shows_the_traceback(model: Path, tmp_path: Path) -> None:
         main(["explain", str(model), str(tmp_path / "nope.npy"), "-v"])
 
 
-def test_a_failure_while_writing_leaves_no_folder(model: Path, tmp_path: Path,
-                                                  monkeypatch: pytest.MonkeyPatch,
-                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    import reports.explanation_page as page
+def test_a_failure_while_writing_leaves_no_folder(
+    model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import xpoint.reports.explanation_page as page
 
     def half_written(expl, out_dir):
         (Path(out_dir) / "explanation.json").write_text("{")
@@ -227,8 +279,9 @@ EXAMPLE_SHAPES = sorted((Path(__file__).resolve().parents[2] / "examples" / "sha
 
 
 @pytest.mark.parametrize("shape", EXAMPLE_SHAPES, ids=[p.name for p in EXAMPLE_SHAPES])
-def test_every_demo_shape_format_explains(shape: Path, model: Path, tmp_path: Path,
-                                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_every_demo_shape_format_explains(
+    shape: Path, model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert len(EXAMPLE_SHAPES) >= 5
     assert main(["explain", str(model), str(shape), "--json", "-q"]) == 0
     data = json.loads(capsys.readouterr().out)

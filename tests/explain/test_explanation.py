@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from xpoint.explain.explanation import explain_shape, summary_text
+from xpoint.explain.projection import apply_projection, project_prototypes
+from xpoint.explain.types import SCHEMA, Explanation
 
-from explain.explanation import explain_shape, summary_text
-from explain.projection import apply_projection, project_prototypes
-from explain.types import SCHEMA, Explanation
 from xpoint.affordances import AFFORDANCES, NO_LABEL_INDEX
 from xpoint.checkpoint import load_model, write_checkpoint_dict
 from xpoint.data.h5 import ShapeDataset, write_dataset
@@ -30,8 +30,14 @@ def _toy(path: Path, shapes: int, seed: int, num_points: int = 160) -> Path:
     region = (pts[..., 0] > 0).astype(int) + 2 * (pts[..., 1] > 0)
     for r, a in enumerate([0, 1, 7]):
         labels[..., a][region == r] = 1.0
-    return write_dataset(path, pts, labels, [f"toy{seed}_{i:02d}" for i in range(shapes)],
-                         ["Mug"] * shapes, overwrite=True)
+    return write_dataset(
+        path,
+        pts,
+        labels,
+        [f"toy{seed}_{i:02d}" for i in range(shapes)],
+        ["Mug"] * shapes,
+        overwrite=True,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +47,9 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     plain = make_tiny_checkpoint(root / "tiny.pt", seed=1)
     split = _toy(root / "train.h5", shapes=8, seed=0)
     model, ckpt = load_model(plain)
-    result = project_prototypes(model, ShapeDataset(split, num_points=MODEL_POINTS), top_k=3,
-                                progress=False)
+    result = project_prototypes(
+        model, ShapeDataset(split, num_points=MODEL_POINTS), top_k=3, progress=False
+    )
     projected = write_checkpoint_dict(root / "proj.pt", apply_projection(ckpt, result))
     multilabel = make_tiny_checkpoint(root / "ml.pt", task="multilabel", seed=2)
     return {"plain": plain, "projected": projected, "multilabel": multilabel, "split": split}
@@ -72,22 +79,30 @@ def test_contributions_add_up_to_the_logits(models: dict[str, Path], m: int, whi
     assert expl.data["affordances"], "a random tiny model still predicts something"
     for entry in expl.data["affordances"]:
         c = AFFORDANCES.index(entry["name"])
-        covered = (expl.predicted == c) if model.task == "multiclass" else \
-            (expl.probabilities[:, c] >= 0.5)
+        covered = (
+            (expl.predicted == c)
+            if model.task == "multiclass"
+            else (expl.probabilities[:, c] >= 0.5)
+        )
         assert int(covered.sum()) == entry["points"]
-        total = entry["bias"] + sum(p["contribution"] for p in entry["prototypes"]) \
+        total = (
+            entry["bias"]
+            + sum(p["contribution"] for p in entry["prototypes"])
             + entry["other_contribution"]
+        )
         assert total == pytest.approx(entry["logit"], rel=1e-6, abs=1e-6)  # float32 model
         # and the logit is the model's, averaged over the covered original points
-        assert entry["logit"] == pytest.approx(float(logits[near[covered], c].mean()), rel=1e-5,
-                                               abs=1e-5)
+        assert entry["logit"] == pytest.approx(
+            float(logits[near[covered], c].mean()), rel=1e-5, abs=1e-5
+        )
         weight = model.head.weight.detach().double().numpy()
         act = out.activations[0].double().numpy()
         for proto in entry["prototypes"]:
             j = proto["prototype"]
             assert proto["weight"] == pytest.approx(weight[c, j])
             assert proto["contribution"] == pytest.approx(
-                weight[c, j] * act[near[covered], j].mean(), rel=1e-5, abs=1e-6)
+                weight[c, j] * act[near[covered], j].mean(), rel=1e-5, abs=1e-6
+            )
         shares = [abs(p["share"]) for p in entry["prototypes"] if p["share"] is not None]
         assert sum(shares) <= 1.0 + 1e-9
 
@@ -113,8 +128,9 @@ def test_heatmaps_map_back_to_the_original_points(models: dict[str, Path], m: in
         np.testing.assert_allclose(heat[prep.indices], act[:, j], rtol=1e-6)
     # nearest by distance in the original coordinates
     d_all = ((points[finite][:, None] - points[prep.indices][None]) ** 2).sum(-1)
-    np.testing.assert_array_equal(np.take_along_axis(d_all, prep.nearest_sample[finite][:, None],
-                                                      1)[:, 0], d_all.min(1))
+    np.testing.assert_array_equal(
+        np.take_along_axis(d_all, prep.nearest_sample[finite][:, None], 1)[:, 0], d_all.min(1)
+    )
     assert expl.predicted[5] == NO_LABEL_INDEX and not expl.familiar[5]
 
 
@@ -137,13 +153,27 @@ def test_json_schema(models: dict[str, Path], tmp_path: Path) -> None:
     assert data["model"]["projected"] is True and len(data["model"]["sha256"]) == 64
     assert data["model"]["eval_mode"] is True
     for entry in data["affordances"]:
-        for key in ("name", "score", "points", "fraction", "unfamiliar_fraction", "sentence",
-                    "prototypes"):
+        for key in (
+            "name",
+            "score",
+            "points",
+            "fraction",
+            "unfamiliar_fraction",
+            "sentence",
+            "prototypes",
+        ):
             assert key in entry
         assert entry["sentence"].startswith("This teapot can ")
         for proto in entry["prototypes"]:
-            for key in ("prototype", "activation", "contribution", "weight", "mu", "sigma",
-                        "training_examples"):
+            for key in (
+                "prototype",
+                "activation",
+                "contribution",
+                "weight",
+                "mu",
+                "sigma",
+                "training_examples",
+            ):
                 assert key in proto
             for ex in proto["training_examples"]:
                 for key in ("shape_id", "category", "activation"):
@@ -211,8 +241,9 @@ def test_min_fraction_filters_small_affordances(models: dict[str, Path]) -> None
     cut = fractions[0]
     fewer = explain_shape(model, ckpt, points, min_fraction=cut)
     assert all(e["fraction"] > cut for e in fewer.data["affordances"])
-    assert len(fewer.data["affordances"]) == len(all_of_them.data["affordances"]) - \
-        fractions.count(cut)
+    assert len(fewer.data["affordances"]) == len(all_of_them.data["affordances"]) - fractions.count(
+        cut
+    )
 
 
 def test_h5_shape_carries_its_labels(models: dict[str, Path]) -> None:
@@ -256,8 +287,9 @@ def test_a_synthetic_mug_is_grasped_by_its_handle(tmp_path: Path, one_thread: No
     from xpoint.testing import tiny_config
 
     data = generate_split(24, seed=0, split="train", num_points=128, categories=["Mug"])
-    xyz = torch.tensor(np.stack([normalize_unit_sphere(p)[0] for p in data["coords"]]),
-                       dtype=torch.float32)
+    xyz = torch.tensor(
+        np.stack([normalize_unit_sphere(p)[0] for p in data["coords"]]), dtype=torch.float32
+    )
     labels = torch.tensor(data["labels"], dtype=torch.float32)
     cfg = tiny_config(data={"num_points": 128}, model={"width": 1.0, "feature_dim": 32})
     torch.manual_seed(0)
@@ -271,8 +303,15 @@ def test_a_synthetic_mug_is_grasped_by_its_handle(tmp_path: Path, one_thread: No
         loss.backward()
         optimiser.step()
     model.eval()
-    train = [{"points": xyz[i], "labels": labels[i], "shape_id": str(data["shape_id"][i]),
-              "category": str(data["category"][i])} for i in range(len(xyz))]
+    train = [
+        {
+            "points": xyz[i],
+            "labels": labels[i],
+            "shape_id": str(data["shape_id"][i]),
+            "category": str(data["category"][i]),
+        }
+        for i in range(len(xyz))
+    ]
     result = project_prototypes(model, train, top_k=3, progress=False)
     ckpt = apply_projection(build_checkpoint(model, cfg), result)
 

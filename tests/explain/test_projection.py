@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from xpoint.explain.projection import apply_projection, candidate_mask, project_prototypes
+from xpoint.explain.refit import MATCH_BINS, fit_truncated_normal, truncated_normal_nll
 
-from explain.projection import apply_projection, candidate_mask, project_prototypes
-from explain.refit import MATCH_BINS, fit_truncated_normal, truncated_normal_nll
 from xpoint.checkpoint import load_checkpoint, load_model, write_checkpoint_dict
 from xpoint.cli import main
 from xpoint.data.h5 import ShapeDataset, write_dataset
@@ -67,8 +67,9 @@ def brute_force_topk(model: torch.nn.Module, dataset: ShapeDataset, k: int) -> t
     points = np.full((p, k), -1)
     values = np.full((p, k), -np.inf)
     for j in range(p):
-        ranked = sorted((-per_shape[i][0][j], i) for i in range(len(dataset))
-                        if np.isfinite(per_shape[i][0][j]))
+        ranked = sorted(
+            (-per_shape[i][0][j], i) for i in range(len(dataset)) if np.isfinite(per_shape[i][0][j])
+        )
         for r, (neg, i) in enumerate(ranked[:k]):
             shapes[j, r], points[j, r], values[j, r] = i, per_shape[i][1][j], -neg
     return shapes, points, values
@@ -93,8 +94,7 @@ def test_topk_is_exact_against_brute_force(split: Path, push: bool) -> None:
 def test_only_points_of_the_prototype_class_are_candidates(split: Path) -> None:
     data = ShapeDataset(split)
     model = tiny_model()
-    result = project_prototypes(model, data, top_k=K, batch_size=5, refit="keep",
-                                progress=False)
+    result = project_prototypes(model, data, top_k=K, batch_size=5, refit="keep", progress=False)
     cls = model.prototypes.prototype_class
     for rec in result.record["prototypes"]:
         c = rec["class_index"]
@@ -106,15 +106,15 @@ def test_only_points_of_the_prototype_class_are_candidates(split: Path) -> None:
         if c not in (0, 1, 7, 18):
             assert rec["source"] is None and rec["examples"] == [] and not rec["projected"]
     assert set(result.record["unprojected"]) == {
-        j for j in range(len(cls)) if int(cls[j]) not in (0, 1, 7, 18)}
+        j for j in range(len(cls)) if int(cls[j]) not in (0, 1, 7, 18)
+    }
 
 
 def test_shared_prototypes_take_every_point(split: Path) -> None:
     data = ShapeDataset(split)
     model = tiny_model("multilabel")
     assert bool((model.prototypes.prototype_class < 0).all())
-    result = project_prototypes(model, data, top_k=K, batch_size=3, refit="class",
-                                progress=False)
+    result = project_prototypes(model, data, top_k=K, batch_size=3, refit="class", progress=False)
     shapes, points, _ = brute_force_topk(model, data, K)
     np.testing.assert_array_equal(result.top_shape.numpy(), shapes)
     np.testing.assert_array_equal(result.top_point.numpy(), points)
@@ -138,8 +138,9 @@ def test_result_does_not_depend_on_batch_size(split: Path) -> None:
     results, models = [], []
     for batch_size in (1, 3, 8):
         model = tiny_model(seed=3)
-        results.append(project_prototypes(model, data, top_k=K, batch_size=batch_size,
-                                          progress=False))
+        results.append(
+            project_prototypes(model, data, top_k=K, batch_size=batch_size, progress=False)
+        )
         models.append(model)
     for other, model in zip(results[1:], models[1:]):
         torch.testing.assert_close(other.top_shape, results[0].top_shape, rtol=0, atol=0)
@@ -147,10 +148,10 @@ def test_result_does_not_depend_on_batch_size(split: Path) -> None:
         torch.testing.assert_close(model.prototypes.anchors, models[0].prototypes.anchors)
         # (mu, sigma) are fitted to a histogram of float cosines: a last-bit difference of the
         # batched features can move a point across a bin edge (width 1e-3), so equal to ~1e-4
-        torch.testing.assert_close(model.prototypes.mu, models[0].prototypes.mu, rtol=0,
-                                   atol=1e-4)
-        torch.testing.assert_close(model.prototypes.sigma, models[0].prototypes.sigma, rtol=0,
-                                   atol=1e-4)
+        torch.testing.assert_close(model.prototypes.mu, models[0].prototypes.mu, rtol=0, atol=1e-4)
+        torch.testing.assert_close(
+            model.prototypes.sigma, models[0].prototypes.sigma, rtol=0, atol=1e-4
+        )
 
 
 def test_state_is_bounded_by_prototypes_and_k_not_by_the_set(tmp_path: Path) -> None:
@@ -163,8 +164,7 @@ def test_state_is_bounded_by_prototypes_and_k_not_by_the_set(tmp_path: Path) -> 
     # at most: K heatmaps of N float32 per prototype, the refit's histogram (2 MATCH_BINS + 1
     # float64 per prototype), O(P (K + D)) bookkeeping and the fixed familiarity histogram;
     # never S * N * D features
-    assert b.state_bytes <= max(p * K * N * 4 + p * 1024 + 6000 * 8,
-                                p * (2 * MATCH_BINS + 1) * 8)
+    assert b.state_bytes <= max(p * K * N * 4 + p * 1024 + 6000 * 8, p * (2 * MATCH_BINS + 1) * 8)
     for rec in b.record["prototypes"]:
         assert len(rec["examples"]) <= K
         for ex in rec["examples"]:
@@ -176,8 +176,7 @@ def test_push_puts_each_anchor_on_its_source_feature(split: Path) -> None:
     data = ShapeDataset(split)
     model = tiny_model()
     before = model.prototypes.anchors.detach().clone()
-    result = project_prototypes(model, data, top_k=K, batch_size=4, refit="keep",
-                                progress=False)
+    result = project_prototypes(model, data, top_k=K, batch_size=4, refit="keep", progress=False)
     after = model.prototypes.anchors.detach()
     for rec in result.record["prototypes"]:
         j = rec["prototype"]
@@ -193,21 +192,22 @@ def test_push_puts_each_anchor_on_its_source_feature(split: Path) -> None:
         # the source is the max-cosine candidate of the OLD anchor
         assert src["cosine_before"] == pytest.approx(float(before[j] @ feature), abs=1e-9)
         assert rec["activation_after"] == pytest.approx(
-            float(out.activations[0, src["point_index"], j]), rel=1e-9)
+            float(out.activations[0, src["point_index"], j]), rel=1e-9
+        )
         assert src["patch"][0] == src["point_index"]
 
 
 def test_owned_refit_partitions_the_candidates(split: Path) -> None:
     data = ShapeDataset(split)
     model = tiny_model()
-    result = project_prototypes(model, data, top_k=K, batch_size=4, refit="owned",
-                                progress=False)
+    result = project_prototypes(model, data, top_k=K, batch_size=4, refit="owned", progress=False)
     cls = model.prototypes.prototype_class
     labels = torch.stack([data[i]["labels"] for i in range(len(data))])
     targets = multiclass_targets(labels)
     for c in (0, 1, 7, 18):
-        fitted = sum(rec["fit"]["points"] for rec in result.record["prototypes"]
-                     if rec["class_index"] == c)
+        fitted = sum(
+            rec["fit"]["points"] for rec in result.record["prototypes"] if rec["class_index"] == c
+        )
         assert fitted == int((targets == c).sum())
     for rec in result.record["prototypes"]:
         assert rec["sigma_after"] >= model.prototypes.sigma_min - 1e-9
@@ -230,15 +230,16 @@ def test_truncated_normal_fit_recovers_parameters(mu: float, sigma: float) -> No
     from scipy.stats import truncnorm
 
     a, b = (-1 - mu) / sigma, (1 - mu) / sigma
-    s = truncnorm.rvs(a, b, loc=mu, scale=sigma, size=40000,
-                      random_state=np.random.default_rng(7))
+    s = truncnorm.rvs(a, b, loc=mu, scale=sigma, size=40000, random_state=np.random.default_rng(7))
     n, s1, s2 = float(s.size), float(s.sum()), float((s * s).sum())
     fit_mu, fit_sigma = fit_truncated_normal(n, s1, s2, sigma_min=0.01)
     assert fit_mu == pytest.approx(mu, abs=0.02)
     assert fit_sigma == pytest.approx(sigma, rel=0.05)
     # it is the maximum: no better than the truth would be a failure of the optimiser
-    assert truncated_normal_nll(fit_mu, fit_sigma, n, s1, s2) <= truncated_normal_nll(
-        mu, sigma, n, s1, s2) + 1e-9
+    assert (
+        truncated_normal_nll(fit_mu, fit_sigma, n, s1, s2)
+        <= truncated_normal_nll(mu, sigma, n, s1, s2) + 1e-9
+    )
     # and the NLL from sufficient statistics equals scipy's on the samples
     ref = -truncnorm.logpdf(s, a, b, loc=mu, scale=sigma).mean()
     assert truncated_normal_nll(mu, sigma, n, s1, s2) == pytest.approx(ref, rel=1e-9)
@@ -257,23 +258,23 @@ def test_prototypes_sharing_a_source_are_flagged(split: Path) -> None:
     model = tiny_model()
     with torch.no_grad():  # prototypes 0 and 1 (both grasp) point the same way
         model.prototypes.anchor_param[1] = model.prototypes.anchor_param[0]
-    result = project_prototypes(model, ShapeDataset(split), top_k=K, refit="keep",
-                                progress=False)
+    result = project_prototypes(model, ShapeDataset(split), top_k=K, refit="keep", progress=False)
     assert [0, 1] in result.duplicates
     recs = result.record["prototypes"]
     assert (recs[0]["source"]["shape_index"], recs[0]["source"]["point_index"]) == (
-        recs[1]["source"]["shape_index"], recs[1]["source"]["point_index"])
+        recs[1]["source"]["shape_index"],
+        recs[1]["source"]["point_index"],
+    )
 
 
 def test_head_finetuning_touches_only_the_head(split: Path) -> None:
     model = tiny_model()
-    result = project_prototypes(model, ShapeDataset(split), top_k=K, refit="keep",
-                                progress=False)
+    result = project_prototypes(model, ShapeDataset(split), top_k=K, refit="keep", progress=False)
     state = {k: v.clone() for k, v in model.state_dict().items()}
     model2 = tiny_model()
-    result2 = project_prototypes(model2, ShapeDataset(split), top_k=K, finetune_head_epochs=2,
-                                 refit="keep",
-                                 progress=False)
+    result2 = project_prototypes(
+        model2, ShapeDataset(split), top_k=K, finetune_head_epochs=2, refit="keep", progress=False
+    )
     assert len(result2.record["head_losses"]) == 2
     for name, tensor in model2.state_dict().items():
         if name.startswith("head."):
@@ -287,11 +288,14 @@ def test_head_finetuning_touches_only_the_head(split: Path) -> None:
 def test_checkpoint_round_trip_weights_only(tmp_path: Path, split: Path) -> None:
     ckpt_path = make_tiny_checkpoint(tmp_path / "tiny.pt")
     model, ckpt = load_model(ckpt_path)
-    val = ShapeDataset(toy_split(tmp_path / "val.h5", shapes=4, seed=5),
-                       num_points=ckpt["config"]["data"]["num_points"])
+    val = ShapeDataset(
+        toy_split(tmp_path / "val.h5", shapes=4, seed=5),
+        num_points=ckpt["config"]["data"]["num_points"],
+    )
     data = ShapeDataset(split, num_points=ckpt["config"]["data"]["num_points"])
-    result = project_prototypes(model, data, top_k=2, val_dataset=val, finetune_head_epochs=1,
-                                progress=False)
+    result = project_prototypes(
+        model, data, top_k=2, val_dataset=val, finetune_head_epochs=1, progress=False
+    )
     out = write_checkpoint_dict(tmp_path / "proj.pt", apply_projection(ckpt, result))
     raw = torch.load(out, map_location="cpu", weights_only=True)
     assert raw["projection"]["format_version"] == 1
@@ -301,8 +305,18 @@ def test_checkpoint_round_trip_weights_only(tmp_path: Path, split: Path) -> None
     reloaded, ck2 = load_model(out)
     torch.testing.assert_close(reloaded.prototypes.anchors, model.prototypes.anchors.float())
     rec = load_checkpoint(out)["projection"]["prototypes"][0]
-    for key in ("prototype", "class_name", "source", "activation_before", "activation_after",
-                "mu_before", "mu_after", "sigma_before", "sigma_after", "examples"):
+    for key in (
+        "prototype",
+        "class_name",
+        "source",
+        "activation_before",
+        "activation_after",
+        "mu_before",
+        "mu_after",
+        "sigma_before",
+        "sigma_after",
+        "examples",
+    ):
         assert key in rec
 
 
@@ -310,8 +324,19 @@ def test_project_command(tmp_path: Path, split: Path, capsys: pytest.CaptureFixt
     ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
     val = toy_split(tmp_path / "val.h5", shapes=3, seed=9)
     out = tmp_path / "proj.pt"
-    argv = ["project", str(ckpt), "--data", str(split), "--out", str(out), "--top-k", "2",
-            "--val", str(val), "-q"]
+    argv = [
+        "project",
+        str(ckpt),
+        "--data",
+        str(split),
+        "--out",
+        str(out),
+        "--top-k",
+        "2",
+        "--val",
+        str(val),
+        "-q",
+    ]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "duplicates:" in text and "validation before" in text and "validation after" in text
@@ -324,8 +349,9 @@ def test_project_command(tmp_path: Path, split: Path, capsys: pytest.CaptureFixt
     assert main(argv + ["--overwrite"]) == 0
 
 
-def test_project_refuses_a_baseline(tmp_path: Path, split: Path,
-                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_project_refuses_a_baseline(
+    tmp_path: Path, split: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     ckpt = make_tiny_checkpoint(tmp_path / "base.pt", prototypes=False)
     out = tmp_path / "proj.pt"
     assert main(["project", str(ckpt), "--data", str(split), "--out", str(out), "-q"]) == 2
@@ -358,36 +384,48 @@ def test_match_refit_reproduces_the_old_activations_better_than_keeping(split: P
         assert fit["rmse_activation_keep"] == pytest.approx(rmse_keep, rel=0.05, abs=1e-3)
         assert fit["rmse_activation"] == pytest.approx(rmse_fit, rel=0.05, abs=1e-3)
         assert rmse_fit <= rmse_keep + 1e-3
-    improved = [r for r in result.record["prototypes"] if r["projected"]
-                and r["fit"]["rmse_activation"] < 0.9 * r["fit"]["rmse_activation_keep"]]
+    improved = [
+        r
+        for r in result.record["prototypes"]
+        if r["projected"] and r["fit"]["rmse_activation"] < 0.9 * r["fit"]["rmse_activation_keep"]
+    ]
     assert improved, "on a random model the push moves anchors far enough to need a refit"
 
 
 @pytest.mark.parametrize("truncated", [True, False])
 @pytest.mark.parametrize("mu,sigma", [(0.9, 0.05), (-0.3, 0.7), (1.0, 0.05), (0.2, 3.0)])
-def test_refit_density_is_the_layers_and_its_gradient_is_right(mu: float, sigma: float,
-                                                               truncated: bool) -> None:
-    from explain.refit import _log_density_and_grad, activation_density
+def test_refit_density_is_the_layers_and_its_gradient_is_right(
+    mu: float, sigma: float, truncated: bool
+) -> None:
+    from xpoint.explain.refit import _log_density_and_grad, activation_density
+
     from xpoint.models.prototypes import truncated_normal_log_pdf, untruncated_log_kernel
 
     x = np.linspace(-1.0, 1.0, 41)
-    t = (torch.tensor(x), torch.tensor(mu, dtype=torch.float64),
-         torch.tensor(sigma, dtype=torch.float64))
+    t = (
+        torch.tensor(x),
+        torch.tensor(mu, dtype=torch.float64),
+        torch.tensor(sigma, dtype=torch.float64),
+    )
     ref = (truncated_normal_log_pdf(*t) if truncated else untruncated_log_kernel(*t)).exp()
-    np.testing.assert_allclose(activation_density(x, mu, sigma, truncated), ref.numpy(),
-                               rtol=1e-12)
+    np.testing.assert_allclose(activation_density(x, mu, sigma, truncated), ref.numpy(), rtol=1e-12)
     _, d_mu, d_sigma = _log_density_and_grad(x, mu, sigma, truncated)
     h = 1e-6
-    num_mu = (_log_density_and_grad(x, mu + h, sigma, truncated)[0]
-              - _log_density_and_grad(x, mu - h, sigma, truncated)[0]) / (2 * h)
-    num_sigma = (_log_density_and_grad(x, mu, sigma + h, truncated)[0]
-                 - _log_density_and_grad(x, mu, sigma - h, truncated)[0]) / (2 * h)
+    num_mu = (
+        _log_density_and_grad(x, mu + h, sigma, truncated)[0]
+        - _log_density_and_grad(x, mu - h, sigma, truncated)[0]
+    ) / (2 * h)
+    num_sigma = (
+        _log_density_and_grad(x, mu, sigma + h, truncated)[0]
+        - _log_density_and_grad(x, mu, sigma - h, truncated)[0]
+    ) / (2 * h)
     np.testing.assert_allclose(d_mu, num_mu, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(d_sigma, num_sigma, rtol=1e-5, atol=1e-4)
 
 
-def test_project_command_bad_inputs(tmp_path: Path, split: Path,
-                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_project_command_bad_inputs(
+    tmp_path: Path, split: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
     out = tmp_path / "proj.pt"
     cases = [
@@ -401,22 +439,32 @@ def test_project_command_bad_inputs(tmp_path: Path, split: Path,
         assert code in (1, 2) and len(err) == 1 and word in err[0], (extra, err)
         assert not out.exists()
     (tmp_path / "notes.txt").write_text("not a model")
-    assert main(["project", str(tmp_path / "notes.txt"), "--data", str(split), "--out",
-                 str(out), "-q"]) == 1
+    assert (
+        main(
+            ["project", str(tmp_path / "notes.txt"), "--data", str(split), "--out", str(out), "-q"]
+        )
+        == 1
+    )
     assert "notes.txt" in capsys.readouterr().err
     folder = split.parent  # a folder stands for its train.h5
     assert main(["project", str(ckpt), "--data", str(folder), "--out", str(out), "-q"]) == 0
     assert load_checkpoint(out)["projection"]["projection_set"]["shapes"] == 8
 
 
-def test_project_command_re_measures_a_recorded_self_check(tmp_path: Path, split: Path,
-                                                           capsys: pytest.CaptureFixture[str]
-                                                           ) -> None:
+def test_project_command_re_measures_a_recorded_self_check(
+    tmp_path: Path, split: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from xpoint.evaluate import record_self_check
 
     ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
-    spec = {"generator": "xpoint.data.synth.generate_split", "shapes": 2, "seed": 77,
-            "split": "val", "num_points": 128, "categories": ["Mug"]}
+    spec = {
+        "generator": "xpoint.data.synth.generate_split",
+        "shapes": 2,
+        "seed": 77,
+        "split": "val",
+        "num_points": 128,
+        "categories": ["Mug"],
+    }
     before = record_self_check(ckpt, spec=spec)
     out = tmp_path / "proj.pt"
     assert main(["project", str(ckpt), "--data", str(split), "--out", str(out), "-q"]) == 0
@@ -437,7 +485,7 @@ def test_cap_refit_makes_each_source_its_prototypes_most_activating_point(split:
     xyz = torch.stack([data[i]["points"] for i in range(len(data))]).double()
     with torch.no_grad():
         act = model(xyz).activations  # (S, N, P)
-    from explain.refit import SIGMA_MAX
+    from xpoint.explain.refit import SIGMA_MAX
 
     for rec in result.record["prototypes"]:
         if not rec["projected"]:
@@ -447,6 +495,7 @@ def test_cap_refit_makes_each_source_its_prototypes_most_activating_point(split:
         assert model.prototypes.sigma_min <= rec["sigma_after"] <= SIGMA_MAX + 1e-6
         # s = 1 at the source and the density falls with s: nothing in the set beats it
         assert rec["activation_after"] == pytest.approx(float(act[..., j].max()), rel=1e-6)
-        assert all(ex["activation"] <= rec["activation_after"] * (1 + 1e-9)
-                   for ex in rec["examples"])
+        assert all(
+            ex["activation"] <= rec["activation_after"] * (1 + 1e-9) for ex in rec["examples"]
+        )
         assert rec["fit"]["rmse_activation"] >= 0.0  # recorded (a cap may fit worse than keep)

@@ -14,15 +14,16 @@ from html.parser import HTMLParser
 from typing import Any
 
 import numpy as np
+from xpoint.explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
 
-from explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
 from xpoint.affordances import AFFORDANCES, NO_LABEL_INDEX
 
 GRASP, WRAP = AFFORDANCES.index("grasp"), AFFORDANCES.index("wrap_grasp")
 
 
-def mug(m: int, rng: np.random.Generator, radius: float = 0.45,
-        height: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def mug(
+    m: int, rng: np.random.Generator, radius: float = 0.45, height: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """A mug as points: (m, 3) float32 coordinates (y up) and (m,) bool handle mask."""
     n_handle = m // 5
     n_body = m - n_handle
@@ -36,9 +37,14 @@ def mug(m: int, rng: np.random.Generator, radius: float = 0.45,
     u = rng.uniform(-np.pi / 2, np.pi / 2, n_handle)
     v = rng.uniform(0, 2 * np.pi, n_handle)
     big, small = height * 0.28, 0.05
-    handle = np.stack([radius + (big + small * np.cos(v)) * np.cos(u) - 0.05,
-                       (big + small * np.cos(v)) * np.sin(u),
-                       small * np.sin(v)], axis=1)
+    handle = np.stack(
+        [
+            radius + (big + small * np.cos(v)) * np.cos(u) - 0.05,
+            (big + small * np.cos(v)) * np.sin(u),
+            small * np.sin(v),
+        ],
+        axis=1,
+    )
     pts = np.concatenate([body, handle]).astype(np.float32)
     is_handle = np.zeros(m, dtype=bool)
     is_handle[n_body:] = True
@@ -59,8 +65,7 @@ def write_mugs(path: Any, n: int, m: int, seed: int, shape_ids: list[str] | None
         coords.append(pts)
         labels.append(lab)
     ids = shape_ids or [f"mug{seed}{i:02d}" for i in range(n)]
-    return write_dataset(path, np.stack(coords), np.stack(labels), ids, ["Mug"] * n,
-                         overwrite=True)
+    return write_dataset(path, np.stack(coords), np.stack(labels), ids, ["Mug"] * n, overwrite=True)
 
 
 def _heat(points: np.ndarray, centre: np.ndarray, width: float) -> np.ndarray:
@@ -68,21 +73,34 @@ def _heat(points: np.ndarray, centre: np.ndarray, width: float) -> np.ndarray:
     return np.exp(-d2 / (2 * width**2)).astype(np.float32)
 
 
-def make_example(seed: int, m: int = 512, shape_id: str = "s1",
-                 category: str = "Mug") -> TrainingExample:
+def make_example(
+    seed: int, m: int = 512, shape_id: str = "s1", category: str = "Mug"
+) -> TrainingExample:
     """A training mug with a handle heatmap and the patch of its most activated points."""
     rng = np.random.default_rng(seed)
     pts, handle = mug(m, rng, radius=0.35 + 0.05 * (seed % 4))
     heat = _heat(pts, pts[handle].mean(axis=0), 0.2)
     patch = np.argsort(-heat)[:16]
-    return TrainingExample(shape_id=shape_id, category=category, activation=float(heat.max()),
-                           point_index=int(patch[0]), coords=pts, heatmap=heat,
-                           patch=patch.astype(np.int64))
+    return TrainingExample(
+        shape_id=shape_id,
+        category=category,
+        activation=float(heat.max()),
+        point_index=int(patch[0]),
+        coords=pts,
+        heatmap=heat,
+        patch=patch.astype(np.int64),
+    )
 
 
-def make_explanation(m: int = 2048, seed: int = 0, name: str = "my mug", projected: bool = True,
-                     labelled: bool = True, n_examples: int = 3,
-                     shape_id_prefix: str = "train") -> Explanation:
+def make_explanation(
+    m: int = 2048,
+    seed: int = 0,
+    name: str = "my mug",
+    projected: bool = True,
+    labelled: bool = True,
+    n_examples: int = 3,
+    shape_id_prefix: str = "train",
+) -> Explanation:
     """A consistent synthetic explanation of a mug.
 
     Predicted: grasp on the handle, wrap_grasp on the body; prototype 0 is the grasp prototype,
@@ -97,14 +115,18 @@ def make_explanation(m: int = 2048, seed: int = 0, name: str = "my mug", project
     predicted[pts[:, 1] > 0.45] = NO_LABEL_INDEX  # the rim: nothing predicted
     familiar = np.ones(m, dtype=bool)
     familiar[rng.choice(m, size=m // 20, replace=False)] = False
-    heatmaps = {0: _heat(pts, pts[handle].mean(axis=0), 0.15),
-                1: _heat(pts, pts[handle][0], 0.1),
-                2: _heat(pts, np.array([-0.45, 0.0, 0.0], np.float32), 0.35)}
+    heatmaps = {
+        0: _heat(pts, pts[handle].mean(axis=0), 0.15),
+        1: _heat(pts, pts[handle][0], 0.1),
+        2: _heat(pts, np.array([-0.45, 0.0, 0.0], np.float32), 0.35),
+    }
     examples: dict[int, list[TrainingExample]] = {}
     if projected:
         for j in heatmaps:
-            examples[j] = [make_example(10 * j + k, shape_id=f"{shape_id_prefix}{j}{k}")
-                           for k in range(n_examples)]
+            examples[j] = [
+                make_example(10 * j + k, shape_id=f"{shape_id_prefix}{j}{k}")
+                for k in range(n_examples)
+            ]
     labels = None
     if labelled:
         labels = np.zeros((m, len(AFFORDANCES)), dtype=np.float32)
@@ -112,44 +134,92 @@ def make_explanation(m: int = 2048, seed: int = 0, name: str = "my mug", project
         labels[~handle, WRAP] = 1.0
 
     def proto(j: int, act: float, weight: float) -> dict[str, Any]:
-        tex = [{"shape_id": e.shape_id, "category": e.category, "activation": e.activation,
-                "point_index": e.point_index} for e in examples.get(j, [])]
-        return {"prototype": j, "activation": act, "contribution": act * weight,
-                "weight": weight, "mu": 0.8, "sigma": 0.1, "training_examples": tex}
+        tex = [
+            {
+                "shape_id": e.shape_id,
+                "category": e.category,
+                "activation": e.activation,
+                "point_index": e.point_index,
+            }
+            for e in examples.get(j, [])
+        ]
+        return {
+            "prototype": j,
+            "activation": act,
+            "contribution": act * weight,
+            "weight": weight,
+            "mu": 0.8,
+            "sigma": 0.1,
+            "training_examples": tex,
+        }
 
     def sentence(aff: str, protos: list[int]) -> str:
         if not projected:
             return f"This {name} can {aff} (the model is unprojected: no training examples)."
-        shown = ", ".join(f"{e.category} {e.shape_id} (activation {e.activation:.2f})"
-                          for e in examples[protos[0]])
+        shown = ", ".join(
+            f"{e.category} {e.shape_id} (activation {e.activation:.2f})"
+            for e in examples[protos[0]]
+        )
         return f"This {name} can {aff} like these training objects: {shown}."
 
     affordances = [
-        {"name": "grasp", "score": 0.9, "points": int((predicted == GRASP).sum()),
-         "fraction": float((predicted == GRASP).mean()), "unfamiliar_fraction": 0.05,
-         "sentence": sentence("grasp", [0, 1]),
-         "prototypes": [proto(0, 0.95, 2.0), proto(1, 0.6, 1.5)]},
-        {"name": "wrap_grasp", "score": 0.8, "points": int((predicted == WRAP).sum()),
-         "fraction": float((predicted == WRAP).mean()), "unfamiliar_fraction": float("nan"),
-         "sentence": sentence("wrap grasp", [2]), "prototypes": [proto(2, 0.7, 1.1)]},
+        {
+            "name": "grasp",
+            "score": 0.9,
+            "points": int((predicted == GRASP).sum()),
+            "fraction": float((predicted == GRASP).mean()),
+            "unfamiliar_fraction": 0.05,
+            "sentence": sentence("grasp", [0, 1]),
+            "prototypes": [proto(0, 0.95, 2.0), proto(1, 0.6, 1.5)],
+        },
+        {
+            "name": "wrap_grasp",
+            "score": 0.8,
+            "points": int((predicted == WRAP).sum()),
+            "fraction": float((predicted == WRAP).mean()),
+            "unfamiliar_fraction": float("nan"),
+            "sentence": sentence("wrap grasp", [2]),
+            "prototypes": [proto(2, 0.7, 1.1)],
+        },
     ]
     data = {
-        "schema": SCHEMA, "version": SCHEMA_VERSION,
-        "input": {"path": f"/data/{name}.npy", "name": name, "format": "npy",
-                  "original_points": m, "model_points": 2048, "centroid": [0.0, 0.0, 0.0],
-                  "scale": 1.0},
-        "model": {"path": "/models/model.pt", "sha256": "ab" * 32, "backbone": "pointnet2_ssg",
-                  "task": "multiclass", "projected": projected},
+        "schema": SCHEMA,
+        "version": SCHEMA_VERSION,
+        "input": {
+            "path": f"/data/{name}.npy",
+            "name": name,
+            "format": "npy",
+            "original_points": m,
+            "model_points": 2048,
+            "centroid": [0.0, 0.0, 0.0],
+            "scale": 1.0,
+        },
+        "model": {
+            "path": "/models/model.pt",
+            "sha256": "ab" * 32,
+            "backbone": "pointnet2_ssg",
+            "task": "multiclass",
+            "projected": projected,
+        },
         "affordances": affordances,
         "familiarity": {"threshold": 0.05, "unfamiliar_fraction": float((~familiar).mean())},
         "provenance": {"created": "2024-01-01T00:00:00+00:00", "versions": {"xpoint": "0.1.0"}},
         "summary": " ".join(a["sentence"] for a in affordances),
     }
-    return Explanation(data=data, points=pts, probabilities=probs, predicted=predicted,
-                       familiar=familiar, heatmaps=heatmaps, examples=examples, labels=labels)
+    return Explanation(
+        data=data,
+        points=pts,
+        probabilities=probs,
+        predicted=predicted,
+        familiar=familiar,
+        heatmaps=heatmaps,
+        examples=examples,
+        labels=labels,
+    )
 
 
 # ---------------------------------------------------------------------------- page checks
+
 
 class Page(HTMLParser):
     """Collects tags with their attributes, script blocks and visible text."""

@@ -47,20 +47,26 @@ def _checkpoint(path: Path, duplicate: bool) -> Path:
 
 @pytest.fixture(scope="module")
 def audited(tmp_path_factory: pytest.TempPathFactory):
-    from explain.audit import AuditThresholds, audit_model
+    from xpoint.explain.audit import AuditThresholds, audit_model
+
     from xpoint.checkpoint import load_model
     from xpoint.data.h5 import ShapeDataset
 
     tmp = tmp_path_factory.mktemp("audit_page")
     data = _write_split(tmp / "val.h5")
     model, ckpt = load_model(_checkpoint(tmp / "model.pt", duplicate=True))
-    result = audit_model(model, ShapeDataset(data), ckpt=ckpt, top_k=3,
-                         thresholds=AuditThresholds(min_purity=0.2, max_duplicates=0))
+    result = audit_model(
+        model,
+        ShapeDataset(data),
+        ckpt=ckpt,
+        top_k=3,
+        thresholds=AuditThresholds(min_purity=0.2, max_duplicates=0),
+    )
     return result, tmp
 
 
 def test_page_is_offline_and_holds_three_plots(audited) -> None:
-    from reports.audit_page import render_audit_html
+    from xpoint.reports.audit_page import render_audit_html
 
     result, _ = audited
     html = render_audit_html(result.table, result.summary, title="audit of <model>")
@@ -75,7 +81,7 @@ def test_page_is_offline_and_holds_three_plots(audited) -> None:
 
 
 def test_page_escapes_strings_from_the_data(audited) -> None:
-    from reports.audit_page import render_audit_html
+    from xpoint.reports.audit_page import render_audit_html
 
     result, _ = audited
     table = result.table.copy()
@@ -87,7 +93,7 @@ def test_page_escapes_strings_from_the_data(audited) -> None:
 
 
 def test_page_shows_the_verdict_and_every_prototype(audited) -> None:
-    from reports.audit_page import render_audit_html
+    from xpoint.reports.audit_page import render_audit_html
 
     result, _ = audited
     html = render_audit_html(result.table, result.summary)
@@ -97,7 +103,7 @@ def test_page_shows_the_verdict_and_every_prototype(audited) -> None:
 
 
 def test_page_without_faithfulness_has_two_plots(audited) -> None:
-    from reports.audit_page import render_audit_html
+    from xpoint.reports.audit_page import render_audit_html
 
     result, _ = audited
     summary = dict(result.summary, faithfulness=None)
@@ -108,14 +114,24 @@ def test_page_without_faithfulness_has_two_plots(audited) -> None:
 # --- the command -----------------------------------------------------------------------------
 
 
-def test_cli_writes_files_and_exits_3_when_a_threshold_fails(tmp_path: Path,
-                                                           capsys: pytest.CaptureFixture) -> None:
+def test_cli_writes_files_and_exits_3_when_a_threshold_fails(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     from xpoint.cli import EXIT_AUDIT_FAILED, main
 
     data = _write_split(tmp_path / "val.h5")
     model = _checkpoint(tmp_path / "dup.pt", duplicate=True)
-    common = ["audit", str(model), "--data", str(data), "--top-k", "3", "-q",
-              "--faithfulness-shapes", "2"]
+    common = [
+        "audit",
+        str(model),
+        "--data",
+        str(data),
+        "--top-k",
+        "3",
+        "-q",
+        "--faithfulness-shapes",
+        "2",
+    ]
     code = main([*common, "--max-duplicates", "0"])
     assert code == EXIT_AUDIT_FAILED == 3
     out_dir = tmp_path / "dup.audit"  # default: beside the model
@@ -131,8 +147,12 @@ def test_cli_writes_files_and_exits_3_when_a_threshold_fails(tmp_path: Path,
     before = (out_dir / "audit.json").read_text()
     assert main([*common, "--max-duplicates", "5"]) == 2
     assert (out_dir / "audit.json").read_text() == before
-    assert main([*common, "--max-duplicates", "5", "--overwrite", "--no-stability",
-                 "--no-faithfulness"]) == 0
+    assert (
+        main(
+            [*common, "--max-duplicates", "5", "--overwrite", "--no-stability", "--no-faithfulness"]
+        )
+        == 0
+    )
     assert json.loads((out_dir / "audit.json").read_text())["passed"] is True
 
 
@@ -142,11 +162,33 @@ def test_cli_passes_without_duplicates_and_rejects_bad_thresholds(tmp_path: Path
     data = _write_split(tmp_path / "val.h5")
     model = _checkpoint(tmp_path / "plain.pt", duplicate=False)
     out = tmp_path / "out"
-    args = ["audit", str(model), "--data", str(data), "--out", str(out), "-q", "--no-stability",
-            "--no-faithfulness", "--no-suppression"]
+    args = [
+        "audit",
+        str(model),
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "-q",
+        "--no-stability",
+        "--no-faithfulness",
+        "--no-suppression",
+    ]
     assert main([*args, "--max-duplicates", "0"]) == 0
     assert (out / "audit.html").is_file()
     assert main([*args, "--min-purity", "1.5", "--overwrite"]) == 2
-    assert main(["audit", str(model), "--data", str(tmp_path / "missing.h5"), "-q",
-                 "--out", str(tmp_path / "x")]) == 1
+    assert (
+        main(
+            [
+                "audit",
+                str(model),
+                "--data",
+                str(tmp_path / "missing.h5"),
+                "-q",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+        == 1
+    )
     assert not (tmp_path / "x").exists()

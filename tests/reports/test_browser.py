@@ -11,8 +11,7 @@ import re
 
 import pytest
 import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
-
-from reports import browser
+from xpoint.reports import browser
 
 pytestmark = pytest.mark.browser
 
@@ -22,19 +21,26 @@ def chromium():
     exe = browser.find_chromium()
     if exe is None:
         if os.environ.get("XPOINT_REQUIRE_BROWSER") == "1":
-            pytest.fail("XPOINT_REQUIRE_BROWSER=1 but Chromium is not installed "
-                        "(apt-get install chromium)")
+            pytest.fail(
+                "XPOINT_REQUIRE_BROWSER=1 but Chromium is not installed (apt-get install chromium)"
+            )
         pytest.skip("Chromium is not installed (/usr/bin/chromium)")
     return exe
 
 
 def _expected_counts(html: str) -> list[int]:
-    return [int(n) for n in re.findall(r'<figure class="xp-viewer[^"]*" id="[^"]+" '
-                                       r'data-points="(\d+)"', html)]
+    return [
+        int(n)
+        for n in re.findall(
+            r'<figure class="xp-viewer[^"]*" id="[^"]+" '
+            r'data-points="(\d+)"',
+            html,
+        )
+    ]
 
 
 def test_explanation_page_draws_every_viewer(tmp_path):
-    from reports.explanation_page import write_explanation_files
+    from xpoint.reports.explanation_page import write_explanation_files
 
     expl = se.make_explanation(m=1500, n_examples=2, name="</script><b>mug</b>")
     page = write_explanation_files(expl, tmp_path, png=False)["html"]
@@ -51,10 +57,9 @@ def test_report_pages_draw_every_viewer(tmp_path):
 
     se.write_mugs(tmp_path / "val.h5", 2, 128, seed=3)
     make_tiny_checkpoint(tmp_path / "tiny.pt")  # unprojected: the pages say so and still draw
-    from reports.report import build_report
+    from xpoint.reports.report import build_report
 
-    summary = build_report(tmp_path / "tiny.pt", tmp_path / "val.h5", tmp_path / "rep",
-                           png=False)
+    summary = build_report(tmp_path / "tiny.pt", tmp_path / "val.h5", tmp_path / "rep", png=False)
     for page in [summary.index, *sorted((tmp_path / "rep" / "shapes").glob("*.html"))]:
         check = browser.check_page(page)
         assert check.console_errors == [], page
@@ -65,10 +70,11 @@ def test_report_pages_draw_every_viewer(tmp_path):
 
 def test_errors_in_a_page_are_reported(tmp_path):
     """The check can fail: a viewer with broken data and a throwing script are caught."""
-    from reports.explanation_page import write_explanation_files
+    from xpoint.reports.explanation_page import write_explanation_files
 
-    page = write_explanation_files(se.make_explanation(m=100, n_examples=1), tmp_path,
-                                   png=False)["html"]
+    page = write_explanation_files(se.make_explanation(m=100, n_examples=1), tmp_path, png=False)[
+        "html"
+    ]
     html = page.read_text()
     html = html.replace('"coords":"', '"coords":"!!', 1)  # not base64: atob throws
     html = html.replace("</body>", "<script>console.error('boom from the page')</script></body>")
@@ -77,20 +83,24 @@ def test_errors_in_a_page_are_reported(tmp_path):
     assert check.drawn[0] == -1  # that viewer never drew
     assert [n for n in check.drawn if n != -1] == [512] * 3  # the training examples still draw
     assert any("boom from the page" in e for e in check.console_errors)
-    assert any(e.startswith("viewer v-input: InvalidCharacterError") and "atob" in e
-               for e in check.console_errors)
+    assert any(
+        e.startswith("viewer v-input: InvalidCharacterError") and "atob" in e
+        for e in check.console_errors
+    )
     # the viewers sharing its coordinates say why they cannot draw
-    assert "viewer v-a0-p0-input: Error: viewer v-a0-p0-input: no coordinates from v-input" \
+    assert (
+        "viewer v-a0-p0-input: Error: viewer v-a0-p0-input: no coordinates from v-input"
         in check.console_errors
+    )
 
 
 def test_screenshot(tmp_path):
     import matplotlib.image as mpimg
+    from xpoint.reports.explanation_page import write_explanation_files
 
-    from reports.explanation_page import write_explanation_files
-
-    page = write_explanation_files(se.make_explanation(m=300, n_examples=1), tmp_path,
-                                   png=False)["html"]
+    page = write_explanation_files(se.make_explanation(m=300, n_examples=1), tmp_path, png=False)[
+        "html"
+    ]
     shot = browser.screenshot(page, tmp_path / "shot.png", size=(800, 600))
     img = mpimg.imread(shot)
     assert img.shape[:2] == (600, 800)
@@ -99,8 +109,10 @@ def test_screenshot(tmp_path):
 
 def test_uncaught_errors_before_the_viewer_script_are_caught_from_the_log(tmp_path):
     page = tmp_path / "early.html"
-    page.write_text("<html><head><title>t</title><script>throw new Error('thrown early')"
-                    "</script></head><body></body></html>")
+    page.write_text(
+        "<html><head><title>t</title><script>throw new Error('thrown early')"
+        "</script></head><body></body></html>"
+    )
     check = browser.check_page(page)
     assert len(check.console_errors) == 1 and "thrown early" in check.console_errors[0]
 
@@ -111,16 +123,19 @@ def test_missing_page_is_a_clear_error(tmp_path):
 
 
 def test_log_parsing():
-    log = ('[1:2:ERROR:CONSOLE(12)] "Uncaught TypeError: x is undefined", source: file:///a (12)\n'
-           '[1:2:INFO:CONSOLE(3)] "hello", source: file:///a (3)\n'
-           '[1:2:WARNING:gpu_init.cc] something\n'
-           '[3:3:1213/092814.18:INFO:CONSOLE:1] "Uncaught Error: early", source: file:///b (1)\n'
-           '[3:3:1213/092814.19:INFO:CONSOLE:1] "a log line", source: file:///b (1)\n')
+    log = (
+        '[1:2:ERROR:CONSOLE(12)] "Uncaught TypeError: x is undefined", source: file:///a (12)\n'
+        '[1:2:INFO:CONSOLE(3)] "hello", source: file:///a (3)\n'
+        "[1:2:WARNING:gpu_init.cc] something\n"
+        '[3:3:1213/092814.18:INFO:CONSOLE:1] "Uncaught Error: early", source: file:///b (1)\n'
+        '[3:3:1213/092814.19:INFO:CONSOLE:1] "a log line", source: file:///b (1)\n'
+    )
     lines = log.splitlines()
     assert browser.console_errors_from_log(log) == [lines[0], lines[3]]
-    dom = ('<html><head><title>a &amp; b</title></head><body><canvas data-drawn-points="5">'
-           '</canvas><canvas></canvas><pre id="xp-errors" data-count="1">bad &lt;thing&gt;\n'
-           '</pre></body></html>')
+    dom = (
+        '<html><head><title>a &amp; b</title></head><body><canvas data-drawn-points="5">'
+        '</canvas><canvas></canvas><pre id="xp-errors" data-count="1">bad &lt;thing&gt;\n'
+        "</pre></body></html>"
+    )
     check = browser.parse_dom(dom)
-    assert (check.drawn, check.console_errors, check.title) == ([5, -1], ["bad <thing>"],
-                                                                "a & b")
+    assert (check.drawn, check.console_errors, check.title) == ([5, -1], ["bad <thing>"], "a & b")

@@ -7,9 +7,8 @@ import json
 import numpy as np
 import pytest
 import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
-
-from reports.explanation_page import write_explanation_files
-from reports.viewer import decode_f32
+from xpoint.reports.explanation_page import write_explanation_files
+from xpoint.reports.viewer import decode_f32
 
 HOSTILE = "</script><img src=x onerror=alert(1)>"
 
@@ -26,8 +25,11 @@ def test_writes_the_three_files(written):
 
     expl, files, out = written
     assert set(files) == {"json", "png", "html"}
-    assert sorted(p.name for p in out.iterdir()) == ["explanation.html", "explanation.json",
-                                                     "explanation.png"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "explanation.html",
+        "explanation.json",
+        "explanation.png",
+    ]
     assert mpimg.imread(files["png"]).ndim == 3
 
 
@@ -59,8 +61,9 @@ def test_page_embeds_the_data_it_claims(written):
     layers = {layer["name"]: decode_f32(layer["values"]) for layer in main["layers"]}
     np.testing.assert_array_equal(layers["predicted affordance"], expl.predicted)
     np.testing.assert_array_equal(layers["familiarity"], ~expl.familiar)
-    np.testing.assert_allclose(layers["prototype 0 (grasp) activation"], expl.heatmaps[0],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        layers["prototype 0 (grasp) activation"], expl.heatmaps[0], rtol=1e-6
+    )
     assert "ground truth" in layers
     # per-prototype input viewers reuse the main viewer's coordinates, not a copy
     assert viewers["v-a0-p0-input"]["coordsFrom"] == "v-input"
@@ -88,8 +91,9 @@ def test_hostile_strings_are_escaped(tmp_path):
     assert "<img src=x" not in html
     page = se.parse_html(html)
     assert not [t for t, a in page.tags if t == "img" and a.get("src") == "x"]
-    assert all(attrs.get("class") != "xp-data" or HOSTILE not in body
-               for attrs, body in page.scripts)  # no raw closing tag inside a data block
+    assert all(
+        attrs.get("class") != "xp-data" or HOSTILE not in body for attrs, body in page.scripts
+    )  # no raw closing tag inside a data block
     assert HOSTILE in " ".join(page.text)  # shown as text
     titles = [a.get("aria-label") or "" for t, a in page.tags if t == "canvas"]
     assert any(HOSTILE in title for title in titles)  # attribute values unescape intact
@@ -114,7 +118,7 @@ def test_unprojected_model_says_it_has_no_training_examples(tmp_path):
 
 
 def test_example_viewers_are_capped_and_the_page_says_so(tmp_path):
-    from reports.explanation_page import MAX_EXAMPLE_VIEWERS
+    from xpoint.reports.explanation_page import MAX_EXAMPLE_VIEWERS
 
     expl = se.make_explanation(m=100, n_examples=MAX_EXAMPLE_VIEWERS + 2)
     html = write_explanation_files(expl, tmp_path, png=False)["html"].read_text()

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
+from xpoint.reports import figures
 
-from reports import figures
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
 
 
@@ -76,12 +76,15 @@ def test_large_clouds_are_subsampled_but_keep_the_highlight():
     assert len(ax.collections[-1].get_offsets()) == 10
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"values": np.zeros(4)}, "values"),
-    ({"colors": np.zeros((5, 2))}, "colors"),
-    ({"highlight": np.zeros(3, dtype=bool)}, "highlight"),
-    ({"highlight": [9]}, "highlight"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"values": np.zeros(4)}, "values"),
+        ({"colors": np.zeros((5, 2))}, "colors"),
+        ({"highlight": np.zeros(3, dtype=bool)}, "highlight"),
+        ({"highlight": [9]}, "highlight"),
+    ],
+)
 def test_bad_arguments_name_the_problem(kwargs, message):
     fig, ax = _axes()
     with pytest.raises(ValueError, match=message):
@@ -114,8 +117,10 @@ def test_explanation_png_has_the_layout_size(tmp_path):
     assert seconds > 0
     img = mpimg.imread(path)
     rows = 1 + len(expl.data["affordances"])
-    assert img.shape[:2] == (round(rows * (figures._PANEL + figures._ROW_TITLE) * 40),
-                             round(4 * figures._PANEL * 40))
+    assert img.shape[:2] == (
+        round(rows * (figures._PANEL + figures._ROW_TITLE) * 40),
+        round(4 * figures._PANEL * 40),
+    )
     assert img[..., :3].std() > 0.05  # something was drawn
     assert sorted(p.name for p in tmp_path.iterdir()) == ["explanation.png"]  # no temp file left
 
@@ -155,7 +160,7 @@ def test_single_panel_png_with_colour_bar(tmp_path):
     import matplotlib.image as mpimg
 
     pts = np.random.default_rng(3).normal(size=(100, 3))
-    figures.render_values_png(pts, tmp_path / "a.png", "heat", values=np.arange(100.0),
-                              colorbar=True, dpi=40)
-    assert mpimg.imread(tmp_path / "a.png").shape[:2] == (round(2.8 * 40),
-                                                          round(2.5 * 1.25 * 40))
+    figures.render_values_png(
+        pts, tmp_path / "a.png", "heat", values=np.arange(100.0), colorbar=True, dpi=40
+    )
+    assert mpimg.imread(tmp_path / "a.png").shape[:2] == (round(2.8 * 40), round(2.5 * 1.25 * 40))

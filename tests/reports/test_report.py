@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
+from xpoint.reports import report, report_metrics
 
-from reports import report, report_metrics
 from xpoint.affordances import AFFORDANCES
 from xpoint.errors import UsageError
 
@@ -26,14 +26,31 @@ def setup(tmp_path_factory):
     se.write_mugs(root / "train.h5", 6, 128, seed=1)
     se.write_mugs(root / "val.h5", 3, 128, seed=2, shape_ids=["a1", HOSTILE, "c3"])
     make_tiny_checkpoint(root / "tiny.pt")
-    assert main(["project", str(root / "tiny.pt"), "--data", str(root / "train.h5"),
-                 "--out", str(root / "proj.pt"), "--top-k", "2", "-q"]) == 0
+    assert (
+        main(
+            [
+                "project",
+                str(root / "tiny.pt"),
+                "--data",
+                str(root / "train.h5"),
+                "--out",
+                str(root / "proj.pt"),
+                "--top-k",
+                "2",
+                "-q",
+            ]
+        )
+        == 0
+    )
     return root
 
 
 def _inodes(folder: Path) -> dict[str, int]:
-    return {str(p.relative_to(folder)): p.stat().st_ino
-            for p in folder.rglob("*") if p.is_file() and p.parent.name != "assets"}
+    return {
+        str(p.relative_to(folder)): p.stat().st_ino
+        for p in folder.rglob("*")
+        if p.is_file() and p.parent.name != "assets"
+    }
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +71,10 @@ def test_report_writes_index_pages_and_pngs(built):
         folder = page.with_suffix("")
         data = json.loads((folder / "explanation.json").read_text())
         pngs = sorted(p.name for p in folder.glob("*.png"))
-        assert pngs == sorted(["prediction.png"] + [
-            f"affordance-{i + 1}-{a['name']}.png" for i, a in enumerate(data["affordances"])])
+        assert pngs == sorted(
+            ["prediction.png"]
+            + [f"affordance-{i + 1}-{a['name']}.png" for i, a in enumerate(data["affordances"])]
+        )
         html = page.read_text()
         se.assert_offline(html)
         assert '<script src="../assets/viewer.js">' in html
@@ -74,8 +93,11 @@ def test_gallery_shows_every_projected_prototype(built, setup):
 
     _, out = built
     ckpt = torch.load(setup / "proj.pt", map_location="cpu", weights_only=True)
-    projected = {r["prototype"] for r in ckpt["projection"]["prototypes"]
-                 if r.get("source") is not None or r.get("examples")}
+    projected = {
+        r["prototype"]
+        for r in ckpt["projection"]["prototypes"]
+        if r.get("source") is not None or r.get("examples")
+    }
     assert projected, "the fixture should project some prototypes"
     pngs = {int(p.stem.split("-")[1]) for p in (out / "prototypes").glob("prototype-*.png")}
     assert pngs == projected
@@ -96,7 +118,8 @@ def test_metrics_match_the_benchmark_function(built, setup):
         marker = json.loads((out / "shapes" / row["key"] / "done.json").read_text())
         assert marker["metrics"]["points"] == 128
     # recompute from the explanations' own probabilities
-    from explain.explanation import explain_shape
+    from xpoint.explain.explanation import explain_shape
+
     from xpoint.checkpoint import load_model
 
     model, ckpt = load_model(setup / "proj.pt")
@@ -131,7 +154,8 @@ def test_aggregate_metrics_equals_stacked_benchmark_metrics():
     for name in AFFORDANCES:
         for key in ("AP", "AUC", "aIoU", "MSE"):
             assert got["per_class"][name][key] == pytest.approx(
-                ref["per_class"][name][key], rel=1e-12, nan_ok=True)
+                ref["per_class"][name][key], rel=1e-12, nan_ok=True
+            )
         assert got["per_class"][name]["samples"] == ref["per_class"][name]["samples"]
     assert got["skipped_classes"] == ref["skipped_classes"] == ["openable"]
     assert report_metrics.aggregate_metrics([]) is None
@@ -145,16 +169,16 @@ def test_rerun_skips_done_shapes_and_overwrite_renders_again(setup, tmp_path):
     assert (again.rendered, again.skipped) == (0, 2)
     assert _inodes(out / "shapes") == before  # not one file rewritten
     assert again.metrics["mIoU"] == pytest.approx(first.metrics["mIoU"])
-    redo = report.build_report(setup / "proj.pt", setup / "val.h5", out, limit=2,
-                               overwrite=True)
+    redo = report.build_report(setup / "proj.pt", setup / "val.h5", out, limit=2, overwrite=True)
     assert (redo.rendered, redo.skipped) == (2, 0)
     after = _inodes(out / "shapes")
     assert set(after) == set(before)
     assert all(after[name] != ino for name, ino in before.items())  # every file replaced
     more = report.build_report(setup / "proj.pt", setup / "val.h5", out, png=False)
     assert (more.rendered, more.skipped) == (1, 2)  # only the new shape
-    other_k = report.build_report(setup / "proj.pt", setup / "val.h5", out, top_k=1, png=False,
-                                  limit=1)
+    other_k = report.build_report(
+        setup / "proj.pt", setup / "val.h5", out, top_k=1, png=False, limit=1
+    )
     assert other_k.rendered == 1  # a different setting is not "done" (PNGs already were)
 
 
@@ -220,8 +244,21 @@ def test_an_unreadable_shape_fails_alone(setup, tmp_path):
     assert summary.rendered == 1
     assert [f["shape"] for f in summary.failed] == ["bad.npy"]
     assert "bad.npy" in (tmp_path / "rep" / "index.html").read_text()
-    assert main(["report", str(setup / "proj.pt"), "--data", str(shapes), "--out",
-                 str(tmp_path / "rep"), "--no-png", "-q"]) == 1
+    assert (
+        main(
+            [
+                "report",
+                str(setup / "proj.pt"),
+                "--data",
+                str(shapes),
+                "--out",
+                str(tmp_path / "rep"),
+                "--no-png",
+                "-q",
+            ]
+        )
+        == 1
+    )
 
 
 def test_refuses_a_folder_that_is_not_a_report(setup, tmp_path):
@@ -231,9 +268,10 @@ def test_refuses_a_folder_that_is_not_a_report(setup, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt"]
 
 
-@pytest.mark.parametrize("kwargs, message", [({"workers": 0}, "--workers"),
-                                             ({"top_k": 0}, "--top-k"),
-                                             ({"limit": 0}, "--limit")])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"workers": 0}, "--workers"), ({"top_k": 0}, "--top-k"), ({"limit": 0}, "--limit")],
+)
 def test_bad_settings_are_usage_errors(setup, tmp_path, kwargs, message):
     with pytest.raises(UsageError, match=message):
         report.build_report(setup / "proj.pt", setup / "val.h5", tmp_path / "r", **kwargs)
@@ -243,16 +281,56 @@ def test_cli_prints_a_summary(setup, tmp_path, capsys):
     from xpoint.cli import main
 
     out = tmp_path / "rep"
-    code = main(["report", str(setup / "proj.pt"), "--data", str(setup / "val.h5"), "--out",
-                 str(out), "--limit", "1", "--no-png", "--top-k", "2", "-q"])
+    code = main(
+        [
+            "report",
+            str(setup / "proj.pt"),
+            "--data",
+            str(setup / "val.h5"),
+            "--out",
+            str(out),
+            "--limit",
+            "1",
+            "--no-png",
+            "--top-k",
+            "2",
+            "-q",
+        ]
+    )
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     assert (summary["shapes"], summary["rendered"], summary["skipped"]) == (1, 1, 0)
     assert summary["index"] == str(out / "index.html")
-    assert main(["report", str(setup / "proj.pt"), "--data", str(setup / "val.h5"), "--out",
-                 str(out), "--workers", "0", "-q"]) == 2
-    assert main(["report", str(setup / "proj.pt"), "--data", str(tmp_path / "missing.h5"),
-                 "--out", str(out), "-q"]) == 1
+    assert (
+        main(
+            [
+                "report",
+                str(setup / "proj.pt"),
+                "--data",
+                str(setup / "val.h5"),
+                "--out",
+                str(out),
+                "--workers",
+                "0",
+                "-q",
+            ]
+        )
+        == 2
+    )
+    assert (
+        main(
+            [
+                "report",
+                str(setup / "proj.pt"),
+                "--data",
+                str(tmp_path / "missing.h5"),
+                "--out",
+                str(out),
+                "-q",
+            ]
+        )
+        == 1
+    )
 
 
 @pytest.mark.slow
@@ -264,8 +342,14 @@ def test_parallel_workers_render_the_same_files(setup, built, tmp_path):
     keys = [s.key for s in report.list_shapes(setup / "val.h5", limit=2)]
 
     def files(root):
-        return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()
-                      and (p.parts[len(root.parts)] != "shapes"
-                           or any(p.name.startswith(k) or p.parent.name == k for k in keys)))
+        return sorted(
+            str(p.relative_to(root))
+            for p in root.rglob("*")
+            if p.is_file()
+            and (
+                p.parts[len(root.parts)] != "shapes"
+                or any(p.name.startswith(k) or p.parent.name == k for k in keys)
+            )
+        )
 
     assert files(out) == files(serial)

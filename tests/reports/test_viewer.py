@@ -7,9 +7,9 @@ import re
 
 import numpy as np
 import pytest
+from xpoint.reports import viewer
+from xpoint.reports.figures import AFFORDANCE_COLORS, HEAT_STOPS
 
-from reports import viewer
-from reports.figures import AFFORDANCE_COLORS, HEAT_STOPS
 from xpoint.affordances import CLASS_NAMES
 
 
@@ -25,8 +25,11 @@ def test_float32_roundtrip_is_exact():
 
 
 def test_json_for_script_cannot_close_the_block_and_stays_valid():
-    hostile = {"name": "</script><img src=x onerror=alert(1)> & <!-- \u2028", "x": float("nan"),
-               "y": [np.float32(1.5), float("inf")]}
+    hostile = {
+        "name": "</script><img src=x onerror=alert(1)> & <!-- \u2028",
+        "x": float("nan"),
+        "y": [np.float32(1.5), float("inf")],
+    }
     text = viewer.json_for_script(hostile)
     assert "<" not in text and ">" not in text and "&" not in text and "\u2028" not in text
     back = json.loads(text)
@@ -39,11 +42,16 @@ def test_viewer_block_embeds_coords_and_layers():
     classes = rng.integers(0, 19, size=40)
     heat = rng.random(40)
     mask = heat > 0.5
-    html = viewer.viewer_block("v-1", pts, {
-        "pred": (classes, "affordance"),
-        "heat": (heat, "heatmap"),
-        "patch": viewer.Layer(mask, "mask", labels=("rest", "patch")),
-    }, title="a <b>shape</b>")
+    html = viewer.viewer_block(
+        "v-1",
+        pts,
+        {
+            "pred": (classes, "affordance"),
+            "heat": (heat, "heatmap"),
+            "patch": viewer.Layer(mask, "mask", labels=("rest", "patch")),
+        },
+        title="a <b>shape</b>",
+    )
     assert 'data-points="40"' in html
     assert "a &lt;b&gt;shape&lt;/b&gt;" in html and "<b>" not in html
     data = _payload(html)
@@ -62,8 +70,17 @@ def test_viewer_block_embeds_coords_and_layers():
 def test_marks_accept_masks_or_indices():
     pts = np.zeros((6, 3), np.float32)
     a = _payload(viewer.viewer_block("a", pts, {"h": viewer.Layer(np.arange(6.0), mark=[1, 4])}))
-    b = _payload(viewer.viewer_block("b", pts, {"h": viewer.Layer(
-        np.arange(6.0), mark=np.array([0, 1, 0, 0, 1, 0], bool), mark_style="cross")}))
+    b = _payload(
+        viewer.viewer_block(
+            "b",
+            pts,
+            {
+                "h": viewer.Layer(
+                    np.arange(6.0), mark=np.array([0, 1, 0, 0, 1, 0], bool), mark_style="cross"
+                )
+            },
+        )
+    )
     np.testing.assert_array_equal(viewer.decode_f32(a["layers"][0]["mark"]), [0, 1, 0, 0, 1, 0])
     assert a["layers"][0]["mark"] == b["layers"][0]["mark"]
     assert b["layers"][0]["markStyle"] == "cross"
@@ -71,8 +88,7 @@ def test_marks_accept_masks_or_indices():
 
 def test_nan_heat_values_are_drawn_as_the_minimum():
     pts = np.zeros((3, 3), np.float32)
-    data = _payload(viewer.viewer_block("v", pts, {"h": (np.array([np.nan, 1.0, 2.0]),
-                                                         "heatmap")}))
+    data = _payload(viewer.viewer_block("v", pts, {"h": (np.array([np.nan, 1.0, 2.0]), "heatmap")}))
     np.testing.assert_array_equal(viewer.decode_f32(data["layers"][0]["values"]), [0, 1, 2])
 
 
@@ -90,18 +106,22 @@ def test_large_clouds_are_subsampled_consistently():
 
 def test_coords_from_reuses_another_viewers_coordinates():
     pts = np.ones((5, 3), np.float32)
-    data = _payload(viewer.viewer_block("v2", pts, {"h": (np.zeros(5), "heatmap")},
-                                        coords_from="v1"))
+    data = _payload(
+        viewer.viewer_block("v2", pts, {"h": (np.zeros(5), "heatmap")}, coords_from="v1")
+    )
     assert "coords" not in data and data["coordsFrom"] == "v1"
 
 
-@pytest.mark.parametrize("args, message", [
-    (("1bad", np.zeros((2, 3)), {"h": (np.zeros(2), "heatmap")}), "viewer id"),
-    (("v", np.zeros((2, 2)), {"h": (np.zeros(2), "heatmap")}), r"\(N, 3\)"),
-    (("v", np.zeros((2, 3)), {}), "at least one layer"),
-    (("v", np.zeros((2, 3)), {"h": (np.zeros(3), "heatmap")}), "3 values for 2 points"),
-    (("v", np.zeros((2, 3)), {"h": (np.zeros(2), "rainbow")}), "kind"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("1bad", np.zeros((2, 3)), {"h": (np.zeros(2), "heatmap")}), "viewer id"),
+        (("v", np.zeros((2, 2)), {"h": (np.zeros(2), "heatmap")}), r"\(N, 3\)"),
+        (("v", np.zeros((2, 3)), {}), "at least one layer"),
+        (("v", np.zeros((2, 3)), {"h": (np.zeros(3), "heatmap")}), "3 values for 2 points"),
+        (("v", np.zeros((2, 3)), {"h": (np.zeros(2), "rainbow")}), "kind"),
+    ],
+)
 def test_bad_viewers_are_refused(args, message):
     with pytest.raises(ValueError, match=message):
         viewer.viewer_block(*args)

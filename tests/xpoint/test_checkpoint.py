@@ -42,16 +42,30 @@ def _model(task: str = "multiclass", prototypes: bool = True, seed: int = 0):
     return build_model(cfg.model), cfg
 
 
-@pytest.mark.parametrize("task,prototypes", [("multiclass", True), ("multilabel", True),
-                                             ("multiclass", False)])
+@pytest.mark.parametrize(
+    "task,prototypes", [("multiclass", True), ("multilabel", True), ("multiclass", False)]
+)
 def test_round_trip_rebuilds_the_same_model(tmp_path: Path, task: str, prototypes: bool) -> None:
     model, cfg = _model(task, prototypes)
-    path = save_checkpoint(tmp_path / "m.pt", model, cfg, metrics={"mAP": 0.5},
-                           provenance={"seed": 0, "epochs_done": 3})
+    path = save_checkpoint(
+        tmp_path / "m.pt",
+        model,
+        cfg,
+        metrics={"mAP": 0.5},
+        provenance={"seed": 0, "epochs_done": 3},
+    )
     raw = torch.load(path, map_location="cpu", weights_only=True)  # the contract, verbatim
     assert raw["format"] == FORMAT and raw["format_version"] == FORMAT_VERSION
-    for key in ("versions", "created", "config", "affordances", "class_names", "state_dict",
-                "metrics", "provenance"):
+    for key in (
+        "versions",
+        "created",
+        "config",
+        "affordances",
+        "class_names",
+        "state_dict",
+        "metrics",
+        "provenance",
+    ):
         assert key in raw, key
     assert raw["config"] == to_dict(cfg)
     assert len(raw["affordances"]) == 18
@@ -76,8 +90,14 @@ def test_resume_state_is_kept_only_when_asked(tmp_path: Path) -> None:
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     model(torch.randn(2, 32, 3)).logits.sum().backward()
     opt.step()
-    path = save_checkpoint(tmp_path / "last.pt", model, cfg, optimizer=opt, epoch=4,
-                           rng_state={"torch": torch.get_rng_state()})
+    path = save_checkpoint(
+        tmp_path / "last.pt",
+        model,
+        cfg,
+        optimizer=opt,
+        epoch=4,
+        rng_state={"torch": torch.get_rng_state()},
+    )
     plain = load_checkpoint(path)
     assert not any(key in plain for key in ("optimizer", "epoch", "rng"))
     full = load_checkpoint(path, allow_resume_state=True)
@@ -87,17 +107,26 @@ def test_resume_state_is_kept_only_when_asked(tmp_path: Path) -> None:
     assert fresh.state_dict()["state"][0]["step"] == opt.state_dict()["state"][0]["step"]
 
 
-@pytest.mark.parametrize("content,expected", [
-    ("state_dict", "not an xpoint checkpoint"),
-    ("no_format", "not an xpoint checkpoint"),
-    ("other_format", "not an xpoint checkpoint"),
-    ("tensor", "not an xpoint checkpoint"),
-])
+@pytest.mark.parametrize(
+    "content,expected",
+    [
+        ("state_dict", "not an xpoint checkpoint"),
+        ("no_format", "not an xpoint checkpoint"),
+        ("other_format", "not an xpoint checkpoint"),
+        ("tensor", "not an xpoint checkpoint"),
+    ],
+)
 def test_foreign_files_are_refused(tmp_path: Path, content: str, expected: str) -> None:
     model, _ = _model()
-    obj = {"state_dict": model.state_dict(), "config": {}} if content == "no_format" else \
-        {"format": "timm", "state_dict": {}} if content == "other_format" else \
-        torch.zeros(3) if content == "tensor" else model.state_dict()
+    obj = (
+        {"state_dict": model.state_dict(), "config": {}}
+        if content == "no_format"
+        else {"format": "timm", "state_dict": {}}
+        if content == "other_format"
+        else torch.zeros(3)
+        if content == "tensor"
+        else model.state_dict()
+    )
     path = tmp_path / "foreign.pt"
     torch.save(obj, path)
     with pytest.raises(CheckpointError, match=expected) as info:
@@ -123,12 +152,15 @@ def test_newer_format_is_refused_with_upgrade_hint(tmp_path: Path) -> None:
     torch.save(raw, path)
     with pytest.raises(CheckpointError) as info:
         load_checkpoint(path)
-    assert str(info.value) == (f"{path}: checkpoint format {FORMAT_VERSION + 1} is newer than "
-                               f"this xpoint supports ({FORMAT_VERSION}); upgrade xpoint")
+    assert str(info.value) == (
+        f"{path}: checkpoint format {FORMAT_VERSION + 1} is newer than "
+        f"this xpoint supports ({FORMAT_VERSION}); upgrade xpoint"
+    )
 
 
-def test_older_formats_are_migrated_step_by_step(tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_older_formats_are_migrated_step_by_step(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     path = make_tiny_checkpoint(tmp_path / "m.pt")
     raw = torch.load(path, weights_only=True)
     raw["format_version"] = 1
@@ -147,8 +179,9 @@ def test_older_formats_are_migrated_step_by_step(tmp_path: Path,
         load_checkpoint(path)
 
 
-def test_a_malicious_pickle_is_refused_and_never_runs(tmp_path: Path,
-                                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_malicious_pickle_is_refused_and_never_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     # Control: the payload is real, an unsafe load would run it.
     control = tmp_path / "control-ran"
     torch.save({"format": FORMAT, "x": _Payload(control)}, tmp_path / "control.pt")
@@ -157,8 +190,16 @@ def test_a_malicious_pickle_is_refused_and_never_runs(tmp_path: Path,
 
     marker = tmp_path / "payload-ran"
     evil = tmp_path / "evil.pt"
-    torch.save({"format": FORMAT, "format_version": 1, "config": {}, "state_dict": {},
-                "x": _Payload(marker)}, evil)
+    torch.save(
+        {
+            "format": FORMAT,
+            "format_version": 1,
+            "config": {},
+            "state_dict": {},
+            "x": _Payload(marker),
+        },
+        evil,
+    )
     with pytest.raises(CheckpointError, match="refuses to load") as info:
         load_checkpoint(evil)
     assert str(evil) in str(info.value) and "unsupported" in str(info.value).lower()
@@ -198,8 +239,9 @@ def test_with_projection_round_trips_through_weights_only(tmp_path: Path) -> Non
     ckpt["metrics"] = {"mAP": 0.5, "self_check": {"spec": {}}}
     moved = with_projection(ckpt, {"shape_ids": []}, state_dict=ckpt["state_dict"])
     assert moved["metrics"] == {"before_projection": {"mAP": 0.5, "self_check": {"spec": {}}}}
-    again = with_projection({**moved, "metrics": {**moved["metrics"], "mAP": 0.4}}, {},
-                            state_dict=ckpt["state_dict"])
+    again = with_projection(
+        {**moved, "metrics": {**moved["metrics"], "mAP": 0.4}}, {}, state_dict=ckpt["state_dict"]
+    )
     assert again["metrics"] == moved["metrics"]  # the first projection's "before" is kept
 
 

@@ -38,14 +38,15 @@ def test_data_error_is_one_line(tmp_path, capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_python_dash_m_works() -> None:
-    proc = subprocess.run([sys.executable, "-m", "xpoint", "--version"], capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "xpoint", "--version"], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0 and __version__ in proc.stdout
 
 
 def test_help_does_not_import_torch() -> None:
-    code = ("import sys; from xpoint.cli import main; main(['--help']); "
-            "print('torch' in sys.modules)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=60)
+    code = (
+        "import sys; from xpoint.cli import main; main(['--help']); print('torch' in sys.modules)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.stdout.strip().splitlines()[-1] == "False", "xpoint --help should stay light"

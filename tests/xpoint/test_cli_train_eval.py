@@ -23,10 +23,20 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     config = root / "tiny.yaml"
     config.write_text(dump_yaml(tiny_config(train={"epochs": 2})))
     train(tiny_config(train={"epochs": 1}), data, root / "proto", device="cpu", progress=False)
-    train(tiny_config(prototypes=False, train={"epochs": 1}), data, root / "base", device="cpu",
-          progress=False)
-    return {"root": root, "data": data, "config": config, "proto": root / "proto" / "best.pt",
-            "base": root / "base" / "best.pt"}
+    train(
+        tiny_config(prototypes=False, train={"epochs": 1}),
+        data,
+        root / "base",
+        device="cpu",
+        progress=False,
+    )
+    return {
+        "root": root,
+        "data": data,
+        "config": config,
+        "proto": root / "proto" / "best.pt",
+        "base": root / "base" / "best.pt",
+    }
 
 
 def _one_error_line(capsys: pytest.CaptureFixture[str], *needles: str) -> str:
@@ -38,12 +48,33 @@ def _one_error_line(capsys: pytest.CaptureFixture[str], *needles: str) -> str:
     return err[0]
 
 
-def test_train_prints_a_summary_and_applies_flags_last(workspace: dict[str, Path],
-                                                       capsys: pytest.CaptureFixture[str]) -> None:
+def test_train_prints_a_summary_and_applies_flags_last(
+    workspace: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
     run = workspace["root"] / "cli-run"
-    code = main(["train", "--data", str(workspace["data"]), "--out", str(run), "--config",
-                 str(workspace["config"]), "--set", "train.epochs=5", "--epochs", "1",
-                 "--baseline", "--batch-size", "3", "--seed", "7", "--device", "cpu", "-q"])
+    code = main(
+        [
+            "train",
+            "--data",
+            str(workspace["data"]),
+            "--out",
+            str(run),
+            "--config",
+            str(workspace["config"]),
+            "--set",
+            "train.epochs=5",
+            "--epochs",
+            "1",
+            "--baseline",
+            "--batch-size",
+            "3",
+            "--seed",
+            "7",
+            "--device",
+            "cpu",
+            "-q",
+        ]
+    )
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["epochs"] == summary["epochs_done"] == 1 and summary["best_epoch"] == 1
@@ -57,16 +88,23 @@ def test_train_prints_a_summary_and_applies_flags_last(workspace: dict[str, Path
     assert ckpt["provenance"]["command"].startswith("xpoint train --data ")
 
 
-def test_train_resume_run_dir(workspace: dict[str, Path],
-                              capsys: pytest.CaptureFixture[str]) -> None:
+def test_train_resume_run_dir(
+    workspace: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
     run = workspace["root"] / "to-resume"
 
     def stop(record: dict) -> None:
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        train(tiny_config(train={"epochs": 2}), workspace["data"], run, device="cpu",
-              progress=False, callback=stop)
+        train(
+            tiny_config(train={"epochs": 2}),
+            workspace["data"],
+            run,
+            device="cpu",
+            progress=False,
+            callback=stop,
+        )
     assert main(["train", "--resume", str(run), "--device", "cpu", "-q"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["epochs_done"] == 2
@@ -76,15 +114,41 @@ def test_train_resume_run_dir(workspace: dict[str, Path],
     _one_error_line(capsys, "train.lr")
 
 
-def test_evaluate_prints_table_2(workspace: dict[str, Path],
-                                 capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["evaluate", str(workspace["proto"]), "--data", str(workspace["data"] / "val.h5"),
-                 "--device", "cpu", "-q"]) == 0
+def test_evaluate_prints_table_2(
+    workspace: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert (
+        main(
+            [
+                "evaluate",
+                str(workspace["proto"]),
+                "--data",
+                str(workspace["data"] / "val.h5"),
+                "--device",
+                "cpu",
+                "-q",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "Affordances" in out and "No Label" in out and "Average" in out and "Grasp" in out
 
-    assert main(["evaluate", str(workspace["proto"]), "--data", str(workspace["data"]),
-                 "--json", "--batch-size", "2", "-q"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(workspace["proto"]),
+                "--data",
+                str(workspace["data"]),
+                "--json",
+                "--batch-size",
+                "2",
+                "-q",
+            ]
+        )
+        == 0
+    )
     metrics = json.loads(capsys.readouterr().out)
     recorded = load_checkpoint(workspace["proto"])["metrics"]
     assert metrics["num_samples"] == 5
@@ -92,22 +156,49 @@ def test_evaluate_prints_table_2(workspace: dict[str, Path],
         assert metrics[key] == pytest.approx(recorded[key], abs=1e-6), key
 
 
-def test_evaluate_compare_puts_the_baseline_left(workspace: dict[str, Path],
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["evaluate", str(workspace["proto"]), "--data", str(workspace["data"]),
-                 "--compare", str(workspace["base"]), "-q"]) == 0
+def test_evaluate_compare_puts_the_baseline_left(
+    workspace: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert (
+        main(
+            [
+                "evaluate",
+                str(workspace["proto"]),
+                "--data",
+                str(workspace["data"]),
+                "--compare",
+                str(workspace["base"]),
+                "-q",
+            ]
+        )
+        == 0
+    )
     lines = capsys.readouterr().out.splitlines()
     header = next(line for line in lines if "Change in" in line)
     assert header.index("Baseline") < header.index("Prototypical")
-    assert main(["evaluate", str(workspace["proto"]), "--data", str(workspace["data"]),
-                 "--compare", str(workspace["base"]), "--json", "-q"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(workspace["proto"]),
+                "--data",
+                str(workspace["data"]),
+                "--compare",
+                str(workspace["base"]),
+                "--json",
+                "-q",
+            ]
+        )
+        == 0
+    )
     both = json.loads(capsys.readouterr().out)
     assert both["model"]["baseline"] is False and both["compare"]["baseline"] is True
     assert both["change_mIoU"] == pytest.approx(both["model"]["mIoU"] - both["compare"]["mIoU"])
 
 
-def test_info_human_and_json(workspace: dict[str, Path],
-                             capsys: pytest.CaptureFixture[str]) -> None:
+def test_info_human_and_json(
+    workspace: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(["info", str(workspace["proto"])]) == 0
     out = capsys.readouterr().out
     assert "xpoint.checkpoint v1" in out and "tiny multiclass" in out and "prototypes" in out
@@ -117,8 +208,9 @@ def test_info_human_and_json(workspace: dict[str, Path],
     assert info["provenance"]["epochs_done"] == 1 and info["metrics"]["mAP"] is not None
 
 
-def test_bad_input_is_one_line(workspace: dict[str, Path], tmp_path: Path,
-                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_input_is_one_line(
+    workspace: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     missing = tmp_path / "missing.pt"
     assert main(["info", str(missing)]) == 1
     _one_error_line(capsys, "missing.pt", "no such file")
@@ -128,11 +220,35 @@ def test_bad_input_is_one_line(workspace: dict[str, Path], tmp_path: Path,
     _one_error_line(capsys, "foreign.pt", "not an xpoint checkpoint")
     assert main(["evaluate", str(workspace["proto"]), "--data", str(tmp_path / "no.h5")]) == 1
     _one_error_line(capsys, "no.h5")
-    assert main(["train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "r"),
-                 "--config", str(workspace["config"])]) == 1
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(tmp_path / "nothing"),
+                "--out",
+                str(tmp_path / "r"),
+                "--config",
+                str(workspace["config"]),
+            ]
+        )
+        == 1
+    )
     _one_error_line(capsys, "nothing")
-    assert main(["train", "--data", str(workspace["data"]), "--out", str(tmp_path / "r"),
-                 "--backbone", "resnet"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(workspace["data"]),
+                "--out",
+                str(tmp_path / "r"),
+                "--backbone",
+                "resnet",
+            ]
+        )
+        == 2
+    )
     _one_error_line(capsys, "resnet", "pointnet2_msg")
     assert main(["train", "--data", str(workspace["data"])]) == 2
     _one_error_line(capsys, "--out")

@@ -22,18 +22,23 @@ def _split(path: Path, shapes: int = 7, points: int = 96, seed: int = 0) -> Path
     rng = np.random.default_rng(seed)
     coords = rng.normal(size=(shapes, points, 3)).astype(np.float32)
     labels = np.zeros((shapes, points, 18), np.float32)
-    labels[..., 0] = coords[..., 1] > 0.3                      # grasp: binary
-    labels[..., 5] = np.clip(coords[..., 0], 0, 1)              # sittable: soft
-    labels[:3, :, 16] = coords[:3, :, 2] > 0.8                  # cut: only in 3 shapes
+    labels[..., 0] = coords[..., 1] > 0.3  # grasp: binary
+    labels[..., 5] = np.clip(coords[..., 0], 0, 1)  # sittable: soft
+    labels[:3, :, 16] = coords[:3, :, 2] > 0.8  # cut: only in 3 shapes
     cats = ["Mug", "Chair", "Knife"] * shapes
-    return write_dataset(path, coords, labels, [f"s{i}" for i in range(shapes)],
-                         cats[:shapes], overwrite=True)
+    return write_dataset(
+        path, coords, labels, [f"s{i}" for i in range(shapes)], cats[:shapes], overwrite=True
+    )
 
 
 def _bn_model(task: str = "multiclass", prototypes: bool = True):
     """A PointNet++ (with BatchNorm) whose running statistics are not the defaults."""
-    cfg = tiny_config(task, prototypes, model={"backbone": "pointnet2_ssg", "width": 0.25},
-                      data={"num_points": 96})
+    cfg = tiny_config(
+        task,
+        prototypes,
+        model={"backbone": "pointnet2_ssg", "width": 0.25},
+        data={"num_points": 96},
+    )
     torch.manual_seed(0)
     model = build_model(cfg.model)
     model.train()
@@ -87,8 +92,16 @@ def test_evaluate_model_is_the_benchmark_metric_of_the_predictions(tmp_path: Pat
 def _fake_metrics(miou: float, no_label: bool) -> dict:
     per_class = {a: {"AP": 0.5, "AUC": 0.75, "aIoU": miou, "MSE": 0.0125} for a in AFFORDANCES}
     per_class["lift"] = {"AP": math.nan, "AUC": None, "aIoU": math.nan, "MSE": 0.0}
-    out = {"per_class": per_class, "mIoU": miou, "mAP": 0.5, "mAUC": 0.75, "MSE_mean": 0.0118,
-           "MSE_sum": 0.2125, "num_samples": 12, "skipped_classes": ["lift"]}
+    out = {
+        "per_class": per_class,
+        "mIoU": miou,
+        "mAP": 0.5,
+        "mAUC": 0.75,
+        "MSE_mean": 0.0118,
+        "MSE_sum": 0.2125,
+        "num_samples": 12,
+        "skipped_classes": ["lift"],
+    }
     if no_label:
         out["no_label"] = {"AP": 0.844, "AUC": 0.767, "aIoU": 0.552, "MSE": 0.181}
     return out
@@ -106,8 +119,11 @@ def test_format_table_single_model() -> None:
     assert rows["No Label"].split()[-4:] == ["55.2", "84.4", "76.7", "0.181"]
     assert rows["Average"].split()[-4:] == ["18.6", "50.0", "75.0", "0.012"]
     assert "Change" not in text and "val" in text and "0.212" in text  # the summed MSE footer
-    order = [line.split("  ")[0].strip() for line in lines
-             if line.split("  ")[0].strip() in rows and line[:1].isalpha()]
+    order = [
+        line.split("  ")[0].strip()
+        for line in lines
+        if line.split("  ")[0].strip() in rows and line[:1].isalpha()
+    ]
     assert order.index("No Label") == order.index("Average") - 1
     assert "No Label" not in format_table(_fake_metrics(0.186, no_label=False))
 

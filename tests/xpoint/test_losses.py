@@ -38,8 +38,9 @@ def _loop_benchmark_loss(p: torch.Tensor, y: torch.Tensor) -> tuple[float, float
             inter = sum(float(p[b, n, c] * y[b, n, c]) for n in range(n_size))
             union = sum(abs(float(p[b, n, c])) + abs(float(y[b, n, c])) for n in range(n_size))
             inter_neg = sum(float((1 - p[b, n, c]) * (1 - y[b, n, c])) for n in range(n_size))
-            union_neg = sum(2 - abs(float(p[b, n, c])) - abs(float(y[b, n, c]))
-                            for n in range(n_size))
+            union_neg = sum(
+                2 - abs(float(p[b, n, c])) - abs(float(y[b, n, c])) for n in range(n_size)
+            )
             per_batch += 1.5 - (inter + EPS) / (union + EPS) - (inter_neg + EPS) / (union_neg + EPS)
         dice += per_batch / b_size
     return bce, dice
@@ -114,8 +115,9 @@ def test_cluster_and_separation_by_hand() -> None:
     assert torch.equal(phi.grad, expected)
 
 
-def _loop_prototype_terms(phi: torch.Tensor, member: torch.Tensor, owners: torch.Tensor,
-                          own: bool) -> float:
+def _loop_prototype_terms(
+    phi: torch.Tensor, member: torch.Tensor, owners: torch.Tensor, own: bool
+) -> float:
     """Equations 1 / 2 with explicit loops: shapes, classes, prototypes, points."""
     per_shape = []
     for i in range(phi.shape[0]):
@@ -167,8 +169,13 @@ def test_prototype_losses_zero_in_shared_mode() -> None:
 
 def _model(task: str, prototypes: bool) -> XPointNet:
     torch.manual_seed(0)
-    cfg = ModelConfig(backbone="tiny", feature_dim=8, task=task, prototypes=prototypes,  # type: ignore[arg-type]
-                      prototypes_per_class=1)
+    cfg = ModelConfig(
+        backbone="tiny",
+        feature_dim=8,
+        task=task,
+        prototypes=prototypes,  # type: ignore[arg-type]
+        prototypes_per_class=1,
+    )
     return XPointNet(cfg, TinyBackbone(8, 8))
 
 
@@ -188,11 +195,13 @@ def test_total_loss_multiclass_weighted_sum() -> None:
     torch.testing.assert_close(terms["ce"], ce)
     torch.testing.assert_close(terms["dice"], dice)
     torch.testing.assert_close(terms["cluster"], cluster_loss(out.activations, target, owners, 19))
-    torch.testing.assert_close(terms["separation"],
-                               separation_loss(out.activations, target, owners, 19))
+    torch.testing.assert_close(
+        terms["separation"], separation_loss(out.activations, target, owners, 19)
+    )
     torch.testing.assert_close(terms["loss"], ce + dice + terms["cluster"] + terms["separation"])
-    weighted = total_loss(out, labels, model, LossConfig(ce=2.0, dice=0.5, cluster=0.0,
-                                                         separation=3.0))
+    weighted = total_loss(
+        out, labels, model, LossConfig(ce=2.0, dice=0.5, cluster=0.0, separation=3.0)
+    )
     torch.testing.assert_close(weighted["loss"], 2 * ce + 0.5 * dice + 3 * terms["separation"])
 
 

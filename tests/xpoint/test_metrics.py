@@ -46,16 +46,21 @@ def _reference_metrics(scores: np.ndarray, targets: np.ndarray, grid: np.ndarray
             iou[i, c] = np.mean(ious)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # nanmean of all-NaN columns
-        per_class = {key: np.nanmean(v, axis=0) for key, v in (("AP", ap), ("AUC", auc),
-                                                              ("aIoU", iou))}
+        per_class = {
+            key: np.nanmean(v, axis=0) for key, v in (("AP", ap), ("AUC", auc), ("aIoU", iou))
+        }
         summary = {f"m{key}": np.nanmean(per_class[key]) for key in ("AP", "AUC")}
         summary["mIoU"] = np.nanmean(per_class["aIoU"])
     mse = ((t.astype(np.float64) - r) ** 2).sum(axis=(0, 1)) / (s * n)
     return {"AP": ap, "AUC": auc, "aIoU": iou, "per_class": per_class, "MSE": mse, **summary}
 
 
-def _data(seed: int, s: int = 9, n: int = 150, quantise: int | None = None,
-          ) -> tuple[np.ndarray, np.ndarray]:
+def _data(
+    seed: int,
+    s: int = 9,
+    n: int = 150,
+    quantise: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     scores = rng.random((s, n, 18)).astype(np.float32)
     if quantise is not None:  # many exactly tied scores
@@ -132,8 +137,9 @@ def test_chunking_and_torch_input_give_the_same_numbers(monkeypatch: pytest.Monk
     chunked = affordancenet_metrics(scores.astype(np.float64), targets)
     for name in AFFORDANCES:  # AP, AUC, aIoU are per sample: bit-identical; MSE sums reorder
         a, b = whole["per_class"][name], chunked["per_class"][name]
-        assert json.dumps(to_json({k: a[k] for k in ("AP", "AUC", "aIoU", "samples")})) \
-            == json.dumps(to_json({k: b[k] for k in ("AP", "AUC", "aIoU", "samples")}))
+        assert json.dumps(
+            to_json({k: a[k] for k in ("AP", "AUC", "aIoU", "samples")})
+        ) == json.dumps(to_json({k: b[k] for k in ("AP", "AUC", "aIoU", "samples")}))
         assert a["MSE"] == pytest.approx(b["MSE"], rel=1e-12)
     assert whole["mAP"] == chunked["mAP"] and whole["mIoU"] == chunked["mIoU"]
 
@@ -162,8 +168,11 @@ def test_known_values() -> None:
     # IoU at thr in linspace(0,1,20): p>=thr is {all} for thr<=.1, {0,1,2} for thr<=.8,
     # {0} for thr<=.9, {} above: IoU 2/4, 2/3, 1/2, 0
     grid = np.linspace(0, 1, 20)
-    ious = np.select([grid <= np.float32(0.1), grid <= np.float32(0.8), grid <= np.float32(0.9)],
-                     [2 / 4, 2 / 3, 1 / 2], 0.0)
+    ious = np.select(
+        [grid <= np.float32(0.1), grid <= np.float32(0.8), grid <= np.float32(0.9)],
+        [2 / 4, 2 / 3, 1 / 2],
+        0.0,
+    )
     assert out["aIoU"] == pytest.approx(ious.mean())
     assert out["MSE"] == pytest.approx((0.1**2 + 0.8**2 + 0.2**2 + 0.1**2) / 4, rel=1e-6)
 

@@ -23,8 +23,9 @@ from xpoint.train import config_differences, holdout_split, train
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_synthetic_split(tmp_path_factory.mktemp("data"), n_train=16, n_val=6,
-                                num_points=128, seed=0)
+    return make_synthetic_split(
+        tmp_path_factory.mktemp("data"), n_train=16, n_val=6, num_points=128, seed=0
+    )
 
 
 class _Interrupt(Exception):
@@ -70,8 +71,12 @@ def test_training_lowers_the_loss(data: Path, run3: tuple[Path, dict, object]) -
 
 def test_the_run_folder(run3: tuple[Path, dict, object]) -> None:
     run, summary, cfg = run3
-    assert sorted(p.name for p in run.iterdir()) == ["best.pt", "config.yaml", "last.pt",
-                                                      "metrics.jsonl"]
+    assert sorted(p.name for p in run.iterdir()) == [
+        "best.pt",
+        "config.yaml",
+        "last.pt",
+        "metrics.jsonl",
+    ]
     assert from_dict(yaml.safe_load((run / "config.yaml").read_text())) == cfg
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in records] == [1, 2, 3]
@@ -100,8 +105,7 @@ def test_resume_is_bit_identical(tmp_path: Path, data: Path) -> None:
     cfg = tiny_config(train={"epochs": 2})
     straight = train(cfg, data, tmp_path / "straight", device="cpu", progress=False)
     with pytest.raises(_Interrupt):
-        train(cfg, data, tmp_path / "cut", device="cpu", progress=False,
-              callback=_stop_after(1))
+        train(cfg, data, tmp_path / "cut", device="cpu", progress=False, callback=_stop_after(1))
     assert load_checkpoint(tmp_path / "cut" / "last.pt", allow_resume_state=True)["epoch"] == 1
     torch.manual_seed(12345)  # whatever the process did in between must not matter
     resumed = train(cfg, data, tmp_path / "cut", device="cpu", progress=False, resume=True)
@@ -139,8 +143,12 @@ def test_refusals(tmp_path: Path, data: Path) -> None:
         train(cfg, data, stray, device="cpu", progress=False)
     with pytest.raises(DataError, match="missing train.h5, val.h5"):
         train(cfg, tmp_path / "stray", tmp_path / "r2", device="cpu", progress=False)
-    assert config_differences(to_dict(cfg), to_dict(tiny_config(
-        train={"epochs": 1}, data={"workers": 2}))) == []  # workers change speed, not results
+    assert (
+        config_differences(
+            to_dict(cfg), to_dict(tiny_config(train={"epochs": 1}, data={"workers": 2}))
+        )
+        == []
+    )  # workers change speed, not results
 
 
 def test_resume_refuses_changed_data(tmp_path: Path, data: Path) -> None:
@@ -166,8 +174,9 @@ def test_holdout_split_is_stratified_disjoint_and_seeded() -> None:
 
 
 def test_one_file_holds_out_validation(tmp_path: Path) -> None:
-    two = make_synthetic_split(tmp_path, n_train=12, n_val=0, num_points=128, seed=0,
-                               categories=["Mug", "Chair"])
+    two = make_synthetic_split(
+        tmp_path, n_train=12, n_val=0, num_points=128, seed=0, categories=["Mug", "Chair"]
+    )
     cfg = tiny_config(train={"epochs": 1}, data={"val_fraction": 0.25})
     train(cfg, two / "train.h5", tmp_path / "run", device="cpu", progress=False)
     prov = load_checkpoint(tmp_path / "run" / "last.pt")["provenance"]

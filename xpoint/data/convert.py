@@ -21,9 +21,13 @@ from xpoint.errors import DataError, UsageError
 _BATCH = 256
 
 
-def convert(src: str | os.PathLike[str], dst: str | os.PathLike[str],
-            full_shape: str | os.PathLike[str] | None = None,
-            rotation: Literal["z", "so3"] = "z", overwrite: bool = False) -> dict[str, Any]:
+def convert(
+    src: str | os.PathLike[str],
+    dst: str | os.PathLike[str],
+    full_shape: str | os.PathLike[str] | None = None,
+    rotation: Literal["z", "so3"] = "z",
+    overwrite: bool = False,
+) -> dict[str, Any]:
     """Convert one official pickle (`full_shape_*`, `partial_*` or `rotate_*`) to HDF5.
 
     The kind comes from the file name, else from record 0's keys. Partial files give one sample
@@ -66,32 +70,47 @@ def convert(src: str | os.PathLike[str], dst: str | os.PathLike[str],
     if kind == "rotate":
         full_path = Path(full_shape) if full_shape is not None else matching_full_shape(src)
         if not full_path.exists():
-            raise UsageError(f"{src}: is a rotate file; its full-shape file {full_path} does not "
-                             f"exist (pass --full-shape PKL)")
+            raise UsageError(
+                f"{src}: is a rotate file; its full-shape file {full_path} does not "
+                f"exist (pass --full-shape PKL)"
+            )
         full_records = read_records(full_path)
     samples = iter_samples(src, records, kind, full_records, rotation, full_path)
     first = next(samples)  # records is non-empty, so at least one sample or an error
     num_points = first.coords.shape[0]
-    provenance: dict[str, Any] = {"source": str(src), "source_sha256": file_sha256(src),
-                                  "generator": "xpoint.data.convert", "kind": kind, "seed": None}
+    provenance: dict[str, Any] = {
+        "source": str(src),
+        "source_sha256": file_sha256(src),
+        "generator": "xpoint.data.convert",
+        "kind": kind,
+        "seed": None,
+    }
     if kind == "rotate":
-        provenance.update(rotation=rotation, full_shape=str(full_path),
-                          full_shape_sha256=file_sha256(full_path))
+        provenance.update(
+            rotation=rotation, full_shape=str(full_path), full_shape_sha256=file_sha256(full_path)
+        )
     categories: dict[str, int] = {}
     batch = [first]
     with DatasetWriter(dst, num_points, provenance=provenance, overwrite=overwrite) as writer:
         for sample in samples:
             if sample.coords.shape[0] != num_points:
-                raise DataError(f"{src}: sample {sample.shape_id!r} has "
-                                f"{sample.coords.shape[0]} points, earlier ones {num_points}")
+                raise DataError(
+                    f"{src}: sample {sample.shape_id!r} has "
+                    f"{sample.coords.shape[0]} points, earlier ones {num_points}"
+                )
             batch.append(sample)
             if len(batch) >= _BATCH:
                 _flush(writer, batch, categories)
         _flush(writer, batch, categories)
         count = writer.count
-    summary: dict[str, Any] = {"source": str(src), "destination": str(dst), "kind": kind,
-                               "shapes": count, "points": int(num_points),
-                               "categories": dict(sorted(categories.items()))}
+    summary: dict[str, Any] = {
+        "source": str(src),
+        "destination": str(dst),
+        "kind": kind,
+        "shapes": count,
+        "points": int(num_points),
+        "categories": dict(sorted(categories.items())),
+    }
     if kind == "rotate":
         summary.update(rotation=rotation, full_shape=str(full_path))
     return summary
@@ -100,8 +119,12 @@ def convert(src: str | os.PathLike[str], dst: str | os.PathLike[str],
 def _flush(writer: Any, batch: list[Any], categories: dict[str, int]) -> None:
     if not batch:
         return
-    writer.add(np.stack([s.coords for s in batch]), np.stack([s.labels for s in batch]),
-               [s.shape_id for s in batch], [s.category for s in batch])
+    writer.add(
+        np.stack([s.coords for s in batch]),
+        np.stack([s.labels for s in batch]),
+        [s.shape_id for s in batch],
+        [s.category for s in batch],
+    )
     for s in batch:
         categories[s.category] = categories.get(s.category, 0) + 1
     batch.clear()

@@ -73,17 +73,24 @@ class DatasetWriter:
         compression: `lzf` (default), `gzip` or `none`.
     """
 
-    def __init__(self, path: str | os.PathLike[str], num_points: int,
-                 provenance: dict[str, Any] | None = None, with_part_id: bool = False,
-                 overwrite: bool = False, compression: Compression = "lzf") -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        num_points: int,
+        provenance: dict[str, Any] | None = None,
+        with_part_id: bool = False,
+        overwrite: bool = False,
+        compression: Compression = "lzf",
+    ) -> None:
         self.path = Path(path)
         if num_points < 1:
             raise ValueError(f"num_points must be >= 1, got {num_points}")
         if self.path.is_dir():
             raise UsageError(f"{self.path}: is a folder; give the .h5 file to write")
         if self.path.exists() and not overwrite:
-            raise UsageError(f"{self.path}: exists; pass overwrite=True (--overwrite) "
-                             f"to replace it")
+            raise UsageError(
+                f"{self.path}: exists; pass overwrite=True (--overwrite) to replace it"
+            )
         self.num_points = int(num_points)
         self.with_part_id = bool(with_part_id)
         self.provenance = dict(provenance or {})
@@ -117,19 +124,37 @@ class DatasetWriter:
         f.attrs["num_points"] = n
         f.attrs["provenance"] = json.dumps(record, default=str)
         kw = self._compression
-        f.create_dataset("coords", shape=(0, n, 3), maxshape=(None, n, 3), dtype=np.float32,
-                         chunks=(1, n, 3), **kw)
-        f.create_dataset("labels", shape=(0, n, NUM_AFFORDANCES),
-                         maxshape=(None, n, NUM_AFFORDANCES), dtype=np.float32,
-                         chunks=(1, n, NUM_AFFORDANCES), **kw)
+        f.create_dataset(
+            "coords",
+            shape=(0, n, 3),
+            maxshape=(None, n, 3),
+            dtype=np.float32,
+            chunks=(1, n, 3),
+            **kw,
+        )
+        f.create_dataset(
+            "labels",
+            shape=(0, n, NUM_AFFORDANCES),
+            maxshape=(None, n, NUM_AFFORDANCES),
+            dtype=np.float32,
+            chunks=(1, n, NUM_AFFORDANCES),
+            **kw,
+        )
         f.create_dataset("shape_id", shape=(0,), maxshape=(None,), dtype=strings, chunks=(1024,))
         f.create_dataset("category", shape=(0,), maxshape=(None,), dtype=strings, chunks=(1024,))
         if self.with_part_id:
-            f.create_dataset("part_id", shape=(0, n), maxshape=(None, n), dtype=np.int32,
-                             chunks=(1, n), **kw)
+            f.create_dataset(
+                "part_id", shape=(0, n), maxshape=(None, n), dtype=np.int32, chunks=(1, n), **kw
+            )
 
-    def add(self, coords: np.ndarray, labels: np.ndarray, shape_id: Sequence[str],
-            category: Sequence[str], part_id: np.ndarray | None = None) -> None:
+    def add(
+        self,
+        coords: np.ndarray,
+        labels: np.ndarray,
+        shape_id: Sequence[str],
+        category: Sequence[str],
+        part_id: np.ndarray | None = None,
+    ) -> None:
         """Append S shapes.
 
         Args:
@@ -152,29 +177,36 @@ class DatasetWriter:
             raise ValueError(f"coords must be (S, {n}, 3), got {coords.shape}")
         s = coords.shape[0]
         if labels.shape != (s, n, NUM_AFFORDANCES):
-            raise ValueError(f"labels must be ({s}, {n}, {NUM_AFFORDANCES}) to match coords "
-                             f"{coords.shape}, got {labels.shape}")
+            raise ValueError(
+                f"labels must be ({s}, {n}, {NUM_AFFORDANCES}) to match coords "
+                f"{coords.shape}, got {labels.shape}"
+            )
         shape_id, category = [str(x) for x in shape_id], [str(x) for x in category]
         if len(shape_id) != s or len(category) != s:
-            raise ValueError(f"need {s} shape ids and categories, got {len(shape_id)} and "
-                             f"{len(category)}")
+            raise ValueError(
+                f"need {s} shape ids and categories, got {len(shape_id)} and {len(category)}"
+            )
         if not np.isfinite(coords).all():
             raise ValueError("coords contain non-finite values")
-        if not (np.isfinite(labels).all() and labels.min(initial=0) >= 0
-                and labels.max(initial=0) <= 1):
+        if not (
+            np.isfinite(labels).all() and labels.min(initial=0) >= 0 and labels.max(initial=0) <= 1
+        ):
             raise ValueError("labels must be finite scores in [0, 1]")
         if self.with_part_id:
             if part_id is None:
                 raise ValueError("this writer has with_part_id=True: pass part_id")
             part_id = np.asarray(part_id)
             if part_id.shape != (s, n) or not np.issubdtype(part_id.dtype, np.integer):
-                raise ValueError(f"part_id must be integers of shape ({s}, {n}), got "
-                                 f"{part_id.dtype} {part_id.shape}")
+                raise ValueError(
+                    f"part_id must be integers of shape ({s}, {n}), got "
+                    f"{part_id.dtype} {part_id.shape}"
+                )
         elif part_id is not None:
             raise ValueError("part_id given but the writer was made with with_part_id=False")
         f, start = self._file, self.count
         for name in ("coords", "labels", "shape_id", "category") + (
-                ("part_id",) if self.with_part_id else ()):
+            ("part_id",) if self.with_part_id else ()
+        ):
             f[name].resize(start + s, axis=0)
         f["coords"][start:] = coords.astype(np.float32, copy=False)
         f["labels"][start:] = labels.astype(np.float32, copy=False)
@@ -190,17 +222,29 @@ class DatasetWriter:
             stack.__exit__(exc_type, exc, tb)
 
 
-def write_dataset(path: str | os.PathLike[str], coords: np.ndarray, labels: np.ndarray,
-                  shape_id: Sequence[str], category: Sequence[str],
-                  part_id: np.ndarray | None = None, provenance: dict[str, Any] | None = None,
-                  overwrite: bool = False, compression: Compression = "lzf") -> Path:
+def write_dataset(
+    path: str | os.PathLike[str],
+    coords: np.ndarray,
+    labels: np.ndarray,
+    shape_id: Sequence[str],
+    category: Sequence[str],
+    part_id: np.ndarray | None = None,
+    provenance: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    compression: Compression = "lzf",
+) -> Path:
     """Write a whole split at once (see `DatasetWriter` for the arguments). Returns the path."""
     coords = np.asarray(coords)
     if coords.ndim != 3:
         raise ValueError(f"coords must be (S, N, 3), got {coords.shape}")
-    with DatasetWriter(path, coords.shape[1], provenance=provenance,
-                       with_part_id=part_id is not None, overwrite=overwrite,
-                       compression=compression) as writer:
+    with DatasetWriter(
+        path,
+        coords.shape[1],
+        provenance=provenance,
+        with_part_id=part_id is not None,
+        overwrite=overwrite,
+        compression=compression,
+    ) as writer:
         writer.add(coords, labels, shape_id, category, part_id=part_id)
     return Path(path)
 
@@ -240,15 +284,18 @@ def _attr_str(value: Any) -> str:
 def _validate(f: Any, path: Path) -> None:
     fmt = _attr_str(f.attrs.get("format", ""))
     if fmt != FORMAT:
-        raise DataError(f"{path}: not an xpoint dataset (format attribute {fmt!r}, "
-                        f"expected {FORMAT!r})")
+        raise DataError(
+            f"{path}: not an xpoint dataset (format attribute {fmt!r}, expected {FORMAT!r})"
+        )
     try:
         version = int(f.attrs["format_version"])
     except (KeyError, TypeError, ValueError):
         raise DataError(f"{path}: missing or invalid format_version attribute") from None
     if version > FORMAT_VERSION:
-        raise DataError(f"{path}: format_version {version} is newer than this xpoint reads "
-                        f"({FORMAT_VERSION}); upgrade xpoint")
+        raise DataError(
+            f"{path}: format_version {version} is newer than this xpoint reads "
+            f"({FORMAT_VERSION}); upgrade xpoint"
+        )
     if version < 1:
         raise DataError(f"{path}: invalid format_version {version}")
     names = [_attr_str(a) for a in f.attrs.get("affordances", [])]
@@ -257,8 +304,9 @@ def _validate(f: Any, path: Path) -> None:
     except KeyError as exc:
         raise DataError(f"{path}: affordances attribute: {exc.args[0]}") from None
     if canon != AFFORDANCES:
-        raise DataError(f"{path}: affordances attribute {names} is not the canonical order "
-                        f"{list(AFFORDANCES)}")
+        raise DataError(
+            f"{path}: affordances attribute {names} is not the canonical order {list(AFFORDANCES)}"
+        )
     for name in ("coords", "labels", "shape_id", "category"):
         if name not in f:
             raise DataError(f"{path}: missing dataset {name!r}")
@@ -271,8 +319,10 @@ def _validate(f: Any, path: Path) -> None:
         expected["part_id"] = (s, n)
     for name, shape in expected.items():
         if f[name].shape != shape:
-            raise DataError(f"{path}: {name} has shape {f[name].shape}, expected {shape} "
-                            f"to match coords {coords.shape}")
+            raise DataError(
+                f"{path}: {name} has shape {f[name].shape}, expected {shape} "
+                f"to match coords {coords.shape}"
+            )
     for name in ("coords", "labels"):
         if f[name].dtype.kind != "f":
             raise DataError(f"{path}: {name} must be floating point, got {f[name].dtype}")
@@ -297,8 +347,9 @@ def _read_strings(ds: Any, index: Any = slice(None)) -> list[str]:
     return [str(x) for x in ds.asstr()[index]]
 
 
-def read_split(path: str | os.PathLike[str],
-               indices: Sequence[int] | np.ndarray | None = None) -> dict[str, Any]:
+def read_split(
+    path: str | os.PathLike[str], indices: Sequence[int] | np.ndarray | None = None
+) -> dict[str, Any]:
     """Load a split (or the shapes at `indices`, in the order given) into memory.
 
     Meant for small sets; `ShapeDataset` reads lazily.
@@ -385,10 +436,15 @@ class ShapeDataset:
         limit: use only the first `limit` shapes.
     """
 
-    def __init__(self, path: str | os.PathLike[str], num_points: int | None = None,
-                 transform: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]]
-                 | None = None, normalize: bool = True, seed: int = 0,
-                 limit: int | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        num_points: int | None = None,
+        transform: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
+        normalize: bool = True,
+        seed: int = 0,
+        limit: int | None = None,
+    ) -> None:
         self.path = Path(path)
         with open_checked(self.path) as f:
             total, self._file_points = (int(x) for x in f["coords"].shape[:2])
@@ -501,8 +557,14 @@ class ShapeDataset:
             part_id = readers["part_id"].read(index, np.empty(n, dtype=np.int64))
         else:
             part_id = np.full(n, -1, dtype=np.int64)
-        return {"points": points, "labels": labels, "part_id": part_id, "index": int(index),
-                "shape_id": self._shape_ids[index], "category": self._categories[index]}
+        return {
+            "points": points,
+            "labels": labels,
+            "part_id": part_id,
+            "index": int(index),
+            "shape_id": self._shape_ids[index],
+            "category": self._categories[index],
+        }
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         import torch
@@ -515,8 +577,9 @@ class ShapeDataset:
                 from xpoint.data.preprocess import resample_indices
 
                 rng = np.random.default_rng([self.seed, index])
-                pick = resample_indices(self._file_points, self._num_points, sample["points"],
-                                        rng).astype(np.int32)
+                pick = resample_indices(
+                    self._file_points, self._num_points, sample["points"], rng
+                ).astype(np.int32)
                 # FPS costs ~10 ms a shape; the indices depend only on (seed, index), so each
                 # process computes them once (4 bytes a point).
                 self._resample_cache[index] = pick
@@ -529,14 +592,18 @@ class ShapeDataset:
         if self.transform is not None:
             rng = np.random.default_rng([self.seed, self.epoch, index])
             sample = self.transform(sample, rng)
-        sample["points"] = torch.as_tensor(np.ascontiguousarray(sample["points"]),
-                                           dtype=torch.float32)
-        sample["labels"] = torch.as_tensor(np.ascontiguousarray(sample["labels"]),
-                                           dtype=torch.float32)
-        sample["part_id"] = torch.as_tensor(np.ascontiguousarray(sample["part_id"]),
-                                            dtype=torch.int64)
+        sample["points"] = torch.as_tensor(
+            np.ascontiguousarray(sample["points"]), dtype=torch.float32
+        )
+        sample["labels"] = torch.as_tensor(
+            np.ascontiguousarray(sample["labels"]), dtype=torch.float32
+        )
+        sample["part_id"] = torch.as_tensor(
+            np.ascontiguousarray(sample["part_id"]), dtype=torch.int64
+        )
         return sample
 
     def __repr__(self) -> str:
-        return (f"ShapeDataset({str(self.path)!r}, shapes={self._len}, "
-                f"num_points={self._num_points})")
+        return (
+            f"ShapeDataset({str(self.path)!r}, shapes={self._len}, num_points={self._num_points})"
+        )

@@ -34,11 +34,11 @@ def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
     """
     path = Path(path)
     if path.is_dir():
-        found = {split: path / f"{split}.h5" for split in SPLITS
-                 if (path / f"{split}.h5").is_file()}
+        found = {
+            split: path / f"{split}.h5" for split in SPLITS if (path / f"{split}.h5").is_file()
+        }
         if not found:
-            raise DataError(f"{path}: folder holds none of "
-                            f"{', '.join(f'{s}.h5' for s in SPLITS)}")
+            raise DataError(f"{path}: folder holds none of {', '.join(f'{s}.h5' for s in SPLITS)}")
         return {"path": str(path), **{split: _file_info(p) for split, p in found.items()}}
     return _file_info(path)
 
@@ -52,13 +52,15 @@ def _file_info(path: Path) -> dict[str, Any]:
         affordances = [_attr_str(a) for a in f.attrs["affordances"]]
         positives = np.zeros(labels.shape[2], dtype=np.int64)
         for start in range(0, s, _CHUNK_SHAPES):
-            block = labels[start:start + _CHUNK_SHAPES]
+            block = labels[start : start + _CHUNK_SHAPES]
             positives += (block >= 0.5).sum(axis=(0, 1))
         categories: dict[str, int] = {}
         cat_ds = f["category"].asstr()
         for start in range(0, s, 8192):
-            names, counts = np.unique(np.asarray(cat_ds[start:start + 8192], dtype=object)
-                                      .astype(str), return_counts=True)
+            names, counts = np.unique(
+                np.asarray(cat_ds[start : start + 8192], dtype=object).astype(str),
+                return_counts=True,
+            )
             for name, count in zip(names, counts):
                 categories[str(name)] = categories.get(str(name), 0) + int(count)
         total = s * n
@@ -69,8 +71,10 @@ def _file_info(path: Path) -> dict[str, Any]:
             "points": n,
             "categories": dict(sorted(categories.items())),
             "affordances": affordances,
-            "positive_fraction": {a: (float(positives[j]) / total if total else 0.0)
-                                  for j, a in enumerate(affordances)},
+            "positive_fraction": {
+                a: (float(positives[j]) / total if total else 0.0)
+                for j, a in enumerate(affordances)
+            },
             "has_part_id": "part_id" in f,
             "provenance": read_provenance(f),
         }

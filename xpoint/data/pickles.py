@@ -121,8 +121,9 @@ def load_pickle(path: str | os.PathLike[str]) -> Any:
         with open(path, "rb", buffering=1 << 20) as f:
             return RestrictedUnpickler(f).load()
     except _RefusedGlobal as exc:
-        raise DataError(f"{path}: refuses to unpickle {exc.module}.{exc.name}: not allowed in "
-                        f"a dataset pickle") from None
+        raise DataError(
+            f"{path}: refuses to unpickle {exc.module}.{exc.name}: not allowed in a dataset pickle"
+        ) from None
     except MemoryError:
         raise
     except Exception as exc:  # UnpicklingError, EOFError, ValueError, TypeError, ...
@@ -161,8 +162,10 @@ def detect_kind(path: str | os.PathLike[str], records: Sequence[Mapping[str, Any
         for kind in ("full_shape", "partial", "rotate"):
             if kind in records[0]:
                 return kind  # type: ignore[return-value]
-    raise DataError(f"{path}: cannot tell whether this is a full_shape, partial or rotate file "
-                    f"(neither its name nor record 0's keys say)")
+    raise DataError(
+        f"{path}: cannot tell whether this is a full_shape, partial or rotate file "
+        f"(neither its name nor record 0's keys say)"
+    )
 
 
 @dataclass
@@ -231,13 +234,15 @@ def _affordance_columns(record: Mapping[str, Any], where: _Where) -> list[str]:
     return list(names)
 
 
-def _cloud(entry: Any, names: Sequence[str], key: str, where: _Where) -> tuple[np.ndarray,
-                                                                               np.ndarray]:
+def _cloud(
+    entry: Any, names: Sequence[str], key: str, where: _Where
+) -> tuple[np.ndarray, np.ndarray]:
     """Validate `{"coordinate": (N, 3), "label": {name: (N, 1) | (N,)}}` -> coords, labels."""
     if not isinstance(entry, Mapping):
         raise where.error(f"key {key!r}: expected a dict, got {type(entry).__name__}")
-    coords = _numeric_array(_require(entry, "coordinate", _Sub(where, key)),
-                            f"{key}/coordinate", where)
+    coords = _numeric_array(
+        _require(entry, "coordinate", _Sub(where, key)), f"{key}/coordinate", where
+    )
     if coords.ndim != 2 or coords.shape[1] != 3 or coords.shape[0] < 1:
         raise where.error(f"key '{key}/coordinate': expected (N, 3), got {coords.shape}")
     if not np.isfinite(coords).all():
@@ -280,7 +285,7 @@ class _Sub(_Where):
 
     def error(self, msg: str) -> DataError:
         if msg.startswith("missing key "):
-            msg = f"missing key '{self.prefix}/{msg[len('missing key '):].strip(chr(39))}'"
+            msg = f"missing key '{self.prefix}/{msg[len('missing key ') :].strip(chr(39))}'"
         return super().error(msg)
 
 
@@ -299,10 +304,14 @@ def _rotation_matrix(value: Any, key: str, where: _Where) -> np.ndarray:
     return matrix
 
 
-def iter_samples(path: str | os.PathLike[str], records: Sequence[Mapping[str, Any]], kind: Kind,
-                 full_records: Sequence[Mapping[str, Any]] | None = None,
-                 rotation: Literal["z", "so3"] = "z",
-                 full_path: str | os.PathLike[str] | None = None) -> Iterator[Sample]:
+def iter_samples(
+    path: str | os.PathLike[str],
+    records: Sequence[Mapping[str, Any]],
+    kind: Kind,
+    full_records: Sequence[Mapping[str, Any]] | None = None,
+    rotation: Literal["z", "so3"] = "z",
+    full_path: str | os.PathLike[str] | None = None,
+) -> Iterator[Sample]:
     """Validate records one by one and yield their samples (see the module docstring).
 
     Args:
@@ -321,8 +330,9 @@ def iter_samples(path: str | os.PathLike[str], records: Sequence[Mapping[str, An
         for i, record in enumerate(records):
             where = _Where(path, i)
             shape_id, category, names = _header(record, where)
-            coords, labels = _cloud(_require(record, "full_shape", where), names, "full_shape",
-                                    where)
+            coords, labels = _cloud(
+                _require(record, "full_shape", where), names, "full_shape", where
+            )
             yield Sample(coords, labels, shape_id, category)
     elif kind == "partial":
         for i, record in enumerate(records):
@@ -338,26 +348,29 @@ def iter_samples(path: str | os.PathLike[str], records: Sequence[Mapping[str, An
         if full_records is None:
             raise UsageError(f"{path}: a rotate file needs its full_shape file")
         if len(full_records) != len(records):
-            raise DataError(f"{path}: {len(records)} records, but the full-shape file "
-                            f"{full_path} has {len(full_records)}; they must align")
+            raise DataError(
+                f"{path}: {len(records)} records, but the full-shape file "
+                f"{full_path} has {len(full_records)}; they must align"
+            )
         full_name = Path(full_path) if full_path is not None else Path("<full_shape>")
         for i, (record, full) in enumerate(zip(records, full_records)):
             where, full_where = _Where(path, i), _Where(full_name, i)
             shape_id, category, names = _header(full, full_where)
-            coords, labels = _cloud(_require(full, "full_shape", full_where), names,
-                                    "full_shape", full_where)
+            coords, labels = _cloud(
+                _require(full, "full_shape", full_where), names, "full_shape", full_where
+            )
             if "shape_id" in record:
                 own = _string(record["shape_id"], "shape_id", where)
                 if own != shape_id:
-                    raise where.error(f"shape_id {own!r} does not match record {i} of "
-                                      f"{full_name} ({shape_id!r})")
+                    raise where.error(
+                        f"shape_id {own!r} does not match record {i} of {full_name} ({shape_id!r})"
+                    )
             families = _require(record, "rotate", where)
             if not isinstance(families, Mapping) or rotation not in families:
                 raise where.error(f"missing key 'rotate/{rotation}'")
             mats = families[rotation]
             if not isinstance(mats, Mapping) or not mats:
-                raise where.error(f"key 'rotate/{rotation}': expected a non-empty dict of "
-                                  f"matrices")
+                raise where.error(f"key 'rotate/{rotation}': expected a non-empty dict of matrices")
             for rot_id, value in mats.items():
                 matrix = _rotation_matrix(value, f"rotate/{rotation}/{rot_id}", where)
                 rotated = (matrix @ coords.astype(np.float64).T).T.astype(np.float32)
@@ -373,11 +386,14 @@ def matching_full_shape(path: str | os.PathLike[str]) -> Path:
     name = path.name
     if not name.lower().startswith("rotate"):
         raise UsageError(f"{path}: cannot guess the matching full_shape file; pass --full-shape")
-    return path.with_name("full_shape" + name[len("rotate"):])
+    return path.with_name("full_shape" + name[len("rotate") :])
 
 
-def read_samples(path: str | os.PathLike[str], full_shape: str | os.PathLike[str] | None = None,
-                 rotation: Literal["z", "so3"] = "z") -> dict[str, Any]:
+def read_samples(
+    path: str | os.PathLike[str],
+    full_shape: str | os.PathLike[str] | None = None,
+    rotation: Literal["z", "so3"] = "z",
+) -> dict[str, Any]:
     """Read a whole official pickle into canonical arrays (for small files and tests).
 
     Returns:
@@ -396,20 +412,26 @@ def read_samples(path: str | os.PathLike[str], full_shape: str | os.PathLike[str
     sizes = {s.coords.shape[0] for s in samples}
     if len(sizes) > 1:
         raise DataError(f"{path}: clouds have different point counts {sorted(sizes)}")
-    return {"coords": np.stack([s.coords for s in samples]),
-            "labels": np.stack([s.labels for s in samples]),
-            "shape_id": [s.shape_id for s in samples],
-            "category": [s.category for s in samples], "kind": kind}
+    return {
+        "coords": np.stack([s.coords for s in samples]),
+        "labels": np.stack([s.labels for s in samples]),
+        "shape_id": [s.shape_id for s in samples],
+        "category": [s.category for s in samples],
+        "kind": kind,
+    }
 
 
 # --- writing (tests, the synthetic benchmark) ----------------------------------------------------
 
-def _label_dict(labels: np.ndarray, order: Sequence[str], label_shape: LabelShape
-                ) -> dict[str, np.ndarray]:
+
+def _label_dict(
+    labels: np.ndarray, order: Sequence[str], label_shape: LabelShape
+) -> dict[str, np.ndarray]:
     out = {}
     for name in order:
-        column = np.ascontiguousarray(labels[:, AFFORDANCES.index(canonical_name(name))],
-                                      dtype=np.float32)
+        column = np.ascontiguousarray(
+            labels[:, AFFORDANCES.index(canonical_name(name))], dtype=np.float32
+        )
         out[name] = column.reshape(-1, 1) if label_shape == "column" else column
     return out
 
@@ -417,8 +439,10 @@ def _label_dict(labels: np.ndarray, order: Sequence[str], label_shape: LabelShap
 def _check_order(affordance_order: Sequence[str] | None) -> list[str]:
     order = list(AFFORDANCES if affordance_order is None else affordance_order)
     if sorted(canonical_name(n) for n in order) != sorted(AFFORDANCES):
-        raise ValueError(f"affordance_order must name each of the {NUM_AFFORDANCES} affordances "
-                         f"once, got {order}")
+        raise ValueError(
+            f"affordance_order must name each of the {NUM_AFFORDANCES} affordances "
+            f"once, got {order}"
+        )
     return order
 
 
@@ -435,10 +459,16 @@ def _dump(path: str | os.PathLike[str], records: list[dict[str, Any]], protocol:
     return Path(path)
 
 
-def write_full_shape_pickle(path: str | os.PathLike[str], coords: np.ndarray, labels: np.ndarray,
-                            shape_ids: Sequence[str], categories: Sequence[str],
-                            affordance_order: Sequence[str] | None = None,
-                            label_shape: LabelShape = "column", protocol: int = 4) -> Path:
+def write_full_shape_pickle(
+    path: str | os.PathLike[str],
+    coords: np.ndarray,
+    labels: np.ndarray,
+    shape_ids: Sequence[str],
+    categories: Sequence[str],
+    affordance_order: Sequence[str] | None = None,
+    label_shape: LabelShape = "column",
+    protocol: int = 4,
+) -> Path:
     """Write `full_shape_*` records exactly in the official structure (a plain `pickle.dump`).
 
     Args:
@@ -456,18 +486,32 @@ def write_full_shape_pickle(path: str | os.PathLike[str], coords: np.ndarray, la
     _check_shapes(coords, labels, shape_ids, categories, point_axes=1)
     _check_label_shape(label_shape)
     order = _check_order(affordance_order)
-    records = [{"shape_id": str(sid), "semantic class": str(cat), "affordance": list(order),
-                "full_shape": {"coordinate": np.ascontiguousarray(coords[i], dtype=np.float32),
-                               "label": _label_dict(labels[i], order, label_shape)}}
-               for i, (sid, cat) in enumerate(zip(shape_ids, categories))]
+    records = [
+        {
+            "shape_id": str(sid),
+            "semantic class": str(cat),
+            "affordance": list(order),
+            "full_shape": {
+                "coordinate": np.ascontiguousarray(coords[i], dtype=np.float32),
+                "label": _label_dict(labels[i], order, label_shape),
+            },
+        }
+        for i, (sid, cat) in enumerate(zip(shape_ids, categories))
+    ]
     return _dump(path, records, protocol)
 
 
-def write_partial_pickle(path: str | os.PathLike[str], coords: np.ndarray, labels: np.ndarray,
-                         shape_ids: Sequence[str], categories: Sequence[str],
-                         view_ids: Sequence[Any] | None = None,
-                         affordance_order: Sequence[str] | None = None,
-                         label_shape: LabelShape = "column", protocol: int = 4) -> Path:
+def write_partial_pickle(
+    path: str | os.PathLike[str],
+    coords: np.ndarray,
+    labels: np.ndarray,
+    shape_ids: Sequence[str],
+    categories: Sequence[str],
+    view_ids: Sequence[Any] | None = None,
+    affordance_order: Sequence[str] | None = None,
+    label_shape: LabelShape = "column",
+    protocol: int = 4,
+) -> Path:
     """Write `partial_*` records: one record per shape with V views.
 
     Args:
@@ -484,18 +528,32 @@ def write_partial_pickle(path: str | os.PathLike[str], coords: np.ndarray, label
         raise ValueError(f"need {coords.shape[1]} view ids, got {len(views)}")
     records = []
     for i, (sid, cat) in enumerate(zip(shape_ids, categories)):
-        partial = {v: {"coordinate": np.ascontiguousarray(coords[i, j], dtype=np.float32),
-                       "label": _label_dict(labels[i, j], order, label_shape)}
-                   for j, v in enumerate(views)}
-        records.append({"shape_id": str(sid), "semantic class": str(cat),
-                        "affordance": list(order), "partial": partial})
+        partial = {
+            v: {
+                "coordinate": np.ascontiguousarray(coords[i, j], dtype=np.float32),
+                "label": _label_dict(labels[i, j], order, label_shape),
+            }
+            for j, v in enumerate(views)
+        }
+        records.append(
+            {
+                "shape_id": str(sid),
+                "semantic class": str(cat),
+                "affordance": list(order),
+                "partial": partial,
+            }
+        )
     return _dump(path, records, protocol)
 
 
-def write_rotate_pickle(path: str | os.PathLike[str], rotations: Mapping[str, np.ndarray],
-                        shape_ids: Sequence[str], categories: Sequence[str],
-                        affordance_order: Sequence[str] | None = None,
-                        protocol: int = 4) -> Path:
+def write_rotate_pickle(
+    path: str | os.PathLike[str],
+    rotations: Mapping[str, np.ndarray],
+    shape_ids: Sequence[str],
+    categories: Sequence[str],
+    affordance_order: Sequence[str] | None = None,
+    protocol: int = 4,
+) -> Path:
     """Write `rotate_*` records aligned index by index with a `full_shape_*` file.
 
     Args:
@@ -510,21 +568,36 @@ def write_rotate_pickle(path: str | os.PathLike[str], rotations: Mapping[str, np
         if m.ndim != 4 or m.shape[0] != s or m.shape[2:] != (3, 3):
             raise ValueError(f"rotations[{name!r}] must be ({s}, R, 3, 3), got {m.shape}")
     order = _check_order(affordance_order)
-    records = [{"shape_id": str(sid), "semantic class": str(cat), "affordance": list(order),
-                "rotate": {name: {r: np.ascontiguousarray(m[i, r]) for r in range(m.shape[1])}
-                           for name, m in mats.items()}}
-               for i, (sid, cat) in enumerate(zip(shape_ids, categories))]
+    records = [
+        {
+            "shape_id": str(sid),
+            "semantic class": str(cat),
+            "affordance": list(order),
+            "rotate": {
+                name: {r: np.ascontiguousarray(m[i, r]) for r in range(m.shape[1])}
+                for name, m in mats.items()
+            },
+        }
+        for i, (sid, cat) in enumerate(zip(shape_ids, categories))
+    ]
     return _dump(path, records, protocol)
 
 
-def _check_shapes(coords: np.ndarray, labels: np.ndarray, shape_ids: Sequence[str],
-                  categories: Sequence[str], point_axes: int) -> None:
+def _check_shapes(
+    coords: np.ndarray,
+    labels: np.ndarray,
+    shape_ids: Sequence[str],
+    categories: Sequence[str],
+    point_axes: int,
+) -> None:
     lead = coords.shape[:point_axes]
     if coords.ndim != point_axes + 2 or coords.shape[-1] != 3:
         raise ValueError(f"coords must have {point_axes + 2} axes ending in 3, got {coords.shape}")
     if labels.shape != coords.shape[:-1] + (NUM_AFFORDANCES,):
-        raise ValueError(f"labels must be {coords.shape[:-1] + (NUM_AFFORDANCES,)}, "
-                         f"got {labels.shape}")
+        raise ValueError(
+            f"labels must be {coords.shape[:-1] + (NUM_AFFORDANCES,)}, got {labels.shape}"
+        )
     if len(shape_ids) != lead[0] or len(categories) != lead[0]:
-        raise ValueError(f"need {lead[0]} shape ids and categories, got {len(shape_ids)} and "
-                         f"{len(categories)}")
+        raise ValueError(
+            f"need {lead[0]} shape ids and categories, got {len(shape_ids)} and {len(categories)}"
+        )

@@ -60,8 +60,9 @@ def farthest_point_indices(points: np.ndarray, num_samples: int, start: int = 0)
     return picked
 
 
-def resample_indices(num_available: int, num_points: int, points: np.ndarray | None,
-                     rng: np.random.Generator) -> np.ndarray:
+def resample_indices(
+    num_available: int, num_points: int, points: np.ndarray | None, rng: np.random.Generator
+) -> np.ndarray:
     """Indices that resample `num_available` points to exactly `num_points`.
 
     More points than needed: farthest point sampling on `points` (from index 0). Fewer: every
@@ -83,8 +84,9 @@ def resample_indices(num_available: int, num_points: int, points: np.ndarray | N
     return np.concatenate([base, extra])
 
 
-def statistical_inliers(points: np.ndarray, nb_neighbors: int = 20,
-                        std_ratio: float = 2.0) -> np.ndarray:
+def statistical_inliers(
+    points: np.ndarray, nb_neighbors: int = 20, std_ratio: float = 2.0
+) -> np.ndarray:
     """Statistical outlier test, as open3d's `remove_statistical_outlier`.
 
     A point is an outlier when its mean distance to its `nb_neighbors` nearest neighbours exceeds
@@ -154,18 +156,25 @@ class Preprocessed:
         values = np.asarray(values)
         n = int(self.points.shape[0])
         if values.ndim == 0 or values.shape[0] != n:
-            raise ValueError(f"values must have {n} rows (one per input point), "
-                             f"got shape {values.shape}")
+            raise ValueError(
+                f"values must have {n} rows (one per input point), got shape {values.shape}"
+            )
         dtype = np.result_type(values.dtype, fill)  # a Python fill is a weak scalar (NEP 50)
         out = np.full((self.num_original,) + values.shape[1:], fill, dtype=dtype)
         out[self.finite] = values[self.nearest_sample[self.finite]]
         return out
 
 
-def preprocess(points: Any, num_points: int, remove_outliers: bool = False,
-               min_points: int = 16, seed: int = 0,
-               path: str | os.PathLike[str] | None = None, nb_neighbors: int = 20,
-               std_ratio: float = 2.0) -> Preprocessed:
+def preprocess(
+    points: Any,
+    num_points: int,
+    remove_outliers: bool = False,
+    min_points: int = 16,
+    seed: int = 0,
+    path: str | os.PathLike[str] | None = None,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+) -> Preprocessed:
     """Prepare one cloud for the model (see the module docstring for the steps).
 
     Args:
@@ -191,16 +200,20 @@ def preprocess(points: Any, num_points: int, remove_outliers: bool = False,
     finite = np.isfinite(arr).all(axis=1)
     n_finite = int(finite.sum())
     if n_finite < min_points:
-        raise DataError(f"{where}only {n_finite} of {m} points have finite coordinates; "
-                        f"at least {min_points} are needed")
+        raise DataError(
+            f"{where}only {n_finite} of {m} points have finite coordinates; "
+            f"at least {min_points} are needed"
+        )
     kept = finite.copy()
     if remove_outliers:
         idx = np.flatnonzero(finite)
         inlier = statistical_inliers(arr[idx], nb_neighbors=nb_neighbors, std_ratio=std_ratio)
         kept[idx[~inlier]] = False
         if int(kept.sum()) < min_points:
-            raise DataError(f"{where}only {int(kept.sum())} of {m} points remain after outlier "
-                            f"removal; at least {min_points} are needed")
+            raise DataError(
+                f"{where}only {int(kept.sum())} of {m} points remain after outlier "
+                f"removal; at least {min_points} are needed"
+            )
     source = np.flatnonzero(kept)
     rng = np.random.default_rng(seed)
     local = resample_indices(source.size, num_points, arr[source], rng)
@@ -217,7 +230,12 @@ def preprocess(points: Any, num_points: int, remove_outliers: bool = False,
     # A sampled point maps to its own input row even when another point shares its coordinates.
     _, first = np.unique(indices, return_index=True)
     nearest[indices[first]] = first
-    return Preprocessed(points=normalised.astype(np.float32), indices=indices,
-                        centroid=centroid, scale=float(scale), finite=finite, kept=kept,
-                        nearest_sample=nearest)
-
+    return Preprocessed(
+        points=normalised.astype(np.float32),
+        indices=indices,
+        centroid=centroid,
+        scale=float(scale),
+        finite=finite,
+        kept=kept,
+        nearest_sample=nearest,
+    )

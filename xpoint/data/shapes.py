@@ -91,8 +91,9 @@ def split_h5_index(path: str | os.PathLike[str]) -> tuple[Path, int | None]:
     return Path(text), None
 
 
-def load_shape(path: str | os.PathLike[str], index: int | None = None,
-               mesh_samples: int = 10000, seed: int = 0) -> LoadedShape:
+def load_shape(
+    path: str | os.PathLike[str], index: int | None = None, mesh_samples: int = 10000, seed: int = 0
+) -> LoadedShape:
     """Load one shape (see the module docstring for the formats).
 
     Args:
@@ -117,8 +118,10 @@ def load_shape(path: str | os.PathLike[str], index: int | None = None,
         raise DataError(f"{path}: no such file")
     ext = path.suffix.lower()
     if ext not in SUPPORTED_EXTENSIONS:
-        raise DataError(f"{path}: unsupported extension {ext or '(none)'!r}; supported: "
-                        f"{' '.join(SUPPORTED_EXTENSIONS)}")
+        raise DataError(
+            f"{path}: unsupported extension {ext or '(none)'!r}; supported: "
+            f"{' '.join(SUPPORTED_EXTENSIONS)}"
+        )
     if index is not None and ext not in (".h5", ".hdf5"):
         raise DataError(f"{path}: an index only selects a shape of an .h5 file")
     if mesh_samples < 1:
@@ -142,6 +145,7 @@ def load_shape(path: str | os.PathLike[str], index: int | None = None,
 
 # --- arrays -------------------------------------------------------------------------------------
 
+
 def _xyz(arr: np.ndarray, path: Path, what: str = "array") -> np.ndarray:
     """The first three columns of an (M, >=3) real array, as float64 (float32 kept)."""
     if arr.dtype == object:
@@ -149,8 +153,9 @@ def _xyz(arr: np.ndarray, path: Path, what: str = "array") -> np.ndarray:
     if arr.dtype.kind not in "fiu":
         raise DataError(f"{path}: {what} has dtype {arr.dtype}; expected real numbers")
     if arr.ndim != 2 or arr.shape[1] < 3:
-        raise DataError(f"{path}: {what} has shape {arr.shape}; expected (M, 3) or (M, >=3) "
-                        f"with xyz first")
+        raise DataError(
+            f"{path}: {what} has shape {arr.shape}; expected (M, 3) or (M, >=3) with xyz first"
+        )
     dtype = np.float32 if arr.dtype == np.float32 else np.float64
     return np.ascontiguousarray(arr[:, :3], dtype=dtype)
 
@@ -165,16 +170,19 @@ def _np_load(path: Path) -> Any:
     elif head[:4] == b"PK\x03\x04":
         kind = ".npz archive"
     elif head[:1] == b"\x80":
-        raise DataError(f"{path}: holds a Python pickle, which is never loaded; save a numeric "
-                        f"array with np.save / np.savez")
+        raise DataError(
+            f"{path}: holds a Python pickle, which is never loaded; save a numeric "
+            f"array with np.save / np.savez"
+        )
     else:
         raise DataError(f"{path}: not a valid {path.suffix} file (no NumPy or zip magic bytes)")
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
         if "pickle" in str(exc).lower():
-            raise DataError(f"{path}: holds pickled (object) data, which is never loaded; save "
-                            f"a numeric array") from None
+            raise DataError(
+                f"{path}: holds pickled (object) data, which is never loaded; save a numeric array"
+            ) from None
         raise DataError(f"{path}: not a valid {kind} ({exc})") from None
     except (OSError, EOFError) as exc:
         raise DataError(f"{path}: not a valid {kind} ({exc})") from None
@@ -197,20 +205,21 @@ def _load_npz(path: Path) -> LoadedShape:
         key = next((k for k in _NPZ_KEYS if k in keys), None)
         if key is None:
             if len(keys) != 1:
-                raise DataError(f"{path}: no array named {', '.join(_NPZ_KEYS)} among "
-                                f"{keys or 'no arrays'}")
+                raise DataError(
+                    f"{path}: no array named {', '.join(_NPZ_KEYS)} among {keys or 'no arrays'}"
+                )
             key = keys[0]
         try:
             arrays = {k: archive[k] for k in (key, "labels", "part_id") if k in keys}
         except ValueError:
-            raise DataError(f"{path}: holds pickled (object) data, which is never "
-                            f"loaded") from None
+            raise DataError(f"{path}: holds pickled (object) data, which is never loaded") from None
     points = _xyz(arrays[key], path, f"array {key!r}")
     m = points.shape[0]
     labels = arrays.get("labels") if key != "labels" else None
     if labels is not None and (labels.shape != (m, NUM_AFFORDANCES) or labels.dtype.kind != "f"):
-        raise DataError(f"{path}: 'labels' has shape {labels.shape}, expected "
-                        f"({m}, {NUM_AFFORDANCES}) floats")
+        raise DataError(
+            f"{path}: 'labels' has shape {labels.shape}, expected ({m}, {NUM_AFFORDANCES}) floats"
+        )
     part_id = arrays.get("part_id") if key != "part_id" else None
     if part_id is not None:
         if part_id.shape != (m,) or part_id.dtype.kind not in "iu":
@@ -252,6 +261,7 @@ def _load_text(path: Path) -> np.ndarray:
 
 # --- open3d / trimesh ---------------------------------------------------------------------------
 
+
 def _ply_has_faces(path: Path) -> bool:
     """Read the PLY header: does it declare a non-empty `face` element?"""
     with open(path, "rb") as f:
@@ -284,8 +294,7 @@ def _load_open3d_cloud(path: Path) -> LoadedShape:
         o3d.utility.set_verbosity_level(level)
     points = np.asarray(cloud.points, dtype=np.float64)
     if points.shape[0] == 0:
-        raise DataError(f"{path}: open3d read no points (empty or not a valid "
-                        f"{path.suffix} file)")
+        raise DataError(f"{path}: open3d read no points (empty or not a valid {path.suffix} file)")
     return LoadedShape(points.reshape(-1, 3), path, path.suffix[1:].lower())
 
 
@@ -308,10 +317,14 @@ def _load_mesh(path: Path, mesh_samples: int, seed: int) -> LoadedShape:
     if not np.isfinite(area) or area <= 0:
         raise DataError(f"{path}: mesh has zero surface area")
     points, face_index = trimesh.sample.sample_surface(loaded, mesh_samples, seed=seed)
-    return LoadedShape(np.asarray(points, dtype=np.float64), path, path.suffix[1:].lower(),
-                       vertices=np.asarray(loaded.vertices, dtype=np.float64),
-                       faces=np.asarray(loaded.faces, dtype=np.int64),
-                       face_index=np.asarray(face_index, dtype=np.int64))
+    return LoadedShape(
+        np.asarray(points, dtype=np.float64),
+        path,
+        path.suffix[1:].lower(),
+        vertices=np.asarray(loaded.vertices, dtype=np.float64),
+        faces=np.asarray(loaded.faces, dtype=np.int64),
+        face_index=np.asarray(face_index, dtype=np.int64),
+    )
 
 
 def _load_h5(path: Path, index: int) -> LoadedShape:
@@ -327,5 +340,6 @@ def _load_h5(path: Path, index: int) -> LoadedShape:
         part_id = np.asarray(f["part_id"][index], dtype=np.int64) if "part_id" in f else None
         shape_id = str(f["shape_id"].asstr()[index])
         category = str(f["category"].asstr()[index])
-    return LoadedShape(points, path, "h5", labels=labels, part_id=part_id, category=category,
-                       shape_id=shape_id)
+    return LoadedShape(
+        points, path, "h5", labels=labels, part_id=part_id, category=category, shape_id=shape_id
+    )

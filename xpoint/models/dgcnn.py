@@ -121,8 +121,9 @@ class DGCNN(nn.Module):
         knn_block_size: query rows per kNN block (None: automatic, about 4M distances).
     """
 
-    def __init__(self, out_dim: int = 128, k: int = 20, width: float = 1.0,
-                 knn_block_size: int | None = None) -> None:
+    def __init__(
+        self, out_dim: int = 128, k: int = 20, width: float = 1.0, knn_block_size: int | None = None
+    ) -> None:
         super().__init__()
         if k < 1:
             raise ValueError(f"k must be positive, got {k}")
@@ -151,8 +152,10 @@ class DGCNN(nn.Module):
         if xyz.dim() != 3 or xyz.shape[-1] != 3:
             raise ValueError(f"xyz: expected shape (B, N, 3), got {tuple(xyz.shape)}")
         if self.training and xyz.shape[0] < 2:
-            raise ValueError("DGCNN's transform net normalises over the batch: training needs "
-                             f"at least 2 shapes per batch, got {xyz.shape[0]}")
+            raise ValueError(
+                "DGCNN's transform net normalises over the batch: training needs "
+                f"at least 2 shapes per batch, got {xyz.shape[0]}"
+            )
         transform = self.transform_net(xyz, self._knn(xyz))
         x0 = torch.bmm(xyz, transform)  # (B, N, 3)
         x1 = self.edge1(x0, self._knn(x0))

@@ -35,8 +35,10 @@ class PrototypeHead(nn.Module):
         super().__init__()
         prototype_class = torch.as_tensor(prototype_class, dtype=torch.long)
         if prototype_class.shape != (num_prototypes,):
-            raise ValueError(f"PrototypeHead: prototype_class has shape "
-                             f"{tuple(prototype_class.shape)}, expected ({num_prototypes},)")
+            raise ValueError(
+                f"PrototypeHead: prototype_class has shape "
+                f"{tuple(prototype_class.shape)}, expected ({num_prototypes},)"
+            )
         if bool((prototype_class >= num_classes).any()):
             raise ValueError(f"PrototypeHead: prototype_class has entries >= C={num_classes}")
         self.num_prototypes = int(num_prototypes)
@@ -55,7 +57,8 @@ class PrototypeHead(nn.Module):
         if bool(shared.any()):
             bound = 1.0 / math.sqrt(self.num_prototypes)
             self.weight[:, shared] = torch.empty(self.num_classes, int(shared.sum())).uniform_(
-                -bound, bound)
+                -bound, bound
+            )
         self.bias.zero_()
 
     def forward(self, activations: Tensor) -> Tensor:
@@ -68,8 +71,10 @@ class PrototypeHead(nn.Module):
             logits (B, N, C) = activations @ weight.T + bias.
         """
         if activations.shape[-1] != self.num_prototypes:
-            raise ValueError(f"PrototypeHead: activations have shape {tuple(activations.shape)}, "
-                             f"expected (..., {self.num_prototypes})")
+            raise ValueError(
+                f"PrototypeHead: activations have shape {tuple(activations.shape)}, "
+                f"expected (..., {self.num_prototypes})"
+            )
         return activations @ self.weight.T + self.bias
 
     def contributions(self, activations: Tensor) -> Tensor:
@@ -123,8 +128,10 @@ class PlainHead(nn.Module):
             logits (B, N, C).
         """
         if features.shape[-1] != self.dim:
-            raise ValueError(f"PlainHead: features have shape {tuple(features.shape)}, "
-                             f"expected (..., {self.dim})")
+            raise ValueError(
+                f"PlainHead: features have shape {tuple(features.shape)}, "
+                f"expected (..., {self.dim})"
+            )
         lead = features.shape[:-1]
         h = self.hidden_layer(features.reshape(-1, self.dim))
         h = self.norm(h).reshape(*lead, self.num_classes, self.hidden)

@@ -64,6 +64,7 @@ __all__ = [
     "scale_channels",
 ]
 
+
 def scale_channels(channels: int, width: float) -> int:
     """A hidden channel count scaled by `width`: unchanged at 1.0, else a multiple of 8 (>= 8)."""
     if width <= 0:
@@ -193,8 +194,9 @@ def max_pool(x: Tensor, dim: int) -> Tensor:
     if x.dim() == 3 and dim == 1:
         return max_pool(x.unsqueeze(1), 2).squeeze(1)
     if x.dim() != 4 or dim != 2:
-        raise ValueError(f"max_pool: expected (B, S, K, C) with dim 2, got {tuple(x.shape)} "
-                         f"and dim {dim}")
+        raise ValueError(
+            f"max_pool: expected (B, S, K, C) with dim 2, got {tuple(x.shape)} and dim {dim}"
+        )
     if x.shape[2] == 1:
         return x.squeeze(2)
     x = x.contiguous()
@@ -237,9 +239,15 @@ class SetAbstraction(nn.Module):
         reference_points: the points this level receives in the benchmark's setting.
     """
 
-    def __init__(self, npoint: int, radii: Sequence[float], nsamples: Sequence[int],
-                 in_channels: int, mlps: Sequence[Sequence[int]],
-                 reference_points: int = 2048) -> None:
+    def __init__(
+        self,
+        npoint: int,
+        radii: Sequence[float],
+        nsamples: Sequence[int],
+        in_channels: int,
+        mlps: Sequence[Sequence[int]],
+        reference_points: int = 2048,
+    ) -> None:
         super().__init__()
         if not len(radii) == len(nsamples) == len(mlps):
             raise ValueError("need one nsample and one MLP per radius")
@@ -258,8 +266,9 @@ class SetAbstraction(nn.Module):
         """How many centres for `n` input points."""
         return max(1, min(n, math.ceil(self.npoint * n / self.reference_points)))
 
-    def forward(self, xyz: Tensor, feats: Tensor,
-                fps_ordered: bool = False) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, xyz: Tensor, feats: Tensor, fps_ordered: bool = False
+    ) -> tuple[Tensor, Tensor]:
         """Centres (B, S, 3) and their features (B, S, C_out).
 
         Args:
@@ -285,7 +294,7 @@ class SetAbstraction(nn.Module):
             first = branch[0]
             weight, bias = first.affine()
             per_point = F.linear(source, weight, bias)  # W [f_j, p_j] (+ b)
-            per_centre = F.linear(new_xyz, -weight[:, self.in_channels:])  # -W_xyz c
+            per_centre = F.linear(new_xyz, -weight[:, self.in_channels :])  # -W_xyz c
             pre = gather(per_point, idx).add_(per_centre.unsqueeze(2))  # (B, S, K, C1)
             if len(branch) == 1:
                 pooled.append(pool_then_activate(first, first.finish(pre, False), 2))
@@ -329,8 +338,9 @@ class FeaturePropagation(nn.Module):
         self.layers = _mlp(skip_channels + coarse_channels, mlp)
         self.out_channels = mlp[-1]
 
-    def forward(self, xyz: Tensor, coarse_xyz: Tensor | None, skip: Tensor,
-                coarse: Tensor) -> Tensor:
+    def forward(
+        self, xyz: Tensor, coarse_xyz: Tensor | None, skip: Tensor, coarse: Tensor
+    ) -> Tensor:
         """Fine features (B, N, C_out).
 
         Args:
@@ -353,7 +363,7 @@ class FeaturePropagation(nn.Module):
             w = (w / w.sum(-1, keepdim=True)).to(projected.dtype)
             rows = gather(projected, idx)  # (B, N, 3, C1)
             for j in range(idx.shape[-1]):
-                pre = pre.addcmul_(rows[:, :, j], w[:, :, j:j + 1])
+                pre = pre.addcmul_(rows[:, :, j], w[:, :, j : j + 1])
         h = first.finish(pre)
         for layer in self.layers[1:]:
             h = layer(h)
@@ -387,22 +397,31 @@ class PointNet2(nn.Module):
             return [scale_channels(ch, width) for ch in channels]
 
         if variant == "msg":
-            self.sa1 = SetAbstraction(512, [0.1, 0.2, 0.4], [32, 64, 128], 3,
-                                      [c([32, 32, 64]), c([64, 64, 128]), c([64, 96, 128])])
-            self.sa2 = SetAbstraction(128, [0.4, 0.8], [64, 128], self.sa1.out_channels,
-                                      [c([128, 128, 256]), c([128, 196, 256])],
-                                      reference_points=512)
+            self.sa1 = SetAbstraction(
+                512,
+                [0.1, 0.2, 0.4],
+                [32, 64, 128],
+                3,
+                [c([32, 32, 64]), c([64, 64, 128]), c([64, 96, 128])],
+            )
+            self.sa2 = SetAbstraction(
+                128,
+                [0.4, 0.8],
+                [64, 128],
+                self.sa1.out_channels,
+                [c([128, 128, 256]), c([128, 196, 256])],
+                reference_points=512,
+            )
             fp1 = c([128]) + [self.out_dim]
         else:
             self.sa1 = SetAbstraction(512, [0.2], [32], 3, [c([64, 64, 128])])
-            self.sa2 = SetAbstraction(128, [0.4], [64], self.sa1.out_channels,
-                                      [c([128, 128, 256])], reference_points=512)
+            self.sa2 = SetAbstraction(
+                128, [0.4], [64], self.sa1.out_channels, [c([128, 128, 256])], reference_points=512
+            )
             fp1 = c([128, 128]) + [self.out_dim]
         self.sa3 = GlobalAbstraction(self.sa2.out_channels, c([256, 512, 1024]))
-        self.fp3 = FeaturePropagation(self.sa2.out_channels, self.sa3.out_channels,
-                                      c([256, 256]))
-        self.fp2 = FeaturePropagation(self.sa1.out_channels, self.fp3.out_channels,
-                                      c([256, 128]))
+        self.fp3 = FeaturePropagation(self.sa2.out_channels, self.sa3.out_channels, c([256, 256]))
+        self.fp2 = FeaturePropagation(self.sa1.out_channels, self.fp3.out_channels, c([256, 128]))
         self.fp1 = FeaturePropagation(6, self.fp2.out_channels, fp1)
 
     def forward(self, xyz: Tensor) -> Tensor:

@@ -52,8 +52,9 @@ def log_normal_cdf_difference(upper: Tensor, lower: Tensor) -> Tensor:
     return log_v + _log1mexp(torch.clamp(log_u - log_v, max=-tiny))
 
 
-def truncated_normal_log_normaliser(mu: Tensor, sigma: Tensor, low: float = -1.0,
-                                    high: float = 1.0) -> Tensor:
+def truncated_normal_log_normaliser(
+    mu: Tensor, sigma: Tensor, low: float = -1.0, high: float = 1.0
+) -> Tensor:
     """log Z(mu, sigma) = log(Phi((high - mu)/sigma) - Phi((low - mu)/sigma)), stably.
 
     Args:
@@ -62,8 +63,9 @@ def truncated_normal_log_normaliser(mu: Tensor, sigma: Tensor, low: float = -1.0
     return log_normal_cdf_difference((high - mu) / sigma, (low - mu) / sigma)
 
 
-def truncated_normal_log_pdf(s: Tensor, mu: Tensor, sigma: Tensor, low: float = -1.0,
-                             high: float = 1.0) -> Tensor:
+def truncated_normal_log_pdf(
+    s: Tensor, mu: Tensor, sigma: Tensor, low: float = -1.0, high: float = 1.0
+) -> Tensor:
     """Log density of N(mu, sigma^2) truncated to [low, high], evaluated at s.
 
     log p = -(s - mu)^2 / (2 sigma^2) - log sigma - 1/2 log(2 pi) - log Z(mu, sigma), with
@@ -79,8 +81,12 @@ def truncated_normal_log_pdf(s: Tensor, mu: Tensor, sigma: Tensor, low: float = 
         The log density, the broadcast shape of the inputs.
     """
     z = (s - mu) / sigma
-    log_p = -0.5 * z * z - torch.log(sigma) - _HALF_LOG_2PI \
+    log_p = (
+        -0.5 * z * z
+        - torch.log(sigma)
+        - _HALF_LOG_2PI
         - truncated_normal_log_normaliser(mu, sigma, low, high)
+    )
     inside = (s >= low) & (s <= high)
     return torch.where(inside, log_p, torch.full_like(log_p, -math.inf))
 
@@ -96,7 +102,7 @@ def untruncated_log_kernel(s: Tensor, mu: Tensor, sigma: Tensor) -> Tensor:
     Args:
         s, mu, sigma: broadcastable tensors, sigma > 0.
     """
-    return -(s - mu) ** 2 / (2.0 * sigma * sigma + 1e-6) - torch.log(2.0 * math.pi * sigma)
+    return -((s - mu) ** 2) / (2.0 * sigma * sigma + 1e-6) - torch.log(2.0 * math.pi * sigma)
 
 
 def _softplus_inverse(y: Tensor) -> Tensor:
@@ -125,16 +131,25 @@ class HyperPGPrototypes(nn.Module):
 
     prototype_class: Tensor
 
-    def __init__(self, num_prototypes: int, dim: int, prototype_class: Tensor,
-                 sigma_min: float = 0.05, truncated: bool = True) -> None:
+    def __init__(
+        self,
+        num_prototypes: int,
+        dim: int,
+        prototype_class: Tensor,
+        sigma_min: float = 0.05,
+        truncated: bool = True,
+    ) -> None:
         super().__init__()
         prototype_class = torch.as_tensor(prototype_class, dtype=torch.long)
         if num_prototypes < 1 or dim < 1:
-            raise ValueError(f"HyperPGPrototypes: need P >= 1 and D >= 1, got P={num_prototypes}, "
-                             f"D={dim}")
+            raise ValueError(
+                f"HyperPGPrototypes: need P >= 1 and D >= 1, got P={num_prototypes}, D={dim}"
+            )
         if prototype_class.shape != (num_prototypes,):
-            raise ValueError(f"HyperPGPrototypes: prototype_class has shape "
-                             f"{tuple(prototype_class.shape)}, expected ({num_prototypes},)")
+            raise ValueError(
+                f"HyperPGPrototypes: prototype_class has shape "
+                f"{tuple(prototype_class.shape)}, expected ({num_prototypes},)"
+            )
         if bool((prototype_class < -1).any()):
             raise ValueError("HyperPGPrototypes: prototype_class entries must be >= -1")
         if not sigma_min > 0:
@@ -191,8 +206,10 @@ class HyperPGPrototypes(nn.Module):
             (B, N, P), clamped into [-1, 1] (the density's support).
         """
         if z.ndim < 1 or z.shape[-1] != self.dim:
-            raise ValueError(f"HyperPGPrototypes: features have shape {tuple(z.shape)}, expected "
-                             f"(..., {self.dim})")
+            raise ValueError(
+                f"HyperPGPrototypes: features have shape {tuple(z.shape)}, expected "
+                f"(..., {self.dim})"
+            )
         return (F.normalize(z, dim=-1) @ self.anchors.T).clamp(-1.0, 1.0)
 
     def log_density(self, cosine: Tensor) -> Tensor:
@@ -241,11 +258,13 @@ class HyperPGPrototypes(nn.Module):
     def set_anchor(self, j: int, vector: Tensor) -> None:
         """Set prototype j's anchor direction to `vector` (D,) (stored normalised)."""
         self._check_index(j)
-        vector = torch.as_tensor(vector, dtype=self.anchor_param.dtype,
-                                 device=self.anchor_param.device).reshape(-1)
+        vector = torch.as_tensor(
+            vector, dtype=self.anchor_param.dtype, device=self.anchor_param.device
+        ).reshape(-1)
         if vector.numel() != self.dim:
-            raise ValueError(f"set_anchor: vector has {vector.numel()} entries, "
-                             f"expected {self.dim}")
+            raise ValueError(
+                f"set_anchor: vector has {vector.numel()} entries, expected {self.dim}"
+            )
         norm = vector.norm()
         if not torch.isfinite(norm) or norm <= 0:
             raise ValueError("set_anchor: the anchor vector must be finite and non-zero")
@@ -273,5 +292,7 @@ class HyperPGPrototypes(nn.Module):
 
     def extra_repr(self) -> str:
         shared = int((self.prototype_class < 0).sum())
-        return (f"P={self.num_prototypes}, D={self.dim}, sigma_min={self.sigma_min}, "
-                f"truncated={self.truncated}, shared={shared}")
+        return (
+            f"P={self.num_prototypes}, D={self.dim}, sigma_min={self.sigma_min}, "
+            f"truncated={self.truncated}, shared={shared}"
+        )

@@ -39,10 +39,14 @@ def register_backbone(name: str) -> Callable[[F], F]:
         existing = BACKBONES.get(name)
         if existing is not None and existing is not factory:
             same_origin = (getattr(existing, "__module__", None), existing.__qualname__) == (
-                getattr(factory, "__module__", None), factory.__qualname__)
+                getattr(factory, "__module__", None),
+                factory.__qualname__,
+            )
             if not same_origin:  # a module re-imported under its own name may re-register
-                raise ValueError(f"backbone {name!r} is already registered by "
-                                 f"{existing.__module__}.{existing.__qualname__}")
+                raise ValueError(
+                    f"backbone {name!r} is already registered by "
+                    f"{existing.__module__}.{existing.__qualname__}"
+                )
         BACKBONES[name] = factory
         return factory
 
@@ -76,6 +80,7 @@ def create_backbone(cfg: ModelConfig) -> nn.Module:
     _load_backbone_modules()
     factory = BACKBONES.get(cfg.backbone)
     if factory is None:
-        raise UsageError(f"unknown backbone {cfg.backbone!r}; choose one of "
-                         f"{', '.join(sorted(BACKBONES))}")
+        raise UsageError(
+            f"unknown backbone {cfg.backbone!r}; choose one of {', '.join(sorted(BACKBONES))}"
+        )
     return factory(cfg)

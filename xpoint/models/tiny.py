@@ -25,8 +25,9 @@ class TinyBackbone(nn.Module):
     def __init__(self, out_dim: int = 32, hidden: int = 32) -> None:
         super().__init__()
         self.out_dim = int(out_dim)
-        self.local = nn.Sequential(nn.Linear(3, hidden), nn.ReLU(), nn.Linear(hidden, hidden),
-                                   nn.ReLU())
+        self.local = nn.Sequential(
+            nn.Linear(3, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()
+        )
         self.context = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU())
         self.out = nn.Linear(2 * hidden, out_dim)
 

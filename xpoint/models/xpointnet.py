@@ -84,8 +84,9 @@ class XPointNet(nn.Module):
         self.head: PrototypeHead | PlainHead
         if cfg.prototypes:
             owners = prototype_classes(cfg)
-            self.prototypes = HyperPGPrototypes(len(owners), dim, owners, sigma_min=cfg.sigma_min,
-                                                truncated=cfg.truncated)
+            self.prototypes = HyperPGPrototypes(
+                len(owners), dim, owners, sigma_min=cfg.sigma_min, truncated=cfg.truncated
+            )
             self.head = PrototypeHead(len(owners), self.num_classes, owners)
         else:
             self.prototypes = None

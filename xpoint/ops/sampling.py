@@ -56,8 +56,9 @@ def _check_points(name: str, x: Tensor, dims: int | None = 3) -> None:
 
 def _check_same_batch(a_name: str, a: Tensor, b_name: str, b: Tensor) -> None:
     if a.shape[0] != b.shape[0]:
-        raise ValueError(f"{a_name} {tuple(a.shape)} and {b_name} {tuple(b.shape)} "
-                         "have different batch sizes")
+        raise ValueError(
+            f"{a_name} {tuple(a.shape)} and {b_name} {tuple(b.shape)} have different batch sizes"
+        )
     if a.device != b.device:
         raise ValueError(f"{a_name} is on {a.device} but {b_name} is on {b.device}")
 
@@ -118,8 +119,9 @@ def farthest_point_sample(xyz: Tensor, npoint: int) -> Tensor:
     if xyz.device.type == "cpu":
         per_chunk = max(1, (_GRAIN_SIZE - 1) // (dims * n))
         if batch > per_chunk:
-            return torch.cat([_farthest_point_sample(chunk, npoint)
-                              for chunk in xyz.split(per_chunk)])
+            return torch.cat(
+                [_farthest_point_sample(chunk, npoint) for chunk in xyz.split(per_chunk)]
+            )
     return _farthest_point_sample(xyz, npoint)
 
 
@@ -166,8 +168,14 @@ def _first_in_radius(mask: Tensor, nsample: int) -> Tensor:
     return torch.where(slots < found, idx, first)
 
 
-def multi_ball_query(radii: Sequence[float], nsamples: Sequence[int], xyz: Tensor,
-                     new_xyz: Tensor, *, block_size: int | None = None) -> list[Tensor]:
+def multi_ball_query(
+    radii: Sequence[float],
+    nsamples: Sequence[int],
+    xyz: Tensor,
+    new_xyz: Tensor,
+    *,
+    block_size: int | None = None,
+) -> list[Tensor]:
     """`ball_query` for several (radius, nsample) pairs sharing one distance matrix.
 
     Args:
@@ -184,8 +192,9 @@ def multi_ball_query(radii: Sequence[float], nsamples: Sequence[int], xyz: Tenso
     _check_points("new_xyz", new_xyz)
     _check_same_batch("xyz", xyz, "new_xyz", new_xyz)
     if len(radii) != len(nsamples) or not radii:
-        raise ValueError(f"need one nsample per radius, got radii {list(radii)} "
-                         f"and nsamples {list(nsamples)}")
+        raise ValueError(
+            f"need one nsample per radius, got radii {list(radii)} and nsamples {list(nsamples)}"
+        )
     if any(k < 1 for k in nsamples):
         raise ValueError(f"nsample must be positive, got {list(nsamples)}")
     batch, n, _ = xyz.shape
@@ -194,7 +203,7 @@ def multi_ball_query(radii: Sequence[float], nsamples: Sequence[int], xyz: Tenso
     step = _block_rows(block_size, batch, n, s)
     outs: list[list[Tensor]] = [[] for _ in radii]
     for start in range(0, s, step):
-        d2 = square_distance(new_xyz[:, start:start + step], xyz)  # (B, s', N)
+        d2 = square_distance(new_xyz[:, start : start + step], xyz)  # (B, s', N)
         rows = d2.shape[0] * d2.shape[1]
         for scale, (radius, k) in enumerate(zip(radii, nsamples)):
             mask = (d2 < float(radius) ** 2).view(rows, n)
@@ -202,8 +211,9 @@ def multi_ball_query(radii: Sequence[float], nsamples: Sequence[int], xyz: Tenso
     return [torch.cat(parts, dim=1) if len(parts) > 1 else parts[0] for parts in outs]
 
 
-def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor, *,
-               block_size: int | None = None) -> Tensor:
+def ball_query(
+    radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor, *, block_size: int | None = None
+) -> Tensor:
     """The first `nsample` points within `radius` of each centre, in index order.
 
     Strictly ``d² < radius²``; a ball with fewer points is padded with the first one found; a
@@ -224,8 +234,7 @@ def ball_query(radius: float, nsample: int, xyz: Tensor, new_xyz: Tensor, *,
 
 
 @torch.no_grad()
-def knn(x: Tensor, k: int, query: Tensor | None = None, *,
-        block_size: int | None = None) -> Tensor:
+def knn(x: Tensor, k: int, query: Tensor | None = None, *, block_size: int | None = None) -> Tensor:
     """The `k` nearest points of `x` to each query point, nearest first.
 
     With ``query=None`` the queries are `x` itself, so each point's own index is among its
@@ -256,7 +265,7 @@ def knn(x: Tensor, k: int, query: Tensor | None = None, *,
     queries = torch.cat([-query, torch.ones_like(query[..., :1])], dim=-1)
     parts = []
     for start in range(0, m, step):
-        d = torch.bmm(queries[:, start:start + step], keys)
+        d = torch.bmm(queries[:, start : start + step], keys)
         parts.append(_smallest_k(d.view(-1, n), k).view(batch, -1, k))
     return torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
 
@@ -309,8 +318,9 @@ def gather(points: Tensor, idx: Tensor) -> Tensor:
     if points.dim() != 3:
         raise ValueError(f"points: expected shape (B, N, C), got {tuple(points.shape)}")
     if idx.dim() < 1 or idx.shape[0] != points.shape[0]:
-        raise ValueError(f"idx {tuple(idx.shape)} must start with the batch size of "
-                         f"points {tuple(points.shape)}")
+        raise ValueError(
+            f"idx {tuple(idx.shape)} must start with the batch size of points {tuple(points.shape)}"
+        )
     batch, n, c = points.shape
     if batch == 1:
         flat_idx = idx.reshape(-1)
@@ -323,8 +333,9 @@ def gather(points: Tensor, idx: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def three_nn(xyz: Tensor, known_xyz: Tensor, *,
-             block_size: int | None = None) -> tuple[Tensor, Tensor]:
+def three_nn(
+    xyz: Tensor, known_xyz: Tensor, *, block_size: int | None = None
+) -> tuple[Tensor, Tensor]:
     """The 3 nearest known points of each point (fewer when there are fewer known points).
 
     Args:
@@ -344,7 +355,7 @@ def three_nn(xyz: Tensor, known_xyz: Tensor, *,
     step = _block_rows(block_size, batch, s, n)
     d_parts, i_parts = [], []
     for start in range(0, n, step):
-        d = square_distance(xyz[:, start:start + step].detach(), known_xyz.detach())
+        d = square_distance(xyz[:, start : start + step].detach(), known_xyz.detach())
         top = d.topk(k, dim=-1, largest=False, sorted=True)
         d_parts.append(top.values.clamp_min_(0.0))
         i_parts.append(top.indices)
@@ -353,8 +364,9 @@ def three_nn(xyz: Tensor, known_xyz: Tensor, *,
     return torch.cat(d_parts, dim=1), torch.cat(i_parts, dim=1)
 
 
-def three_nn_interpolate(xyz: Tensor, known_xyz: Tensor, known_feats: Tensor, *,
-                         block_size: int | None = None) -> Tensor:
+def three_nn_interpolate(
+    xyz: Tensor, known_xyz: Tensor, known_feats: Tensor, *, block_size: int | None = None
+) -> Tensor:
     """Inverse squared-distance interpolation from the 3 nearest known points.
 
     Weights ``1 / (d² + 1e-8)`` normalised to sum to 1 (PointNet++'s feature propagation);
@@ -370,8 +382,10 @@ def three_nn_interpolate(xyz: Tensor, known_xyz: Tensor, known_feats: Tensor, *,
     """
     _check_points("known_feats", known_feats, dims=None)
     if known_feats.shape[:2] != known_xyz.shape[:2]:
-        raise ValueError(f"known_feats {tuple(known_feats.shape)} does not match "
-                         f"known_xyz {tuple(known_xyz.shape)}")
+        raise ValueError(
+            f"known_feats {tuple(known_feats.shape)} does not match "
+            f"known_xyz {tuple(known_xyz.shape)}"
+        )
     batch, n = xyz.shape[:2]
     if known_xyz.shape[1] == 1:
         _check_points("xyz", xyz)
@@ -387,5 +401,5 @@ def _weighted_rows(feats: Tensor, idx: Tensor, weight: Tensor) -> Tensor:
     rows = gather(feats, idx)  # (B, N, k, C)
     out = rows[:, :, 0] * weight[:, :, 0:1]
     for j in range(1, idx.shape[-1]):
-        out = out.addcmul_(rows[:, :, j], weight[:, :, j:j + 1])
+        out = out.addcmul_(rows[:, :, j], weight[:, :, j : j + 1])
     return out

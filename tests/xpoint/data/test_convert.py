@@ -41,8 +41,15 @@ def _order() -> list[str]:
 @pytest.mark.parametrize("label_shape", ["column", "flat"])
 def test_full_shape_round_trip(tmp_path: Path, label_shape: str) -> None:
     coords, labels, ids, cats = _data(5)
-    src = write_full_shape_pickle(tmp_path / "full_shape_val_data.pkl", coords, labels, ids, cats,
-                                  affordance_order=_order(), label_shape=label_shape)
+    src = write_full_shape_pickle(
+        tmp_path / "full_shape_val_data.pkl",
+        coords,
+        labels,
+        ids,
+        cats,
+        affordance_order=_order(),
+        label_shape=label_shape,
+    )
     summary = convert(src, tmp_path / "val.h5")
     assert summary["kind"] == "full_shape" and summary["shapes"] == 5 and summary["points"] == N
     assert summary["categories"] == {"Chair": 2, "Knife": 1, "Mug": 2}
@@ -59,9 +66,14 @@ def test_partial_round_trip_one_sample_per_view(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     coords = rng.normal(size=(3, 4, 256, 3)).astype(np.float32)
     labels = rng.uniform(size=(3, 4, 256, 18)).astype(np.float32)
-    src = write_partial_pickle(tmp_path / "partial_val_data.pkl", coords, labels,
-                               ["a", "b", "c"], ["Bag", "Bag", "Hat"],
-                               affordance_order=_order())
+    src = write_partial_pickle(
+        tmp_path / "partial_val_data.pkl",
+        coords,
+        labels,
+        ["a", "b", "c"],
+        ["Bag", "Bag", "Hat"],
+        affordance_order=_order(),
+    )
     summary = convert(src, tmp_path / "partial.h5")
     assert (summary["kind"], summary["shapes"], summary["points"]) == ("partial", 12, 256)
     out = read_split(tmp_path / "partial.h5")
@@ -74,8 +86,10 @@ def test_rotate_round_trip(tmp_path: Path, rotation: str) -> None:
     coords, labels, ids, cats = _data(3)
     full = write_full_shape_pickle(tmp_path / "elsewhere.pkl", coords, labels, ids, cats)
     rng = np.random.default_rng(2)
-    mats = {"z": np.stack([[random_rotation(rng, "up") for _ in range(2)] for _ in ids]),
-            "so3": np.stack([[random_rotation(rng, "so3") for _ in range(2)] for _ in ids])}
+    mats = {
+        "z": np.stack([[random_rotation(rng, "up") for _ in range(2)] for _ in ids]),
+        "so3": np.stack([[random_rotation(rng, "so3") for _ in range(2)] for _ in ids]),
+    }
     src = write_rotate_pickle(tmp_path / "rotate_val_data.pkl", mats, ids, cats)
     with pytest.raises(UsageError, match="--full-shape"):  # no full_shape_val_data.pkl beside it
         convert(src, tmp_path / "rot.h5", rotation=rotation)
@@ -123,10 +137,12 @@ def test_empty_pickle_is_refused(tmp_path: Path) -> None:
 
 # --- CLI -----------------------------------------------------------------------------------------
 
+
 def test_cli_convert_and_info(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     coords, labels, ids, cats = _data(4)
-    src = write_full_shape_pickle(tmp_path / "full_shape_train_data.pkl", coords, labels, ids,
-                                  cats, affordance_order=_order())
+    src = write_full_shape_pickle(
+        tmp_path / "full_shape_train_data.pkl", coords, labels, ids, cats, affordance_order=_order()
+    )
     dst = tmp_path / "train.h5"
     assert main(["data", "convert", str(src), str(dst)]) == 0
     summary = json.loads(capsys.readouterr().out)
@@ -138,15 +154,17 @@ def test_cli_convert_and_info(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert info["affordances"] == list(AFFORDANCES)
     assert info["categories"] == {"Chair": 1, "Knife": 1, "Mug": 2}
     for j, name in enumerate(AFFORDANCES):
-        assert info["positive_fraction"][name] == pytest.approx(float((labels[..., j] >= 0.5)
-                                                                      .mean()))
+        assert info["positive_fraction"][name] == pytest.approx(
+            float((labels[..., j] >= 0.5).mean())
+        )
     # a second convert without --overwrite is a usage error (exit 2)
     assert main(["data", "convert", str(src), str(dst)]) == 2
     assert "exists" in capsys.readouterr().err
 
 
-def test_cli_bad_pickle_is_one_line_and_exit_1(tmp_path: Path,
-                                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_bad_pickle_is_one_line_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     class Evil:
         def __reduce__(self):
             return os.system, (f"touch {tmp_path / 'pwned'}",)

@@ -22,9 +22,15 @@ def _write(path: Path, s: int, n: int, seed: int, part: bool = False) -> np.ndar
     labels[..., 3] = 0.5  # exactly 0.5 counts as positive
     labels[..., 4] = np.nextafter(np.float32(0.5), np.float32(0))
     cats = [["Table", "Bag", "Table"][i % 3] for i in range(s)]
-    write_dataset(path, rng.normal(size=(s, n, 3)), labels, [str(i) for i in range(s)], cats,
-                  part_id=rng.integers(0, 3, size=(s, n)) if part else None,
-                  provenance={"source": "t", "generator": "test", "seed": seed})
+    write_dataset(
+        path,
+        rng.normal(size=(s, n, 3)),
+        labels,
+        [str(i) for i in range(s)],
+        cats,
+        part_id=rng.integers(0, 3, size=(s, n)) if part else None,
+        provenance={"source": "t", "generator": "test", "seed": seed},
+    )
     return labels
 
 
@@ -41,8 +47,9 @@ def test_file_summary(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert info["positive_fraction"]["openable"] == 1.0
     assert info["positive_fraction"]["layable"] == 0.0
     for j, name in enumerate(AFFORDANCES):
-        assert info["positive_fraction"][name] == pytest.approx(float((labels[..., j] >= 0.5)
-                                                                      .mean()), abs=1e-12)
+        assert info["positive_fraction"][name] == pytest.approx(
+            float((labels[..., j] >= 0.5).mean()), abs=1e-12
+        )
     json.dumps(info)  # JSON-able
 
 

@@ -40,17 +40,31 @@ def _arrays(seed: int = 0, s: int = S, n: int = N):
 @pytest.fixture
 def split(tmp_path: Path):
     coords, labels, ids, cats, part = _arrays()
-    path = write_dataset(tmp_path / "train.h5", coords, labels, ids, cats, part_id=part,
-                         provenance={"source": "test", "generator": "pytest", "seed": 0})
+    path = write_dataset(
+        tmp_path / "train.h5",
+        coords,
+        labels,
+        ids,
+        cats,
+        part_id=part,
+        provenance={"source": "test", "generator": "pytest", "seed": 0},
+    )
     return path, coords, labels, ids, cats, part
 
 
 @pytest.mark.parametrize("compression", ["lzf", "gzip", "none"])
 def test_round_trip_and_attributes(tmp_path: Path, compression: str) -> None:
     coords, labels, ids, cats, part = _arrays()
-    path = write_dataset(tmp_path / "a.h5", coords, labels, ids, cats, part_id=part,
-                         provenance={"source": "unit", "generator": "g", "seed": 3},
-                         compression=compression)
+    path = write_dataset(
+        tmp_path / "a.h5",
+        coords,
+        labels,
+        ids,
+        cats,
+        part_id=part,
+        provenance={"source": "unit", "generator": "g", "seed": 3},
+        compression=compression,
+    )
     out = read_split(path)
     np.testing.assert_array_equal(out["coords"], coords)
     np.testing.assert_array_equal(out["labels"], labels)
@@ -93,11 +107,14 @@ def test_writer_leaves_nothing_on_failure_and_refuses_existing(tmp_path: Path) -
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.h5"]
 
 
-@pytest.mark.parametrize(("change", "message"), [
-    ({"labels": lambda a: a * 2}, r"\[0, 1\]"),
-    ({"coords": lambda a: np.where(a > 6, np.nan, a)}, "non-finite"),
-    ({"shape_id": lambda a: a[:-1]}, "shape ids"),
-])
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"labels": lambda a: a * 2}, r"\[0, 1\]"),
+        ({"coords": lambda a: np.where(a > 6, np.nan, a)}, "non-finite"),
+        ({"shape_id": lambda a: a[:-1]}, "shape ids"),
+    ],
+)
 def test_writer_validates_values(tmp_path: Path, change, message) -> None:
     coords, labels, ids, cats, _ = _arrays()
     args = {"coords": coords, "labels": labels, "shape_id": ids, "category": cats}
@@ -124,16 +141,29 @@ def _tamper(path: Path, fn) -> Path:
     return path
 
 
-@pytest.mark.parametrize(("tamper", "message"), [
-    (lambda f: f.attrs.__setitem__("format", "something.else"), "not an xpoint dataset"),
-    (lambda f: f.attrs.__setitem__("format_version", FORMAT_VERSION + 1), "newer"),
-    (lambda f: f.attrs.__setitem__("affordances", list(AFFORDANCES[::-1])), "canonical order"),
-    (lambda f: f.__delitem__("category"), "missing dataset 'category'"),
-    (lambda f: (f.__delitem__("labels"), f.create_dataset("labels", data=np.zeros((S, N, 17)))),
-     "labels has shape"),
-    (lambda f: (f.__delitem__("part_id"), f.create_dataset("part_id", data=np.zeros((S, 3)))),
-     "part_id has shape"),
-])
+@pytest.mark.parametrize(
+    ("tamper", "message"),
+    [
+        (lambda f: f.attrs.__setitem__("format", "something.else"), "not an xpoint dataset"),
+        (lambda f: f.attrs.__setitem__("format_version", FORMAT_VERSION + 1), "newer"),
+        (lambda f: f.attrs.__setitem__("affordances", list(AFFORDANCES[::-1])), "canonical order"),
+        (lambda f: f.__delitem__("category"), "missing dataset 'category'"),
+        (
+            lambda f: (
+                f.__delitem__("labels"),
+                f.create_dataset("labels", data=np.zeros((S, N, 17))),
+            ),
+            "labels has shape",
+        ),
+        (
+            lambda f: (
+                f.__delitem__("part_id"),
+                f.create_dataset("part_id", data=np.zeros((S, 3))),
+            ),
+            "part_id has shape",
+        ),
+    ],
+)
 def test_invalid_files_are_refused_naming_the_file(split, tamper, message) -> None:
     path = _tamper(split[0], tamper)
     for reader in (read_split, ShapeDataset):
@@ -154,6 +184,7 @@ def test_not_hdf5_missing_and_folder(tmp_path: Path, split) -> None:
 
 
 # --- ShapeDataset --------------------------------------------------------------------------------
+
 
 def test_sample_dict_contract(split) -> None:
     path, coords, labels, ids, cats, part = split
@@ -249,8 +280,7 @@ def test_dataloader_workers_give_identical_batches(split) -> None:
     def batches(workers: int, epoch: int) -> list[dict]:
         ds = ShapeDataset(path, transform=Augmentation(), seed=3, num_points=N // 2)
         ds.set_epoch(epoch)
-        loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=workers,
-                                             shuffle=False)
+        loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=workers, shuffle=False)
         return list(loader)
 
     for epoch in (0, 1):

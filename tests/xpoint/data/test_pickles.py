@@ -28,8 +28,9 @@ from xpoint.errors import DataError
 S, N = 4, 64
 
 
-def _data(seed: int = 0, s: int = S, n: int = N) -> tuple[np.ndarray, np.ndarray, list[str],
-                                                          list[str]]:
+def _data(
+    seed: int = 0, s: int = S, n: int = N
+) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
     rng = np.random.default_rng(seed)
     coords = rng.normal(size=(s, n, 3)).astype(np.float32)
     labels = rng.uniform(size=(s, n, 18)).astype(np.float32)
@@ -39,12 +40,24 @@ def _data(seed: int = 0, s: int = S, n: int = N) -> tuple[np.ndarray, np.ndarray
 
 def _shuffled_order(seed: int) -> list[str]:
     perm = np.random.default_rng(seed).permutation(18)
-    return ["displaY" if AFFORDANCES[j] == "display" else AFFORDANCES[j].upper() if k % 3 == 0
-            else AFFORDANCES[j] for k, j in enumerate(perm)]
+    return [
+        "displaY"
+        if AFFORDANCES[j] == "display"
+        else AFFORDANCES[j].upper()
+        if k % 3 == 0
+        else AFFORDANCES[j]
+        for k, j in enumerate(perm)
+    ]
 
 
-def _raw_records(coords: np.ndarray, labels: np.ndarray, ids: list[str], cats: list[str],
-                 order: list[str], flat: bool) -> list[dict]:
+def _raw_records(
+    coords: np.ndarray,
+    labels: np.ndarray,
+    ids: list[str],
+    cats: list[str],
+    order: list[str],
+    flat: bool,
+) -> list[dict]:
     """Records built by hand, independently of the writer under test."""
     from xpoint.affordances import canonical_name
 
@@ -54,15 +67,22 @@ def _raw_records(coords: np.ndarray, labels: np.ndarray, ids: list[str], cats: l
         for name in order:
             col = labels[i][:, AFFORDANCES.index(canonical_name(name))]
             label[name] = col.copy() if flat else col.reshape(-1, 1).copy()
-        out.append({"shape_id": ids[i], "semantic class": cats[i], "affordance": list(order),
-                    "full_shape": {"coordinate": coords[i].copy(), "label": label}})
+        out.append(
+            {
+                "shape_id": ids[i],
+                "semantic class": cats[i],
+                "affordance": list(order),
+                "full_shape": {"coordinate": coords[i].copy(), "label": label},
+            }
+        )
     return out
 
 
 @pytest.mark.parametrize("flat", [False, True], ids=["column", "flat"])
 @pytest.mark.parametrize("protocol", [2, 3, 4, 5])
-def test_hand_built_pickle_reads_in_canonical_order(tmp_path: Path, flat: bool,
-                                                    protocol: int) -> None:
+def test_hand_built_pickle_reads_in_canonical_order(
+    tmp_path: Path, flat: bool, protocol: int
+) -> None:
     coords, labels, ids, cats = _data()
     order = _shuffled_order(protocol)
     path = tmp_path / "full_shape_val_data.pkl"
@@ -80,8 +100,15 @@ def test_hand_built_pickle_reads_in_canonical_order(tmp_path: Path, flat: bool,
 def test_writer_produces_the_official_structure(tmp_path: Path, label_shape: str) -> None:
     coords, labels, ids, cats = _data(1)
     order = _shuffled_order(7)
-    path = write_full_shape_pickle(tmp_path / "full_shape_train_data.pkl", coords, labels, ids,
-                                   cats, affordance_order=order, label_shape=label_shape)
+    path = write_full_shape_pickle(
+        tmp_path / "full_shape_train_data.pkl",
+        coords,
+        labels,
+        ids,
+        cats,
+        affordance_order=order,
+        label_shape=label_shape,
+    )
     with open(path, "rb") as f:
         records = pickle.load(f)  # plain pickle, as the official loader does
     assert isinstance(records, list) and len(records) == S
@@ -92,8 +119,9 @@ def test_writer_produces_the_official_structure(tmp_path: Path, label_shape: str
     expected = (N, 1) if label_shape == "column" else (N,)
     assert all(v.shape == expected for v in rec["full_shape"]["label"].values())
     # the official loader's rule: Y[:, j] = label[names[j]] for names = record 0's list
-    y = np.concatenate([rec["full_shape"]["label"][a].reshape(-1, 1) for a in rec["affordance"]],
-                       axis=1)
+    y = np.concatenate(
+        [rec["full_shape"]["label"][a].reshape(-1, 1) for a in rec["affordance"]], axis=1
+    )
     perm = [AFFORDANCES.index("display" if a == "displaY" else a.lower()) for a in order]
     np.testing.assert_array_equal(y, labels[2][:, perm])
     np.testing.assert_array_equal(read_samples(path)["labels"], labels)
@@ -103,9 +131,16 @@ def test_partial_views_become_one_sample_each(tmp_path: Path) -> None:
     rng = np.random.default_rng(3)
     coords = rng.normal(size=(2, 4, N, 3)).astype(np.float32)
     labels = rng.uniform(size=(2, 4, N, 18)).astype(np.float32)
-    path = write_partial_pickle(tmp_path / "partial_val_data.pkl", coords, labels, ["a", "b"],
-                                ["Bag", "Bed"], view_ids=[0, 1, 2, 3],
-                                affordance_order=_shuffled_order(1), label_shape="flat")
+    path = write_partial_pickle(
+        tmp_path / "partial_val_data.pkl",
+        coords,
+        labels,
+        ["a", "b"],
+        ["Bag", "Bed"],
+        view_ids=[0, 1, 2, 3],
+        affordance_order=_shuffled_order(1),
+        label_shape="flat",
+    )
     out = read_samples(path)
     assert out["kind"] == "partial"
     assert out["shape_id"] == [f"{s}/view{v}" for s in "ab" for v in range(4)]
@@ -115,13 +150,21 @@ def test_partial_views_become_one_sample_each(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("family", ["z", "so3"])
-def test_rotate_file_applies_each_matrix_to_the_aligned_full_shape(tmp_path: Path,
-                                                                  family: str) -> None:
+def test_rotate_file_applies_each_matrix_to_the_aligned_full_shape(
+    tmp_path: Path, family: str
+) -> None:
     coords, labels, ids, cats = _data(4)
     full = write_full_shape_pickle(tmp_path / "full_shape_val_data.pkl", coords, labels, ids, cats)
     rng = np.random.default_rng(0)
-    mats = {m: np.stack([np.stack([random_rotation(rng, "up" if m == "z" else "so3")
-                                   for _ in range(3)]) for _ in range(S)]) for m in ("z", "so3")}
+    mats = {
+        m: np.stack(
+            [
+                np.stack([random_rotation(rng, "up" if m == "z" else "so3") for _ in range(3)])
+                for _ in range(S)
+            ]
+        )
+        for m in ("z", "so3")
+    }
     path = write_rotate_pickle(tmp_path / "rotate_val_data.pkl", mats, ids, cats)
     out = read_samples(path, rotation=family)  # finds full_shape_val_data.pkl beside it
     assert out["kind"] == "rotate"
@@ -137,8 +180,9 @@ def test_rotate_file_applies_each_matrix_to_the_aligned_full_shape(tmp_path: Pat
 
 def test_rotate_file_must_align_with_its_full_shape_file(tmp_path: Path) -> None:
     coords, labels, ids, cats = _data(4)
-    write_full_shape_pickle(tmp_path / "full_shape_val_data.pkl", coords[:3], labels[:3],
-                            ids[:3], cats[:3])
+    write_full_shape_pickle(
+        tmp_path / "full_shape_val_data.pkl", coords[:3], labels[:3], ids[:3], cats[:3]
+    )
     mats = {"z": np.broadcast_to(np.eye(3), (S, 1, 3, 3))}
     path = write_rotate_pickle(tmp_path / "rotate_val_data.pkl", mats, ids, cats)
     with pytest.raises(DataError, match="must align"):
@@ -168,6 +212,7 @@ def test_legacy_numpy_core_globals_are_admitted(tmp_path: Path) -> None:
 
 # --- malformed records ---------------------------------------------------------------------------
 
+
 def _write(path: Path, obj: object) -> Path:
     with open(path, "wb") as f:
         pickle.dump(obj, f, protocol=4)
@@ -179,27 +224,45 @@ def _good_records() -> list[dict]:
     return _raw_records(coords, labels, ids, cats, list(AFFORDANCES), flat=False)
 
 
-@pytest.mark.parametrize(("mutate", "message"), [
-    (lambda r: r[1].pop("full_shape"), "record 1: missing key 'full_shape'"),
-    (lambda r: r[2].pop("semantic class"), "record 2: missing key 'semantic class'"),
-    (lambda r: r[0]["full_shape"].pop("coordinate"),
-     "record 0: missing key 'full_shape/coordinate'"),
-    (lambda r: r[1]["full_shape"]["label"].pop("stab"), "record 1: .*missing affordance 'stab'"),
-    (lambda r: r[2]["affordance"].pop(), "record 2: key 'affordance': expected 18 names"),
-    (lambda r: r[0]["affordance"].__setitem__(0, "fly"), "record 0: key 'affordance': unknown"),
-    (lambda r: r[0]["affordance"].__setitem__(0, "stab"), "record 0: .*names repeat"),
-    (lambda r: r[1]["full_shape"]["label"].__setitem__("cut", np.zeros((N, 2))),
-     r"record 1: key 'full_shape/label/cut': expected \(64, 1\) or \(64,\)"),
-    (lambda r: r[1]["full_shape"]["label"].__setitem__("cut", np.full((N, 1), 2.0)),
-     r"record 1: .*\[0, 1\]"),
-    (lambda r: r[0]["full_shape"].__setitem__("coordinate", np.zeros((N, 2))),
-     r"record 0: key 'full_shape/coordinate': expected \(N, 3\)"),
-    (lambda r: r[0]["full_shape"]["coordinate"].__setitem__((0, 0), np.nan),
-     "record 0: .*non-finite"),
-    (lambda r: r[2]["full_shape"].__setitem__("coordinate", np.array(["a"] * 3)),
-     "record 2: .*expected numbers"),
-    (lambda r: r.__setitem__(1, "not a dict"), "record 1: expected a dict"),
-])
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda r: r[1].pop("full_shape"), "record 1: missing key 'full_shape'"),
+        (lambda r: r[2].pop("semantic class"), "record 2: missing key 'semantic class'"),
+        (
+            lambda r: r[0]["full_shape"].pop("coordinate"),
+            "record 0: missing key 'full_shape/coordinate'",
+        ),
+        (
+            lambda r: r[1]["full_shape"]["label"].pop("stab"),
+            "record 1: .*missing affordance 'stab'",
+        ),
+        (lambda r: r[2]["affordance"].pop(), "record 2: key 'affordance': expected 18 names"),
+        (lambda r: r[0]["affordance"].__setitem__(0, "fly"), "record 0: key 'affordance': unknown"),
+        (lambda r: r[0]["affordance"].__setitem__(0, "stab"), "record 0: .*names repeat"),
+        (
+            lambda r: r[1]["full_shape"]["label"].__setitem__("cut", np.zeros((N, 2))),
+            r"record 1: key 'full_shape/label/cut': expected \(64, 1\) or \(64,\)",
+        ),
+        (
+            lambda r: r[1]["full_shape"]["label"].__setitem__("cut", np.full((N, 1), 2.0)),
+            r"record 1: .*\[0, 1\]",
+        ),
+        (
+            lambda r: r[0]["full_shape"].__setitem__("coordinate", np.zeros((N, 2))),
+            r"record 0: key 'full_shape/coordinate': expected \(N, 3\)",
+        ),
+        (
+            lambda r: r[0]["full_shape"]["coordinate"].__setitem__((0, 0), np.nan),
+            "record 0: .*non-finite",
+        ),
+        (
+            lambda r: r[2]["full_shape"].__setitem__("coordinate", np.array(["a"] * 3)),
+            "record 2: .*expected numbers",
+        ),
+        (lambda r: r.__setitem__(1, "not a dict"), "record 1: expected a dict"),
+    ],
+)
 def test_malformed_records_are_named_by_index_and_key(tmp_path: Path, mutate, message) -> None:
     records = _good_records()
     mutate(records)
@@ -231,6 +294,7 @@ def test_not_a_pickle_and_truncated_and_missing(tmp_path: Path) -> None:
 
 
 # --- untrusted pickles ---------------------------------------------------------------------------
+
 
 class _Payload:
     """Pickles as `func(*args)`: what an attacker's pickle would call on load."""
@@ -268,16 +332,25 @@ def test_os_system_payload_never_runs(tmp_path: Path, nested: bool) -> None:
     assert marker.exists()
 
 
-@pytest.mark.parametrize(("func", "args", "name"), [
-    (builtins.eval, ("__import__('pathlib').Path({m!r}).touch()",), "builtins.eval"),
-    (builtins.exec, ("open({m!r}, 'w').close()",), "builtins.exec"),
-    (subprocess.call, (["touch", "{m}"],), "subprocess.call"),
-    (importlib.import_module, ("os",), "importlib.import_module"),
-])
+@pytest.mark.parametrize(
+    ("func", "args", "name"),
+    [
+        (builtins.eval, ("__import__('pathlib').Path({m!r}).touch()",), "builtins.eval"),
+        (builtins.exec, ("open({m!r}, 'w').close()",), "builtins.exec"),
+        (subprocess.call, (["touch", "{m}"],), "subprocess.call"),
+        (importlib.import_module, ("os",), "importlib.import_module"),
+    ],
+)
 def test_other_code_execution_globals_are_refused(tmp_path: Path, func, args, name) -> None:
     marker = str(tmp_path / "pwned")
-    args = tuple(a.format(m=marker) if isinstance(a, str) else
-                 [x.format(m=marker) for x in a] if isinstance(a, list) else a for a in args)
+    args = tuple(
+        a.format(m=marker)
+        if isinstance(a, str)
+        else [x.format(m=marker) for x in a]
+        if isinstance(a, list)
+        else a
+        for a in args
+    )
     path = _malicious(tmp_path, _Payload(func, *args), nested=True)
     with pytest.raises(DataError, match=f"refuses to unpickle {name}"):
         load_pickle(path)
@@ -293,9 +366,17 @@ def test_functools_partial_is_refused(tmp_path: Path) -> None:
 
 
 def test_plain_data_and_numpy_scalars_load(tmp_path: Path) -> None:
-    obj = [{"a": (1, 2.5, "x", b"by", None, True), "s": {1, 2}, "f": frozenset({3}),
-            "c": complex(1, 2), "np": np.float32(1.5), "i": np.int64(7),
-            "arr": np.arange(6, dtype=np.int16).reshape(2, 3)[:, ::2]}]
+    obj = [
+        {
+            "a": (1, 2.5, "x", b"by", None, True),
+            "s": {1, 2},
+            "f": frozenset({3}),
+            "c": complex(1, 2),
+            "np": np.float32(1.5),
+            "i": np.int64(7),
+            "arr": np.arange(6, dtype=np.int16).reshape(2, 3)[:, ::2],
+        }
+    ]
     for protocol in range(0, pickle.HIGHEST_PROTOCOL + 1):
         path = tmp_path / f"p{protocol}.pkl"
         with open(path, "wb") as f:

@@ -36,8 +36,9 @@ def test_fps_matches_reference() -> None:
 
 
 def test_fps_spreads_points() -> None:
-    pts = np.concatenate([np.zeros((50, 3)) + [0, 0, 0.01] * np.arange(50)[:, None],
-                          [[10.0, 0, 0]]])
+    pts = np.concatenate(
+        [np.zeros((50, 3)) + [0, 0, 0.01] * np.arange(50)[:, None], [[10.0, 0, 0]]]
+    )
     idx = farthest_point_indices(pts, 2)
     assert idx.tolist() == [0, 50]
 
@@ -120,13 +121,16 @@ def test_outlier_removal_drops_far_points_but_still_maps_them() -> None:
     assert plain.scale > 40
 
 
-@pytest.mark.parametrize(("points", "message"), [
-    (np.zeros((10, 2)), r"\(M, 3\)"),
-    (np.zeros(30), r"\(M, 3\)"),
-    (np.full((100, 3), np.nan), "only 0 of 100 points have finite coordinates"),
-    (np.array([["a", "b", "c"]] * 20), "real numbers"),
-    (np.ones((5, 3)), "at least 16"),
-])
+@pytest.mark.parametrize(
+    ("points", "message"),
+    [
+        (np.zeros((10, 2)), r"\(M, 3\)"),
+        (np.zeros(30), r"\(M, 3\)"),
+        (np.full((100, 3), np.nan), "only 0 of 100 points have finite coordinates"),
+        (np.array([["a", "b", "c"]] * 20), "real numbers"),
+        (np.ones((5, 3)), "at least 16"),
+    ],
+)
 def test_refusals_name_the_file(points, message) -> None:
     with pytest.raises(DataError, match=message) as err:
         preprocess(points, 64, path="scan.ply")

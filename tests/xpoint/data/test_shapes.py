@@ -19,6 +19,7 @@ def cloud() -> np.ndarray:
 
 # --- NumPy ---------------------------------------------------------------------------------------
 
+
 def test_npy_xyz_and_wider(tmp_path: Path, cloud: np.ndarray) -> None:
     np.save(tmp_path / "a.npy", cloud)
     shape = load_shape(tmp_path / "a.npy")
@@ -39,8 +40,9 @@ def test_npz_keys(tmp_path: Path, cloud: np.ndarray, key: str) -> None:
 
 def test_npz_with_labels_and_parts(tmp_path: Path, cloud: np.ndarray) -> None:
     labels = np.random.default_rng(1).uniform(size=(300, 18)).astype(np.float32)
-    np.savez_compressed(tmp_path / "a.npz", xyz=cloud, labels=labels,
-                        part_id=np.arange(300) % 4, extra=np.zeros(2))
+    np.savez_compressed(
+        tmp_path / "a.npz", xyz=cloud, labels=labels, part_id=np.arange(300) % 4, extra=np.zeros(2)
+    )
     shape = load_shape(tmp_path / "a.npz")
     np.testing.assert_array_equal(shape.labels, labels)
     assert shape.part_id is not None and shape.part_id.dtype == np.int64
@@ -49,20 +51,30 @@ def test_npz_with_labels_and_parts(tmp_path: Path, cloud: np.ndarray) -> None:
         load_shape(tmp_path / "b.npz")
 
 
-@pytest.mark.parametrize(("make", "message"), [
-    (lambda p: np.save(p, np.zeros((10, 2))), r"shape \(10, 2\)"),
-    (lambda p: np.save(p, np.zeros(30)), r"shape \(30,\)"),
-    (lambda p: np.save(p, np.zeros((0, 3))), "holds no points"),
-    (lambda p: np.save(p, np.array([[1j, 2, 3]])), "dtype complex"),
-    (lambda p: np.save(p, np.array([["a", "b", "c"]])), "dtype <U1"),
-    (lambda p: np.save(p, np.array([{"x": 1}], dtype=object), allow_pickle=True),
-     "pickled .*never loaded"),
-    (lambda p: p.write_text("1 2 3\n4 5 6\n"), "not a valid .npy file"),
-    (lambda p: p.write_bytes(__import__("pickle").dumps([1, 2])), "holds a Python pickle"),
-    (lambda p: p.write_bytes(b"\x93NUMPY\x01\x00garbage"), "not a valid .npy array"),
-    (lambda p: np.savez(p.with_suffix(".tmp.npz"), a=np.zeros((3, 3)))
-     or p.with_suffix(".tmp.npz").rename(p), "is a .npz archive"),
-])
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda p: np.save(p, np.zeros((10, 2))), r"shape \(10, 2\)"),
+        (lambda p: np.save(p, np.zeros(30)), r"shape \(30,\)"),
+        (lambda p: np.save(p, np.zeros((0, 3))), "holds no points"),
+        (lambda p: np.save(p, np.array([[1j, 2, 3]])), "dtype complex"),
+        (lambda p: np.save(p, np.array([["a", "b", "c"]])), "dtype <U1"),
+        (
+            lambda p: np.save(p, np.array([{"x": 1}], dtype=object), allow_pickle=True),
+            "pickled .*never loaded",
+        ),
+        (lambda p: p.write_text("1 2 3\n4 5 6\n"), "not a valid .npy file"),
+        (lambda p: p.write_bytes(__import__("pickle").dumps([1, 2])), "holds a Python pickle"),
+        (lambda p: p.write_bytes(b"\x93NUMPY\x01\x00garbage"), "not a valid .npy array"),
+        (
+            lambda p: (
+                np.savez(p.with_suffix(".tmp.npz"), a=np.zeros((3, 3)))
+                or p.with_suffix(".tmp.npz").rename(p)
+            ),
+            "is a .npz archive",
+        ),
+    ],
+)
 def test_npy_refusals(tmp_path: Path, make, message: str) -> None:
     path = tmp_path / "bad.npy"
     make(path)
@@ -86,6 +98,7 @@ def test_npz_refusals(tmp_path: Path, cloud: np.ndarray) -> None:
 
 # --- text ----------------------------------------------------------------------------------------
 
+
 def test_text_formats(tmp_path: Path, cloud: np.ndarray) -> None:
     rows = "\n".join(" ".join(f"{v:.17g}" for v in r) for r in cloud)
     (tmp_path / "a.xyz").write_text(rows + "\n")
@@ -100,13 +113,16 @@ def test_text_formats(tmp_path: Path, cloud: np.ndarray) -> None:
     np.testing.assert_array_equal(shape.points, cloud)
 
 
-@pytest.mark.parametrize(("text", "message"), [
-    ("1 2 3\n4 5 six\n", "line 2: not numeric"),
-    ("1 2\n3 4\n", "line 1: 2 columns; need at least 3"),
-    ("1 2 3\n4 5 6 7\n", "line 2: 4 columns, earlier rows 3"),
-    ("header only\n", "no numeric rows"),
-    ("", "no numeric rows"),
-])
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("1 2 3\n4 5 six\n", "line 2: not numeric"),
+        ("1 2\n3 4\n", "line 1: 2 columns; need at least 3"),
+        ("1 2 3\n4 5 6 7\n", "line 2: 4 columns, earlier rows 3"),
+        ("header only\n", "no numeric rows"),
+        ("", "no numeric rows"),
+    ],
+)
 def test_text_refusals(tmp_path: Path, text: str, message: str) -> None:
     (tmp_path / "bad.txt").write_text(text)
     with pytest.raises(DataError, match=message):
@@ -121,8 +137,10 @@ def test_binary_in_a_text_extension(tmp_path: Path) -> None:
 
 # --- open3d clouds -------------------------------------------------------------------------------
 
-@pytest.mark.parametrize(("ext", "ascii"), [(".ply", True), (".ply", False), (".pcd", True),
-                                            (".pcd", False)])
+
+@pytest.mark.parametrize(
+    ("ext", "ascii"), [(".ply", True), (".ply", False), (".pcd", True), (".pcd", False)]
+)
 def test_open3d_point_clouds(tmp_path: Path, cloud: np.ndarray, ext: str, ascii: bool) -> None:
     import open3d as o3d
 
@@ -147,6 +165,7 @@ def test_bad_ply_and_pcd(tmp_path: Path) -> None:
 
 
 # --- trimesh meshes ------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("ext", [".obj", ".off", ".stl", ".glb", ".ply"])
 def test_meshes_are_sampled_on_the_surface(tmp_path: Path, ext: str) -> None:
@@ -182,8 +201,9 @@ def test_area_weighting_between_two_triangles(tmp_path: Path) -> None:
     assert share == pytest.approx(3 / 3.5, abs=0.02)
 
 
-def test_vertex_only_obj_is_a_cloud_and_faceless_mesh_refused(tmp_path: Path,
-                                                              cloud: np.ndarray) -> None:
+def test_vertex_only_obj_is_a_cloud_and_faceless_mesh_refused(
+    tmp_path: Path, cloud: np.ndarray
+) -> None:
     (tmp_path / "v.obj").write_text("".join(f"v {x} {y} {z}\n" for x, y, z in cloud))
     shape = load_shape(tmp_path / "v.obj")
     assert not shape.is_mesh
@@ -198,12 +218,19 @@ def test_vertex_only_obj_is_a_cloud_and_faceless_mesh_refused(tmp_path: Path,
 
 # --- h5 ------------------------------------------------------------------------------------------
 
+
 def test_h5_by_index_and_hash_syntax(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     coords = rng.normal(size=(4, 64, 3))
     labels = rng.uniform(size=(4, 64, 18))
-    path = write_dataset(tmp_path / "val.h5", coords, labels, list("abcd"),
-                         ["Mug", "Bag", "Hat", "Bed"], part_id=np.ones((4, 64), dtype=int))
+    path = write_dataset(
+        tmp_path / "val.h5",
+        coords,
+        labels,
+        list("abcd"),
+        ["Mug", "Bag", "Hat", "Bed"],
+        part_id=np.ones((4, 64), dtype=int),
+    )
     first = load_shape(path)
     assert first.shape_id == "a" and first.category == "Mug"
     np.testing.assert_allclose(first.points, coords[0], rtol=1e-6)
@@ -221,6 +248,7 @@ def test_h5_by_index_and_hash_syntax(tmp_path: Path) -> None:
 
 
 # --- general refusals ----------------------------------------------------------------------------
+
 
 def test_general_refusals(tmp_path: Path, cloud: np.ndarray) -> None:
     with pytest.raises(DataError, match="no such file"):

@@ -30,8 +30,7 @@ POINTS = 512
 @pytest.fixture(scope="module")
 def split() -> dict[str, np.ndarray]:
     """PER_CATEGORY shapes of every category (the per-block shuffle makes it exact)."""
-    return generate_split(PER_CATEGORY * len(CATEGORIES), seed=0, split="train",
-                          num_points=POINTS)
+    return generate_split(PER_CATEGORY * len(CATEGORIES), seed=0, split="train", num_points=POINTS)
 
 
 def _index(name: str) -> int:
@@ -242,8 +241,9 @@ def test_propagate_matches_a_brute_force_reference(with_parts):
         part, tag, faces = np.zeros(n), np.zeros(n), np.zeros((n, 3))
         kw = {}
     got = propagate(pts, nrm, {"grasp": core}, width=0.5, k=6, min_cos=-0.3, **kw)
-    want = _reference_scores(pts, nrm, core, 0.5, 6, -0.3, part, tag, faces,
-                             0.1 if with_parts else -1.0)
+    want = _reference_scores(
+        pts, nrm, core, 0.5, 6, -0.3, part, tag, faces, 0.1 if with_parts else -1.0
+    )
     np.testing.assert_allclose(got[:, _index("grasp")], want, atol=1e-6)
     assert got[:, [j for j in range(18) if j != _index("grasp")]].max() == 0.0
     assert 0 < ((want > 0) & (want < 1)).sum()
@@ -330,21 +330,27 @@ def test_sampling_is_area_weighted_and_on_the_surface():
 
 def test_density_jitter_varies_between_shapes():
     parts = [P.box("a", (1.0, 1.0, 1.0)), P.box("b", (1.0, 1.0, 1.0), center=(3.0, 0, 0))]
-    fracs = [(P.sample_parts(parts, 4000, np.random.default_rng(i)).part == 0).mean()
-             for i in range(6)]
+    fracs = [
+        (P.sample_parts(parts, 4000, np.random.default_rng(i)).part == 0).mean() for i in range(6)
+    ]
     assert np.ptp(fracs) > 0.05
 
 
-@pytest.mark.parametrize("make", [
-    lambda: P.box("x", (1.0, 2.0, 3.0), rot=P.rotation("x", 0.4)),
-    lambda: P.cylinder("x", (1.0, 0.5), 2.0),
-    lambda: P.ellipsoid("x", (1.0, 2.0, 0.5)),
-    lambda: P.lathe("x", np.array([[0.0, 0.0], [1.0, 0.0], [0.8, 1.0], [0.0, 1.0]]), [0, 1, 2]),
-    lambda: P.lathe("x", np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]), [0, 1, 2],
-                    square=True),
-    lambda: P.sweep("x", np.stack([np.linspace(0, 1, 5), np.zeros(5), np.zeros(5)], 1), 0.2,
-                    caps=True),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: P.box("x", (1.0, 2.0, 3.0), rot=P.rotation("x", 0.4)),
+        lambda: P.cylinder("x", (1.0, 0.5), 2.0),
+        lambda: P.ellipsoid("x", (1.0, 2.0, 0.5)),
+        lambda: P.lathe("x", np.array([[0.0, 0.0], [1.0, 0.0], [0.8, 1.0], [0.0, 1.0]]), [0, 1, 2]),
+        lambda: P.lathe(
+            "x", np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]), [0, 1, 2], square=True
+        ),
+        lambda: P.sweep(
+            "x", np.stack([np.linspace(0, 1, 5), np.zeros(5), np.zeros(5)], 1), 0.2, caps=True
+        ),
+    ],
+)
 def test_sampled_normals_point_out_of_convex_parts(make):
     part = make()
     s = P.sample_parts([part], 3000, np.random.default_rng(1), density_jitter=0.0)
@@ -385,14 +391,22 @@ def test_write_benchmark_writes_readable_files_and_refuses_overwrite(tmp_path):
     from xpoint.data.pickles import read_samples
 
     out = tmp_path / "synth"
-    summary = write_benchmark(out, n_train=5, n_val=3, num_points=128, seed=9, pickle=True,
-                              categories=["Mug", "Chair", "Door"])
+    summary = write_benchmark(
+        out,
+        n_train=5,
+        n_val=3,
+        num_points=128,
+        seed=9,
+        pickle=True,
+        categories=["Mug", "Chair", "Door"],
+    )
     json.dumps(summary)
     assert summary["splits"]["train"]["shapes"] == 5
     assert sum(summary["splits"]["val"]["categories"].values()) == 3
     train = read_split(out / "train.h5")
-    want = generate_split(5, seed=9, split="train", num_points=128,
-                          categories=["Mug", "Chair", "Door"])
+    want = generate_split(
+        5, seed=9, split="train", num_points=128, categories=["Mug", "Chair", "Door"]
+    )
     np.testing.assert_array_equal(train["coords"], want["coords"])
     np.testing.assert_array_equal(train["labels"], want["labels"])
     np.testing.assert_array_equal(train["part_id"], want["part_id"])

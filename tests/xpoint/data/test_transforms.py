@@ -29,8 +29,14 @@ def _cloud(seed: int = 0, n: int = 200) -> np.ndarray:
 
 def _sample(seed: int = 0, n: int = 200) -> dict:
     rng = np.random.default_rng(seed + 100)
-    return {"points": _cloud(seed, n), "labels": rng.uniform(size=(n, 18)),
-            "part_id": rng.integers(0, 5, size=n), "index": 7, "shape_id": "s", "category": "Mug"}
+    return {
+        "points": _cloud(seed, n),
+        "labels": rng.uniform(size=(n, 18)),
+        "part_id": rng.integers(0, 5, size=n),
+        "index": 7,
+        "shape_id": "s",
+        "category": "Mug",
+    }
 
 
 @pytest.mark.parametrize("kind", ["numpy", "torch"])
@@ -92,8 +98,9 @@ def test_so3_rotations_look_uniform() -> None:
 
 def test_quaternion_identity_and_half_turn() -> None:
     np.testing.assert_allclose(quaternion_to_matrix(np.array([2.0, 0, 0, 0])), np.eye(3))
-    np.testing.assert_allclose(quaternion_to_matrix(np.array([0, 0, 1.0, 0])),
-                               np.diag([-1.0, 1, -1]), atol=1e-12)
+    np.testing.assert_allclose(
+        quaternion_to_matrix(np.array([0, 0, 1.0, 0])), np.diag([-1.0, 1, -1]), atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("kind", ["numpy", "torch"])
@@ -113,14 +120,20 @@ def test_jitter_is_bounded_and_seeded(kind: str) -> None:
 def test_shuffle_moves_labels_with_points(kind: str) -> None:
     sample = _sample()
     if kind == "torch":
-        sample = {k: torch.as_tensor(v) if isinstance(v, np.ndarray) else v
-                  for k, v in sample.items()}
+        sample = {
+            k: torch.as_tensor(v) if isinstance(v, np.ndarray) else v for k, v in sample.items()
+        }
     out = random_shuffle(sample, np.random.default_rng(0))
 
     def rows(s: dict) -> Counter:
-        return Counter(tuple(np.asarray(s["points"][i]).tolist()
-                             + np.asarray(s["labels"][i]).tolist() + [int(s["part_id"][i])])
-                       for i in range(len(s["points"])))
+        return Counter(
+            tuple(
+                np.asarray(s["points"][i]).tolist()
+                + np.asarray(s["labels"][i]).tolist()
+                + [int(s["part_id"][i])]
+            )
+            for i in range(len(s["points"]))
+        )
 
     assert rows(out) == rows(sample)
     assert not np.array_equal(np.asarray(out["points"]), np.asarray(sample["points"]))
@@ -164,12 +177,12 @@ def test_augmentation_none_only_normalises_and_works_on_torch() -> None:
 
 def test_no_label_rule() -> None:
     labels = np.zeros((6, 18))
-    labels[0, 3] = 0.9                       # clear winner
-    labels[1, [2, 7]] = 0.8                  # tie -> lowest index
-    labels[2, 5] = 0.5                       # exactly 0.5 reaches the threshold
-    labels[3, :] = 0.49                      # all below -> No Label
-    labels[4, [1, 9]] = [0.6, 0.95]          # highest, not first above 0.5
-    labels[5, 17] = np.nextafter(0.5, 0)     # just below -> No Label
+    labels[0, 3] = 0.9  # clear winner
+    labels[1, [2, 7]] = 0.8  # tie -> lowest index
+    labels[2, 5] = 0.5  # exactly 0.5 reaches the threshold
+    labels[3, :] = 0.49  # all below -> No Label
+    labels[4, [1, 9]] = [0.6, 0.95]  # highest, not first above 0.5
+    labels[5, 17] = np.nextafter(0.5, 0)  # just below -> No Label
     expected = np.array([3, 2, 5, NO_LABEL_INDEX, 9, NO_LABEL_INDEX])
     got = multiclass_targets(labels)
     assert got.dtype == np.int64

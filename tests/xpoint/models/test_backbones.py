@@ -50,6 +50,7 @@ def _randomise_bn(model: nn.Module, seed: int = 0) -> None:
 
 # ---------------------------------------------------------------- slow, explicit layouts
 
+
 def _layer(layer: PointwiseLayer, x: Tensor) -> Tensor:
     y = layer.bn(layer.linear(x).reshape(-1, layer.out_channels)).view(*x.shape[:-1], -1)
     return F.relu(y) if layer.activation == "relu" else F.leaky_relu(y, 0.2)
@@ -66,8 +67,9 @@ def _naive_sa(sa: SetAbstraction, xyz: Tensor, feats: Tensor) -> tuple[Tensor, T
     return new_xyz, torch.cat(pooled, -1)
 
 
-def _naive_fp(fp: FeaturePropagation, xyz: Tensor, coarse_xyz: Tensor | None, skip: Tensor,
-              coarse: Tensor) -> Tensor:
+def _naive_fp(
+    fp: FeaturePropagation, xyz: Tensor, coarse_xyz: Tensor | None, skip: Tensor, coarse: Tensor
+) -> Tensor:
     if coarse_xyz is None:
         interp = coarse.expand(-1, xyz.shape[1], -1)
     else:
@@ -96,7 +98,7 @@ def _naive_pointnet2(model: PointNet2, xyz: Tensor) -> Tensor:
 
 def _graph_feature(x: Tensor, k: int) -> Tensor:
     """DGCNN's explicit edge tensor [x_j - x_i, x_i]: (B, N, k, 2C)."""
-    idx = (-torch.cdist(x, x) ** 2).topk(k, dim=-1).indices
+    idx = (-(torch.cdist(x, x) ** 2)).topk(k, dim=-1).indices
     centre = x.unsqueeze(2).expand(-1, -1, k, -1)
     return torch.cat([gather(x, idx) - centre, centre], -1)
 
@@ -138,26 +140,32 @@ def test_factorised_layers_equal_the_explicit_layout(name: str, training: bool) 
 
 # ---------------------------------------------------------------- layout and registry
 
+
 def test_msg_channel_counts_are_the_benchmarks() -> None:
     m = PointNet2("msg", 128, 1.0)
     assert [br[0].in_channels for br in m.sa1.branches] == [6, 6, 6]
     assert [[layer.out_channels for layer in br] for br in m.sa1.branches] == [
-        [32, 32, 64], [64, 64, 128], [64, 96, 128]]
+        [32, 32, 64],
+        [64, 64, 128],
+        [64, 96, 128],
+    ]
     assert m.sa1.out_channels == 320 and m.sa1.radii == (0.1, 0.2, 0.4)
     assert m.sa1.nsamples == (32, 64, 128) and m.sa1.centres(2048) == 512
     assert [br[0].in_channels for br in m.sa2.branches] == [323, 323]
     assert [[layer.out_channels for layer in br] for br in m.sa2.branches] == [
-        [128, 128, 256], [128, 196, 256]]
+        [128, 128, 256],
+        [128, 196, 256],
+    ]
     assert m.sa2.radii == (0.4, 0.8) and m.sa2.nsamples == (64, 128)
     assert m.sa2.centres(512) == 128
     assert [(la.in_channels, la.out_channels) for la in m.sa3.layers] == [
-        (515, 256), (256, 512), (512, 1024)]
-    assert [(la.in_channels, la.out_channels) for la in m.fp3.layers] == [(1536, 256),
-                                                                            (256, 256)]
-    assert [(la.in_channels, la.out_channels) for la in m.fp2.layers] == [(576, 256),
-                                                                            (256, 128)]
-    assert [(la.in_channels, la.out_channels) for la in m.fp1.layers] == [(134, 128),
-                                                                            (128, 128)]
+        (515, 256),
+        (256, 512),
+        (512, 1024),
+    ]
+    assert [(la.in_channels, la.out_channels) for la in m.fp3.layers] == [(1536, 256), (256, 256)]
+    assert [(la.in_channels, la.out_channels) for la in m.fp2.layers] == [(576, 256), (256, 128)]
+    assert [(la.in_channels, la.out_channels) for la in m.fp1.layers] == [(134, 128), (128, 128)]
 
 
 def test_dgcnn_channel_counts_are_the_benchmarks() -> None:
@@ -167,8 +175,7 @@ def test_dgcnn_channel_counts_are_the_benchmarks() -> None:
     assert (t.conv.in_channels, t.conv.out_channels) == (128, 1024)
     assert (t.fc1.out_channels, t.fc2.out_channels, t.transform.out_features) == (512, 256, 9)
     assert [(la.in_channels, la.out_channels) for la in m.edge1.layers] == [(6, 64), (64, 64)]
-    assert [(la.in_channels, la.out_channels) for la in m.edge2.layers] == [(128, 64),
-                                                                              (64, 64)]
+    assert [(la.in_channels, la.out_channels) for la in m.edge2.layers] == [(128, 64), (64, 64)]
     assert [(la.in_channels, la.out_channels) for la in m.edge3.layers] == [(128, 64)]
     assert (m.global_conv.in_channels, m.global_conv.out_channels) == (192, 1024)
     assert (m.fusion.in_channels, m.fusion.out_channels) == (1216, 256)
@@ -209,6 +216,7 @@ def test_registry() -> None:
 
 # ---------------------------------------------------------------- behaviour
 
+
 @pytest.mark.parametrize("name", NAMES)
 def test_shapes_and_gradients_reach_every_parameter(name: str) -> None:
     model = _small(name).train()
@@ -235,7 +243,7 @@ def test_eval_is_deterministic_and_batch_independent(name: str) -> None:
     with torch.no_grad():
         batched = model(xyz)
         again = model(xyz)
-        alone = torch.cat([model(xyz[i:i + 1]) for i in range(3)])
+        alone = torch.cat([model(xyz[i : i + 1]) for i in range(3)])
         swapped = model(xyz[[2, 0, 1]])
     assert torch.equal(batched, again)
     torch.testing.assert_close(alone, batched, rtol=1e-10, atol=1e-10)

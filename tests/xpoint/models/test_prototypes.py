@@ -32,8 +32,9 @@ def _grid() -> np.ndarray:
 @pytest.mark.parametrize("mu", MUS)
 def test_density_integrates_to_one(mu: float, sigma: float) -> None:
     s = torch.from_numpy(_grid())
-    log_p = truncated_normal_log_pdf(s, torch.tensor(mu, dtype=torch.float64),
-                                     torch.tensor(sigma, dtype=torch.float64))
+    log_p = truncated_normal_log_pdf(
+        s, torch.tensor(mu, dtype=torch.float64), torch.tensor(sigma, dtype=torch.float64)
+    )
     assert torch.isfinite(log_p).all()
     total = np.trapezoid(torch.exp(log_p).numpy(), s.numpy())
     assert total == pytest.approx(1.0, abs=2e-6)
@@ -44,8 +45,11 @@ def test_density_integrates_to_one(mu: float, sigma: float) -> None:
 def test_matches_scipy_truncnorm(mu: float, sigma: float) -> None:
     s = np.linspace(-1.0, 1.0, 101)
     reference = stats.truncnorm.logpdf(s, (-1 - mu) / sigma, (1 - mu) / sigma, loc=mu, scale=sigma)
-    ours = truncated_normal_log_pdf(torch.from_numpy(s), torch.tensor(mu, dtype=torch.float64),
-                                    torch.tensor(sigma, dtype=torch.float64)).numpy()
+    ours = truncated_normal_log_pdf(
+        torch.from_numpy(s),
+        torch.tensor(mu, dtype=torch.float64),
+        torch.tensor(sigma, dtype=torch.float64),
+    ).numpy()
     finite = np.isfinite(reference)
     # deep in the tails scipy itself loses precision; compare where its value is meaningful
     np.testing.assert_allclose(ours[finite], reference[finite], rtol=1e-9, atol=1e-9)
@@ -64,8 +68,9 @@ def test_log_normaliser_upper_tail_does_not_cancel() -> None:
 
 
 def test_outside_support_is_minus_inf() -> None:
-    log_p = truncated_normal_log_pdf(torch.tensor([-1.01, 0.0, 1.01]), torch.tensor(0.2),
-                                     torch.tensor(0.3))
+    log_p = truncated_normal_log_pdf(
+        torch.tensor([-1.01, 0.0, 1.01]), torch.tensor(0.2), torch.tensor(0.3)
+    )
     assert log_p[0] == -math.inf and log_p[2] == -math.inf and torch.isfinite(log_p[1])
 
 
@@ -94,7 +99,7 @@ def test_gradients_finite_at_extremes(mu: float, sigma: float) -> None:
 
 def test_untruncated_kernel_formula() -> None:
     s, mu, sigma = torch.tensor(0.3), torch.tensor(0.7), torch.tensor(0.2)
-    expected = -(0.3 - 0.7) ** 2 / (2 * 0.2**2 + 1e-6) - math.log(2 * math.pi * 0.2)
+    expected = -((0.3 - 0.7) ** 2) / (2 * 0.2**2 + 1e-6) - math.log(2 * math.pi * 0.2)
     assert untruncated_log_kernel(s, mu, sigma).item() == pytest.approx(expected, rel=1e-6)
 
 
@@ -109,8 +114,9 @@ def test_forward_shapes_and_cosine() -> None:
     z = torch.randn(2, 5, 8, generator=torch.Generator().manual_seed(1))
     cosine, log_density, activation = layer(z)
     assert cosine.shape == log_density.shape == activation.shape == (2, 5, 6)
-    expected = F.cosine_similarity(z.double()[:, :, None, :],
-                                   layer.anchor_param.double()[None, None], dim=-1)
+    expected = F.cosine_similarity(
+        z.double()[:, :, None, :], layer.anchor_param.double()[None, None], dim=-1
+    )
     torch.testing.assert_close(cosine.double(), expected, rtol=1e-5, atol=1e-6)
     reference = truncated_normal_log_pdf(cosine.double(), layer.mu.double(), layer.sigma.double())
     torch.testing.assert_close(log_density.double(), reference, rtol=1e-5, atol=1e-5)

@@ -25,9 +25,13 @@ from xpoint.models import (
 def test_prototype_head_class_specific_init() -> None:
     owners = torch.tensor([0, 0, 1, 1, 2, 2])
     head = PrototypeHead(6, 3, owners)
-    expected = torch.tensor([[1.0, 1.0, -0.5, -0.5, -0.5, -0.5],
-                             [-0.5, -0.5, 1.0, 1.0, -0.5, -0.5],
-                             [-0.5, -0.5, -0.5, -0.5, 1.0, 1.0]])
+    expected = torch.tensor(
+        [
+            [1.0, 1.0, -0.5, -0.5, -0.5, -0.5],
+            [-0.5, -0.5, 1.0, 1.0, -0.5, -0.5],
+            [-0.5, -0.5, -0.5, -0.5, 1.0, 1.0],
+        ]
+    )
     assert torch.equal(head.weight.detach(), expected)
     assert torch.equal(head.bias.detach(), torch.zeros(3))
 
@@ -63,14 +67,15 @@ def test_plain_head_equals_separate_benchmark_heads() -> None:
     head = PlainHead(dim, classes, hidden=hidden)
     separate = []
     for c in range(classes):
-        block = nn.Sequential(nn.Conv1d(dim, hidden, 1), nn.BatchNorm1d(hidden),
-                              nn.Conv1d(hidden, 1, 1))
+        block = nn.Sequential(
+            nn.Conv1d(dim, hidden, 1), nn.BatchNorm1d(hidden), nn.Conv1d(hidden, 1, 1)
+        )
         rows = slice(c * hidden, (c + 1) * hidden)
         with torch.no_grad():
             block[0].weight.copy_(head.hidden_layer.weight[rows, :, None])
             block[0].bias.copy_(head.hidden_layer.bias[rows])
             block[2].weight.copy_(head.out_weight[c][None, :, None])
-            block[2].bias.copy_(head.out_bias[c:c + 1])
+            block[2].bias.copy_(head.out_bias[c : c + 1])
         separate.append(block)
     features = torch.randn(3, 11, dim)
     for mode in ("train", "eval"):
@@ -100,8 +105,14 @@ CASES = [
 
 
 def _cfg(task: str, prototypes: bool, **extra: object) -> ModelConfig:
-    return ModelConfig(backbone="tiny", feature_dim=16, task=task, prototypes=prototypes,  # type: ignore[arg-type]
-                       prototypes_per_class=2, **extra)  # type: ignore[arg-type]
+    return ModelConfig(
+        backbone="tiny",
+        feature_dim=16,
+        task=task,
+        prototypes=prototypes,  # type: ignore[arg-type]
+        prototypes_per_class=2,
+        **extra,
+    )  # type: ignore[arg-type]
 
 
 def test_tiny_backbone_is_registered() -> None:
@@ -109,8 +120,9 @@ def test_tiny_backbone_is_registered() -> None:
 
 
 @pytest.mark.parametrize(("task", "prototypes", "extra", "classes", "num_protos", "shared"), CASES)
-def test_model_shapes_and_gradients(task: str, prototypes: bool, extra: dict, classes: int,
-                                    num_protos: int | None, shared: bool) -> None:
+def test_model_shapes_and_gradients(
+    task: str, prototypes: bool, extra: dict, classes: int, num_protos: int | None, shared: bool
+) -> None:
     torch.manual_seed(0)
     model = build_model(_cfg(task, prototypes, **extra))
     assert isinstance(model, XPointNet)
@@ -134,8 +146,9 @@ def test_model_shapes_and_gradients(task: str, prototypes: bool, extra: dict, cl
             assert owners.tolist() == sorted(owners.tolist())  # grouped by class
             assert torch.bincount(owners).tolist() == [2] * (num_protos // 2)
         assert model.head.weight.shape == (classes, num_protos)
-        torch.testing.assert_close(out.logits, out.activations @ model.head.weight.T
-                                   + model.head.bias)
+        torch.testing.assert_close(
+            out.logits, out.activations @ model.head.weight.T + model.head.bias
+        )
     labels = torch.rand(2, 64, 18) ** 4
     terms = total_loss(out, labels, model, LossConfig())
     terms["loss"].backward()
@@ -176,8 +189,9 @@ def test_model_rejects_bad_points() -> None:
         model(torch.randn(2, 10))
 
 
-@pytest.mark.parametrize(("task", "prototypes"), [("multiclass", True), ("multilabel", True),
-                                                  ("multiclass", False)])
+@pytest.mark.parametrize(
+    ("task", "prototypes"), [("multiclass", True), ("multilabel", True), ("multiclass", False)]
+)
 def test_a_few_steps_lower_the_loss(task: str, prototypes: bool) -> None:
     """Points above the equator afford grasp, the rest nothing: learnable by the tiny model."""
     torch.manual_seed(0)

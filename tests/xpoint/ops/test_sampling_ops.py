@@ -27,15 +27,19 @@ from xpoint.ops.reference import (
 def _cloud(seed: int, batch: int, n: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """Points in the unit ball, (B, N, 3)."""
     g = torch.Generator().manual_seed(seed)
-    direction = torch.nn.functional.normalize(torch.randn(batch, n, 3, generator=g,
-                                                          dtype=dtype), dim=-1)
+    direction = torch.nn.functional.normalize(
+        torch.randn(batch, n, 3, generator=g, dtype=dtype), dim=-1
+    )
     return direction * torch.rand(batch, n, 1, generator=g, dtype=dtype) ** (1 / 3)
 
 
 # ---------------------------------------------------------------- farthest point sampling
 
-@pytest.mark.parametrize(("seed", "batch", "n", "npoint"),
-                         [(0, 1, 64, 16), (1, 3, 200, 50), (2, 2, 37, 37), (3, 2, 10, 1)])
+
+@pytest.mark.parametrize(
+    ("seed", "batch", "n", "npoint"),
+    [(0, 1, 64, 16), (1, 3, 200, 50), (2, 2, 37, 37), (3, 2, 10, 1)],
+)
 def test_fps_matches_reference(seed: int, batch: int, n: int, npoint: int) -> None:
     xyz = _cloud(seed, batch, n)
     idx = farthest_point_sample(xyz, npoint)
@@ -49,14 +53,14 @@ def test_fps_float32_and_batch_independent() -> None:
     idx = farthest_point_sample(xyz, 64)
     assert torch.equal(idx, farthest_point_sample_ref(xyz, 64))
     for b in range(4):
-        assert torch.equal(idx[b:b + 1], farthest_point_sample(xyz[b:b + 1], 64))
+        assert torch.equal(idx[b : b + 1], farthest_point_sample(xyz[b : b + 1], 64))
 
 
 def test_fps_batch_chunks_on_cpu_agree() -> None:
     """B * 3 * N above PyTorch's grain size: the CPU path samples the batch in chunks."""
     xyz = _cloud(22, 7, 2048, torch.float32)
     idx = farthest_point_sample(xyz, 6)
-    assert torch.equal(idx, torch.cat([farthest_point_sample(xyz[b:b + 1], 6) for b in range(7)]))
+    assert torch.equal(idx, torch.cat([farthest_point_sample(xyz[b : b + 1], 6) for b in range(7)]))
     assert torch.equal(idx[:2], farthest_point_sample_ref(xyz[:2], 6))
 
 
@@ -82,14 +86,19 @@ def test_fps_rejects_bad_npoint() -> None:
 
 # ---------------------------------------------------------------- ball query
 
-@pytest.mark.parametrize(("seed", "batch", "n", "s", "radius", "nsample"), [
-    (0, 1, 128, 32, 0.3, 8),
-    (1, 2, 256, 64, 0.2, 32),   # most balls hold fewer than nsample points: padding
-    (2, 3, 300, 20, 0.6, 16),   # most balls overflow: the first 16 in index order
-    (3, 2, 100, 100, 1e-3, 4),  # only the centre itself
-])
-def test_ball_query_matches_reference(seed: int, batch: int, n: int, s: int, radius: float,
-                                      nsample: int) -> None:
+
+@pytest.mark.parametrize(
+    ("seed", "batch", "n", "s", "radius", "nsample"),
+    [
+        (0, 1, 128, 32, 0.3, 8),
+        (1, 2, 256, 64, 0.2, 32),  # most balls hold fewer than nsample points: padding
+        (2, 3, 300, 20, 0.6, 16),  # most balls overflow: the first 16 in index order
+        (3, 2, 100, 100, 1e-3, 4),  # only the centre itself
+    ],
+)
+def test_ball_query_matches_reference(
+    seed: int, batch: int, n: int, s: int, radius: float, nsample: int
+) -> None:
     xyz = _cloud(seed, batch, n)
     centres = xyz[:, torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:s]]
     idx = ball_query(radius, nsample, xyz, centres)
@@ -105,8 +114,7 @@ def test_ball_query_only_centre_in_radius_repeats_it() -> None:
 
 
 def test_ball_query_is_strict_and_empty_balls_are_zero() -> None:
-    xyz = torch.tensor([[[0.0, 0, 0], [0.5, 0, 0], [0.2, 0, 0], [2.0, 0, 0]]],
-                       dtype=torch.float64)
+    xyz = torch.tensor([[[0.0, 0, 0], [0.5, 0, 0], [0.2, 0, 0], [2.0, 0, 0]]], dtype=torch.float64)
     centres = torch.tensor([[[0.0, 0, 0], [5.0, 5, 5]]], dtype=torch.float64)
     idx = ball_query(0.5, 4, xyz, centres)  # |x1| = 0.5 is not inside (strict)
     assert idx.tolist() == [[[0, 2, 0, 0], [0, 0, 0, 0]]]
@@ -140,14 +148,17 @@ def test_multi_ball_query_equals_single_scales() -> None:
 
 def test_ball_query_nsample_larger_than_n() -> None:
     xyz = _cloud(10, 1, 6)
-    assert torch.equal(ball_query(3.0, 10, xyz, xyz[:, :2]),
-                       ball_query_ref(3.0, 10, xyz, xyz[:, :2]))
+    assert torch.equal(
+        ball_query(3.0, 10, xyz, xyz[:, :2]), ball_query_ref(3.0, 10, xyz, xyz[:, :2])
+    )
 
 
 # ---------------------------------------------------------------- kNN
 
-@pytest.mark.parametrize(("seed", "batch", "n", "c", "k"),
-                         [(0, 1, 64, 3, 8), (1, 2, 150, 3, 20), (2, 3, 90, 16, 5)])
+
+@pytest.mark.parametrize(
+    ("seed", "batch", "n", "c", "k"), [(0, 1, 64, 3, 8), (1, 2, 150, 3, 20), (2, 3, 90, 16, 5)]
+)
 def test_knn_matches_reference(seed: int, batch: int, n: int, c: int, k: int) -> None:
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(batch, n, c, generator=g, dtype=torch.float64)
@@ -184,8 +195,7 @@ def test_knn_strided_block_path_is_exact(n: int, k: int) -> None:
 
 
 def test_knn_duplicates_give_zero_distances() -> None:
-    base = torch.randn(1, 40, 3, generator=torch.Generator().manual_seed(12),
-                       dtype=torch.float64)
+    base = torch.randn(1, 40, 3, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
     x = torch.cat([base, base], dim=1)
     idx = knn(x, 2)
     dist = ((gather(x, idx) - x.unsqueeze(2)) ** 2).sum(-1)
@@ -194,6 +204,7 @@ def test_knn_duplicates_give_zero_distances() -> None:
 
 
 # ---------------------------------------------------------------- gather
+
 
 def test_gather_matches_reference_and_backprops() -> None:
     g = torch.Generator().manual_seed(13)
@@ -213,20 +224,25 @@ def test_gather_of_a_column_slice_and_batch_one() -> None:
     wide = torch.randn(1, 12, 9, generator=g)
     view = wide[..., 2:6]
     idx = torch.randint(0, 12, (1, 30), generator=g)
-    torch.testing.assert_close(gather(view, idx), gather_ref(view.contiguous(), idx),
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        gather(view, idx), gather_ref(view.contiguous(), idx), rtol=0, atol=0
+    )
 
 
 # ---------------------------------------------------------------- interpolation
 
-@pytest.mark.parametrize(("seed", "batch", "n", "s", "c"),
-                         [(0, 1, 50, 10, 4), (1, 2, 128, 32, 8), (2, 2, 30, 2, 3)])
-def test_three_nn_interpolate_matches_reference(seed: int, batch: int, n: int, s: int,
-                                                c: int) -> None:
+
+@pytest.mark.parametrize(
+    ("seed", "batch", "n", "s", "c"), [(0, 1, 50, 10, 4), (1, 2, 128, 32, 8), (2, 2, 30, 2, 3)]
+)
+def test_three_nn_interpolate_matches_reference(
+    seed: int, batch: int, n: int, s: int, c: int
+) -> None:
     xyz = _cloud(seed, batch, n)
     known = _cloud(seed + 100, batch, s)
-    feats = torch.randn(batch, s, c, generator=torch.Generator().manual_seed(seed),
-                        dtype=torch.float64)
+    feats = torch.randn(
+        batch, s, c, generator=torch.Generator().manual_seed(seed), dtype=torch.float64
+    )
     out = three_nn_interpolate(xyz, known, feats)
     assert out.shape == (batch, n, c)
     torch.testing.assert_close(out, three_nn_interpolate_ref(xyz, known, feats))
@@ -244,8 +260,7 @@ def test_three_nn_interpolate_at_known_points_returns_their_features() -> None:
     known = _cloud(17, 1, 12)
     feats = torch.randn(1, 12, 3, dtype=torch.float64)
     # the other two neighbours keep a weight of about 1e-8 / d², hence the tolerance
-    torch.testing.assert_close(three_nn_interpolate(known, known, feats), feats,
-                               rtol=0, atol=1e-5)
+    torch.testing.assert_close(three_nn_interpolate(known, known, feats), feats, rtol=0, atol=1e-5)
 
 
 def test_three_nn_distances_are_sorted_and_exact() -> None:

@@ -32,8 +32,9 @@ def get_recipe(category: str) -> Recipe:
     try:
         return RECIPES[category]
     except KeyError:
-        raise UsageError(f"unknown synthetic category {category!r}; known: "
-                         f"{', '.join(CATEGORIES)}") from None
+        raise UsageError(
+            f"unknown synthetic category {category!r}; known: {', '.join(CATEGORIES)}"
+        ) from None
 
 
 def resolve_categories(categories: list[str] | tuple[str, ...] | None) -> tuple[str, ...]:
@@ -45,8 +46,7 @@ def resolve_categories(categories: list[str] | tuple[str, ...] | None) -> tuple[
     for name in categories:
         canon = lookup.get(str(name).strip().lower())
         if canon is None:
-            raise UsageError(f"unknown synthetic category {name!r}; known: "
-                             f"{', '.join(CATEGORIES)}")
+            raise UsageError(f"unknown synthetic category {name!r}; known: {', '.join(CATEGORIES)}")
         if canon not in out:
             out.append(canon)
     if not out:

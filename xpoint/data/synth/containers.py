@@ -26,8 +26,9 @@ from xpoint.data.synth.recipe import both, chance, either, local_range, register
 BOTTOM, OUTER, RIM, INNER, INNER_BOTTOM, SHOULDER = 0, 1, 2, 3, 4, 5
 
 
-def _vessel(ys: np.ndarray, r_out: np.ndarray, wall: float, floor: float) -> tuple[np.ndarray,
-                                                                                 list[int]]:
+def _vessel(
+    ys: np.ndarray, r_out: np.ndarray, wall: float, floor: float
+) -> tuple[np.ndarray, list[int]]:
     """Profile of an open thin-walled vessel and its segment tags.
 
     Args:
@@ -70,21 +71,40 @@ def mug(rng: np.random.Generator) -> list[Part]:
     r_out = base + (radius - base) * ys / height + bulge * radius * np.sin(np.pi * ys / height)
     profile, seg = _vessel(ys, r_out, wall, floor)
     band = height * uniform(rng, 0.1, 0.18)
-    body = lathe("body", profile, seg, sections=32, regions={
-        "wrap_grasp": both(tags(OUTER), local_range(1, 0.0, height - band)),
-        "pourable": either(tags(RIM), both(tags(OUTER, INNER), local_range(1, height - band))),
-        "contain": tags(INNER, INNER_BOTTOM),
-    })
+    body = lathe(
+        "body",
+        profile,
+        seg,
+        sections=32,
+        regions={
+            "wrap_grasp": both(tags(OUTER), local_range(1, 0.0, height - band)),
+            "pourable": either(tags(RIM), both(tags(OUTER, INNER), local_range(1, height - band))),
+            "contain": tags(INNER, INNER_BOTTOM),
+        },
+    )
     y_lo = height * uniform(rng, 0.12, 0.3)
     y_hi = height * uniform(rng, 0.7, 0.88)
     reach = uniform(rng, 0.018, 0.035)
     section = (uniform(rng, 0.004, 0.009), uniform(rng, 0.003, 0.006))  # across, in-plane
-    path = arc_path((0.0, 0.5 * (y_lo + y_hi), 0.0), (reach, 0.5 * (y_hi - y_lo)), -np.pi / 2,
-                    np.pi / 2, n=24, plane="xy", exponent=uniform(rng, 0.45, 1.0))
+    path = arc_path(
+        (0.0, 0.5 * (y_lo + y_hi), 0.0),
+        (reach, 0.5 * (y_hi - y_lo)),
+        -np.pi / 2,
+        np.pi / 2,
+        n=24,
+        plane="xy",
+        exponent=uniform(rng, 0.45, 1.0),
+    )
     # offset from the wall at each point's own height, so both ends sit on a tapered wall
     path[:, 0] += np.interp(path[:, 1], ys, r_out) - 0.3 * section[1]
-    handle = sweep("handle", path, section, sections=10, up=(0.0, 0.0, 1.0),
-                   regions={"grasp": local_range(0, 0.12, 0.88)})
+    handle = sweep(
+        "handle",
+        path,
+        section,
+        sections=10,
+        up=(0.0, 0.0, 1.0),
+        regions={"grasp": local_range(0, 0.12, 0.88)},
+    )
     return [body, handle]
 
 
@@ -109,14 +129,27 @@ def bowl(rng: np.random.Generator) -> list[Part]:
     ys = depth * ((1 - flare) * (1 - np.cos(np.pi * s / 2)) + flare * s)
     profile, seg = _vessel(ys, r_out, wall, wall)
     band = depth * uniform(rng, 0.1, 0.2)
-    parts = [lathe("body", profile, seg, sections=36, regions={
-        "contain": tags(INNER, INNER_BOTTOM),
-        "wrap_grasp": both(tags(OUTER), local_range(1, -1.0, depth - band)),
-        "pourable": either(tags(RIM), both(tags(OUTER, INNER), local_range(1, depth - band))),
-    })]
+    parts = [
+        lathe(
+            "body",
+            profile,
+            seg,
+            sections=36,
+            regions={
+                "contain": tags(INNER, INNER_BOTTOM),
+                "wrap_grasp": both(tags(OUTER), local_range(1, -1.0, depth - band)),
+                "pourable": either(
+                    tags(RIM), both(tags(OUTER, INNER), local_range(1, depth - band))
+                ),
+            },
+        )
+    ]
     if chance(rng, 0.6):
-        rf, tf, hf = base * uniform(rng, 0.7, 1.0), uniform(rng, 0.003, 0.006), \
-            uniform(rng, 0.004, 0.012)
+        rf, tf, hf = (
+            base * uniform(rng, 0.7, 1.0),
+            uniform(rng, 0.003, 0.006),
+            uniform(rng, 0.004, 0.012),
+        )
         foot = np.array([[rf - tf, 0.002], [rf - tf, -hf], [rf, -hf], [rf, 0.002]])
         parts.append(lathe("foot", foot, [0, 1, 2], sections=36))
     return parts
@@ -150,18 +183,30 @@ def vase(rng: np.random.Generator) -> list[Part]:
     y_top = np.linspace(y_neck, height, 5)
     r_body, r_top = spline(y_body), spline(y_top)
     inner_body = np.stack([r_body - wall, np.maximum(y_body, wall)], 1)[::-1]
-    body_profile = np.concatenate([[[0.0, 0.0]], np.stack([r_body, y_body], 1), inner_body,
-                                   [[0.0, wall]]])
+    body_profile = np.concatenate(
+        [[[0.0, 0.0]], np.stack([r_body, y_body], 1), inner_body, [[0.0, wall]]]
+    )
     body_seg = [BOTTOM] + [OUTER] * 9 + [SKIP] + [INNER] * 9 + [INNER_BOTTOM]
-    neck_profile = np.concatenate([np.stack([r_top, y_top], 1),
-                                   np.stack([r_top - wall, y_top], 1)[::-1]])
+    neck_profile = np.concatenate(
+        [np.stack([r_top, y_top], 1), np.stack([r_top - wall, y_top], 1)[::-1]]
+    )
     neck_seg = [OUTER] * 4 + [RIM] + [INNER] * 4
     grip = both(tags(OUTER), local_range(1, 0.15 * height, height - band))
     pour = either(tags(RIM), both(tags(OUTER, INNER), local_range(1, height - band)))
-    body = lathe("body", body_profile, body_seg, sections=36,
-                 regions={"contain": tags(INNER, INNER_BOTTOM), "wrap_grasp": grip})
-    neck = lathe("neck", neck_profile, neck_seg, sections=36,
-                 regions={"contain": tags(INNER), "wrap_grasp": grip, "pourable": pour})
+    body = lathe(
+        "body",
+        body_profile,
+        body_seg,
+        sections=36,
+        regions={"contain": tags(INNER, INNER_BOTTOM), "wrap_grasp": grip},
+    )
+    neck = lathe(
+        "neck",
+        neck_profile,
+        neck_seg,
+        sections=36,
+        regions={"contain": tags(INNER), "wrap_grasp": grip, "pourable": pour},
+    )
     return [body, neck]
 
 
@@ -187,24 +232,35 @@ def bottle(rng: np.random.Generator) -> list[Part]:
     ys = np.linspace(0.0, y_sh, 6)
     r_wall = radius * (1 + waist * np.sin(np.pi * ys / y_sh))
     a = np.linspace(0.0, np.pi / 2, 6)[1:]
-    sh = np.stack([r_neck + (radius - r_neck) * np.cos(a), y_sh + (y_neck - y_sh) * np.sin(a)],
-                  1)
+    sh = np.stack([r_neck + (radius - r_neck) * np.cos(a), y_sh + (y_neck - y_sh) * np.sin(a)], 1)
     outer = np.concatenate([np.stack([r_wall, ys], 1), sh])
     inner = outer[::-1] - np.array([wall, 0.0])
     inner[:, 1] = np.maximum(inner[:, 1], wall)
     profile = np.concatenate([[[0.0, 0.0]], outer, inner, [[0.0, wall]]])
     seg = [BOTTOM] + [OUTER] * 5 + [SHOULDER] * 5 + [SKIP] + [INNER] * 10 + [INNER_BOTTOM]
-    body = lathe("body", profile, seg, sections=32, regions={
-        "wrap_grasp": tags(OUTER), "contain": tags(INNER, INNER_BOTTOM)})
+    body = lathe(
+        "body",
+        profile,
+        seg,
+        sections=32,
+        regions={"wrap_grasp": tags(OUTER), "contain": tags(INNER, INNER_BOTTOM)},
+    )
     band = (height - y_neck) * uniform(rng, 0.2, 0.35)
     ny = np.linspace(y_neck, height, 4)
-    neck_profile = np.concatenate([np.stack([np.full(4, r_neck), ny], 1),
-                                   np.stack([np.full(4, r_neck - wall), ny[::-1]], 1)])
-    neck = lathe("neck", neck_profile, [OUTER] * 3 + [RIM] + [INNER] * 3, sections=24, regions={
-        "grasp": both(tags(OUTER), local_range(1, -1.0, height - band)),
-        "contain": tags(INNER),
-        "pourable": either(tags(RIM), both(tags(OUTER, INNER), local_range(1, height - band))),
-    })
+    neck_profile = np.concatenate(
+        [np.stack([np.full(4, r_neck), ny], 1), np.stack([np.full(4, r_neck - wall), ny[::-1]], 1)]
+    )
+    neck = lathe(
+        "neck",
+        neck_profile,
+        [OUTER] * 3 + [RIM] + [INNER] * 3,
+        sections=24,
+        regions={
+            "grasp": both(tags(OUTER), local_range(1, -1.0, height - band)),
+            "contain": tags(INNER),
+            "pourable": either(tags(RIM), both(tags(OUTER, INNER), local_range(1, height - band))),
+        },
+    )
     parts = [body, neck]
     if chance(rng, 0.8):
         hc = uniform(rng, 0.012, 0.025)
@@ -236,31 +292,52 @@ def trash_can(rng: np.random.Generator) -> list[Part]:
     r_out = base + (radius - base) * ys / height
     profile, seg = _vessel(ys, r_out, wall, wall)
     band = height * uniform(rng, 0.06, 0.12)
-    body = lathe("body", profile, seg, sections=32, square=square, scale_xz=(1.0, depth_ratio),
-                 regions={
-                     "contain": tags(INNER, INNER_BOTTOM),
-                     "pourable": either(tags(RIM),
-                                        both(tags(OUTER, INNER), local_range(1, height - band))),
-                 })
+    body = lathe(
+        "body",
+        profile,
+        seg,
+        sections=32,
+        square=square,
+        scale_xz=(1.0, depth_ratio),
+        regions={
+            "contain": tags(INNER, INNER_BOTTOM),
+            "pourable": either(tags(RIM), both(tags(OUTER, INNER), local_range(1, height - band))),
+        },
+    )
     parts = [body]
     if chance(rng, 0.7):
         thick = uniform(rng, 0.01, 0.03)
         over = uniform(rng, 0.003, 0.015)
         if square:
-            lid = box("lid", (2 * (radius + over), thick, 2 * (radius + over) * depth_ratio),
-                      (0.0, height + thick / 2, 0.0), regions={"openable": None})
+            lid = box(
+                "lid",
+                (2 * (radius + over), thick, 2 * (radius + over) * depth_ratio),
+                (0.0, height + thick / 2, 0.0),
+                regions={"openable": None},
+            )
         else:
-            lid = cylinder("lid", radius + over, thick, (0.0, height + thick / 2, 0.0),
-                           sections=32, regions={"openable": None})
+            lid = cylinder(
+                "lid",
+                radius + over,
+                thick,
+                (0.0, height + thick / 2, 0.0),
+                sections=32,
+                regions={"openable": None},
+            )
         if chance(rng, 0.5):  # hinged at the back edge, swung open
             back = -(radius + over) * depth_ratio
-            lid = transform(lid, rotation("x", -uniform(rng, 0.0, 1.75)),
-                            pivot=(0.0, height, back))
+            lid = transform(lid, rotation("x", -uniform(rng, 0.0, 1.75)), pivot=(0.0, height, back))
         parts.append(lid)
         if chance(rng, 0.3):
             front = radius * depth_ratio if square else base
-            parts.append(box("pedal", (uniform(rng, 0.06, 0.12), 0.012, uniform(rng, 0.04, 0.07)),
-                             (0.0, 0.02, front + 0.025), regions={"openable": None}))
+            parts.append(
+                box(
+                    "pedal",
+                    (uniform(rng, 0.06, 0.12), 0.012, uniform(rng, 0.04, 0.07)),
+                    (0.0, 0.02, front + 0.025),
+                    regions={"openable": None},
+                )
+            )
     return parts
 
 
@@ -277,8 +354,11 @@ def bag(rng: np.random.Generator) -> list[Part]:
     opening); lift = each handle / the strap except its attachments; grasp = the top of each
     handle / strap (the middle 40 %).
     """
-    width, depth, height = uniform(rng, 0.25, 0.45), uniform(rng, 0.08, 0.18), \
-        uniform(rng, 0.2, 0.4)
+    width, depth, height = (
+        uniform(rng, 0.25, 0.45),
+        uniform(rng, 0.08, 0.18),
+        uniform(rng, 0.2, 0.4),
+    )
     square = chance(rng, 0.7)
     half = width / 2
     top = half * uniform(rng, 0.8, 1.0)
@@ -286,12 +366,18 @@ def bag(rng: np.random.Generator) -> list[Part]:
     ys = np.linspace(0.0, height, 4)
     profile, seg = _vessel(ys, half + (top - half) * ys / height, wall, wall)
     band = height * uniform(rng, 0.08, 0.15)
-    body = lathe("body", profile, seg, sections=24, square=square, scale_xz=(1.0, depth / width),
-                 regions={
-                     "contain": tags(INNER, INNER_BOTTOM),
-                     "openable": either(tags(RIM),
-                                        both(tags(OUTER, INNER), local_range(1, height - band))),
-                 })
+    body = lathe(
+        "body",
+        profile,
+        seg,
+        sections=24,
+        square=square,
+        scale_xz=(1.0, depth / width),
+        regions={
+            "contain": tags(INNER, INNER_BOTTOM),
+            "openable": either(tags(RIM), both(tags(OUTER, INNER), local_range(1, height - band))),
+        },
+    )
     grip = {"lift": local_range(0, 0.05, 0.95), "grasp": local_range(0, 0.3, 0.7)}
     parts = [body]
     sink = uniform(rng, 0.0, 0.03)
@@ -302,16 +388,29 @@ def bag(rng: np.random.Generator) -> list[Part]:
         section = (uniform(rng, 0.004, 0.012), uniform(rng, 0.003, 0.006))
         zf = top * depth / width - wall / 2
         for z in (zf, -zf):
-            path = arc_path((0.0, height - sink, z), (span, rise + sink), 0.0, np.pi, n=20,
-                            plane="xy", exponent=sq)
-            parts.append(sweep("handle", path, section, sections=8, up=(0.0, 0.0, 1.0),
-                               regions=grip))
+            path = arc_path(
+                (0.0, height - sink, z),
+                (span, rise + sink),
+                0.0,
+                np.pi,
+                n=20,
+                plane="xy",
+                exponent=sq,
+            )
+            parts.append(
+                sweep("handle", path, section, sections=8, up=(0.0, 0.0, 1.0), regions=grip)
+            )
     else:
         rise = uniform(rng, 0.2, 0.45)
-        path = arc_path((0.0, height - sink - 0.02, 0.0), (top - wall / 2, rise + sink), 0.0,
-                        np.pi, n=28, plane="xy", exponent=uniform(rng, 0.8, 1.0))
+        path = arc_path(
+            (0.0, height - sink - 0.02, 0.0),
+            (top - wall / 2, rise + sink),
+            0.0,
+            np.pi,
+            n=28,
+            plane="xy",
+            exponent=uniform(rng, 0.8, 1.0),
+        )
         section = (uniform(rng, 0.012, 0.025), uniform(rng, 0.002, 0.004))
-        parts.append(sweep("handle", path, section, sections=8, up=(0.0, 0.0, 1.0),
-                           regions=grip))
+        parts.append(sweep("handle", path, section, sections=8, up=(0.0, 0.0, 1.0), regions=grip))
     return parts
-

@@ -25,8 +25,17 @@ from xpoint.data.synth.parts import (
 from xpoint.data.synth.recipe import chance, register, tags, uniform
 
 
-def _key_grid(rng: np.random.Generator, rows: int, cols: int, pitch: float, x0: float,
-              z0: float, y: float, height: float, space: bool) -> tuple[np.ndarray, np.ndarray]:
+def _key_grid(
+    rng: np.random.Generator,
+    rows: int,
+    cols: int,
+    pitch: float,
+    x0: float,
+    z0: float,
+    y: float,
+    height: float,
+    space: bool,
+) -> tuple[np.ndarray, np.ndarray]:
     """Sizes and centres (K, 3) of a grid of keys; the front row gets a space bar if `space`.
 
     Row r lies at z0 + (r + 1/2) pitch (front row last), column c at x0 + (c + 1/2) pitch; each
@@ -77,8 +86,10 @@ def keyboard(rng: np.random.Generator) -> list[Part]:
     if numpad:
         s2, c2 = _key_grid(rng, rows, 4, pitch, x0 + cols * pitch + gap, z0, y, kh, False)
         sizes, centers = np.concatenate([sizes, s2]), np.concatenate([centers, c2])
-    parts = [box("base", (width, bt, depth), (0.0, bt / 2, 0.0)),
-             boxes("key", sizes, centers, regions={"press": tags(BOX_PY)})]
+    parts = [
+        box("base", (width, bt, depth), (0.0, bt / 2, 0.0)),
+        boxes("key", sizes, centers, regions={"press": tags(BOX_PY)}),
+    ]
     tilt = uniform(rng, 0.0, 0.08)
     return [transform(p, rotation("x", tilt), pivot=(0.0, 0.0, depth / 2)) for p in parts]
 
@@ -101,22 +112,32 @@ def laptop(rng: np.random.Generator) -> list[Part]:
     pitch = w * uniform(rng, 0.85, 0.93) / cols
     kh = uniform(rng, 0.0008, 0.002)
     z0 = -d / 2 + uniform(rng, 0.012, 0.03)
-    sizes, centers = _key_grid(rng, rows, cols, pitch, -cols * pitch / 2, z0, tb + kh / 2, kh,
-                               True)
+    sizes, centers = _key_grid(rng, rows, cols, pitch, -cols * pitch / 2, z0, tb + kh / 2, kh, True)
     parts.append(boxes("key", sizes, centers, regions={"press": tags(BOX_PY)}))
     front_of_keys = z0 + rows * pitch
     room = d / 2 - front_of_keys
     if chance(rng, 0.9) and room > 0.03:
         pd = room * uniform(rng, 0.55, 0.8)
-        parts.append(box("touchpad", (w * uniform(rng, 0.25, 0.4), 0.0008, pd),
-                         (0.0, tb + 0.0004, front_of_keys + (room - pd) / 2 + pd / 2 - 0.002),
-                         regions={"press": tags(BOX_PY)}))
+        parts.append(
+            box(
+                "touchpad",
+                (w * uniform(rng, 0.25, 0.4), 0.0008, pd),
+                (0.0, tb + 0.0004, front_of_keys + (room - pd) / 2 + pd / 2 - 0.002),
+                regions={"press": tags(BOX_PY)},
+            )
+        )
     tl, dl = uniform(rng, 0.005, 0.01), d * uniform(rng, 0.95, 1.0)
     bezel = uniform(rng, 0.005, 0.02)
-    lid = [box("lid", (w, tl, dl), (0.0, tb + tl / 2, -d / 2 + dl / 2)),
-           box("screen", (w - 2 * bezel, 0.001, dl - 2 * bezel * uniform(rng, 1.0, 1.6)),
-               (0.0, tb - 0.0005, -d / 2 + dl / 2), keep=(BOX_NY,),
-               regions={"display": None})]
+    lid = [
+        box("lid", (w, tl, dl), (0.0, tb + tl / 2, -d / 2 + dl / 2)),
+        box(
+            "screen",
+            (w - 2 * bezel, 0.001, dl - 2 * bezel * uniform(rng, 1.0, 1.6)),
+            (0.0, tb - 0.0005, -d / 2 + dl / 2),
+            keep=(BOX_NY,),
+            regions={"display": None},
+        ),
+    ]
     angle = np.deg2rad(uniform(rng, 95.0, 135.0))
     parts += [transform(p, rotation("x", -angle), pivot=(0.0, tb, -d / 2)) for p in lid]
     return parts
@@ -138,49 +159,85 @@ def display(rng: np.random.Generator) -> list[Part]:
     bezel = uniform(rng, 0.005, 0.03)
     bt, neck = uniform(rng, 0.01, 0.025), uniform(rng, 0.05, 0.2)
     yc = bt + neck + hp / 2
-    panel = [box("panel", (w, hp, tp), (0.0, 0.0, 0.0)),
-             box("screen", (w - 2 * bezel, hp - 2 * bezel, 0.001), (0.0, 0.0, tp / 2 + 0.0005),
-                 keep=(BOX_PZ,), regions={"display": None})]
+    panel = [
+        box("panel", (w, hp, tp), (0.0, 0.0, 0.0)),
+        box(
+            "screen",
+            (w - 2 * bezel, hp - 2 * bezel, 0.001),
+            (0.0, 0.0, tp / 2 + 0.0005),
+            keep=(BOX_PZ,),
+            regions={"display": None},
+        ),
+    ]
     tilt = uniform(rng, 0.0, 0.2)
     parts = [transform(p, rotation("x", -tilt), offset=(0.0, yc, 0.0)) for p in panel]
     nw, nd = uniform(rng, 0.04, 0.08), uniform(rng, 0.02, 0.04)
     zn = -tp / 2 - nd / 2
     parts.append(box("stand", (nw, yc - bt, nd), (0.0, bt + (yc - bt) / 2, zn)))
     if chance(rng, 0.6):
-        parts.append(box("base", (w * uniform(rng, 0.3, 0.5), bt, uniform(rng, 0.15, 0.25)),
-                         (0.0, bt / 2, zn + 0.03)))
+        parts.append(
+            box(
+                "base",
+                (w * uniform(rng, 0.3, 0.5), bt, uniform(rng, 0.15, 0.25)),
+                (0.0, bt / 2, zn + 0.03),
+            )
+        )
     else:
-        parts.append(cylinder("base", uniform(rng, 0.08, 0.13), bt, (0.0, bt / 2, zn + 0.03),
-                              sections=32))
+        parts.append(
+            cylinder("base", uniform(rng, 0.08, 0.13), bt, (0.0, bt / 2, zn + 0.03), sections=32)
+        )
     return parts
 
 
 # ----------------------------------------------------------------------------- Clock
 
 
-def _dial(rng: np.random.Generator, radius: float, z: float, center: tuple[float, float]
-          ) -> list[Part]:
+def _dial(
+    rng: np.random.Generator, radius: float, z: float, center: tuple[float, float]
+) -> list[Part]:
     """A round clock face at z facing +z, with tick marks (60 %) and two or three hands."""
     cx, cy = center
     face_rot = rotation("x", np.pi / 2)  # lathe y -> z: the disk faces +z
     show = {"display": None}
-    parts = [lathe("face", np.array([[radius, 0.0], [0.0, 0.0]]), [0], sections=36,
-                   center=(cx, cy, z), rot=face_rot, regions=show)]
+    parts = [
+        lathe(
+            "face",
+            np.array([[radius, 0.0], [0.0, 0.0]]),
+            [0],
+            sections=36,
+            center=(cx, cy, z),
+            rot=face_rot,
+            regions=show,
+        )
+    ]
     if chance(rng, 0.6):
         a = np.arange(12) * np.pi / 6
         r = 0.85 * radius
         sizes = np.tile([0.02 * radius + 0.002, 0.1 * radius, 0.002], (12, 1))
         for ai in a:
-            parts.append(box("face", sizes[0], (cx + r * np.sin(ai), cy + r * np.cos(ai),
-                                                z + 0.001), rotation("z", -ai), regions=show))
+            parts.append(
+                box(
+                    "face",
+                    sizes[0],
+                    (cx + r * np.sin(ai), cy + r * np.cos(ai), z + 0.001),
+                    rotation("z", -ai),
+                    regions=show,
+                )
+            )
     lengths = [0.5, 0.8] + ([0.88] if chance(rng, 0.5) else [])
     widths = [0.05, 0.035, 0.012]
     for i, (ln, wd) in enumerate(zip(lengths, widths, strict=False)):
         a = uniform(rng, 0.0, 2 * np.pi)
         L = ln * radius
-        parts.append(box("hand", (wd * radius + 0.001, L, 0.002),
-                         (cx + 0.5 * L * np.sin(a), cy + 0.5 * L * np.cos(a),
-                          z + 0.003 + 0.002 * i), rotation("z", -a), regions=show))
+        parts.append(
+            box(
+                "hand",
+                (wd * radius + 0.001, L, 0.002),
+                (cx + 0.5 * L * np.sin(a), cy + 0.5 * L * np.cos(a), z + 0.003 + 0.002 * i),
+                rotation("z", -a),
+                regions=show,
+            )
+        )
     return parts
 
 
@@ -196,23 +253,36 @@ def clock(rng: np.random.Generator) -> list[Part]:
     depth = uniform(rng, 0.02, 0.05)
     if style == "round":
         r = uniform(rng, 0.1, 0.2)
-        parts = [cylinder("case", r, depth, (0.0, 0.0, 0.0), rotation("x", np.pi / 2),
-                          sections=40)]
+        parts = [cylinder("case", r, depth, (0.0, 0.0, 0.0), rotation("x", np.pi / 2), sections=40)]
         if chance(rng, 0.5):
             rim = arc_path((0.0, 0.0, depth / 2), (r, r), 0.0, 2 * np.pi, n=41)[:-1]
-            parts.append(sweep("case", rim, uniform(rng, 0.006, 0.015), sections=8, closed=True,
-                               up=(0.0, 0.0, 1.0)))
+            parts.append(
+                sweep(
+                    "case",
+                    rim,
+                    uniform(rng, 0.006, 0.015),
+                    sections=8,
+                    closed=True,
+                    up=(0.0, 0.0, 1.0),
+                )
+            )
         return parts + _dial(rng, r * uniform(rng, 0.82, 0.93), depth / 2 + 0.001, (0.0, 0.0))
     if style == "square":
         s = uniform(rng, 0.18, 0.4)
         parts = [box("case", (s, s, depth), (0.0, 0.0, 0.0))]
-        return parts + _dial(rng, s / 2 * uniform(rng, 0.8, 0.92), depth / 2 + 0.001,
-                             (0.0, 0.0))
+        return parts + _dial(rng, s / 2 * uniform(rng, 0.8, 0.92), depth / 2 + 0.001, (0.0, 0.0))
     cw, ch, cd = uniform(rng, 0.12, 0.25), uniform(rng, 0.1, 0.22), uniform(rng, 0.05, 0.1)
     foot = uniform(rng, 0.008, 0.015)
     parts = [box("case", (cw, ch, cd), (0.0, 2 * foot + ch / 2, 0.0))]
     for sx in (-1.0, 1.0):
-        parts.append(ellipsoid("case", (foot * 1.5, foot, foot * 1.5),
-                               (sx * (cw / 2 - 2 * foot), foot, 0.0), subdivisions=1))
-    return parts + _dial(rng, min(cw, ch) / 2 * uniform(rng, 0.7, 0.88), cd / 2 + 0.001,
-                         (0.0, 2 * foot + ch / 2))
+        parts.append(
+            ellipsoid(
+                "case",
+                (foot * 1.5, foot, foot * 1.5),
+                (sx * (cw / 2 - 2 * foot), foot, 0.0),
+                subdivisions=1,
+            )
+        )
+    return parts + _dial(
+        rng, min(cw, ch) / 2 * uniform(rng, 0.7, 0.88), cd / 2 + 0.001, (0.0, 2 * foot + ch / 2)
+    )

@@ -32,16 +32,21 @@ def _pick(rng: np.random.Generator, options: dict[str, float]) -> str:
     return keys[int(rng.choice(len(keys), p=w / w.sum()))]
 
 
-def _leg(name: str, top: tuple[float, float, float], length: float, radius: float,
-         square: bool, splay_x: float = 0.0, splay_z: float = 0.0,
-         regions: dict | None = None) -> Part:
+def _leg(
+    name: str,
+    top: tuple[float, float, float],
+    length: float,
+    radius: float,
+    square: bool,
+    splay_x: float = 0.0,
+    splay_z: float = 0.0,
+    regions: dict | None = None,
+) -> Part:
     """A leg hanging down from `top`, tilted outward by `splay_x` / `splay_z` radians."""
     if square:
-        part = box(name, (2 * radius, length, 2 * radius), (0.0, -length / 2, 0.0),
-                   regions=regions)
+        part = box(name, (2 * radius, length, 2 * radius), (0.0, -length / 2, 0.0), regions=regions)
     else:
-        part = cylinder(name, radius, length, (0.0, -length / 2, 0.0), sections=12,
-                        regions=regions)
+        part = cylinder(name, radius, length, (0.0, -length / 2, 0.0), sections=12, regions=regions)
     rot = rotation("x", -splay_z) @ rotation("z", splay_x)
     return transform(part, rot, offset=top)
 
@@ -49,29 +54,48 @@ def _leg(name: str, top: tuple[float, float, float], length: float, radius: floa
 # ----------------------------------------------------------------------------- Chair
 
 
-def _chair_back(rng: np.random.Generator, width: float, height: float,
-                thick: float) -> list[Part]:
+def _chair_back(rng: np.random.Generator, width: float, height: float, thick: float) -> list[Part]:
     """A chair back standing on y = 0 in its own frame, front face toward +z."""
     support = {"support": tags(BOX_PZ)}
     if chance(rng, 0.65):
         return [box("back", (width, height, thick), (0.0, height / 2, 0.0), regions=support)]
     post = thick
-    parts = [box("back", (post, height, post), (sx * (width - post) / 2, height / 2, 0.0),
-                 regions=support) for sx in (-1.0, 1.0)]
+    parts = [
+        box(
+            "back",
+            (post, height, post),
+            (sx * (width - post) / 2, height / 2, 0.0),
+            regions=support,
+        )
+        for sx in (-1.0, 1.0)
+    ]
     n = int(rng.integers(2, 5))
     if chance(rng, 0.5):  # horizontal slats in the upper part
         sh = uniform(rng, 0.04, 0.08)
         for y in np.linspace(height * uniform(rng, 0.3, 0.5), height - sh / 2, n):
-            parts.append(box("back", (width - 2 * post, sh, 0.6 * thick), (0.0, y, 0.0),
-                             regions=support))
+            parts.append(
+                box("back", (width - 2 * post, sh, 0.6 * thick), (0.0, y, 0.0), regions=support)
+            )
     else:  # a top rail and vertical spindles
         rail = uniform(rng, 0.04, 0.08)
-        parts.append(box("back", (width - 2 * post, rail, thick), (0.0, height - rail / 2, 0.0),
-                         regions=support))
+        parts.append(
+            box(
+                "back",
+                (width - 2 * post, rail, thick),
+                (0.0, height - rail / 2, 0.0),
+                regions=support,
+            )
+        )
         sw = uniform(rng, 0.015, 0.04)
         for x in np.linspace(-(width - 2 * post) / 2 + sw, (width - 2 * post) / 2 - sw, n + 1):
-            parts.append(box("back", (sw, height - rail, 0.5 * thick),
-                             (x, (height - rail) / 2, 0.0), regions=support))
+            parts.append(
+                box(
+                    "back",
+                    (sw, height - rail, 0.5 * thick),
+                    (x, (height - rail) / 2, 0.0),
+                    regions=support,
+                )
+            )
     return parts
 
 
@@ -90,16 +114,27 @@ def chair(rng: np.random.Generator) -> list[Part]:
     ts, hs = uniform(rng, 0.025, 0.08), uniform(rng, 0.4, 0.5)
     round_seat = chance(rng, 0.2)
     if round_seat:
-        parts = [cylinder("seat", (w / 2, d / 2), ts, (0.0, hs - ts / 2, 0.0), sections=32,
-                          regions={"sittable": tags(CYL_TOP)})]
+        parts = [
+            cylinder(
+                "seat",
+                (w / 2, d / 2),
+                ts,
+                (0.0, hs - ts / 2, 0.0),
+                sections=32,
+                regions={"sittable": tags(CYL_TOP)},
+            )
+        ]
     else:
-        parts = [box("seat", (w, ts, d), (0.0, hs - ts / 2, 0.0),
-                     regions={"sittable": tags(BOX_PY)})]
+        parts = [
+            box("seat", (w, ts, d), (0.0, hs - ts / 2, 0.0), regions={"sittable": tags(BOX_PY)})
+        ]
     wb, hb, tb = w * uniform(rng, 0.75, 1.0), uniform(rng, 0.3, 0.6), uniform(rng, 0.02, 0.06)
     tilt = uniform(rng, 0.0, 0.3)
     zb = -d / 2 * (0.85 if round_seat else 1.0) + tb / 2
-    parts += [transform(p, rotation("x", -tilt), offset=(0.0, hs, zb))
-              for p in _chair_back(rng, wb, hb, tb)]
+    parts += [
+        transform(p, rotation("x", -tilt), offset=(0.0, hs, zb))
+        for p in _chair_back(rng, wb, hb, tb)
+    ]
     move = {"move": None}
     leg_h = hs - ts
     style = _pick(rng, {"four": 0.55, "three": 0.1, "swivel": 0.25, "sled": 0.1})
@@ -117,33 +152,63 @@ def chair(rng: np.random.Generator) -> list[Part]:
                 x, z = c * (w / 2 - inset - lr), s * (d / 2 - inset - lr)
             else:
                 x, z = np.sign(c) * (w / 2 - inset), np.sign(s) * (d / 2 - inset)
-            parts.append(_leg("leg", (x, leg_h, z), leg_h / np.cos(splay), lr, square,
-                              splay * np.sign(c) * (abs(c) > 0.1), splay * np.sign(s) *
-                              (abs(s) > 0.1), move))
+            parts.append(
+                _leg(
+                    "leg",
+                    (x, leg_h, z),
+                    leg_h / np.cos(splay),
+                    lr,
+                    square,
+                    splay * np.sign(c) * (abs(c) > 0.1),
+                    splay * np.sign(s) * (abs(s) > 0.1),
+                    move,
+                )
+            )
     elif style == "swivel":
         y_hub = uniform(rng, 0.07, 0.1)
         rc = uniform(rng, 0.02, 0.03)
-        parts.append(cylinder("leg", rc, leg_h - y_hub, (0.0, (leg_h + y_hub) / 2, 0.0),
-                              sections=16, regions=move))
-        spoke, sw, sh = uniform(rng, 0.25, 0.32), uniform(rng, 0.03, 0.045), \
-            uniform(rng, 0.02, 0.035)
+        parts.append(
+            cylinder(
+                "leg", rc, leg_h - y_hub, (0.0, (leg_h + y_hub) / 2, 0.0), sections=16, regions=move
+            )
+        )
+        spoke, sw, sh = (
+            uniform(rng, 0.25, 0.32),
+            uniform(rng, 0.03, 0.045),
+            uniform(rng, 0.02, 0.035),
+        )
         rw = uniform(rng, 0.022, 0.03)
         a0 = uniform(rng, 0.0, 2 * np.pi / 5)
         for a in a0 + np.arange(5) * 2 * np.pi / 5:
             c, s = np.cos(a), np.sin(a)
-            parts.append(box("leg", (spoke, sh, sw), (c * spoke / 2, y_hub, s * spoke / 2),
-                             rotation("y", -a), regions=move))
-            parts.append(ellipsoid("wheel", (0.6 * rw, rw, rw), (c * spoke, rw, s * spoke),
-                                   rotation("y", -a), subdivisions=1, regions=move))
+            parts.append(
+                box(
+                    "leg",
+                    (spoke, sh, sw),
+                    (c * spoke / 2, y_hub, s * spoke / 2),
+                    rotation("y", -a),
+                    regions=move,
+                )
+            )
+            parts.append(
+                ellipsoid(
+                    "wheel",
+                    (0.6 * rw, rw, rw),
+                    (c * spoke, rw, s * spoke),
+                    rotation("y", -a),
+                    subdivisions=1,
+                    regions=move,
+                )
+            )
     else:  # sled runners
         inset, r = uniform(rng, 0.02, 0.05), uniform(rng, 0.009, 0.015)
         zf, zb2 = d / 2 - inset, -(d / 2 - inset)
         for sx in (-1.0, 1.0):
             x = sx * (w / 2 - inset)
-            pts = np.array([[x, leg_h, zf], [x, r, zf + 0.04], [x, r, zb2 - 0.04],
-                            [x, leg_h, zb2]])
-            path = np.concatenate([np.linspace(pts[i], pts[i + 1], 6)[:-1] for i in range(3)]
-                                  + [pts[-1:]])
+            pts = np.array([[x, leg_h, zf], [x, r, zf + 0.04], [x, r, zb2 - 0.04], [x, leg_h, zb2]])
+            path = np.concatenate(
+                [np.linspace(pts[i], pts[i + 1], 6)[:-1] for i in range(3)] + [pts[-1:]]
+            )
             parts.append(sweep("leg", path, r, sections=10, regions=move))
     if chance(rng, 0.4):
         ah, aw, at = uniform(rng, 0.18, 0.26), uniform(rng, 0.04, 0.07), uniform(rng, 0.02, 0.04)
@@ -151,10 +216,16 @@ def chair(rng: np.random.Generator) -> list[Part]:
         z0 = -d / 2 + al / 2
         for sx in (-1.0, 1.0):
             x = sx * (w / 2 + aw * 0.3)
-            parts.append(box("arm", (aw, at, al), (x, hs + ah, z0),
-                             regions={"support": tags(BOX_PY)}))
-            parts.append(box("arm", (0.6 * aw, ah - at / 2, 0.6 * aw),
-                             (x, hs + (ah - at / 2) / 2, z0 + al / 2 - aw)))
+            parts.append(
+                box("arm", (aw, at, al), (x, hs + ah, z0), regions={"support": tags(BOX_PY)})
+            )
+            parts.append(
+                box(
+                    "arm",
+                    (0.6 * aw, ah - at / 2, 0.6 * aw),
+                    (x, hs + (ah - at / 2) / 2, z0 + al / 2 - aw),
+                )
+            )
     return parts
 
 
@@ -183,27 +254,53 @@ def table(rng: np.random.Generator) -> list[Part]:
         lx = 2 * uniform(rng, 0.3, 0.6)
         lz = lx * (uniform(rng, 0.6, 0.9) if chance(rng, 0.3) else 1.0)
     if shape == "round":
-        parts = [cylinder("top", (lx / 2, lz / 2), tt, (0.0, h - tt / 2, 0.0), sections=40,
-                          regions={"support": tags(CYL_TOP)})]
+        parts = [
+            cylinder(
+                "top",
+                (lx / 2, lz / 2),
+                tt,
+                (0.0, h - tt / 2, 0.0),
+                sections=40,
+                regions={"support": tags(CYL_TOP)},
+            )
+        ]
     else:
-        parts = [box("top", (lx, tt, lz), (0.0, h - tt / 2, 0.0),
-                     regions={"support": tags(BOX_PY)})]
+        parts = [
+            box("top", (lx, tt, lz), (0.0, h - tt / 2, 0.0), regions={"support": tags(BOX_PY)})
+        ]
     move = {"move": None}
     leg_h = h - tt
     if shape == "round" and chance(rng, 0.6):
         rc = uniform(rng, 0.03, 0.07)
         hb = uniform(rng, 0.02, 0.05)
-        parts.append(cylinder("leg", rc, leg_h - hb, (0.0, hb + (leg_h - hb) / 2, 0.0),
-                              sections=16, regions=move))
+        parts.append(
+            cylinder(
+                "leg", rc, leg_h - hb, (0.0, hb + (leg_h - hb) / 2, 0.0), sections=16, regions=move
+            )
+        )
         if chance(rng, 0.5):
-            parts.append(cylinder("leg", min(lx, lz) / 2 * uniform(rng, 0.45, 0.7), hb,
-                                  (0.0, hb / 2, 0.0), sections=32, regions=move))
+            parts.append(
+                cylinder(
+                    "leg",
+                    min(lx, lz) / 2 * uniform(rng, 0.45, 0.7),
+                    hb,
+                    (0.0, hb / 2, 0.0),
+                    sections=32,
+                    regions=move,
+                )
+            )
         else:
             n, foot = int(rng.integers(3, 5)), min(lx, lz) / 2 * uniform(rng, 0.5, 0.8)
             for a in np.arange(n) * 2 * np.pi / n + uniform(rng, 0.0, np.pi):
-                parts.append(box("leg", (foot, hb, 0.04), (np.cos(a) * foot / 2, hb / 2,
-                                                           np.sin(a) * foot / 2),
-                                 rotation("y", -a), regions=move))
+                parts.append(
+                    box(
+                        "leg",
+                        (foot, hb, 0.04),
+                        (np.cos(a) * foot / 2, hb / 2, np.sin(a) * foot / 2),
+                        rotation("y", -a),
+                        regions=move,
+                    )
+                )
         return parts
     inset = uniform(rng, 0.03, 0.1)
     if shape == "rect" and chance(rng, 0.15):  # trestle ends joined by a stretcher
@@ -212,16 +309,26 @@ def table(rng: np.random.Generator) -> list[Part]:
             x = sx * (lx / 2 - inset - pw / 2)
             parts.append(box("leg", (pw, leg_h, pd * 0.5), (x, leg_h / 2, 0.0), regions=move))
             parts.append(box("leg", (pw * 1.2, 0.04, pd), (x, 0.02, 0.0), regions=move))
-        parts.append(box("apron", (lx - 2 * inset - 2 * pw, 0.05, 0.03),
-                         (0.0, leg_h * uniform(rng, 0.2, 0.5), 0.0)))
+        parts.append(
+            box(
+                "apron",
+                (lx - 2 * inset - 2 * pw, 0.05, 0.03),
+                (0.0, leg_h * uniform(rng, 0.2, 0.5), 0.0),
+            )
+        )
         return parts
     lr, square = uniform(rng, 0.015, 0.04), chance(rng, 0.5)
     if shape == "round":
-        corners = [(np.cos(a) * (lx / 2 - inset - lr) * 0.8, np.sin(a) * (lz / 2 - inset - lr)
-                    * 0.8) for a in np.pi / 4 + np.arange(4) * np.pi / 2]
+        corners = [
+            (np.cos(a) * (lx / 2 - inset - lr) * 0.8, np.sin(a) * (lz / 2 - inset - lr) * 0.8)
+            for a in np.pi / 4 + np.arange(4) * np.pi / 2
+        ]
     else:
-        corners = [(sx * (lx / 2 - inset - lr), sz * (lz / 2 - inset - lr))
-                   for sx in (-1.0, 1.0) for sz in (-1.0, 1.0)]
+        corners = [
+            (sx * (lx / 2 - inset - lr), sz * (lz / 2 - inset - lr))
+            for sx in (-1.0, 1.0)
+            for sz in (-1.0, 1.0)
+        ]
     for x, z in corners:
         parts.append(_leg("leg", (x, leg_h, z), leg_h, lr, square, regions=move))
     if shape != "round" and chance(rng, 0.5):
@@ -235,9 +342,14 @@ def table(rng: np.random.Generator) -> list[Part]:
         st = uniform(rng, 0.015, 0.03)
         xs = [abs(c[0]) for c in corners]
         zs = [abs(c[1]) for c in corners]
-        parts.append(box("shelf", (2 * max(xs) + lr, st, 2 * max(zs) + lr),
-                         (0.0, leg_h * uniform(rng, 0.12, 0.35), 0.0),
-                         regions={"support": tags(BOX_PY)}))
+        parts.append(
+            box(
+                "shelf",
+                (2 * max(xs) + lr, st, 2 * max(zs) + lr),
+                (0.0, leg_h * uniform(rng, 0.12, 0.35), 0.0),
+                regions={"support": tags(BOX_PY)},
+            )
+        )
     return parts
 
 
@@ -265,38 +377,63 @@ def bed(rng: np.random.Generator) -> list[Part]:
         lr = uniform(rng, 0.025, 0.045)
         for sx in (-1.0, 1.0):
             for sz in (-1.0, 1.0):
-                parts.append(box("leg", (2 * lr, hl, 2 * lr),
-                                 (sx * (width / 2 - lr), hl / 2, sz * (length / 2 - lr)),
-                                 regions=support))
+                parts.append(
+                    box(
+                        "leg",
+                        (2 * lr, hl, 2 * lr),
+                        (sx * (width / 2 - lr), hl / 2, sz * (length / 2 - lr)),
+                        regions=support,
+                    )
+                )
     parts.append(box("frame", (width, hf, length), (0.0, hl + hf / 2, 0.0), regions=support))
     mw, ml = width * uniform(rng, 0.95, 0.99), length * uniform(rng, 0.95, 0.99)
     band = uniform(rng, 0.12, 0.22) / mw
     top_y = hl + hf + hm
-    parts.append(box("mattress", (mw, hm, ml), (0.0, hl + hf + hm / 2, (length - ml) / 2),
-                     regions={
-                         "layable": tags(BOX_PY),
-                         "sittable": either(both(tags(BOX_PX, BOX_NX), local_range(1, 0.0)),
-                                            both(tags(BOX_PY), either(
-                                                local_range(0, 0.5 - band),
-                                                local_range(0, -1.0, -0.5 + band)))),
-                     }))
+    parts.append(
+        box(
+            "mattress",
+            (mw, hm, ml),
+            (0.0, hl + hf + hm / 2, (length - ml) / 2),
+            regions={
+                "layable": tags(BOX_PY),
+                "sittable": either(
+                    both(tags(BOX_PX, BOX_NX), local_range(1, 0.0)),
+                    both(
+                        tags(BOX_PY),
+                        either(local_range(0, 0.5 - band), local_range(0, -1.0, -0.5 + band)),
+                    ),
+                ),
+            },
+        )
+    )
     th = uniform(rng, 0.03, 0.08)
     head_top = top_y + uniform(rng, 0.3, 0.8)
-    parts.append(box("headboard", (width + uniform(rng, 0.0, 0.06), head_top, th),
-                     (0.0, head_top / 2, -length / 2 - th / 2)))
+    parts.append(
+        box(
+            "headboard",
+            (width + uniform(rng, 0.0, 0.06), head_top, th),
+            (0.0, head_top / 2, -length / 2 - th / 2),
+        )
+    )
     if chance(rng, 0.5):
         foot_top = top_y + uniform(rng, -0.1, 0.35)
-        parts.append(box("footboard", (width, foot_top, th), (0.0, foot_top / 2,
-                                                              length / 2 + th / 2)))
+        parts.append(
+            box("footboard", (width, foot_top, th), (0.0, foot_top / 2, length / 2 + th / 2))
+        )
     if chance(rng, 0.8):
         n = 1 if width < 1.3 else 2
         rx = min(uniform(rng, 0.25, 0.35), 0.45 * mw / n)
         ry, rz = uniform(rng, 0.05, 0.08), uniform(rng, 0.15, 0.22)
         for i in range(n):
             x = 0.0 if n == 1 else (i - 0.5) * mw / 2
-            parts.append(ellipsoid("pillow", (rx, ry, rz),
-                                   (x, top_y + 0.85 * ry, -length / 2 + rz + 0.08),
-                                   regions={"layable": None}))
+            parts.append(
+                ellipsoid(
+                    "pillow",
+                    (rx, ry, rz),
+                    (x, top_y + 0.85 * ry, -length / 2 + rz + 0.08),
+                    regions={"layable": None},
+                )
+            )
     return parts
 
 
@@ -317,20 +454,51 @@ def _door_handle(rng: np.random.Generator, x: float, y: float, t: float) -> list
     face_x = rotation("x", np.pi / 2)  # cylinder axis y -> z
     for sz in (1.0, -1.0):
         z0 = sz * t / 2
-        parts.append(cylinder("handle", rr, 0.01, (x, y, z0 + sz * 0.005), face_x, sections=16,
-                              regions=pull, density=4.0))
+        parts.append(
+            cylinder(
+                "handle",
+                rr,
+                0.01,
+                (x, y, z0 + sz * 0.005),
+                face_x,
+                sections=16,
+                regions=pull,
+                density=4.0,
+            )
+        )
         if lever:
-            path = np.concatenate([np.linspace((x, y, z0), (x, y, z0 + sz * out), 4)[:-1],
-                                   np.linspace((x, y, z0 + sz * out),
-                                               (x - length, y, z0 + sz * out), 6)])
-            parts.append(sweep("handle", path, r, sections=10, caps=True, regions=pull,
-                               density=4.0))
+            path = np.concatenate(
+                [
+                    np.linspace((x, y, z0), (x, y, z0 + sz * out), 4)[:-1],
+                    np.linspace((x, y, z0 + sz * out), (x - length, y, z0 + sz * out), 6),
+                ]
+            )
+            parts.append(
+                sweep("handle", path, r, sections=10, caps=True, regions=pull, density=4.0)
+            )
         else:
-            parts.append(cylinder("handle", r, out, (x, y, z0 + sz * out / 2), face_x,
-                                  sections=10, regions=pull, density=4.0))
-            parts.append(ellipsoid("handle", (rk, rk, 0.8 * rk), (x, y, z0 + sz * (out + 0.6 *
-                                                                                rk)),
-                                   subdivisions=1, regions=pull, density=4.0))
+            parts.append(
+                cylinder(
+                    "handle",
+                    r,
+                    out,
+                    (x, y, z0 + sz * out / 2),
+                    face_x,
+                    sections=10,
+                    regions=pull,
+                    density=4.0,
+                )
+            )
+            parts.append(
+                ellipsoid(
+                    "handle",
+                    (rk, rk, 0.8 * rk),
+                    (x, y, z0 + sz * (out + 0.6 * rk)),
+                    subdivisions=1,
+                    regions=pull,
+                    density=4.0,
+                )
+            )
     return parts
 
 
@@ -350,8 +518,14 @@ def door(rng: np.random.Generator) -> list[Part]:
     px0, px1 = uniform(rng, -0.3, -0.15), uniform(rng, 0.0, ox - 0.07)
     py0, py1 = uniform(rng, -0.12, 0.0), uniform(rng, 0.12, 0.28)
     push = both(tags(BOX_PZ, BOX_NZ), local_range(0, px0, px1), local_range(1, py0, py1))
-    parts = [box("panel", (w, h, t), (0.0, h / 2, 0.0),
-                 regions={"openable": local_range(0, ox), "pushable": push})]
+    parts = [
+        box(
+            "panel",
+            (w, h, t),
+            (0.0, h / 2, 0.0),
+            regions={"openable": local_range(0, ox), "pushable": push},
+        )
+    ]
     if chance(rng, 0.5):
         n = int(rng.integers(1, 3))
         margin = uniform(rng, 0.08, 0.14)
@@ -367,20 +541,29 @@ def door(rng: np.random.Generator) -> list[Part]:
                         regions["openable"] = None
                     if px0 <= cx / w <= px1 and py0 <= cy / h - 0.5 <= py1:
                         regions["pushable"] = tags(BOX_PZ, BOX_NZ)
-                    parts.append(box("panel", (pw, ph, 0.008), (cx, cy, sz * (t / 2 + 0.004)),
-                                     regions=regions))
+                    parts.append(
+                        box(
+                            "panel",
+                            (pw, ph, 0.008),
+                            (cx, cy, sz * (t / 2 + 0.004)),
+                            regions=regions,
+                        )
+                    )
     parts += _door_handle(rng, w / 2 - uniform(rng, 0.05, 0.08), uniform(rng, 0.9, 1.1), t)
     if chance(rng, 0.5):
         angle = uniform(rng, 0.1, 1.3)
-        parts = [transform(p, rotation("y", -angle), pivot=(-w / 2, 0.0, -t / 2))
-                 for p in parts]
+        parts = [transform(p, rotation("y", -angle), pivot=(-w / 2, 0.0, -t / 2)) for p in parts]
     if chance(rng, 0.75):
         fw, fd, gap = uniform(rng, 0.04, 0.1), uniform(rng, 0.08, 0.16), 0.004
         for sx in (-1.0, 1.0):
-            parts.append(box("frame", (fw, h + gap + fw, fd),
-                             (sx * (w / 2 + gap + fw / 2), (h + gap + fw) / 2, 0.0)))
+            parts.append(
+                box(
+                    "frame",
+                    (fw, h + gap + fw, fd),
+                    (sx * (w / 2 + gap + fw / 2), (h + gap + fw) / 2, 0.0),
+                )
+            )
         parts.append(box("frame", (w + 2 * gap, fw, fd), (0.0, h + gap + fw / 2, 0.0)))
     if chance(rng, 0.5):  # hinged on the right instead: mirror in x
         parts = [transform(p, np.diag([-1.0, 1.0, 1.0])) for p in parts]
     return parts
-

@@ -85,8 +85,10 @@ def build_parts(category: str, rng: np.random.Generator | int) -> list[Part]:
             raise RuntimeError(f"recipe {category}: part {p.name!r} not in {recipe.part_names}")
         extra = set(p.regions) - set(recipe.affordances)
         if extra:
-            raise RuntimeError(f"recipe {category}: part {p.name!r} labels {sorted(extra)}, "
-                               f"not among {recipe.affordances}")
+            raise RuntimeError(
+                f"recipe {category}: part {p.name!r} labels {sorted(extra)}, "
+                f"not among {recipe.affordances}"
+            )
     return parts
 
 
@@ -98,8 +100,12 @@ def build_mesh(category: str, rng: np.random.Generator | int):
     return to_trimesh(build_parts(category, rng))
 
 
-def generate_shape(category: str, rng: np.random.Generator | int,
-                   num_points: int = 2048, shape_id: str | None = None) -> SynthShape:
+def generate_shape(
+    category: str,
+    rng: np.random.Generator | int,
+    num_points: int = 2048,
+    shape_id: str | None = None,
+) -> SynthShape:
     """Make one labelled shape of `category`.
 
     Args:
@@ -124,11 +130,12 @@ def generate_shape(category: str, rng: np.random.Generator | int,
     part_id = np.asarray([name_to_id[p.name] for p in parts], dtype=np.int64)[sample.part]
     cores: dict[str, np.ndarray] = {a: np.zeros(n, dtype=bool) for a in recipe.affordances}
     for i, p in enumerate(parts):
-        idx = order[bounds[i]:bounds[i + 1]]
+        idx = order[bounds[i] : bounds[i + 1]]
         if not p.regions or len(idx) == 0:
             continue
-        pts = PartPoints(sample.points[idx], sample.normals[idx], sample.local[idx],
-                         sample.tag[idx])
+        pts = PartPoints(
+            sample.points[idx], sample.normals[idx], sample.local[idx], sample.tag[idx]
+        )
         for aff, pred in p.regions.items():
             cores[aff][idx[evaluate(pred, pts)]] = True
     lo, hi = sample.points.min(axis=0), sample.points.max(axis=0)
@@ -136,14 +143,26 @@ def generate_shape(category: str, rng: np.random.Generator | int,
     base = max(rng.uniform(0.05, 0.08) * diag, 2.5 * np.sqrt(sample.area / n))
     widths = {a: base * rng.uniform(0.8, 1.25) for a in recipe.affordances}
     # tags are only comparable within a part, and parts are told apart by index
-    labels = propagate(sample.points, sample.normals, cores, widths, part=sample.part,
-                       tag=sample.tag, face_vertices=sample.face_vertices)
+    labels = propagate(
+        sample.points,
+        sample.normals,
+        cores,
+        widths,
+        part=sample.part,
+        tag=sample.tag,
+        face_vertices=sample.face_vertices,
+    )
     points = (sample.points - 0.5 * (lo + hi)).astype(np.float32)
-    return SynthShape(points=points, labels=labels, part_id=part_id,
-                      part_names=recipe.part_names, category=category,
-                      shape_id=shape_id if shape_id is not None else f"synth-{category}",
-                      normals=sample.normals.astype(np.float32),
-                      regions={a: m for a, m in cores.items()})
+    return SynthShape(
+        points=points,
+        labels=labels,
+        part_id=part_id,
+        part_names=recipe.part_names,
+        category=category,
+        shape_id=shape_id if shape_id is not None else f"synth-{category}",
+        normals=sample.normals.astype(np.float32),
+        regions={a: m for a, m in cores.items()},
+    )
 
 
 # ----------------------------------------------------------------------------- splits
@@ -161,17 +180,27 @@ def shape_category(seed: int, split: str, index: int, categories: Sequence[str])
     return categories[int(perm[index % c])]
 
 
-def split_shape(seed: int, split: str, index: int, num_points: int = 2048,
-                categories: Sequence[str] | None = None) -> SynthShape:
+def split_shape(
+    seed: int,
+    split: str,
+    index: int,
+    num_points: int = 2048,
+    categories: Sequence[str] | None = None,
+) -> SynthShape:
     """Shape `index` of a split, exactly as `generate_split` makes it."""
     cats = resolve_categories(categories)
     rng = np.random.default_rng([seed, split_stream(split), 0, index])
-    return generate_shape(shape_category(seed, split, index, cats), rng, num_points,
-                          shape_id=f"synth-{split}-{index:06d}")
+    return generate_shape(
+        shape_category(seed, split, index, cats),
+        rng,
+        num_points,
+        shape_id=f"synth-{split}-{index:06d}",
+    )
 
 
-def _make_chunk(args: tuple[int, str, list[int], int, tuple[str, ...]]
-                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str, str]]:
+def _make_chunk(
+    args: tuple[int, str, list[int], int, tuple[str, ...]],
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str, str]]:
     """Shapes `indices` of a split as (points, labels, part_id, shape_id, category) tuples
     (only what a split keeps, so little crosses the process boundary)."""
     seed, split, indices, num_points, cats = args
@@ -182,9 +211,14 @@ def _make_chunk(args: tuple[int, str, list[int], int, tuple[str, ...]]
     return out
 
 
-def generate_split(n: int, seed: int, split: str = "train", num_points: int = 2048,
-                   categories: Sequence[str] | None = None, workers: int = 1
-                   ) -> dict[str, np.ndarray]:
+def generate_split(
+    n: int,
+    seed: int,
+    split: str = "train",
+    num_points: int = 2048,
+    categories: Sequence[str] | None = None,
+    workers: int = 1,
+) -> dict[str, np.ndarray]:
     """Make `n` shapes of a split.
 
     Args:
@@ -212,8 +246,10 @@ def generate_split(n: int, seed: int, split: str = "train", num_points: int = 20
     part_id = np.empty((n, num_points), dtype=np.int64)
     shape_id, category = [""] * n, [""] * n
     chunk = max(1, min(64, n // (4 * int(workers)) or 1))
-    jobs = [(int(seed), split, list(range(s, min(n, s + chunk))), num_points, cats)
-            for s in range(0, n, chunk)]
+    jobs = [
+        (int(seed), split, list(range(s, min(n, s + chunk))), num_points, cats)
+        for s in range(0, n, chunk)
+    ]
     if int(workers) == 1 or n <= chunk:
         results = map(_make_chunk, jobs)
         pool = None
@@ -230,18 +266,29 @@ def generate_split(n: int, seed: int, split: str = "train", num_points: int = 20
         if pool is not None:
             pool.close()
             pool.join()
-    return {"coords": coords, "labels": labels, "part_id": part_id,
-            "shape_id": np.asarray(shape_id, dtype=str), "category": np.asarray(category,
-                                                                                dtype=str)}
+    return {
+        "coords": coords,
+        "labels": labels,
+        "part_id": part_id,
+        "shape_id": np.asarray(shape_id, dtype=str),
+        "category": np.asarray(category, dtype=str),
+    }
 
 
 # ----------------------------------------------------------------------------- files
 
 
-def write_benchmark(out_dir: str | os.PathLike[str], n_train: int = 1000, n_val: int = 200,
-                    num_points: int = 2048, seed: int = 0, pickle: bool = False,
-                    categories: Sequence[str] | None = None, overwrite: bool = False,
-                    workers: int = 1) -> dict[str, Any]:
+def write_benchmark(
+    out_dir: str | os.PathLike[str],
+    n_train: int = 1000,
+    n_val: int = 200,
+    num_points: int = 2048,
+    seed: int = 0,
+    pickle: bool = False,
+    categories: Sequence[str] | None = None,
+    overwrite: bool = False,
+    workers: int = 1,
+) -> dict[str, Any]:
     """Write the synthetic benchmark: DIR/train.h5 and DIR/val.h5 (xpoint HDF5 format).
 
     With `pickle`, also DIR/full_shape_train_data.pkl and DIR/full_shape_val_data.pkl in the
@@ -264,36 +311,62 @@ def write_benchmark(out_dir: str | os.PathLike[str], n_train: int = 1000, n_val:
             raise UsageError(f"number of {split} shapes must be >= 0, got {n}")
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a folder")
-    files = {split: [out / f"{split}.h5"] + ([out / f"full_shape_{split}_data.pkl"]
-                                              if pickle else [])
-             for split, n in sizes.items() if n > 0}
+    files = {
+        split: [out / f"{split}.h5"] + ([out / f"full_shape_{split}_data.pkl"] if pickle else [])
+        for split, n in sizes.items()
+        if n > 0
+    }
     if not overwrite:
         existing = [str(p) for paths in files.values() for p in paths if p.exists()]
         if existing:
             raise UsageError(f"{', '.join(existing)} exists; pass --overwrite to replace it")
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    summary: dict[str, Any] = {"out": str(out), "seed": int(seed), "num_points": int(num_points),
-                               "categories": list(cats), "splits": {}}
+    summary: dict[str, Any] = {
+        "out": str(out),
+        "seed": int(seed),
+        "num_points": int(num_points),
+        "categories": list(cats),
+        "splits": {},
+    }
     for split, paths in files.items():
         data = generate_split(sizes[split], seed, split, num_points, cats, workers=workers)
-        provenance = {"source": "synthetic", "generator": GENERATOR, "seed": int(seed),
-                      "split": split, "categories": list(cats),
-                      "part_names": {c: list(PART_NAMES[c]) for c in cats}}
-        write_dataset(paths[0], data["coords"], data["labels"], list(data["shape_id"]),
-                      list(data["category"]), part_id=data["part_id"], provenance=provenance,
-                      overwrite=overwrite)
+        provenance = {
+            "source": "synthetic",
+            "generator": GENERATOR,
+            "seed": int(seed),
+            "split": split,
+            "categories": list(cats),
+            "part_names": {c: list(PART_NAMES[c]) for c in cats},
+        }
+        write_dataset(
+            paths[0],
+            data["coords"],
+            data["labels"],
+            list(data["shape_id"]),
+            list(data["category"]),
+            part_id=data["part_id"],
+            provenance=provenance,
+            overwrite=overwrite,
+        )
         if pickle:
             from xpoint.data.pickles import write_full_shape_pickle
 
-            write_full_shape_pickle(paths[1], data["coords"], data["labels"],
-                                    list(data["shape_id"]), list(data["category"]))
+            write_full_shape_pickle(
+                paths[1],
+                data["coords"],
+                data["labels"],
+                list(data["shape_id"]),
+                list(data["category"]),
+            )
         counts = Counter(data["category"].tolist())
-        summary["splits"][split] = {"shapes": sizes[split], "files": [str(p) for p in paths],
-                                    "categories": {c: counts.get(c, 0) for c in cats}}
+        summary["splits"][split] = {
+            "shapes": sizes[split],
+            "files": [str(p) for p in paths],
+            "categories": {c: counts.get(c, 0) for c in cats},
+        }
     seconds = time.perf_counter() - start
     total = sum(sizes[s] for s in files)
     summary["seconds"] = round(seconds, 3)
     summary["shapes_per_second"] = round(total / seconds, 1) if seconds > 0 else None
     return summary
-

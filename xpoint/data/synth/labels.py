@@ -38,10 +38,16 @@ def cosine_ramp(d: np.ndarray, width: float) -> np.ndarray:
     return 0.5 * (1.0 + np.cos(np.pi * x))
 
 
-def surface_graph(points: np.ndarray, normals: np.ndarray, k: int = 10,
-                  min_cos: float = -0.5, part: np.ndarray | None = None,
-                  tag: np.ndarray | None = None, face_vertices: np.ndarray | None = None,
-                  cross_min_cos: float = 0.1):
+def surface_graph(
+    points: np.ndarray,
+    normals: np.ndarray,
+    k: int = 10,
+    min_cos: float = -0.5,
+    part: np.ndarray | None = None,
+    tag: np.ndarray | None = None,
+    face_vertices: np.ndarray | None = None,
+    cross_min_cos: float = 0.1,
+):
     """k-nearest-neighbour graph of (N, 3) points, edge weight = Euclidean length.
 
     Cut edges (the rules in the module docstring) get infinite weight. `part` (N,), `tag` (N,)
@@ -73,11 +79,18 @@ def surface_graph(points: np.ndarray, normals: np.ndarray, k: int = 10,
     return csr_matrix((weight.ravel(), idx.ravel(), np.arange(0, n * k + 1, k)), shape=(n, n))
 
 
-def propagate(points: np.ndarray, normals: np.ndarray, cores: Mapping[str, np.ndarray],
-              width: float | Mapping[str, float], k: int = 10, min_cos: float = -0.5,
-              part: np.ndarray | None = None, tag: np.ndarray | None = None,
-              face_vertices: np.ndarray | None = None,
-              cross_min_cos: float = 0.1) -> np.ndarray:
+def propagate(
+    points: np.ndarray,
+    normals: np.ndarray,
+    cores: Mapping[str, np.ndarray],
+    width: float | Mapping[str, float],
+    k: int = 10,
+    min_cos: float = -0.5,
+    part: np.ndarray | None = None,
+    tag: np.ndarray | None = None,
+    face_vertices: np.ndarray | None = None,
+    cross_min_cos: float = 0.1,
+) -> np.ndarray:
     """Soft scores (N, 18) float32 from boolean cores: 1 on each core, cosine ramp outside.
 
     Args:
@@ -102,8 +115,16 @@ def propagate(points: np.ndarray, normals: np.ndarray, cores: Mapping[str, np.nd
             continue
         w = width[name] if isinstance(width, Mapping) else width
         if graph is None:
-            graph = surface_graph(points, normals, k=k, min_cos=min_cos, part=part, tag=tag,
-                                  face_vertices=face_vertices, cross_min_cos=cross_min_cos)
+            graph = surface_graph(
+                points,
+                normals,
+                k=k,
+                min_cos=min_cos,
+                part=part,
+                tag=tag,
+                face_vertices=face_vertices,
+                cross_min_cos=cross_min_cos,
+            )
         d = dijkstra(graph, directed=False, indices=src, min_only=True, limit=w)
         score = cosine_ramp(d, w)
         score[src] = 1.0

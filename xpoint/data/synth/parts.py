@@ -144,8 +144,12 @@ def rotation(axis: str, angle: float) -> np.ndarray:
     raise ValueError(f"axis must be 'x', 'y' or 'z', got {axis!r}")
 
 
-def _place(v: np.ndarray, scale: np.ndarray | float, rot: np.ndarray | None,
-           center: Sequence[float] | np.ndarray) -> np.ndarray:
+def _place(
+    v: np.ndarray,
+    scale: np.ndarray | float,
+    rot: np.ndarray | None,
+    center: Sequence[float] | np.ndarray,
+) -> np.ndarray:
     """Scale (per axis), rotate, then translate (V, 3) vertices."""
     out = v * np.asarray(scale, dtype=np.float64)
     if rot is not None:
@@ -153,9 +157,12 @@ def _place(v: np.ndarray, scale: np.ndarray | float, rot: np.ndarray | None,
     return out + np.asarray(center, dtype=np.float64)
 
 
-def transform(part: Part, rot: np.ndarray | None = None,
-              offset: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
-              pivot: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0)) -> Part:
+def transform(
+    part: Part,
+    rot: np.ndarray | None = None,
+    offset: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
+    pivot: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
+) -> Part:
     """Return `part` rotated about `pivot` by the (3, 3) matrix `rot`, then moved by `offset`.
 
     A reflection (det < 0) flips the face winding so normals stay outward. Local coordinates,
@@ -243,9 +250,15 @@ def _regions(regions: Mapping[str, Region] | None) -> Mapping[str, Region]:
     return dict(regions) if regions else {}
 
 
-def box(name: str, size: Sequence[float], center: Sequence[float] = (0.0, 0.0, 0.0),
-        rot: np.ndarray | None = None, regions: Mapping[str, Region] | None = None,
-        density: float = 1.0, keep: Sequence[int] | None = None) -> Part:
+def box(
+    name: str,
+    size: Sequence[float],
+    center: Sequence[float] = (0.0, 0.0, 0.0),
+    rot: np.ndarray | None = None,
+    regions: Mapping[str, Region] | None = None,
+    density: float = 1.0,
+    keep: Sequence[int] | None = None,
+) -> Part:
     """A box of extents `size` (x, y, z), rotated by `rot` about its centre, at `center`.
 
     `keep` lists the face tags (`BOX_*`) to keep, for a panel that shows only one face (a
@@ -258,8 +271,14 @@ def box(name: str, size: Sequence[float], center: Sequence[float] = (0.0, 0.0, 0
     return Part(name, _place(v, size, rot, center), f, v, tag, _regions(regions), density)
 
 
-def boxes(name: str, sizes: np.ndarray, centers: np.ndarray, rot: np.ndarray | None = None,
-          regions: Mapping[str, Region] | None = None, density: float = 1.0) -> Part:
+def boxes(
+    name: str,
+    sizes: np.ndarray,
+    centers: np.ndarray,
+    rot: np.ndarray | None = None,
+    regions: Mapping[str, Region] | None = None,
+    density: float = 1.0,
+) -> Part:
     """K boxes in one part (keys of a keyboard, slats): `sizes` and `centers` (K, 3).
 
     `rot` (3, 3) rotates every box about the origin of the assembly (not about each centre).
@@ -276,10 +295,17 @@ def boxes(name: str, sizes: np.ndarray, centers: np.ndarray, rot: np.ndarray | N
     return Part(name, verts, faces, local, np.tile(tag, k), _regions(regions), density)
 
 
-def cylinder(name: str, radius: float | Sequence[float], height: float,
-             center: Sequence[float] = (0.0, 0.0, 0.0), rot: np.ndarray | None = None,
-             sections: int = 24, caps: bool = True,
-             regions: Mapping[str, Region] | None = None, density: float = 1.0) -> Part:
+def cylinder(
+    name: str,
+    radius: float | Sequence[float],
+    height: float,
+    center: Sequence[float] = (0.0, 0.0, 0.0),
+    rot: np.ndarray | None = None,
+    sections: int = 24,
+    caps: bool = True,
+    regions: Mapping[str, Region] | None = None,
+    density: float = 1.0,
+) -> Part:
     """A cylinder along y (elliptic with `radius` = (rx, rz)), centred at `center` before `rot`."""
     v, f, tag = _cylinder_template(sections)
     r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (2,))
@@ -290,10 +316,15 @@ def cylinder(name: str, radius: float | Sequence[float], height: float,
     return Part(name, _place(v, scale, rot, center), f, v, tag, _regions(regions), density)
 
 
-def ellipsoid(name: str, radii: float | Sequence[float],
-              center: Sequence[float] = (0.0, 0.0, 0.0), rot: np.ndarray | None = None,
-              subdivisions: int = 2, regions: Mapping[str, Region] | None = None,
-              density: float = 1.0) -> Part:
+def ellipsoid(
+    name: str,
+    radii: float | Sequence[float],
+    center: Sequence[float] = (0.0, 0.0, 0.0),
+    rot: np.ndarray | None = None,
+    subdivisions: int = 2,
+    regions: Mapping[str, Region] | None = None,
+    density: float = 1.0,
+) -> Part:
     """An ellipsoid with semi-axes `radii` (x, y, z) (an icosphere, scaled)."""
     v, f = _sphere_template(subdivisions)
     r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (3,))
@@ -301,11 +332,19 @@ def ellipsoid(name: str, radii: float | Sequence[float],
     return Part(name, _place(v, r, rot, center), f, v, tag, _regions(regions), density)
 
 
-def lathe(name: str, profile: np.ndarray, seg_tags: Sequence[int], sections: int = 32,
-          square: bool = False, scale_xz: Sequence[float] = (1.0, 1.0),
-          arc: tuple[float, float] | None = None,
-          center: Sequence[float] = (0.0, 0.0, 0.0), rot: np.ndarray | None = None,
-          regions: Mapping[str, Region] | None = None, density: float = 1.0) -> Part:
+def lathe(
+    name: str,
+    profile: np.ndarray,
+    seg_tags: Sequence[int],
+    sections: int = 32,
+    square: bool = False,
+    scale_xz: Sequence[float] = (1.0, 1.0),
+    arc: tuple[float, float] | None = None,
+    center: Sequence[float] = (0.0, 0.0, 0.0),
+    rot: np.ndarray | None = None,
+    regions: Mapping[str, Region] | None = None,
+    density: float = 1.0,
+) -> Part:
     """A surface of revolution: the (K, 2) profile of (r, y) points revolved about the y axis.
 
     Segment k (from profile point k to k + 1) gets tag `seg_tags[k]`; `SKIP` leaves a gap.
@@ -322,8 +361,9 @@ def lathe(name: str, profile: np.ndarray, seg_tags: Sequence[int], sections: int
     seg_tags = np.asarray(seg_tags, dtype=np.int64)
     k = len(profile)
     if seg_tags.shape != (k - 1,):
-        raise ValueError(f"lathe {name!r}: {k} profile points need {k - 1} segment tags, "
-                         f"got {seg_tags.shape}")
+        raise ValueError(
+            f"lathe {name!r}: {k} profile points need {k - 1} segment tags, got {seg_tags.shape}"
+        )
     if square:
         sections = 4
         theta = np.pi / 4 + np.linspace(0.0, 2 * np.pi, sections + 1)
@@ -341,8 +381,14 @@ def lathe(name: str, profile: np.ndarray, seg_tags: Sequence[int], sections: int
     verts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
     seglen = np.linalg.norm(np.diff(profile, axis=0), axis=1)
     t = np.concatenate([[0.0], np.cumsum(seglen)]) / max(seglen.sum(), 1e-12)
-    local = np.stack([np.broadcast_to(t[:, None], x.shape), y,
-                      np.broadcast_to(theta[None] / (2 * np.pi), x.shape)], -1).reshape(-1, 3)
+    local = np.stack(
+        [
+            np.broadcast_to(t[:, None], x.shape),
+            y,
+            np.broadcast_to(theta[None] / (2 * np.pi), x.shape),
+        ],
+        -1,
+    ).reshape(-1, 3)
     faces = _grid_faces(k, cols)
     # rows of the grid are profile points: face rows follow segments (2 triangles per cell)
     cells_tag = np.repeat(seg_tags, sections)
@@ -351,8 +397,9 @@ def lathe(name: str, profile: np.ndarray, seg_tags: Sequence[int], sections: int
     # grid winding (a, b=a+cols, d=a+1) has normal (up the profile) x (increasing angle):
     # outward for a profile that goes up the outside, which is our convention.
     faces, tag = faces[keep], tag[keep]
-    return Part(name, _place(verts, 1.0, rot, center), faces, local, tag, _regions(regions),
-                density)
+    return Part(
+        name, _place(verts, 1.0, rot, center), faces, local, tag, _regions(regions), density
+    )
 
 
 def _perpendicular(t: np.ndarray) -> np.ndarray:
@@ -362,10 +409,17 @@ def _perpendicular(t: np.ndarray) -> np.ndarray:
     return n / np.linalg.norm(n)
 
 
-def sweep(name: str, path: np.ndarray, radius: float | Sequence[float] | np.ndarray,
-          sections: int = 12, closed: bool = False, caps: bool = False,
-          up: Sequence[float] | None = None, regions: Mapping[str, Region] | None = None,
-          density: float = 1.0) -> Part:
+def sweep(
+    name: str,
+    path: np.ndarray,
+    radius: float | Sequence[float] | np.ndarray,
+    sections: int = 12,
+    closed: bool = False,
+    caps: bool = False,
+    up: Sequence[float] | None = None,
+    regions: Mapping[str, Region] | None = None,
+    density: float = 1.0,
+) -> Part:
     """A tube: an elliptic section swept along the (K, 3) `path` (a handle, band, strap, ring).
 
     `radius` is a scalar, (a, b) semi-axes, or per path point (K,) / (K, 2). Axis a lies along
@@ -407,14 +461,21 @@ def sweep(name: str, path: np.ndarray, radius: float | Sequence[float] | np.ndar
         normals[i] = n
     binormals = np.cross(tang, normals)
     theta = np.linspace(0.0, 2 * np.pi, sections + 1)
-    ring = (rad[:, None, 0:1] * np.cos(theta)[None, :, None] * normals[:, None]
-            + rad[:, None, 1:2] * np.sin(theta)[None, :, None] * binormals[:, None])
+    ring = (
+        rad[:, None, 0:1] * np.cos(theta)[None, :, None] * normals[:, None]
+        + rad[:, None, 1:2] * np.sin(theta)[None, :, None] * binormals[:, None]
+    )
     verts = (path[:, None] + ring).reshape(-1, 3)
     seglen = np.linalg.norm(np.diff(path, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seglen)]) / max(seglen.sum(), 1e-12)
-    local = np.stack([np.broadcast_to(s[:, None], (k, sections + 1)),
-                      np.broadcast_to(theta[None] / (2 * np.pi), (k, sections + 1)),
-                      np.zeros((k, sections + 1))], -1).reshape(-1, 3)
+    local = np.stack(
+        [
+            np.broadcast_to(s[:, None], (k, sections + 1)),
+            np.broadcast_to(theta[None] / (2 * np.pi), (k, sections + 1)),
+            np.zeros((k, sections + 1)),
+        ],
+        -1,
+    ).reshape(-1, 3)
     # (path forward) x (angle forward) = t x (-sin n + cos b) = -n at angle 0: inward; flip.
     faces = _grid_faces(k, sections + 1)[:, ::-1]
     tag = np.full(len(faces), SWEEP_TUBE, dtype=np.int64)
@@ -428,8 +489,11 @@ def sweep(name: str, path: np.ndarray, radius: float | Sequence[float] | np.ndar
             j = np.arange(sections)
             a, b = row * (sections + 1) + j, row * (sections + 1) + j + 1
             # (a - c) x (b - c) points along the path: right for the end cap, not the start
-            fan = np.stack([np.full(sections, c), b, a], 1) if end == 0 else \
-                np.stack([np.full(sections, c), a, b], 1)
+            fan = (
+                np.stack([np.full(sections, c), b, a], 1)
+                if end == 0
+                else np.stack([np.full(sections, c), a, b], 1)
+            )
             extra_f.append(fan)
             extra_t.append(np.full(sections, ctag))
         verts = np.concatenate([verts, np.asarray(extra_v)])
@@ -439,11 +503,22 @@ def sweep(name: str, path: np.ndarray, radius: float | Sequence[float] | np.ndar
     return Part(name, verts, faces.astype(np.int64), local, tag, _regions(regions), density)
 
 
-def blade(name: str, length: float, width: float, thickness: float, tip_height: float = 0.3,
-          spine_drop: float = 0.75, edge_rise: float = 0.6, bevel: float = 0.4,
-          center: Sequence[float] = (0.0, 0.0, 0.0), rot: np.ndarray | None = None,
-          nu: int = 16, nv: int = 5, regions: Mapping[str, Region] | None = None,
-          density: float = 1.0) -> Part:
+def blade(
+    name: str,
+    length: float,
+    width: float,
+    thickness: float,
+    tip_height: float = 0.3,
+    spine_drop: float = 0.75,
+    edge_rise: float = 0.6,
+    bevel: float = 0.4,
+    center: Sequence[float] = (0.0, 0.0, 0.0),
+    rot: np.ndarray | None = None,
+    nu: int = 16,
+    nv: int = 5,
+    regions: Mapping[str, Region] | None = None,
+    density: float = 1.0,
+) -> Part:
     """A blade: a two-sided wedge from the heel (x = 0) to the tip (x = `length`).
 
     In its own frame the cutting edge runs along y = 0 (sharp: the two sides meet there) and the
@@ -458,11 +533,14 @@ def blade(name: str, length: float, width: float, thickness: float, tip_height: 
     u = np.linspace(0.0, 1.0, nu + 1)
     v = np.linspace(0.0, 1.0, nv + 1)
     yt = tip_height * width
-    ys = np.where(u < spine_drop, width,
-                  width - (width - yt) * np.clip((u - spine_drop) / max(1 - spine_drop, 1e-6),
-                                                 0, 1) ** 1.5)
-    ye = np.where(u < edge_rise, 0.0,
-                  yt * np.clip((u - edge_rise) / max(1 - edge_rise, 1e-6), 0, 1) ** 2)
+    ys = np.where(
+        u < spine_drop,
+        width,
+        width - (width - yt) * np.clip((u - spine_drop) / max(1 - spine_drop, 1e-6), 0, 1) ** 1.5,
+    )
+    ye = np.where(
+        u < edge_rise, 0.0, yt * np.clip((u - edge_rise) / max(1 - edge_rise, 1e-6), 0, 1) ** 2
+    )
     uu, vv = np.meshgrid(u, v, indexing="ij")
     x = uu * length
     y = ye[:, None] + vv * (ys - ye)[:, None]
@@ -477,8 +555,9 @@ def blade(name: str, length: float, width: float, thickness: float, tip_height: 
     # spine strip: between pos[:, nv] and neg[:, nv]
     i = np.arange(nu)
     ps, ns = i * cols + nv, i * cols + nv + rows * cols
-    f_spine = np.concatenate([np.stack([ps, ps + cols, ns], 1),
-                              np.stack([ns, ps + cols, ns + cols], 1)])
+    f_spine = np.concatenate(
+        [np.stack([ps, ps + cols, ns], 1), np.stack([ns, ps + cols, ns + cols], 1)]
+    )
     # heel strip at u = 0: between pos[0, :] and neg[0, :]
     j = np.arange(nv)
     ph, nh = j, j + rows * cols
@@ -488,17 +567,37 @@ def blade(name: str, length: float, width: float, thickness: float, tip_height: 
     loc_neg = loc_pos * np.array([1.0, 1.0, -1.0])
     local = np.concatenate([loc_pos, loc_neg])
     faces = np.concatenate([f_pos, f_neg, f_spine, f_heel]).astype(np.int64)
-    tag = np.concatenate([np.full(len(f_pos), BLADE_POS), np.full(len(f_neg), BLADE_NEG),
-                          np.full(len(f_spine), BLADE_SPINE), np.full(len(f_heel), BLADE_HEEL)])
-    return Part(name, _place(verts, 1.0, rot, center), faces, local, tag.astype(np.int64),
-                _regions(regions), density)
+    tag = np.concatenate(
+        [
+            np.full(len(f_pos), BLADE_POS),
+            np.full(len(f_neg), BLADE_NEG),
+            np.full(len(f_spine), BLADE_SPINE),
+            np.full(len(f_heel), BLADE_HEEL),
+        ]
+    )
+    return Part(
+        name,
+        _place(verts, 1.0, rot, center),
+        faces,
+        local,
+        tag.astype(np.int64),
+        _regions(regions),
+        density,
+    )
 
 
 # ----------------------------------------------------------------------------- paths
 
 
-def arc_path(center: Sequence[float], radii: Sequence[float], start: float, stop: float,
-             n: int = 24, plane: str = "xy", exponent: float = 1.0) -> np.ndarray:
+def arc_path(
+    center: Sequence[float],
+    radii: Sequence[float],
+    start: float,
+    stop: float,
+    n: int = 24,
+    plane: str = "xy",
+    exponent: float = 1.0,
+) -> np.ndarray:
     """(n, 3) points on an elliptic (or superelliptic) arc from angle `start` to `stop` (radians).
 
     `plane` names the two axes (first gets cos, second sin); `exponent` < 1 squares the arc off
@@ -524,8 +623,9 @@ def _triangle_areas(tri: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
-def sample_parts(parts: Sequence[Part], num_points: int, rng: np.random.Generator,
-                 density_jitter: float = 0.35) -> SurfaceSample:
+def sample_parts(
+    parts: Sequence[Part], num_points: int, rng: np.random.Generator, density_jitter: float = 0.35
+) -> SurfaceSample:
     """Sample exactly `num_points` points on the surfaces of `parts`, area weighted.
 
     Each part's faces are weighted by area x `part.density` x exp(`density_jitter` z), with
@@ -567,10 +667,15 @@ def sample_parts(parts: Sequence[Part], num_points: int, rng: np.random.Generato
     bary = np.concatenate([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)[:, :, None]
     points = (tri[face] * bary).sum(axis=1)
     local = (loc[face] * bary).sum(axis=1)
-    return SurfaceSample(points=points, normals=np.concatenate(normals)[face],
-                         part=np.concatenate(owner)[face], local=local,
-                         tag=np.concatenate(tags)[face],
-                         face_vertices=np.concatenate(fverts)[face], area=area)
+    return SurfaceSample(
+        points=points,
+        normals=np.concatenate(normals)[face],
+        part=np.concatenate(owner)[face],
+        local=local,
+        tag=np.concatenate(tags)[face],
+        face_vertices=np.concatenate(fverts)[face],
+        area=area,
+    )
 
 
 def to_trimesh(parts: Sequence[Part]) -> trimesh.Trimesh:

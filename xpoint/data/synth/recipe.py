@@ -56,8 +56,9 @@ def register(category: str, part_names: Sequence[str]) -> Callable[[Builder], Bu
     def deco(build: Builder) -> Builder:
         if category in RECIPES:
             raise ValueError(f"recipe for {category!r} registered twice")
-        RECIPES[category] = Recipe(category, tuple(part_names), CATEGORY_AFFORDANCES[category],
-                                   build)
+        RECIPES[category] = Recipe(
+            category, tuple(part_names), CATEGORY_AFFORDANCES[category], build
+        )
         return build
 
     return deco

@@ -9,10 +9,14 @@ from typing import Any
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("info", parents=[common], help="describe a checkpoint",
-                       description="Print a checkpoint's metadata: format, versions, model, "
-                                   "metrics, training provenance. Loaded safely "
-                                   "(weights_only); nothing in it is executed.")
+    p = sub.add_parser(
+        "info",
+        parents=[common],
+        help="describe a checkpoint",
+        description="Print a checkpoint's metadata: format, versions, model, "
+        "metrics, training provenance. Loaded safely "
+        "(weights_only); nothing in it is executed.",
+    )
     p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint")
     p.add_argument("--json", action="store_true", help="print everything as JSON")
     p.set_defaults(func=_info)
@@ -23,8 +27,11 @@ def _pct(value: Any) -> str:
 
 
 def _metrics_line(metrics: dict[str, Any]) -> str:
-    parts = [f"mIoU {_pct(metrics.get('mIoU'))}", f"mAP {_pct(metrics.get('mAP'))}",
-             f"mAUC {_pct(metrics.get('mAUC'))}"]
+    parts = [
+        f"mIoU {_pct(metrics.get('mIoU'))}",
+        f"mAP {_pct(metrics.get('mAP'))}",
+        f"mAUC {_pct(metrics.get('mAUC'))}",
+    ]
     if metrics.get("MSE_mean") is not None:
         mse = f"MSE {metrics['MSE_mean']:.3f} (mean)"
         if metrics.get("MSE_sum") is not None:
@@ -35,8 +42,11 @@ def _metrics_line(metrics: dict[str, Any]) -> str:
 
 def format_info(info: dict[str, Any]) -> str:
     """The human-readable form of `xpoint.checkpoint.checkpoint_info`."""
-    model = "baseline (plain head)" if info["baseline"] else \
-        f"prototypical, {info['prototypes']} prototypes"
+    model = (
+        "baseline (plain head)"
+        if info["baseline"]
+        else f"prototypical, {info['prototypes']} prototypes"
+    )
     versions = info.get("versions") or {}
     prov = info.get("provenance") or {}
     lines = [
@@ -67,8 +77,10 @@ def format_info(info: dict[str, Any]) -> str:
         data = prov.get("data", {}) or {}
         train = data.get("train") or {}
         if train:
-            lines.append(f"trained on  {train.get('path')} ({train.get('shapes')} shapes, "
-                         f"sha256 {str(train.get('sha256'))[:16]}...)")
+            lines.append(
+                f"trained on  {train.get('path')} ({train.get('shapes')} shapes, "
+                f"sha256 {str(train.get('sha256'))[:16]}...)"
+            )
         done = prov.get("epochs_done")
         if done is not None:
             lines.append(f"epochs      {done} of {prov.get('epochs')}, seed {prov.get('seed')}")

@@ -23,32 +23,68 @@ Prints a JSON summary (best epoch, its val metrics, the paths) on stdout."""
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("train", parents=[common], help="train a model (prototypical or baseline)",
-                       description=DESCRIPTION,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", metavar="DIR_OR_H5", default=None,
-                   help="a folder with train.h5 and val.h5, or one .h5 file")
+    p = sub.add_parser(
+        "train",
+        parents=[common],
+        help="train a model (prototypical or baseline)",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--data",
+        metavar="DIR_OR_H5",
+        default=None,
+        help="a folder with train.h5 and val.h5, or one .h5 file",
+    )
     p.add_argument("--out", metavar="RUN_DIR", default=None, help="the run folder to create")
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="start from a preset (paper: the paper's settings; cpu-small: minutes on "
-                        "a laptop CPU)")
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=None,
+        help="start from a preset (paper: the paper's settings; cpu-small: minutes on "
+        "a laptop CPU)",
+    )
     p.add_argument("--config", metavar="FILE", default=None, help="a YAML config file")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one config value, e.g. train.lr=3e-4 (repeatable)")
-    p.add_argument("--backbone", metavar="NAME", default=None,
-                   help="a registered backbone: pointnet2_msg, pointnet2_ssg, dgcnn, ... "
-                        "(model.backbone)")
-    p.add_argument("--baseline", action="store_true",
-                   help="the baseline: same backbone, plain head, no prototypes")
-    p.add_argument("--multi-label", action="store_true",
-                   help="18 sigmoids with shared prototypes (the benchmark's setting) instead of "
-                        "the 19-way softmax with No Label")
-    p.add_argument("--prototypes-per-class", type=int, metavar="K", default=None,
-                   help="P_a, prototypes per class (model.prototypes_per_class)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config value, e.g. train.lr=3e-4 (repeatable)",
+    )
+    p.add_argument(
+        "--backbone",
+        metavar="NAME",
+        default=None,
+        help="a registered backbone: pointnet2_msg, pointnet2_ssg, dgcnn, ... (model.backbone)",
+    )
+    p.add_argument(
+        "--baseline",
+        action="store_true",
+        help="the baseline: same backbone, plain head, no prototypes",
+    )
+    p.add_argument(
+        "--multi-label",
+        action="store_true",
+        help="18 sigmoids with shared prototypes (the benchmark's setting) instead of "
+        "the 19-way softmax with No Label",
+    )
+    p.add_argument(
+        "--prototypes-per-class",
+        type=int,
+        metavar="K",
+        default=None,
+        help="P_a, prototypes per class (model.prototypes_per_class)",
+    )
     p.add_argument("--epochs", type=int, metavar="N", default=None, help="train.epochs")
     p.add_argument("--batch-size", type=int, metavar="B", default=None, help="train.batch_size")
-    p.add_argument("--resume", metavar="RUN_DIR", default=None,
-                   help="continue the run in RUN_DIR after its last finished epoch")
+    p.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        default=None,
+        help="continue the run in RUN_DIR after its last finished epoch",
+    )
     p.set_defaults(func=_train)
 
 
@@ -81,8 +117,9 @@ def _resolve(args: argparse.Namespace, run_config: Path | None) -> Any:
     if run_config is None:
         return resolve_config(args.preset, args.config, overrides)
     if args.preset is not None or args.config is not None:
-        raise UsageError("--resume continues with the run's own config.yaml; drop --preset "
-                         "and --config")
+        raise UsageError(
+            "--resume continues with the run's own config.yaml; drop --preset and --config"
+        )
     return resolve_config(None, run_config, overrides)
 
 
@@ -91,11 +128,17 @@ def _command_line(args: argparse.Namespace) -> str:
     import shlex
 
     parts = ["xpoint", "train"]
-    for flag, value in (("--data", args.data), ("--out", args.out), ("--resume", args.resume),
-                        ("--preset", args.preset), ("--config", args.config),
-                        ("--backbone", args.backbone),
-                        ("--prototypes-per-class", args.prototypes_per_class),
-                        ("--epochs", args.epochs), ("--batch-size", args.batch_size)):
+    for flag, value in (
+        ("--data", args.data),
+        ("--out", args.out),
+        ("--resume", args.resume),
+        ("--preset", args.preset),
+        ("--config", args.config),
+        ("--backbone", args.backbone),
+        ("--prototypes-per-class", args.prototypes_per_class),
+        ("--epochs", args.epochs),
+        ("--batch-size", args.batch_size),
+    ):
         if value is not None:
             parts += [flag, str(value)]
     for text in args.overrides:
@@ -134,8 +177,10 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         run_dir = Path(args.resume)
         if args.out is not None and Path(args.out).resolve() != run_dir.resolve():
-            raise UsageError(f"--out {args.out} and --resume {args.resume} name different "
-                             f"folders; --resume RUN_DIR alone continues RUN_DIR")
+            raise UsageError(
+                f"--out {args.out} and --resume {args.resume} name different "
+                f"folders; --resume RUN_DIR alone continues RUN_DIR"
+            )
         config_file = run_dir / "config.yaml"
         if not config_file.is_file():
             raise UsageError(f"{run_dir}: no config.yaml; is it an xpoint run folder?")
@@ -148,8 +193,15 @@ def _train(args: argparse.Namespace) -> int:
         cfg = _resolve(args, None)
         data = args.data
     _check_backbone(cfg.model.backbone)
-    summary = train(cfg, data, run_dir, device=args.device, resume=args.resume is not None,
-                    progress=not args.quiet, command=_command_line(args))
+    summary = train(
+        cfg,
+        data,
+        run_dir,
+        device=args.device,
+        resume=args.resume is not None,
+        progress=not args.quiet,
+        command=_command_line(args),
+    )
     json.dump(summary, sys.stdout, indent=2)
     print()
     return 0

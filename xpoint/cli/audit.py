@@ -5,7 +5,7 @@ provenance and the rows) and `DIR/audit.html` (tables and plots), into a tempora
 replaces DIR only when complete (default DIR: `<model stem>.audit/` beside the model; an
 existing DIR needs `--overwrite`). Prints a short summary. Exit code 3
 (`xpoint.cli.EXIT_AUDIT_FAILED`) when a requested threshold fails, so it can gate a CI; 0
-otherwise. The metric definitions are in `explain.audit` and on the page.
+otherwise. The metric definitions are in `xpoint.explain.audit` and on the page.
 """
 
 from __future__ import annotations
@@ -28,36 +28,90 @@ audit.json and audit.html. Exit code 3 when a requested threshold fails."""
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `audit` subcommand."""
-    p = sub.add_parser("audit", parents=[common], help="audit a model's prototypes",
-                       description=DESCRIPTION,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "audit",
+        parents=[common],
+        help="audit a model's prototypes",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("model", metavar="MODEL.pt", help="an xpoint prototype checkpoint")
-    p.add_argument("--data", required=True, metavar="DATA.h5",
-                   help="a labelled xpoint split (a folder means its val.h5); pass the training "
-                        "split to audit against the training examples")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default: <model stem>.audit/ beside the model)")
-    p.add_argument("--min-purity", type=float, default=None, metavar="X",
-                   help="fail (exit 3) when the mean purity is below X")
-    p.add_argument("--min-consistency", type=float, default=None, metavar="X",
-                   help="fail when the share of consistent prototypes is below X")
-    p.add_argument("--max-dead", type=int, default=None, metavar="N",
-                   help="fail when more than N prototypes are dead")
-    p.add_argument("--max-duplicates", type=int, default=None, metavar="N",
-                   help="fail when more than N prototypes are redundant duplicates")
-    p.add_argument("--top-k", type=int, default=10, metavar="K",
-                   help="top shapes per prototype for purity (default: 10)")
-    p.add_argument("--support-fraction", type=float, default=0.05, metavar="F",
-                   help="support size as a fraction of the points (default: 0.05)")
-    p.add_argument("--limit", type=int, default=None, metavar="N",
-                   help="audit only the first N shapes")
-    p.add_argument("--batch-size", type=int, default=16, metavar="B",
-                   help="shapes per forward pass (default: 16; results do not depend on it)")
-    p.add_argument("--faithfulness-shapes", type=int, default=16, metavar="N",
-                   help="deletion / insertion curves on the first N shapes (default: 16)")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="DATA.h5",
+        help="a labelled xpoint split (a folder means its val.h5); pass the training "
+        "split to audit against the training examples",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="output folder (default: <model stem>.audit/ beside the model)",
+    )
+    p.add_argument(
+        "--min-purity",
+        type=float,
+        default=None,
+        metavar="X",
+        help="fail (exit 3) when the mean purity is below X",
+    )
+    p.add_argument(
+        "--min-consistency",
+        type=float,
+        default=None,
+        metavar="X",
+        help="fail when the share of consistent prototypes is below X",
+    )
+    p.add_argument(
+        "--max-dead",
+        type=int,
+        default=None,
+        metavar="N",
+        help="fail when more than N prototypes are dead",
+    )
+    p.add_argument(
+        "--max-duplicates",
+        type=int,
+        default=None,
+        metavar="N",
+        help="fail when more than N prototypes are redundant duplicates",
+    )
+    p.add_argument(
+        "--top-k",
+        type=int,
+        default=10,
+        metavar="K",
+        help="top shapes per prototype for purity (default: 10)",
+    )
+    p.add_argument(
+        "--support-fraction",
+        type=float,
+        default=0.05,
+        metavar="F",
+        help="support size as a fraction of the points (default: 0.05)",
+    )
+    p.add_argument(
+        "--limit", type=int, default=None, metavar="N", help="audit only the first N shapes"
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=16,
+        metavar="B",
+        help="shapes per forward pass (default: 16; results do not depend on it)",
+    )
+    p.add_argument(
+        "--faithfulness-shapes",
+        type=int,
+        default=16,
+        metavar="N",
+        help="deletion / insertion curves on the first N shapes (default: 16)",
+    )
     p.add_argument("--no-stability", action="store_true", help="skip the stability tests")
-    p.add_argument("--no-faithfulness", action="store_true",
-                   help="skip the deletion / insertion curves")
+    p.add_argument(
+        "--no-faithfulness", action="store_true", help="skip the deletion / insertion curves"
+    )
     p.add_argument("--no-suppression", action="store_true", help="skip the suppression test")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=run)
@@ -114,25 +168,29 @@ def format_summary(summary: dict[str, Any], out_dir: Path) -> str:
     ]
     faith = summary.get("faithfulness")
     if faith:
-        lines.append(f"  deletion area {f(faith['overall']['deletion']['area'])}, insertion area "
-                     f"{f(faith['overall']['insertion']['area'])} over "
-                     f"{faith['overall']['pairs']} (shape, affordance) pairs")
+        lines.append(
+            f"  deletion area {f(faith['overall']['deletion']['area'])}, insertion area "
+            f"{f(faith['overall']['insertion']['area'])} over "
+            f"{faith['overall']['pairs']} (shape, affordance) pairs"
+        )
     for t in summary.get("thresholds", []):
-        lines.append(f"  {t['name']} {t['threshold']}: {'pass' if t['passed'] else 'FAIL'} "
-                     f"(value {f(t['value']) if isinstance(t['value'], float) else t['value']})")
+        lines.append(
+            f"  {t['name']} {t['threshold']}: {'pass' if t['passed'] else 'FAIL'} "
+            f"(value {f(t['value']) if isinstance(t['value'], float) else t['value']})"
+        )
     lines.append(f"wrote {out_dir}/audit.csv, audit.json, audit.html")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run `xpoint audit`; returns the exit code."""
-    from explain.audit import AuditThresholds, audit_model
-    from reports.audit_page import write_audit_files
     from xpoint.checkpoint import checkpoint_config, load_model
     from xpoint.cli import EXIT_AUDIT_FAILED, EXIT_OK
     from xpoint.data.h5 import ShapeDataset
     from xpoint.errors import DataError, UsageError
+    from xpoint.explain.audit import AuditThresholds, audit_model
     from xpoint.io import atomic_dir
+    from xpoint.reports.audit_page import write_audit_files
     from xpoint.runtime import file_sha256, resolve_device
 
     _check_args(args)
@@ -147,19 +205,36 @@ def run(args: argparse.Namespace) -> int:
     model, ckpt = load_model(model_path, device=device)
     cfg = checkpoint_config(ckpt)
     dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
-    thresholds = AuditThresholds(min_purity=args.min_purity,
-                                 min_consistency=args.min_consistency, max_dead=args.max_dead,
-                                 max_duplicates=args.max_duplicates)
-    result = audit_model(model, dataset, ckpt=ckpt, top_k=args.top_k,
-                         support_fraction=args.support_fraction, batch_size=args.batch_size,
-                         device=device, stability=not args.no_stability,
-                         faithfulness=not args.no_faithfulness,
-                         suppression=not args.no_suppression, limit=args.limit, seed=args.seed,
-                         thresholds=thresholds, faithfulness_shapes=args.faithfulness_shapes)
-    result.summary["provenance"].update({
-        "model": str(model_path), "model_sha256": file_sha256(model_path),
-        "data": str(data), "data_sha256": file_sha256(data),
-    })
+    thresholds = AuditThresholds(
+        min_purity=args.min_purity,
+        min_consistency=args.min_consistency,
+        max_dead=args.max_dead,
+        max_duplicates=args.max_duplicates,
+    )
+    result = audit_model(
+        model,
+        dataset,
+        ckpt=ckpt,
+        top_k=args.top_k,
+        support_fraction=args.support_fraction,
+        batch_size=args.batch_size,
+        device=device,
+        stability=not args.no_stability,
+        faithfulness=not args.no_faithfulness,
+        suppression=not args.no_suppression,
+        limit=args.limit,
+        seed=args.seed,
+        thresholds=thresholds,
+        faithfulness_shapes=args.faithfulness_shapes,
+    )
+    result.summary["provenance"].update(
+        {
+            "model": str(model_path),
+            "model_sha256": file_sha256(model_path),
+            "data": str(data),
+            "data_sha256": file_sha256(data),
+        }
+    )
     with atomic_dir(out_dir, overwrite=args.overwrite) as tmp:
         write_audit_files(result, tmp, title=f"Prototype audit of {model_path.name}")
     print(format_summary(result.summary, out_dir))

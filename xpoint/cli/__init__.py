@@ -1,10 +1,10 @@
 """The `xpoint` command line: argparse subcommands behind `main(argv=None) -> int`.
 
-Subcommands are plugins. Each module named in the `xpoint.commands` entry-point group (see
-`pyproject.toml`) exposes `register(subparsers, common)`, which adds its parser(s) with
-`parents=[common]` and sets `func=<callable(args) -> int>`. This keeps the import direction
-one way: `xpoint` never imports `explain` or `reports`, they plug into it. Command modules import
-heavy libraries (torch, matplotlib, open3d) inside their functions, so `xpoint --help` is quick.
+The CLI is the top layer: `xpoint.cli -> xpoint.reports -> xpoint.explain -> xpoint` (core).
+Each module of this package (`COMMANDS`, in `xpoint --help` order) exposes
+`register(subparsers, common)`, which adds its parser(s) with `parents=[common]` and sets
+`func=<callable(args) -> int>`. Command modules import heavy libraries (torch, matplotlib,
+open3d) inside their functions, so `xpoint --help` is quick.
 
 Exit codes: 0 success, 1 runtime or data error (one line; traceback only with `-v`), 2 usage
 error, 3 "ran fine, but an audit failed its threshold", 130 interrupted.
@@ -13,10 +13,10 @@ error, 3 "ran fine, but an audit failed its threshold", 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 from collections.abc import Sequence
-from importlib.metadata import entry_points
 
 from xpoint import __version__
 from xpoint.errors import XPointError
@@ -30,25 +30,29 @@ def common_parser() -> argparse.ArgumentParser:
     """The flags every subcommand shares."""
     common = argparse.ArgumentParser(add_help=False)
     group = common.add_argument_group("common options")
-    group.add_argument("--device", default="auto", metavar="{auto,cpu,cuda[:i]}",
-                       help="where to run models (default: auto)")
+    group.add_argument(
+        "--device",
+        default="auto",
+        metavar="{auto,cpu,cuda[:i]}",
+        help="where to run models (default: auto)",
+    )
     group.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    group.add_argument("-v", "--verbose", action="count", default=0,
-                       help="more logging; tracebacks on errors")
-    group.add_argument("-q", "--quiet", action="store_true",
-                       help="no progress bars or info logging")
+    group.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more logging; tracebacks on errors"
+    )
+    group.add_argument(
+        "-q", "--quiet", action="store_true", help="no progress bars or info logging"
+    )
     return common
 
 
+#: The subcommands, in `xpoint --help` order; each is the module `xpoint.cli.<name>`.
+COMMANDS = ("data", "train", "evaluate", "info", "project", "explain", "report", "audit")
+
+
 def _command_modules():
-    """The registered command modules, in a stable order."""
-    eps = entry_points(group="xpoint.commands")
-    if not eps:
-        raise XPointError("no xpoint commands are registered: install the package "
-                          "(`pip install -e .`) so its entry points exist")
-    order = ["data", "train", "evaluate", "info", "project", "explain", "report", "audit"]
-    rank = {name: i for i, name in enumerate(order)}
-    return [ep.load() for ep in sorted(eps, key=lambda ep: (rank.get(ep.name, 99), ep.name))]
+    """The command modules, in `COMMANDS` order."""
+    return [importlib.import_module(f"xpoint.cli.{name}") for name in COMMANDS]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="xpoint",
         description="Interpretable affordance detection on 3D point clouds with "
-                    "probabilistic prototypes.")
+        "probabilistic prototypes.",
+    )
     parser.add_argument("--version", action="version", version=f"xpoint {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     common = common_parser()
@@ -100,8 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # a bug: still one line unless -v
         if verbose:
             raise
-        print(f"xpoint: error: {type(exc).__name__}: {exc} (run with -v for the traceback)",
-              file=sys.stderr)
+        print(
+            f"xpoint: error: {type(exc).__name__}: {exc} (run with -v for the traceback)",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
 
 

@@ -17,20 +17,41 @@ Numbers are on the split given; for 3D-AffordanceNet that is val (the test split
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("evaluate", parents=[common], help="benchmark metrics of a checkpoint",
-                       description=DESCRIPTION,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "evaluate",
+        parents=[common],
+        help="benchmark metrics of a checkpoint",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint")
-    p.add_argument("--data", required=True, metavar="VAL.h5",
-                   help="the split to evaluate on (a folder means its val.h5)")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="VAL.h5",
+        help="the split to evaluate on (a folder means its val.h5)",
+    )
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--compare", metavar="OTHER.pt", default=None,
-                   help="a second checkpoint, shown side by side")
-    p.add_argument("--batch-size", type=int, default=16, metavar="B",
-                   help="shapes per forward pass (the numbers do not depend on it; default 16)")
-    p.add_argument("--thresholds", choices=["code", "page"], default="code",
-                   help="aIoU threshold grid: the benchmark's code (20 steps, default) or its "
-                        "web page (100 steps)")
+    p.add_argument(
+        "--compare",
+        metavar="OTHER.pt",
+        default=None,
+        help="a second checkpoint, shown side by side",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=16,
+        metavar="B",
+        help="shapes per forward pass (the numbers do not depend on it; default 16)",
+    )
+    p.add_argument(
+        "--thresholds",
+        choices=["code", "page"],
+        default="code",
+        help="aIoU threshold grid: the benchmark's code (20 steps, default) or its "
+        "web page (100 steps)",
+    )
     p.set_defaults(func=_evaluate)
 
 
@@ -54,8 +75,14 @@ def _evaluate_one(model_path: str, data: Path, args: argparse.Namespace) -> dict
     model, ckpt = load_model(model_path, device=device)
     cfg = checkpoint_config(ckpt)
     dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
-    metrics = evaluate_model(model, dataset, batch_size=args.batch_size, device=device,
-                             thresholds=args.thresholds, progress=not args.quiet)
+    metrics = evaluate_model(
+        model,
+        dataset,
+        batch_size=args.batch_size,
+        device=device,
+        thresholds=args.thresholds,
+        progress=not args.quiet,
+    )
     metrics = to_json(metrics)
     metrics["checkpoint"] = str(model_path)
     metrics["data"] = str(data)
@@ -89,11 +116,19 @@ def _evaluate(args: argparse.Namespace) -> int:
         change = None
         if left.get("mIoU") is not None and right.get("mIoU") is not None:
             change = right["mIoU"] - left["mIoU"]
-        json.dump({"model": main, "compare": other, "left": left["checkpoint"],
-                   "right": right["checkpoint"], "change_mIoU": change}, sys.stdout, indent=2)
+        json.dump(
+            {
+                "model": main,
+                "compare": other,
+                "left": left["checkpoint"],
+                "right": right["checkpoint"],
+                "change_mIoU": change,
+            },
+            sys.stdout,
+            indent=2,
+        )
         print()
     else:
-        print(f"{left['checkpoint']} ({names[0]}) vs {right['checkpoint']} ({names[1]}) "
-              f"on {data}")
+        print(f"{left['checkpoint']} ({names[0]}) vs {right['checkpoint']} ({names[1]}) on {data}")
         print(format_table(left, right, names=names))
     return 0

@@ -25,32 +25,69 @@ log = logging.getLogger("xpoint")
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `explain` subcommand."""
     p = sub.add_parser(
-        "explain", parents=[common], help="explain the prediction for one shape",
+        "explain",
+        parents=[common],
+        help="explain the prediction for one shape",
         description="Predict per-point affordances for one shape and explain them with the "
-                    "model's prototypes: where each prototype fires, how much it contributes, "
-                    "which training objects it was projected onto, and where no prototype is "
-                    "active. Writes explanation.json/.png/.html and prints a summary.")
+        "model's prototypes: where each prototype fires, how much it contributes, "
+        "which training objects it was projected onto, and where no prototype is "
+        "active. Writes explanation.json/.png/.html and prints a summary.",
+    )
     p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint (ideally projected)")
-    p.add_argument("shape", metavar="SHAPE",
-                   help="a shape file: .npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl "
-                        ".glb .gltf, or an xpoint .h5 (FILE.h5#INDEX or --index)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default: <shape stem>.explanation/ beside the shape)")
-    p.add_argument("--json", action="store_true",
-                   help="print the JSON document instead of the summary (files only with --out)")
-    p.add_argument("--top-k", type=int, default=3, metavar="K",
-                   help="prototypes shown per affordance (default: 3)")
-    p.add_argument("--name", default=None,
-                   help="the object's name in the sentence (default: the file stem)")
-    p.add_argument("--index", type=int, default=None, metavar="I",
-                   help="which shape of an .h5 file (default: 0)")
-    p.add_argument("--min-fraction", type=float, default=0.02, metavar="F",
-                   help="explain affordances covering more than this fraction (default: 0.02)")
-    p.add_argument("--familiarity", type=float, default=None, metavar="T",
-                   help="familiarity threshold on the best normalised similarity (default: the "
-                        "projection's recorded 1%% quantile, else 0.05)")
-    p.add_argument("--remove-outliers", action="store_true",
-                   help="drop statistical outliers before resampling (noisy scans)")
+    p.add_argument(
+        "shape",
+        metavar="SHAPE",
+        help="a shape file: .npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl "
+        ".glb .gltf, or an xpoint .h5 (FILE.h5#INDEX or --index)",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="output folder (default: <shape stem>.explanation/ beside the shape)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the JSON document instead of the summary (files only with --out)",
+    )
+    p.add_argument(
+        "--top-k",
+        type=int,
+        default=3,
+        metavar="K",
+        help="prototypes shown per affordance (default: 3)",
+    )
+    p.add_argument(
+        "--name", default=None, help="the object's name in the sentence (default: the file stem)"
+    )
+    p.add_argument(
+        "--index",
+        type=int,
+        default=None,
+        metavar="I",
+        help="which shape of an .h5 file (default: 0)",
+    )
+    p.add_argument(
+        "--min-fraction",
+        type=float,
+        default=0.02,
+        metavar="F",
+        help="explain affordances covering more than this fraction (default: 0.02)",
+    )
+    p.add_argument(
+        "--familiarity",
+        type=float,
+        default=None,
+        metavar="T",
+        help="familiarity threshold on the best normalised similarity (default: the "
+        "projection's recorded 1%% quantile, else 0.05)",
+    )
+    p.add_argument(
+        "--remove-outliers",
+        action="store_true",
+        help="drop statistical outliers before resampling (noisy scans)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=run)
 
@@ -81,22 +118,31 @@ def run(args: argparse.Namespace) -> int:
         if out.exists() and not out.is_dir():
             raise UsageError(f"{out}: exists and is not a folder")
 
-    from explain.explanation import explain_shape, summary_text
     from xpoint.checkpoint import load_model
     from xpoint.data.shapes import load_shape, split_h5_index
+    from xpoint.explain.explanation import explain_shape, summary_text
     from xpoint.runtime import resolve_device
 
     shape = load_shape(args.shape, index=args.index)  # bad shapes fail before the model loads
     device = resolve_device(args.device)
     model, ckpt = load_model(args.model, device)
     index = args.index if args.index is not None else split_h5_index(args.shape)[1]
-    expl = explain_shape(model, ckpt, shape, name=args.name, index=index, top_k=args.top_k,
-                         device=device, min_fraction=args.min_fraction,
-                         familiarity=args.familiarity, remove_outliers=args.remove_outliers,
-                         seed=args.seed)
+    expl = explain_shape(
+        model,
+        ckpt,
+        shape,
+        name=args.name,
+        index=index,
+        top_k=args.top_k,
+        device=device,
+        min_fraction=args.min_fraction,
+        familiarity=args.familiarity,
+        remove_outliers=args.remove_outliers,
+        seed=args.seed,
+    )
     if write_files:
-        from reports.explanation_page import write_explanation_files
         from xpoint.io import atomic_dir
+        from xpoint.reports.explanation_page import write_explanation_files
 
         with atomic_dir(out, overwrite=args.overwrite) as tmp:
             write_explanation_files(expl, tmp)

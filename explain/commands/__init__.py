@@ -1,1 +1,0 @@
-"""explain subcommands: project, explain, audit."""

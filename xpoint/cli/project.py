@@ -1,0 +1,160 @@
+"""`xpoint project MODEL.pt --data TRAIN.h5 --out PROJECTED.pt`: tie prototypes to training points.
+
+See `xpoint.explain.projection` for the method (max-cosine anchor push, each prototype refitted
+as a cap at its training case, top-k cases per prototype from distinct shapes, patches). The
+projected checkpoint carries everything `xpoint explain` shows, so it explains itself without the
+dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger("xpoint")
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add the `project` subcommand."""
+    p = sub.add_parser(
+        "project",
+        parents=[common],
+        help="project prototypes onto training points",
+        description="Move every prototype's anchor onto a training point of its class, refit its "
+        "(mu, sigma), record its top-k training cases with their patches inside the "
+        "checkpoint, and report what projection costs on a validation split.",
+    )
+    p.add_argument("model", metavar="MODEL.pt", help="a trained xpoint checkpoint")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="TRAIN.h5",
+        help="the projection set (usually the training split; a folder means its train.h5)",
+    )
+    p.add_argument("--out", required=True, metavar="PROJECTED.pt", help="the checkpoint to write")
+    p.add_argument(
+        "--top-k",
+        type=int,
+        default=5,
+        metavar="K",
+        help="training cases kept per prototype, from distinct shapes (default: 5)",
+    )
+    p.add_argument(
+        "--val",
+        default=None,
+        metavar="VAL.h5",
+        help="report validation metrics before and after projection",
+    )
+    p.add_argument(
+        "--finetune-epochs",
+        type=int,
+        default=0,
+        metavar="N",
+        help="epochs of head-only training after the push (default: 0)",
+    )
+    p.add_argument(
+        "--finetune-lr",
+        type=float,
+        default=1e-3,
+        metavar="LR",
+        help="learning rate of the head fine-tuning (default: 1e-3)",
+    )
+    p.add_argument(
+        "--refit",
+        choices=["cap", "match", "owned", "class", "keep"],
+        default="cap",
+        help="how (mu, sigma) follow the new anchor: a cap at it (mu 1) whose sigma "
+        "best reproduces the old activations (default); mu and sigma both "
+        "fitted that way; truncated-normal MLE on the points each prototype "
+        "owns or on its whole class; or keep them",
+    )
+    p.add_argument(
+        "--no-push",
+        action="store_true",
+        help="keep the prototypes; only retrieve and record their training cases",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=16,
+        metavar="B",
+        help="shapes per forward pass (default: 16; the result does not depend on it)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Project, save, print the summary."""
+    from xpoint.checkpoint import checkpoint_config, load_model, write_checkpoint_dict
+    from xpoint.data.h5 import ShapeDataset
+    from xpoint.errors import UsageError
+    from xpoint.explain.projection import apply_projection, project_prototypes, summary_lines
+    from xpoint.runtime import file_sha256, resolve_device, seed_everything
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise UsageError(f"{out}: exists; pass --overwrite to replace it")
+    if out.is_dir():
+        raise UsageError(f"{out}: is a folder; --out names the checkpoint file to write")
+    for flag, value in (("--top-k", args.top_k), ("--batch-size", args.batch_size)):
+        if value < 1:
+            raise UsageError(f"{flag} must be >= 1, got {value}")
+    if args.finetune_epochs < 0:
+        raise UsageError(f"--finetune-epochs must be >= 0, got {args.finetune_epochs}")
+    seed_everything(args.seed)
+    device = resolve_device(args.device)
+    model, ckpt = load_model(args.model, device)
+    cfg = checkpoint_config(ckpt)
+    num_points = cfg.data.num_points
+    data = Path(args.data) / "train.h5" if Path(args.data).is_dir() else Path(args.data)
+    train = ShapeDataset(data, num_points=num_points)
+    val = ShapeDataset(args.val, num_points=num_points) if args.val else None
+    log.info(
+        "projecting %d prototypes of %s onto %d shapes of %s",
+        model.prototypes.num_prototypes if model.prototypes is not None else 0,
+        args.model,
+        len(train),
+        data,
+    )
+    result = project_prototypes(
+        model,
+        train,
+        top_k=args.top_k,
+        batch_size=args.batch_size,
+        device=device,
+        push=not args.no_push,
+        refit=args.refit,
+        finetune_head_epochs=args.finetune_epochs,
+        finetune_lr=args.finetune_lr,
+        val_dataset=val,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    result.record["projection_set"]["sha256"] = file_sha256(data)
+    if args.val:
+        result.record["validation_set"] = {"path": str(args.val), "sha256": file_sha256(args.val)}
+    result.record["source_checkpoint"] = {
+        "path": str(args.model),
+        "sha256": file_sha256(args.model),
+    }
+    write_checkpoint_dict(out, apply_projection(ckpt, result))
+    for line in summary_lines(result.record):
+        print(line)
+    if isinstance((ckpt.get("metrics") or {}).get("self_check"), dict):
+        # the recorded self-check described the weights before projection: measure it again
+        from xpoint.evaluate import record_self_check
+
+        check = record_self_check(out, batch_size=args.batch_size, device=device)
+        metrics = check.get("metrics", check)
+        print(
+            "self-check after projection: "
+            + " ".join(
+                f"{key} {metrics[key]:.4f}"
+                for key in ("mIoU", "mAP", "mAUC", "MSE_mean")
+                if isinstance(metrics.get(key), (int, float))
+            )
+        )
+    print(f"wrote {out}")
+    return 0

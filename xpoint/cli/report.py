@@ -1,0 +1,94 @@
+"""`xpoint report MODEL.pt --data VAL.h5|SHAPES_DIR --out DIR`: a browsable offline report.
+
+DIR/index.html holds the provenance, the metrics per affordance (labelled data), the prototype
+gallery and the list of shapes; DIR/shapes/<id>.html one page per shape. Re-running into the same
+folder renders only the shapes not done yet (same model, data and settings), unless
+`--overwrite`. See `xpoint.reports.report` for the layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+log = logging.getLogger("xpoint")
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    """Add the `report` subcommand."""
+    p = sub.add_parser(
+        "report",
+        parents=[common],
+        help="explain a whole split as an offline HTML/PNG report",
+        description="Explain every shape of an .h5 split or a folder of shape files and write "
+        "an offline report: DIR/index.html (provenance, metrics per affordance when "
+        "the data has labels, prototype gallery, shape list) and one page per shape "
+        "with interactive 3D viewers and PNG figures. Resumable: shapes already "
+        "done are skipped unless --overwrite.",
+    )
+    p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint (ideally projected)")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="VAL.h5|SHAPES_DIR",
+        help="an xpoint .h5 split (labelled) or a folder of shape files",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="the report folder")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N shapes")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="K",
+        help="processes rendering pages and PNGs in parallel (default: 1)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="render every shape again, even those already done"
+    )
+    p.add_argument(
+        "--no-png",
+        dest="png",
+        action="store_false",
+        help="no PNG figures (pages keep their interactive viewers)",
+    )
+    p.add_argument(
+        "--top-k",
+        type=int,
+        default=3,
+        metavar="K",
+        help="prototypes shown per affordance (default: 3)",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Build the report; print its summary as JSON on stdout."""
+    from xpoint.reports.report import build_report
+
+    summary = build_report(
+        args.model,
+        args.data,
+        args.out,
+        limit=args.limit,
+        workers=args.workers,
+        overwrite=args.overwrite,
+        png=args.png,
+        top_k=args.top_k,
+        device=args.device,
+        seed=args.seed,
+        command=" ".join(["xpoint", *sys.argv[1:]]),
+    )
+    json.dump(summary.to_json(), sys.stdout, indent=2)
+    print()
+    log.info(
+        "report: %s (%d rendered, %d already done)",
+        summary.index,
+        summary.rendered,
+        summary.skipped,
+    )
+    if summary.failed:
+        log.error("report: %d shape(s) failed; see %s", len(summary.failed), summary.index)
+        return 1
+    return 0

@@ -1,1 +1,0 @@
-"""xpoint's own subcommands. Each module exposes `register(subparsers, common)`."""
