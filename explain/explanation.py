@@ -80,7 +80,7 @@ from xpoint.explain.familiarity import DEFAULT_FAMILIARITY_THRESHOLD, familiarit
 from xpoint.explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
-from xpoint.errors import CheckpointError, UsageError
+from xpoint.errors import CheckpointError, UsageError, check_at_least
 
 SENTENCE_EXAMPLES = 3
 """How many training objects the sentence names."""
@@ -194,14 +194,14 @@ class _Forward:
 
 
 def _forward(model: Any, prep: Any, device: Any) -> _Forward:
-    """Run the model once (eval mode, inference mode) on the preprocessed points."""
+    """Run the model once (inference mode) on the preprocessed points; the model is in eval mode
+    on `device` (`explain_shape` places it there for the call)."""
     import torch
 
-    model.eval()
     dtype = next(model.parameters()).dtype
     xyz = torch.as_tensor(prep.points, dtype=dtype, device=device).unsqueeze(0)
     with torch.inference_mode():
-        out = model.to(device)(xyz)
+        out = model(xyz)
         probs = model.affordance_probabilities(out.logits)[0]
         predicted = model.predict_classes(out.logits)[0]
         similarity = model.prototypes.normalised_similarity(out.log_density)[0]
@@ -345,7 +345,7 @@ def explain_shape(
     name: str | None = None,
     index: int | None = None,
     top_k: int = 3,
-    device: Any = "cpu",
+    device: Any = None,
     min_fraction: float = 0.02,
     familiarity: float | None = None,
     remove_outliers: bool = False,
@@ -354,7 +354,7 @@ def explain_shape(
     """Explain the model's affordance prediction for one shape (see the module docstring).
 
     Args:
-        model: an `XPointNet` with prototypes (put in eval mode here).
+        model: an `XPointNet` with prototypes (run in eval mode; its own mode is kept).
         ckpt: its checkpoint dict (`load_model`'s second value): config (`data.num_points`),
             `path` and, when projected, `projection`.
         shape: a `LoadedShape`, an (M, 3) array, or a path `load_shape` reads.
@@ -362,7 +362,8 @@ def explain_shape(
             category in lower case; "shape" for an array).
         index: the shape of an `.h5` file.
         top_k: prototypes reported per affordance.
-        device: where the model runs.
+        device: where the model runs for the call (`auto`, `cpu`, `cuda[:i]`, a `torch.device`);
+            None: where it is. The model is returned to its device and train/eval mode after.
         min_fraction: an affordance must cover more than this fraction of the points.
         familiarity: the familiarity threshold on the best normalised similarity (default: the
             projection's recorded quantile, else `DEFAULT_FAMILIARITY_THRESHOLD`).
@@ -373,15 +374,13 @@ def explain_shape(
         An `Explanation`; `data` is the JSON document (schema `xpoint.explanation`, version 1),
         its arrays are over the M original points.
     """
-    import torch
 
     from xpoint.data.preprocess import preprocess
-    from xpoint.runtime import provenance
+    from xpoint.runtime import placed, provenance
 
     if getattr(model, "prototypes", None) is None:
         raise UsageError("this model has no prototypes (a baseline): it cannot explain itself")
-    if top_k < 1:
-        raise UsageError(f"--top-k must be >= 1, got {top_k}")
+    check_at_least("top_k", top_k, 1)
     timing: dict[str, float] = {}
     t0 = time.perf_counter()
     loaded, fmt, path, index = _resolve_shape(shape, index)
@@ -395,8 +394,8 @@ def explain_shape(
     timing["preprocess"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    device = torch.device(device) if not isinstance(device, torch.device) else device
-    fw = _forward(model, prep, device)
+    with placed(model, device) as dev:  # the caller's model goes back where it was, as it was
+        fw = _forward(model, prep, dev)
     timing["forward"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

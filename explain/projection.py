@@ -78,7 +78,7 @@ from xpoint.explain.familiarity import add_to_histogram, empty_histogram, histog
 from xpoint.explain.refit import REFITS, Refit, RefitStatistics
 from xpoint.explain.topk import RunningTopK
 
-from xpoint.errors import UsageError
+from xpoint.errors import UsageError, check_at_least, check_in_range
 
 log = logging.getLogger("xpoint")
 
@@ -578,14 +578,13 @@ def _validate(
 ) -> None:
     if getattr(model, "prototypes", None) is None:
         raise UsageError("this model has no prototypes (a baseline): there is nothing to project")
-    if top_k < 1:
-        raise UsageError(f"--top-k must be >= 1, got {top_k}")
-    if batch_size < 1:
-        raise UsageError(f"--batch-size must be >= 1, got {batch_size}")
+    check_at_least("top_k", top_k, 1)
+    check_at_least("batch_size", batch_size, 1)
     if refit not in REFITS:
-        raise UsageError(f"refit must be one of {', '.join(REFITS)}, got {refit!r}")
-    if not 0.0 < patch_fraction <= 1.0:
-        raise UsageError(f"patch_fraction must be in (0, 1], got {patch_fraction}")
+        raise UsageError(
+            f"refit must be one of {', '.join(REFITS)}, got {refit!r}", parameter="refit"
+        )
+    check_in_range("patch_fraction", patch_fraction, 0.0, 1.0, low_open=True)
     if len(dataset) == 0:
         raise UsageError("the projection set is empty")
 
@@ -649,11 +648,11 @@ def project_prototypes(
         normalised similarity per point over the set, `threshold`, `quantile`), `metrics`
         (`before`, `after`, `finetuned` when computed) and `head_losses`.
     """
-    from xpoint.runtime import now_iso
+    from xpoint.runtime import now_iso, resolve_device
 
     _validate(model, dataset, top_k, batch_size, refit, patch_fraction)
     protos = model.prototypes
-    device = torch.device(device) if not isinstance(device, torch.device) else device
+    device = resolve_device(device)
     model.to(device)
     model.eval()
     num_points = _num_points(dataset)

@@ -257,14 +257,15 @@ def test_h5_shape_carries_its_labels(models: dict[str, Path]) -> None:
         assert "iou" in entry and "ground_truth_points" in entry
 
 
-def test_forces_eval_mode(models: dict[str, Path]) -> None:
+def test_runs_in_eval_mode_and_leaves_the_model_as_it_was(models: dict[str, Path]) -> None:
     model, ckpt = load_model(models["plain"])
     points = _cloud(128)
     ref = explain_shape(model, ckpt, points)
     model.train()
-    again = explain_shape(model, ckpt, points)
-    assert not model.training
-    np.testing.assert_array_equal(ref.probabilities, again.probabilities)
+    again = explain_shape(model, ckpt, points, device="auto")  # "auto" resolves like elsewhere
+    assert model.training  # the caller's mode is given back
+    assert next(model.parameters()).device.type == "cpu"
+    np.testing.assert_allclose(ref.probabilities, again.probabilities, atol=1e-5)  # CUDA if auto
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from xpoint import __version__
-from xpoint.errors import XPointError
+from xpoint.errors import UsageError, XPointError
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_AUDIT_FAILED = 0, 1, 2, 3
 
@@ -79,9 +79,40 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
     log.propagate = False
 
 
+def _flag(parser: argparse.ArgumentParser, args: argparse.Namespace, dest: str) -> str | None:
+    """The long option (e.g. `--top-k`) that sets `dest` in the subcommand that ran, if any."""
+    while True:
+        for action in parser._actions:
+            if action.dest == dest and action.option_strings:
+                return max(action.option_strings, key=len)
+        chosen = [
+            a.choices[getattr(args, a.dest)]
+            for a in parser._actions
+            if isinstance(a, argparse._SubParsersAction) and getattr(args, a.dest, None)
+        ]
+        if not chosen:
+            return None
+        parser = chosen[0]
+
+
+def _message(
+    exc: XPointError, parser: argparse.ArgumentParser | None, args: argparse.Namespace | None
+) -> str:
+    """The error line: a library `UsageError` about a parameter the command sets with a flag
+    (`top_k must be >= 1`) is said about the flag (`--top-k must be >= 1`)."""
+    parameter = getattr(exc, "parameter", None)
+    if isinstance(exc, UsageError) and parameter and parser is not None and args is not None:
+        flag = _flag(parser, args, parameter)
+        if flag is not None:
+            return exc.for_flag(flag)
+    return str(exc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the `xpoint` command line and return its exit code."""
     verbose = 0
+    parser: argparse.ArgumentParser | None = None
+    args: argparse.Namespace | None = None
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -97,7 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except XPointError as exc:
         if verbose:
             raise
-        print(f"xpoint: error: {exc}", file=sys.stderr)
+        print(f"xpoint: error: {_message(exc, parser, args)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("xpoint: interrupted", file=sys.stderr)

@@ -86,67 +86,39 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
-    """Project, save, print the summary."""
-    from xpoint.checkpoint import checkpoint_config, load_model, write_checkpoint_dict
-    from xpoint.data.h5 import ShapeDataset
+    """Project (`xpoint.api.project`, which validates the arguments and records the
+    provenance), save, print the summary."""
+    from xpoint.api import project
     from xpoint.errors import UsageError
-    from xpoint.explain.projection import apply_projection, project_prototypes, summary_lines
-    from xpoint.runtime import file_sha256, resolve_device, seed_everything
+    from xpoint.explain.projection import summary_lines
+    from xpoint.runtime import seed_everything
 
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise UsageError(f"{out}: exists; pass --overwrite to replace it")
     if out.is_dir():
         raise UsageError(f"{out}: is a folder; --out names the checkpoint file to write")
-    for flag, value in (("--top-k", args.top_k), ("--batch-size", args.batch_size)):
-        if value < 1:
-            raise UsageError(f"{flag} must be >= 1, got {value}")
-    if args.finetune_epochs < 0:
-        raise UsageError(f"--finetune-epochs must be >= 0, got {args.finetune_epochs}")
     seed_everything(args.seed)
-    device = resolve_device(args.device)
-    model, ckpt = load_model(args.model, device)
-    cfg = checkpoint_config(ckpt)
-    num_points = cfg.data.num_points
-    data = Path(args.data) / "train.h5" if Path(args.data).is_dir() else Path(args.data)
-    train = ShapeDataset(data, num_points=num_points)
-    val = ShapeDataset(args.val, num_points=num_points) if args.val else None
-    log.info(
-        "projecting %d prototypes of %s onto %d shapes of %s",
-        model.prototypes.num_prototypes if model.prototypes is not None else 0,
+    log.info("projecting the prototypes of %s onto %s", args.model, args.data)
+    projected = project(
         args.model,
-        len(train),
-        data,
-    )
-    result = project_prototypes(
-        model,
-        train,
+        args.data,
+        val=args.val,
         top_k=args.top_k,
-        batch_size=args.batch_size,
-        device=device,
-        push=not args.no_push,
         refit=args.refit,
-        finetune_head_epochs=args.finetune_epochs,
+        push=not args.no_push,
+        finetune_epochs=args.finetune_epochs,
         finetune_lr=args.finetune_lr,
-        val_dataset=val,
+        batch_size=args.batch_size,
+        device=args.device,
         seed=args.seed,
         progress=not args.quiet,
     )
-    result.record["projection_set"]["sha256"] = file_sha256(data)
-    if args.val:
-        result.record["validation_set"] = {"path": str(args.val), "sha256": file_sha256(args.val)}
-    result.record["source_checkpoint"] = {
-        "path": str(args.model),
-        "sha256": file_sha256(args.model),
-    }
-    write_checkpoint_dict(out, apply_projection(ckpt, result))
-    for line in summary_lines(result.record):
+    projected.save(out)
+    for line in summary_lines(projected.data["projection"]):
         print(line)
-    if isinstance((ckpt.get("metrics") or {}).get("self_check"), dict):
-        # the recorded self-check described the weights before projection: measure it again
-        from xpoint.evaluate import record_self_check
-
-        check = record_self_check(out, batch_size=args.batch_size, device=device)
+    check = projected.metrics.get("self_check")
+    if isinstance(check, dict):
         metrics = check.get("metrics", check)
         print(
             "self-check after projection: "
