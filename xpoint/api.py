@@ -200,17 +200,6 @@ class Explainer:
         return [self.explain(shape, **options) for shape in shapes]
 
 
-def explain(ckpt: CheckpointLike, shape: Any, *, device: Any = "auto", **options: Any):
-    """One shape explained: `Explainer(ckpt, device).explain(shape, **options)`.
-
-    `top_k`, `min_fraction` and `familiarity` go to the `Explainer`, the rest to `explain`.
-    """
-    own = {
-        key: options.pop(key) for key in ("top_k", "min_fraction", "familiarity") if key in options
-    }
-    return Explainer(ckpt, device, **own).explain(shape, **options)
-
-
 # --- project ------------------------------------------------------------------------------------
 
 
@@ -519,7 +508,6 @@ __all__ = [
     "audit",
     "build_report",
     "evaluate",
-    "explain",
     "load",
     "load_shape",
     "project",

@@ -306,13 +306,11 @@ class Checkpoint:
 
     Attributes:
         data: the checkpoint dict (without the loader's "path" key).
-        path: the file it was read from or last saved to, else None.
+        path: the file it was read from or last saved to, else None (only in memory).
     """
 
     def __init__(self, data: Mapping[str, Any], path: str | os.PathLike[str] | None = None):
         self.data: dict[str, Any] = {k: v for k, v in data.items() if k != "path"}
-        if path is None and isinstance(data.get("path"), str):
-            path = data["path"]
         self.path: Path | None = Path(path) if path is not None else None
         self._sha256: str | None = None
 
@@ -329,8 +327,9 @@ class Checkpoint:
         function does with its first argument."""
         if isinstance(ckpt, Checkpoint):
             return ckpt
-        if isinstance(ckpt, Mapping):
-            return cls(ckpt)
+        if isinstance(ckpt, Mapping):  # a dict from load_checkpoint names its file
+            path = ckpt.get("path")
+            return cls(ckpt, path if isinstance(path, (str, os.PathLike)) else None)
         return cls.load(ckpt)
 
     # -- what it says --------------------------------------------------------------------------

@@ -59,6 +59,7 @@ from xpoint.explain.audit.support import (
 )
 
 from xpoint.errors import DataError, UsageError
+from xpoint.records import AuditSummary
 
 SCHEMA = "xpoint.audit"
 SCHEMA_VERSION = 1
@@ -105,6 +106,12 @@ class AuditResult:
     def passed(self) -> bool:
         """True when every requested threshold passed (or none was requested)."""
         return bool(self.summary.get("passed", True))
+
+    @property
+    def record(self) -> AuditSummary:
+        """The summary as a typed record (`xpoint.records.AuditSummary`: the schema's one
+        description)."""
+        return AuditSummary.from_dict(self.summary)
 
     def write_csv(self, path: str | Path) -> None:
         """Write the table as CSV, atomically."""

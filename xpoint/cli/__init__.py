@@ -109,7 +109,25 @@ def _message(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the `xpoint` command line and return its exit code."""
+    """Run the `xpoint` command line and return its exit code.
+
+    The logging and progress-bar settings it makes for the command are undone on return, so
+    calling `main` from Python (tests, notebooks) leaves the process as it was.
+    """
+    from xpoint import progress
+
+    handlers, level, propagate = list(log.handlers), log.level, log.propagate
+    quiet = progress._quiet
+    try:
+        return _main(argv)
+    finally:
+        log.handlers[:] = handlers
+        log.setLevel(level)
+        log.propagate = propagate
+        progress.set_quiet(quiet)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     verbose = 0
     parser: argparse.ArgumentParser | None = None
     args: argparse.Namespace | None = None
