@@ -1,58 +1,87 @@
-"""The layering the design card asks for: cli -> reports -> explain -> core, never back."""
+"""The house rules, checked by import-linter (contracts in pyproject.toml, `[tool.importlinter]`):
+imports run cli -> api -> reports -> explain -> core and never back, and no import cycle exists
+between the modules and packages of any package. Every import counts, also those inside
+functions; only `if TYPE_CHECKING:` imports do not.
+
+import-linter finds a package's modules below its folder, so the contracts are checked on the
+installed layout (explain/ and reports/ copied into xpoint/, as the wheel has them).
+"""
 
 from __future__ import annotations
 
 import ast
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: folder -> (the package it installs as, the packages it must not import)
-LAYERS = {
-    "xpoint": ("xpoint", ("xpoint.cli", "xpoint.reports", "xpoint.explain")),
-    "explain": ("xpoint.explain", ("xpoint.cli", "xpoint.reports")),
-    "reports": ("xpoint.reports", ("xpoint.cli",)),
-}
-#: the top layer inside the xpoint folder: the CLI and `python -m xpoint`
-TOP = ("cli", "__main__.py")
+pytest.importorskip("importlinter")
 
 
-def _imported_modules(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    names: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names.add(node.module)
-            names.update(f"{node.module}.{alias.name}" for alias in node.names)
-    return names
-
-
-def _under(name: str, package: str) -> bool:
-    return name == package or name.startswith(package + ".")
-
-
-@pytest.mark.parametrize("folder", sorted(LAYERS))
-def test_imports_run_one_way(folder: str) -> None:
-    _, forbidden = LAYERS[folder]
-    offenders = []
-    for path in sorted((ROOT / folder).rglob("*.py")):
-        if folder == "xpoint" and path.relative_to(ROOT / folder).parts[0] in TOP:
-            continue  # the CLI is the top layer
-        bad = {n for n in _imported_modules(path) if any(_under(n, f) for f in forbidden)}
-        if bad:
-            offenders.append(f"{path.relative_to(ROOT)} imports {', '.join(sorted(bad))}")
-    assert not offenders, "imports must run cli -> reports -> explain -> core:\n" + "\n".join(
-        offenders
+def _lint_imports(root: Path) -> subprocess.CompletedProcess[str]:
+    """`lint-imports` in `root` (which holds pyproject.toml and the package)."""
+    return subprocess.run(
+        [sys.executable, "-c", "from importlinter.cli import lint_imports_command as c; c()"],
+        cwd=root,
+        env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
 
 
+def _installed_layout(dst: Path) -> Path:
+    ignore = shutil.ignore_patterns("__pycache__", "static", "templates")
+    shutil.copytree(ROOT / "xpoint", dst / "xpoint", ignore=ignore)
+    shutil.copytree(ROOT / "explain", dst / "xpoint" / "explain", ignore=ignore)
+    shutil.copytree(ROOT / "reports", dst / "xpoint" / "reports", ignore=ignore)
+    shutil.copy2(ROOT / "pyproject.toml", dst / "pyproject.toml")
+    return dst
+
+
+def test_import_contracts_hold(tmp_path: Path) -> None:
+    out = _lint_imports(_installed_layout(tmp_path))
+    report = out.stdout[out.stdout.find("Contracts") :] + out.stderr
+    assert out.returncode == 0, report
+    assert "0 broken" in out.stdout
+
+
+def test_the_contracts_catch_a_cycle_hidden_in_a_function(tmp_path: Path) -> None:
+    """The checker sees function-local imports: a cycle through one breaks the contract."""
+    pkg = tmp_path / "xpoint"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("import xpoint.b\n")
+    (pkg / "b.py").write_text("def f():\n    from xpoint import a\n    return a\n")
+    (tmp_path / "pyproject.toml").write_text(
+        '[tool.importlinter]\nroot_package = "xpoint"\n\n'
+        '[[tool.importlinter.contracts]]\nname = "acyclic"\ntype = "acyclic_siblings"\n'
+        'ancestors = ["xpoint"]\n'
+    )
+    out = _lint_imports(tmp_path)
+    assert out.returncode != 0 and "BROKEN" in out.stdout, out.stdout + out.stderr
+
+
+def test_scikit_learn_is_only_a_dev_dependency() -> None:
+    """The metrics' test oracle: a dev extra, never imported by the package."""
+    text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
+    runtime = text.split("[project.optional-dependencies]")[0]
+    assert "scikit-learn" not in runtime and "scikit-learn" in text
+    for folder in ("xpoint", "explain", "reports"):
+        for path in (ROOT / folder).rglob("*.py"):
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+            names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+            assert not [n for n in names if n.split(".")[0] == "sklearn"], path
+
+
 def test_no_generic_top_level_names() -> None:
+    text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
     for name in ("explain", "reports"):
-        text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
         assert f'"xpoint.{name}" = "{name}"' in text
 
 
