@@ -15,29 +15,12 @@ from xpoint.explain.types import SCHEMA, Explanation
 
 from xpoint.affordances import AFFORDANCES, NO_LABEL_INDEX
 from xpoint.checkpoint import load_model, write_checkpoint_dict
-from xpoint.data.h5 import ShapeDataset, write_dataset
+from xpoint.data.h5 import ShapeDataset
 from xpoint.data.preprocess import preprocess
 from xpoint.io import to_jsonable
-from xpoint.testing import make_tiny_checkpoint
+from xpoint.testing import make_tiny_checkpoint, toy_split
 
 MODEL_POINTS = 128  # tiny_config's data.num_points
-
-
-def _toy(path: Path, shapes: int, seed: int, num_points: int = 160) -> Path:
-    rng = np.random.default_rng(seed)
-    pts = rng.normal(size=(shapes, num_points, 3)).astype(np.float32)
-    labels = np.zeros((shapes, num_points, 18), np.float32)
-    region = (pts[..., 0] > 0).astype(int) + 2 * (pts[..., 1] > 0)
-    for r, a in enumerate([0, 1, 7]):
-        labels[..., a][region == r] = 1.0
-    return write_dataset(
-        path,
-        pts,
-        labels,
-        [f"toy{seed}_{i:02d}" for i in range(shapes)],
-        ["Mug"] * shapes,
-        overwrite=True,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +28,9 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """An unprojected tiny checkpoint, its projected twin and a multilabel one, plus a split."""
     root = tmp_path_factory.mktemp("explain")
     plain = make_tiny_checkpoint(root / "tiny.pt", seed=1)
-    split = _toy(root / "train.h5", shapes=8, seed=0)
+    split = toy_split(
+        root / "train.h5", 8, seed=0, num_points=160, categories=["Mug"], soft_lift=False
+    )
     model, ckpt = load_model(plain)
     result = project_prototypes(
         model, ShapeDataset(split, num_points=MODEL_POINTS), top_k=3, progress=False
@@ -251,7 +236,7 @@ def test_h5_shape_carries_its_labels(models: dict[str, Path]) -> None:
     expl = explain_shape(model, ckpt, f"{models['split']}#2", min_fraction=0.0)
     assert isinstance(expl, Explanation)
     assert expl.labels is not None and expl.labels.shape == (160, 18)
-    assert expl.data["input"]["shape_id"] == "toy0_02" and expl.data["input"]["name"] == "mug"
+    assert expl.data["input"]["shape_id"] == "toy0_002" and expl.data["input"]["name"] == "mug"
     assert expl.data["input"]["index"] == 2 and expl.data["input"]["has_labels"] is True
     for entry in expl.data["affordances"]:
         assert "iou" in entry and "ground_truth_points" in entry

@@ -14,28 +14,13 @@ from xpoint.explain.refit import MATCH_BINS, fit_truncated_normal, truncated_nor
 
 from xpoint.checkpoint import load_checkpoint, load_model, write_checkpoint_dict
 from xpoint.cli import main
-from xpoint.data.h5 import ShapeDataset, write_dataset
+from xpoint.data.h5 import ShapeDataset
 from xpoint.data.transforms import multiclass_targets
 from xpoint.models import build_model
-from xpoint.testing import make_tiny_checkpoint, tiny_config
+from xpoint.testing import make_tiny_checkpoint, tiny_config, toy_split
 
 N = 64
 K = 3
-
-
-def toy_split(path: Path, shapes: int, seed: int, num_points: int = N) -> Path:
-    """Random clouds whose quadrant in (x, y) decides the affordance (grasp, contain,
-    wrap_grasp, none), with a few soft scores below 0.5 that must not count."""
-    rng = np.random.default_rng(seed)
-    pts = rng.normal(size=(shapes, num_points, 3)).astype(np.float32)
-    labels = np.zeros((shapes, num_points, 18), np.float32)
-    region = (pts[..., 0] > 0).astype(int) + 2 * (pts[..., 1] > 0)
-    for r, a in enumerate([0, 1, 7]):
-        labels[..., a][region == r] = 1.0
-    labels[..., 2] = 0.4 * (pts[..., 2] > 0)  # "lift" below the 0.5 threshold everywhere
-    ids = [f"toy{seed}_{i:03d}" for i in range(shapes)]
-    cats = ["Mug" if i % 2 else "Bowl" for i in range(shapes)]
-    return write_dataset(path, pts, labels, ids, cats, overwrite=True)
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,9 @@ import os
 import re
 
 import pytest
-import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
 from xpoint.reports import browser
+
+import xpoint.testing.explanations as se
 
 pytestmark = pytest.mark.browser
 

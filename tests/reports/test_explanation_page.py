@@ -6,9 +6,10 @@ import json
 
 import numpy as np
 import pytest
-import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
 from xpoint.reports.explanation_page import write_explanation_files
 from xpoint.reports.viewer import decode_f32
+
+import xpoint.testing.explanations as se
 
 HOSTILE = "</script><img src=x onerror=alert(1)>"
 

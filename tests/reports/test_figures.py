@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
 from xpoint.reports import figures
 
+import xpoint.testing.explanations as se
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
 
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import synthetic_explanations as se  # tests/reports/conftest.py puts it on sys.path
 from xpoint.reports import report, report_metrics
 
+import xpoint.testing.explanations as se
 from xpoint.affordances import AFFORDANCES
 from xpoint.errors import UsageError
 

@@ -1,9 +1,10 @@
-"""Hand-built `Explanation` objects for the reports tests (no model, no dataset needed).
+"""Hand-built `Explanation` objects for tests of what draws them (no model, no dataset needed).
 
 A procedural mug (body, handle) with a grasp heatmap on its handle, a wrap_grasp heatmap on its
 body, and training examples that are mugs of other sizes; and checks of written pages
-(offline, embedded data). Test folders are not packages
-(importlib mode), so the test files load this module by its path.
+(offline, embedded data).
+
+    from xpoint.testing.explanations import make_explanation, parse_html
 """
 
 from __future__ import annotations
@@ -14,9 +15,9 @@ from html.parser import HTMLParser
 from typing import Any
 
 import numpy as np
-from xpoint.explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
 
 from xpoint.affordances import AFFORDANCES, NO_LABEL_INDEX
+from xpoint.explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
 
 GRASP, WRAP = AFFORDANCES.index("grasp"), AFFORDANCES.index("wrap_grasp")
 

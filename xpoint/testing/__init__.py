@@ -1,4 +1,5 @@
-"""Helpers shared by tests, examples and users: a tiny model config, a small synthetic benchmark.
+"""Helpers shared by tests, examples and users: a tiny model config, a small synthetic benchmark,
+a toy split, and (`xpoint.testing.explanations`) hand-built explanations with page checks.
 
     from xpoint.testing import make_synthetic_split, tiny_config
     from xpoint.train import train
@@ -13,8 +14,11 @@ learns something, in seconds, but it is not a model to report numbers with.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from xpoint.config import Config, Task, deep_merge, from_dict, to_dict
 
@@ -87,6 +91,40 @@ def make_synthetic_split(
     return out
 
 
+def toy_split(
+    path: str | os.PathLike[str],
+    shapes: int,
+    seed: int,
+    num_points: int = 64,
+    *,
+    categories: Sequence[str] = ("Bowl", "Mug"),
+    soft_lift: bool = True,
+) -> Path:
+    """Write an `.h5` split of random clouds whose quadrant in (x, y) decides the affordance.
+
+    Points are standard normal; x <= 0, y <= 0 is grasp, x > 0, y <= 0 contain, x <= 0, y > 0
+    wrap_grasp, x > 0, y > 0 nothing. With `soft_lift`, "lift" scores 0.4 (below the 0.5
+    threshold everywhere, so it must never count) where z > 0. Shape i is `toy<seed>_<iii>` of
+    category `categories[i % len(categories)]`.
+
+    Returns:
+        `path`.
+    """
+    from xpoint.data.h5 import write_dataset
+
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(shapes, num_points, 3)).astype(np.float32)
+    labels = np.zeros((shapes, num_points, 18), np.float32)
+    region = (pts[..., 0] > 0).astype(int) + 2 * (pts[..., 1] > 0)
+    for r, a in enumerate([0, 1, 7]):
+        labels[..., a][region == r] = 1.0
+    if soft_lift:
+        labels[..., 2] = 0.4 * (pts[..., 2] > 0)
+    ids = [f"toy{seed}_{i:03d}" for i in range(shapes)]
+    cats = [categories[i % len(categories)] for i in range(shapes)]
+    return write_dataset(path, pts, labels, ids, cats, overwrite=True)
+
+
 def make_tiny_checkpoint(
     path: str | os.PathLike[str],
     task: Task = "multiclass",
@@ -113,4 +151,10 @@ def make_tiny_checkpoint(
     return save_checkpoint(path, model, cfg, provenance={"seed": seed, "trained": False})
 
 
-__all__ = ["TINY_OVERRIDES", "make_synthetic_split", "make_tiny_checkpoint", "tiny_config"]
+__all__ = [
+    "TINY_OVERRIDES",
+    "make_synthetic_split",
+    "make_tiny_checkpoint",
+    "tiny_config",
+    "toy_split",
+]
