@@ -47,7 +47,7 @@ from xpoint.explain.projection import apply_projection, project_prototypes
 from xpoint.explain.types import Explanation
 from xpoint.metrics import to_json
 from xpoint.records import Checkpoint
-from xpoint.runtime import file_sha256, resolve_device
+from xpoint.runtime import file_sha256, preserved_rng, resolve_device
 
 CheckpointLike = Checkpoint | Mapping[str, Any] | str | os.PathLike[str]
 """What the front door accepts as a model: a `Checkpoint`, a checkpoint dict or a `.pt` path."""
@@ -419,7 +419,7 @@ def _config(config: Any) -> Config:
     if isinstance(config, Mapping):
         return from_dict(deep_merge(to_dict(Config()), dict(config)))
     if isinstance(config, (str, os.PathLike)):
-        return resolve_config(None, config)
+        return resolve_config(None, Path(config))
     raise UsageError(
         f"config must be a Config, a dict or a YAML path, got {type(config).__name__}",
         parameter="config",
@@ -452,14 +452,15 @@ def train(
     """
     from xpoint.train import train as _train
 
-    return _train(
-        _config(config),
-        data,
-        out,
-        device=resolve_device(device),
-        progress=progress,
-        command=command or "python API: xpoint.train",
-    )
+    with preserved_rng():  # training seeds the global generators with cfg.seed; give them back
+        return _train(
+            _config(config),
+            data,
+            out,
+            device=resolve_device(device),
+            progress=progress,
+            command=command or "python API: xpoint.train",
+        )
 
 
 def resume_data(run_dir: str | os.PathLike[str]) -> str:
@@ -490,15 +491,16 @@ def resume(
     config_file = run / "config.yaml"
     if not config_file.is_file():
         raise UsageError(f"{run}: no config.yaml; is it an xpoint run folder?")
-    return _train(
-        resolve_config(None, config_file),
-        data if data is not None else resume_data(run),
-        run,
-        device=resolve_device(device),
-        resume=True,
-        progress=progress,
-        command=command or "python API: xpoint.resume",
-    )
+    with preserved_rng():
+        return _train(
+            resolve_config(None, config_file),
+            data if data is not None else resume_data(run),
+            run,
+            device=resolve_device(device),
+            resume=True,
+            progress=progress,
+            command=command or "python API: xpoint.resume",
+        )
 
 
 __all__ = [

@@ -43,7 +43,7 @@ class _Record:
                 value = [sub.from_dict(v) if isinstance(v, Mapping) else v for v in value]
             kwargs[name] = value
         extra = {key: value for key, value in data.items() if key not in names}
-        return cls(**kwargs, extra=extra)
+        return cls(**kwargs, extra=extra)  # type: ignore[call-arg]  # every record has extra
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON-like dict (tensors kept as they are), the keys as stored."""

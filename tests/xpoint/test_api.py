@@ -189,7 +189,14 @@ def test_train_and_resume(setup: dict[str, Path], tmp_path: Path) -> None:
     from xpoint.testing import TINY_OVERRIDES
 
     config = {**TINY_OVERRIDES, "train": {**TINY_OVERRIDES["train"], "epochs": 1}}
+    torch.manual_seed(123)
+    np.random.seed(123)  # noqa: NPY002 - the legacy global state must be given back too
+    expected = torch.rand(3), np.random.rand(3)  # noqa: NPY002
+    torch.manual_seed(123)
+    np.random.seed(123)  # noqa: NPY002
     summary = xpoint.train(config, setup["split"], tmp_path / "run", device="cpu")
+    assert torch.equal(torch.rand(3), expected[0])  # the caller's random streams are as they were
+    assert np.array_equal(np.random.rand(3), expected[1])  # noqa: NPY002
     assert summary["epochs_done"] == 1
     best = xpoint.load(summary["checkpoints"]["best"])
     assert (
