@@ -23,9 +23,16 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "objects with known affordance regions.",
     )
     synth.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    synth.add_argument("--train", type=int, default=1000, metavar="N", help="training shapes")
-    synth.add_argument("--val", type=int, default=200, metavar="N", help="validation shapes")
-    synth.add_argument("--points", type=int, default=2048, metavar="N", help="points per shape")
+    # dests are write_benchmark's parameter names, so its errors are said about these flags
+    synth.add_argument(
+        "--train", dest="n_train", type=int, default=1000, metavar="N", help="training shapes"
+    )
+    synth.add_argument(
+        "--val", dest="n_val", type=int, default=200, metavar="N", help="validation shapes"
+    )
+    synth.add_argument(
+        "--points", dest="num_points", type=int, default=2048, metavar="N", help="points per shape"
+    )
     synth.add_argument(
         "--categories",
         nargs="+",
@@ -81,9 +88,9 @@ def _synth(args: argparse.Namespace) -> int:
 
     summary = write_benchmark(
         args.out,
-        n_train=args.train,
-        n_val=args.val,
-        num_points=args.points,
+        n_train=args.n_train,
+        n_val=args.n_val,
+        num_points=args.num_points,
         seed=args.seed,
         pickle=args.pickle,
         categories=args.categories,

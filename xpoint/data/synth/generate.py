@@ -34,7 +34,7 @@ from xpoint.data.synth.categories import PART_NAMES, get_recipe, resolve_categor
 from xpoint.data.synth.labels import propagate
 from xpoint.data.synth.parts import Part, PartPoints, sample_parts, to_trimesh
 from xpoint.data.synth.recipe import evaluate
-from xpoint.errors import UsageError
+from xpoint.errors import UsageError, check_at_least
 
 GENERATOR = "xpoint.data.synth"
 
@@ -303,12 +303,10 @@ def write_benchmark(
 
     out = Path(out_dir)
     cats = resolve_categories(categories)
-    if int(num_points) < 1:
-        raise UsageError(f"--points must be >= 1, got {num_points}")
+    check_at_least("num_points", num_points, 1)
+    check_at_least("n_train", n_train, 0)
+    check_at_least("n_val", n_val, 0)
     sizes = {"train": int(n_train), "val": int(n_val)}
-    for split, n in sizes.items():
-        if n < 0:
-            raise UsageError(f"number of {split} shapes must be >= 0, got {n}")
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a folder")
     files = {
