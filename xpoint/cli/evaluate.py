@@ -61,34 +61,19 @@ def _split_file(data: str) -> Path:
 
 
 def _evaluate_one(model_path: str, data: Path, args: argparse.Namespace) -> dict[str, Any]:
-    """Metrics of one checkpoint; inputs are resampled to the model's own point count."""
-    from xpoint.checkpoint import checkpoint_config, load_model
-    from xpoint.data.h5 import ShapeDataset
-    from xpoint.errors import UsageError
-    from xpoint.evaluate import evaluate_model
-    from xpoint.metrics import to_json
-    from xpoint.runtime import resolve_device
+    """Metrics of one checkpoint (`xpoint.api.evaluate`; inputs resampled to the model's own
+    point count)."""
+    from xpoint.api import evaluate
 
-    if args.batch_size < 1:
-        raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
-    device = resolve_device(args.device)
-    model, ckpt = load_model(model_path, device=device)
-    cfg = checkpoint_config(ckpt)
-    dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
-    metrics = evaluate_model(
-        model,
-        dataset,
+    metrics = evaluate(
+        model_path,
+        data,
+        device=args.device,
         batch_size=args.batch_size,
-        device=device,
         thresholds=args.thresholds,
         progress=not args.quiet,
     )
-    metrics = to_json(metrics)
-    metrics["checkpoint"] = str(model_path)
-    metrics["data"] = str(data)
-    metrics["baseline"] = not cfg.model.prototypes
-    metrics["backbone"] = cfg.model.backbone
-    return metrics
+    return {**metrics, "checkpoint": model_path, "data": str(data)}  # the paths as typed
 
 
 def _evaluate(args: argparse.Namespace) -> int:
