@@ -184,14 +184,12 @@ def format_summary(summary: dict[str, Any], out_dir: Path) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run `xpoint audit`; returns the exit code."""
-    from xpoint.checkpoint import checkpoint_config, load_model
+    from xpoint.api import audit
     from xpoint.cli import EXIT_AUDIT_FAILED, EXIT_OK
-    from xpoint.data.h5 import ShapeDataset
     from xpoint.errors import DataError, UsageError
-    from xpoint.explain.audit import AuditThresholds, audit_model
+    from xpoint.explain.audit import AuditThresholds
     from xpoint.io import atomic_dir
     from xpoint.reports.audit_page import write_audit_files
-    from xpoint.runtime import file_sha256, resolve_device
 
     _check_args(args)
     model_path = Path(args.model)
@@ -201,24 +199,19 @@ def run(args: argparse.Namespace) -> int:
     data = _data_file(args.data)
     if not data.is_file():
         raise DataError(f"{data}: no such data file")
-    device = resolve_device(args.device)
-    model, ckpt = load_model(model_path, device=device)
-    cfg = checkpoint_config(ckpt)
-    dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
     thresholds = AuditThresholds(
         min_purity=args.min_purity,
         min_consistency=args.min_consistency,
         max_dead=args.max_dead,
         max_duplicates=args.max_duplicates,
     )
-    result = audit_model(
-        model,
-        dataset,
-        ckpt=ckpt,
+    result = audit(  # records the model's and the data's paths and hashes itself
+        model_path,
+        data,
+        device=args.device,
         top_k=args.top_k,
         support_fraction=args.support_fraction,
         batch_size=args.batch_size,
-        device=device,
         stability=not args.no_stability,
         faithfulness=not args.no_faithfulness,
         suppression=not args.no_suppression,
@@ -226,14 +219,6 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         thresholds=thresholds,
         faithfulness_shapes=args.faithfulness_shapes,
-    )
-    result.summary["provenance"].update(
-        {
-            "model": str(model_path),
-            "model_sha256": file_sha256(model_path),
-            "data": str(data),
-            "data_sha256": file_sha256(data),
-        }
     )
     with atomic_dir(out_dir, overwrite=args.overwrite) as tmp:
         write_audit_files(result, tmp, title=f"Prototype audit of {model_path.name}")
