@@ -79,6 +79,49 @@ def test_scikit_learn_is_only_a_dev_dependency() -> None:
             assert not [n for n in names if n.split(".")[0] == "sklearn"], path
 
 
+MAX_FUNCTION_LINES = 80
+"""Lines of a function's body without its docstring (the quality bar: no function over ~80)."""
+
+#: Functions still longer, being split (issue 9), with the most lines each may have: one may only
+#: shrink, and a function not listed may not grow past MAX_FUNCTION_LINES.
+LONG_FUNCTIONS = {
+    "explain/audit/run.py::_audit": 316,
+    "explain/explanation.py::explain_shape": 97,
+    "explain/projection.py::project_prototypes": 112,
+    "reports/audit_page.py::audit_context": 94,
+    "reports/explanation_page.py::explanation_context": 127,
+    "reports/report.py::build_report": 143,
+    "xpoint/cli/audit.py::register": 87,
+    "xpoint/data/synth/furniture.py::chair": 117,
+    "xpoint/data/synth/furniture.py::table": 109,
+    "xpoint/testing/explanations.py::make_explanation": 110,
+    "xpoint/train.py::train": 170,
+}
+
+
+def _body_lines(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    first = node.body[0]
+    docstring = isinstance(first, ast.Expr) and isinstance(
+        getattr(first, "value", None), ast.Constant
+    )
+    start = first.end_lineno + 1 if docstring and len(node.body) > 1 else first.lineno
+    return (node.end_lineno or start) - start + 1
+
+
+def test_no_long_functions() -> None:
+    too_long = []
+    for folder in ("xpoint", "explain", "reports"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            for node in ast.walk(tree):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    key = f"{path.relative_to(ROOT).as_posix()}::{node.name}"
+                    lines = _body_lines(node)
+                    if lines > LONG_FUNCTIONS.get(key, MAX_FUNCTION_LINES):
+                        too_long.append(f"{key}:{node.lineno} has {lines} lines")
+    assert not too_long, "split these by concept:\n" + "\n".join(too_long)
+
+
 def test_no_generic_top_level_names() -> None:
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
     for name in ("explain", "reports"):
