@@ -30,4 +30,7 @@ PY=${PYTHON:-python3}
 pip_() { .venv/bin/python -m pip install -q --disable-pip-version-check "$@"; }
 # The CPU build of torch; an unpinned torch would pull a multi-GB CUDA build.
 .venv/bin/python -c "import torch" 2>/dev/null || pip_ "torch==2.13.0"
+# pip >= 22.3 for `pip --python` (tests/test_namespace.py installs into fresh venvs with it)
+.venv/bin/python -c "import pip, sys; sys.exit(int(pip.__version__.split('.')[0]) < 23)" \
+  || pip_ --upgrade "pip>=23.1"
 pip_ -e ".[dev]"
