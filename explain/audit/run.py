@@ -353,7 +353,7 @@ def audit_model(
     """
     import pandas as pd
 
-    from xpoint.runtime import provenance, resolve_device
+    from xpoint.runtime import model_device, provenance, resolve_device
 
     _model.check_prototype_model(model)
     if batch_size < 1:
@@ -361,8 +361,9 @@ def audit_model(
     if limit is not None and limit < 1:
         raise UsageError(f"limit must be >= 1, got {limit}")
     support_size(1, support_fraction)  # validates the fraction
-    dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
+    dev = resolve_device(device)
     was_training = bool(getattr(model, "training", False))
+    home = model_device(model)  # the caller's model goes back there after
     model.to(dev)
     model.eval()
     try:
@@ -391,6 +392,7 @@ def audit_model(
             few_points=few_points,
         )
     finally:
+        model.to(home)
         model.train(was_training)
     table, summary = result
     summary["thresholds"] = check_thresholds(summary, thresholds)
