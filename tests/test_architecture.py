@@ -92,8 +92,6 @@ LONG_FUNCTIONS = {
     "reports/explanation_page.py::explanation_context": 127,
     "reports/report.py::build_report": 143,
     "xpoint/cli/audit.py::register": 87,
-    "xpoint/data/synth/furniture.py::chair": 117,
-    "xpoint/data/synth/furniture.py::table": 109,
     "xpoint/testing/explanations.py::make_explanation": 110,
     "xpoint/train.py::train": 170,
 }

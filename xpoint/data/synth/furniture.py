@@ -5,6 +5,8 @@ Sizes are metres, y up, the front toward +z, standing on y = 0.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from xpoint.data.synth.parts import (
@@ -23,6 +25,9 @@ from xpoint.data.synth.parts import (
     transform,
 )
 from xpoint.data.synth.recipe import both, chance, either, local_range, register, tags, uniform
+
+MOVE: dict[str, Any] = {"move": None}
+"""The regions of a part that moves the object (legs, bases, wheels): all of it is "move"."""
 
 
 def _pick(rng: np.random.Generator, options: dict[str, float]) -> str:
@@ -99,6 +104,113 @@ def _chair_back(rng: np.random.Generator, width: float, height: float, thick: fl
     return parts
 
 
+def _slab(
+    name: str,
+    size: tuple[float, float],
+    thick: float,
+    top: float,
+    region: str,
+    round_sections: int = 0,
+) -> Part:
+    """A seat or table top: a box of `size` (x, z), or an elliptic disk of `round_sections`
+    sections when that is > 0, whose upper face lies at y = top and is tagged `region`."""
+    if round_sections:
+        return cylinder(
+            name,
+            (size[0] / 2, size[1] / 2),
+            thick,
+            (0.0, top - thick / 2, 0.0),
+            sections=round_sections,
+            regions={region: tags(CYL_TOP)},
+        )
+    return box(
+        name, (size[0], thick, size[1]), (0.0, top - thick / 2, 0.0), regions={region: tags(BOX_PY)}
+    )
+
+
+def _chair_legs(
+    rng: np.random.Generator, style: str, w: float, d: float, leg_h: float, round_seat: bool
+) -> list[Part]:
+    """Four (or three) straight legs under a w x d seat, round or square, splayed outward."""
+    inset, lr = uniform(rng, 0.02, 0.06), uniform(rng, 0.012, 0.025)
+    square = chance(rng, 0.5) and not round_seat
+    splay = uniform(rng, 0.0, 0.12)
+    if style == "four":
+        angles = np.pi / 4 + np.arange(4) * np.pi / 2
+    else:
+        angles = np.pi / 2 + np.arange(3) * 2 * np.pi / 3
+    legs = []
+    for a in angles:
+        c, s = np.cos(a), np.sin(a)
+        if round_seat or style == "three":
+            x, z = c * (w / 2 - inset - lr), s * (d / 2 - inset - lr)
+        else:
+            x, z = np.sign(c) * (w / 2 - inset), np.sign(s) * (d / 2 - inset)
+        tilt_x = splay * np.sign(c) * (abs(c) > 0.1)
+        tilt_z = splay * np.sign(s) * (abs(s) > 0.1)
+        legs.append(
+            _leg("leg", (x, leg_h, z), leg_h / np.cos(splay), lr, square, tilt_x, tilt_z, MOVE)
+        )
+    return legs
+
+
+def _swivel_base(rng: np.random.Generator, leg_h: float) -> list[Part]:
+    """An office chair's column on a hub with five spokes ending in castors."""
+    y_hub = uniform(rng, 0.07, 0.1)
+    rc = uniform(rng, 0.02, 0.03)
+    column = (0.0, (leg_h + y_hub) / 2, 0.0)
+    parts = [cylinder("leg", rc, leg_h - y_hub, column, sections=16, regions=MOVE)]
+    spoke, sw, sh = uniform(rng, 0.25, 0.32), uniform(rng, 0.03, 0.045), uniform(rng, 0.02, 0.035)
+    rw = uniform(rng, 0.022, 0.03)
+    a0 = uniform(rng, 0.0, 2 * np.pi / 5)
+    for a in a0 + np.arange(5) * 2 * np.pi / 5:
+        c, s = np.cos(a), np.sin(a)
+        turn = rotation("y", -a)
+        parts.append(
+            box("leg", (spoke, sh, sw), (c * spoke / 2, y_hub, s * spoke / 2), turn, regions=MOVE)
+        )
+        parts.append(
+            ellipsoid(
+                "wheel",
+                (0.6 * rw, rw, rw),
+                (c * spoke, rw, s * spoke),
+                turn,
+                subdivisions=1,
+                regions=MOVE,
+            )
+        )
+    return parts
+
+
+def _sled_base(rng: np.random.Generator, w: float, d: float, leg_h: float) -> list[Part]:
+    """Two bent tube runners, one each side, from under the seat's front to its back."""
+    inset, r = uniform(rng, 0.02, 0.05), uniform(rng, 0.009, 0.015)
+    zf, zb = d / 2 - inset, -(d / 2 - inset)
+    parts = []
+    for sx in (-1.0, 1.0):
+        x = sx * (w / 2 - inset)
+        pts = np.array([[x, leg_h, zf], [x, r, zf + 0.04], [x, r, zb - 0.04], [x, leg_h, zb]])
+        path = np.concatenate(
+            [np.linspace(pts[i], pts[i + 1], 6)[:-1] for i in range(3)] + [pts[-1:]]
+        )
+        parts.append(sweep("leg", path, r, sections=10, regions=MOVE))
+    return parts
+
+
+def _armrests(rng: np.random.Generator, w: float, d: float, hs: float) -> list[Part]:
+    """Two armrests (a rest and its post) beside a w x d seat at height hs."""
+    ah, aw, at = uniform(rng, 0.18, 0.26), uniform(rng, 0.04, 0.07), uniform(rng, 0.02, 0.04)
+    al = d * uniform(rng, 0.6, 0.9)
+    z0 = -d / 2 + al / 2
+    parts = []
+    for sx in (-1.0, 1.0):
+        x = sx * (w / 2 + aw * 0.3)
+        parts.append(box("arm", (aw, at, al), (x, hs + ah, z0), regions={"support": tags(BOX_PY)}))
+        post = (0.6 * aw, ah - at / 2, 0.6 * aw)
+        parts.append(box("arm", post, (x, hs + (ah - at / 2) / 2, z0 + al / 2 - aw)))
+    return parts
+
+
 @register("Chair", ("seat", "back", "leg", "arm", "wheel"))
 def chair(rng: np.random.Generator) -> list[Part]:
     """A chair facing +z: seat, back (solid, slatted or spindles), legs, optional armrests.
@@ -113,21 +225,7 @@ def chair(rng: np.random.Generator) -> list[Part]:
     w, d = uniform(rng, 0.4, 0.56), uniform(rng, 0.38, 0.52)
     ts, hs = uniform(rng, 0.025, 0.08), uniform(rng, 0.4, 0.5)
     round_seat = chance(rng, 0.2)
-    if round_seat:
-        parts = [
-            cylinder(
-                "seat",
-                (w / 2, d / 2),
-                ts,
-                (0.0, hs - ts / 2, 0.0),
-                sections=32,
-                regions={"sittable": tags(CYL_TOP)},
-            )
-        ]
-    else:
-        parts = [
-            box("seat", (w, ts, d), (0.0, hs - ts / 2, 0.0), regions={"sittable": tags(BOX_PY)})
-        ]
+    parts = [_slab("seat", (w, d), ts, hs, "sittable", round_sections=32 if round_seat else 0)]
     wb, hb, tb = w * uniform(rng, 0.75, 1.0), uniform(rng, 0.3, 0.6), uniform(rng, 0.02, 0.06)
     tilt = uniform(rng, 0.0, 0.3)
     zb = -d / 2 * (0.85 if round_seat else 1.0) + tb / 2
@@ -135,101 +233,100 @@ def chair(rng: np.random.Generator) -> list[Part]:
         transform(p, rotation("x", -tilt), offset=(0.0, hs, zb))
         for p in _chair_back(rng, wb, hb, tb)
     ]
-    move = {"move": None}
     leg_h = hs - ts
     style = _pick(rng, {"four": 0.55, "three": 0.1, "swivel": 0.25, "sled": 0.1})
     if style in ("four", "three"):
-        inset, lr = uniform(rng, 0.02, 0.06), uniform(rng, 0.012, 0.025)
-        square = chance(rng, 0.5) and not round_seat
-        splay = uniform(rng, 0.0, 0.12)
-        if style == "four":
-            angles = np.pi / 4 + np.arange(4) * np.pi / 2
-        else:
-            angles = np.pi / 2 + np.arange(3) * 2 * np.pi / 3
-        for a in angles:
-            c, s = np.cos(a), np.sin(a)
-            if round_seat or style == "three":
-                x, z = c * (w / 2 - inset - lr), s * (d / 2 - inset - lr)
-            else:
-                x, z = np.sign(c) * (w / 2 - inset), np.sign(s) * (d / 2 - inset)
-            parts.append(
-                _leg(
-                    "leg",
-                    (x, leg_h, z),
-                    leg_h / np.cos(splay),
-                    lr,
-                    square,
-                    splay * np.sign(c) * (abs(c) > 0.1),
-                    splay * np.sign(s) * (abs(s) > 0.1),
-                    move,
-                )
-            )
+        parts += _chair_legs(rng, style, w, d, leg_h, round_seat)
     elif style == "swivel":
-        y_hub = uniform(rng, 0.07, 0.1)
-        rc = uniform(rng, 0.02, 0.03)
-        parts.append(
-            cylinder(
-                "leg", rc, leg_h - y_hub, (0.0, (leg_h + y_hub) / 2, 0.0), sections=16, regions=move
-            )
-        )
-        spoke, sw, sh = (
-            uniform(rng, 0.25, 0.32),
-            uniform(rng, 0.03, 0.045),
-            uniform(rng, 0.02, 0.035),
-        )
-        rw = uniform(rng, 0.022, 0.03)
-        a0 = uniform(rng, 0.0, 2 * np.pi / 5)
-        for a in a0 + np.arange(5) * 2 * np.pi / 5:
-            c, s = np.cos(a), np.sin(a)
-            parts.append(
-                box(
-                    "leg",
-                    (spoke, sh, sw),
-                    (c * spoke / 2, y_hub, s * spoke / 2),
-                    rotation("y", -a),
-                    regions=move,
-                )
-            )
-            parts.append(
-                ellipsoid(
-                    "wheel",
-                    (0.6 * rw, rw, rw),
-                    (c * spoke, rw, s * spoke),
-                    rotation("y", -a),
-                    subdivisions=1,
-                    regions=move,
-                )
-            )
-    else:  # sled runners
-        inset, r = uniform(rng, 0.02, 0.05), uniform(rng, 0.009, 0.015)
-        zf, zb2 = d / 2 - inset, -(d / 2 - inset)
-        for sx in (-1.0, 1.0):
-            x = sx * (w / 2 - inset)
-            pts = np.array([[x, leg_h, zf], [x, r, zf + 0.04], [x, r, zb2 - 0.04], [x, leg_h, zb2]])
-            path = np.concatenate(
-                [np.linspace(pts[i], pts[i + 1], 6)[:-1] for i in range(3)] + [pts[-1:]]
-            )
-            parts.append(sweep("leg", path, r, sections=10, regions=move))
+        parts += _swivel_base(rng, leg_h)
+    else:
+        parts += _sled_base(rng, w, d, leg_h)
     if chance(rng, 0.4):
-        ah, aw, at = uniform(rng, 0.18, 0.26), uniform(rng, 0.04, 0.07), uniform(rng, 0.02, 0.04)
-        al = d * uniform(rng, 0.6, 0.9)
-        z0 = -d / 2 + al / 2
-        for sx in (-1.0, 1.0):
-            x = sx * (w / 2 + aw * 0.3)
-            parts.append(
-                box("arm", (aw, at, al), (x, hs + ah, z0), regions={"support": tags(BOX_PY)})
-            )
-            parts.append(
-                box(
-                    "arm",
-                    (0.6 * aw, ah - at / 2, 0.6 * aw),
-                    (x, hs + (ah - at / 2) / 2, z0 + al / 2 - aw),
-                )
-            )
+        parts += _armrests(rng, w, d, hs)
     return parts
 
 
 # ----------------------------------------------------------------------------- Table
+
+
+def _table_top_size(rng: np.random.Generator, shape: str) -> tuple[float, float]:
+    """(lx, lz) of a rectangular, square or round / oval table top."""
+    if shape == "rect":
+        lx = uniform(rng, 0.8, 1.8)
+        return lx, uniform(rng, 0.5, min(1.0, 0.9 * lx))
+    if shape == "square":
+        lx = uniform(rng, 0.6, 1.0)
+        return lx, lx
+    lx = 2 * uniform(rng, 0.3, 0.6)
+    return lx, lx * (uniform(rng, 0.6, 0.9) if chance(rng, 0.3) else 1.0)
+
+
+def _pedestal(rng: np.random.Generator, lx: float, lz: float, leg_h: float) -> list[Part]:
+    """A central column on a disk foot or on three or four radiating feet."""
+    rc = uniform(rng, 0.03, 0.07)
+    hb = uniform(rng, 0.02, 0.05)
+    column = (0.0, hb + (leg_h - hb) / 2, 0.0)
+    parts = [cylinder("leg", rc, leg_h - hb, column, sections=16, regions=MOVE)]
+    if chance(rng, 0.5):
+        r = min(lx, lz) / 2 * uniform(rng, 0.45, 0.7)
+        parts.append(cylinder("leg", r, hb, (0.0, hb / 2, 0.0), sections=32, regions=MOVE))
+        return parts
+    n, foot = int(rng.integers(3, 5)), min(lx, lz) / 2 * uniform(rng, 0.5, 0.8)
+    for a in np.arange(n) * 2 * np.pi / n + uniform(rng, 0.0, np.pi):
+        centre = (np.cos(a) * foot / 2, hb / 2, np.sin(a) * foot / 2)
+        parts.append(box("leg", (foot, hb, 0.04), centre, rotation("y", -a), regions=MOVE))
+    return parts
+
+
+def _trestles(
+    rng: np.random.Generator, lx: float, lz: float, leg_h: float, inset: float
+) -> list[Part]:
+    """Two trestle ends (a post on a foot) joined by a stretcher."""
+    pw, pd = uniform(rng, 0.04, 0.08), lz * uniform(rng, 0.6, 0.85)
+    parts = []
+    for sx in (-1.0, 1.0):
+        x = sx * (lx / 2 - inset - pw / 2)
+        parts.append(box("leg", (pw, leg_h, pd * 0.5), (x, leg_h / 2, 0.0), regions=MOVE))
+        parts.append(box("leg", (pw * 1.2, 0.04, pd), (x, 0.02, 0.0), regions=MOVE))
+    stretcher = (lx - 2 * inset - 2 * pw, 0.05, 0.03)
+    parts.append(box("apron", stretcher, (0.0, leg_h * uniform(rng, 0.2, 0.5), 0.0)))
+    return parts
+
+
+def _table_legs(
+    rng: np.random.Generator, shape: str, lx: float, lz: float, leg_h: float, inset: float
+) -> list[Part]:
+    """Four legs, an apron (rectangular tops, 50 %) and a lower shelf (25 %)."""
+    lr, square = uniform(rng, 0.015, 0.04), chance(rng, 0.5)
+    if shape == "round":
+        corners = [
+            (np.cos(a) * (lx / 2 - inset - lr) * 0.8, np.sin(a) * (lz / 2 - inset - lr) * 0.8)
+            for a in np.pi / 4 + np.arange(4) * np.pi / 2
+        ]
+    else:
+        corners = [
+            (sx * (lx / 2 - inset - lr), sz * (lz / 2 - inset - lr))
+            for sx in (-1.0, 1.0)
+            for sz in (-1.0, 1.0)
+        ]
+    parts = [_leg("leg", (x, leg_h, z), leg_h, lr, square, regions=MOVE) for x, z in corners]
+    if shape != "round" and chance(rng, 0.5):
+        ah, at = uniform(rng, 0.06, 0.12), 0.02
+        ix, iz = lx / 2 - inset - lr, lz / 2 - inset - lr
+        for sz in (-1.0, 1.0):
+            parts.append(box("apron", (2 * ix, ah, at), (0.0, leg_h - ah / 2, sz * iz)))
+        for sx in (-1.0, 1.0):
+            parts.append(box("apron", (at, ah, 2 * iz), (sx * ix, leg_h - ah / 2, 0.0)))
+    if chance(rng, 0.25):
+        st = uniform(rng, 0.015, 0.03)
+        size = (
+            2 * max(abs(c[0]) for c in corners) + lr,
+            st,
+            2 * max(abs(c[1]) for c in corners) + lr,
+        )
+        centre = (0.0, leg_h * uniform(rng, 0.12, 0.35), 0.0)
+        parts.append(box("shelf", size, centre, regions={"support": tags(BOX_PY)}))
+    return parts
 
 
 @register("Table", ("top", "leg", "apron", "shelf"))
@@ -245,112 +342,15 @@ def table(rng: np.random.Generator) -> list[Part]:
     shape = _pick(rng, {"rect": 0.5, "square": 0.2, "round": 0.3})
     h = uniform(rng, 0.65, 0.78) if chance(rng, 0.75) else uniform(rng, 0.35, 0.5)
     tt = uniform(rng, 0.02, 0.06)
-    if shape == "rect":
-        lx = uniform(rng, 0.8, 1.8)
-        lz = uniform(rng, 0.5, min(1.0, 0.9 * lx))
-    elif shape == "square":
-        lx = lz = uniform(rng, 0.6, 1.0)
-    else:
-        lx = 2 * uniform(rng, 0.3, 0.6)
-        lz = lx * (uniform(rng, 0.6, 0.9) if chance(rng, 0.3) else 1.0)
-    if shape == "round":
-        parts = [
-            cylinder(
-                "top",
-                (lx / 2, lz / 2),
-                tt,
-                (0.0, h - tt / 2, 0.0),
-                sections=40,
-                regions={"support": tags(CYL_TOP)},
-            )
-        ]
-    else:
-        parts = [
-            box("top", (lx, tt, lz), (0.0, h - tt / 2, 0.0), regions={"support": tags(BOX_PY)})
-        ]
-    move = {"move": None}
+    lx, lz = _table_top_size(rng, shape)
+    parts = [_slab("top", (lx, lz), tt, h, "support", round_sections=40 if shape == "round" else 0)]
     leg_h = h - tt
     if shape == "round" and chance(rng, 0.6):
-        rc = uniform(rng, 0.03, 0.07)
-        hb = uniform(rng, 0.02, 0.05)
-        parts.append(
-            cylinder(
-                "leg", rc, leg_h - hb, (0.0, hb + (leg_h - hb) / 2, 0.0), sections=16, regions=move
-            )
-        )
-        if chance(rng, 0.5):
-            parts.append(
-                cylinder(
-                    "leg",
-                    min(lx, lz) / 2 * uniform(rng, 0.45, 0.7),
-                    hb,
-                    (0.0, hb / 2, 0.0),
-                    sections=32,
-                    regions=move,
-                )
-            )
-        else:
-            n, foot = int(rng.integers(3, 5)), min(lx, lz) / 2 * uniform(rng, 0.5, 0.8)
-            for a in np.arange(n) * 2 * np.pi / n + uniform(rng, 0.0, np.pi):
-                parts.append(
-                    box(
-                        "leg",
-                        (foot, hb, 0.04),
-                        (np.cos(a) * foot / 2, hb / 2, np.sin(a) * foot / 2),
-                        rotation("y", -a),
-                        regions=move,
-                    )
-                )
-        return parts
+        return parts + _pedestal(rng, lx, lz, leg_h)
     inset = uniform(rng, 0.03, 0.1)
-    if shape == "rect" and chance(rng, 0.15):  # trestle ends joined by a stretcher
-        pw, pd = uniform(rng, 0.04, 0.08), lz * uniform(rng, 0.6, 0.85)
-        for sx in (-1.0, 1.0):
-            x = sx * (lx / 2 - inset - pw / 2)
-            parts.append(box("leg", (pw, leg_h, pd * 0.5), (x, leg_h / 2, 0.0), regions=move))
-            parts.append(box("leg", (pw * 1.2, 0.04, pd), (x, 0.02, 0.0), regions=move))
-        parts.append(
-            box(
-                "apron",
-                (lx - 2 * inset - 2 * pw, 0.05, 0.03),
-                (0.0, leg_h * uniform(rng, 0.2, 0.5), 0.0),
-            )
-        )
-        return parts
-    lr, square = uniform(rng, 0.015, 0.04), chance(rng, 0.5)
-    if shape == "round":
-        corners = [
-            (np.cos(a) * (lx / 2 - inset - lr) * 0.8, np.sin(a) * (lz / 2 - inset - lr) * 0.8)
-            for a in np.pi / 4 + np.arange(4) * np.pi / 2
-        ]
-    else:
-        corners = [
-            (sx * (lx / 2 - inset - lr), sz * (lz / 2 - inset - lr))
-            for sx in (-1.0, 1.0)
-            for sz in (-1.0, 1.0)
-        ]
-    for x, z in corners:
-        parts.append(_leg("leg", (x, leg_h, z), leg_h, lr, square, regions=move))
-    if shape != "round" and chance(rng, 0.5):
-        ah, at = uniform(rng, 0.06, 0.12), 0.02
-        ix, iz = lx / 2 - inset - lr, lz / 2 - inset - lr
-        for sz in (-1.0, 1.0):
-            parts.append(box("apron", (2 * ix, ah, at), (0.0, leg_h - ah / 2, sz * iz)))
-        for sx in (-1.0, 1.0):
-            parts.append(box("apron", (at, ah, 2 * iz), (sx * ix, leg_h - ah / 2, 0.0)))
-    if chance(rng, 0.25):
-        st = uniform(rng, 0.015, 0.03)
-        xs = [abs(c[0]) for c in corners]
-        zs = [abs(c[1]) for c in corners]
-        parts.append(
-            box(
-                "shelf",
-                (2 * max(xs) + lr, st, 2 * max(zs) + lr),
-                (0.0, leg_h * uniform(rng, 0.12, 0.35), 0.0),
-                regions={"support": tags(BOX_PY)},
-            )
-        )
-    return parts
+    if shape == "rect" and chance(rng, 0.15):
+        return parts + _trestles(rng, lx, lz, leg_h, inset)
+    return parts + _table_legs(rng, shape, lx, lz, leg_h, inset)
 
 
 # ----------------------------------------------------------------------------- Bed
