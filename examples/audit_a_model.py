@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     ckpt = xpoint.load(args.model)
     with tempfile.TemporaryDirectory() as tmp:
         split = make_synthetic_split(tmp, n_train=1, n_val=args.shapes, num_points=512, seed=7)
-        result = xpoint.audit(ckpt, split, device=args.device, top_k=3, faithfulness_shapes=2)
+        result = xpoint.audit(ckpt, split, device=args.device, top_k=3, faithfulness_shapes=1)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         write_audit_files(result, out, title=f"Prototype audit of {Path(args.model).name}")

@@ -454,7 +454,8 @@ def build_report(
     model_sha = file_sha256(model_path)
     # torch leaves a large heap of long-lived objects; without freezing them, each of
     # matplotlib's many small allocations can trigger a full collection that walks it all
-    # (measured: a third of the PNG time).
+    # (measured: a third of the PNG time). Undone before returning (see the end).
+    frozen_before = gc.get_freeze_count()
     gc.freeze()
     if explain is None:
         from xpoint.explain.explanation import explain_shape as explain
@@ -577,6 +578,8 @@ def build_report(
         explain_seconds=explain_s,
         metrics=metrics,
     )
+    if not frozen_before:
+        gc.unfreeze()  # the caller's collector state as it was
     return summary
 
 

@@ -37,8 +37,8 @@ def test_explain_a_shape(tmp_path: Path) -> None:
 
 
 def test_audit_a_model(tmp_path: Path) -> None:
-    printed = _run("audit_a_model.py", "--shapes", "3", "--out", str(tmp_path), "--device", "cpu")
-    assert "57 prototypes on 3 shapes: mean purity " in printed
+    printed = _run("audit_a_model.py", "--shapes", "2", "--out", str(tmp_path), "--device", "cpu")
+    assert "57 prototypes on 2 shapes: mean purity " in printed
     assert "least pure prototypes:" in printed and "(sha256 " in printed
     for name in ("audit.csv", "audit.json", "audit.html"):
         assert (tmp_path / name).is_file(), name

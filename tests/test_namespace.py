@@ -28,14 +28,31 @@ SHAPE = ROOT / "examples" / "shapes" / "mug.npy"
 
 pytestmark = pytest.mark.slow
 
+#: The session issue 9 asks for, written with the front door (tiny model and data: seconds).
 FRONT_DOOR = f"""
-import sys
+import sys, tempfile
+from pathlib import Path
 import xpoint, xpoint.explain, xpoint.reports
 from xpoint.explain import explain_shape
 from xpoint.reports import build_report
-ckpt = xpoint.load({str(MODEL)!r})
-expl = xpoint.Explainer(ckpt, device="cpu").explain({str(SHAPE)!r})
+from xpoint.testing import TINY_OVERRIDES, make_synthetic_split, make_tiny_checkpoint
+
+expl = xpoint.Explainer(xpoint.load({str(MODEL)!r}), device="cpu").explain({str(SHAPE)!r})
 assert expl.data["affordances"], "no affordance explained"
+tmp = Path(tempfile.mkdtemp())
+data = make_synthetic_split(tmp, n_train=4, n_val=2, num_points=128)
+ckpt = xpoint.load(make_tiny_checkpoint(tmp / "tiny.pt"))
+projected = xpoint.project(ckpt, data, top_k=2, device="auto").save(tmp / "projected.pt")
+assert projected.projection.source_checkpoint.sha256 == ckpt.sha256
+audit = xpoint.audit(projected, data, top_k=2, stability=False, faithfulness=False)
+assert audit.record.counts["prototypes"] == 38
+report = xpoint.build_report(projected, data / "val.h5", tmp / "report", limit=1, png=False)
+assert report.rendered == 1
+config = {{**TINY_OVERRIDES, "train": {{**TINY_OVERRIDES["train"], "epochs": 1}}}}
+run = xpoint.train(config, data, tmp / "run", device="cpu")
+assert xpoint.resume(tmp / "run", device="cpu")["epochs_done"] == 1
+assert "mIoU" in xpoint.evaluate(run["checkpoints"]["best"], data)
+assert xpoint.load_shape(data / "val.h5", index=1).labels is not None
 assert "site-packages" in xpoint.__file__ or sys.argv[1] == "editable", xpoint.__file__
 print(xpoint.__file__)
 print(xpoint.explain.__file__)

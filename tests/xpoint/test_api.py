@@ -176,7 +176,7 @@ def test_evaluate_is_what_the_cli_prints(setup: dict[str, Path], capsys) -> None
 
 
 def test_build_report_leaves_gc_as_it_was(setup: dict[str, Path], tmp_path: Path) -> None:
-    assert gc.get_freeze_count() == 0
+    gc.unfreeze()  # whatever an earlier test left
     ckpt = Checkpoint(load_checkpoint(setup["tiny"]), path=None)  # in memory only
     summary = xpoint.build_report(
         ckpt, setup["split"] / "val.h5", tmp_path / "r", limit=1, png=False
