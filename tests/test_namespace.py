@@ -53,6 +53,8 @@ run = xpoint.train(config, data, tmp / "run", device="cpu")
 assert xpoint.resume(tmp / "run", device="cpu")["epochs_done"] == 1
 assert "mIoU" in xpoint.evaluate(run["checkpoints"]["best"], data)
 assert xpoint.load_shape(data / "val.h5", index=1).labels is not None
+from xpoint.cli import main
+assert main(["info", {str(MODEL)!r}]) == 0  # the CLI of the installed package
 assert "site-packages" in xpoint.__file__ or sys.argv[1] == "editable", xpoint.__file__
 print(xpoint.__file__)
 print(xpoint.explain.__file__)
@@ -112,16 +114,15 @@ def _decoy_cwd(root: Path) -> Path:
 
 def _check_install(python: Path, root: Path, kind: str) -> None:
     cwd = _decoy_cwd(root)
-    out = _run([str(python), "-c", FRONT_DOOR, kind], cwd)
-    assert out.returncode == 0, out.stderr
-    files = out.stdout.split()
-    assert len(files) == 3 and all(str(cwd) not in f for f in files), files
+    session = _run([str(python), "-c", FRONT_DOOR, kind], cwd)
+    assert session.returncode == 0, session.stderr
+    files = session.stdout.splitlines()[-3:]
+    assert all(f.endswith("__init__.py") and str(cwd) not in f for f in files), files
     for cmd in ([str(python), "-m", "xpoint", "--help"], [str(python.parent / "xpoint"), "-h"]):
         out = _run(cmd, cwd)
         assert out.returncode == 0 and "usage: xpoint" in out.stdout, (cmd, out.stderr)
         assert "explain" in out.stdout and "report" in out.stdout
-    out = _run([str(python), "-m", "xpoint", "info", str(MODEL)], cwd)
-    assert out.returncode == 0 and "projected   yes" in out.stdout, out.stderr
+    assert "projected   yes" in session.stdout  # `xpoint info` inside the session
     for generic in ("explain", "reports"):  # nothing installed under the generic names
         out = _run([str(python), "-c", f"import {generic}"], root)
         assert out.returncode == 1 and "ModuleNotFoundError" in out.stderr, (generic, out)
