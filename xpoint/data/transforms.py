@@ -12,13 +12,15 @@ i.e. `X @ R.T`.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
 import numpy as np
 
 from xpoint.affordances import NO_LABEL_INDEX, NUM_AFFORDANCES
 
-ArrayT = TypeVar("ArrayT")
+ArrayT = Any
+"""A NumPy array or a torch tensor; functions return the same kind they are given (checked at
+run time, so the alias is Any: a TypeVar would not let the two branches type-check)."""
 
 PER_POINT_KEYS: tuple[str, ...] = ("points", "labels", "part_id")
 """Keys of a sample dict whose first axis is the point axis; they move together."""
@@ -33,8 +35,8 @@ def _like(values: np.ndarray, ref: ArrayT) -> ArrayT:
     if _is_torch(ref):
         import torch
 
-        return torch.as_tensor(values, dtype=ref.dtype, device=ref.device)  # type: ignore[attr-defined]
-    return values.astype(ref.dtype, copy=False)  # type: ignore[attr-defined]
+        return torch.as_tensor(values, dtype=ref.dtype, device=ref.device)
+    return values.astype(ref.dtype, copy=False)
 
 
 def normalize_unit_sphere(points: ArrayT) -> tuple[ArrayT, ArrayT, ArrayT]:

@@ -7,7 +7,7 @@ shut or opened at a random angle / distance. Metres, y up, front toward +z.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -180,7 +180,7 @@ def _swing(rng: np.random.Generator, p_closed: float, lo: float, hi: float) -> f
     return 0.0 if chance(rng, p_closed) else uniform(rng, lo, hi)
 
 
-def _shelves(w: float, d: float, t: float, ys: Sequence[float], x0: float = 0.0) -> list[Part]:
+def _shelves(w: float, d: float, t: float, ys: Iterable[float], x0: float = 0.0) -> list[Part]:
     """Shelf boards of width w and depth d - t at heights ys (contain: they are inside)."""
     return [
         box("shelf", (w, 0.015, d - t - 0.01), (x0, y, t / 2 - 0.005), regions={"contain": None})

@@ -15,6 +15,8 @@ table (`xpoint.affordances.CATEGORY_AFFORDANCES`). Part ids index the recipe's `
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from xpoint.affordances import CATEGORY_AFFORDANCES
 from xpoint.data.synth import cabinets, containers, devices, furniture, handheld  # noqa: F401
 from xpoint.data.synth.recipe import RECIPES, Recipe
@@ -37,7 +39,7 @@ def get_recipe(category: str) -> Recipe:
         ) from None
 
 
-def resolve_categories(categories: list[str] | tuple[str, ...] | None) -> tuple[str, ...]:
+def resolve_categories(categories: Sequence[str] | None) -> tuple[str, ...]:
     """Validate a category selection (None = all); keeps the given order, drops duplicates."""
     if categories is None:
         return CATEGORIES

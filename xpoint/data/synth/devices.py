@@ -211,10 +211,10 @@ def _dial(
         )
     ]
     if chance(rng, 0.6):
-        a = np.arange(12) * np.pi / 6
+        ticks = np.arange(12) * np.pi / 6
         r = 0.85 * radius
         sizes = np.tile([0.02 * radius + 0.002, 0.1 * radius, 0.002], (12, 1))
-        for ai in a:
+        for ai in ticks.tolist():
             parts.append(
                 box(
                     "face",

@@ -536,7 +536,7 @@ def door(rng: np.random.Generator) -> list[Part]:
                 for j in range(2 * n):
                     cx = (i - 0.5) * (pw + margin)
                     cy = margin + ph / 2 + j * (ph + margin / 2)
-                    regions = {}
+                    regions: dict[str, Any] = {}
                     if cx / w >= ox:
                         regions["openable"] = None
                     if px0 <= cx / w <= px1 and py0 <= cy / h - 0.5 <= py1:

@@ -22,7 +22,7 @@ import os
 import time
 import zlib
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -251,7 +251,7 @@ def generate_split(
         for s in range(0, n, chunk)
     ]
     if int(workers) == 1 or n <= chunk:
-        results = map(_make_chunk, jobs)
+        results: Iterable[Any] = map(_make_chunk, jobs)
         pool = None
     else:
         import multiprocessing as mp

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from xpoint.data.synth.parts import (
@@ -97,7 +99,7 @@ def knife(rng: np.random.Generator) -> list[Part]:
 
 
 def _scissor_half(
-    rng: np.random.Generator, lb: float, wb: float, tb: float, blade_shape: dict[str, float]
+    rng: np.random.Generator, lb: float, wb: float, tb: float, blade_shape: dict[str, Any]
 ) -> list[Part]:
     """One half of a pair of scissors, closed, pivot at the origin, lying in the x-z plane.
 

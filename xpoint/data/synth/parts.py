@@ -37,7 +37,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -183,7 +183,7 @@ def transform(
 # ----------------------------------------------------------------------------- templates
 
 
-def _frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+def _frozen(*arrays: np.ndarray) -> Any:  # the arrays given, read-only, as a tuple
     for a in arrays:
         a.setflags(write=False)
     return arrays
@@ -268,7 +268,9 @@ def box(
     if keep is not None:
         sel = np.isin(tag, np.asarray(keep))
         f, tag = f[sel], tag[sel]
-    return Part(name, _place(v, size, rot, center), f, v, tag, _regions(regions), density)
+    return Part(
+        name, _place(v, np.asarray(size), rot, center), f, v, tag, _regions(regions), density
+    )
 
 
 def boxes(
@@ -358,11 +360,11 @@ def lathe(
     local = (t, y, angle / 2 pi) with t the arc-length fraction of the profile point.
     """
     profile = np.asarray(profile, dtype=np.float64)
-    seg_tags = np.asarray(seg_tags, dtype=np.int64)
+    seg_tag = np.asarray(seg_tags, dtype=np.int64)
     k = len(profile)
-    if seg_tags.shape != (k - 1,):
+    if seg_tag.shape != (k - 1,):
         raise ValueError(
-            f"lathe {name!r}: {k} profile points need {k - 1} segment tags, got {seg_tags.shape}"
+            f"lathe {name!r}: {k} profile points need {k - 1} segment tags, got {seg_tag.shape}"
         )
     if square:
         sections = 4
@@ -391,7 +393,7 @@ def lathe(
     ).reshape(-1, 3)
     faces = _grid_faces(k, cols)
     # rows of the grid are profile points: face rows follow segments (2 triangles per cell)
-    cells_tag = np.repeat(seg_tags, sections)
+    cells_tag = np.repeat(seg_tag, sections)
     tag = np.concatenate([cells_tag, cells_tag])
     keep = tag != SKIP
     # grid winding (a, b=a+cols, d=a+1) has normal (up the profile) x (increasing angle):
@@ -480,7 +482,10 @@ def sweep(
     faces = _grid_faces(k, sections + 1)[:, ::-1]
     tag = np.full(len(faces), SWEEP_TUBE, dtype=np.int64)
     if caps and not closed:
-        extra_v, extra_l, extra_f, extra_t = [], [], [], []
+        extra_v: list[Any] = []
+        extra_l: list[Any] = []
+        extra_f: list[Any] = []
+        extra_t: list[Any] = []
         base = len(verts)
         for end, row, ctag in ((0, 0, SWEEP_START), (k - 1, k - 1, SWEEP_END)):
             c = base + len(extra_v)
