@@ -232,7 +232,7 @@ def viewer_config_block() -> Markup:
 @cache
 def asset_text(name: str) -> str:
     """The text of a static asset shipped in `reports/static` ("viewer.js", "style.css")."""
-    return resources.files("xpoint.reports").joinpath("static", name).read_text(encoding="utf-8")
+    return (resources.files("xpoint.reports") / "static" / name).read_text(encoding="utf-8")
 
 
 def viewer_js() -> str:

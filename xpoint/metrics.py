@@ -176,7 +176,7 @@ def per_sample_metrics(
         raise ValueError("scores contain NaN or infinite values")
     s, n, a = r.shape
     grid = threshold_grid(thresholds)
-    out = {key: np.full((s, a), np.nan) for key in ("AP", "AUC", "aIoU")}
+    out: dict[str, np.ndarray] = {key: np.full((s, a), np.nan) for key in ("AP", "AUC", "aIoU")}
     out["positives"] = np.zeros((s, a), dtype=np.int64)
     out["squared_error"] = np.zeros(a)
     step = max(1, _CHUNK_ELEMENTS // max(1, n * a))
