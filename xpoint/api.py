@@ -149,7 +149,8 @@ class Explainer:
             "familiarity": familiarity,
         }
         self._model = self.checkpoint.model(self.device)
-        self._accepts = set(inspect.signature(explain_shape).parameters)
+        params = inspect.signature(explain_shape).parameters.values()
+        self._takes_up = any(p.name == "up" or p.kind is p.VAR_KEYWORD for p in params)
 
     def explain(
         self,
@@ -178,7 +179,7 @@ class Explainer:
         """
         options: dict[str, Any] = dict(self.options)
         if up is not None:
-            if "up" not in self._accepts:
+            if not self._takes_up:
                 raise UsageError(
                     "up: this xpoint's explanations do not support orientation", parameter="up"
                 )
