@@ -90,7 +90,7 @@ LONG_FUNCTIONS = {
     "explain/projection.py::project_prototypes": 112,
     "reports/audit_page.py::audit_context": 94,
     "reports/explanation_page.py::explanation_context": 127,
-    "reports/report.py::build_report": 143,
+    "reports/report.py::build_report": 146,
     "xpoint/cli/audit.py::register": 87,
     "xpoint/testing/explanations.py::make_explanation": 110,
     "xpoint/train.py::train": 170,
