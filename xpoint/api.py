@@ -95,10 +95,12 @@ def _split(data: Any, name: str) -> tuple[Any, Path | None]:
 
 
 def _dataset(data: Any, ckpt: Checkpoint, name: str, *, seeded: bool = True) -> tuple[Any, Any]:
-    """`(dataset, path)`: `data` opened at the model's point count (or taken as it is)."""
+    """`(dataset, path)`: `data` opened at the model's point count, or a dataset object taken as
+    it is (`path`: its `.path` when it has one, else None)."""
     source, path = _split(data, name)
     if path is None:
-        return source, None
+        found = getattr(source, "path", None)
+        return source, Path(found) if isinstance(found, (str, os.PathLike)) else None
     cfg = ckpt.config
     if seeded:
         return ShapeDataset(path, num_points=cfg.data.num_points, seed=cfg.seed), path

@@ -50,6 +50,14 @@ def test_the_front_door_is_lazy_and_complete() -> None:
     code = "import sys, xpoint; print('torch' in sys.modules, 'xpoint.api' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]  # `import xpoint` loads neither
+    code = (
+        "import contextlib, io, sys\nfrom xpoint.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n    main(['--help'])\n"
+        "heavy = ('torch', 'numpy', 'matplotlib', 'xpoint.api')\n"
+        "print(sorted(m for m in heavy if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"  # `xpoint --help` stays fast
     for name in ("load", "Explainer", "project", "audit", "build_report", "train", "resume"):
         assert callable(getattr(xpoint, name)), name
     assert callable(xpoint.evaluate) and callable(xpoint.train)  # also the submodules' names
