@@ -219,3 +219,15 @@ def test_train_and_resume(setup: dict[str, Path], tmp_path: Path) -> None:
         xpoint.resume(tmp_path)
     with pytest.raises(ValueError, match="^config must be"):
         xpoint.train(3, setup["split"], tmp_path / "bad")
+
+
+def test_a_dataset_object_is_data_too(setup: dict[str, Path]) -> None:
+    from xpoint.data.h5 import ShapeDataset
+
+    train = ShapeDataset(setup["split"] / "train.h5", num_points=128)
+    projected = xpoint.project(setup["tiny"], train, top_k=1, device="cpu")
+    record = projected.projection
+    assert record is not None and record.projection_set.shapes == 8
+    assert record.projection_set.sha256 == file_sha256(setup["split"] / "train.h5")
+    with pytest.raises(ValueError, match="^data must be an .h5 path, a folder or a dataset"):
+        xpoint.project(setup["tiny"], 3)
