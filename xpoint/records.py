@@ -14,6 +14,7 @@ adds and this one does not know are kept in `extra` and written back.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -43,17 +44,43 @@ class _Record:
                 value = [sub.from_dict(v) if isinstance(v, Mapping) else v for v in value]
             kwargs[name] = value
         extra = {key: value for key, value in data.items() if key not in names}
-        return cls(**kwargs, extra=extra)  # type: ignore[call-arg]  # every record has extra
+        record = cls(**kwargs, extra=extra)  # type: ignore[call-arg]  # every record has extra
+        record._stored_keys = tuple(data)  # type: ignore[attr-defined]
+        return record
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON-like dict (tensors kept as they are), the keys as stored."""
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            if f.name == "extra":
-                continue
-            out[f.name] = _plain(getattr(self, f.name))
-        out.update(getattr(self, "extra", {}))
+        """The JSON-like dict (tensors kept as they are). A record read with `from_dict` writes
+        the keys it was read with, in their order (plus fields set since, when not None); one
+        built in code writes every field."""
+        known = [f for f in dataclasses.fields(self) if f.name != "extra"]  # type: ignore[arg-type]
+        fields = [f.name for f in known]
+        stored = getattr(self, "_stored_keys", None)
+        if stored is not None:
+            later = [f.name for f in known if f.name not in stored and not _is_default(self, f)]
+            fields = [k for k in stored if k in fields] + later
+        extra: dict[str, Any] = getattr(self, "extra", {})
+        out = {name: _plain(getattr(self, name)) for name in fields}
+        out.update(extra)
+        if stored is not None:  # the stored order, unknown keys included
+            out = {k: out[k] for k in [*stored, *fields] if k in out} | out
         return out
+
+
+def _is_default(record: Any, f: dataclasses.Field[Any]) -> bool:
+    """Whether `record`'s field `f` still holds its default value."""
+    if f.default is not dataclasses.MISSING:
+        default = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        default = f.default_factory()
+    else:
+        return False
+    value = getattr(record, f.name)
+    if isinstance(value, float) and isinstance(default, float) and math.isnan(default):
+        return math.isnan(value)
+    try:
+        return bool(value == default)
+    except (TypeError, ValueError, RuntimeError):  # arrays, tensors: not a plain default
+        return False
 
 
 def _plain(value: Any) -> Any:
