@@ -231,3 +231,32 @@ def test_a_dataset_object_is_data_too(setup: dict[str, Path]) -> None:
     assert record.projection_set.sha256 == file_sha256(setup["split"] / "train.h5")
     with pytest.raises(ValueError, match="^data must be an .h5 path, a folder or a dataset"):
         xpoint.project(setup["tiny"], 3)
+
+
+def test_the_readme_session_uses_the_front_door_as_it_is() -> None:
+    """The README's Python API block compiles, and every `xpoint.<name>` it calls exists with the
+    keywords it passes."""
+    import ast
+    import importlib
+    import inspect
+    import re
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    section = readme.split("## Python API", 1)[1]
+    block = re.search(r"```python\n(.*?)```", section, re.S)
+    assert block is not None
+    tree = ast.parse(block.group(1))
+    calls = [
+        node
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Attribute)
+        and isinstance(node.func.value, ast.Name)
+        and node.func.value.id == "xpoint"
+    ]
+    assert {c.func.attr for c in calls} >= {"load", "Explainer", "project", "audit", "train"}
+    for call in calls:
+        target = getattr(importlib.import_module("xpoint.api"), call.func.attr)
+        params = inspect.signature(target).parameters
+        for keyword in call.keywords:
+            assert keyword.arg in params, f"xpoint.{call.func.attr}({keyword.arg}=...)"
