@@ -89,7 +89,7 @@ def source_duplicate_pairs(projection: Mapping[str, Any] | None) -> list[tuple[i
             continue
         key = (str(record["shape_id"]), int(record["point_index"]))
         by_source.setdefault(key, []).append(int(record["prototype"]))
-    pairs = set()
+    pairs: set[tuple[int, int]] = set()
     for members in by_source.values():
         members = sorted(set(members))
         pairs.update(
