@@ -26,11 +26,12 @@ This is the top layer beside `xpoint.cli` (which parses arguments, calls these a
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import inspect
 import os
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -81,30 +82,41 @@ def load_shape(
 
 
 def _split(data: Any, name: str) -> tuple[Any, Path | None]:
-    """`(data, path)`: a folder means its `name` (`train.h5` / `val.h5`); a dataset object is
-    returned as it is, with no path."""
+    """`(data, path)`: a path (a folder means its `name`, `train.h5` / `val.h5`), or a dataset
+    object as it is with its own `.path` (None when it has none)."""
     if isinstance(data, (str, os.PathLike)):
         path = Path(data)
-        return (path / name if path.is_dir() else path), (path / name if path.is_dir() else path)
+        path = path / name if path.is_dir() else path
+        return path, path
     if hasattr(data, "__getitem__") and hasattr(data, "__len__"):
-        return data, None
+        found = getattr(data, "path", None)
+        return data, Path(found) if isinstance(found, (str, os.PathLike)) else None
     raise UsageError(
         f"data must be an .h5 path, a folder or a dataset, got {type(data).__name__}",
         parameter="data",
     )
 
 
-def _dataset(data: Any, ckpt: Checkpoint, name: str, *, seeded: bool = True) -> tuple[Any, Any]:
-    """`(dataset, path)`: `data` opened at the model's point count, or a dataset object taken as
-    it is (`path`: its `.path` when it has one, else None)."""
+@contextlib.contextmanager
+def _dataset(
+    data: Any, ckpt: Checkpoint, name: str, *, seeded: bool = True
+) -> Iterator[tuple[Any, Path | None]]:
+    """`(dataset, path)` for a block: a path opened at the model's point count (and closed
+    after), or a dataset object as it is."""
+    if data is None:
+        yield None, None
+        return
     source, path = _split(data, name)
-    if path is None:
-        found = getattr(source, "path", None)
-        return source, Path(found) if isinstance(found, (str, os.PathLike)) else None
+    if path is None or source is not path:  # a dataset object: the caller's, left open
+        yield source, path
+        return
     cfg = ckpt.config
-    if seeded:
-        return ShapeDataset(path, num_points=cfg.data.num_points, seed=cfg.seed), path
-    return ShapeDataset(path, num_points=cfg.data.num_points), path
+    seed = {"seed": cfg.seed} if seeded else {}
+    dataset = ShapeDataset(path, num_points=cfg.data.num_points, **seed)
+    try:
+        yield dataset, path
+    finally:
+        dataset.close()
 
 
 def _file(path: Path | None) -> dict[str, Any]:
@@ -255,25 +267,25 @@ def project(
     check_at_least("finetune_epochs", finetune_epochs, 0)
     source = Checkpoint.of(ckpt)
     dev = resolve_device(device)
-    train, train_path = _dataset(data, source, "train.h5", seeded=False)
-    val_ds, val_path = (
-        _dataset(val, source, "val.h5", seeded=False) if val is not None else (None, None)
-    )
-    model = source.model(dev)
-    result = project_prototypes(
-        model,
-        train,
-        top_k=top_k,
-        batch_size=batch_size,
-        device=dev,
-        push=push,
-        refit=refit,  # type: ignore[arg-type]  # validated by project_prototypes
-        finetune_head_epochs=finetune_epochs,
-        finetune_lr=finetune_lr,
-        val_dataset=val_ds,
-        seed=seed,
-        progress=progress,
-    )
+    with (
+        _dataset(data, source, "train.h5", seeded=False) as (train, train_path),
+        _dataset(val, source, "val.h5", seeded=False) as (val_ds, val_path),
+    ):
+        model = source.model(dev)
+        result = project_prototypes(
+            model,
+            train,
+            top_k=top_k,
+            batch_size=batch_size,
+            device=dev,
+            push=push,
+            refit=refit,  # type: ignore[arg-type]  # validated by project_prototypes
+            finetune_head_epochs=finetune_epochs,
+            finetune_lr=finetune_lr,
+            val_dataset=val_ds,
+            seed=seed,
+            progress=progress,
+        )
     result.record["projection_set"].update(_file(train_path))
     if val is not None:
         result.record["validation_set"] = _file(val_path)
@@ -314,17 +326,17 @@ def audit(
     """
     source = Checkpoint.of(ckpt)
     dev = resolve_device(device)
-    dataset, path = _dataset(data, source, "val.h5")
     if isinstance(thresholds, Mapping):
         thresholds = AuditThresholds(**thresholds)
-    result = audit_model(
-        source.model(dev),
-        dataset,
-        ckpt=source.as_dict(),
-        device=dev,
-        thresholds=thresholds,
-        **options,
-    )
+    with _dataset(data, source, "val.h5") as (dataset, path):
+        result = audit_model(
+            source.model(dev),
+            dataset,
+            ckpt=source.as_dict(),
+            device=dev,
+            thresholds=thresholds,
+            **options,
+        )
     data_file = _file(path)
     result.summary["provenance"].update(
         {
@@ -356,17 +368,17 @@ def evaluate(
     check_at_least("batch_size", batch_size, 1)
     source = Checkpoint.of(ckpt)
     dev = resolve_device(device)
-    dataset, path = _dataset(data, source, "val.h5")
-    metrics = to_json(
-        evaluate_model(
-            source.model(dev),
-            dataset,
-            batch_size=batch_size,
-            device=dev,
-            thresholds=thresholds,
-            progress=progress,
+    with _dataset(data, source, "val.h5") as (dataset, path):
+        metrics = to_json(
+            evaluate_model(
+                source.model(dev),
+                dataset,
+                batch_size=batch_size,
+                device=dev,
+                thresholds=thresholds,
+                progress=progress,
+            )
         )
-    )
     cfg = source.config
     metrics["checkpoint"] = str(source.path) if source.path is not None else None
     metrics["data"] = str(path) if path is not None else None
