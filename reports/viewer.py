@@ -32,6 +32,7 @@ from markupsafe import Markup, escape
 from xpoint.reports.figures import AFFORDANCE_COLORS, DEFAULT_VIEW, HEAT_STOPS
 
 from xpoint.affordances import CLASS_NAMES
+from xpoint.io import json_safe
 
 KINDS = ("affordance", "heatmap", "mask")
 
@@ -86,18 +87,9 @@ def json_for_script(obj: Any) -> str:
 
 
 def nan_to_none(obj: Any) -> Any:
-    """A copy of a JSON-like structure with non-finite floats (and numpy scalars) made valid."""
-    if isinstance(obj, dict):
-        return {str(k): nan_to_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [nan_to_none(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return nan_to_none(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
+    """A copy of a JSON-like structure with non-finite floats (and numpy scalars) made valid
+    (`xpoint.io.json_safe`)."""
+    return json_safe(obj)
 
 
 def _layer(

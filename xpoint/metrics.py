@@ -24,7 +24,6 @@ orders of magnitude faster.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -284,16 +283,8 @@ def multiclass_no_label_metrics(
 
 
 def to_json(metrics: Any) -> Any:
-    """A JSON-friendly copy: NaN and infinities become None, NumPy scalars Python numbers."""
-    if isinstance(metrics, dict):
-        return {str(k): to_json(v) for k, v in metrics.items()}
-    if isinstance(metrics, (list, tuple)):
-        return [to_json(v) for v in metrics]
-    if isinstance(metrics, (np.floating, float)):
-        value = float(metrics)
-        return value if math.isfinite(value) else None
-    if isinstance(metrics, np.integer):
-        return int(metrics)
-    if isinstance(metrics, np.ndarray):
-        return to_json(metrics.tolist())
-    return metrics
+    """A JSON-friendly copy: NaN and infinities become None, NumPy scalars Python numbers
+    (`xpoint.io.json_safe`)."""
+    from xpoint.io import json_safe
+
+    return json_safe(metrics)

@@ -168,18 +168,10 @@ TABLE_COLUMNS: tuple[str, ...] = (
 
 
 def _jsonable(obj: Any) -> Any:
-    """NaN / inf -> None, numpy -> Python, recursively."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+    """NaN / inf -> None, numpy -> Python, recursively (`xpoint.io.json_safe`)."""
+    from xpoint.io import json_safe
+
+    return json_safe(obj)
 
 
 def _batches(dataset: Any, batch_size: int, limit: int | None) -> Iterator[dict[str, Any]]:
