@@ -92,7 +92,6 @@ LONG_FUNCTIONS = {
     "reports/explanation_page.py::explanation_context": 127,
     "reports/report.py::build_report": 146,
     "xpoint/cli/audit.py::register": 87,
-    "xpoint/testing/explanations.py::make_explanation": 110,
     "xpoint/train.py::train": 170,
 }
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import dataclass
 from html.parser import HTMLParser
 from typing import Any
 
@@ -93,6 +94,91 @@ def make_example(
     )
 
 
+@dataclass
+class _Mug:
+    """The arrays of a synthetic explained mug (M points)."""
+
+    points: np.ndarray  # (M, 3)
+    handle: np.ndarray  # (M,) bool
+    probabilities: np.ndarray  # (M, 18)
+    predicted: np.ndarray  # (M,) int64
+    familiar: np.ndarray  # (M,) bool
+    heatmaps: dict[int, np.ndarray]
+
+
+def _mug_arrays(m: int, rng: np.random.Generator) -> _Mug:
+    """Grasp on the handle (prototypes 0, 1), wrap_grasp on the body (2), nothing on the rim,
+    5 % of the points unfamiliar."""
+    pts, handle = mug(m, rng)
+    probs = np.full((m, len(AFFORDANCES)), 0.02, dtype=np.float32)
+    probs[handle, GRASP] = 0.9
+    probs[~handle, WRAP] = 0.8
+    predicted = np.where(handle, GRASP, WRAP).astype(np.int64)
+    predicted[pts[:, 1] > 0.45] = NO_LABEL_INDEX  # the rim: nothing predicted
+    familiar = np.ones(m, dtype=bool)
+    familiar[rng.choice(m, size=m // 20, replace=False)] = False
+    heatmaps = {
+        0: _heat(pts, pts[handle].mean(axis=0), 0.15),
+        1: _heat(pts, pts[handle][0], 0.1),
+        2: _heat(pts, np.array([-0.45, 0.0, 0.0], np.float32), 0.35),
+    }
+    return _Mug(pts, handle, probs, predicted, familiar, heatmaps)
+
+
+def _prototype_entry(
+    j: int, act: float, weight: float, examples: dict[int, list[TrainingExample]]
+) -> dict[str, Any]:
+    cases = [
+        {
+            "shape_id": e.shape_id,
+            "category": e.category,
+            "activation": e.activation,
+            "point_index": e.point_index,
+        }
+        for e in examples.get(j, [])
+    ]
+    return {
+        "prototype": j,
+        "activation": act,
+        "contribution": act * weight,
+        "weight": weight,
+        "mu": 0.8,
+        "sigma": 0.1,
+        "training_examples": cases,
+    }
+
+
+def _sentence(name: str, aff: str, cases: list[TrainingExample] | None) -> str:
+    if cases is None:
+        return f"This {name} can {aff} (the model is unprojected: no training examples)."
+    shown = ", ".join(f"{e.category} {e.shape_id} (activation {e.activation:.2f})" for e in cases)
+    return f"This {name} can {aff} like these training objects: {shown}."
+
+
+def _affordance_entries(
+    name: str, predicted: np.ndarray, examples: dict[int, list[TrainingExample]], projected: bool
+) -> list[dict[str, Any]]:
+    """The JSON entries of grasp (prototypes 0, 1) and wrap_grasp (prototype 2)."""
+    entries = []
+    for aff, index, score, unfamiliar, protos in (
+        ("grasp", GRASP, 0.9, 0.05, [(0, 0.95, 2.0), (1, 0.6, 1.5)]),
+        ("wrap_grasp", WRAP, 0.8, float("nan"), [(2, 0.7, 1.1)]),
+    ):
+        cases = examples[protos[0][0]] if projected else None
+        entries.append(
+            {
+                "name": aff,
+                "score": score,
+                "points": int((predicted == index).sum()),
+                "fraction": float((predicted == index).mean()),
+                "unfamiliar_fraction": unfamiliar,
+                "sentence": _sentence(name, aff.replace("_", " "), cases),
+                "prototypes": [_prototype_entry(j, a, w, examples) for j, a, w in protos],
+            }
+        )
+    return entries
+
+
 def make_explanation(
     m: int = 2048,
     seed: int = 0,
@@ -107,23 +193,10 @@ def make_explanation(
     Predicted: grasp on the handle, wrap_grasp on the body; prototype 0 is the grasp prototype,
     1 a second grasp prototype, 2 the wrap_grasp prototype. 5% of the points are unfamiliar.
     """
-    rng = np.random.default_rng(seed)
-    pts, handle = mug(m, rng)
-    probs = np.full((m, len(AFFORDANCES)), 0.02, dtype=np.float32)
-    probs[handle, GRASP] = 0.9
-    probs[~handle, WRAP] = 0.8
-    predicted = np.where(handle, GRASP, WRAP).astype(np.int64)
-    predicted[pts[:, 1] > 0.45] = NO_LABEL_INDEX  # the rim: nothing predicted
-    familiar = np.ones(m, dtype=bool)
-    familiar[rng.choice(m, size=m // 20, replace=False)] = False
-    heatmaps = {
-        0: _heat(pts, pts[handle].mean(axis=0), 0.15),
-        1: _heat(pts, pts[handle][0], 0.1),
-        2: _heat(pts, np.array([-0.45, 0.0, 0.0], np.float32), 0.35),
-    }
+    arrays = _mug_arrays(m, np.random.default_rng(seed))
     examples: dict[int, list[TrainingExample]] = {}
     if projected:
-        for j in heatmaps:
+        for j in arrays.heatmaps:
             examples[j] = [
                 make_example(10 * j + k, shape_id=f"{shape_id_prefix}{j}{k}")
                 for k in range(n_examples)
@@ -131,58 +204,9 @@ def make_explanation(
     labels = None
     if labelled:
         labels = np.zeros((m, len(AFFORDANCES)), dtype=np.float32)
-        labels[handle, GRASP] = 1.0
-        labels[~handle, WRAP] = 1.0
-
-    def proto(j: int, act: float, weight: float) -> dict[str, Any]:
-        tex = [
-            {
-                "shape_id": e.shape_id,
-                "category": e.category,
-                "activation": e.activation,
-                "point_index": e.point_index,
-            }
-            for e in examples.get(j, [])
-        ]
-        return {
-            "prototype": j,
-            "activation": act,
-            "contribution": act * weight,
-            "weight": weight,
-            "mu": 0.8,
-            "sigma": 0.1,
-            "training_examples": tex,
-        }
-
-    def sentence(aff: str, protos: list[int]) -> str:
-        if not projected:
-            return f"This {name} can {aff} (the model is unprojected: no training examples)."
-        shown = ", ".join(
-            f"{e.category} {e.shape_id} (activation {e.activation:.2f})"
-            for e in examples[protos[0]]
-        )
-        return f"This {name} can {aff} like these training objects: {shown}."
-
-    affordances = [
-        {
-            "name": "grasp",
-            "score": 0.9,
-            "points": int((predicted == GRASP).sum()),
-            "fraction": float((predicted == GRASP).mean()),
-            "unfamiliar_fraction": 0.05,
-            "sentence": sentence("grasp", [0, 1]),
-            "prototypes": [proto(0, 0.95, 2.0), proto(1, 0.6, 1.5)],
-        },
-        {
-            "name": "wrap_grasp",
-            "score": 0.8,
-            "points": int((predicted == WRAP).sum()),
-            "fraction": float((predicted == WRAP).mean()),
-            "unfamiliar_fraction": float("nan"),
-            "sentence": sentence("wrap grasp", [2]),
-            "prototypes": [proto(2, 0.7, 1.1)],
-        },
-    ]
+        labels[arrays.handle, GRASP] = 1.0
+        labels[~arrays.handle, WRAP] = 1.0
+    affordances = _affordance_entries(name, arrays.predicted, examples, projected)
     data = {
         "schema": SCHEMA,
         "version": SCHEMA_VERSION,
@@ -203,17 +227,20 @@ def make_explanation(
             "projected": projected,
         },
         "affordances": affordances,
-        "familiarity": {"threshold": 0.05, "unfamiliar_fraction": float((~familiar).mean())},
+        "familiarity": {
+            "threshold": 0.05,
+            "unfamiliar_fraction": float((~arrays.familiar).mean()),
+        },
         "provenance": {"created": "2024-01-01T00:00:00+00:00", "versions": {"xpoint": "0.1.0"}},
-        "summary": " ".join(a["sentence"] for a in affordances),
+        "summary": " ".join(str(a["sentence"]) for a in affordances),
     }
     return Explanation(
         data=data,
-        points=pts,
-        probabilities=probs,
-        predicted=predicted,
-        familiar=familiar,
-        heatmaps=heatmaps,
+        points=arrays.points,
+        probabilities=arrays.probabilities,
+        predicted=arrays.predicted,
+        familiar=arrays.familiar,
+        heatmaps=arrays.heatmaps,
         examples=examples,
         labels=labels,
     )
@@ -259,10 +286,14 @@ def parse_html(html: str) -> Page:
 
 def page_viewers(page: Page) -> dict[str, dict]:
     """viewer id -> its JSON payload, in document order (ids from the enclosing figure)."""
-    ids = [a["id"] for tag, a in page.tags if tag == "figure" and "xp-viewer" in (a["class"] or "")]
+    ids = [
+        str(a["id"])
+        for tag, a in page.tags
+        if tag == "figure" and "xp-viewer" in (a["class"] or "")
+    ]
     blocks = [json.loads(body) for attrs, body in page.scripts if attrs.get("class") == "xp-data"]
     assert len(ids) == len(blocks)
-    return dict(zip(ids, blocks))
+    return dict(zip(ids, blocks, strict=True))
 
 
 def assert_offline(html: str) -> None:
