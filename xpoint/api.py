@@ -35,13 +35,14 @@ from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+import xpoint.evaluate as _evaluation
 from xpoint.checkpoint import load_checkpoint
 from xpoint.config import Config, deep_merge, from_dict, resolve_config, to_dict
 from xpoint.data.h5 import ShapeDataset
 from xpoint.data.shapes import LoadedShape
 from xpoint.data.shapes import load_shape as _load_shape
 from xpoint.errors import UsageError, check_at_least
-from xpoint.evaluate import evaluate_model, self_check_metrics
+from xpoint.evaluate import evaluate_model
 from xpoint.explain.audit import AuditResult, AuditThresholds, audit_model
 from xpoint.explain.explanation import explain_shape
 from xpoint.explain.projection import apply_projection, project_prototypes
@@ -49,6 +50,11 @@ from xpoint.explain.types import Explanation
 from xpoint.metrics import to_json
 from xpoint.records import Checkpoint
 from xpoint.runtime import file_sha256, preserved_rng, resolve_device
+
+try:  # the self-check's own module (issue 9 moves it out of xpoint.evaluate)
+    from xpoint.self_check import self_check_metrics  # type: ignore[import-not-found]
+except ImportError:  # pragma: no cover - before that move
+    from xpoint.evaluate import self_check_metrics  # type: ignore[attr-defined, no-redef]
 
 CheckpointLike = Checkpoint | Mapping[str, Any] | str | os.PathLike[str]
 """What the front door accepts as a model: a `Checkpoint`, a checkpoint dict or a `.pt` path."""
@@ -99,10 +105,12 @@ def _split(data: Any, name: str) -> tuple[Any, Path | None]:
 
 @contextlib.contextmanager
 def _dataset(
-    data: Any, ckpt: Checkpoint, name: str, *, seeded: bool = True
+    data: Any, ckpt: Checkpoint, name: str, *, seeded: bool = True, scored: bool = False
 ) -> Iterator[tuple[Any, Path | None]]:
     """`(dataset, path)` for a block: a path opened at the model's point count (and closed
-    after), or a dataset object as it is."""
+    after), or a dataset object as it is. `scored`: the set metrics are taken on, which is every
+    annotated point when this xpoint evaluates so (`xpoint.evaluate.AnnotatedPoints`, as
+    `xpoint evaluate` does)."""
     if data is None:
         yield None, None
         return
@@ -111,8 +119,13 @@ def _dataset(
         yield source, path
         return
     cfg = ckpt.config
-    seed = {"seed": cfg.seed} if seeded else {}
-    dataset = ShapeDataset(path, num_points=cfg.data.num_points, **seed)
+    annotated = getattr(_evaluation, "AnnotatedPoints", None) if scored else None
+    if annotated is not None:
+        dataset = annotated(path, cfg.data.num_points, cfg.seed)
+    elif seeded:
+        dataset = ShapeDataset(path, num_points=cfg.data.num_points, seed=cfg.seed)
+    else:
+        dataset = ShapeDataset(path, num_points=cfg.data.num_points)
     try:
         yield dataset, path
     finally:
@@ -368,7 +381,7 @@ def evaluate(
     check_at_least("batch_size", batch_size, 1)
     source = Checkpoint.of(ckpt)
     dev = resolve_device(device)
-    with _dataset(data, source, "val.h5") as (dataset, path):
+    with _dataset(data, source, "val.h5", scored=True) as (dataset, path):
         metrics = to_json(
             evaluate_model(
                 source.model(dev),
