@@ -32,7 +32,7 @@ from markupsafe import Markup, escape
 from xpoint.reports.figures import AFFORDANCE_COLORS, DEFAULT_VIEW, HEAT_STOPS
 
 from xpoint.affordances import CLASS_NAMES
-from xpoint.io import json_safe
+from xpoint.metrics import to_json
 
 KINDS = ("affordance", "heatmap", "mask")
 
@@ -88,8 +88,8 @@ def json_for_script(obj: Any) -> str:
 
 def nan_to_none(obj: Any) -> Any:
     """A copy of a JSON-like structure with non-finite floats (and numpy scalars) made valid
-    (`xpoint.io.json_safe`)."""
-    return json_safe(obj)
+    (`xpoint.metrics.to_json`)."""
+    return to_json(obj)
 
 
 def _layer(

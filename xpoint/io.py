@@ -100,29 +100,3 @@ def _json_default(obj: Any) -> Any:
 def to_jsonable(obj: Any) -> Any:
     """Round-trip `obj` through JSON rules (numpy to Python, NaN kept as float)."""
     return json.loads(json.dumps(obj, default=_json_default))
-
-
-def json_safe(obj: Any) -> Any:
-    """A copy of a JSON-like structure that strict JSON accepts (`allow_nan=False`): NaN and
-    infinities become None, NumPy scalars and arrays Python numbers and lists, tuples lists,
-    paths strings, mapping keys strings.
-
-    The one sanitiser: metrics (`xpoint.metrics.to_json`), audits and the reports' JSON use it.
-    """
-    import math
-
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj

@@ -24,7 +24,9 @@ orders of magnitude faster.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from pathlib import PurePath
 from typing import Any, Literal
 
 import numpy as np
@@ -283,8 +285,23 @@ def multiclass_no_label_metrics(
 
 
 def to_json(metrics: Any) -> Any:
-    """A JSON-friendly copy: NaN and infinities become None, NumPy scalars Python numbers
-    (`xpoint.io.json_safe`)."""
-    from xpoint.io import json_safe
+    """A copy of a JSON-like structure that strict JSON accepts (`allow_nan=False`): NaN and
+    infinities become None, NumPy scalars and arrays Python numbers and lists, tuples lists,
+    paths strings, mapping keys strings.
 
-    return json_safe(metrics)
+    The one JSON sanitiser: metrics, audits (`xpoint.explain.audit`) and the reports' JSON
+    (`xpoint.reports.viewer.nan_to_none`) use it.
+    """
+    if isinstance(metrics, dict):
+        return {str(k): to_json(v) for k, v in metrics.items()}
+    if isinstance(metrics, (list, tuple)):
+        return [to_json(v) for v in metrics]
+    if isinstance(metrics, np.ndarray):
+        return to_json(metrics.tolist())
+    if isinstance(metrics, np.generic):
+        metrics = metrics.item()
+    if isinstance(metrics, float) and not math.isfinite(metrics):
+        return None
+    if isinstance(metrics, PurePath):
+        return str(metrics)
+    return metrics

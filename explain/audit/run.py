@@ -168,10 +168,10 @@ TABLE_COLUMNS: tuple[str, ...] = (
 
 
 def _jsonable(obj: Any) -> Any:
-    """NaN / inf -> None, numpy -> Python, recursively (`xpoint.io.json_safe`)."""
-    from xpoint.io import json_safe
+    """NaN / inf -> None, numpy -> Python, recursively (`xpoint.metrics.to_json`)."""
+    from xpoint.metrics import to_json
 
-    return json_safe(obj)
+    return to_json(obj)
 
 
 def _batches(dataset: Any, batch_size: int, limit: int | None) -> Iterator[dict[str, Any]]:

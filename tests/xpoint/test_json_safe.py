@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 from xpoint.reports.viewer import nan_to_none
 
-from xpoint.io import json_safe
 from xpoint.metrics import to_json
 
 
@@ -23,7 +22,7 @@ def test_json_safe_gives_strict_json() -> None:
         "path": Path("a/b.h5"),
         "nested": ({"x": -math.inf},),
     }
-    out = json_safe(data)
+    out = to_json(data)
     assert out == {
         "1": 0.5,
         "nan": None,
@@ -34,4 +33,4 @@ def test_json_safe_gives_strict_json() -> None:
         "nested": [{"x": None}],
     }
     json.dumps(out, allow_nan=False)  # strict JSON accepts it
-    assert to_json(data) == out and nan_to_none(data) == out  # the same function everywhere
+    assert nan_to_none(data) == out  # the same function everywhere
