@@ -529,6 +529,8 @@ def save_figure(fig: Figure, path: str | os.PathLike[str], dpi: int = 100) -> No
     """Write `fig` as a PNG atomically (never a half-written file)."""
     from xpoint.io import atomic_path
 
+    for text in fig.findobj(lambda a: hasattr(a, "set_parse_math")):
+        text.set_parse_math(False)  # names come from files: `$...$` is text, never mathtext
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi, facecolor="white")
 

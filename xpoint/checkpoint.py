@@ -19,6 +19,10 @@ A checkpoint is what `torch.save` writes for a dict like
 It is always read with `torch.load(path, map_location="cpu", weights_only=True)`, so a file that
 would run code when unpickled is refused before anything in it runs. Older format versions are
 upgraded by the small functions in `_MIGRATIONS`; newer ones are refused with a message.
+
+Checkpoints are untrusted input: only regular files are read; a `state_dict` entry that is not a
+tensor or holds NaN / Inf is refused at load; the config is checked against `MODEL_LIMITS`
+before any model is built (an absurd width would otherwise allocate gigabytes first).
 """
 
 from __future__ import annotations
@@ -38,6 +42,16 @@ RESUME_KEYS: tuple[str, ...] = ("optimizer", "scheduler", "epoch", "rng")
 """Entries that only `xpoint train --resume` needs; dropped by `load_checkpoint` by default."""
 
 REQUIRED_KEYS: tuple[str, ...] = ("format", "format_version", "config", "state_dict")
+
+MODEL_LIMITS: dict[str, tuple[float, float]] = {
+    "model.feature_dim": (1, 2048),
+    "model.width": (0.01, 8.0),
+    "model.knn": (1, 128),
+    "model.prototypes_per_class": (1, 64),
+    "model.sigma_min": (1e-6, 1.0),
+    "data.num_points": (1, 1_000_000),
+}
+"""Sane ranges for the config values that size a model, checked before it is built."""
 
 _MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {}
 """`_MIGRATIONS[v]` turns a version-`v` checkpoint dict into a version-`v + 1` one.
@@ -210,8 +224,16 @@ def _safe_torch_load(path: Path) -> Any:
 
     if path.is_dir():
         raise CheckpointError(f"{path}: refuses to load: is a folder, not a checkpoint file")
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"{path}: refuses to load: no such file")
+    from xpoint.errors import DataError
+    from xpoint.io import require_regular_file
+
+    try:
+        require_regular_file(path, "a checkpoint file")
+    except DataError as exc:
+        reason = str(exc).split(": ", 1)[-1]
+        raise CheckpointError(f"{path}: refuses to load: {reason}") from None
     if not _looks_like_torch_file(path):
         raise CheckpointError(
             f"{path}: refuses to load: not a torch file (neither a zip archive nor a pickle)"
@@ -324,6 +346,7 @@ def load_checkpoint(
         raise CheckpointError(
             f"{path}: damaged xpoint checkpoint: config and state_dict must be dicts"
         )
+    _check_weights(ckpt["state_dict"], path)
     if not allow_resume_state:
         for key in RESUME_KEYS:
             ckpt.pop(key, None)
@@ -333,17 +356,48 @@ def load_checkpoint(
     return ckpt
 
 
+def _check_weights(state: Mapping[str, Any], path: Path) -> None:
+    """Refuse a state dict whose entries are not tensors or hold NaN / Inf."""
+    import torch
+
+    for name, tensor in state.items():
+        if not isinstance(tensor, torch.Tensor):
+            raise CheckpointError(
+                f"{path}: damaged xpoint checkpoint: state_dict entry {str(name)[:80]!r} is a "
+                f"{type(tensor).__name__}, not a tensor"
+            )
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise CheckpointError(
+                f"{path}: refuses to load: weight {str(name)[:80]!r} holds NaN or Inf "
+                f"(a diverged or damaged model would explain nothing)"
+            )
+
+
+def _check_ranges(cfg: Any, where: Any) -> None:
+    """Refuse config values outside `MODEL_LIMITS` (before a model is built)."""
+    for key, (lo, hi) in MODEL_LIMITS.items():
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if not lo <= value <= hi:
+            raise CheckpointError(
+                f"{where}: its config is invalid: {key} = {value!r} is outside [{lo:g}, {hi:g}]"
+            )
+
+
 def checkpoint_config(ckpt: Mapping[str, Any]) -> Any:
-    """The checkpoint's `Config` (validated; unknown keys in a damaged file are an error)."""
+    """The checkpoint's `Config` (validated: unknown keys in a damaged file and values outside
+    `MODEL_LIMITS` are an error)."""
     from xpoint.config import from_dict
     from xpoint.errors import UsageError
 
+    where = ckpt.get("path", "checkpoint")
     try:
-        return from_dict(ckpt["config"])
+        cfg = from_dict(ckpt["config"])
     except UsageError as exc:
-        raise CheckpointError(
-            f"{ckpt.get('path', 'checkpoint')}: its config is invalid: {exc}"
-        ) from None
+        text = " ".join(str(exc).split())
+        raise CheckpointError(f"{where}: its config is invalid: {text[:300]}") from None
+    _check_ranges(cfg, where)
+    return cfg
 
 
 def load_model(

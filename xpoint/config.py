@@ -218,11 +218,13 @@ def parse_override(text: str) -> dict[str, Any]:
     """`a.b=value` -> {"a": {"b": value}}, the value parsed as YAML (so 3, 1e-3, true, null)."""
     import yaml
 
+    from xpoint.safe_yaml import load as safe_load  # bounded: no aliases, no deep nesting
+
     if "=" not in text:
         raise UsageError(f"--set {text!r}: expected KEY=VALUE, e.g. train.epochs=5")
     key, raw = text.split("=", 1)
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
     parts = [p for p in key.strip().split(".") if p]
@@ -235,16 +237,11 @@ def parse_override(text: str) -> dict[str, Any]:
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML config file with `safe_load`."""
-    import yaml
+    """Read a YAML config file with the bounded safe loader (`xpoint.safe_yaml.load_file`)."""
+    from xpoint.safe_yaml import load_file
 
     path = Path(path)
-    if not path.is_file():
-        raise UsageError(f"{path}: config file not found")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-    except yaml.YAMLError as exc:
-        raise UsageError(f"{path}: not valid YAML ({exc})") from None
+    data = load_file(path) or {}
     if not isinstance(data, dict):
         raise UsageError(f"{path}: expected a mapping at the top level")
     return data

@@ -234,6 +234,7 @@ def config_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
 def _check_out_dir(out_dir: Path, cfg_dict: dict[str, Any], resume: bool) -> dict[str, Any] | None:
     """Validate the run folder; return the resume checkpoint (with its state) or None."""
     from xpoint.checkpoint import load_checkpoint
+    from xpoint.io import holds_only
 
     last = out_dir / "last.pt"
     if resume:
@@ -252,7 +253,8 @@ def _check_out_dir(out_dir: Path, cfg_dict: dict[str, Any], resume: bool) -> dic
         return ckpt
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"{out_dir}: exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()):
+    # a run killed before its first checkpoint leaves only config.yaml (and temporaries): re-run
+    if out_dir.is_dir() and not holds_only(out_dir, ("config.yaml",)):
         if last.is_file():
             try:
                 ckpt = load_checkpoint(last, allow_resume_state=True)

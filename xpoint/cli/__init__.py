@@ -8,6 +8,11 @@ open3d) inside their functions, so `xpoint --help` is quick.
 
 Exit codes: 0 success, 1 runtime or data error (one line; traceback only with `-v`), 2 usage
 error, 3 "ran fine, but an audit failed its threshold", 130 interrupted.
+
+Every failure is one line on stderr, `xpoint: error: ...`, at most `MAX_MESSAGE` characters:
+library errors already name the file and the problem; anything else (a bug, `MemoryError`, an
+`OSError` such as a full disk) is described by `describe_failure`, which names the command's
+input and output files and the exception in one line.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -22,6 +28,9 @@ from xpoint import __version__
 from xpoint.errors import XPointError
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_AUDIT_FAILED = 0, 1, 2, 3
+
+MAX_MESSAGE = 600
+"""Longest error line printed (a hostile file's value is never echoed in full)."""
 
 log = logging.getLogger("xpoint")
 
@@ -79,9 +88,58 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
     log.propagate = False
 
 
+def one_line(text: str, limit: int = MAX_MESSAGE) -> str:
+    """`text` on one line (whitespace runs collapsed), cut to `limit` characters."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _named_files(args: argparse.Namespace | None) -> list[str]:
+    """The file and folder arguments of a parsed command line (what a failure is about)."""
+    if args is None:
+        return []
+    names = []
+    for key, value in sorted(vars(args).items()):
+        if key in ("func", "command", "device") or not isinstance(value, str) or not value:
+            continue
+        if os.path.lexists(value.split("#")[0]) or key in ("out", "output"):
+            names.append(value)
+    return names
+
+
+def describe_failure(exc: BaseException, args: argparse.Namespace | None = None) -> str:
+    """One line for an exception that is not an `XPointError`, naming the files involved."""
+    import errno
+
+    files = _named_files(args)
+    about = f" (files: {', '.join(files)})" if files else ""
+    command = (
+        f"xpoint {args.command}" if args is not None and hasattr(args, "command") else "xpoint"
+    )
+    if isinstance(exc, MemoryError):
+        return f"{command} ran out of memory{about}; the input is too large or malformed"
+    if isinstance(exc, RecursionError):
+        return f"{command}: an input is nested too deeply{about}"
+    if isinstance(exc, OSError):
+        name = exc.filename if exc.filename is not None else ", ".join(files) or "a file"
+        if exc.errno == errno.ENOSPC:
+            return f"{name}: no space left on device; nothing half-written was kept"
+        reason = exc.strerror or one_line(str(exc), 200)
+        return f"{name}: {reason}"
+    detail = one_line(str(exc), 200)
+    kind = type(exc).__name__
+    if type(exc).__module__ not in ("builtins",):
+        kind = f"{type(exc).__module__.split('.')[0]} {kind}"
+    return (
+        f"{command} failed unexpectedly{about}: {kind}: {detail or 'no details'} "
+        f"(run with -v for the traceback)"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the `xpoint` command line and return its exit code."""
     verbose = 0
+    args = None
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -97,18 +155,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except XPointError as exc:
         if verbose:
             raise
-        print(f"xpoint: error: {exc}", file=sys.stderr)
+        print(f"xpoint: error: {one_line(str(exc))}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("xpoint: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # a bug: still one line unless -v
+    except Exception as exc:  # a bug, MemoryError, OSError: still one line unless -v
         if verbose:
             raise
-        print(
-            f"xpoint: error: {type(exc).__name__}: {exc} (run with -v for the traceback)",
-            file=sys.stderr,
-        )
+        print(f"xpoint: error: {one_line(describe_failure(exc, args))}", file=sys.stderr)
         return EXIT_ERROR
 
 

@@ -187,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     from xpoint.checkpoint import checkpoint_config, load_model
     from xpoint.cli import EXIT_AUDIT_FAILED, EXIT_OK
     from xpoint.data.h5 import ShapeDataset
-    from xpoint.errors import DataError, UsageError
+    from xpoint.errors import DataError
     from xpoint.explain.audit import AuditThresholds, audit_model
     from xpoint.io import atomic_dir
     from xpoint.reports.audit_page import write_audit_files
@@ -196,8 +196,9 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     model_path = Path(args.model)
     out_dir = Path(args.out) if args.out else default_out_dir(model_path)
-    if out_dir.exists() and not args.overwrite:
-        raise UsageError(f"{out_dir} exists; pass --overwrite to replace it")
+    from xpoint.io import check_output_dir
+
+    check_output_dir(out_dir, args.overwrite)  # before any work: `--out .`, an existing entry
     data = _data_file(args.data)
     if not data.is_file():
         raise DataError(f"{data}: no such data file")

@@ -112,11 +112,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--min-fraction must be in [0, 1), got {args.min_fraction}")
     write_files = args.out is not None or not args.json
     out = Path(args.out) if args.out is not None else default_out_dir(args.shape, args.index)
-    if write_files:
-        if out.exists() and not args.overwrite:
-            raise UsageError(f"{out}: exists; pass --overwrite to replace it")
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"{out}: exists and is not a folder")
+    if write_files:  # refused before any work: `--out .`, an existing entry without --overwrite
+        from xpoint.io import check_output_dir
+
+        check_output_dir(out, args.overwrite)
 
     from xpoint.checkpoint import load_model
     from xpoint.data.shapes import load_shape, split_h5_index

@@ -16,6 +16,15 @@ string with at least `source`, `generator`, `seed`, `created`, `versions`.
 
 Each shape is one chunk (`coords` chunk (1, N, 3), ...), so reading one shape touches one chunk
 per dataset. Compression is LZF by default (`compression="none"` and `"gzip"` are also accepted).
+
+**Files are untrusted input and stay inside themselves.** `open_checked`, which every reader goes
+through (`ShapeDataset`, `read_split`, `load_shape("x.h5#i")`, `dataset_info`, the reports),
+refuses before reading any data: a dataset reached through an external link or through a soft
+link that does not end at a dataset of the file's root, virtual datasets (VDS) and datasets with
+external raw storage (each would pull bytes from other files, e.g. `/etc/passwd`), more than
+`MAX_POINTS` points a shape or `MAX_SHAPES` shapes, and declared shapes that the file does not
+store (a 7 KB file declaring 2^40 shapes). Readers then refuse non-finite coordinates and labels
+outside [0, 1] (`check_values`), naming the file, the shape and the dataset.
 """
 
 from __future__ import annotations
@@ -34,6 +43,18 @@ from xpoint.errors import DataError, UsageError
 
 FORMAT = "xpoint.dataset"
 FORMAT_VERSION = 1
+
+MAX_POINTS = 1_000_000
+"""Most points a shape of an xpoint file may have (the benchmark uses 2048)."""
+
+MAX_SHAPES = 100_000_000
+"""Most shapes an xpoint file may declare."""
+
+MAX_ABS_COORD = 1e9
+"""Largest coordinate magnitude read (squares stay finite in float32)."""
+
+_LABEL_TOLERANCE = 1e-5
+_DATASETS = ("coords", "labels", "shape_id", "category", "part_id")
 
 Compression = Literal["lzf", "gzip", "none"]
 
@@ -266,15 +287,157 @@ def open_checked(path: str | os.PathLike[str]):
         raise DataError(f"{path}: is a folder; give one split file (e.g. {path / 'train.h5'})")
     if not path.exists():
         raise DataError(f"{path}: no such file")
+    from xpoint.io import require_regular_file
+
+    size = require_regular_file(path, "an .h5 file").st_size
     if not h5py.is_hdf5(path):
         raise DataError(f"{path}: not an HDF5 file")
-    f = h5py.File(path, "r")
     try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DataError(f"{path}: not a readable HDF5 file ({_first_line(exc)})") from None
+    try:
+        check_contained(f, path)
         _validate(f, path)
+        _check_declared_sizes(f, path, size)
     except BaseException:
         f.close()
         raise
     return f
+
+
+def _first_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _resolve_link(f: Any, name: str, path: Path) -> str | None:
+    """The root-level name that `name` finally denotes (following soft links inside the
+    root), None when absent; refuse external links and soft links elsewhere."""
+    import h5py
+
+    seen = []
+    while True:
+        link = f.get(name, getlink=True)
+        if link is None:
+            return None
+        if isinstance(link, h5py.ExternalLink):
+            raise DataError(
+                f"{path}: dataset {name!r} is an external link to "
+                f"{link.filename}:{link.path}; refused: xpoint reads only data inside the file"
+            )
+        if isinstance(link, h5py.HardLink):
+            return name
+        target = str(link.path)
+        inner = target[1:] if target.startswith("/") else target
+        if "/" in inner or not inner or inner in (".", "..") or inner in seen or len(seen) > 8:
+            raise DataError(
+                f"{path}: dataset {name!r} is a soft link to {target!r}; refused: only "
+                f"datasets stored at the root of the file are read"
+            )
+        seen.append(name)
+        name = inner
+
+
+def check_contained(f: Any, path: str | os.PathLike[str]) -> None:
+    """Refuse datasets that would read data from outside the file (see the module docstring).
+
+    Raises:
+        DataError: naming the file, the dataset and the link or storage kind.
+    """
+    import h5py
+
+    path = Path(path)
+    for name in _DATASETS:
+        real = _resolve_link(f, name, path)
+        if real is None:
+            continue
+        obj = f[real]
+        if not isinstance(obj, h5py.Dataset):
+            raise DataError(f"{path}: {name!r} is not a dataset")
+        if obj.is_virtual:
+            raise DataError(
+                f"{path}: dataset {name!r} is a virtual dataset (it maps data of other files); "
+                f"refused: xpoint reads only data inside the file"
+            )
+        if obj.external or obj.id.get_create_plist().get_external_count() > 0:
+            raise DataError(
+                f"{path}: dataset {name!r} keeps its data in external raw files; refused: "
+                f"xpoint reads only data inside the file"
+            )
+
+
+def _stored_rows(ds: Any) -> int:
+    """How many leading-axis rows of `ds` the file actually stores (not fill values)."""
+    if ds.shape[0] == 0:
+        return 0
+    if ds.chunks is None:
+        need = ds.size * ds.dtype.itemsize
+        return ds.shape[0] if ds.id.get_storage_size() >= need else 0
+    return ds.id.get_num_chunks() * ds.chunks[0]
+
+
+def _check_declared_sizes(f: Any, path: Path, file_size: int) -> None:
+    """Refuse declarations a file of this size cannot hold (before anything iterates them)."""
+    s, n = (int(x) for x in f["coords"].shape[:2])
+    if n > MAX_POINTS:
+        raise DataError(f"{path}: declares {n} points a shape; refused (at most {MAX_POINTS})")
+    if s > MAX_SHAPES:
+        raise DataError(f"{path}: declares {s} shapes; refused (at most {MAX_SHAPES})")
+    if n == 0 and s > 0:
+        raise DataError(f"{path}: declares {s} shapes of 0 points")
+    for name in ("coords", "labels", "shape_id", "category", "part_id"):
+        if name in f:
+            stored = _stored_rows(f[name])
+            if stored < s:
+                raise DataError(
+                    f"{path}: dataset {name!r} declares {s} shapes but the file "
+                    f"({file_size} bytes) stores data for only {stored}; refused"
+                )
+
+
+def value_problem(coords: np.ndarray | None, labels: np.ndarray | None) -> str | None:
+    """What is wrong with coordinates (..., 3) and labels (..., 18), or None: non-finite
+    coordinates, coordinates beyond `MAX_ABS_COORD`, non-finite labels, labels outside [0, 1]."""
+    if coords is not None and coords.size:
+        if not np.isfinite(coords).all():
+            return "dataset 'coords' holds non-finite values"
+        if float(np.abs(coords).max()) > MAX_ABS_COORD:
+            return f"dataset 'coords' holds coordinates beyond +-{MAX_ABS_COORD:g}"
+    if labels is not None and labels.size:
+        if not np.isfinite(labels).all():
+            return "dataset 'labels' holds non-finite values"
+        lo, hi = float(labels.min()), float(labels.max())
+        if lo < -_LABEL_TOLERANCE or hi > 1 + _LABEL_TOLERANCE:
+            return f"dataset 'labels' holds scores outside [0, 1] (from {lo:g} to {hi:g})"
+    return None
+
+
+def check_values(
+    path: str | os.PathLike[str],
+    coords: np.ndarray | None,
+    labels: np.ndarray | None,
+    shape_ids: Sequence[str],
+    indices: Sequence[int] | np.ndarray,
+) -> None:
+    """Refuse bad values of S shapes read from `path` (see `value_problem`).
+
+    Args:
+        coords: (S, N, 3) or None; labels: (S, N, 18) or None.
+        shape_ids: the S shape ids; indices: their S indices in the file (named in errors).
+
+    Raises:
+        DataError: `"<file>: shape 3 ('chair_01'): dataset 'labels' holds non-finite values"`.
+    """
+    if value_problem(coords, labels) is None:
+        return
+    for j in range(len(shape_ids)):
+        problem = value_problem(
+            None if coords is None else coords[j], None if labels is None else labels[j]
+        )
+        if problem is not None:
+            raise DataError(f"{path}: shape {int(indices[j])} ({shape_ids[j]!r}): {problem}")
+    raise DataError(f"{path}: {value_problem(coords, labels)}")  # pragma: no cover
 
 
 def _attr_str(value: Any) -> str:
@@ -377,6 +540,8 @@ def read_split(
         }
         if "part_id" in f:
             out["part_id"] = np.asarray(f["part_id"][sel], dtype=np.int64)
+    rows = np.arange(total) if order is None else sel
+    check_values(path, out["coords"], out["labels"], out["shape_id"], rows)
     if order is not None:
         for key in ("coords", "labels", "part_id"):
             if key in out:
@@ -557,6 +722,10 @@ class ShapeDataset:
             part_id = readers["part_id"].read(index, np.empty(n, dtype=np.int64))
         else:
             part_id = np.full(n, -1, dtype=np.int64)
+        problem = value_problem(points, labels)
+        if problem is not None:
+            shape_id = self._shape_ids[index] if index < len(self._shape_ids) else "?"
+            raise DataError(f"{self.path}: shape {index} ({shape_id!r}): {problem}")
         return {
             "points": points,
             "labels": labels,

@@ -44,7 +44,7 @@ def dataset_info(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def _file_info(path: Path) -> dict[str, Any]:
-    from xpoint.data.h5 import _attr_str, open_checked, read_provenance
+    from xpoint.data.h5 import _attr_str, open_checked, read_provenance, value_problem
 
     with open_checked(path) as f:
         labels = f["labels"]
@@ -53,6 +53,10 @@ def _file_info(path: Path) -> dict[str, Any]:
         positives = np.zeros(labels.shape[2], dtype=np.int64)
         for start in range(0, s, _CHUNK_SHAPES):
             block = labels[start : start + _CHUNK_SHAPES]
+            problem = value_problem(None, block)
+            if problem is not None:
+                bad = next(i for i in range(len(block)) if value_problem(None, block[i]))
+                raise DataError(f"{path}: shape {start + bad}: {problem}")
             positives += (block >= 0.5).sum(axis=(0, 1))
         categories: dict[str, int] = {}
         cat_ds = f["category"].asstr()

@@ -1,12 +1,12 @@
 """The official 3D-AffordanceNet pickles: a restricted unpickler, a validating reader, a writer.
 
-**Pickles are untrusted input.** `load_pickle` uses an unpickler whose `find_class` admits only
-the globals that rebuild NumPy arrays and scalars (`numpy.ndarray`, `numpy.dtype`,
-`numpy[._]core.multiarray._reconstruct` / `scalar`, `numpy[._]core.numeric._frombuffer`), a few
-pure-data builtins (`set`, `frozenset`, `bytearray`, `complex`, `collections.OrderedDict`) and
-`_codecs.encode` (protocol-2 bytes). Any other global (`os.system`, `builtins.eval`,
-`subprocess.Popen`, `functools.partial`, ...) stops loading with a `DataError` before it is ever
-called. Containers, strings and numbers need no globals.
+**Pickles are untrusted input.** `load_pickle` (`xpoint.data.safe_pickle`) first scans the
+opcode stream and refuses anything a dataset pickle does not need (other globals such as
+`os.system`, deep nesting, self-references, an expanded size beyond a bound set by the file
+size), then unpickles with strict stand-ins for the few NumPy globals that rebuild arrays and
+scalars: only plain numeric, bool and string dtypes with their own pickled state, data taken
+from byte strings of exactly the declared size. A tampered dtype state (the memory-corruption
+attack on `numpy.dtype` + `scalar`) is refused before NumPy sees it.
 
 Structure (see `docs/` and the 3D-AffordanceNet notes; each file is a `list` of `dict`s):
 
@@ -25,8 +25,6 @@ case-insensitively (the configs' `displaY`) and accept the benchmark page's shor
 
 from __future__ import annotations
 
-import _compat_pickle
-import collections
 import os
 import pickle
 from collections.abc import Iterator, Mapping, Sequence
@@ -37,97 +35,14 @@ from typing import Any, Literal
 import numpy as np
 
 from xpoint.affordances import AFFORDANCES, NUM_AFFORDANCES, canonical_name
+from xpoint.data.h5 import MAX_ABS_COORD, MAX_POINTS
+from xpoint.data.safe_pickle import load_pickle
 from xpoint.errors import DataError, UsageError
 
 Kind = Literal["full_shape", "partial", "rotate"]
 LabelShape = Literal["column", "flat"]
 
 _LABEL_TOLERANCE = 1e-5
-
-
-def _allowed_globals() -> dict[tuple[str, str], Any]:
-    """(module, name) -> object for every global a dataset pickle may reference."""
-    import codecs
-
-    from numpy._core import multiarray, numeric
-
-    table: dict[tuple[str, str], Any] = {
-        ("numpy", "ndarray"): np.ndarray,
-        ("numpy", "dtype"): np.dtype,
-        ("_codecs", "encode"): codecs.encode,
-        ("builtins", "set"): set,
-        ("builtins", "frozenset"): frozenset,
-        ("builtins", "bytearray"): bytearray,
-        ("builtins", "complex"): complex,
-        ("collections", "OrderedDict"): collections.OrderedDict,
-    }
-    # numpy 1.x pickles name numpy.core, numpy 2.x pickles numpy._core; both map to the same
-    # functions here, so loading never imports the deprecated numpy.core alias.
-    for core in ("numpy.core", "numpy._core"):
-        for module in (f"{core}.multiarray", f"{core}._multiarray_umath"):
-            table[(module, "_reconstruct")] = multiarray._reconstruct
-            table[(module, "scalar")] = multiarray.scalar
-        table[(f"{core}.numeric", "_frombuffer")] = numeric._frombuffer
-    return table
-
-
-class _RefusedGlobal(Exception):
-    def __init__(self, module: str, name: str) -> None:
-        super().__init__(f"{module}.{name}")
-        self.module, self.name = module, name
-
-
-class RestrictedUnpickler(pickle.Unpickler):
-    """A `pickle.Unpickler` that resolves only the globals in `_allowed_globals()`.
-
-    Anything else raises before the object is looked up, so a malicious `__reduce__` payload
-    (e.g. `(os.system, ("...",))`) is never called. Persistent ids are refused too.
-    """
-
-    _table: dict[tuple[str, str], Any] | None = None
-
-    def find_class(self, module: str, name: str) -> Any:
-        table = RestrictedUnpickler._table
-        if table is None:
-            table = RestrictedUnpickler._table = _allowed_globals()
-        # Protocols 0-2 written by Python 3 use Python 2 names (`__builtin__.set`); map them back
-        # as the standard unpickler does, then look the result up in the allow-list.
-        if (module, name) in _compat_pickle.NAME_MAPPING:
-            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
-        elif module in _compat_pickle.IMPORT_MAPPING:
-            module = _compat_pickle.IMPORT_MAPPING[module]
-        try:
-            return table[(module, name)]
-        except KeyError:
-            raise _RefusedGlobal(module, name) from None
-
-    def persistent_load(self, pid: Any) -> Any:
-        raise pickle.UnpicklingError("persistent ids are not allowed in a dataset pickle")
-
-
-def load_pickle(path: str | os.PathLike[str]) -> Any:
-    """Unpickle `path` with `RestrictedUnpickler`.
-
-    Raises:
-        DataError: missing file, not a pickle, truncated, or asking for a forbidden global
-            (`"<file>: refuses to unpickle os.system: not allowed in a dataset pickle"`).
-    """
-    path = Path(path)
-    if path.is_dir():
-        raise DataError(f"{path}: is a folder; give a .pkl file")
-    if not path.exists():
-        raise DataError(f"{path}: no such file")
-    try:
-        with open(path, "rb", buffering=1 << 20) as f:
-            return RestrictedUnpickler(f).load()
-    except _RefusedGlobal as exc:
-        raise DataError(
-            f"{path}: refuses to unpickle {exc.module}.{exc.name}: not allowed in a dataset pickle"
-        ) from None
-    except MemoryError:
-        raise
-    except Exception as exc:  # UnpicklingError, EOFError, ValueError, TypeError, ...
-        raise DataError(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
 
 
 def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
@@ -204,7 +119,7 @@ def _string(value: Any, key: str, where: _Where) -> str:
 
 def _numeric_array(value: Any, key: str, where: _Where) -> np.ndarray:
     if isinstance(value, np.ndarray):
-        arr = value
+        arr = np.asarray(value)
     elif isinstance(value, (list, tuple)):
         try:
             arr = np.asarray(value, dtype=np.float64)
@@ -247,6 +162,12 @@ def _cloud(
         raise where.error(f"key '{key}/coordinate': expected (N, 3), got {coords.shape}")
     if not np.isfinite(coords).all():
         raise where.error(f"key '{key}/coordinate': non-finite coordinates")
+    if float(np.abs(coords).max()) > MAX_ABS_COORD or coords.shape[0] > MAX_POINTS:
+        raise where.error(
+            f"key '{key}/coordinate': {coords.shape[0]} points up to "
+            f"{float(np.abs(coords).max()):.3g} in magnitude; refused (at most {MAX_POINTS} "
+            f"points within +-{MAX_ABS_COORD:g})"
+        )
     n = coords.shape[0]
     label = _require(entry, "label", _Sub(where, key))
     if not isinstance(label, Mapping):

@@ -17,6 +17,12 @@ Formats (by extension, case-insensitive):
 
 NumPy files are always read with `allow_pickle=False`. Every refusal is a `DataError` that
 names the file and says why.
+
+Untrusted-input bounds: only regular files are opened (a FIFO would block, `/dev/zero` never
+ends); text point files larger than `MAX_TEXT_BYTES` and `.npz` members that expand beyond
+`MAX_ARRAY_BYTES` are refused before they are read; finite coordinates beyond
+`xpoint.data.h5.MAX_ABS_COORD` in magnitude are refused (non-finite points are kept here and
+dropped by `preprocess`; a cloud with no finite point is refused).
 """
 
 from __future__ import annotations
@@ -36,6 +42,12 @@ POINT_CLOUD_EXTENSIONS = (".npy", ".npz", ".txt", ".xyz", ".pts", ".csv", ".pcd"
 MESH_EXTENSIONS = (".obj", ".off", ".stl", ".glb", ".gltf")
 SUPPORTED_EXTENSIONS = POINT_CLOUD_EXTENSIONS + (".ply",) + MESH_EXTENSIONS + (".h5", ".hdf5")
 """Every extension `load_shape` reads."""
+
+MAX_TEXT_BYTES = 256 << 20
+"""Largest text point file read (about 8 million xyz rows)."""
+
+MAX_ARRAY_BYTES = 2 << 30
+"""Largest uncompressed array read from an `.npz` archive."""
 
 _H5_INDEX = re.compile(r"^(?P<file>.+\.(?:h5|hdf5))#(?P<index>-?\d+)$", re.IGNORECASE)
 _NPZ_KEYS = ("points", "coords", "xyz")
@@ -112,10 +124,11 @@ def load_shape(
         if index is not None and index != hash_index:
             raise DataError(f"{path}: index {index} given, but the path selects #{hash_index}")
         index = hash_index
+    from xpoint.io import require_regular_file
+
     if path.is_dir():
         raise DataError(f"{path}: is a folder, not a shape file")
-    if not path.exists():
-        raise DataError(f"{path}: no such file")
+    size = require_regular_file(path, "a shape file").st_size
     ext = path.suffix.lower()
     if ext not in SUPPORTED_EXTENSIONS:
         raise DataError(
@@ -131,6 +144,11 @@ def load_shape(
     elif ext == ".npz":
         shape = _load_npz(path)
     elif ext in (".txt", ".xyz", ".pts", ".csv"):
+        if size > MAX_TEXT_BYTES:
+            raise DataError(
+                f"{path}: a {size >> 20} MiB text file; refused (text point files are read up "
+                f"to {MAX_TEXT_BYTES >> 20} MiB; save large clouds as .npy or .ply)"
+            )
         shape = LoadedShape(_xyz(_load_text(path), path), path, ext[1:])
     elif ext == ".pcd" or (ext == ".ply" and not _ply_has_faces(path)):
         shape = _load_open3d_cloud(path)
@@ -140,7 +158,23 @@ def load_shape(
         shape = _load_mesh(path, mesh_samples, seed)
     if shape.points.shape[0] == 0:
         raise DataError(f"{path}: holds no points")
+    _check_magnitudes(shape.points, path)
     return shape
+
+
+def _check_magnitudes(points: np.ndarray, path: Path) -> None:
+    """Refuse a cloud without finite points or with finite coordinates beyond `MAX_ABS_COORD`."""
+    from xpoint.data.h5 import MAX_ABS_COORD
+
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.any():
+        raise DataError(f"{path}: none of its {points.shape[0]} points has finite coordinates")
+    biggest = float(np.abs(points[finite]).max())
+    if biggest > MAX_ABS_COORD:
+        raise DataError(
+            f"{path}: coordinates up to {biggest:.3g} in magnitude; refused (at most "
+            f"{MAX_ABS_COORD:g}; rescale the cloud)"
+        )
 
 
 # --- arrays -------------------------------------------------------------------------------------
@@ -209,6 +243,15 @@ def _load_npz(path: Path) -> LoadedShape:
                     f"{path}: no array named {', '.join(_NPZ_KEYS)} among {keys or 'no arrays'}"
                 )
             key = keys[0]
+        for k in (key, "labels", "part_id"):
+            member = (
+                archive.zip.getinfo(f"{k}.npy") if f"{k}.npy" in archive.zip.namelist() else None
+            )
+            if member is not None and member.file_size > MAX_ARRAY_BYTES:
+                raise DataError(
+                    f"{path}: array {k!r} expands to {member.file_size >> 20} MiB; refused "
+                    f"(at most {MAX_ARRAY_BYTES >> 20} MiB)"
+                )
         try:
             arrays = {k: archive[k] for k in (key, "labels", "part_id") if k in keys}
         except ValueError:
@@ -328,7 +371,7 @@ def _load_mesh(path: Path, mesh_samples: int, seed: int) -> LoadedShape:
 
 
 def _load_h5(path: Path, index: int) -> LoadedShape:
-    from xpoint.data.h5 import open_checked
+    from xpoint.data.h5 import check_values, open_checked
 
     with open_checked(path) as f:
         s = f["coords"].shape[0]
@@ -340,6 +383,7 @@ def _load_h5(path: Path, index: int) -> LoadedShape:
         part_id = np.asarray(f["part_id"][index], dtype=np.int64) if "part_id" in f else None
         shape_id = str(f["shape_id"].asstr()[index])
         category = str(f["category"].asstr()[index])
+    check_values(path, points[None], labels[None], [shape_id], [index])
     return LoadedShape(
         points, path, "h5", labels=labels, part_id=part_id, category=category, shape_id=shape_id
     )
