@@ -89,7 +89,8 @@ def clean_stale_temps(dst: str | os.PathLike[str]) -> list[Path]:
     dst = Path(dst)
     removed = []
     try:
-        entries = list(os.scandir(dst.parent))
+        with os.scandir(dst.parent) as it:
+            entries = list(it)
     except OSError:
         return removed
     for entry in entries:
@@ -112,9 +113,8 @@ def clean_stale_temps(dst: str | os.PathLike[str]) -> list[Path]:
 def holds_only(folder: str | os.PathLike[str], names: tuple[str, ...] = ()) -> bool:
     """Whether `folder` holds nothing but entries named in `names` and hidden temporaries
     (`.NAME.*.tmp`), e.g. what a run killed before its first real output leaves behind."""
-    return all(
-        entry.name in names or _TEMP.match(entry.name) is not None for entry in os.scandir(folder)
-    )
+    with os.scandir(folder) as entries:
+        return all(entry.name in names or _TEMP.match(entry.name) is not None for entry in entries)
 
 
 def remove_entry(path: str | os.PathLike[str]) -> None:

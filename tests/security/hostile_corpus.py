@@ -250,8 +250,7 @@ def write_h5_attacks(root: Path) -> dict[str, Path]:
         ),
     )
 
-    def huge(f: h5py.File) -> None:  # 2**40 shapes declared, none stored
-        big = 1 << 40
+    def huge(f: h5py.File, big: int) -> None:  # `big` shapes declared, none stored
         for key in ("coords", "labels", "shape_id", "category"):
             del f[key]
         f.create_dataset("coords", (big, n, 3), maxshape=(None, n, 3), chunks=(1, n, 3), dtype="f4")
@@ -263,10 +262,11 @@ def write_h5_attacks(root: Path) -> dict[str, Path]:
         f.create_dataset("shape_id", (big,), maxshape=(None,), chunks=(1024,), dtype=strings)
         f.create_dataset("category", (big,), maxshape=(None,), chunks=(1024,), dtype=strings)
 
-    path = fresh("huge_declaration")
-    with h5py.File(path, "a") as f:
-        huge(f)
-    out["huge_declaration"] = path
+    for name, big in (("huge_declaration", 1 << 40), ("unstored_shapes", 10_000_000)):
+        path = fresh(name)
+        with h5py.File(path, "a") as f:
+            huge(f, big)
+        out[name] = path
     for name, key, index, value in (
         ("nan_labels", "labels", (1, 3, 2), np.nan),
         ("labels_out_of_range", "labels", (0, 0, 0), 2.5),

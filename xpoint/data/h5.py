@@ -316,14 +316,16 @@ def _resolve_link(f: Any, name: str, path: Path) -> str | None:
     root), None when absent; refuse external links and soft links elsewhere."""
     import h5py
 
-    seen = []
+    seen: list[str] = []
+    origin = name
     while True:
         link = f.get(name, getlink=True)
         if link is None:
             return None
         if isinstance(link, h5py.ExternalLink):
+            via = f" (through soft link {'/' + name!r})" if seen else ""
             raise DataError(
-                f"{path}: dataset {name!r} is an external link to "
+                f"{path}: dataset {origin!r}{via} is an external link to "
                 f"{link.filename}:{link.path}; refused: xpoint reads only data inside the file"
             )
         if isinstance(link, h5py.HardLink):
@@ -332,7 +334,7 @@ def _resolve_link(f: Any, name: str, path: Path) -> str | None:
         inner = target[1:] if target.startswith("/") else target
         if "/" in inner or not inner or inner in (".", "..") or inner in seen or len(seen) > 8:
             raise DataError(
-                f"{path}: dataset {name!r} is a soft link to {target!r}; refused: only "
+                f"{path}: dataset {origin!r} is a soft link to {target!r}; refused: only "
                 f"datasets stored at the root of the file are read"
             )
         seen.append(name)
