@@ -260,6 +260,10 @@ def resolve_config(
         data = deep_merge(data, PRESETS[preset])
     if config_file is not None:
         data = deep_merge(data, load_yaml(config_file))
+        try:  # a bad value in the file: name the file
+            from_dict(data)
+        except UsageError as exc:
+            raise UsageError(f"{config_file}: {exc}") from None
     for text in overrides:
         data = deep_merge(data, parse_override(text))
     return from_dict(data)

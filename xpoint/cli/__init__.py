@@ -89,8 +89,10 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
 
 
 def one_line(text: str, limit: int = MAX_MESSAGE) -> str:
-    """`text` on one line (whitespace runs collapsed), cut to `limit` characters."""
-    text = " ".join(str(text).split())
+    """`text` on one line (whitespace runs collapsed), each word over 80 characters shortened
+    (a hostile value is never echoed in full), cut to `limit` characters."""
+    words = [w if len(w) <= 80 else f"{w[:60]}...({len(w)} characters)" for w in str(text).split()]
+    text = " ".join(words)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
