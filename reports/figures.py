@@ -100,8 +100,10 @@ def camera_rotation(view: tuple[float, float] = DEFAULT_VIEW) -> np.ndarray:
 def project_points(points: np.ndarray, view: tuple[float, float] = DEFAULT_VIEW) -> np.ndarray:
     """Camera coordinates of `points` (M, 3) after centring on the bounding box: (M, 3)."""
     pts = np.asarray(points, dtype=np.float64)
-    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2.0 if len(pts) else np.zeros(3)
-    return (pts - centre) @ camera_rotation(view).T
+    ok = pts[np.isfinite(pts).all(axis=1)]  # non-finite points do not move the centre
+    centre = (ok.min(axis=0) + ok.max(axis=0)) / 2.0 if len(ok) else np.zeros(3)
+    with np.errstate(invalid="ignore"):  # non-finite points stay non-finite (not drawn)
+        return (pts - centre) @ camera_rotation(view).T
 
 
 def _as_mask(sel: np.ndarray | Sequence[int] | None, m: int, name: str) -> np.ndarray | None:
@@ -170,6 +172,7 @@ def render_cloud(
         keep = np.sort(np.random.default_rng(seed).choice(m, size=max_points, replace=False))
         if hi is not None:  # never drop the highlighted points
             keep = np.union1d(keep, np.flatnonzero(hi))
+    keep = keep[np.isfinite(pts[keep]).all(axis=1)]  # non-finite points are not drawn
     cam = project_points(pts, view)[keep]
     rgba = rgba[keep]
     order = np.argsort(cam[:, 2], kind="stable")

@@ -155,3 +155,39 @@ def test_hostile_input_fails_in_one_line_naming_the_file(sandbox, argv, code, na
     if argv[0] == "train":  # the run folder may hold its config.yaml; a re-run in place works
         changed -= {"run", "run/config.yaml"}
     assert not changed, f"a failed command left outputs behind: {sorted(changed)}"
+
+
+def _run(sandbox: Path, *argv: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    return subprocess.run(
+        [sys.executable, "-W", "error", "-m", "xpoint", *argv, "-q", "--device", "cpu"],
+        cwd=sandbox, capture_output=True, text=True, timeout=TIMEOUT, env=env,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_mathtext_names_and_nonfinite_points_explain_fine(sandbox) -> None:
+    """F5, F6: `$...$` in the file name and --name, NaN / Inf points: exit 0, every file."""
+    points = np.random.default_rng(0).normal(size=(200, 3))
+    points[[3, 50]] = np.nan
+    points[7, 1] = np.inf
+    name = "$\\frac{a$_points.xyz"
+    hc.write_points(sandbox / name, points)
+    proc = _run(sandbox, "explain", "tiny.pt", name, "--name", "$\\alpha^{$", "--out", "math")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert {p.name for p in (sandbox / "math").iterdir()} >= {"explanation.png", "explanation.json"}
+
+
+@pytest.mark.slow
+def test_explain_overwrite_onto_a_planted_symlink_stays_in_place(sandbox) -> None:
+    """F8/F11: --overwrite replaces the link itself; the folder it pointed to is untouched."""
+    outside = sandbox / "outside"
+    outside.mkdir()
+    (outside / "keep.png").write_text("precious")
+    (sandbox / "linked").symlink_to(outside, target_is_directory=True)
+    for _ in range(2):
+        proc = _run(sandbox, "explain", "tiny.pt", "ok.h5#0", "--out", "linked", "--overwrite")
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    assert not (sandbox / "linked").is_symlink()
+    assert [p.name for p in outside.iterdir()] == ["keep.png"]
+    assert not [p for p in sandbox.iterdir() if p.name.startswith(".linked")]
