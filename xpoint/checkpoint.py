@@ -388,14 +388,13 @@ def checkpoint_config(ckpt: Mapping[str, Any]) -> Any:
     """The checkpoint's `Config` (validated: unknown keys in a damaged file and values outside
     `MODEL_LIMITS` are an error)."""
     from xpoint.config import from_dict
-    from xpoint.errors import UsageError
+    from xpoint.errors import UsageError, one_line
 
     where = ckpt.get("path", "checkpoint")
     try:
         cfg = from_dict(ckpt["config"])
     except UsageError as exc:
-        text = " ".join(str(exc).split())
-        raise CheckpointError(f"{where}: its config is invalid: {text[:300]}") from None
+        raise CheckpointError(f"{where}: its config is invalid: {one_line(str(exc))}") from None
     _check_ranges(cfg, where)
     return cfg
 

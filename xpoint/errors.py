@@ -6,6 +6,11 @@ Library code raises these with a message that names the file and the problem; th
 
 from __future__ import annotations
 
+import re
+
+MAX_MESSAGE = 600
+"""Longest error line the CLI prints (a hostile file's value is never echoed in full)."""
+
 
 class XPointError(Exception):
     """A runtime or data error the user can act on. Exit code 1."""
@@ -25,3 +30,15 @@ class UsageError(XPointError):
     """The command line asks for something impossible. Exit code 2, like argparse."""
 
     exit_code = 2
+
+
+_LONG_QUOTED = re.compile(r"""(['"])([^'"]{80,})\1""")
+
+
+def one_line(text: str, limit: int = MAX_MESSAGE) -> str:
+    """`text` on one line (whitespace runs collapsed), each quoted value over 80 characters
+    shortened (a hostile value is never echoed in full; file names are not quoted, so they stay
+    whole), cut to `limit` characters."""
+    text = " ".join(str(text).split())
+    text = _LONG_QUOTED.sub(lambda m: f"{m[1]}{m[2][:60]}...{m[1]} ({len(m[2])} characters)", text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -25,12 +25,10 @@ import sys
 from collections.abc import Sequence
 
 from xpoint import __version__
-from xpoint.errors import XPointError
+from xpoint.errors import XPointError, one_line
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_AUDIT_FAILED = 0, 1, 2, 3
 
-MAX_MESSAGE = 600
-"""Longest error line printed (a hostile file's value is never echoed in full)."""
 
 log = logging.getLogger("xpoint")
 
@@ -86,14 +84,6 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
     log.handlers[:] = [handler]
     log.setLevel(level)
     log.propagate = False
-
-
-def one_line(text: str, limit: int = MAX_MESSAGE) -> str:
-    """`text` on one line (whitespace runs collapsed), each word over 80 characters shortened
-    (a hostile value is never echoed in full), cut to `limit` characters."""
-    words = [w if len(w) <= 80 else f"{w[:60]}...({len(w)} characters)" for w in str(text).split()]
-    text = " ".join(words)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _named_files(args: argparse.Namespace | None) -> list[str]:
