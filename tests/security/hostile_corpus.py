@@ -314,3 +314,24 @@ def make_fifo(path: Path) -> Path:
 def write_points(path: Path, points: np.ndarray) -> Path:
     np.savetxt(path, points)
     return path
+
+
+_PLY_HEADER = (
+    "ply\nformat {fmt} 1.0\nelement vertex {n}\n"
+    "property float x\nproperty float y\nproperty float z\nend_header\n"
+)
+
+
+def write_truncated_ply(path: Path) -> Path:
+    """A binary PLY declaring a million vertices with 4 bytes of data (open3d returned a million
+    invented points)."""
+    path.write_bytes(
+        _PLY_HEADER.format(fmt="binary_little_endian", n=1_000_000).encode() + b"\0" * 4
+    )
+    return path
+
+
+def write_malformed_ascii_ply(path: Path) -> Path:
+    """An ASCII PLY whose rows are short or not numbers (RPly printed several lines to stderr)."""
+    path.write_text(_PLY_HEADER.format(fmt="ascii", n=20) + "1 2 3\n4 5\nabc\n" + "0 0 0\n" * 17)
+    return path

@@ -104,6 +104,16 @@ def test_huge_and_all_nonfinite_coordinates_are_refused(tmp_path) -> None:
     assert load_shape(hc.write_points(tmp_path / "some.xyz", points)).num_points == 50
 
 
+def test_ply_declarations_beyond_the_file_and_rply_errors_are_one_line(tmp_path, capfd) -> None:
+    from xpoint.data.shapes import load_shape
+
+    with pytest.raises(DataError, match=r"t.ply: PLY header declares 1000000 'vertex' elements"):
+        load_shape(hc.write_truncated_ply(tmp_path / "t.ply"))
+    with pytest.raises(DataError, match=r"m.ply: not a valid .ply file \(RPly: "):
+        load_shape(hc.write_malformed_ascii_ply(tmp_path / "m.ply"))
+    assert capfd.readouterr().err == ""
+
+
 # --- checkpoints --------------------------------------------------------------------------------
 
 

@@ -52,6 +52,8 @@ def sandbox(tmp_path_factory) -> Path:
     hc.write_points(root / "huge_coords.xyz", points)
     hc.write_points(root / "all_nan.xyz", np.full((64, 3), np.nan))
     hc.write_valid_h5(root / "ok.h5")
+    hc.write_truncated_ply(root / "truncated.ply")
+    hc.write_malformed_ascii_ply(root / "malformed.ply")
     return root
 
 
@@ -94,6 +96,10 @@ CASES: list[tuple[str, list[str], int, str]] = (
     + [(f"audit-{n}", ["audit", "tiny.pt", "--data", f"h5/{n}.h5", "--out", "au"], 1, f"{n}.h5")
        for n in ("virtual_dataset",)]
     + [
+        ("explain-truncated-ply", ["explain", "tiny.pt", "truncated.ply", "--out", "ex"], 1,
+         "truncated.ply"),
+        ("explain-malformed-ply", ["explain", "tiny.pt", "malformed.ply", "--out", "ex"], 1,
+         "malformed.ply"),
         ("explain-fifo", ["explain", "tiny.pt", "fifo.xyz", "--out", "ex"], 1, "fifo.xyz"),
         ("explain-dev-zero", ["explain", "tiny.pt", "zero.xyz", "--out", "ex"], 1, "zero.xyz"),
         ("explain-huge-coords", ["explain", "tiny.pt", "huge_coords.xyz", "--out", "ex"], 1,

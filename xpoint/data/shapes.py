@@ -27,8 +27,11 @@ dropped by `preprocess`; a cloud with no finite point is refused).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -305,25 +308,80 @@ def _load_text(path: Path) -> np.ndarray:
 # --- open3d / trimesh ---------------------------------------------------------------------------
 
 
+_PLY_SIZES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+    "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+    "double": 8, "float64": 8,
+}  # fmt: skip
+_MAX_PLY_ELEMENTS = 100_000_000
+
+
 def _ply_has_faces(path: Path) -> bool:
-    """Read the PLY header: does it declare a non-empty `face` element?"""
+    """Read the PLY header: does it declare a non-empty `face` element? Refuse a header whose
+    element counts need more data than the file holds (open3d would invent the missing points)."""
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise DataError(f"{path}: not a PLY file (no 'ply' magic line)")
+        fmt, elements = b"", []  # [name, count, minimal bytes a row]
         for _ in range(10000):
             line = f.readline()
             if not line:
                 break
             words = line.split()
             if words[:1] == [b"end_header"]:
-                return False
-            if len(words) == 3 and words[0] == b"element" and words[1] == b"face":
+                _check_ply_sizes(path, fmt, elements, f.tell())
+                return any(name == b"face" and count > 0 for name, count, _ in elements)
+            if words[:1] == [b"format"] and len(words) >= 2:
+                fmt = words[1]
+            elif len(words) == 3 and words[0] == b"element":
                 try:
-                    if int(words[2]) > 0:
-                        return True
+                    count = int(words[2])
                 except ValueError:
-                    raise DataError(f"{path}: malformed PLY header line {line!r}") from None
+                    raise DataError(f"{path}: malformed PLY header line {line[:80]!r}") from None
+                if not 0 <= count <= _MAX_PLY_ELEMENTS:
+                    raise DataError(f"{path}: PLY header declares {count} {words[1].decode()}s")
+                elements.append([words[1], count, 0])
+            elif words[:1] == [b"property"] and elements and len(words) >= 3:
+                kind = words[2] if words[1] == b"list" else words[1]  # a list: its count type
+                elements[-1][2] += _PLY_SIZES.get(kind.decode("ascii", "replace"), 1)
     raise DataError(f"{path}: malformed PLY header (no end_header)")
+
+
+def _check_ply_sizes(path: Path, fmt: bytes, elements: list, header_bytes: int) -> None:
+    """Refuse element counts that the data after the header cannot hold."""
+    data_bytes = path.stat().st_size - header_bytes
+    if fmt.startswith(b"binary"):
+        need = sum(count * row for _, count, row in elements)
+    else:  # ascii: one line a row at least two bytes ("0\n")
+        need = 2 * sum(count for _, count, _ in elements)
+    if need > data_bytes:
+        declared = ", ".join(
+            f"{count} {name.decode('ascii', 'replace')!r} elements" for name, count, _ in elements
+        )
+        raise DataError(
+            f"{path}: PLY header declares {declared}, which needs at least {need} bytes, but "
+            f"the file holds {data_bytes} after the header (truncated or malformed)"
+        )
+
+
+@contextlib.contextmanager
+def _captured_stderr() -> Iterator[list[str]]:
+    """Collect what C libraries write to file descriptor 2 inside the block (the list is filled
+    when the block ends), so their multi-line messages become one `DataError`."""
+    import tempfile
+
+    lines: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            lines.extend(sink.read(1 << 16).decode("utf-8", "replace").splitlines())
 
 
 def _load_open3d_cloud(path: Path) -> LoadedShape:
@@ -332,9 +390,13 @@ def _load_open3d_cloud(path: Path) -> LoadedShape:
     level = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        cloud = o3d.io.read_point_cloud(str(path), format="auto")
+        with _captured_stderr() as messages:  # RPly / open3d print parse errors to fd 2
+            cloud = o3d.io.read_point_cloud(str(path), format="auto")
     finally:
         o3d.utility.set_verbosity_level(level)
+    errors = [line.strip() for line in messages if line.strip()]
+    if errors:
+        raise DataError(f"{path}: not a valid {path.suffix} file ({errors[0][:160]})")
     points = np.asarray(cloud.points, dtype=np.float64)
     if points.shape[0] == 0:
         raise DataError(f"{path}: open3d read no points (empty or not a valid {path.suffix} file)")
