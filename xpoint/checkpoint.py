@@ -346,14 +346,48 @@ def load_checkpoint(
         raise CheckpointError(
             f"{path}: damaged xpoint checkpoint: config and state_dict must be dicts"
         )
+    _check_structure(ckpt, path)
     _check_weights(ckpt["state_dict"], path)
     if not allow_resume_state:
         for key in RESUME_KEYS:
             ckpt.pop(key, None)
-    ckpt.setdefault("metrics", {})
-    ckpt.setdefault("provenance", {})
+    for key in ("metrics", "provenance"):
+        if ckpt.get(key) is None:
+            ckpt[key] = {}
     ckpt["path"] = str(path)
     return ckpt
+
+
+_OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
+    "versions": (dict,),
+    "created": (str,),
+    "metrics": (dict,),
+    "provenance": (dict,),
+    "projection": (dict,),
+    "extra": (dict,),
+    "class_names": (list, tuple),
+    "affordances": (list, tuple),
+}
+_CONFIG_SECTIONS = ("model", "data", "augment", "loss", "train")
+
+
+def _check_structure(ckpt: Mapping[str, Any], path: Path) -> None:
+    """Refuse entries of the wrong type, so no later reader trips over them."""
+    for key, types in _OPTIONAL_TYPES.items():
+        value = ckpt.get(key)
+        if value is not None and not isinstance(value, types):
+            raise CheckpointError(
+                f"{path}: damaged xpoint checkpoint: {key!r} must be a "
+                f"{' or '.join(t.__name__ for t in types)}, got {type(value).__name__}"
+            )
+    for key in ("class_names", "affordances"):
+        if ckpt.get(key) is not None and not all(isinstance(n, str) for n in ckpt[key]):
+            raise CheckpointError(f"{path}: damaged xpoint checkpoint: {key!r} must be names")
+    for section in _CONFIG_SECTIONS:
+        if not isinstance(ckpt["config"].get(section), dict):
+            raise CheckpointError(
+                f"{path}: damaged xpoint checkpoint: its config has no {section!r} section"
+            )
 
 
 def _check_weights(state: Mapping[str, Any], path: Path) -> None:
@@ -413,6 +447,7 @@ def load_model(
     """
     import torch
 
+    from xpoint.errors import UsageError, one_line
     from xpoint.models import build_model
     from xpoint.runtime import resolve_device
 
@@ -422,7 +457,10 @@ def load_model(
         ckpt = load_checkpoint(path_or_ckpt)
     where = ckpt.get("path", "checkpoint")
     cfg = checkpoint_config(ckpt)
-    model = build_model(cfg.model)
+    try:
+        model = build_model(cfg.model)
+    except (UsageError, ValueError) as exc:  # e.g. an unknown backbone name
+        raise CheckpointError(f"{where}: its config is invalid: {one_line(str(exc))}") from None
     try:
         model.load_state_dict(ckpt["state_dict"], strict=True)
     except RuntimeError as exc:
