@@ -10,7 +10,9 @@ Symlinks: the final rename replaces a symlink at the destination by the new file
 never writes through the link. Replacing an existing folder (`overwrite=True`) removes only the
 old entry itself (a link is unlinked, never followed). Temporary names carry the writer's
 process id, so the next write to the same destination removes the temporaries of writers that
-died (SIGKILL, power loss) without touching those of a live one.
+died (SIGKILL, power loss) without touching those of a live one. `ensure_inside(root, path)`
+refuses a write below an output folder that would escape it (`..`, or a symlink planted in a
+sub-folder); `remove_entry` removes a link itself, never what it points to.
 
 Inputs: `require_regular_file` refuses FIFOs, devices and sockets before anything opens them
 (a FIFO blocks `open`, `/dev/zero` never ends).
@@ -125,6 +127,35 @@ def remove_entry(path: str | os.PathLike[str]) -> None:
         path.unlink(missing_ok=True)
     else:
         shutil.rmtree(path)
+
+
+def ensure_inside(root: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
+    """`path` (relative to `root`, or absolute under it) after checking that writing it stays
+    inside `root`: no `..` escape and no symlink at or above it below `root` (a planted link
+    would carry the write elsewhere). The final entry may be a symlink only if it is replaced
+    by an atomic rename (`atomic_path` / `atomic_dir` do that).
+
+    Raises:
+        UsageError: naming the path and the link or escape.
+    """
+    from xpoint.errors import UsageError
+
+    root = Path(os.path.abspath(root))
+    path = Path(path)
+    full = Path(os.path.abspath(path if path.is_absolute() else root / path))
+    try:
+        rel = full.relative_to(root)
+    except ValueError:
+        raise UsageError(f"{path}: is outside the output folder {root}; refused") from None
+    current = root
+    for part in rel.parts[:-1]:
+        current = current / part
+        if current.is_symlink():
+            raise UsageError(
+                f"{current}: is a symlink inside the output folder {root}; refusing to write "
+                f"through it"
+            )
+    return full
 
 
 def check_output_dir(out: str | os.PathLike[str], overwrite: bool) -> Path:

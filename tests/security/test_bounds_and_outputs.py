@@ -17,6 +17,7 @@ from xpoint.io import (
     atomic_path,
     check_output_dir,
     clean_stale_temps,
+    ensure_inside,
     holds_only,
     write_text,
 )
@@ -254,3 +255,18 @@ def test_a_training_killed_before_its_first_checkpoint_reruns_in_place(tmp_path)
     (run / "notes.txt").write_text("mine")
     with pytest.raises(UsageError, match="is not empty"):
         _check_out_dir(run, {"train": {"epochs": 1}}, resume=False)
+
+
+def test_ensure_inside_refuses_escapes_and_planted_links(tmp_path) -> None:
+    root = tmp_path / "report"
+    (root / "shapes").mkdir(parents=True)
+    (tmp_path / "elsewhere").mkdir()
+    (root / "planted").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    assert ensure_inside(root, "shapes/a.png") == root / "shapes" / "a.png"
+    assert ensure_inside(root, root / "index.html") == root / "index.html"
+    with pytest.raises(UsageError, match="is a symlink inside the output folder"):
+        ensure_inside(root, "planted/a.png")
+    with pytest.raises(UsageError, match="is outside the output folder"):
+        ensure_inside(root, "../x.png")
+    with pytest.raises(UsageError, match="is outside the output folder"):
+        ensure_inside(root, tmp_path / "elsewhere" / "x.png")
