@@ -267,6 +267,14 @@ def write_h5_attacks(root: Path) -> dict[str, Path]:
         with h5py.File(path, "a") as f:
             huge(f, big)
         out[name] = path
+    path = fresh("huge_chunks")
+    with h5py.File(path, "a") as f:
+        del f["labels"]
+        f.create_dataset(
+            "labels", (s, n, NUM_AFFORDANCES), chunks=(100_000, n, NUM_AFFORDANCES), dtype="f4",
+            compression="gzip", maxshape=(None, n, NUM_AFFORDANCES),
+        )  # fmt: skip
+    out["huge_chunks"] = path
     for name, key, index, value in (
         ("nan_labels", "labels", (1, 3, 2), np.nan),
         ("labels_out_of_range", "labels", (0, 0, 0), 2.5),

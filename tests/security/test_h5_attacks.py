@@ -22,6 +22,7 @@ CONTAINMENT = {
     "external_raw": "dataset 'coords' keeps its data in external raw files",
     "huge_declaration": "declares 1099511627776 shapes; refused",
     "unstored_shapes": "declares 10000000 shapes but the file",
+    "huge_chunks": "dataset 'labels' has chunks of 219 MiB; refused",
 }
 VALUES = {
     "nan_labels": (1, "dataset 'labels' holds non-finite values"),

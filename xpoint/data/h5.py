@@ -22,9 +22,11 @@ through (`ShapeDataset`, `read_split`, `load_shape("x.h5#i")`, `dataset_info`, t
 refuses before reading any data: a dataset reached through an external link or through a soft
 link that does not end at a dataset of the file's root, virtual datasets (VDS) and datasets with
 external raw storage (each would pull bytes from other files, e.g. `/etc/passwd`), more than
-`MAX_POINTS` points a shape or `MAX_SHAPES` shapes, and declared shapes that the file does not
-store (a 7 KB file declaring 2^40 shapes). Readers then refuse non-finite coordinates and labels
-outside [0, 1] (`check_values`), naming the file, the shape and the dataset.
+`MAX_POINTS` points a shape or `MAX_SHAPES` shapes, chunks over `MAX_CHUNK_BYTES`, and declared
+shapes that the file does not store (a 7 KB file declaring 2^40 shapes), so what a reader
+decompresses stays within the compression ratio of the file (at most about 1000x for gzip).
+Readers then refuse non-finite coordinates and labels outside [0, 1] (`check_values`), naming
+the file, the shape and the dataset.
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ MAX_POINTS = 1_000_000
 
 MAX_SHAPES = 100_000_000
 """Most shapes an xpoint file may declare."""
+
+MAX_CHUNK_BYTES = 64 << 20
+"""Largest chunk of a dataset (the writer stores one shape a chunk: 147 KB of labels at N=2048)."""
 
 MAX_ABS_COORD = 1e9
 """Largest coordinate magnitude read (squares stay finite in float32)."""
@@ -389,6 +394,13 @@ def _check_declared_sizes(f: Any, path: Path, file_size: int) -> None:
     if n == 0 and s > 0:
         raise DataError(f"{path}: declares {s} shapes of 0 points")
     for name in ("coords", "labels", "shape_id", "category", "part_id"):
+        if name in f and f[name].chunks is not None:
+            chunk = int(np.prod(f[name].chunks)) * f[name].dtype.itemsize
+            if chunk > MAX_CHUNK_BYTES:  # every row read would decompress all of it
+                raise DataError(
+                    f"{path}: dataset {name!r} has chunks of {chunk >> 20} MiB; refused "
+                    f"(at most {MAX_CHUNK_BYTES >> 20} MiB)"
+                )
         if name in f:
             stored = _stored_rows(f[name])
             if stored < s:
