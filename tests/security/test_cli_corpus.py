@@ -76,6 +76,7 @@ H5 = [
     "external_raw",
     "huge_declaration",
     "unstored_shapes",
+    "huge_chunks",
     "nan_labels",
     "labels_out_of_range",
 ]
