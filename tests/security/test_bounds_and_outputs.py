@@ -115,6 +115,24 @@ def test_ply_declarations_beyond_the_file_and_rply_errors_are_one_line(tmp_path,
     assert capfd.readouterr().err == ""
 
 
+def test_npy_and_npz_declaring_more_than_they_hold_are_refused(tmp_path) -> None:
+    import io
+    import zipfile
+
+    from xpoint.data.shapes import load_shape
+
+    header = {"descr": "<f8", "fortran_order": False, "shape": (10**11, 3)}
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, header)
+    buf.write(b"\0" * 24)
+    (tmp_path / "big.npy").write_bytes(buf.getvalue())
+    with zipfile.ZipFile(tmp_path / "big.npz", "w") as z:
+        z.writestr("points.npy", buf.getvalue())
+    for name, what in (("big.npy", "the array"), ("big.npz", "array 'points'")):
+        with pytest.raises(DataError, match=f"{name}: {what} declares shape \\(100000000000, 3\\)"):
+            load_shape(tmp_path / name)
+
+
 # --- checkpoints --------------------------------------------------------------------------------
 
 

@@ -213,6 +213,9 @@ def _np_load(path: Path) -> Any:
         )
     else:
         raise DataError(f"{path}: not a valid {path.suffix} file (no NumPy or zip magic bytes)")
+    if kind == ".npy array":
+        with open(path, "rb") as f:
+            _check_npy_header(f, path.stat().st_size, path, "the array")
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
@@ -223,6 +226,30 @@ def _np_load(path: Path) -> Any:
         raise DataError(f"{path}: not a valid {kind} ({exc})") from None
     except (OSError, EOFError) as exc:
         raise DataError(f"{path}: not a valid {kind} ({exc})") from None
+
+
+def _check_npy_header(fp: Any, available: int, path: Path, what: str) -> None:
+    """Refuse a `.npy` header whose shape needs more bytes than the file (or zip member) holds,
+    before NumPy allocates the array."""
+    from numpy.lib import format as npformat
+
+    try:
+        version = npformat.read_magic(fp)
+        read = (
+            npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
+        )
+        shape, _fortran, dtype = read(fp)
+    except (ValueError, OSError, EOFError, SyntaxError):
+        return  # a malformed header: np.load reports it
+    count = 1
+    for d in shape:
+        count *= int(d)
+    need = count * dtype.itemsize
+    if need > available:
+        raise DataError(
+            f"{path}: {what} declares shape {tuple(shape)} {dtype} ({need} bytes) but the file "
+            f"holds {available}; refused"
+        )
 
 
 def _load_npy(path: Path) -> LoadedShape:
@@ -255,6 +282,9 @@ def _load_npz(path: Path) -> LoadedShape:
                     f"{path}: array {k!r} expands to {member.file_size >> 20} MiB; refused "
                     f"(at most {MAX_ARRAY_BYTES >> 20} MiB)"
                 )
+            if member is not None:
+                with archive.zip.open(member) as fp:
+                    _check_npy_header(fp, member.file_size, path, f"array {k!r}")
         try:
             arrays = {k: archive[k] for k in (key, "labels", "part_id") if k in keys}
         except ValueError:
