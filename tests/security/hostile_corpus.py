@@ -343,3 +343,30 @@ def write_malformed_ascii_ply(path: Path) -> Path:
     """An ASCII PLY whose rows are short or not numbers (RPly printed several lines to stderr)."""
     path.write_text(_PLY_HEADER.format(fmt="ascii", n=20) + "1 2 3\n4 5\nabc\n" + "0 0 0\n" * 17)
     return path
+
+
+def write_gltf_attacks(root: Path) -> dict[str, Path]:
+    """glTF files whose buffer is another file: absolute, `../`, a symlink beside it. trimesh
+    read the other file's bytes as vertex positions."""
+    import json
+
+    root.mkdir(parents=True, exist_ok=True)
+    secret = root.parent / "gltf_secret.bin"
+    secret.write_bytes((SECRET * 4).encode()[:36])
+    (root / "link.bin").symlink_to(secret)
+    out = {}
+    for name, uri in (("abs", str(secret)), ("rel", "../gltf_secret.bin"), ("link", "link.bin")):
+        doc = {
+            "asset": {"version": "2.0"},
+            "buffers": [{"uri": uri, "byteLength": 36}],
+            "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 36}],
+            "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "mode": 0}]}],
+            "nodes": [{"mesh": 0}],
+            "scenes": [{"nodes": [0]}],
+            "scene": 0,
+        }
+        path = root / f"gltf_{name}.gltf"
+        path.write_text(json.dumps(doc))
+        out[name] = path
+    return out

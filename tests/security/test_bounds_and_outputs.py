@@ -133,6 +133,44 @@ def test_npy_and_npz_declaring_more_than_they_hold_are_refused(tmp_path) -> None
             load_shape(tmp_path / name)
 
 
+@pytest.mark.parametrize("name", ["abs", "rel", "link"])
+def test_gltf_buffers_from_other_files_are_refused(tmp_path, name) -> None:
+    from xpoint.data.shapes import load_shape
+
+    path = hc.write_gltf_attacks(tmp_path / "gl")[name]
+    with pytest.raises(DataError, match=f"gltf_{name}.gltf: buffer 0 refers to .*; refused"):
+        load_shape(path)
+
+
+def test_a_gltf_with_its_own_bin_beside_it_still_loads(tmp_path) -> None:
+    import json
+
+    from xpoint.data.shapes import load_shape
+
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=np.float32)
+    (tmp_path / "m.bin").write_bytes(tri.tobytes() + np.array([0, 1, 2], np.uint16).tobytes())
+    doc = {
+        "asset": {"version": "2.0"},
+        "buffers": [{"uri": "m.bin", "byteLength": 42}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": 36},
+            {"buffer": 0, "byteOffset": 36, "byteLength": 6},
+        ],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+             "min": [0, 0, 0], "max": [1, 1, 0]},
+            {"bufferView": 1, "componentType": 5123, "count": 3, "type": "SCALAR"},
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+        "nodes": [{"mesh": 0}],
+        "scenes": [{"nodes": [0]}],
+        "scene": 0,
+    }  # fmt: skip
+    (tmp_path / "m.gltf").write_text(json.dumps(doc))
+    shape = load_shape(tmp_path / "m.gltf", mesh_samples=50)
+    assert shape.is_mesh and shape.num_points == 50
+
+
 # --- checkpoints --------------------------------------------------------------------------------
 
 

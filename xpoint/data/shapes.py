@@ -433,8 +433,59 @@ def _load_open3d_cloud(path: Path) -> LoadedShape:
     return LoadedShape(points.reshape(-1, 3), path, path.suffix[1:].lower())
 
 
+def _gltf_json(path: Path) -> Any:
+    """The JSON part of a `.gltf` file or of a `.glb` container (None when unreadable)."""
+    import json
+    import struct
+
+    with open(path, "rb") as f:
+        if path.suffix.lower() == ".glb":
+            head = f.read(20)
+            if len(head) < 20 or head[:4] != b"glTF" or head[16:20] != b"JSON":
+                return None
+            (length,) = struct.unpack("<I", head[12:16])
+            raw = f.read(min(length, MAX_TEXT_BYTES))
+        else:
+            raw = f.read(MAX_TEXT_BYTES)
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        return None
+
+
+def _check_gltf_references(path: Path) -> None:
+    """Refuse a glTF whose buffers or images are read from other files than plain regular files
+    beside it (an absolute or `../` URI, or a symlink, would pull another file's bytes into the
+    points, as HDF5 external links would)."""
+    doc = _gltf_json(path)
+    if not isinstance(doc, dict):
+        return  # trimesh reports it
+    for kind in ("buffers", "images"):
+        for i, entry in enumerate(doc.get(kind) or []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if not isinstance(uri, str) or uri.startswith("data:"):
+                continue
+            name = uri.split("?")[0]
+            companion = path.parent / name
+            if (
+                "/" in name
+                or "\\" in name
+                or ":" in name
+                or name.startswith(".")
+                or companion.is_symlink()
+                or not companion.is_file()
+            ):
+                raise DataError(
+                    f"{path}: {kind[:-1]} {i} refers to {uri[:80]!r}; refused: only data: URIs "
+                    f"and plain files beside the glTF are read"
+                )
+
+
 def _load_mesh(path: Path, mesh_samples: int, seed: int) -> LoadedShape:
     import trimesh
+
+    if path.suffix.lower() in (".gltf", ".glb"):
+        _check_gltf_references(path)
 
     try:
         loaded = trimesh.load(str(path), process=False)
