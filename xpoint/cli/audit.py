@@ -189,15 +189,13 @@ def run(args: argparse.Namespace) -> int:
     from xpoint.data.h5 import ShapeDataset
     from xpoint.errors import DataError
     from xpoint.explain.audit import AuditThresholds, audit_model
-    from xpoint.io import atomic_dir
+    from xpoint.io import atomic_dir, check_output_dir
     from xpoint.reports.audit_page import write_audit_files
     from xpoint.runtime import file_sha256, resolve_device
 
     _check_args(args)
     model_path = Path(args.model)
     out_dir = Path(args.out) if args.out else default_out_dir(model_path)
-    from xpoint.io import check_output_dir
-
     check_output_dir(out_dir, args.overwrite)  # before any work: `--out .`, an existing entry
     data = _data_file(args.data)
     if not data.is_file():
