@@ -33,7 +33,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from xpoint.errors import CheckpointError
+from xpoint.errors import CheckpointError, UsageError
 
 FORMAT = "xpoint.checkpoint"
 FORMAT_VERSION = 1
@@ -418,11 +418,35 @@ def _check_ranges(cfg: Any, where: Any) -> None:
             )
 
 
+def _check_size_before_building(cfg: Any, state: Mapping[str, Any], where: Any) -> None:
+    """Refuse a config whose backbone needs other weights than the file holds, measured on
+    PyTorch's meta device (no memory), so a config describing a huge model never allocates it:
+    the model is bounded by what the file stores."""
+    import torch
+
+    from xpoint.models.xpointnet import create_backbone
+
+    try:
+        with torch.device("meta"):
+            backbone = create_backbone(cfg.model)
+    except (UsageError, ValueError):
+        raise
+    except Exception:  # a backbone that cannot be built on meta: MODEL_LIMITS still bound it
+        return
+    need = sum(int(t.numel()) for t in backbone.state_dict().values())
+    have = sum(int(t.numel()) for k, t in state.items() if str(k).startswith("backbone."))
+    if need != have:
+        raise CheckpointError(
+            f"{where}: weights do not fit the model its config describes (its backbone needs "
+            f"{need} values, the file holds {have})"
+        )
+
+
 def checkpoint_config(ckpt: Mapping[str, Any]) -> Any:
     """The checkpoint's `Config` (validated: unknown keys in a damaged file and values outside
     `MODEL_LIMITS` are an error)."""
     from xpoint.config import from_dict
-    from xpoint.errors import UsageError, one_line
+    from xpoint.errors import one_line
 
     where = ckpt.get("path", "checkpoint")
     try:
@@ -447,7 +471,7 @@ def load_model(
     """
     import torch
 
-    from xpoint.errors import UsageError, one_line
+    from xpoint.errors import one_line
     from xpoint.models import build_model
     from xpoint.runtime import resolve_device
 
@@ -458,6 +482,7 @@ def load_model(
     where = ckpt.get("path", "checkpoint")
     cfg = checkpoint_config(ckpt)
     try:
+        _check_size_before_building(cfg, ckpt["state_dict"], where)
         model = build_model(cfg.model)
     except (UsageError, ValueError) as exc:  # e.g. an unknown backbone name
         raise CheckpointError(f"{where}: its config is invalid: {one_line(str(exc))}") from None

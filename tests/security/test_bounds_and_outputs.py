@@ -218,6 +218,22 @@ def test_absurd_configs_are_refused_before_a_model_is_built(
         load_model(path)
 
 
+def test_a_big_model_in_range_is_refused_before_it_is_built(
+    tiny_ckpt, tmp_path, monkeypatch
+) -> None:
+    """Within MODEL_LIMITS, but more weights than the file holds: measured on the meta device."""
+    import xpoint.models
+    from xpoint.checkpoint import load_model
+
+    def bigger(ckpt) -> None:
+        ckpt["config"]["model"].update(backbone="pointnet2_msg", width=8.0, feature_dim=2048)
+
+    path = _tampered(tiny_ckpt, tmp_path / "big.pt", bigger)
+    monkeypatch.setattr(xpoint.models, "build_model", lambda *a: pytest.fail("model was built"))
+    with pytest.raises(CheckpointError, match=r"big.pt: weights do not fit .* needs 109920920"):
+        load_model(path)
+
+
 def test_a_checkpoint_fifo_is_refused(tmp_path) -> None:
     from xpoint.checkpoint import load_checkpoint
 
