@@ -238,6 +238,7 @@ def _safe_torch_load(path: Path) -> Any:
         raise CheckpointError(
             f"{path}: refuses to load: not a torch file (neither a zip archive nor a pickle)"
         )
+    _scan_structure(path)
     try:
         with warnings.catch_warnings():  # e.g. "unexpected pickle protocol": we refuse anyway
             warnings.simplefilter("ignore")
@@ -263,6 +264,44 @@ def _safe_torch_load(path: Path) -> Any:
             f"{path}: refuses to load: not a readable torch file "
             f"({type(exc).__name__}: {_first_line(str(exc)).split('. ')[0]})"
         ) from None
+
+
+_MAX_CHECKPOINT_PICKLE = 1 << 30
+
+
+def _scan_structure(path: Path) -> None:
+    """Scan the pickles of a torch file for structure bombs before `torch.load` sees them.
+
+    `weights_only` loading refuses code, but not a 200,000-deep tuple used as a dict key, which
+    crashes CPython's recursive hash (a segfault), nor shared references that expand to
+    gigabytes. `xpoint.data.safe_pickle.scan_pickle(strict=False)` bounds depth and size; the
+    globals are left to torch's allow-list. Unreadable streams are left to torch to report.
+    """
+    import zipfile
+
+    from xpoint.data.safe_pickle import PickleRefused, scan_pickle
+
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                for info in archive.infolist():
+                    if not info.filename.endswith(".pkl"):
+                        continue
+                    if info.file_size > _MAX_CHECKPOINT_PICKLE:
+                        raise PickleRefused(f"{info.filename} expands to {info.file_size} bytes")
+                    with archive.open(info) as f:
+                        scan_pickle(f, info.file_size, strict=False)
+        else:  # the legacy format: magic number, protocol, sys info, the object, storage keys
+            with open(path, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                for _ in range(5):
+                    scan_pickle(f, size, strict=False)
+    except PickleRefused as exc:
+        if str(exc).startswith("not a readable pickle"):
+            return
+        raise CheckpointError(f"{path}: refuses to load: refused as unsafe: {exc}") from None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        return
 
 
 def _looks_like_torch_file(path: Path) -> bool:

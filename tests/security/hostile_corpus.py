@@ -370,3 +370,15 @@ def write_gltf_attacks(root: Path) -> dict[str, Path]:
         path.write_text(json.dumps(doc))
         out[name] = path
     return out
+
+
+def write_deep_checkpoint(path: Path, like: Path) -> Path:
+    """A torch zip checkpoint whose `data.pkl` is a dict keyed by a 200,000-deep tuple:
+    `torch.load(weights_only=True)` segfaulted on it (CPython hashes the key recursively)."""
+    import zipfile
+
+    payload = _Pickle().raw(b"}" + b")" + b"\x85" * 200_000 + b"Ns").bytes()
+    with zipfile.ZipFile(like) as src, zipfile.ZipFile(path, "w") as out:
+        for name in src.namelist():
+            out.writestr(name, payload if name.endswith("data.pkl") else src.read(name))
+    return path

@@ -234,6 +234,23 @@ def test_a_big_model_in_range_is_refused_before_it_is_built(
         load_model(path)
 
 
+def test_deep_tuple_checkpoints_are_refused_and_honest_ones_load(tiny_ckpt, tmp_path) -> None:
+    import torch
+
+    from xpoint.checkpoint import load_checkpoint
+
+    with pytest.raises(CheckpointError, match="deep.pt: refuses to load: .*nesting deeper"):
+        load_checkpoint(hc.write_deep_checkpoint(tmp_path / "deep.pt", tiny_ckpt))
+    legacy = tmp_path / "legacy.pt"
+    torch.save(
+        torch.load(tiny_ckpt, weights_only=True), legacy, _use_new_zipfile_serialization=False
+    )
+    assert (
+        load_checkpoint(legacy)["state_dict"].keys()
+        == load_checkpoint(tiny_ckpt)["state_dict"].keys()
+    )
+
+
 def test_a_checkpoint_fifo_is_refused(tmp_path) -> None:
     from xpoint.checkpoint import load_checkpoint
 

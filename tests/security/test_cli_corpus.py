@@ -42,6 +42,7 @@ def sandbox(tmp_path_factory) -> Path:
     ckpt = torch.load(model, weights_only=True)
     ckpt["config"]["model"]["feature_dim"] = "x" * 100_000
     torch.save(ckpt, root / "huge_string_config.pt")
+    hc.write_deep_checkpoint(root / "deep_tuple.pt", model)
     hc.write_yaml_bomb(root / "bomb.yaml")
     hc.write_yaml_deep(root / "deep.yaml")
     hc.write_yaml_huge_value(root / "huge_value.yaml")
@@ -111,6 +112,9 @@ CASES: list[tuple[str, list[str], int, str]] = (
          "nan_weights.pt"),
         ("explain-absurd-config", ["explain", "absurd_config.pt", "ok.h5#0", "--out", "ex"], 1,
          "absurd_config.pt"),
+        ("info-deep-tuple-checkpoint", ["info", "deep_tuple.pt"], 1, "deep_tuple.pt"),
+        ("explain-deep-tuple-checkpoint", ["explain", "deep_tuple.pt", "ok.h5#0", "--out", "ex"],
+         1, "deep_tuple.pt"),
         ("info-huge-string-config", ["info", "huge_string_config.pt"], 1,
          "huge_string_config.pt"),
         ("explain-out-dot", ["explain", "tiny.pt", "ok.h5#0", "--out", ".", "--overwrite"], 2,

@@ -95,8 +95,8 @@ _MARK = object()
 class _Scanner:
     """Simulates the unpickler's stack over `pickletools.genops` (see `scan_pickle`)."""
 
-    def __init__(self, limit: int) -> None:
-        self.limit = limit
+    def __init__(self, limit: int, strict: bool = True) -> None:
+        self.limit, self.strict = limit, strict
         self.stack: list[Any] = []
         self.memo: dict[int, _Node] = {}
 
@@ -142,7 +142,10 @@ class _Scanner:
 
     def step(self, name: str, arg: Any) -> None:
         if name in _REFUSED_OPCODES:
-            raise PickleRefused(f"opcode {name} is not allowed in a dataset pickle")
+            if self.strict:
+                raise PickleRefused(f"opcode {name} is not allowed in a dataset pickle")
+            _STRUCTURE_ONLY[name](self, arg)
+            return
         handler = _HANDLERS.get(name)
         if handler is not None:
             handler(self, arg)
@@ -186,7 +189,7 @@ def _op_extend_from_mark(s: _Scanner, arg: Any) -> None:
 def _op_build(s: _Scanner, arg: Any) -> None:
     state, target = s.pop(), s.pop()
     made_by = target.made_by or ""
-    if not made_by.endswith((".dtype", "._reconstruct")):
+    if s.strict and not made_by.endswith((".dtype", "._reconstruct")):
         raise PickleRefused("BUILD on something other than a numpy array or dtype")
     target.made_by = "built"  # a second BUILD on the same value is refused
     s.extend(target, [state])
@@ -194,7 +197,7 @@ def _op_build(s: _Scanner, arg: Any) -> None:
 
 def _op_reduce(s: _Scanner, arg: Any) -> None:
     args, func = s.pop(), s.pop()
-    if func.is_global is None:
+    if func.is_global is None and s.strict:
         raise PickleRefused("REDUCE calls something that is not an allowed global")
     node = s.combine([args])
     node.depth, node.made_by = args.depth, func.is_global
@@ -203,7 +206,7 @@ def _op_reduce(s: _Scanner, arg: Any) -> None:
 
 def _op_global(s: _Scanner, arg: Any) -> None:
     module, _, name = str(arg).partition(" ")
-    s.push(_Node(0, 16, is_global=_check_global(module, name)))
+    s.push(_Node(0, 16, is_global=_check_global(module, name) if s.strict else str(arg)))
 
 
 def _op_stack_global(s: _Scanner, arg: Any) -> None:
@@ -212,7 +215,8 @@ def _op_stack_global(s: _Scanner, arg: Any) -> None:
         raise PickleRefused("not a readable pickle (malformed STACK_GLOBAL)")
     if name.text is None or module.text is None:
         raise PickleRefused("STACK_GLOBAL names must be constant strings")
-    s.push(_Node(0, 16, is_global=_check_global(module.text, name.text)))
+    found = _check_global(module.text, name.text) if s.strict else f"{module.text}.{name.text}"
+    s.push(_Node(0, 16, is_global=found))
 
 
 def _op_put(s: _Scanner, arg: Any) -> None:
@@ -254,6 +258,27 @@ def _op_unicode(s: _Scanner, arg: Any) -> None:
     s.push(node)
 
 
+def _op_pop_push(n: int):
+    def handler(s: _Scanner, arg: Any) -> None:
+        s.push(s.combine([s.pop() for _ in range(n)][::-1]))
+
+    return handler
+
+
+_STRUCTURE_ONLY = {  # the refused opcodes' stack effects, for `scan_pickle(strict=False)`
+    "PERSID": lambda s, arg: s.push(_Node(0, 16)),
+    "BINPERSID": _op_pop_push(1),
+    "EXT1": lambda s, arg: s.push(_Node(0, 16)),
+    "EXT2": lambda s, arg: s.push(_Node(0, 16)),
+    "EXT4": lambda s, arg: s.push(_Node(0, 16)),
+    "INST": _op_from_mark,
+    "OBJ": _op_from_mark,
+    "NEWOBJ": _op_pop_push(2),
+    "NEWOBJ_EX": _op_pop_push(3),
+    "NEXT_BUFFER": lambda s, arg: s.push(_Node(0, 16)),
+    "READONLY_BUFFER": _op_nothing,
+}
+
 _EMPTY_CONTAINERS = frozenset({"EMPTY_LIST", "EMPTY_DICT", "EMPTY_TUPLE", "EMPTY_SET"})
 
 _HANDLERS = {
@@ -294,13 +319,20 @@ _HANDLERS = {
 }
 
 
-def scan_pickle(stream: io.BufferedIOBase, file_size: int) -> None:
-    """Walk the opcodes of `stream` and refuse what a dataset pickle never needs.
+def scan_pickle(stream: io.BufferedIOBase, file_size: int, strict: bool = True) -> None:
+    """Walk the opcodes of one pickle in `stream` (up to its STOP) and refuse what a dataset
+    pickle never needs.
+
+    Args:
+        file_size: sets the memory bound (`memory_limit`).
+        strict: the dataset rules (allow-listed globals and opcodes only). False checks only the
+            structure (depth, self-references, expanded size) and leaves the globals to another
+            unpickler's allow-list, e.g. torch's `weights_only` loader for checkpoints.
 
     Raises:
         PickleRefused: the reason (see the module docstring).
     """
-    scanner = _Scanner(memory_limit(file_size))
+    scanner = _Scanner(memory_limit(file_size), strict)
     try:
         for opcode, arg, _pos in pickletools.genops(stream):
             scanner.step(opcode.name, arg)
