@@ -59,6 +59,7 @@ MAX_ABS_COORD = 1e9
 """Largest coordinate magnitude read (squares stay finite in float32)."""
 
 _LABEL_TOLERANCE = 1e-5
+_MAX_PROVENANCE = 1 << 20
 _DATASETS = ("coords", "labels", "shape_id", "category", "part_id")
 
 Compression = Literal["lzf", "gzip", "none"]
@@ -513,10 +514,13 @@ def read_provenance(f: Any) -> dict[str, Any]:
     raw = f.attrs.get("provenance")
     if raw is None:
         return {}
+    text = _attr_str(raw)
+    if len(text) > _MAX_PROVENANCE:
+        return {"raw": f"<{len(text)} characters, not shown>"}
     try:
-        value = json.loads(_attr_str(raw))
-    except json.JSONDecodeError:
-        return {"raw": _attr_str(raw)}
+        value = json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
+        return {"raw": text}
     return value if isinstance(value, dict) else {"raw": value}
 
 
