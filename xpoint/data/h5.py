@@ -476,7 +476,10 @@ def _validate(f: Any, path: Path) -> None:
         )
     if version < 1:
         raise DataError(f"{path}: invalid format_version {version}")
-    names = [_attr_str(a) for a in f.attrs.get("affordances", [])]
+    try:
+        names = [_attr_str(a) for a in np.atleast_1d(f.attrs.get("affordances", []))]
+    except (TypeError, ValueError, OSError):
+        raise DataError(f"{path}: unreadable affordances attribute") from None
     try:
         canon = tuple(canonical_name(a) for a in names)
     except KeyError as exc:
@@ -504,6 +507,11 @@ def _validate(f: Any, path: Path) -> None:
     for name in ("coords", "labels"):
         if f[name].dtype.kind != "f":
             raise DataError(f"{path}: {name} must be floating point, got {f[name].dtype}")
+    import h5py
+
+    for name in ("shape_id", "category"):
+        if h5py.check_string_dtype(f[name].dtype) is None:
+            raise DataError(f"{path}: {name} must hold strings, got {f[name].dtype}")
     if "part_id" in f and f["part_id"].dtype.kind not in "iu":
         raise DataError(f"{path}: part_id must be integers, got {f['part_id'].dtype}")
     del labels
