@@ -1,7 +1,7 @@
 """Datasets and shapes: HDF5 store, official pickles, shape files, preprocessing, transforms.
 
 - `h5`: the xpoint HDF5 format (`DatasetWriter`, `write_dataset`, `read_split`, `ShapeDataset`).
-- `pickles`: the official 3D-AffordanceNet pickles, read with a restricted unpickler.
+- `pickles`: the official 3D-AffordanceNet pickles, read safely (`safe_pickle`).
 - `convert`: official pickle -> HDF5.  `info`: `dataset_info(path)`.
 - `shapes`: `load_shape(path)` for point-cloud, mesh and `.h5` files.
 - `preprocess`: `preprocess(points, num_points)` with the map back to the original points.

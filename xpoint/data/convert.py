@@ -3,7 +3,7 @@
     convert("full_shape_val_data.pkl", "val.h5")
     convert("rotate_val_data.pkl", "val_so3.h5", rotation="so3")  # uses full_shape_val_data.pkl
 
-The pickle is read with the restricted unpickler (`xpoint.data.pickles`); records are validated
+The pickle is read with the safe reader (`xpoint.data.safe_pickle`); records are validated
 one by one and streamed into a `DatasetWriter` in batches, so a malformed record stops the
 conversion and no destination file is left behind.
 """

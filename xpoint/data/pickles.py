@@ -1,4 +1,4 @@
-"""The official 3D-AffordanceNet pickles: a restricted unpickler, a validating reader, a writer.
+"""The official 3D-AffordanceNet pickles: a safe reader (`safe_pickle`), validation, writers.
 
 **Pickles are untrusted input.** `load_pickle` (`xpoint.data.safe_pickle`) first scans the
 opcode stream and refuses anything a dataset pickle does not need (other globals such as
