@@ -31,6 +31,7 @@ import contextlib
 import os
 import re
 import sys
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -401,17 +402,21 @@ def _captured_stderr() -> Iterator[list[str]]:
     import tempfile
 
     lines: list[str] = []
-    sys.stderr.flush()
-    saved = os.dup(2)
-    with tempfile.TemporaryFile() as sink:
-        os.dup2(sink.fileno(), 2)
-        try:
-            yield lines
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            sink.seek(0)
-            lines.extend(sink.read(1 << 16).decode("utf-8", "replace").splitlines())
+    with _STDERR_LOCK:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        with tempfile.TemporaryFile() as sink:
+            os.dup2(sink.fileno(), 2)
+            try:
+                yield lines
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                sink.seek(0)
+                lines.extend(sink.read(1 << 16).decode("utf-8", "replace").splitlines())
+
+
+_STDERR_LOCK = threading.Lock()
 
 
 def _load_open3d_cloud(path: Path) -> LoadedShape:
@@ -424,7 +429,10 @@ def _load_open3d_cloud(path: Path) -> LoadedShape:
             cloud = o3d.io.read_point_cloud(str(path), format="auto")
     finally:
         o3d.utility.set_verbosity_level(level)
-    errors = [line.strip() for line in messages if line.strip()]
+    errors = [line.strip() for line in messages if line.strip().startswith(("RPly", "[Open3D"))]
+    others = [line for line in messages if line.strip() and line.strip() not in errors]
+    if others:  # not ours (another thread wrote meanwhile): pass it on
+        print("\n".join(others), file=sys.stderr)
     if errors:
         raise DataError(f"{path}: not a valid {path.suffix} file ({errors[0][:160]})")
     points = np.asarray(cloud.points, dtype=np.float64)
