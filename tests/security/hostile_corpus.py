@@ -154,6 +154,9 @@ def pickle_payloads() -> dict[str, bytes]:
         _Pickle().glob("_codecs", "encode").text("x").text("zlib").raw(b"\x86R").bytes()
     )
     p["build_on_list"] = _Pickle().raw(b"]}b").bytes()
+    # the scanner's own memory: a flood of stack values, a flood of memo entries
+    p["stack_flood"] = _Pickle().raw(b"N" * 1_100_000 + b"0" * 1_099_999).bytes()
+    p["memo_flood"] = _Pickle().raw(b"N\x940" * 1_100_000 + b"N").bytes()
     p["truncated"] = _Pickle().raw(b"]q\x00(X\xff\x00\x00\x00ab").bytes()[:-1]
     return p
 

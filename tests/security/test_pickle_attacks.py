@@ -69,6 +69,8 @@ def test_the_reasons_are_specific(refusals) -> None:
     assert "MiB in memory" in refusals["shared_reference_bomb"]
     assert "needs 8796093022208 bytes" in refusals["reconstruct_huge_shape"]
     assert "self-reference" in refusals["self_reference"]
+    assert "values on the stack at once" in refusals["stack_flood"]
+    assert "memoised values" in refusals["memo_flood"]
 
 
 @pytest.mark.parametrize("name", ["dtype_build_scalar", "deep_tuple_key"])

@@ -42,6 +42,9 @@ MAX_DEPTH = 48
 MEMORY_FLOOR = 256 << 20
 """Bytes any pickle may expand to, whatever its size (see `memory_limit`)."""
 
+MAX_STACK = 1_000_000
+"""Most values on the unpickler's stack at once (honest pickles batch 1000 items a container)."""
+
 _ALLOWED_KINDS = "biufcSU"
 """NumPy dtype kinds that may be rebuilt: bool, integers, floats, complex, bytes, unicode."""
 
@@ -95,8 +98,8 @@ _MARK = object()
 class _Scanner:
     """Simulates the unpickler's stack over `pickletools.genops` (see `scan_pickle`)."""
 
-    def __init__(self, limit: int, strict: bool = True) -> None:
-        self.limit, self.strict = limit, strict
+    def __init__(self, limit: int, strict: bool = True, max_memo: int = 1_000_000) -> None:
+        self.limit, self.strict, self.max_memo = limit, strict, max_memo
         self.stack: list[Any] = []
         self.memo: dict[int, _Node] = {}
 
@@ -123,6 +126,8 @@ class _Scanner:
                 f"it would expand to more than {self.limit >> 20} MiB in memory "
                 f"(the bound for a file of this size)"
             )
+        if len(self.stack) >= MAX_STACK:
+            raise PickleRefused(f"more than {MAX_STACK} values on the stack at once")
         self.stack.append(node)
 
     def combine(self, children: list[_Node], base: int = 56) -> _Node:
@@ -223,13 +228,15 @@ def _op_put(s: _Scanner, arg: Any) -> None:
     if not s.stack or s.stack[-1] is _MARK:
         raise PickleRefused("not a readable pickle (malformed opcode stream: PUT of nothing)")
     s.memo[int(arg) if arg is not None else len(s.memo)] = s.stack[-1]
+    if len(s.memo) > s.max_memo:
+        raise PickleRefused(f"more than {s.max_memo} memoised values for a file of this size")
 
 
 def _op_get(s: _Scanner, arg: Any) -> None:
     node = s.memo.get(int(arg))
     if node is None:
         raise PickleRefused(f"not a readable pickle (malformed opcode stream: memo {arg} is unset)")
-    s.stack.append(node)
+    s.push(node)
 
 
 def _op_pop(s: _Scanner, arg: Any) -> None:
@@ -245,7 +252,8 @@ def _op_pop_mark(s: _Scanner, arg: Any) -> None:
 
 def _op_dup(s: _Scanner, arg: Any) -> None:
     node = s.pop()
-    s.stack += [node, node]
+    s.push(node)
+    s.push(node)
 
 
 def _op_nothing(s: _Scanner, arg: Any) -> None:
@@ -332,7 +340,7 @@ def scan_pickle(stream: io.BufferedIOBase, file_size: int, strict: bool = True) 
     Raises:
         PickleRefused: the reason (see the module docstring).
     """
-    scanner = _Scanner(memory_limit(file_size), strict)
+    scanner = _Scanner(memory_limit(file_size), strict, max_memo=1_000_000 + file_size // 256)
     try:
         for opcode, arg, _pos in pickletools.genops(stream):
             scanner.step(opcode.name, arg)
