@@ -158,12 +158,17 @@ def ensure_inside(root: str | os.PathLike[str], path: str | os.PathLike[str]) ->
     return full
 
 
-def check_output_dir(out: str | os.PathLike[str], overwrite: bool) -> Path:
+def check_output_dir(
+    out: str | os.PathLike[str],
+    overwrite: bool,
+    inputs: tuple[str | os.PathLike[str], ...] = (),
+) -> Path:
     """Refuse an output folder before any work starts; return it.
 
     Refused: the current folder or one of its parents (`--out .`, `--out ..`: replacing it
-    would delete the caller's files), the root, an existing non-folder (a symlink to a folder is
-    fine: it is replaced, never followed), and an existing entry without `overwrite`.
+    would delete the caller's files), the root, a folder holding one of `inputs` (replacing it
+    would delete the input), an existing non-folder (a symlink to a folder is fine: it is
+    replaced, never followed), and an existing entry without `overwrite`.
 
     Raises:
         UsageError: with the reason.
@@ -178,6 +183,13 @@ def check_output_dir(out: str | os.PathLike[str], overwrite: bool) -> Path:
             f"{out}: refusing to use the current folder or one of its parents as the output "
             f"folder; name a new folder"
         )
+    for item in inputs:
+        source = Path(os.path.abspath(os.fspath(item).split("#")[0]))
+        if source == absolute or absolute in source.parents:
+            raise UsageError(
+                f"{out}: holds the input {item}; replacing it would delete the input, so name "
+                f"another output folder"
+            )
     if os.path.lexists(out):
         if not overwrite:
             raise UsageError(f"{out}: exists; pass --overwrite to replace it")

@@ -325,6 +325,17 @@ def test_check_output_dir(tmp_path) -> None:
     assert check_output_dir(tmp_path / "new", overwrite=False) == tmp_path / "new"
 
 
+def test_an_output_folder_holding_an_input_is_refused(tmp_path) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "x.ply").write_text("x")
+    with pytest.raises(UsageError, match="holds the input .*x.ply; replacing it would delete"):
+        check_output_dir(data, overwrite=True, inputs=(data / "x.ply",))
+    with pytest.raises(UsageError, match="holds the input"):
+        check_output_dir(tmp_path, overwrite=True, inputs=(f"{data / 'v.h5'}#3",))
+    assert check_output_dir(tmp_path / "out", overwrite=True, inputs=(data / "x.ply",))
+
+
 def test_holds_only(tmp_path) -> None:
     (tmp_path / "config.yaml").write_text("x")
     (tmp_path / ".last.pt.123-x.tmp").write_text("x")

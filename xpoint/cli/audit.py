@@ -196,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     model_path = Path(args.model)
     out_dir = Path(args.out) if args.out else default_out_dir(model_path)
-    check_output_dir(out_dir, args.overwrite)  # before any work: `--out .`, an existing entry
+    check_output_dir(out_dir, args.overwrite, inputs=(args.model, args.data))  # before any work
     data = _data_file(args.data)
     if not data.is_file():
         raise DataError(f"{data}: no such data file")

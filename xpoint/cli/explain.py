@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     if write_files:  # refused before any work: `--out .`, an existing entry without --overwrite
         from xpoint.io import check_output_dir
 
-        check_output_dir(out, args.overwrite)
+        check_output_dir(out, args.overwrite, inputs=(args.shape, args.model))
 
     from xpoint.checkpoint import load_model
     from xpoint.data.shapes import load_shape, split_h5_index
