@@ -19,6 +19,10 @@ A checkpoint is what `torch.save` writes for a dict like
 It is always read with `torch.load(path, map_location="cpu", weights_only=True)`, so a file that
 would run code when unpickled is refused before anything in it runs. Older format versions are
 upgraded by the small functions in `_MIGRATIONS`; newer ones are refused with a message.
+
+Checkpoints are untrusted input: only regular files are read; a `state_dict` entry that is not a
+tensor or holds NaN / Inf is refused at load; the config is checked against `MODEL_LIMITS`
+before any model is built (an absurd width would otherwise allocate gigabytes first).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from xpoint.errors import CheckpointError
+from xpoint.errors import CheckpointError, UsageError
 
 FORMAT = "xpoint.checkpoint"
 FORMAT_VERSION = 1
@@ -38,6 +42,16 @@ RESUME_KEYS: tuple[str, ...] = ("optimizer", "scheduler", "epoch", "rng")
 """Entries that only `xpoint train --resume` needs; dropped by `load_checkpoint` by default."""
 
 REQUIRED_KEYS: tuple[str, ...] = ("format", "format_version", "config", "state_dict")
+
+MODEL_LIMITS: dict[str, tuple[float, float]] = {
+    "model.feature_dim": (1, 2048),
+    "model.width": (0.01, 8.0),
+    "model.knn": (1, 128),
+    "model.prototypes_per_class": (1, 64),
+    "model.sigma_min": (1e-6, 1.0),
+    "data.num_points": (1, 1_000_000),
+}
+"""Sane ranges for the config values that size a model, checked before it is built."""
 
 _MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {}
 """`_MIGRATIONS[v]` turns a version-`v` checkpoint dict into a version-`v + 1` one.
@@ -210,12 +224,21 @@ def _safe_torch_load(path: Path) -> Any:
 
     if path.is_dir():
         raise CheckpointError(f"{path}: refuses to load: is a folder, not a checkpoint file")
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"{path}: refuses to load: no such file")
+    from xpoint.errors import DataError
+    from xpoint.io import require_regular_file
+
+    try:
+        require_regular_file(path, "a checkpoint file")
+    except DataError as exc:
+        reason = str(exc).split(": ", 1)[-1]
+        raise CheckpointError(f"{path}: refuses to load: {reason}") from None
     if not _looks_like_torch_file(path):
         raise CheckpointError(
             f"{path}: refuses to load: not a torch file (neither a zip archive nor a pickle)"
         )
+    _scan_structure(path)
     try:
         with warnings.catch_warnings():  # e.g. "unexpected pickle protocol": we refuse anyway
             warnings.simplefilter("ignore")
@@ -241,6 +264,44 @@ def _safe_torch_load(path: Path) -> Any:
             f"{path}: refuses to load: not a readable torch file "
             f"({type(exc).__name__}: {_first_line(str(exc)).split('. ')[0]})"
         ) from None
+
+
+_MAX_CHECKPOINT_PICKLE = 1 << 30
+
+
+def _scan_structure(path: Path) -> None:
+    """Scan the pickles of a torch file for structure bombs before `torch.load` sees them.
+
+    `weights_only` loading refuses code, but not a 200,000-deep tuple used as a dict key, which
+    crashes CPython's recursive hash (a segfault), nor shared references that expand to
+    gigabytes. `xpoint.data.safe_pickle.scan_pickle(strict=False)` bounds depth and size; the
+    globals are left to torch's allow-list. Unreadable streams are left to torch to report.
+    """
+    import zipfile
+
+    from xpoint.data.safe_pickle import PickleRefused, scan_pickle
+
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                for info in archive.infolist():
+                    if not info.filename.endswith(".pkl"):
+                        continue
+                    if info.file_size > _MAX_CHECKPOINT_PICKLE:
+                        raise PickleRefused(f"{info.filename} expands to {info.file_size} bytes")
+                    with archive.open(info) as f:
+                        scan_pickle(f, info.file_size, strict=False)
+        else:  # the legacy format: magic number, protocol, sys info, the object, storage keys
+            with open(path, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                for _ in range(5):
+                    scan_pickle(f, size, strict=False)
+    except PickleRefused as exc:
+        if str(exc).startswith("not a readable pickle"):
+            return
+        raise CheckpointError(f"{path}: refuses to load: refused as unsafe: {exc}") from None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        return
 
 
 def _looks_like_torch_file(path: Path) -> bool:
@@ -324,26 +385,115 @@ def load_checkpoint(
         raise CheckpointError(
             f"{path}: damaged xpoint checkpoint: config and state_dict must be dicts"
         )
+    _check_structure(ckpt, path)
+    _check_weights(ckpt["state_dict"], path)
     if not allow_resume_state:
         for key in RESUME_KEYS:
             ckpt.pop(key, None)
-    ckpt.setdefault("metrics", {})
-    ckpt.setdefault("provenance", {})
+    for key in ("metrics", "provenance"):
+        if ckpt.get(key) is None:
+            ckpt[key] = {}
     ckpt["path"] = str(path)
     return ckpt
 
 
-def checkpoint_config(ckpt: Mapping[str, Any]) -> Any:
-    """The checkpoint's `Config` (validated; unknown keys in a damaged file are an error)."""
-    from xpoint.config import from_dict
-    from xpoint.errors import UsageError
+_OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
+    "versions": (dict,),
+    "created": (str,),
+    "metrics": (dict,),
+    "provenance": (dict,),
+    "projection": (dict,),
+    "extra": (dict,),
+    "class_names": (list, tuple),
+    "affordances": (list, tuple),
+}
+_CONFIG_SECTIONS = ("model", "data", "augment", "loss", "train")
+
+
+def _check_structure(ckpt: Mapping[str, Any], path: Path) -> None:
+    """Refuse entries of the wrong type, so no later reader trips over them."""
+    for key, types in _OPTIONAL_TYPES.items():
+        value = ckpt.get(key)
+        if value is not None and not isinstance(value, types):
+            raise CheckpointError(
+                f"{path}: damaged xpoint checkpoint: {key!r} must be a "
+                f"{' or '.join(t.__name__ for t in types)}, got {type(value).__name__}"
+            )
+    for key in ("class_names", "affordances"):
+        if ckpt.get(key) is not None and not all(isinstance(n, str) for n in ckpt[key]):
+            raise CheckpointError(f"{path}: damaged xpoint checkpoint: {key!r} must be names")
+    for section in _CONFIG_SECTIONS:
+        if not isinstance(ckpt["config"].get(section), dict):
+            raise CheckpointError(
+                f"{path}: damaged xpoint checkpoint: its config has no {section!r} section"
+            )
+
+
+def _check_weights(state: Mapping[str, Any], path: Path) -> None:
+    """Refuse a state dict whose entries are not tensors or hold NaN / Inf."""
+    import torch
+
+    for name, tensor in state.items():
+        if not isinstance(tensor, torch.Tensor):
+            raise CheckpointError(
+                f"{path}: damaged xpoint checkpoint: state_dict entry {str(name)[:80]!r} is a "
+                f"{type(tensor).__name__}, not a tensor"
+            )
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise CheckpointError(
+                f"{path}: refuses to load: weight {str(name)[:80]!r} holds NaN or Inf "
+                f"(a diverged or damaged model would explain nothing)"
+            )
+
+
+def _check_ranges(cfg: Any, where: Any) -> None:
+    """Refuse config values outside `MODEL_LIMITS` (before a model is built)."""
+    for key, (lo, hi) in MODEL_LIMITS.items():
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if not lo <= value <= hi:
+            raise CheckpointError(
+                f"{where}: its config is invalid: {key} = {value!r} is outside [{lo:g}, {hi:g}]"
+            )
+
+
+def _check_size_before_building(cfg: Any, state: Mapping[str, Any], where: Any) -> None:
+    """Refuse a config whose backbone needs other weights than the file holds, measured on
+    PyTorch's meta device (no memory), so a config describing a huge model never allocates it:
+    the model is bounded by what the file stores."""
+    import torch
+
+    from xpoint.models.xpointnet import create_backbone
 
     try:
-        return from_dict(ckpt["config"])
-    except UsageError as exc:
+        with torch.device("meta"):
+            backbone = create_backbone(cfg.model)
+    except (UsageError, ValueError):
+        raise
+    except Exception:  # a backbone that cannot be built on meta: MODEL_LIMITS still bound it
+        return
+    need = sum(int(t.numel()) for t in backbone.state_dict().values())
+    have = sum(int(t.numel()) for k, t in state.items() if str(k).startswith("backbone."))
+    if need != have:
         raise CheckpointError(
-            f"{ckpt.get('path', 'checkpoint')}: its config is invalid: {exc}"
-        ) from None
+            f"{where}: weights do not fit the model its config describes (its backbone needs "
+            f"{need} values, the file holds {have})"
+        )
+
+
+def checkpoint_config(ckpt: Mapping[str, Any]) -> Any:
+    """The checkpoint's `Config` (validated: unknown keys in a damaged file and values outside
+    `MODEL_LIMITS` are an error)."""
+    from xpoint.config import from_dict
+    from xpoint.errors import one_line
+
+    where = ckpt.get("path", "checkpoint")
+    try:
+        cfg = from_dict(ckpt["config"])
+    except UsageError as exc:
+        raise CheckpointError(f"{where}: its config is invalid: {one_line(str(exc))}") from None
+    _check_ranges(cfg, where)
+    return cfg
 
 
 def load_model(
@@ -360,6 +510,7 @@ def load_model(
     """
     import torch
 
+    from xpoint.errors import one_line
     from xpoint.models import build_model
     from xpoint.runtime import resolve_device
 
@@ -369,7 +520,11 @@ def load_model(
         ckpt = load_checkpoint(path_or_ckpt)
     where = ckpt.get("path", "checkpoint")
     cfg = checkpoint_config(ckpt)
-    model = build_model(cfg.model)
+    try:
+        _check_size_before_building(cfg, ckpt["state_dict"], where)
+        model = build_model(cfg.model)
+    except (UsageError, ValueError) as exc:  # e.g. an unknown backbone name
+        raise CheckpointError(f"{where}: its config is invalid: {one_line(str(exc))}") from None
     try:
         model.load_state_dict(ckpt["state_dict"], strict=True)
     except RuntimeError as exc:

@@ -11,6 +11,10 @@ each argument is validated once, in the library.
 from __future__ import annotations
 
 import math
+import re
+
+MAX_MESSAGE = 600
+"""Longest error line the CLI prints (a hostile file's value is never echoed in full)."""
 
 
 class XPointError(Exception):
@@ -87,6 +91,18 @@ def check_in_range(
         raise UsageError(f"{name} must be in {interval}, got {value!r}", parameter=name)
 
 
+_LONG_QUOTED = re.compile(r"""(['"])([^'"]{80,})\1""")
+
+
+def one_line(text: str, limit: int = MAX_MESSAGE) -> str:
+    """`text` on one line (whitespace runs collapsed), each quoted value over 80 characters
+    shortened (a hostile value is never echoed in full; file names are not quoted, so they stay
+    whole), cut to `limit` characters."""
+    text = " ".join(str(text).split())
+    text = _LONG_QUOTED.sub(lambda m: f"{m[1]}{m[2][:60]}...{m[1]} ({len(m[2])} characters)", text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 __all__ = [
     "CheckpointError",
     "DataError",
@@ -94,4 +110,5 @@ __all__ = [
     "XPointError",
     "check_at_least",
     "check_in_range",
+    "one_line",
 ]
