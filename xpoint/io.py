@@ -89,7 +89,7 @@ def clean_stale_temps(dst: str | os.PathLike[str]) -> list[Path]:
     """Remove the temporaries that dead writers left beside `dst` (`.NAME.<pid>-*.tmp` whose
     process is gone; `.NAME.*.tmp` without a pid older than `STALE_AFTER_S`). Returns them."""
     dst = Path(dst)
-    removed = []
+    removed: list[Path] = []
     try:
         with os.scandir(dst.parent) as it:
             entries = list(it)

@@ -25,12 +25,11 @@ Every refusal is a `DataError` naming the file and the reason.
 from __future__ import annotations
 
 import collections
-import io
 import os
 import pickle
 import pickletools
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Literal
 
 import numpy as np
 
@@ -327,7 +326,7 @@ _HANDLERS = {
 }
 
 
-def scan_pickle(stream: io.BufferedIOBase, file_size: int, strict: bool = True) -> None:
+def scan_pickle(stream: IO[bytes], file_size: int, strict: bool = True) -> None:
     """Walk the opcodes of one pickle in `stream` (up to its STOP) and refuse what a dataset
     pickle never needs.
 
@@ -445,7 +444,8 @@ def _from_bytes(data: Any, dtype: np.dtype, shape: tuple[int, ...], order: str) 
         )
     if order not in ("C", "F"):
         raise PickleRefused("a numpy array with an invalid memory order")
-    return np.frombuffer(data, dtype=dtype).reshape(shape, order=order)
+    memory_order: Literal["C", "F"] = "C" if order == "C" else "F"
+    return np.frombuffer(data, dtype=dtype).reshape(shape, order=memory_order)
 
 
 def _scalar(spec: Any, data: Any = None) -> Any:
