@@ -1,23 +1,35 @@
-"""PNG figures of point clouds with matplotlib (Agg): affordance colours, heatmaps, explanations.
+"""PNG figures of point clouds: affordance colours, heatmaps, explanations, thumbnails.
 
-Point clouds are drawn by projecting them ourselves onto a plain 2D axes (orthographic camera,
-y up, painter's order far-to-near) instead of using `mplot3d`: it is several times faster, the
-aspect is exactly equal, and the same camera is used by the HTML viewer (`reports/static`), so a
-PNG and the interactive view of a shape start from the same angle.
+Point clouds are drawn by projecting them ourselves (orthographic camera, y up, painter's order
+far-to-near) instead of using `mplot3d`: the aspect is exactly equal, and the same camera is used
+by the HTML viewer (`reports/static`), so a PNG and the interactive view of a shape start from
+the same angle.
+
+The PNG writers do not build matplotlib axes: the layout (rows, panel boxes, where each caption
+goes) is computed here with matplotlib's own formulas (gridspec cells, equal-aspect boxes), the
+points are rasterised with NumPy (`xpoint.reports.raster`, markers as Agg draws them) and
+matplotlib draws only the text (titles, captions, the legend) on one figure. An explanation.png
+of 15 panels takes a small fraction of the time a figure of 20 axes with scatter plots takes,
+and looks the same (`tests/reports/test_figures.py` compares the two pixel by pixel).
+`render_cloud` still draws into a matplotlib axes, for figures of your own.
 
     fig, ax = plt.subplots()
     render_cloud(ax, points, values=heat, highlight=patch, unfamiliar=~familiar)
     render_explanation_png(expl, "explanation.png")
+    png = render_thumbnail(points, colors=affordance_rgb(pred), size=96)   # PNG bytes
 
-matplotlib is imported inside the functions, so importing this module costs nothing.
+matplotlib is imported inside the functions (thumbnails need only NumPy and Pillow), and every
+string is drawn with mathtext off, so a '$' in a file name or shape id is just a '$'.
 """
 
 from __future__ import annotations
 
+import io
 import os
 import textwrap
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -26,8 +38,8 @@ from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure, SubFigure
-    from xpoint.explain.types import Explanation, TrainingExample
+    from matplotlib.figure import Figure
+    from xpoint.explain.types import Explanation
 
 AFFORDANCE_COLORS: tuple[str, ...] = (
     "#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4",
@@ -51,6 +63,11 @@ DEFAULT_VIEW: tuple[float, float] = (25.0, 30.0)
 
 DEFAULT_MAX_POINTS = 8192
 """Panels subsample larger clouds (seeded) to this many points: pictures, not measurements."""
+
+_CROSS_SCALE, _CROSS_WIDTH, _CROSS_ALPHA = 2.0, 0.6, 0.75
+"""Unfamiliar crosses: marker area (times the point's), line width (points), opacity."""
+_PATCH_SCALE, _PATCH_WIDTH = 3.0, 0.5
+"""Highlighted points: marker area (times the point's) and outline width (points)."""
 
 
 def hex_to_rgb(color: str) -> tuple[float, float, float]:
@@ -81,6 +98,25 @@ def heat_cmap():
     from matplotlib.colors import LinearSegmentedColormap
 
     return LinearSegmentedColormap.from_list("xpoint_heat", [hex_to_rgb(c) for c in HEAT_STOPS])
+
+
+_HEAT_LUT_SIZE = 256
+"""Entries of the heat colour map's lookup table (matplotlib's default N)."""
+
+
+def heat_colors(t: np.ndarray) -> np.ndarray:
+    """`heat_cmap()(t)` without matplotlib: (M,) values in [0, 1] -> (M, 4) RGBA.
+
+    The same 256-entry lookup table and index rule (floor(t * 256), 1.0 in the last entry).
+    """
+    stops = np.array([hex_to_rgb(c) for c in HEAT_STOPS])
+    at = np.linspace(0.0, 1.0, len(stops))
+    x = np.linspace(0.0, 1.0, _HEAT_LUT_SIZE)
+    lut = np.stack([np.interp(x, at, stops[:, ch]) for ch in range(3)], axis=1)
+    lut = np.clip(lut, 0.0, 1.0)
+    idx = (np.asarray(t, dtype=np.float64) * _HEAT_LUT_SIZE).astype(np.int64)
+    idx = np.clip(idx, 0, _HEAT_LUT_SIZE - 1)
+    return np.concatenate([lut[idx], np.ones((idx.shape[0], 1))], axis=1)
 
 
 def camera_rotation(view: tuple[float, float] = DEFAULT_VIEW) -> np.ndarray:
@@ -157,6 +193,71 @@ def render_cloud(
     Returns:
         The scatter collection of the base layer (for a colour bar).
     """
+    cloud = prepare_cloud(
+        points, values, colors, cmap, vmin, vmax, view, highlight, unfamiliar, depth_shade,
+        max_points, seed,
+    )  # fmt: skip
+    cam, rgba = cloud.cam, cloud.rgba
+    base = ax.scatter(
+        cam[:, 0], cam[:, 1], c=rgba, s=size, linewidths=0, marker="o", rasterized=False
+    )
+    sel = cloud.unfamiliar
+    if sel is not None and sel.any():
+        ax.scatter(
+            cam[sel, 0],
+            cam[sel, 1],
+            s=size * _CROSS_SCALE,
+            marker="x",
+            linewidths=_CROSS_WIDTH,
+            c=UNFAMILIAR_COLOR,
+            alpha=_CROSS_ALPHA,
+        )
+    sel = cloud.highlight
+    if sel is not None and sel.any():
+        ax.scatter(
+            cam[sel, 0],
+            cam[sel, 1],
+            c=rgba[sel],
+            s=size * _PATCH_SCALE,
+            marker="o",
+            edgecolors=PATCH_COLOR,
+            linewidths=_PATCH_WIDTH,
+        )
+    _frame(ax, cam)
+    return base
+
+
+@dataclass
+class Cloud:
+    """A cloud ready to draw: camera coordinates in painter's order and final colours.
+
+    Attributes:
+        cam: (K, 3) camera coordinates (x right, y up, z towards the viewer), far to near.
+        rgba: (K, 4) colours, depth-faded.
+        highlight, unfamiliar: (K,) bool masks in the same order, or None.
+    """
+
+    cam: np.ndarray
+    rgba: np.ndarray
+    highlight: np.ndarray | None
+    unfamiliar: np.ndarray | None
+
+
+def prepare_cloud(
+    points: np.ndarray,
+    values: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+    cmap: Any = None,
+    vmin: float | None = None,
+    vmax: float | None = None,
+    view: tuple[float, float] = DEFAULT_VIEW,
+    highlight: np.ndarray | Sequence[int] | None = None,
+    unfamiliar: np.ndarray | None = None,
+    depth_shade: float = 0.35,
+    max_points: int | None = DEFAULT_MAX_POINTS,
+    seed: int = 0,
+) -> Cloud:
+    """Project, subsample, sort far to near and colour a cloud (arguments as `render_cloud`)."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must be (M, 3), got {pts.shape}")
@@ -181,35 +282,9 @@ def render_cloud(
         rgba = rgba.copy()
         rgba[:, :3] = rgba[:, :3] * (1.0 - fade[:, None]) + fade[:, None]
 
-    base = ax.scatter(
-        cam[:, 0], cam[:, 1], c=rgba, s=size, linewidths=0, marker="o", rasterized=False
-    )
-    if unf is not None:
-        sel = unf[keep][order]
-        if sel.any():
-            ax.scatter(
-                cam[sel, 0],
-                cam[sel, 1],
-                s=size * 2.0,
-                marker="x",
-                linewidths=0.6,
-                c=UNFAMILIAR_COLOR,
-                alpha=0.75,
-            )
-    if hi is not None:
-        sel = hi[keep][order]
-        if sel.any():
-            ax.scatter(
-                cam[sel, 0],
-                cam[sel, 1],
-                c=rgba[sel],
-                s=size * 3.0,
-                marker="o",
-                edgecolors=PATCH_COLOR,
-                linewidths=0.5,
-            )
-    _frame(ax, cam)
-    return base
+    hi_sel = hi[keep][order] if hi is not None else None
+    unf_sel = unf[keep][order] if unf is not None else None
+    return Cloud(cam=cam, rgba=rgba, highlight=hi_sel, unfamiliar=unf_sel)
 
 
 def _point_colors(
@@ -237,7 +312,9 @@ def _point_colors(
         hi = float(vmax) if vmax is not None else (float(finite.max()) if finite.size else 1.0)
         t = (val - lo) / (hi - lo) if hi > lo else np.zeros(m)
         t = np.clip(np.nan_to_num(t, nan=0.0), 0.0, 1.0)
-        return np.asarray((cmap or heat_cmap())(t), dtype=np.float64)
+        if cmap is None:
+            return heat_colors(t)
+        return np.asarray(cmap(t), dtype=np.float64)
     grey = hex_to_rgb(AFFORDANCE_COLORS[NO_LABEL_INDEX])
     return np.tile([*grey, 1.0], (m, 1))
 
@@ -257,9 +334,14 @@ def _frame(ax: Axes, cam: np.ndarray) -> None:
 
 
 def affordance_legend(
-    ax: Axes, classes: Sequence[int], loc: str = "center left", fontsize: float = 8.0, **kwargs: Any
+    ax: Axes | Figure,
+    classes: Sequence[int],
+    loc: str = "center left",
+    fontsize: float = 8.0,
+    **kwargs: Any,
 ) -> Any:
-    """A legend of the affordance colours of `classes` (indices into CLASS_NAMES)."""
+    """A legend of the affordance colours of `classes` (indices into CLASS_NAMES), in an axes
+    or a figure (then place it with `bbox_to_anchor`)."""
     from matplotlib.lines import Line2D
 
     handles = [
@@ -275,7 +357,7 @@ def affordance_legend(
         )
         for c in classes
     ]
-    return ax.legend(
+    legend = ax.legend(
         handles=handles,
         loc=loc,
         fontsize=fontsize,
@@ -284,6 +366,9 @@ def affordance_legend(
         borderaxespad=0.0,
         **kwargs,
     )
+    for text in legend.get_texts():
+        text.set_parse_math(False)
+    return legend
 
 
 def present_classes(*predictions: np.ndarray) -> list[int]:
@@ -302,67 +387,114 @@ def label_classes(labels: np.ndarray) -> np.ndarray:
     return np.where(lab.max(axis=1) >= 0.5, cls, NO_LABEL_INDEX)
 
 
-# ---------------------------------------------------------------------------- explanation rows
+# ---------------------------------------------------------------------------- layout
 
 _PANEL = 2.5  # inches per panel
 _ROW_TITLE = 0.75  # inches above each row for its title
 _TITLE_SIZE = 9.5
 _CAPTION_SIZE = 8.0
+_TITLE_COLOR = "#222222"
+_MESSAGE_COLOR = "#555555"
+_CAPTION_PAD = 2.0  # points between a panel and its caption
+
+Box = tuple[float, float, float, float]
+"""(x0, y0, width, height) in figure fractions, y up (matplotlib's figure coordinates)."""
 
 
-def _new_figure(width: float, height: float) -> Figure:
-    """A Figure on the Agg canvas, not registered with pyplot (safe in workers and threads)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height), facecolor="white")
-    FigureCanvasAgg(fig)
-    return fig
+@dataclass
+class _Panel:
+    box: Box  # the square box of the cloud (the equal-aspect axes box)
+    cloud: Cloud
+    size: float  # marker area in points^2
 
 
-def _caption(ax: Axes, text: str, width: int = 34) -> None:
-    # an explicit y skips matplotlib's automatic title placement (half the drawing time)
-    ax.set_title("\n".join(textwrap.wrap(text, width)) or " ", fontsize=_CAPTION_SIZE, pad=2, y=1.0)
+@dataclass
+class Layout:
+    """What a figure shows and where: clouds, texts and legends, in figure fractions.
+
+    Attributes:
+        width, height: inches.
+        panels: point clouds in square boxes.
+        texts: (x, y, text, style, dy) with style the matplotlib text properties and dy an
+            offset upwards in points.
+        legends: (classes, box) affordance legends, centred left in the box.
+    """
+
+    width: float
+    height: float
+    panels: list[_Panel] = field(default_factory=list)
+    texts: list[tuple[float, float, str, dict[str, Any], float]] = field(default_factory=list)
+    legends: list[tuple[list[int], Box]] = field(default_factory=list)
 
 
-def _row_axes(sub: Any, columns: int, title: str) -> np.ndarray:
-    """A row: its title (at most two lines, bold) and `columns` panel axes below it."""
+def _square(cell: Box, layout: Layout) -> Box:
+    """The largest square (in inches) centred in `cell`: matplotlib's equal-aspect axes box."""
+    x0, y0, w, h = cell
+    side = min(w * layout.width, h * layout.height)  # inches
+    sw, sh = side / layout.width, side / layout.height
+    return (x0 + (w - sw) / 2.0, y0 + (h - sh) / 2.0, sw, sh)
+
+
+def _row_cells(layout: Layout, row: Box, columns: int, title: str) -> list[Box]:
+    """A row: its title (at most two lines, bold) and the boxes of its `columns` panel slots."""
     lines = textwrap.wrap(title, 26 * columns) or [""]
     if len(lines) > 2:
         lines = [lines[0], textwrap.shorten(" ".join(lines[1:]), 26 * columns, placeholder=" …")]
-    sub.suptitle(
-        "\n".join(lines),
-        fontsize=_TITLE_SIZE,
-        x=0.012,
-        ha="left",
-        y=0.99,
-        va="top",
-        fontweight="bold",
-        color="#222222",
-    )
-    row_height = float(sub.bbox.height) / float(sub.dpi)  # inches, figure or subfigure
+    rx, ry, rw, rh = row
+    style = {
+        "fontsize": _TITLE_SIZE,
+        "ha": "left",
+        "va": "top",
+        "fontweight": "bold",
+        "color": _TITLE_COLOR,
+    }
+    layout.texts.append((rx + 0.012 * rw, ry + 0.99 * rh, "\n".join(lines), style, 0.0))
+    row_height = rh * layout.height  # inches
+    left, right, bottom, wspace = 0.01, 0.99, 0.02, 0.06
     top = 1.0 - (0.08 + 0.17 * len(lines) + 0.32) / row_height
-    return sub.subplots(
-        1,
-        columns,
-        squeeze=False,
-        gridspec_kw={"left": 0.01, "right": 0.99, "bottom": 0.02, "top": top, "wspace": 0.06},
-    )[0]
+    cell_w = (right - left) / (columns + wspace * (columns - 1))
+    return [
+        (rx + (left + c * cell_w * (1.0 + wspace)) * rw, ry + bottom * rh, cell_w * rw,
+         (top - bottom) * rh)
+        for c in range(columns)
+    ]  # fmt: skip
 
 
-def draw_prediction_row(sub: Figure | SubFigure, expl: Explanation, columns: int) -> None:
-    """Row 0: the input coloured by predicted affordance (and the ground truth when known).
+def _caption(layout: Layout, box: Box, text: str, width: int = 34) -> None:
+    """A panel caption centred above its box (as an axes title with pad 2)."""
+    x0, y0, w, h = box
+    style = {"fontsize": _CAPTION_SIZE, "ha": "center", "va": "baseline"}
+    lines = "\n".join(textwrap.wrap(text, width)) or " "
+    layout.texts.append((x0 + w / 2.0, y0 + h, lines, style, _CAPTION_PAD))
 
-    `sub` is a (sub)figure; the row uses `columns` panel slots.
-    """
+
+def _message(layout: Layout, box: Box, text: str, **style: Any) -> None:
+    """Text centred in a box."""
+    x0, y0, w, h = box
+    style = {"fontsize": _CAPTION_SIZE, "ha": "center", "va": "center", **style}
+    layout.texts.append((x0 + w / 2.0, y0 + h / 2.0, text, style, 0.0))
+
+
+def _cloud(
+    layout: Layout, cell: Box, points: np.ndarray, caption: str, width: int = 34, **kwargs: Any
+) -> None:
+    """A point-cloud panel in `cell`: drawn in the cell's centred square, captioned above."""
+    pts = np.asarray(points, dtype=np.float64)
+    cloud = prepare_cloud(pts, **kwargs)
+    box = _square(cell, layout)
+    layout.panels.append(_Panel(box, cloud, _size(len(pts))))
+    _caption(layout, box, caption, width)
+
+
+def prediction_row(layout: Layout, row: Box, expl: Explanation, columns: int) -> None:
+    """Row 0: the input coloured by predicted affordance (and the ground truth when known),
+    familiarity, and the legend of the affordances shown."""
     pred = np.asarray(expl.predicted)
     name = str(expl.data.get("input", {}).get("name", "input"))
-    unf = float(np.mean(~np.asarray(expl.familiar, dtype=bool))) if len(pred) else 0.0
-    axes = _row_axes(sub, columns, f"{name}: {len(pred)} points, {unf:.0%} unfamiliar")
     unfamiliar = ~np.asarray(expl.familiar, dtype=bool)
-    size = _size(len(pred))
+    unf = float(np.mean(unfamiliar)) if len(pred) else 0.0
+    cells = _row_cells(layout, row, columns, f"{name}: {len(pred)} points, {unf:.0%} unfamiliar")
     classes = [pred]
-    _hide_all(axes)
     panels: list[tuple[str, dict[str, Any]]] = [
         ("predicted affordance", {"colors": affordance_rgb(pred)})
     ]
@@ -380,19 +512,14 @@ def draw_prediction_row(sub: Figure | SubFigure, expl: Explanation, columns: int
         )
     )
     panels = panels[: max(columns - 1, 1)]
-    for ax, (title, kwargs) in zip(axes, panels):
-        ax.set_visible(True)
-        render_cloud(ax, expl.points, size=size, **kwargs)
-        _caption(ax, title)
+    for cell, (title, kwargs) in zip(cells, panels):
+        _cloud(layout, cell, expl.points, title, **kwargs)
     if columns > len(panels):
-        legend_ax = axes[len(panels)]
-        legend_ax.set_visible(True)
-        legend_ax.set_axis_off()
-        affordance_legend(legend_ax, present_classes(*classes), ncols=1)
+        layout.legends.append((present_classes(*classes), cells[len(panels)]))
 
 
-def draw_affordance_row(
-    sub: Figure | SubFigure, expl: Explanation, affordance: dict[str, Any], columns: int
+def affordance_row(
+    layout: Layout, row: Box, expl: Explanation, affordance: dict[str, Any], columns: int
 ) -> None:
     """One predicted affordance: its top prototype's heatmap beside that prototype's examples.
 
@@ -400,80 +527,39 @@ def draw_affordance_row(
         affordance: one entry of `expl.data["affordances"]`.
         columns: panel slots; the heatmap takes the first, training examples the rest.
     """
-    axes = _row_axes(sub, columns, str(affordance.get("sentence") or affordance.get("name", "")))
-    _hide_all(axes)
+    title = str(affordance.get("sentence") or affordance.get("name", ""))
+    cells = _row_cells(layout, row, columns, title)
     protos = affordance.get("prototypes") or []
-    ax0 = axes[0]
-    ax0.set_visible(True)
     if not protos:
-        ax0.set_axis_off()
-        ax0.text(
-            0.5,
-            0.5,
-            "no prototype of this affordance",
-            ha="center",
-            va="center",
-            fontsize=_CAPTION_SIZE,
-            transform=ax0.transAxes,
-        )
+        _message(layout, cells[0], "no prototype of this affordance")
         return
     top = protos[0]
     j = int(top["prototype"])
     heat = expl.heatmaps.get(j)
     if heat is None:
         heat = np.zeros(len(expl.points))
-    render_cloud(
-        ax0,
-        expl.points,
-        values=heat,
-        unfamiliar=~np.asarray(expl.familiar, bool),
-        size=_size(len(expl.points)),
-        vmin=0.0,
-    )
-    _caption(
-        ax0,
+    caption = (
         f"prototype {j} on the input: a={_num(top.get('activation'))}, "
-        f"contribution {_num(top.get('contribution'))}",
+        f"contribution {_num(top.get('contribution'))}"
     )
+    unfamiliar = ~np.asarray(expl.familiar, bool)
+    _cloud(layout, cells[0], expl.points, caption, values=heat, unfamiliar=unfamiliar, vmin=0.0)
     examples = list(expl.examples.get(j, []))[: columns - 1]
     if not examples:
-        ax = axes[1] if columns > 1 else ax0
-        ax.set_visible(True)
-        ax.set_axis_off()
-        ax.text(
-            0.5,
-            0.5,
-            "no training examples\n(the model is not projected)",
-            ha="center",
-            va="center",
-            fontsize=_CAPTION_SIZE,
-            color="#555555",
-            transform=ax.transAxes,
-        )
+        message = "no training examples\n(the model is not projected)"
+        _message(layout, cells[1] if columns > 1 else cells[0], message, color=_MESSAGE_COLOR)
         return
-    for ax, ex in zip(axes[1:], examples):
-        ax.set_visible(True)
-        draw_example(ax, ex)
-
-
-def draw_example(ax: Axes, example: TrainingExample) -> None:
-    """A training example: its shape with the prototype's heatmap, the patch outlined."""
-    coords = np.asarray(example.coords, dtype=np.float64)
-    heat = np.asarray(example.heatmap, dtype=np.float64)
-    render_cloud(
-        ax,
-        coords,
-        values=heat,
-        highlight=np.asarray(example.patch, dtype=np.int64),
-        size=_size(len(coords)),
-        vmin=0.0,
-    )
-    _caption(ax, f"{example.category} {example.shape_id} (a={_num(example.activation)})")
-
-
-def _hide_all(axes: Sequence[Axes]) -> None:
-    for ax in axes:
-        ax.set_visible(False)
+    for cell, ex in zip(cells[1:], examples):
+        caption = f"{ex.category} {ex.shape_id} (a={_num(ex.activation)})"
+        _cloud(
+            layout,
+            cell,
+            ex.coords,
+            caption,
+            values=np.asarray(ex.heatmap, dtype=np.float64),
+            highlight=np.asarray(ex.patch, dtype=np.int64),
+            vmin=0.0,
+        )
 
 
 def _size(m: int) -> float:
@@ -491,10 +577,7 @@ def _num(x: Any) -> str:
     return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
 
 
-# ---------------------------------------------------------------------------- whole figures
-
-
-def explanation_figure(expl: Explanation, max_examples: int = 3) -> Figure:
+def explanation_layout(expl: Explanation, max_examples: int = 3) -> Layout:
     """The explanation as one figure: a prediction row, then one row per predicted affordance.
 
     Args:
@@ -504,24 +587,141 @@ def explanation_figure(expl: Explanation, max_examples: int = 3) -> Figure:
     affordances = list(expl.data.get("affordances") or [])
     columns = max(3, 1 + max_examples)
     rows = 1 + max(len(affordances), 1)
-    fig = _new_figure(columns * _PANEL, rows * (_PANEL + _ROW_TITLE))
-    subs = np.atleast_1d(fig.subfigures(rows, 1, hspace=0.0))
-    draw_prediction_row(subs[0], expl, columns)
-    if affordances:
-        for sub, aff in zip(subs[1:], affordances):
-            draw_affordance_row(sub, expl, aff, columns)
-    else:
-        ax = subs[1].subplots()
-        ax.set_axis_off()
-        ax.text(
-            0.5,
-            0.5,
-            "no affordance predicted on this shape",
-            ha="center",
-            va="center",
-            fontsize=_TITLE_SIZE,
-            transform=ax.transAxes,
+    layout = Layout(columns * _PANEL, rows * (_PANEL + _ROW_TITLE))
+
+    def row(i: int) -> Box:
+        return (0.0, 1.0 - (i + 1) / rows, 1.0, 1.0 / rows)
+
+    prediction_row(layout, row(0), expl, columns)
+    for i, aff in enumerate(affordances):
+        affordance_row(layout, row(i + 1), expl, aff, columns)
+    if not affordances:  # centred where a default subplot of the row would be
+        x0, y0, w, h = row(1)
+        box = (x0 + 0.125 * w, y0 + 0.11 * h, 0.775 * w, 0.77 * h)
+        _message(layout, box, "no affordance predicted on this shape", fontsize=_TITLE_SIZE)
+    return layout
+
+
+# ---------------------------------------------------------------------------- drawing
+
+
+def _text_figure(layout: Layout, dpi: float) -> Figure:
+    """A Figure with the layout's texts and legends (no axes, no points)."""
+    from matplotlib.transforms import ScaledTranslation
+
+    fig = _new_figure(layout.width, layout.height, dpi)
+    for x, y, text, style, dy in layout.texts:
+        transform = fig.transFigure
+        if dy:
+            transform = transform + ScaledTranslation(0.0, dy / 72.0, fig.dpi_scale_trans)
+        fig.text(x, y, text, transform=transform, parse_math=False, **style)
+    for classes, box in layout.legends:
+        affordance_legend(fig, classes, ncols=1, bbox_to_anchor=box, bbox_transform=fig.transFigure)
+    return fig
+
+
+def _new_figure(width: float, height: float, dpi: float = 100.0) -> Figure:
+    """A Figure on the Agg canvas, not registered with pyplot (safe in workers and threads)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=dpi, facecolor="white")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _draw_panel(image: np.ndarray, panel: _Panel, dpi: float, fig_px: tuple[float, float]):
+    """Rasterise one panel's cloud into `image` (H, W, 3) float, where the axes would be."""
+    from xpoint.reports import raster
+
+    cam, rgba = panel.cloud.cam, panel.cloud.rgba
+    if not len(cam):
+        return
+    r = float(np.abs(cam[:, :2]).max()) or 1.0
+    lo, span = -r * 1.05, 2.1 * r
+    x0, y0, w, h = panel.box
+    fw, fh = fig_px
+    height = image.shape[0]
+    px = (x0 + (cam[:, 0] - lo) / span * w) * fw
+    py = height - (y0 + (cam[:, 1] - lo) / span * h) * fh  # image rows run down
+    scale = dpi / 72.0
+    raster.splat_discs(image, px, py, 0.5 * np.sqrt(panel.size) * scale, rgba)
+    unf = panel.cloud.unfamiliar
+    if unf is not None and unf.any():
+        raster.splat_crosses(
+            image,
+            px[unf],
+            py[unf],
+            0.5 * np.sqrt(panel.size * _CROSS_SCALE) * scale,
+            _CROSS_WIDTH * scale,
+            hex_to_rgb(UNFAMILIAR_COLOR),
+            alpha=_CROSS_ALPHA,
         )
+    hi = panel.cloud.highlight
+    if hi is not None and hi.any():
+        raster.splat_discs(
+            image,
+            px[hi],
+            py[hi],
+            0.5 * np.sqrt(panel.size * _PATCH_SCALE) * scale,
+            rgba[hi],
+            edge_color=hex_to_rgb(PATCH_COLOR),
+            edge_width=_PATCH_WIDTH * scale,
+        )
+
+
+def render_layout(layout: Layout, dpi: float = 100.0) -> np.ndarray:
+    """Draw a layout: (H, W, 4) uint8 RGBA, H = height * dpi and W = width * dpi pixels."""
+    fig = _text_figure(layout, dpi)
+    fig.canvas.draw()
+    rgba = np.array(fig.canvas.buffer_rgba())  # (H, W, 4) uint8, white where nothing is
+    height, width = rgba.shape[:2]
+    fig_px = (layout.width * dpi, layout.height * dpi)
+    for panel in layout.panels:
+        # work on the rows and columns the panel covers (plus a marker's reach)
+        x0, y0, w, h = panel.box
+        pad = int(np.ceil(np.sqrt(8.0 * _PATCH_SCALE) * dpi / 72.0)) + 2
+        c0 = max(int(x0 * fig_px[0]) - pad, 0)
+        c1 = min(int((x0 + w) * fig_px[0]) + pad + 1, width)
+        r0 = max(int(height - (y0 + h) * fig_px[1]) - pad, 0)
+        r1 = min(int(height - y0 * fig_px[1]) + pad + 1, height)
+        crop = rgba[r0:r1, c0:c1, :3].astype(np.float64) / 255.0
+        shifted = _Panel(
+            (x0 - c0 / fig_px[0], y0 - (height - r1) / fig_px[1], w, h), panel.cloud, panel.size
+        )
+        _draw_panel(crop, shifted, dpi, fig_px)
+        rgba[r0:r1, c0:c1, :3] = np.round(np.clip(crop, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return rgba
+
+
+_PNG_COMPRESS_LEVEL = 3
+"""zlib level of the written PNGs: half the encoding time of the default 6, no larger files
+(measured on an explanation.png: 433 KB RGB at 3 against 476 KB RGBA at 6, matplotlib's)."""
+
+
+def _write_png(rgba: np.ndarray, path: str | os.PathLike[str], dpi: float) -> None:
+    """Write the RGB channels of an opaque RGBA image as a PNG, atomically."""
+    from PIL import Image, PngImagePlugin
+
+    from xpoint.io import atomic_path
+
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", "xpoint (NumPy points, matplotlib text)")
+    image = Image.fromarray(np.ascontiguousarray(rgba[..., :3]))
+    with atomic_path(path) as tmp:
+        image.save(
+            tmp, format="png", dpi=(dpi, dpi), pnginfo=info, compress_level=_PNG_COMPRESS_LEVEL
+        )
+
+
+def explanation_figure(expl: Explanation, max_examples: int = 3, dpi: float = 100.0) -> Figure:
+    """The explanation as a matplotlib Figure (texts, legend, and the clouds as one image).
+
+    `render_explanation_png` writes the same picture without this figure's image step.
+    """
+    layout = explanation_layout(expl, max_examples=max_examples)
+    fig = _text_figure(layout, dpi)
+    fig.figimage(render_layout(layout, dpi), zorder=-1, origin="upper")
     return fig
 
 
@@ -541,19 +741,20 @@ def render_explanation_png(
     patches that prototype was projected onto.
 
     Returns:
-        The seconds it took (figure building and PNG encoding).
+        The seconds it took (layout, drawing and PNG encoding).
     """
     t0 = time.perf_counter()
-    save_figure(explanation_figure(expl, max_examples=max_examples), path, dpi=dpi)
+    layout = explanation_layout(expl, max_examples=max_examples)
+    _write_png(render_layout(layout, dpi), path, dpi)
     return time.perf_counter() - t0
 
 
 def render_prediction_png(expl: Explanation, path: str | os.PathLike[str], dpi: int = 100) -> None:
     """Prediction, ground truth (when known) and familiarity with the affordance legend."""
     columns = 4 if expl.labels is not None else 3
-    fig = _new_figure(columns * _PANEL, _PANEL + _ROW_TITLE)
-    draw_prediction_row(fig, expl, columns)
-    save_figure(fig, path, dpi=dpi)
+    layout = Layout(columns * _PANEL, _PANEL + _ROW_TITLE)
+    prediction_row(layout, (0.0, 0.0, 1.0, 1.0), expl, columns)
+    _write_png(render_layout(layout, dpi), path, dpi)
 
 
 def render_affordance_png(
@@ -565,9 +766,9 @@ def render_affordance_png(
 ) -> None:
     """One affordance row (heatmap + training patches) as a PNG."""
     columns = 1 + max_examples
-    fig = _new_figure(columns * _PANEL, _PANEL + _ROW_TITLE)
-    draw_affordance_row(fig, expl, affordance, columns)
-    save_figure(fig, path, dpi=dpi)
+    layout = Layout(columns * _PANEL, _PANEL + _ROW_TITLE)
+    affordance_row(layout, (0.0, 0.0, 1.0, 1.0), expl, affordance, columns)
+    _write_png(render_layout(layout, dpi), path, dpi)
 
 
 def render_values_png(
@@ -582,28 +783,100 @@ def render_values_png(
     colorbar: bool = False,
 ) -> None:
     """A single panel (one cloud, one map) as a PNG: heatmaps, familiarity, prototypes."""
-    fig = _new_figure(_PANEL * (1.25 if colorbar else 1.0), _PANEL + 0.3)
-    ax = fig.add_axes((0.02, 0.02, 0.76 if colorbar else 0.96, 0.84))
-    render_cloud(
-        ax,
-        points,
-        values=values,
-        colors=colors,
-        highlight=highlight,
-        unfamiliar=unfamiliar,
-        size=_size(len(points)),
-        vmin=0.0 if values is not None else None,
-    )
-    _caption(ax, title, 30)
-    if colorbar and values is not None:
-        import matplotlib.cm as mcm
-        from matplotlib.colors import Normalize
+    layout = Layout(_PANEL * (1.25 if colorbar else 1.0), _PANEL + 0.3)
+    cell = (0.02, 0.02, 0.76 if colorbar else 0.96, 0.84)
+    kwargs = {"values": values, "colors": colors, "highlight": highlight}
+    kwargs.update(unfamiliar=unfamiliar, vmin=0.0 if values is not None else None)
+    _cloud(layout, cell, points, title, 30, **kwargs)
+    if not (colorbar and values is not None):
+        _write_png(render_layout(layout, dpi), path, dpi)
+        return
+    import matplotlib.cm as mcm
+    from matplotlib.colors import Normalize
 
-        vals = np.asarray(values, dtype=np.float64)
-        hi = float(np.nanmax(vals)) if vals.size else 1.0
-        cax = fig.add_axes((0.82, 0.15, 0.04, 0.6))
-        fig.colorbar(
-            mcm.ScalarMappable(Normalize(0.0, hi if hi > 0 else 1.0), heat_cmap()), cax=cax
-        )
-        cax.tick_params(labelsize=6)
+    fig = _text_figure(layout, dpi)
+    fig.figimage(render_layout(layout, dpi), zorder=-1, origin="upper")
+    vals = np.asarray(values, dtype=np.float64)
+    hi = float(np.nanmax(vals)) if vals.size else 1.0
+    cax = fig.add_axes((0.82, 0.15, 0.04, 0.6))
+    fig.colorbar(mcm.ScalarMappable(Normalize(0.0, hi if hi > 0 else 1.0), heat_cmap()), cax=cax)
+    cax.tick_params(labelsize=6)
     save_figure(fig, path, dpi=dpi)
+
+
+# ---------------------------------------------------------------------------- thumbnails
+
+
+def thumbnail_image(
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    values: np.ndarray | None = None,
+    size: int = 96,
+    view: tuple[float, float] = DEFAULT_VIEW,
+    highlight: np.ndarray | Sequence[int] | None = None,
+    unfamiliar: np.ndarray | None = None,
+) -> np.ndarray:
+    """A square thumbnail of a cloud on white, without matplotlib: (size, size, 3) uint8.
+
+    Colours as `render_cloud` (`colors`, else `values` through the heat map from 0, else grey);
+    the markers are those of a panel scaled to the thumbnail.
+    """
+    from xpoint.reports import raster
+
+    if size < 8:
+        raise ValueError(f"thumbnail size must be >= 8 pixels, got {size}")
+    pts = np.asarray(points, dtype=np.float64)
+    cloud = prepare_cloud(
+        pts, values=values, colors=colors, vmin=0.0 if values is not None else None, view=view,
+        highlight=highlight, unfamiliar=unfamiliar,
+    )  # fmt: skip
+    image = np.ones((size, size, 3))
+    if len(cloud.cam):
+        r = float(np.abs(cloud.cam[:, :2]).max()) or 1.0
+        px = (cloud.cam[:, 0] + 1.05 * r) / (2.1 * r) * size
+        py = size - (cloud.cam[:, 1] + 1.05 * r) / (2.1 * r) * size
+        # a panel is ~220 px wide at 100 dpi: scale its markers, but keep them visible
+        radius = max(0.5 * np.sqrt(_size(len(pts))) * 100.0 / 72.0 * size / 220.0, 0.6)
+        raster.splat_discs(image, px, py, radius, cloud.rgba)
+        if cloud.unfamiliar is not None and cloud.unfamiliar.any():
+            sel = cloud.unfamiliar
+            half, width = 1.4 * radius, max(0.6 * radius, 0.5)
+            color = hex_to_rgb(UNFAMILIAR_COLOR)
+            raster.splat_crosses(image, px[sel], py[sel], half, width, color, _CROSS_ALPHA)
+        if cloud.highlight is not None and cloud.highlight.any():
+            sel = cloud.highlight
+            edge = hex_to_rgb(PATCH_COLOR)
+            raster.splat_discs(image, px[sel], py[sel], 1.7 * radius, cloud.rgba[sel], edge, 0.5)
+    return np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def render_thumbnail(
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    values: np.ndarray | None = None,
+    size: int = 96,
+    **kwargs: Any,
+) -> bytes:
+    """`thumbnail_image` encoded as PNG bytes (for an <img src="data:..."> or a file).
+
+    Args:
+        points: (M, 3).
+        colors: (M, 3|4) RGB(A) in [0, 1], e.g. `affordance_rgb(predicted)`.
+        values: (M,) heat values (used when `colors` is None).
+        size: width and height in pixels.
+        kwargs: view, highlight, unfamiliar (as `thumbnail_image`).
+    """
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(thumbnail_image(points, colors, values, size, **kwargs)).save(buf, "png")
+    return buf.getvalue()
+
+
+def write_thumbnail(path: str | os.PathLike[str], points: np.ndarray, **kwargs: Any) -> None:
+    """Write `render_thumbnail(points, **kwargs)` to `path` atomically."""
+    from xpoint.io import atomic_path
+
+    data = render_thumbnail(points, **kwargs)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)

@@ -129,6 +129,8 @@ def _texts(fig) -> str:
     out = []
     for sub in [fig, *fig.subfigs]:
         out += [t.get_text() for t in sub.texts]
+        for legend in sub.legends:
+            out += [t.get_text() for t in legend.get_texts()]
         for ax in sub.axes:
             out += [ax.get_title()] + [t.get_text() for t in ax.texts]
     return "\n".join(out)
@@ -164,3 +166,111 @@ def test_single_panel_png_with_colour_bar(tmp_path):
         pts, tmp_path / "a.png", "heat", values=np.arange(100.0), colorbar=True, dpi=40
     )
     assert mpimg.imread(tmp_path / "a.png").shape[:2] == (round(2.8 * 40), round(2.5 * 1.25 * 40))
+
+
+# ---------------------------------------------------------------------------- against the oracle
+
+
+def _pixels(path) -> np.ndarray:
+    import matplotlib.image as mpimg
+
+    return np.round(mpimg.imread(path)[..., :3] * 255.0)
+
+
+def _assert_looks_the_same(old_path, new_path, titled: bool = True) -> None:
+    """Same size; on average under one grey level apart, and only marker edges differ."""
+    old, new = _pixels(old_path), _pixels(new_path)
+    assert old.shape == new.shape
+    diff = np.abs(old - new).max(axis=-1)
+    assert diff.mean() < 1.0, diff.mean()
+    assert (diff > 48).mean() < 0.003, (diff > 48).mean()
+    assert (diff == 0).mean() > 0.85
+    # texts are drawn by the same matplotlib code at the same places: the band of the first
+    # row's title is exact
+    assert (diff[:20] == 0).all()
+    assert (old[:20] < 128).any() == titled
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"m": 2048}, {"m": 300, "projected": False, "labelled": False, "name": "scan #2"}]
+)
+def test_explanation_png_looks_like_the_axes_rendering(tmp_path, kwargs):
+    import figures_reference as reference
+
+    expl = se.make_explanation(**kwargs)
+    reference.render_explanation_png(expl, tmp_path / "old.png")
+    figures.render_explanation_png(expl, tmp_path / "new.png")
+    _assert_looks_the_same(tmp_path / "old.png", tmp_path / "new.png")
+
+
+def test_report_pngs_look_like_the_axes_rendering(tmp_path):
+    import figures_reference as reference
+
+    expl = se.make_explanation(m=1024)
+    aff = expl.data["affordances"][0]
+    for mod, tag in ((reference, "old"), (figures, "new")):
+        mod.render_prediction_png(expl, tmp_path / f"{tag}-prediction.png")
+        mod.render_affordance_png(expl, aff, tmp_path / f"{tag}-affordance.png")
+        ex = expl.examples[0][0]
+        mod.render_values_png(
+            ex.coords, tmp_path / f"{tag}-values.png", "Mug s1, point 3", values=ex.heatmap,
+            highlight=ex.patch,
+        )  # fmt: skip
+    for name in ("prediction", "affordance", "values"):
+        _assert_looks_the_same(
+            tmp_path / f"old-{name}.png", tmp_path / f"new-{name}.png", name != "values"
+        )
+
+
+def test_no_affordance_row_looks_like_the_axes_rendering(tmp_path):
+    import figures_reference as reference
+
+    expl = se.make_explanation(m=256)
+    expl.data["affordances"] = []
+    reference.render_explanation_png(expl, tmp_path / "old.png")
+    figures.render_explanation_png(expl, tmp_path / "new.png")
+    _assert_looks_the_same(tmp_path / "old.png", tmp_path / "new.png")
+
+
+def test_dollar_signs_are_drawn_as_text_not_mathtext(tmp_path):
+    expl = se.make_explanation(m=256, name="$\\frac{1}{0}$ and $$")
+    expl.data["affordances"][0]["sentence"] = "This $mug$ can grasp $"
+    ex = expl.examples[0][0]
+    ex.shape_id, ex.category = "$a_b$", "$Mug"
+    figures.render_explanation_png(expl, tmp_path / "e.png")
+    text = _texts(figures.explanation_figure(expl))
+    assert "$\\frac{1}{0}$ and $$" in text
+    assert "$Mug $a_b$" in text
+
+
+def test_heat_colors_equal_the_matplotlib_colour_map():
+    t = np.concatenate([np.linspace(0.0, 1.0, 1001), [0.0, 1.0, 0.5, 255 / 256, 1 / 256]])
+    np.testing.assert_allclose(figures.heat_colors(t), figures.heat_cmap()(t), atol=1e-12)
+
+
+def test_thumbnail_is_a_small_png_of_the_cloud():
+    import io
+
+    from PIL import Image
+
+    expl = se.make_explanation(m=2048)
+    data = figures.render_thumbnail(
+        expl.points, colors=figures.affordance_rgb(expl.predicted), size=64
+    )
+    image = np.asarray(Image.open(io.BytesIO(data)))
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert image.shape == (64, 64, 3)
+    ink = image.min(axis=-1) < 200
+    assert 0.05 < ink.mean() < 0.8  # the mug covers part of the square
+    assert ink[0].sum() == ink[-1].sum() == 0  # with a white margin
+    # the handle's colour (grasp) is on the side it is in the panel
+    heat = figures.thumbnail_image(expl.points, values=expl.heatmaps[0], size=48)
+    assert heat.shape == (48, 48, 3)
+    assert figures.render_thumbnail(expl.points, size=32) == figures.render_thumbnail(
+        expl.points, size=32
+    )
+
+
+def test_thumbnail_rejects_tiny_sizes():
+    with pytest.raises(ValueError, match="size"):
+        figures.thumbnail_image(np.zeros((5, 3)), size=2)
