@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
 from xpoint.data.transforms import normalize_unit_sphere
 from xpoint.errors import DataError
@@ -84,6 +85,40 @@ def resample_indices(
     return np.concatenate([base, extra])
 
 
+_KNN_CHUNK_ELEMENTS = 1 << 21
+"""Distances per block of `nearest_indices` (16 MB of float64)."""
+
+
+def nearest_indices(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Exact nearest of `points` for every query, by brute force in float64 with torch.
+
+    The squared distance is the sum over x, y, z of the squared differences (no |a|^2 - 2ab +
+    |b|^2 cancellation), as a k-d tree computes it, so the result equals
+    `scipy.spatial.cKDTree(points).query(queries, k=1)[1]` except where two points are exactly
+    equally near, where it takes the lower index. Q x P distances, in blocks of queries.
+
+    Args:
+        queries: (Q, 3).
+        points: (P, 3), P >= 1.
+
+    Returns:
+        (Q,) int64 indices into `points`.
+    """
+    q = torch.as_tensor(np.asarray(queries, dtype=np.float64))
+    p = torch.as_tensor(np.asarray(points, dtype=np.float64))
+    if p.shape[0] < 1:
+        raise ValueError("no points to search")
+    index = torch.empty(q.shape[0], dtype=torch.int64)
+    step = max(1, _KNN_CHUNK_ELEMENTS // p.shape[0])
+    for lo in range(0, q.shape[0], step):
+        block = q[lo : lo + step]
+        sq = (block[:, None, 0] - p[None, :, 0]).square_()
+        for axis in (1, 2):
+            sq += (block[:, None, axis] - p[None, :, axis]).square_()
+        index[lo : lo + step] = sq.argmin(dim=1)  # the first minimum: ties to the lower index
+    return index.numpy()
+
+
 def statistical_inliers(
     points: np.ndarray, nb_neighbors: int = 20, std_ratio: float = 2.0
 ) -> np.ndarray:
@@ -98,7 +133,7 @@ def statistical_inliers(
     Returns:
         (M,) bool, True for inliers.
     """
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # only with outlier removal: M log M, not M^2
 
     m = int(points.shape[0])
     k = min(nb_neighbors, m - 1)
@@ -221,12 +256,9 @@ def preprocess(
     sampled = arr[indices]
     normalised, centroid, scale = normalize_unit_sphere(sampled)
 
-    from scipy.spatial import cKDTree
-
     nearest = np.full(m, -1, dtype=np.int64)
     finite_idx = np.flatnonzero(finite)
-    _, nn = cKDTree(sampled).query(arr[finite_idx], k=1)
-    nearest[finite_idx] = nn
+    nearest[finite_idx] = nearest_indices(arr[finite_idx], sampled)
     # A sampled point maps to its own input row even when another point shares its coordinates.
     _, first = np.unique(indices, return_index=True)
     nearest[indices[first]] = first

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 import torch
 
 from xpoint.data.preprocess import (
     farthest_point_indices,
+    nearest_indices,
     preprocess,
     resample_indices,
     statistical_inliers,
@@ -135,3 +138,30 @@ def test_refusals_name_the_file(points, message) -> None:
     with pytest.raises(DataError, match=message) as err:
         preprocess(points, 64, path="scan.ply")
     assert str(err.value).startswith("scan.ply: ")
+
+
+@pytest.mark.parametrize("m, n", [(3000, 512), (700, 2048), (1, 1), (5000, 3)])
+def test_nearest_indices_equal_scipy_kdtree(m: int, n: int) -> None:
+    spatial = pytest.importorskip("scipy.spatial")
+    rng = np.random.default_rng(m + n)
+    queries = rng.normal(size=(m, 3)) * [3.0, 1.0, 0.2]
+    points = rng.normal(size=(n, 3)) * [3.0, 1.0, 0.2]
+    expected = spatial.cKDTree(points).query(queries, k=1)[1]
+    np.testing.assert_array_equal(nearest_indices(queries, points), expected)
+
+
+def test_nearest_indices_in_blocks_and_ties_to_the_lower_index(monkeypatch) -> None:
+    pre = sys.modules[nearest_indices.__module__]  # xpoint.data.preprocess is also a function
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0]])
+    queries = np.array([[0.9, 0, 0], [0.5, 0, 0], [-5.0, 0, 0], [2.0, 0, 0]])
+    monkeypatch.setattr(pre, "_KNN_CHUNK_ELEMENTS", 4)  # one query per block
+    np.testing.assert_array_equal(pre.nearest_indices(queries, points), [1, 0, 3, 1])
+
+
+def test_preprocess_map_back_equals_the_kdtree_map() -> None:
+    spatial = pytest.importorskip("scipy.spatial")
+    x = _messy_cloud(3, m=4000)
+    prep = preprocess(x, num_points=512)
+    finite = np.isfinite(x).all(axis=1)
+    nn = spatial.cKDTree(x[prep.indices]).query(x[finite], k=1)[1]
+    np.testing.assert_array_equal(prep.nearest_sample[finite], nn)
