@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from xpoint.data.transforms import normalize_unit_sphere
 from xpoint.errors import DataError
@@ -104,6 +103,8 @@ def nearest_indices(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
     Returns:
         (Q,) int64 indices into `points`.
     """
+    import torch  # here, not at the top: `xpoint data` commands import this module without a model
+
     q = torch.as_tensor(np.asarray(queries, dtype=np.float64))
     p = torch.as_tensor(np.asarray(points, dtype=np.float64))
     if p.shape[0] < 1:
