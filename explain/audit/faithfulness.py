@@ -217,6 +217,7 @@ def suppression_drops(
     classes: Sequence[int] | np.ndarray,
     probabilities: Callable[[Tensor], Tensor],
     metrics: Callable[[np.ndarray, np.ndarray], dict[str, Any]] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Metric drop when each prototype's head column is zeroed (module docstring).
 
@@ -229,6 +230,8 @@ def suppression_drops(
         probabilities: logits (..., C) -> affordance probabilities (..., 18).
         metrics: (scores, targets) -> {"mIoU", "mAP", "per_class": {name: {"aIoU", "AP"}}}
             (default `xpoint.metrics.affordancenet_metrics`).
+        workers: prototypes evaluated at once, in threads (NumPy's sorts and the torch ops
+            release the GIL); each prototype's numbers do not depend on it.
 
     Returns:
         {"base": {"mIoU", "mAP"}, "drop_mIoU", "drop_mAP", "drop_class_aIoU", "drop_class_AP":
@@ -252,9 +255,18 @@ def suppression_drops(
         key: np.full(p, np.nan)
         for key in ("drop_mIoU", "drop_mAP", "drop_class_aIoU", "drop_class_AP")
     }
-    for j in range(p):
-        suppressed = logits - activations[..., j, None].to(logits.dtype) * weight[:, j]
-        result = evaluate(suppressed)
+
+    def suppressed(j: int) -> dict[str, Any]:
+        return evaluate(logits - activations[..., j, None].to(logits.dtype) * weight[:, j])
+
+    if workers > 1 and p > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(int(workers), p)) as pool:
+            results = list(pool.map(suppressed, range(p)))
+    else:
+        results = [suppressed(j) for j in range(p)]
+    for j, result in enumerate(results):
         drops["drop_mIoU"][j] = base["mIoU"] - result["mIoU"]
         drops["drop_mAP"][j] = base["mAP"] - result["mAP"]
         c = int(classes[j])

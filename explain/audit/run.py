@@ -291,6 +291,30 @@ def check_thresholds(
     return out
 
 
+@dataclass(frozen=True)
+class AuditOptions:
+    """The options of one audit: `audit_model`'s keyword arguments (documented there)."""
+
+    top_k: int = 10
+    support_fraction: float = 0.05
+    batch_size: int = 16
+    stability: bool = True
+    faithfulness: bool = True
+    suppression: bool = True
+    limit: int | None = None
+    seed: int = 0
+    faithfulness_shapes: int | None = 16
+    faithfulness_random: int = 1
+    faithfulness_min_points: int = 10
+    evidence: Evidence = "contribution"
+    duplicate_cosine: float = DUPLICATE_COSINE
+    duplicate_mu: float = DUPLICATE_MU
+    duplicate_log_sigma: float = DUPLICATE_LOG_SIGMA
+    duplicates_within_class: bool = False
+    cap_mu: float = CAP_MU
+    few_points: float = FEW_POINTS
+
+
 def audit_model(
     model: Any,
     dataset: Any,
@@ -354,38 +378,34 @@ def audit_model(
     if limit is not None and limit < 1:
         raise UsageError(f"limit must be >= 1, got {limit}")
     support_size(1, support_fraction)  # validates the fraction
+    opts = AuditOptions(
+        top_k=top_k,
+        support_fraction=support_fraction,
+        batch_size=batch_size,
+        stability=stability,
+        faithfulness=faithfulness,
+        suppression=suppression,
+        limit=limit,
+        seed=seed,
+        faithfulness_shapes=faithfulness_shapes,
+        faithfulness_random=faithfulness_random,
+        faithfulness_min_points=faithfulness_min_points,
+        evidence=evidence,
+        duplicate_cosine=duplicate_cosine,
+        duplicate_mu=duplicate_mu,
+        duplicate_log_sigma=duplicate_log_sigma,
+        duplicates_within_class=duplicates_within_class,
+        cap_mu=cap_mu,
+        few_points=few_points,
+    )
     dev = resolve_device(device) if isinstance(device, str) else torch.device(device)
     was_training = bool(getattr(model, "training", False))
     model.to(dev)
     model.eval()
     try:
-        result = _audit(
-            model,
-            dataset,
-            dev,
-            ckpt=ckpt,
-            top_k=top_k,
-            support_fraction=support_fraction,
-            batch_size=batch_size,
-            stability=stability,
-            faithfulness=faithfulness,
-            suppression=suppression,
-            limit=limit,
-            seed=seed,
-            faithfulness_shapes=faithfulness_shapes,
-            faithfulness_random=faithfulness_random,
-            faithfulness_min_points=faithfulness_min_points,
-            evidence=evidence,
-            duplicate_cosine=duplicate_cosine,
-            duplicate_mu=duplicate_mu,
-            duplicate_log_sigma=duplicate_log_sigma,
-            duplicates_within_class=duplicates_within_class,
-            cap_mu=cap_mu,
-            few_points=few_points,
-        )
+        table, summary = _audit(model, dataset, dev, ckpt, opts)
     finally:
         model.train(was_training)
-    table, summary = result
     summary["thresholds"] = check_thresholds(summary, thresholds)
     summary["threshold_options"] = asdict(thresholds) if thresholds is not None else {}
     summary["passed"] = all(t["passed"] for t in summary["thresholds"])
@@ -399,89 +419,133 @@ def audit_model(
     return AuditResult(table=pd.DataFrame(table, columns=list(TABLE_COLUMNS)), summary=summary)
 
 
-def _audit(
-    model: Any,
-    dataset: Any,
-    dev: torch.device,
-    *,
-    ckpt: Mapping[str, Any] | None,
-    top_k: int,
-    support_fraction: float,
-    batch_size: int,
-    stability: bool,
-    faithfulness: bool,
-    suppression: bool,
-    limit: int | None,
-    seed: int,
-    faithfulness_shapes: int | None,
-    faithfulness_random: int,
-    faithfulness_min_points: int,
-    evidence: Evidence,
-    duplicate_cosine: float,
-    duplicate_mu: float,
-    duplicate_log_sigma: float,
-    duplicates_within_class: bool,
-    cap_mu: float,
-    few_points: float,
-) -> tuple[dict[str, list[Any]], dict[str, Any]]:
-    from xpoint.progress import progress
+@dataclass
+class _Context:
+    """The model side of an audit: the model, its prototypes and head, the assigned classes."""
 
+    model: Any
+    dev: torch.device
+    arrays: dict[str, np.ndarray]
+    names: tuple[str, ...]
+    multiclass: bool
+    spec: dict[str, Any]
+    classes: np.ndarray  # (P,) c(j)
+    classes_t: torch.Tensor
+    weight_t: torch.Tensor  # (C, P)
+
+    @property
+    def p(self) -> int:
+        """P, the number of prototypes."""
+        return int(self.classes.shape[0])
+
+
+def _context(model: Any, dev: torch.device) -> _Context:
     arrays = _model.prototype_arrays(model)
-    names = _model.class_names(model)
-    multiclass = _model.is_multiclass(model)
     spec = class_specificity(arrays["weight"], arrays["prototype_class"])
     classes = spec["assigned_class"]
-    p = classes.shape[0]
-    classes_t = torch.as_tensor(classes, device=dev)
-    weight_t = torch.as_tensor(arrays["weight"], dtype=torch.float32, device=dev)
+    return _Context(
+        model=model,
+        dev=dev,
+        arrays=arrays,
+        names=_model.class_names(model),
+        multiclass=_model.is_multiclass(model),
+        spec=spec,
+        classes=classes,
+        classes_t=torch.as_tensor(classes, device=dev),
+        weight_t=torch.as_tensor(arrays["weight"], dtype=torch.float32, device=dev),
+    )
 
-    tracker = TopKShapes(p, top_k)
-    wins = torch.zeros(p, dtype=torch.int64)
-    indicators, eligibles = [], []
-    stab = StabilityAccumulator(p)
-    kinds = list(PERTURBATIONS) if stability else []
-    curves: dict[int, list[dict[str, dict[str, np.ndarray]]]] = {}
-    cached_act, cached_logits, cached_labels, cached_probs = [], [], [], []
-    shape_ids: dict[int, str] = {}
-    present = np.zeros(len(names), dtype=bool)  # classes with at least one point in the data
-    num_points = None
-    has_part = False
-    seen = 0
-    total = len(dataset) if limit is None else min(len(dataset), int(limit))
-    if total == 0:
-        raise DataError("the audit data holds no shapes")
 
-    for batch in progress(
-        _batches(dataset, batch_size, limit),
-        desc="audit",
-        total=math.ceil(total / batch_size),
-        unit="batch",
-    ):
-        points = batch["points"].to(dev)
-        labels = batch["labels"].to(dev)
-        parts = batch["part_id"].to(dev)
-        b, n = points.shape[:2]
-        num_points = n
-        has_part = has_part or bool((parts >= 0).any())
-        k = support_size(n, support_fraction)
-        logits, act = _model.forward(model, points)
-        if act.shape[-1] != p:
-            raise UsageError(f"the model returned {act.shape[-1]} activations for {p} prototypes")
-        masks = class_masks(labels, multiclass)  # (B, N, C)
-        present |= masks.any(dim=1).any(dim=0).cpu().numpy()
+class _StreamingPass:
+    """What the pass over the data keeps between batches, and what it does with each batch.
+
+    Memory grows with the data only by the (S, P) indicators, the (S, N, 18) probabilities and
+    labels, and for the suppression test the (S, N, P) activations and (S, N, C) logits.
+    """
+
+    def __init__(self, ctx: _Context, opts: AuditOptions) -> None:
+        self.ctx, self.opts = ctx, opts
+        p = ctx.p
+        self.tracker = TopKShapes(p, opts.top_k)
+        self.wins = torch.zeros(p, dtype=torch.int64)
+        self.indicators: list[np.ndarray] = []
+        self.eligibles: list[np.ndarray] = []
+        self.stab = StabilityAccumulator(p)
+        self.kinds = list(PERTURBATIONS) if opts.stability else []
+        self.curves: dict[int, list[dict[str, dict[str, np.ndarray]]]] = {}
+        self.cached_act: list[torch.Tensor] = []
+        self.cached_logits: list[torch.Tensor] = []
+        self.cached_labels: list[torch.Tensor] = []
+        self.cached_probs: list[torch.Tensor] = []
+        self.shape_ids: dict[int, str] = {}
+        self.present = np.zeros(len(ctx.names), dtype=bool)  # classes with a point in the data
+        self.num_points: int | None = None
+        self.has_part = False
+        self.seen = 0
+
+    def add(self, batch: dict[str, Any]) -> None:
+        """One batch of `_batches`: forward pass, supports, stability, caches, curves."""
+        ctx = self.ctx
+        points = batch["points"].to(ctx.dev)
+        labels = batch["labels"].to(ctx.dev)
+        parts = batch["part_id"].to(ctx.dev)
+        self.num_points = int(points.shape[1])
+        self.has_part = self.has_part or bool((parts >= 0).any())
+        logits, act = _model.forward(ctx.model, points)
+        if act.shape[-1] != ctx.p:
+            raise UsageError(
+                f"the model returned {act.shape[-1]} activations for {ctx.p} prototypes"
+            )
+        masks = class_masks(labels, ctx.multiclass)  # (B, N, C)
+        self.present |= masks.any(dim=1).any(dim=0).cpu().numpy()
+        indicator, elig = self._supports(act, masks, parts, batch["index"])
+        for i, sid in zip(batch["index"], batch["shape_id"]):
+            self.shape_ids[i] = sid
+        elig_np = elig.cpu().numpy()
+        for kind_id, kind in enumerate(self.kinds):
+            jac, same = _stability_batch(
+                ctx.model,
+                points,
+                act,
+                masks,
+                indicator,
+                ctx.classes_t,
+                self.opts.support_fraction,
+                kind,
+                kind_id,
+                batch["index"],
+                self.opts.seed,
+            )
+            self.stab.add(kind, jac, same, elig_np)
+        probs = _model.probabilities(ctx.model, logits)
+        self.cached_probs.append(probs.to(torch.float32).cpu())
+        self.cached_labels.append(batch["labels"])
+        if self.opts.suppression:
+            self.cached_act.append(act.to(torch.float32).cpu())
+            self.cached_logits.append(logits.to(torch.float32).cpu())
+        if self.opts.faithfulness:
+            self._faithfulness(points, logits, act, batch["index"])
+        self.seen += int(points.shape[0])
+
+    def _supports(
+        self, act: torch.Tensor, masks: torch.Tensor, parts: torch.Tensor, index: list[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Supports of the batch: top-K payload, win counts; returns (indicator, eligible)."""
+        ctx, p = self.ctx, self.ctx.p
+        k = support_size(int(act.shape[1]), self.opts.support_fraction)
         sup = support_indices(act, k)  # (B, P, k)
         fractions = support_fractions(sup, masks)  # (B, P, C)
-        own_fraction = _own(fractions, classes_t)
-        region = _own(masks.sum(dim=-2).unsqueeze(1).expand(-1, p, -1), classes_t)  # (B, P)
+        own_fraction = _own(fractions, ctx.classes_t)
+        region = _own(masks.sum(dim=-2).unsqueeze(1).expand(-1, p, -1), ctx.classes_t)  # (B, P)
         indicator = consistency_indicator(own_fraction)
         elig = eligible(region, k)
-        indicators.append(indicator.cpu().numpy())
-        eligibles.append(elig.cpu().numpy())
-        energy = _own(activation_energy(act, masks).to(torch.float32), classes_t)
+        self.indicators.append(indicator.cpu().numpy())
+        self.eligibles.append(elig.cpu().numpy())
+        energy = _own(activation_energy(act, masks).to(torch.float32), ctx.classes_t)
         sup_parts = torch.gather(parts.unsqueeze(1).expand(-1, p, -1), -1, sup)  # (B, P, k)
-        tracker.update(
+        self.tracker.update(
             act.amax(dim=1).cpu().numpy(),
-            np.asarray(batch["index"]),
+            np.asarray(index),
             {
                 "fractions": fractions.cpu().numpy(),
                 "parts": sup_parts.to(torch.int32).cpu().numpy(),
@@ -489,98 +553,132 @@ def _audit(
                 "effective": effective_support(act).to(torch.float32).cpu().numpy(),
             },
         )
-        wins += win_counts(act)
-        for i, sid in zip(batch["index"], batch["shape_id"]):
-            shape_ids[i] = sid
-        for kind_id, kind in enumerate(kinds):
-            jac, same = _stability_batch(
-                model,
-                points,
-                act,
-                masks,
-                indicator,
-                classes_t,
-                support_fraction,
-                kind,
-                kind_id,
-                batch["index"],
-                seed,
-            )
-            stab.add(kind, jac, same, elig.cpu().numpy())
-        probs = _model.probabilities(model, logits)
-        cached_probs.append(probs.to(torch.float32).cpu())
-        cached_labels.append(batch["labels"])
-        if suppression:
-            cached_act.append(act.to(torch.float32).cpu())
-            cached_logits.append(logits.to(torch.float32).cpu())
-        if faithfulness:
-            predicted = _model.predicted_masks(model, logits).cpu().numpy()
-            for pos in range(b):
-                if faithfulness_shapes is not None and seen + pos >= faithfulness_shapes:
-                    break
-                for a in range(predicted.shape[-1]):
-                    covered = predicted[pos, :, a]
-                    if covered.sum() < faithfulness_min_points:
-                        continue
-                    ev = evidence_scores(act[pos], weight_t, classes, a, evidence)
-                    rng = np.random.default_rng([seed, batch["index"][pos], 1000 + a])
-                    curves.setdefault(a, []).append(
-                        deletion_insertion(
-                            model,
-                            points[pos],
-                            covered,
-                            ev.cpu().numpy(),
-                            a,
-                            rng,
-                            num_random=faithfulness_random,
-                        )
+        self.wins += win_counts(act)
+        return indicator, elig
+
+    def _faithfulness(
+        self, points: torch.Tensor, logits: torch.Tensor, act: torch.Tensor, index: list[int]
+    ) -> None:
+        """Deletion / insertion curves of the batch's shapes among the first ones."""
+        ctx, opts = self.ctx, self.opts
+        predicted = _model.predicted_masks(ctx.model, logits).cpu().numpy()
+        for pos in range(points.shape[0]):
+            if opts.faithfulness_shapes is not None and self.seen + pos >= opts.faithfulness_shapes:
+                break
+            for a in range(predicted.shape[-1]):
+                covered = predicted[pos, :, a]
+                if covered.sum() < opts.faithfulness_min_points:
+                    continue
+                ev = evidence_scores(act[pos], ctx.weight_t, ctx.classes, a, opts.evidence)
+                rng = np.random.default_rng([opts.seed, index[pos], 1000 + a])
+                self.curves.setdefault(a, []).append(
+                    deletion_insertion(
+                        ctx.model,
+                        points[pos],
+                        covered,
+                        ev.cpu().numpy(),
+                        a,
+                        rng,
+                        num_random=opts.faithfulness_random,
                     )
-        seen += b
+                )
 
+
+def _audit(
+    model: Any,
+    dataset: Any,
+    dev: torch.device,
+    ckpt: Mapping[str, Any] | None,
+    opts: AuditOptions,
+) -> tuple[dict[str, list[Any]], dict[str, Any]]:
+    """The streaming pass over the data, then the per-prototype table and the summary."""
     from xpoint.metrics import affordancenet_metrics
+    from xpoint.progress import progress
 
-    labels_all = torch.cat(cached_labels)
-    base_metrics = affordancenet_metrics(torch.cat(cached_probs).numpy(), labels_all.numpy())
+    ctx = _context(model, dev)
+    total = len(dataset) if opts.limit is None else min(len(dataset), int(opts.limit))
+    if total == 0:
+        raise DataError("the audit data holds no shapes")
+    run = _StreamingPass(ctx, opts)
+    for batch in progress(
+        _batches(dataset, opts.batch_size, opts.limit),
+        desc="audit",
+        total=math.ceil(total / opts.batch_size),
+        unit="batch",
+    ):
+        run.add(batch)
+    labels_all = torch.cat(run.cached_labels)
+    base_metrics = affordancenet_metrics(torch.cat(run.cached_probs).numpy(), labels_all.numpy())
+    supp = None
+    if opts.suppression:
+        supp = suppression_drops(
+            torch.cat(run.cached_act),
+            torch.cat(run.cached_logits),
+            torch.as_tensor(ctx.arrays["weight"], dtype=torch.float32),
+            labels_all,
+            ctx.classes,
+            lambda lg: _model.probabilities(model, lg.to(dev)),
+            workers=torch.get_num_threads(),
+        )
+    columns = _prototype_columns(ctx, opts, run, ckpt, supp)
+    summary = _summary(ctx, opts, run, columns, base_metrics, supp)
+    return columns.table, summary
 
-    # --- per-prototype columns ----------------------------------------------------------------
-    k_final = support_size(num_points or 1, support_fraction)
+
+@dataclass
+class _Columns:
+    """The per-prototype table and what the summary needs from its making."""
+
+    table: dict[str, list[Any]]
+    purity: dict[str, np.ndarray]
+    consistency: np.ndarray
+    consistent: np.ndarray
+    effective_mean: np.ndarray
+    wins: np.ndarray
+    kind: np.ndarray
+    support_size: int
+    source_pairs: list[tuple[int, int]]
+    anchor_pairs: list[tuple[int, int]]
+    clusters: list[list[int]]
+
+
+def _prototype_columns(
+    ctx: _Context,
+    opts: AuditOptions,
+    run: _StreamingPass,
+    ckpt: Mapping[str, Any] | None,
+    supp: dict[str, Any] | None,
+) -> _Columns:
+    """A column per metric (TABLE_COLUMNS), a row per prototype."""
+    p, classes, names, arrays, tracker = ctx.p, ctx.classes, ctx.names, ctx.arrays, run.tracker
+    k_final = support_size(run.num_points or 1, opts.support_fraction)
     valid = tracker.valid
     pur = purity_table(
-        tracker.payload["fractions"], classes, valid, tracker.payload["parts"] if has_part else None
+        tracker.payload["fractions"],
+        classes,
+        valid,
+        tracker.payload["parts"] if run.has_part else None,
     )
-    pur["purity"][~present[classes]] = np.nan  # undefined: the data never shows the class
+    pur["purity"][~run.present[classes]] = np.nan  # undefined: the data never shows the class
     energy_mean = _masked_mean(tracker.payload["energy"], valid)
     effective_mean = _masked_mean(tracker.payload["effective"], valid)
-    consistency, consistent = consistency_scores(
-        np.concatenate(indicators), np.concatenate(eligibles)
-    )
-    consistency_shapes = np.concatenate(eligibles).sum(axis=0)
-    stab_result = stab.result()
+    eligibles = np.concatenate(run.eligibles)
+    consistency, consistent = consistency_scores(np.concatenate(run.indicators), eligibles)
     source_pairs = source_duplicate_pairs((ckpt or {}).get("projection"))
     anchor_pairs = anchor_duplicate_pairs(
         arrays["anchors"],
         arrays["mu"],
         arrays["sigma"],
-        cosine=duplicate_cosine,
-        mu_tol=duplicate_mu,
-        log_sigma_tol=duplicate_log_sigma,
+        cosine=opts.duplicate_cosine,
+        mu_tol=opts.duplicate_mu,
+        log_sigma_tol=opts.duplicate_log_sigma,
         prototype_class=arrays["prototype_class"],
-        within_class=duplicates_within_class,
+        within_class=opts.duplicates_within_class,
     )
     duplicate_of, clusters = duplicate_clusters(p, sorted(set(source_pairs) | set(anchor_pairs)))
-    wins_np = wins.numpy()
-    supp = None
-    if suppression:
-        supp = suppression_drops(
-            torch.cat(cached_act),
-            torch.cat(cached_logits),
-            torch.as_tensor(arrays["weight"], dtype=torch.float32),
-            labels_all,
-            classes,
-            lambda lg: _model.probabilities(model, lg.to(dev)),
-        )
-    nan = np.full(p, np.nan)
-    kind_col = np.where(arrays["mu"] >= cap_mu, "cap", "ring")
+    wins = run.wins.numpy()
+    kind_col = np.where(arrays["mu"] >= opts.cap_mu, "cap", "ring")
+    spec = ctx.spec
     table: dict[str, list[Any]] = {
         "prototype": list(range(p)),
         "affordance": [names[c] for c in classes],
@@ -593,122 +691,159 @@ def _audit(
         "part_purity": pur["part_purity"].tolist(),
         "energy": energy_mean.tolist(),
         "effective_support": effective_mean.tolist(),
-        "few_points": (effective_mean < few_points * k_final).tolist(),
+        "few_points": (effective_mean < opts.few_points * k_final).tolist(),
         "specificity": spec["specificity"].tolist(),
         "weight_argmax_ok": spec["weight_argmax_ok"].tolist(),
         "consistency": consistency.tolist(),
         "consistent": consistent.tolist(),
-        "consistency_shapes": consistency_shapes.astype(int).tolist(),
+        "consistency_shapes": eligibles.sum(axis=0).astype(int).tolist(),
         "mu": arrays["mu"].tolist(),
         "sigma": arrays["sigma"].tolist(),
         "kind": kind_col.tolist(),
-        "dead": (wins_np == 0).tolist(),
-        "wins": wins_np.astype(int).tolist(),
+        "dead": (wins == 0).tolist(),
+        "wins": wins.astype(int).tolist(),
         "duplicate_of": duplicate_of.astype(int).tolist(),
         "top_activation": [
             float(tracker.scores[j, 0]) if valid[j, 0] else math.nan for j in range(p)
         ],
         "top_shape": [
-            shape_ids.get(int(tracker.indices[j, 0])) if valid[j, 0] else None for j in range(p)
+            run.shape_ids.get(int(tracker.indices[j, 0])) if valid[j, 0] else None for j in range(p)
         ],
         "top_shapes": valid.sum(axis=1).astype(int).tolist(),
     }
+    nan = np.full(p, np.nan)
+    stab_result = run.stab.result()
     for kind in PERTURBATIONS:
         res = stab_result.get(kind)
         table[f"stability_{kind}"] = (res["jaccard"] if res else nan).tolist()
         table[f"indicator_stability_{kind}"] = (res["indicator"] if res else nan).tolist()
     for key in ("drop_mIoU", "drop_mAP", "drop_class_aIoU", "drop_class_AP"):
         table[f"suppression_{key}"] = (supp[key] if supp else nan).tolist()
+    return _Columns(
+        table=table,
+        purity=pur,
+        consistency=consistency,
+        consistent=consistent,
+        effective_mean=effective_mean,
+        wins=wins,
+        kind=kind_col,
+        support_size=k_final,
+        source_pairs=source_pairs,
+        anchor_pairs=anchor_pairs,
+        clusters=clusters,
+    )
 
-    # --- summary ----------------------------------------------------------------------------
-    def mean(col: str) -> float:
-        values = np.asarray(table[col], dtype=np.float64)
-        return float(np.nanmean(values)) if np.isfinite(values).any() else math.nan
 
-    defined_consistency = np.isfinite(consistency)
-    counts = {
-        "prototypes": p,
-        "dead": int((wins_np == 0).sum()),
-        "consistent": int(consistent.sum()),
-        "consistency_defined": int(defined_consistency.sum()),
+_MEAN_COLUMNS: tuple[str, ...] = (
+    "purity",
+    "best_purity",
+    "part_purity",
+    "energy",
+    "effective_support",
+    "specificity",
+    "consistency",
+    "stability_jitter",
+    "stability_resample",
+    "stability_rotation",
+    "indicator_stability_jitter",
+    "indicator_stability_resample",
+    "indicator_stability_rotation",
+    "mu",
+    "sigma",
+    "suppression_drop_mIoU",
+    "suppression_drop_mAP",
+)
+"""Columns whose mean over prototypes the summary reports."""
+
+
+def _counts(ctx: _Context, opts: AuditOptions, cols: _Columns) -> dict[str, int]:
+    pur, classes = cols.purity, ctx.classes
+    return {
+        "prototypes": ctx.p,
+        "dead": int((cols.wins == 0).sum()),
+        "consistent": int(cols.consistent.sum()),
+        "consistency_defined": int(np.isfinite(cols.consistency).sum()),
         "part_related": int(np.nansum(pur["purity"] > PART_RELATED)),
         "label_aligned": int(np.sum(pur["best_class"] == classes)),
-        "weight_argmax_ok": int(sum(1 for v in spec["weight_argmax_ok"] if v is True)),
-        "few_points": int(np.sum(effective_mean < few_points * k_final)),
-        "caps": int((kind_col == "cap").sum()),
-        "rings": int((kind_col == "ring").sum()),
-        "source_duplicate_pairs": len(source_pairs),
-        "anchor_duplicate_pairs": len(anchor_pairs),
-        "duplicate_clusters": len(clusters),
-        "redundant": int(sum(len(c) - 1 for c in clusters)),
+        "weight_argmax_ok": int(sum(1 for v in ctx.spec["weight_argmax_ok"] if v is True)),
+        "few_points": int(np.sum(cols.effective_mean < opts.few_points * cols.support_size)),
+        "caps": int((cols.kind == "cap").sum()),
+        "rings": int((cols.kind == "ring").sum()),
+        "source_duplicate_pairs": len(cols.source_pairs),
+        "anchor_duplicate_pairs": len(cols.anchor_pairs),
+        "duplicate_clusters": len(cols.clusters),
+        "redundant": int(sum(len(c) - 1 for c in cols.clusters)),
     }
-    means = {
-        col: mean(col)
-        for col in (
-            "purity",
-            "best_purity",
-            "part_purity",
-            "energy",
-            "effective_support",
-            "specificity",
-            "consistency",
-            "stability_jitter",
-            "stability_resample",
-            "stability_rotation",
-            "indicator_stability_jitter",
-            "indicator_stability_resample",
-            "indicator_stability_rotation",
-            "mu",
-            "sigma",
-            "suppression_drop_mIoU",
-            "suppression_drop_mAP",
-        )
+
+
+_OPTION_KEYS: tuple[str, ...] = (
+    "batch_size",
+    "seed",
+    "limit",
+    "stability",
+    "faithfulness",
+    "suppression",
+    "faithfulness_shapes",
+    "faithfulness_random",
+    "faithfulness_min_points",
+    "evidence",
+    "duplicate_cosine",
+    "duplicate_mu",
+    "duplicate_log_sigma",
+    "duplicates_within_class",
+    "cap_mu",
+)
+"""AuditOptions fields in the order of the summary's "options" (after the support keys)."""
+
+
+def _options_record(opts: AuditOptions, support: int) -> dict[str, Any]:
+    """The summary's "options": every option, the support size and the fixed thresholds."""
+    return {
+        "top_k": opts.top_k,
+        "support_fraction": opts.support_fraction,
+        "support_size": support,
+        "few_points": opts.few_points,
+        **{key: getattr(opts, key) for key in _OPTION_KEYS},
+        "consistent_threshold": CONSISTENT_THRESHOLD,
+        "gt_threshold": 0.5,
     }
+
+
+def _summary(
+    ctx: _Context,
+    opts: AuditOptions,
+    run: _StreamingPass,
+    cols: _Columns,
+    base_metrics: dict[str, Any],
+    supp: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """The JSON-ready summary (schema documented in `AuditResult`)."""
+    names, classes, pur = ctx.names, ctx.classes, cols.purity
+    means = {col: _nanmean(cols.table[col]) for col in _MEAN_COLUMNS}
+    counts = _counts(ctx, opts, cols)
     per_affordance = {}
     for c in sorted(set(classes.tolist())):
         rows = classes == c
         per_affordance[names[c]] = {
             "prototypes": int(rows.sum()),
             "purity": _nanmean(pur["purity"][rows]),
-            "consistency": _nanmean(consistency[rows]),
-            "dead": int((wins_np[rows] == 0).sum()),
+            "consistency": _nanmean(cols.consistency[rows]),
+            "dead": int((cols.wins[rows] == 0).sum()),
         }
-    summary: dict[str, Any] = {
+    return {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
-        "options": {
-            "top_k": top_k,
-            "support_fraction": support_fraction,
-            "support_size": k_final,
-            "few_points": few_points,
-            "batch_size": batch_size,
-            "seed": seed,
-            "limit": limit,
-            "stability": stability,
-            "faithfulness": faithfulness,
-            "suppression": suppression,
-            "faithfulness_shapes": faithfulness_shapes,
-            "faithfulness_random": faithfulness_random,
-            "faithfulness_min_points": faithfulness_min_points,
-            "evidence": evidence,
-            "duplicate_cosine": duplicate_cosine,
-            "duplicate_mu": duplicate_mu,
-            "duplicate_log_sigma": duplicate_log_sigma,
-            "duplicates_within_class": duplicates_within_class,
-            "cap_mu": cap_mu,
-            "consistent_threshold": CONSISTENT_THRESHOLD,
-            "gt_threshold": 0.5,
-        },
+        "options": _options_record(opts, cols.support_size),
         "data": {
-            "shapes": seen,
-            "points_per_shape": num_points,
-            "has_part_id": has_part,
-            "classes_present": [names[c] for c in np.nonzero(present)[0]],
+            "shapes": run.seen,
+            "points_per_shape": run.num_points,
+            "has_part_id": run.has_part,
+            "classes_present": [names[c] for c in np.nonzero(run.present)[0]],
         },
         "model": {
-            "task": "multiclass" if multiclass else "multilabel",
+            "task": "multiclass" if ctx.multiclass else "multilabel",
             "num_classes": len(names),
-            "num_prototypes": p,
+            "num_prototypes": ctx.p,
         },
         "metrics": {
             "mIoU": base_metrics["mIoU"],
@@ -724,11 +859,11 @@ def _audit(
         ),
         "per_affordance": per_affordance,
         "duplicates": {
-            "source_pairs": [list(x) for x in source_pairs],
-            "anchor_pairs": [list(x) for x in anchor_pairs],
-            "clusters": clusters,
+            "source_pairs": [list(x) for x in cols.source_pairs],
+            "anchor_pairs": [list(x) for x in cols.anchor_pairs],
+            "clusters": cols.clusters,
         },
-        "faithfulness": _faithfulness_summary(curves, names) if faithfulness else None,
+        "faithfulness": _faithfulness_summary(run.curves, names) if opts.faithfulness else None,
         "suppression": (
             {
                 "base": supp["base"],
@@ -739,10 +874,9 @@ def _audit(
             else None
         ),
     }
-    return table, summary
 
 
-def _nanmean(values: np.ndarray) -> float:
+def _nanmean(values: Any) -> float:
     values = np.asarray(values, dtype=np.float64)
     return float(np.nanmean(values)) if np.isfinite(values).any() else math.nan
 

@@ -444,3 +444,19 @@ def test_suppression_with_the_benchmark_metrics_drops_for_a_useful_prototype() -
     )
     assert out["drop_class_aIoU"][0] > 0.3
     assert out["drop_mIoU"][1] == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("k", [1, 3, 26, 63, 64])
+def test_support_indices_equal_the_stable_sort(k: int) -> None:
+    gen = torch.Generator().manual_seed(k)
+    act = torch.randint(0, 6, (4, 64, 9), generator=gen).to(torch.float32)  # many ties
+    act[1] = torch.rand(64, 9, generator=gen)
+    act[2, :, 3] = 0.0  # all tied
+    act[2, ::2, 4] = -0.0  # equal to 0.0
+    act[3, :5, 0] = float("nan")  # first, as torch's sort puts them
+    act[3, :, 1] = -torch.rand(64, generator=gen)
+    ref = torch.sort(act.transpose(-1, -2), dim=-1, descending=True, stable=True).indices[..., :k]
+    assert torch.equal(support_indices(act, k), ref)
+    assert torch.equal(support_indices(act[0], k), ref[0])  # unbatched (N, P)
+    ref64 = support_indices(act.to(torch.float64), k)  # float64: torch's sort itself
+    assert torch.equal(ref64, ref)
