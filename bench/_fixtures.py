@@ -1,11 +1,24 @@
-"""What the bench scripts share: a model to time (run them as `python bench/<script>.py`, which
-puts this folder on sys.path)."""
+"""What the bench scripts share: a model to time, and running a command against this checkout or
+an older one side by side (run them as `python bench/<script>.py`, which puts this folder on
+sys.path).
+
+An older checkout to compare with, e.g. the commit before the job speed-ups:
+
+    git worktree add /tmp/old d33dc02        # or: git archive d33dc02 | tar -x -C /tmp/old
+    .venv/bin/python bench/bench_audit.py --old /tmp/old
+"""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def projected_model(folder: Path, preset: str, seed: int, points: int | None = None) -> Path:
@@ -37,3 +50,38 @@ def projected_model(folder: Path, preset: str, seed: int, points: int | None = N
     result = project_prototypes(model, ShapeDataset(split), top_k=5, batch_size=8, progress=False)
     write_checkpoint_dict(path, apply_projection(load_checkpoint(path), result))
     return path
+
+
+def checkouts(old: Path | None) -> list[tuple[str, Path]]:
+    """[("new", this checkout)] plus ("old", `old`) when given."""
+    roots = [("new", ROOT)]
+    if old is not None:
+        old = Path(old).resolve()
+        if not (old / "xpoint" / "__init__.py").is_file():
+            raise SystemExit(f"{old}: not an xpoint checkout (no xpoint/__init__.py)")
+        roots.append(("old", old))
+    return roots
+
+
+def run_in(
+    root: Path, args: list[str], env: dict[str, str] | None = None, check: bool = True
+) -> tuple[float, subprocess.CompletedProcess]:
+    """Run `python ARGS` with `root`'s code (PYTHONPATH and working folder); (wall s, result)."""
+    full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "PYTHONPATH": str(root), **(env or {})}
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, *args], capture_output=True, text=True, env=full_env, cwd=root
+    )
+    wall = time.perf_counter() - t0
+    if check and proc.returncode != 0:
+        raise SystemExit(f"{' '.join(args)} in {root} failed ({proc.returncode}): {proc.stderr}")
+    return wall, proc
+
+
+def thread_env(threads: str) -> dict[str, str]:
+    """'default' -> {} (torch's own choice); a number -> OMP_NUM_THREADS."""
+    return {} if threads == "default" else {"OMP_NUM_THREADS": str(int(threads))}
+
+
+def load_average() -> float:
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

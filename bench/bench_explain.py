@@ -1,157 +1,189 @@
-"""How long `xpoint explain` takes for one 2048-point shape: whole process and per step.
+"""How long `xpoint explain` takes: whole processes, 20 shapes in one process, one figure.
 
-    .venv/bin/python bench/bench_explain.py                        # builds a projected model
-    .venv/bin/python bench/bench_explain.py --model examples/models/xpointnet_pn2_synth.pt
+    .venv/bin/python bench/bench_explain.py                        # the shipped example model
+    .venv/bin/python bench/bench_explain.py --old /tmp/old --threads default,1
 
-Whole process: the wall time of `python -m xpoint explain MODEL SHAPE --json -q` (no PNG/HTML:
-`--json` without `--out` writes no files), with torch's default threads and with
-`OMP_NUM_THREADS=1`, next to the interpreter's own start-up (`python -c pass`) and
-`import torch`, so what xpoint adds beyond start-up can be read off. For the in-process numbers
-at one thread, run the script itself under `OMP_NUM_THREADS=1`.
-In process: the first ("cold", lazy imports included) and the median of the following ("warm")
-calls of each step: load_model, load_shape, preprocess, forward, explanation assembly, and, apart,
-write_explanation_files (the PNG and HTML that the plain command also writes).
+Whole process (median and min of `--repeat` runs, wall clock): the interpreter's own start-up
+(`python -c pass`), `import torch`, `xpoint --help`, and the exact commands
 
-Without `--model`, an untrained model of `--preset` (default cpu-small, the shipped example's
-preset) is built and projected onto a few random shapes, so its checkpoint carries a projection
-record of the size a real one has. Timings do not depend on the weights.
+    python -m xpoint explain MODEL SHAPE --json -q             # no files written
+    python -m xpoint explain MODEL SHAPE --out DIR -q          # explanation.json, .png, .html
+
+on a 2048-point synthetic mug (.npy), with torch's default threads and/or `OMP_NUM_THREADS=T`.
+In one process, through the library (the same calls `xpoint explain` makes per shape): load the
+model once, then for each of 20 synthetic shapes (`generate_shape`, 2048 points, several
+categories) `load_shape`, `explain_shape` and `write_explanation_files` (JSON, PNG, HTML); the
+first shape pays the lazy imports (matplotlib, jinja2), the table gives it apart and the median
+of the other 19 ("per shape beyond start-up"). Apart, `render_explanation_png` of the mug
+(median of 5 after a warm-up; its panels counted). With `--old ROOT` every measurement also
+runs with the code of ROOT (an older checkout), alternating with this one, in the same sitting;
+the explanation.json files of the two are compared (timings and the creation time removed).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _fixtures import projected_model
+from _fixtures import ROOT, checkouts, load_average, run_in, thread_env
 
-ROOT = Path(__file__).resolve().parents[1]
+CATEGORIES = ("Mug", "Bottle", "Knife", "Chair", "Bowl", "Scissors", "Door", "Hat", "Bag", "Vase")
+
+_IN_PROCESS = r"""
+import json, statistics, sys, time
+from pathlib import Path
+t0 = time.perf_counter()
+from xpoint.checkpoint import load_model
+from xpoint.data.shapes import load_shape
+from xpoint.explain.explanation import explain_shape
+from xpoint.reports.explanation_page import write_explanation_files
+from xpoint.reports.figures import render_explanation_png
+model, ckpt = load_model(sys.argv[1])
+out, shapes = Path(sys.argv[2]), sys.argv[3:]
+start = time.perf_counter() - t0
+per_shape = []
+for i, path in enumerate(shapes):
+    t = time.perf_counter()
+    expl = explain_shape(model, ckpt, load_shape(path))
+    write_explanation_files(expl, out / f"s{i}")
+    per_shape.append(time.perf_counter() - t)
+expl = explain_shape(model, ckpt, load_shape(shapes[0]))
+png = [render_explanation_png(expl, out / f"png{i}.png") for i in range(6)][1:]
+panels = 2 + (expl.labels is not None)
+for aff in expl.data["affordances"]:
+    top = aff["prototypes"][0]["prototype"] if aff["prototypes"] else None
+    panels += 1 + min(3, len(expl.examples.get(top, [])))
+print(json.dumps({"start_s": start, "per_shape_s": per_shape, "png_s": png, "panels": panels}))
+"""
 
 
-def _shape(folder: Path, points: int, seed: int) -> Path:
-    """A synthetic mug of `points` points (unit-sphere normalised), as `.npy`."""
+def _shapes(folder: Path, count: int) -> list[Path]:
     from xpoint.data.synth import generate_shape
 
-    path = folder / "mug.npy"
-    np.save(path, generate_shape("Mug", seed, num_points=points).points)
-    return path
+    paths = []
+    for i in range(count):
+        path = folder / f"shape{i:02d}.npy"
+        cat = CATEGORIES[i % len(CATEGORIES)]
+        np.save(path, generate_shape(cat, i, num_points=2048).points)
+        paths.append(path)
+    return paths
 
 
-def _wall(cmd: list[str], repeat: int, **env_extra: str) -> list[float]:
-    times = []
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", **env_extra}
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
-        times.append(time.perf_counter() - t0)
-        if proc.returncode != 0:
-            raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()}")
-    return times
+def _explanations_equal(a: Path, b: Path) -> bool:
+    def strip(obj: Any) -> Any:
+        if isinstance(obj, dict):
+            return {k: strip(v) for k, v in obj.items() if k not in ("timing_s", "created")}
+        if isinstance(obj, list):
+            return [strip(v) for v in obj]
+        return obj
 
-
-def _in_process(model_path: Path, shape: Path, repeat: int, folder: Path) -> dict[str, Any]:
-    steps: dict[str, list[float]] = {}
-
-    def add(name: str, seconds: float) -> None:
-        steps.setdefault(name, []).append(seconds)
-
-    for i in range(repeat + 1):
-        from xpoint.explain.explanation import explain_shape, summary_text
-        from xpoint.reports.explanation_page import write_explanation_files
-
-        from xpoint.checkpoint import load_model
-        from xpoint.data.shapes import load_shape
-
-        t0 = time.perf_counter()
-        model, ckpt = load_model(model_path)
-        add("load_model", time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        loaded = load_shape(shape)
-        add("load_shape", time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        expl = explain_shape(model, ckpt, loaded)
-        total = time.perf_counter() - t0
-        for key in ("preprocess", "forward", "explain"):
-            add(key, expl.data["provenance"]["timing_s"][key])
-        add("explain_shape (total)", total)
-        t0 = time.perf_counter()
-        json.dumps(summary_text(expl))
-        add("summary_text", time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        write_explanation_files(expl, folder / f"out{i}")
-        add("write_explanation_files (png+html)", time.perf_counter() - t0)
-    return {
-        name: {
-            "cold": values[0],
-            "warm_median": statistics.median(values[1:]) if len(values) > 1 else None,
-        }
-        for name, values in steps.items()
-    }
+    docs = [strip(json.loads(p.read_text(encoding="utf-8"))) for p in (a, b)]
+    return json.dumps(docs[0]) == json.dumps(docs[1])
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark and print the table (or JSON)."""
+    """Run the benchmark and print the tables (or JSON)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, default=None, help="a checkpoint to time")
-    parser.add_argument("--shape", type=Path, default=None, help="a shape file to explain")
-    parser.add_argument("--preset", default="cpu-small", help="preset of the built model")
-    parser.add_argument("--points", type=int, default=2048, help="points of the built shape")
-    parser.add_argument("--repeat", type=int, default=5, help="timed repetitions")
+    parser.add_argument(
+        "--model", type=Path, default=ROOT / "examples/models/xpointnet_pn2_synth.pt"
+    )
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each whole process")
+    parser.add_argument("--shapes", type=int, default=20, help="shapes in one process")
+    parser.add_argument("--old", type=Path, default=None, help="an older checkout to compare")
+    parser.add_argument("--threads", default="default", help="comma list: default and/or N")
     parser.add_argument("--json", action="store_true", help="print JSON")
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
+    model = str(args.model.resolve())
+    roots = checkouts(args.old)
+    whole: dict[str, dict[str, list[float]]] = {}
+    inproc: dict[str, dict[str, Any]] = {}
+    same: dict[str, bool] = {}
+    with tempfile.TemporaryDirectory(prefix="xpoint-bench-explain-") as tmp:
         folder = Path(tmp)
-        model = args.model or projected_model(folder, args.preset, seed=0)
-        shape = args.shape or _shape(folder, args.points, seed=0)
-        py = sys.executable
-        explain = [py, "-m", "xpoint", "explain", str(model), str(shape), "--json", "-q"]
-        whole = {
-            "python -c pass": _wall([py, "-c", "pass"], args.repeat),
-            "python -c 'import torch'": _wall([py, "-c", "import torch"], args.repeat),
-            "xpoint explain --json": _wall(explain, args.repeat),
-            "xpoint explain --json, OMP_NUM_THREADS=1": _wall(
-                explain, args.repeat, OMP_NUM_THREADS="1"
-            ),
+        shapes = _shapes(folder, args.shapes)
+        mug = str(shapes[0])
+        commands = {
+            "python -c pass": ["-c", "pass"],
+            "python -c 'import torch'": ["-c", "import torch"],
+            "xpoint --help": ["-m", "xpoint", "--help"],
+            "xpoint explain MODEL SHAPE --json -q": ["-m", "xpoint", "explain", model, mug]
+            + ["--json", "-q"],
         }
-        steps = _in_process(model, shape, args.repeat, folder)
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    import torch
-
+        for threads in args.threads.split(","):
+            env = thread_env(threads)
+            for label, cmd in commands.items():
+                for _ in range(args.repeat):
+                    for name, root in roots:  # alternate: the load drifts
+                        key = f"{label} | {name} | {threads}"
+                        whole.setdefault(key, []).append(run_in(root, cmd, env)[0])
+            for _ in range(args.repeat):
+                for name, root in roots:
+                    out = folder / f"out-{name}-{threads}"
+                    cmd = ["-m", "xpoint", "explain", model, mug, "--out", str(out), "-q"]
+                    cmd.append("--overwrite") if out.exists() else None
+                    key = f"xpoint explain MODEL SHAPE --out DIR -q | {name} | {threads}"
+                    whole.setdefault(key, []).append(run_in(root, cmd, env)[0])
+            for name, root in roots:
+                out = folder / f"inproc-{name}-{threads}"
+                cmd = ["-c", _IN_PROCESS, model, str(out), *map(str, shapes)]
+                _, proc = run_in(root, cmd, env)
+                inproc[f"{name} | {threads}"] = json.loads(proc.stdout.strip().splitlines()[-1])
+            if args.old is not None:
+                a, b = (folder / f"inproc-{n}-{threads}" for n in ("new", "old"))
+                same[threads] = all(
+                    _explanations_equal(
+                        a / f"s{i}" / "explanation.json", b / f"s{i}" / "explanation.json"
+                    )
+                    for i in range(len(shapes))
+                )
     report = {
-        "model": str(args.model or f"untrained {args.preset}, projected"),
-        "torch_threads": torch.get_num_threads(),
-        "shape_points": args.points if args.shape is None else None,
-        "cpus": os.cpu_count(),
-        "load_average_1min": load,
-        "whole_process_s": {
-            k: {"median": statistics.median(v), "min": min(v)} for k, v in whole.items()
-        },
-        "in_process_s": steps,
+        "model": model,
+        "load_average_1min_end": load_average(),
+        "whole_process_s": whole,
+        "in_process": inproc,
+        "explanation_json_identical": same,
     }
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(
-        f"model: {report['model']}; cpus {report['cpus']}, torch threads in process "
-        f"{report['torch_threads']}, load average {load:.1f}"
-    )
-    print(f"{'whole process':<40} {'median s':>9} {'min s':>8}")
-    for name, v in report["whole_process_s"].items():
-        print(f"{name:<40} {v['median']:>9.3f} {v['min']:>8.3f}")
-    print(f"{'in process (step)':<40} {'cold s':>9} {'warm s':>8}")
-    for name, v in steps.items():
-        warm = "-" if v["warm_median"] is None else f"{v['warm_median']:.4f}"
-        print(f"{name:<40} {v['cold']:>9.4f} {warm:>8}")
+    _print_tables(report, args.shapes)
     return 0
 
 
+def _print_tables(report: dict[str, Any], shapes: int) -> None:
+    load = report["load_average_1min_end"]
+    print(f"model {Path(report['model']).name}; load average at the end {load:.1f}")
+    print("| whole process | code | threads | median s | min s |")
+    print("|---|---|---|---:|---:|")
+    for key, values in report["whole_process_s"].items():
+        label, name, threads = key.split(" | ")
+        print(
+            f"| `{label}` | {name} | {threads} | {statistics.median(values):.2f} "
+            f"| {min(values):.2f} |"
+        )
+    print()
+    print(
+        f"| {shapes} shapes in one process | code | threads | start-up + model s | first shape s "
+        "| per shape beyond start-up s (median) | explanation.png s (median) | panels |"
+    )
+    print("|---|---|---|---:|---:|---:|---:|---:|")
+    for key, r in report["in_process"].items():
+        name, threads = key.split(" | ")
+        rest = statistics.median(r["per_shape_s"][1:]) if len(r["per_shape_s"]) > 1 else None
+        print(
+            f"| explain + JSON/PNG/HTML | {name} | {threads} | {r['start_s']:.2f} "
+            f"| {r['per_shape_s'][0]:.2f} | {rest:.3f} | {statistics.median(r['png_s']):.3f} "
+            f"| {r['panels']} |"
+        )
+    for threads, ok in report["explanation_json_identical"].items():
+        print(f"explanation.json of all shapes identical old/new ({threads} threads): {ok}")
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())
