@@ -18,16 +18,16 @@ and looks the same (`tests/reports/test_figures.py` compares the two pixel by pi
     render_explanation_png(expl, "explanation.png")
     png = render_thumbnail(points, colors=affordance_rgb(pred), size=96)   # PNG bytes
 
-matplotlib is imported inside the functions (thumbnails need only NumPy and Pillow), and every
+matplotlib is imported inside the functions (thumbnails need only NumPy), and every
 string is drawn with mathtext off, so a '$' in a file name or shape id is just a '$'.
 """
 
 from __future__ import annotations
 
-import io
 import os
 import textwrap
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -605,19 +605,38 @@ def explanation_layout(expl: Explanation, max_examples: int = 3) -> Layout:
 # ---------------------------------------------------------------------------- drawing
 
 
-def _text_figure(layout: Layout, dpi: float) -> Figure:
-    """A Figure with the layout's texts and legends (no axes, no points)."""
+def _text_figure(
+    layout: Layout,
+    dpi: float,
+    texts: Sequence[int] | None = None,
+    legends: Sequence[int] | None = None,
+) -> tuple[Figure, list[Any]]:
+    """A Figure with the layout's texts and legends (no axes, no points).
+
+    Args:
+        texts, legends: which of them (indices; default all).
+
+    Returns:
+        The figure and its artists: the texts, then the legends.
+    """
     from matplotlib.transforms import ScaledTranslation
 
     fig = _new_figure(layout.width, layout.height, dpi)
-    for x, y, text, style, dy in layout.texts:
+    artists = []
+    for i in range(len(layout.texts)) if texts is None else texts:
+        x, y, text, style, dy = layout.texts[i]
         transform = fig.transFigure
         if dy:
             transform = transform + ScaledTranslation(0.0, dy / 72.0, fig.dpi_scale_trans)
-        fig.text(x, y, text, transform=transform, parse_math=False, **style)
-    for classes, box in layout.legends:
-        affordance_legend(fig, classes, ncols=1, bbox_to_anchor=box, bbox_transform=fig.transFigure)
-    return fig
+        artists.append(fig.text(x, y, text, transform=transform, parse_math=False, **style))
+    for i in range(len(layout.legends)) if legends is None else legends:
+        classes, box = layout.legends[i]
+        artists.append(
+            affordance_legend(
+                fig, classes, ncols=1, bbox_to_anchor=box, bbox_transform=fig.transFigure
+            )
+        )
+    return fig, artists
 
 
 def _new_figure(width: float, height: float, dpi: float = 100.0) -> Figure:
@@ -670,11 +689,85 @@ def _draw_panel(image: np.ndarray, panel: _Panel, dpi: float, fig_px: tuple[floa
         )
 
 
-def render_layout(layout: Layout, dpi: float = 100.0) -> np.ndarray:
-    """Draw a layout: (H, W, 4) uint8 RGBA, H = height * dpi and W = width * dpi pixels."""
-    fig = _text_figure(layout, dpi)
+_TEXT_CACHE: OrderedDict[tuple[Any, ...], tuple[int, int, np.ndarray]] = OrderedDict()
+"""Drawn texts and legends, by what and where they are: (row, column, RGB pixels on white)."""
+_TEXT_CACHE_SIZE = 1024
+_TEXT_MARGIN = 3  # pixels kept around a text's extent (antialiasing, glyph overhang)
+
+
+def _text_keys(layout: Layout, dpi: float) -> list[tuple[Any, ...]]:
+    """A key per text, then per legend: everything its pixels depend on."""
+    page = (layout.width, layout.height, float(dpi))
+    keys: list[tuple[Any, ...]] = []
+    for x, y, text, style, dy in layout.texts:
+        keys.append(("text", x, y, text, tuple(sorted(style.items())), dy, *page))
+    for classes, box in layout.legends:
+        keys.append(("legend", tuple(classes), tuple(box), *page))
+    return keys
+
+
+def _draw_texts(layout: Layout, dpi: float) -> np.ndarray:
+    """The layout's texts and legends on white: (H, W, 4) uint8, as matplotlib draws them.
+
+    A text or legend drawn before at the same place (a caption shown for every shape of a
+    report) is pasted from a cache instead of being drawn again; texts are dark on white and do
+    not overlap, so pasting (the darker of the two pixels) gives the same pixels.
+    """
+    keys = _text_keys(layout, dpi)
+    missing = [i for i, key in enumerate(keys) if key not in _TEXT_CACHE]
+    n_texts = len(layout.texts)
+    fig, artists = _text_figure(
+        layout,
+        dpi,
+        [i for i in missing if i < n_texts],
+        [i - n_texts for i in missing if i >= n_texts],
+    )
     fig.canvas.draw()
     rgba = np.array(fig.canvas.buffer_rgba())  # (H, W, 4) uint8, white where nothing is
+    height, width = rgba.shape[:2]
+    if missing:
+        renderer = fig.canvas.get_renderer()
+        boxes = []
+        for artist in artists:
+            ext = artist.get_window_extent(renderer)
+            m = _TEXT_MARGIN
+            r0 = max(int(np.floor(height - ext.y1)) - m, 0)
+            r1 = min(int(np.ceil(height - ext.y0)) + m, height)
+            c0 = max(int(np.floor(ext.x0)) - m, 0)
+            c1 = min(int(np.ceil(ext.x1)) + m, width)
+            boxes.append((r0, r1, c0, c1))
+        for i, (key, (r0, r1, c0, c1)) in enumerate(zip((keys[j] for j in missing), boxes)):
+            overlaps = any(
+                r0 < b[1] and b[0] < r1 and c0 < b[3] and b[2] < c1
+                for j, b in enumerate(boxes)
+                if j != i
+            )
+            if not overlaps and r1 > r0 and c1 > c0:  # alone in its box: reusable as it is
+                _TEXT_CACHE[key] = (r0, c0, rgba[r0:r1, c0:c1, :3].copy())
+                while len(_TEXT_CACHE) > _TEXT_CACHE_SIZE:
+                    _TEXT_CACHE.popitem(last=False)
+    for i, key in enumerate(keys):
+        if i in missing:
+            continue
+        _TEXT_CACHE.move_to_end(key)
+        r0, c0, pixels = _TEXT_CACHE[key]
+        r1, c1 = min(r0 + pixels.shape[0], height), min(c0 + pixels.shape[1], width)
+        target = rgba[r0:r1, c0:c1, :3]
+        np.minimum(target, pixels[: r1 - r0, : c1 - c0], out=target)
+    return rgba
+
+
+def render_layout(layout: Layout, dpi: float = 100.0, texts: bool = True) -> np.ndarray:
+    """Draw a layout: (H, W, 4) uint8 RGBA, H = height * dpi and W = width * dpi pixels.
+
+    texts: False draws only the clouds (on white).
+    """
+    if texts:
+        rgba = _draw_texts(layout, dpi)
+    else:
+        fig, _ = _text_figure(layout, dpi, texts=[], legends=[])
+        fig.canvas.draw()
+        rgba = np.array(fig.canvas.buffer_rgba())
     height, width = rgba.shape[:2]
     fig_px = (layout.width * dpi, layout.height * dpi)
     for panel in layout.panels:
@@ -685,33 +778,25 @@ def render_layout(layout: Layout, dpi: float = 100.0) -> np.ndarray:
         c1 = min(int((x0 + w) * fig_px[0]) + pad + 1, width)
         r0 = max(int(height - (y0 + h) * fig_px[1]) - pad, 0)
         r1 = min(int(height - y0 * fig_px[1]) + pad + 1, height)
-        crop = rgba[r0:r1, c0:c1, :3].astype(np.float64) / 255.0
+        crop = rgba[r0:r1, c0:c1, :3].astype(np.float32) * np.float32(1.0 / 255.0)
         shifted = _Panel(
             (x0 - c0 / fig_px[0], y0 - (height - r1) / fig_px[1], w, h), panel.cloud, panel.size
         )
         _draw_panel(crop, shifted, dpi, fig_px)
-        rgba[r0:r1, c0:c1, :3] = np.round(np.clip(crop, 0.0, 1.0) * 255.0).astype(np.uint8)
+        np.clip(crop, 0.0, 1.0, out=crop)
+        rgba[r0:r1, c0:c1, :3] = (crop * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
     return rgba
-
-
-_PNG_COMPRESS_LEVEL = 3
-"""zlib level of the written PNGs: half the encoding time of the default 6, no larger files
-(measured on an explanation.png: 433 KB RGB at 3 against 476 KB RGBA at 6, matplotlib's)."""
 
 
 def _write_png(rgba: np.ndarray, path: str | os.PathLike[str], dpi: float) -> None:
     """Write the RGB channels of an opaque RGBA image as a PNG, atomically."""
-    from PIL import Image, PngImagePlugin
+    from xpoint.reports.raster import encode_png
 
     from xpoint.io import atomic_path
 
-    info = PngImagePlugin.PngInfo()
-    info.add_text("Software", "xpoint (NumPy points, matplotlib text)")
-    image = Image.fromarray(np.ascontiguousarray(rgba[..., :3]))
+    data = encode_png(rgba[..., :3], dpi=dpi, text={"Software": "xpoint (matplotlib text)"})
     with atomic_path(path) as tmp:
-        image.save(
-            tmp, format="png", dpi=(dpi, dpi), pnginfo=info, compress_level=_PNG_COMPRESS_LEVEL
-        )
+        tmp.write_bytes(data)
 
 
 def explanation_figure(expl: Explanation, max_examples: int = 3, dpi: float = 100.0) -> Figure:
@@ -720,8 +805,8 @@ def explanation_figure(expl: Explanation, max_examples: int = 3, dpi: float = 10
     `render_explanation_png` writes the same picture without this figure's image step.
     """
     layout = explanation_layout(expl, max_examples=max_examples)
-    fig = _text_figure(layout, dpi)
-    fig.figimage(render_layout(layout, dpi), zorder=-1, origin="upper")
+    fig, _ = _text_figure(layout, dpi)
+    fig.figimage(render_layout(layout, dpi, texts=False), zorder=-1, origin="upper")
     return fig
 
 
@@ -794,8 +879,8 @@ def render_values_png(
     import matplotlib.cm as mcm
     from matplotlib.colors import Normalize
 
-    fig = _text_figure(layout, dpi)
-    fig.figimage(render_layout(layout, dpi), zorder=-1, origin="upper")
+    fig, _ = _text_figure(layout, dpi)
+    fig.figimage(render_layout(layout, dpi, texts=False), zorder=-1, origin="upper")
     vals = np.asarray(values, dtype=np.float64)
     hi = float(np.nanmax(vals)) if vals.size else 1.0
     cax = fig.add_axes((0.82, 0.15, 0.04, 0.6))
@@ -866,11 +951,9 @@ def render_thumbnail(
         size: width and height in pixels.
         kwargs: view, highlight, unfamiliar (as `thumbnail_image`).
     """
-    from PIL import Image
+    from xpoint.reports.raster import encode_png
 
-    buf = io.BytesIO()
-    Image.fromarray(thumbnail_image(points, colors, values, size, **kwargs)).save(buf, "png")
-    return buf.getvalue()
+    return encode_png(thumbnail_image(points, colors, values, size, **kwargs))
 
 
 def write_thumbnail(path: str | os.PathLike[str], points: np.ndarray, **kwargs: Any) -> None:

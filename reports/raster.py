@@ -30,22 +30,20 @@ _OPAQUE = 1.0 - 1e-7
 
 
 def _window(x: np.ndarray, y: np.ndarray, reach: float) -> tuple[np.ndarray, ...]:
-    """Pixels within `reach` of each centre: (E,) column, row, dx, dy and the point of each.
+    """The (2r + 1)^2 pixels around each centre, r = ceil(reach): (M, W) column, row, dx, dy.
 
-    dx, dy: pixel centre minus marker centre.
+    dx, dy: pixel centre minus marker centre (float32).
     """
     r = int(np.ceil(reach))
     off = np.arange(-r, r + 1)
     oy, ox = np.meshgrid(off, off, indexing="ij")
     ox, oy = ox.reshape(-1), oy.reshape(-1)
-    cx = np.floor(x).astype(np.int64)
-    cy = np.floor(y).astype(np.int64)
-    col = cx[:, None] + ox[None, :]  # (M, W)
-    row = cy[:, None] + oy[None, :]
-    dx = col + 0.5 - x[:, None]
-    dy = row + 0.5 - y[:, None]
-    point = np.broadcast_to(np.arange(x.shape[0])[:, None], col.shape)
-    return col, row, dx, dy, point
+    fx, fy = np.floor(x), np.floor(y)
+    col = fx.astype(np.int64)[:, None] + ox[None, :]  # (M, W)
+    row = fy.astype(np.int64)[:, None] + oy[None, :]
+    dx = (ox + 0.5).astype(np.float32)[None, :] - (x - fx).astype(np.float32)[:, None]
+    dy = (oy + 0.5).astype(np.float32)[None, :] - (y - fy).astype(np.float32)[:, None]
+    return col, row, dx, dy
 
 
 def _disc_coverage(dist: np.ndarray, radius: float) -> np.ndarray:
@@ -69,30 +67,27 @@ def composite(
     col: np.ndarray,
     row: np.ndarray,
     alpha: np.ndarray,
-    order: np.ndarray,
     color: np.ndarray,
 ) -> None:
-    """Composite splats into `image` (H, W, 3) in place, later `order` on top.
+    """Composite splats into `image` (H, W, 3) in place; the splats come in drawing order
+    (a later one lies over an earlier one).
 
     Args:
         col, row: (E,) pixel of each splat (outside the image: ignored).
         alpha: (E,) coverage times opacity in [0, 1].
-        order: (E,) drawing order (larger = drawn later = in front).
         color: (E, 3) RGB in [0, 1].
     """
     h, w = image.shape[:2]
-    ok = (col >= 0) & (col < w) & (row >= 0) & (row < h) & (alpha > 0)
+    ok = (alpha > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
     if not ok.any():
         return
-    pix = row[ok] * w + col[ok]
-    a = np.minimum(alpha[ok], _OPAQUE)
-    c = color[ok]
-    # front-to-back within each pixel: one int64 key, pixel major, later order first
-    rank = order[ok].astype(np.int64)
-    span = int(rank.max()) + 1
-    srt = np.argsort(pix * span + (span - 1 - rank))
+    # front to back within each pixel: reverse the drawing order, then a stable sort by pixel
+    pix = (row[ok] * w + col[ok])[::-1]
+    a = np.minimum(alpha[ok], _OPAQUE)[::-1]
+    c = color[ok][::-1]
+    srt = np.argsort(pix.astype(np.uint16 if h * w <= 1 << 16 else np.int64), kind="stable")
     pix, a, c = pix[srt], a[srt], c[srt]
-    log_t = np.log1p(-a)
+    log_t = np.log1p(-a.astype(np.float64))
     cum = np.cumsum(log_t)
     start = np.ones(pix.shape[0], dtype=bool)
     start[1:] = pix[1:] != pix[:-1]
@@ -136,26 +131,31 @@ def splat_discs(
         return
     colors = np.asarray(colors, dtype=np.float64)[:, :3]
     outer = radius + (edge_width / 2.0 if edge_color is not None else 0.0)
-    col, row, dx, dy, point = _window(x, y, outer + 0.5)
+    col, row, dx, dy = _window(x, y, outer + 0.5)
     dist = np.hypot(dx, dy)
     face = _disc_coverage(dist, radius)
     if radius < 1.0:  # smaller than a pixel: the centre pixel is only partly covered
         face = _normalise(face, np.pi * radius * radius)
-    parts = [(col, row, face, 2 * point, colors[point])]
-    if edge_color is not None and edge_width > 0:
-        inner = max(radius - edge_width / 2.0, 0.0)
-        ring = np.clip(_disc_coverage(dist, outer) - _disc_coverage(dist, inner), 0.0, 1.0)
-        if inner < 0.5:  # the inner disc is smaller than a pixel: no hole to subtract
-            ring = _disc_coverage(dist, outer)
-        edge = np.broadcast_to(np.asarray(edge_color, dtype=np.float64), (*col.shape, 3))
-        parts.append((col, row, ring, 2 * point + 1, edge))
+    face_rgb = np.broadcast_to(colors[:, None, :], (*col.shape, 3))
+    if edge_color is None or edge_width <= 0:
+        composite(image, col.ravel(), row.ravel(), face.ravel(), face_rgb.reshape(-1, 3))
+        return
+    inner = max(radius - edge_width / 2.0, 0.0)
+    ring = np.clip(_disc_coverage(dist, outer) - _disc_coverage(dist, inner), 0.0, 1.0)
+    if inner < 0.5:  # the inner disc is smaller than a pixel: no hole to subtract
+        ring = _disc_coverage(dist, outer)
+    edge_rgb = np.broadcast_to(np.asarray(edge_color, dtype=np.float64), (*col.shape, 3))
+
+    def per_point(face_part: np.ndarray, edge_part: np.ndarray) -> np.ndarray:
+        return np.stack([face_part, edge_part], axis=1).reshape(-1, *face_part.shape[2:])
+
+    # each disc's face, then its outline, then the next disc
     composite(
         image,
-        np.concatenate([p[0].reshape(-1) for p in parts]),
-        np.concatenate([p[1].reshape(-1) for p in parts]),
-        np.concatenate([p[2].reshape(-1) for p in parts]),
-        np.concatenate([p[3].reshape(-1) for p in parts]),
-        np.concatenate([p[4].reshape(-1, 3) for p in parts]),
+        per_point(col, col),
+        per_point(row, row),
+        per_point(face, ring),
+        per_point(face_rgb, edge_rgb).reshape(-1, 3),
     )
 
 
@@ -181,7 +181,7 @@ def splat_crosses(
     y = np.asarray(y, dtype=np.float64)
     if x.shape[0] == 0:
         return
-    col, row, dx, dy, point = _window(x, y, half + width / 2.0 + 0.5)
+    col, row, dx, dy = _window(x, y, half + width / 2.0 + 0.5)
     length = half * np.sqrt(2.0)
     u = 1.0 / np.sqrt(2.0)
     d = np.minimum(
@@ -190,12 +190,43 @@ def splat_crosses(
     cov = np.clip(width / 2.0 + 0.5 - d, 0.0, 1.0)
     area = 2.0 * (2.0 * length) * width - width * width  # two strokes, one overlap
     cov = _normalise(cov, max(area, 1e-6))
-    rgb = np.broadcast_to(np.asarray(color, dtype=np.float64), (*col.shape, 3))
-    composite(
-        image,
-        col.reshape(-1),
-        row.reshape(-1),
-        (alpha * cov).reshape(-1),
-        point.reshape(-1),
-        rgb.reshape(-1, 3),
-    )
+    rgb = np.broadcast_to(np.asarray(color, dtype=np.float64), (col.size, 3))
+    composite(image, col.ravel(), row.ravel(), (alpha * cov).ravel(), rgb)
+
+
+def encode_png(
+    rgb: np.ndarray, dpi: float | None = None, text: dict[str, str] | None = None, level: int = 2
+) -> bytes:
+    """An (H, W, 3) uint8 image as PNG bytes: 8-bit RGB, no row filter, zlib `level`.
+
+    Figures are mostly flat white with runs of equal colours, which deflate compresses well
+    unfiltered: at level 2 this is about twice as fast as Pillow's encoder at level 3 (which
+    tries every row filter) and the files are smaller (an explanation.png: 607 KB against 722).
+
+    Args:
+        dpi: written as the pHYs chunk (pixels per metre), as matplotlib does.
+        text: tEXt chunks (keyword -> Latin-1 text), e.g. {"Software": ...}.
+    """
+    import struct
+    import zlib
+
+    img = np.asarray(rgb)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) image, got {img.shape}")
+    h, w = img.shape[:2]
+    raw = np.zeros((h, 3 * w + 1), dtype=np.uint8)  # a 0 (filter "none") before each row
+    raw[:, 1:].reshape(h, w, 3)[...] = img  # a view of raw: one copy, from any strides
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = zlib.crc32(kind + data) & 0xFFFFFFFF
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+
+    parts = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))]
+    if dpi:
+        ppm = int(round(dpi / 0.0254))
+        parts.append(chunk(b"pHYs", struct.pack(">IIB", ppm, ppm, 1)))
+    for key, value in (text or {}).items():
+        parts.append(chunk(b"tEXt", key.encode("latin-1") + b"\0" + value.encode("latin-1")))
+    parts.append(chunk(b"IDAT", zlib.compress(raw.tobytes(), level)))
+    parts.append(chunk(b"IEND", b""))
+    return b"".join(parts)

@@ -274,3 +274,25 @@ def test_thumbnail_is_a_small_png_of_the_cloud():
 def test_thumbnail_rejects_tiny_sizes():
     with pytest.raises(ValueError, match="size"):
         figures.thumbnail_image(np.zeros((5, 3)), size=2)
+
+
+def test_cached_texts_give_the_same_pixels(tmp_path):
+    figures._TEXT_CACHE.clear()
+    a, b = se.make_explanation(m=512, seed=0), se.make_explanation(m=700, seed=1, name="other")
+    figures.render_explanation_png(a, tmp_path / "a1.png")  # draws every text
+    figures.render_explanation_png(b, tmp_path / "b.png")  # reuses the captions they share
+    assert figures._TEXT_CACHE  # something was kept
+    figures.render_explanation_png(a, tmp_path / "a2.png")  # every text from the cache
+    np.testing.assert_array_equal(_pixels(tmp_path / "a1.png"), _pixels(tmp_path / "a2.png"))
+    figures._TEXT_CACHE.clear()
+    figures.render_explanation_png(b, tmp_path / "b2.png")
+    np.testing.assert_array_equal(_pixels(tmp_path / "b.png"), _pixels(tmp_path / "b2.png"))
+
+
+def test_explanation_figure_draws_its_texts_once(tmp_path):
+    expl = se.make_explanation(m=512)
+    fig = figures.explanation_figure(expl)
+    figures.save_figure(fig, tmp_path / "fig.png")
+    figures.render_explanation_png(expl, tmp_path / "direct.png")
+    diff = np.abs(_pixels(tmp_path / "fig.png") - _pixels(tmp_path / "direct.png"))
+    assert diff.max(axis=-1).mean() < 0.5

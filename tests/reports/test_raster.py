@@ -27,7 +27,8 @@ def test_composite_equals_sequential_drawing():
     order = rng.permutation(e)
     color = rng.random((e, 3))
     expected = _sequential(image, col, row, alpha, order, color)
-    raster.composite(image, col, row, alpha, order, color)
+    drawn = np.argsort(order, kind="stable")  # composite takes the splats in drawing order
+    raster.composite(image, col[drawn], row[drawn], alpha[drawn], color[drawn])
     np.testing.assert_allclose(image, expected, atol=1e-9)
 
 
@@ -63,3 +64,19 @@ def test_cross_marks_its_diagonals_not_its_axes():
     raster.splat_crosses(image, np.array([10.5]), np.array([10.5]), 5.0, 1.0, (0.0, 0.0, 0.0))
     assert image[10, 10, 0] < 0.2 and image[6, 6, 0] < 0.2 and image[14, 6, 0] < 0.2
     assert image[10, 14, 0] == 1.0 and image[14, 10, 0] == 1.0
+
+
+def test_encode_png_round_trips():
+    import io
+
+    from PIL import Image
+
+    rgb = np.random.default_rng(0).integers(0, 256, (7, 11, 3), dtype=np.uint8)
+    rgb[:3] = 255
+    data = raster.encode_png(rgb, dpi=100, text={"Software": "xpoint"})
+    image = Image.open(io.BytesIO(data))
+    np.testing.assert_array_equal(np.asarray(image), rgb)
+    assert image.info["Software"] == "xpoint"
+    assert image.info["dpi"] == pytest.approx((100, 100), abs=0.01)
+    with pytest.raises(ValueError, match="image"):
+        raster.encode_png(rgb[..., :2])
