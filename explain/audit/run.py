@@ -664,18 +664,7 @@ def _prototype_columns(
     effective_mean = _masked_mean(tracker.payload["effective"], valid)
     eligibles = np.concatenate(run.eligibles)
     consistency, consistent = consistency_scores(np.concatenate(run.indicators), eligibles)
-    source_pairs = source_duplicate_pairs((ckpt or {}).get("projection"))
-    anchor_pairs = anchor_duplicate_pairs(
-        arrays["anchors"],
-        arrays["mu"],
-        arrays["sigma"],
-        cosine=opts.duplicate_cosine,
-        mu_tol=opts.duplicate_mu,
-        log_sigma_tol=opts.duplicate_log_sigma,
-        prototype_class=arrays["prototype_class"],
-        within_class=opts.duplicates_within_class,
-    )
-    duplicate_of, clusters = duplicate_clusters(p, sorted(set(source_pairs) | set(anchor_pairs)))
+    source_pairs, anchor_pairs, duplicate_of, clusters = _duplicates(ctx, opts, ckpt)
     wins = run.wins.numpy()
     kind_col = np.where(arrays["mu"] >= opts.cap_mu, "cap", "ring")
     spec = ctx.spec
@@ -711,14 +700,7 @@ def _prototype_columns(
         ],
         "top_shapes": valid.sum(axis=1).astype(int).tolist(),
     }
-    nan = np.full(p, np.nan)
-    stab_result = run.stab.result()
-    for kind in PERTURBATIONS:
-        res = stab_result.get(kind)
-        table[f"stability_{kind}"] = (res["jaccard"] if res else nan).tolist()
-        table[f"indicator_stability_{kind}"] = (res["indicator"] if res else nan).tolist()
-    for key in ("drop_mIoU", "drop_mAP", "drop_class_aIoU", "drop_class_AP"):
-        table[f"suppression_{key}"] = (supp[key] if supp else nan).tolist()
+    table.update(_perturbation_columns(p, run, supp))
     return _Columns(
         table=table,
         purity=pur,
@@ -732,6 +714,43 @@ def _prototype_columns(
         anchor_pairs=anchor_pairs,
         clusters=clusters,
     )
+
+
+def _duplicates(
+    ctx: _Context, opts: AuditOptions, ckpt: Mapping[str, Any] | None
+) -> tuple[list[tuple[int, int]], list[tuple[int, int]], np.ndarray, list[list[int]]]:
+    """Source and anchor duplicate pairs, duplicate_of (P,) and the clusters."""
+    arrays = ctx.arrays
+    source_pairs = source_duplicate_pairs((ckpt or {}).get("projection"))
+    anchor_pairs = anchor_duplicate_pairs(
+        arrays["anchors"],
+        arrays["mu"],
+        arrays["sigma"],
+        cosine=opts.duplicate_cosine,
+        mu_tol=opts.duplicate_mu,
+        log_sigma_tol=opts.duplicate_log_sigma,
+        prototype_class=arrays["prototype_class"],
+        within_class=opts.duplicates_within_class,
+    )
+    pairs = sorted(set(source_pairs) | set(anchor_pairs))
+    duplicate_of, clusters = duplicate_clusters(ctx.p, pairs)
+    return source_pairs, anchor_pairs, duplicate_of, clusters
+
+
+def _perturbation_columns(
+    p: int, run: _StreamingPass, supp: dict[str, Any] | None
+) -> dict[str, list[Any]]:
+    """The stability and suppression columns (NaN where not computed)."""
+    nan = np.full(p, np.nan)
+    table: dict[str, list[Any]] = {}
+    stab_result = run.stab.result()
+    for kind in PERTURBATIONS:
+        res = stab_result.get(kind)
+        table[f"stability_{kind}"] = (res["jaccard"] if res else nan).tolist()
+        table[f"indicator_stability_{kind}"] = (res["indicator"] if res else nan).tolist()
+    for key in ("drop_mIoU", "drop_mAP", "drop_class_aIoU", "drop_class_AP"):
+        table[f"suppression_{key}"] = (supp[key] if supp else nan).tolist()
+    return table
 
 
 _MEAN_COLUMNS: tuple[str, ...] = (
