@@ -66,13 +66,22 @@ def checkouts(old: Path | None) -> list[tuple[str, Path]]:
 def run_in(
     root: Path, args: list[str], env: dict[str, str] | None = None, check: bool = True
 ) -> tuple[float, subprocess.CompletedProcess]:
-    """Run `python ARGS` with `root`'s code (PYTHONPATH and working folder); (wall s, result)."""
+    """Run `python ARGS` with `root`'s code (PYTHONPATH and working folder); (wall s, result).
+
+    The process's CPU seconds (user + system, its children included) are in `result.cpu_s`:
+    on a shared machine they are the steadier number.
+    """
+    import resource
+
     full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "PYTHONPATH": str(root), **(env or {})}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, *args], capture_output=True, text=True, env=full_env, cwd=root
     )
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    proc.cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if check and proc.returncode != 0:
         raise SystemExit(f"{' '.join(args)} in {root} failed ({proc.returncode}): {proc.stderr}")
     return wall, proc

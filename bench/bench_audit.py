@@ -7,7 +7,8 @@ Each row is the exact command
 
     python -m xpoint audit MODEL --data VAL.h5 --out DIR --overwrite -q --limit S
 
-run as a whole process (wall clock: start-up, model, data loading, the audit, the HTML page),
+run as a whole process (wall clock: start-up, model, data loading, the audit, the HTML page;
+and its CPU seconds, user + system, the steadier number on a shared machine),
 with torch's default threads or `OMP_NUM_THREADS=T`. With `--old ROOT`, the same command runs
 with the code of ROOT (an older checkout) right after, in the same sitting, and the two
 `audit.json` (without "provenance", which holds times and paths) and `audit.csv` are compared
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                 cmd = ["-m", "xpoint", "audit", str(model), "--data", str(data), "--out"]
                 cmd += [str(out), "--overwrite", "-q", "--limit", str(args.shapes)]
                 load = load_average()
-                wall, _ = run_in(root, cmd, thread_env(threads))
+                wall, proc = run_in(root, cmd, thread_env(threads))
                 outputs[name] = (_audit_json(out), (out / "audit.csv").read_bytes())
                 rows.append(
                     {
@@ -69,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                         "threads": threads,
                         "shapes": args.shapes,
                         "wall_s": wall,
+                        "cpu_s": proc.cpu_s,
                         "shapes_per_s": args.shapes / wall,
                         "load_average_1min": load,
                         "command": "xpoint " + " ".join(cmd[2:]),
@@ -82,12 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"rows": rows}, indent=2))
         return 0
     print(f"model {model.name}; {args.shapes} shapes; command: {rows[0]['command']}")
-    print("| code | threads | wall s | shapes/s | load avg | audit.json/csv identical |")
-    print("|---|---|---:|---:|---:|---|")
+    print("| code | threads | wall s | CPU s | shapes/s | load avg | audit.json/csv identical |")
+    print("|---|---|---:|---:|---:|---:|---|")
     for r in rows:
         same = {True: "yes", False: "NO", None: "–"}[r.get("outputs_identical")]
         print(
-            f"| {r['code']} | {r['threads']} | {r['wall_s']:.1f} | {r['shapes_per_s']:.2f} "
+            f"| {r['code']} | {r['threads']} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} "
+            f"| {r['shapes_per_s']:.2f} "
             f"| {r['load_average_1min']:.1f} | {same} |"
         )
     return 0

@@ -47,19 +47,26 @@ from xpoint.reports.figures import render_explanation_png
 model, ckpt = load_model(sys.argv[1])
 out, shapes = Path(sys.argv[2]), sys.argv[3:]
 start = time.perf_counter() - t0
-per_shape = []
+per_shape, per_shape_cpu = [], []
 for i, path in enumerate(shapes):
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     expl = explain_shape(model, ckpt, load_shape(path))
     write_explanation_files(expl, out / f"s{i}")
     per_shape.append(time.perf_counter() - t)
+    per_shape_cpu.append(time.process_time() - c)
 expl = explain_shape(model, ckpt, load_shape(shapes[0]))
-png = [render_explanation_png(expl, out / f"png{i}.png") for i in range(6)][1:]
+png, png_cpu = [], []
+for i in range(6):
+    c = time.process_time()
+    png.append(render_explanation_png(expl, out / f"png{i}.png"))
+    png_cpu.append(time.process_time() - c)
+png, png_cpu = png[1:], png_cpu[1:]
 panels = 2 + (expl.labels is not None)
 for aff in expl.data["affordances"]:
     top = aff["prototypes"][0]["prototype"] if aff["prototypes"] else None
     panels += 1 + min(3, len(expl.examples.get(top, [])))
-print(json.dumps({"start_s": start, "per_shape_s": per_shape, "png_s": png, "panels": panels}))
+print(json.dumps({"start_s": start, "per_shape_s": per_shape, "per_shape_cpu_s": per_shape_cpu,
+                  "png_s": png, "png_cpu_s": png_cpu, "panels": panels}))
 """
 
 
@@ -101,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     model = str(args.model.resolve())
     roots = checkouts(args.old)
-    whole: dict[str, dict[str, list[float]]] = {}
+    whole: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
     inproc: dict[str, dict[str, Any]] = {}
     same: dict[str, bool] = {}
     with tempfile.TemporaryDirectory(prefix="xpoint-bench-explain-") as tmp:
@@ -121,14 +129,18 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(args.repeat):
                     for name, root in roots:  # alternate: the load drifts
                         key = f"{label} | {name} | {threads}"
-                        whole.setdefault(key, []).append(run_in(root, cmd, env)[0])
+                        wall, proc = run_in(root, cmd, env)
+                        whole.setdefault(key, []).append(wall)
+                        cpu.setdefault(key, []).append(proc.cpu_s)
             for _ in range(args.repeat):
                 for name, root in roots:
                     out = folder / f"out-{name}-{threads}"
                     cmd = ["-m", "xpoint", "explain", model, mug, "--out", str(out), "-q"]
                     cmd.append("--overwrite") if out.exists() else None
                     key = f"xpoint explain MODEL SHAPE --out DIR -q | {name} | {threads}"
-                    whole.setdefault(key, []).append(run_in(root, cmd, env)[0])
+                    wall, proc = run_in(root, cmd, env)
+                    whole.setdefault(key, []).append(wall)
+                    cpu.setdefault(key, []).append(proc.cpu_s)
             for name, root in roots:
                 out = folder / f"inproc-{name}-{threads}"
                 cmd = ["-c", _IN_PROCESS, model, str(out), *map(str, shapes)]
@@ -146,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         "model": model,
         "load_average_1min_end": load_average(),
         "whole_process_s": whole,
+        "whole_process_cpu_s": cpu,
         "in_process": inproc,
         "explanation_json_identical": same,
     }
@@ -159,27 +172,30 @@ def main(argv: list[str] | None = None) -> int:
 def _print_tables(report: dict[str, Any], shapes: int) -> None:
     load = report["load_average_1min_end"]
     print(f"model {Path(report['model']).name}; load average at the end {load:.1f}")
-    print("| whole process | code | threads | median s | min s |")
-    print("|---|---|---|---:|---:|")
+    print("| whole process | code | threads | median s | min s | median CPU s |")
+    print("|---|---|---|---:|---:|---:|")
     for key, values in report["whole_process_s"].items():
         label, name, threads = key.split(" | ")
+        cpu = statistics.median(report["whole_process_cpu_s"][key])
         print(
             f"| `{label}` | {name} | {threads} | {statistics.median(values):.2f} "
-            f"| {min(values):.2f} |"
+            f"| {min(values):.2f} | {cpu:.2f} |"
         )
     print()
     print(
         f"| {shapes} shapes in one process | code | threads | start-up + model s | first shape s "
-        "| per shape beyond start-up s (median) | explanation.png s (median) | panels |"
+        "| per shape beyond start-up s (median; CPU s) | explanation.png s (median; CPU s) "
+        "| panels |"
     )
     print("|---|---|---|---:|---:|---:|---:|---:|")
+    med = statistics.median
     for key, r in report["in_process"].items():
         name, threads = key.split(" | ")
-        rest = statistics.median(r["per_shape_s"][1:]) if len(r["per_shape_s"]) > 1 else None
+        rest = f"{med(r['per_shape_s'][1:]):.3f}; {med(r['per_shape_cpu_s'][1:]):.3f}"
+        png = f"{med(r['png_s']):.3f}; {med(r['png_cpu_s']):.3f}"
         print(
             f"| explain + JSON/PNG/HTML | {name} | {threads} | {r['start_s']:.2f} "
-            f"| {r['per_shape_s'][0]:.2f} | {rest:.3f} | {statistics.median(r['png_s']):.3f} "
-            f"| {r['panels']} |"
+            f"| {r['per_shape_s'][0]:.2f} | {rest} | {png} | {r['panels']} |"
         )
     for threads, ok in report["explanation_json_identical"].items():
         print(f"explanation.json of all shapes identical old/new ({threads} threads): {ok}")

@@ -151,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                             "shapes": summary["shapes"],
                             "rendered": summary["rendered"],
                             "wall_s": wall,
+                            "cpu_s": proc.cpu_s,
                             "shapes_per_s": None if extra is None else summary["rendered"] / wall,
                             "explain_s": summary["explain_seconds"],
                             "load_average_1min": load,
@@ -184,12 +185,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _print(result: dict[str, Any], shapes: int) -> None:
     print(f"{result['machine']}; model {Path(result['model']).name}; {shapes} shapes")
-    print("| configuration | code | threads | shapes/s | wall s | of which explaining s | load |")
-    print("|---|---|---|---:|---:|---:|---:|")
+    print(
+        "| configuration | code | threads | shapes/s | wall s | CPU s | of which explaining s "
+        "| load |"
+    )
+    print("|---|---|---|---:|---:|---:|---:|---:|")
     for r in result["rows"]:
         rate = "–" if r["shapes_per_s"] is None else f"{r['shapes_per_s']:.2f}"
         print(
             f"| {r['config']} | {r['code']} | {r['threads']} | {rate} | {r['wall_s']:.1f} "
+            f"| {r['cpu_s']:.1f} "
             f"| {r['explain_s']:.1f} | {r['load_average_1min']:.1f} |"
         )
     for key, f in result["explanation_png"].items():
