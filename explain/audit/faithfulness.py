@@ -237,8 +237,9 @@ def suppression_drops(
         {"base": {"mIoU", "mAP"}, "drop_mIoU", "drop_mAP", "drop_class_aIoU", "drop_class_AP":
         (P,) arrays}.
     """
-    if metrics is None:
-        from xpoint.metrics import affordancenet_metrics as metrics
+    from xpoint.metrics import affordancenet_metrics
+
+    measure = metrics if metrics is not None else affordancenet_metrics
     from xpoint.affordances import AFFORDANCES
 
     targets = labels.detach().cpu().numpy()
@@ -247,7 +248,7 @@ def suppression_drops(
     def evaluate(lg: Tensor) -> dict[str, Any]:
         with torch.no_grad():
             scores = probabilities(lg).detach().cpu().numpy()
-        return metrics(scores, targets)
+        return measure(scores, targets)
 
     base = evaluate(logits)
     p = activations.shape[-1]

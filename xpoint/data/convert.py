@@ -86,6 +86,7 @@ def convert(
         "seed": None,
     }
     if kind == "rotate":
+        assert full_path is not None  # a rotate_* file always has its full_shape pickle
         provenance.update(
             rotation=rotation, full_shape=str(full_path), full_shape_sha256=file_sha256(full_path)
         )

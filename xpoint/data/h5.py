@@ -240,7 +240,7 @@ class DatasetWriter:
         f["shape_id"][start:] = shape_id
         f["category"][start:] = category
         if self.with_part_id:
-            f["part_id"][start:] = part_id.astype(np.int32)
+            f["part_id"][start:] = np.asarray(part_id).astype(np.int32)
         self.count += s
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
