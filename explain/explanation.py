@@ -1,89 +1,84 @@
-"""The explanation of one shape: "this mug can grasp like these training objects", and where.
+"""The explanation of shapes: "this mug can grasp like these training objects", where, and how
+sure the model can be.
 
     model, ckpt = load_model("model.pt")
-    expl = explain_shape(model, ckpt, "mug.ply")
+    expl = explain_shape(model, ckpt, "mug.ply", up="auto")
     print(summary_text(expl))
+    expls = explain_shapes(model, ckpt, ["a.ply", "b.obj"])   # one forward pass for both
 
-One forward pass in eval mode under `torch.inference_mode`; every per-point result is mapped back
-onto the user's original points (`Preprocessed.to_original`: each original point takes the value of
-its nearest model input point), so the arrays of the `Explanation` have M rows, one per point of
-the file.
+Each batch of shapes runs through the model once, in eval mode under `torch.inference_mode`;
+every per-point result is mapped back onto the user's original points (each original point takes
+the value of its nearest model input point), so the arrays of an `Explanation` have M rows, one
+per point of the file. The records and the JSON schema are defined in `xpoint.explain.types`.
+
+**Orientation.** Models expect +y up (`xpoint.data.orient`). `up="z"` etc. turns that axis of the
+file to +y first; `up="auto"` runs all six candidates in the same forward pass and keeps the one
+with the most model evidence: score = familiar share of the points + 0.01 x the mean best log
+similarity of a non-flat prototype (the second term breaks ties between fully familiar
+candidates). Chosen on synthetic validation shapes (see `bench/bench_realworld.py`).
 
 **Predicted affordances.** Multi-class: the points whose argmax class is the affordance;
 multi-label: the points whose probability of it is >= 0.5. An affordance is explained when it
 covers more than `min_fraction` of the original points. Its `score` is the mean probability over
 those points.
 
-**Prototypes of an affordance.** Class-specific models: the affordance's own prototypes, ranked by
-their highest activation over the covered points. Shared prototypes (multi-label): all prototypes,
-ranked by their contribution to the affordance's logit. The `top_k` first are reported.
+**Evidence for and against.** The head is linear over activations, `logit_c = sum_j a_j W[c, j]
++ b_c` per point, so over the covered points the mean logit is exactly `bias + sum_j
+contribution_j` with `contribution_j = W[c, j] * mean(a_j)` = `bias + evidence_for +
+evidence_against`. `prototypes` are the affordance's own prototypes by peak activation
+(class-specific models) or all by contribution (shared); `against` the `top_k` most negative
+contributions; `other_contribution` the sum over prototypes not in `prototypes`.
 
-**Contributions.** The head is linear over activations, `logit_c = sum_j a_j W[c, j] + b_c` per
-point, so over the covered points the mean logit is exactly `bias + sum_j contribution_j` with
-`contribution_j = W[c, j] * mean(a_j)`. Each reported prototype has its `contribution` and its
-`share` of the total evidence, contribution_j / sum_j' |contribution_j'| (in [-1, 1]; negative
-for evidence against the affordance); `other_contribution` sums the prototypes not reported, so
-`bias + sum(contribution) + other_contribution == logit` (up to the float32 rounding of
-the model's logits).
+**Looks most like.** Each positive contribution is spread evenly over its prototype's training
+cases' categories; the shares (per affordance, and over the shape weighted by points) say which
+training objects the evidence comes from.
 
-**Familiarity.** Prototypes are densities, so an explanation can say where no prototype is
-active, i.e. where the model has no case for its prediction. A point is *unfamiliar* when its best
-normalised similarity max_j exp(log p_j - log p_j,max) is below a threshold: by default the
-projection set's 1 % quantile of that quantity, recorded by `xpoint project` (so at most 1 % of
-the training points would count as unfamiliar); for an unprojected model
-`DEFAULT_FAMILIARITY_THRESHOLD` (0.05: no prototype is within 5 % of its peak density); or the
-`familiarity` argument. `Explanation.familiar` marks the familiar points; the fractions are
-reported overall and per affordance.
-
-**The JSON document** (`Explanation.data`, written as `explanation.json`; schema
-`"xpoint.explanation"`, `version` 1; point indices index the file's original points unless said
-otherwise):
-
-- `schema`, `version`; `summary`: the plain text `xpoint explain` prints.
-- `input`: `path` (null for an array), `name` (the sentence's object), `format` (file
-  extension, or "array"), `index` (the shape of an .h5, else null), `shape_id`, `category` (from
-  an .h5, else null), `original_points` (M), `finite_points`, `model_points` (N), `centroid`
-  (3 numbers) and `scale` (original = normalised * scale + centroid), `has_labels`.
-- `model`: `path`, `sha256` of the checkpoint file, `backbone`, `task` (multiclass /
-  multilabel), `projected`, `num_prototypes`, `prototypes_per_class`, `shared_prototypes`,
-  `num_points`, `class_names`, `eval_mode` (always true: the model is put in eval mode).
-- `prediction.classes`: class name -> number of original points predicted as it.
-- `affordances`: one object per explained affordance, most points first: `name`, `class_index`
-  (logit column), `score` (mean probability over its points), `points`, `fraction` (of M),
-  `unfamiliar_fraction` (of its points), `logit` (mean over its points), `bias`,
-  `other_contribution`, `sentence`, with labels also `ground_truth_points` and `iou`, and
-  `prototypes`: the `top_k` most activated (class-specific) or contributing (shared) ones, each
-  `prototype` (index), `class`, `activation` (highest over the affordance's points),
-  `mean_activation`, `similarity` (highest normalised similarity), `peak_point`, `contribution`,
-  `share`, `weight` (head weight W[c, j]), `mu`, `sigma`, `projected`, `source` (`shape_id`,
-  `category`, `point_index` of the training point its anchor sits on, or null) and
-  `training_examples`: its top-k training cases from the projection, each `shape_id`,
-  `category`, `activation`, `point_index` and `patch_size` (indices into that training shape);
-  empty for an unprojected model.
-- `familiarity`: `threshold`, `threshold_source` ("projection set quantile 0.01", "default" or
-  "argument"), `measure`, `unfamiliar_points`, `unfamiliar_fraction` (of the finite points).
-- `provenance`: `created`, `versions`, `platform`, `command`, `timing_s` (seconds per step:
-  load_shape, preprocess, forward, explain).
+**Familiarity** (`xpoint.explain.familiarity`): three calibrated tests per point; when more than
+half of the points are unfamiliar the sentences are hedged.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from xpoint.explain.familiarity import DEFAULT_FAMILIARITY_THRESHOLD, familiarity_threshold
-from xpoint.explain.types import SCHEMA, SCHEMA_VERSION, Explanation, TrainingExample
+from xpoint.explain.familiarity import (
+    DEFAULT_FAMILIARITY_THRESHOLD,
+    FamiliarityCalibration,
+    calibration_for,
+    compute_scores,
+    familiar_points,
+    flat_prototypes,
+)
+from xpoint.explain.types import (
+    AffordanceEvidence,
+    CategoryGuess,
+    Explanation,
+    FamiliarityRecord,
+    InputRecord,
+    ModelRecord,
+    OrientationRecord,
+    PrototypeEvidence,
+    TrainingCase,
+    TrainingExample,
+)
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
+from xpoint.data.orient import CANDIDATE_UPS, check_up, choose_up, rotation_to_y_up
 from xpoint.errors import CheckpointError, UsageError
 
 SENTENCE_EXAMPLES = 3
 """How many training objects the sentence names."""
+MOSTLY_UNFAMILIAR = 0.5
+"""Above this unfamiliar share of the points the sentences are hedged."""
+LOOKS_LIKE_TOP = 3
+"""Categories listed in "looks most like"."""
 
 _VERBS = {
     "openable": "open",
@@ -100,27 +95,39 @@ def affordance_verb(name: str) -> str:
     return _VERBS.get(name, name.replace("_", " "))
 
 
-def _model_info(model: Any, ckpt: Mapping[str, Any]) -> dict[str, Any]:
+def fmt_score(x: float) -> str:
+    """Scores and probabilities: always two decimals."""
+    return f"{x:.2f}"
+
+
+def fmt_pct(x: float) -> str:
+    """Shares: a percentage with one decimal."""
+    return f"{100 * x:.1f}%"
+
+
+# ------------------------------------------------------------------------------------ inputs
+
+
+def _model_record(model: Any, ckpt: Mapping[str, Any]) -> ModelRecord:
     from xpoint.runtime import file_sha256
 
     cfg = ckpt.get("config", {})
     model_cfg = cfg.get("model", {}) if isinstance(cfg, Mapping) else {}
     path = ckpt.get("path")
-    sha = file_sha256(path) if path and Path(path).is_file() else None
     protos = model.prototypes
-    return {
-        "path": str(path) if path else None,
-        "sha256": sha,
-        "backbone": model_cfg.get("backbone"),
-        "task": model.task,
-        "projected": ckpt.get("projection") is not None,
-        "num_prototypes": int(protos.num_prototypes),
-        "prototypes_per_class": model_cfg.get("prototypes_per_class"),
-        "shared_prototypes": bool((protos.prototype_class < 0).all()),
-        "num_points": _num_points(ckpt),
-        "class_names": list(model.class_names),
-        "eval_mode": True,
-    }
+    return ModelRecord(
+        path=str(path) if path else None,
+        sha256=file_sha256(path) if path and Path(path).is_file() else None,
+        backbone=model_cfg.get("backbone"),
+        task=model.task,
+        projected=ckpt.get("projection") is not None,
+        num_prototypes=int(protos.num_prototypes),
+        prototypes_per_class=model_cfg.get("prototypes_per_class"),
+        shared_prototypes=bool((protos.prototype_class < 0).all()),
+        num_points=_num_points(ckpt),
+        class_names=list(model.class_names),
+        flat_prototypes=[int(j) for j in np.flatnonzero(flat_prototypes(protos))],
+    )
 
 
 def _num_points(ckpt: Mapping[str, Any]) -> int:
@@ -132,14 +139,16 @@ def _num_points(ckpt: Mapping[str, Any]) -> int:
         ) from None
 
 
-def _resolve_shape(shape: Any, index: int | None) -> tuple[Any, str, str | None, int | None]:
+def _resolve_shape(
+    shape: Any, index: int | None, sample_points: int
+) -> tuple[Any, str, str | None, int | None]:
     """(LoadedShape, format, path, h5 index) from a LoadedShape, an array or a path."""
     from xpoint.data.shapes import LoadedShape, load_shape, split_h5_index
 
     if isinstance(shape, LoadedShape):
         return shape, shape.format, str(shape.path), index
     if isinstance(shape, (str, os.PathLike)):
-        loaded = load_shape(shape, index=index)
+        loaded = load_shape(shape, index=index, mesh_samples=sample_points)
         if loaded.format == "h5" and index is None:
             index = split_h5_index(shape)[1] or 0
         return loaded, loaded.format, str(loaded.path), index
@@ -177,301 +186,224 @@ def _training_examples(record: Mapping[str, Any] | None) -> list[TrainingExample
 
 
 @dataclass
-class _Forward:
-    """One forward pass, as float64 NumPy arrays over the N model points, and its mapping."""
+class ExplainOptions:
+    """The settings of `explain_shapes` (see its docstring)."""
 
-    prep: Any
-    logits: np.ndarray  # (N, C)
-    act: np.ndarray  # (N, P) activations
-    sim: np.ndarray  # (N, P) normalised similarity
-    probs: np.ndarray  # (M, 18) on the original points
-    predicted: np.ndarray  # (M,) class index on the original points
+    up: str = "y"
+    top_k: int = 3
+    min_fraction: float = 0.02
+    familiarity: float | None = None
+    remove_outliers: bool = False
+    remove_plane: bool = False
+    largest_cluster: bool = False
+    sample_points: int = 10000
+    seed: int = 0
+    command: str | None = None
+
+    def check(self) -> None:
+        """ValueError (UsageError) naming the parameter for an invalid setting."""
+        check_up_or_raise(self.up)
+        if self.top_k < 1:
+            raise UsageError(f"top_k must be >= 1, got {self.top_k}")
+        if not 0.0 <= self.min_fraction < 1.0:
+            raise UsageError(f"min_fraction must be in [0, 1), got {self.min_fraction}")
+        if self.familiarity is not None and not 0.0 <= self.familiarity <= 1.0:
+            raise UsageError(f"familiarity must be in [0, 1], got {self.familiarity}")
+        if self.sample_points < 16:
+            raise UsageError(f"sample_points must be >= 16, got {self.sample_points}")
+
+
+def check_up_or_raise(up: str) -> str:
+    """`up` when valid, else a UsageError naming the choices."""
+    try:
+        return check_up(up)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+@dataclass
+class _Prepared:
+    """One shape, loaded, cleaned and resampled, before the forward pass."""
+
+    loaded: Any
+    fmt: str
+    path: str | None
+    index: int | None
+    name: str
+    points: np.ndarray  # (M, 3) in the file's frame
+    prep: Any  # Preprocessed, in the file's frame (rotated per candidate later)
+    removed: dict[str, int]
+    warnings: list[str]
+    timing: dict[str, float]
+
+
+def _prepare(shape: Any, name: str | None, index: int | None, opt: ExplainOptions, n: int):
+    from xpoint.data.preprocess import preprocess
+    from xpoint.data.scans import clean_scan, scene_warnings
+
+    t0 = time.perf_counter()
+    loaded, fmt, path, index = _resolve_shape(shape, index, opt.sample_points)
+    timing = {"load_shape": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    points = np.asarray(loaded.points)
+    finite = np.isfinite(points).all(axis=1) if points.ndim == 2 and points.shape[-1] == 3 else None
+    removed: dict[str, int] = {}
+    warnings: list[str] = []
+    cleaned = points
+    if finite is not None and finite.sum() >= 16:
+        if opt.remove_plane or opt.largest_cluster:
+            fin_idx = np.flatnonzero(finite)
+            res = clean_scan(
+                points[fin_idx],
+                remove_plane=opt.remove_plane,
+                largest_cluster=opt.largest_cluster,
+                seed=opt.seed,
+                path=path,
+            )
+            cleaned = points.astype(np.float64, copy=True)
+            cleaned[fin_idx[~res.keep]] = np.nan  # dropped before sampling, mapped back below
+            removed.update(res.removed)
+            warnings += res.warnings
+        else:
+            warnings += scene_warnings(points[finite], opt.seed)
+    prep = preprocess(
+        cleaned, num_points=n, remove_outliers=opt.remove_outliers, seed=opt.seed, path=path
+    )
+    if opt.remove_outliers:
+        removed["outliers"] = int((prep.finite & ~prep.kept).sum())
+    if cleaned is not points:  # points dropped by the clean-up still map to a model point
+        prep = _map_all_points(prep, points)
+    timing["preprocess"] = time.perf_counter() - t0
+    return _Prepared(
+        loaded, fmt, path, index, name or _default_name(loaded, path), points, prep, removed,
+        warnings, timing,
+    )  # fmt: skip
+
+
+def _map_all_points(prep: Any, points: np.ndarray) -> Any:
+    """Re-map every finite original point (also those the clean-up dropped) to its nearest
+    sampled point, so that the whole file gets a result."""
+    from scipy.spatial import cKDTree
+
+    finite = np.isfinite(points).all(axis=1)
+    sampled = prep.points.astype(np.float64) * prep.scale + prep.centroid
+    nearest = np.full(len(points), -1, dtype=np.int64)
+    _, nn = cKDTree(sampled).query(points[finite], k=1)
+    nearest[np.flatnonzero(finite)] = nn
+    _, first = np.unique(prep.indices, return_index=True)
+    nearest[prep.indices[first]] = first
+    kept = prep.kept & np.isfinite(points).all(axis=1)
+    return dataclasses.replace(prep, finite=finite, kept=kept, nearest_sample=nearest)
+
+
+# ------------------------------------------------------------------------------- forward pass
+
+
+@dataclass
+class _Head:
+    """The head and prototype parameters, float64, shared by all shapes of a batch."""
+
     weight: np.ndarray  # (C, P)
     bias: np.ndarray  # (C,)
     mu: np.ndarray  # (P,)
     sigma: np.ndarray  # (P,)
     proto_class: np.ndarray  # (P,)
+    flat: np.ndarray  # (P,) bool
 
 
-def _forward(model: Any, prep: Any, device: Any) -> _Forward:
-    """Run the model once (eval mode, inference mode) on the preprocessed points."""
-    import torch
-
-    model.eval()
-    dtype = next(model.parameters()).dtype
-    xyz = torch.as_tensor(prep.points, dtype=dtype, device=device).unsqueeze(0)
-    with torch.inference_mode():
-        out = model.to(device)(xyz)
-        probs = model.affordance_probabilities(out.logits)[0]
-        predicted = model.predict_classes(out.logits)[0]
-        similarity = model.prototypes.normalised_similarity(out.log_density)[0]
+def _head(model: Any) -> _Head:
     protos = model.prototypes
 
     def np64(t: Any) -> np.ndarray:
         return t.detach().cpu().double().numpy()
 
-    return _Forward(
-        prep=prep,
-        logits=np64(out.logits[0]),
-        act=np64(out.activations[0]),
-        sim=np64(similarity),
-        probs=prep.to_original(probs.float().cpu().numpy()).astype(np.float32),
-        predicted=prep.to_original(predicted.cpu().numpy(), fill=NO_LABEL_INDEX).astype(np.int64),
+    return _Head(
         weight=np64(model.head.weight),
         bias=np64(model.head.bias),
         mu=np64(protos.mu),
         sigma=np64(protos.sigma),
         proto_class=protos.prototype_class.detach().cpu().numpy(),
+        flat=flat_prototypes(protos),
     )
 
 
-def _covered(fw: _Forward, a: int, task: str) -> np.ndarray:
-    """(M,) bool: the original points on which affordance a is predicted."""
-    if task == "multiclass":
-        return fw.predicted == a
-    covered = np.zeros(fw.prep.num_original, dtype=bool)
-    finite = fw.prep.finite
-    covered[finite] = fw.probs[finite, a] >= 0.5
-    return covered
+@dataclass
+class _Forward:
+    """One shape's forward results over its N model points, and its familiarity decision."""
+
+    logits: np.ndarray  # (N, C) float64
+    act: np.ndarray  # (N, P) float64
+    sim: np.ndarray  # (N, P) normalised similarity
+    probs: np.ndarray  # (N, 18) float32
+    predicted: np.ndarray  # (N,) int64
+    logq: np.ndarray  # (N,) best log similarity of a non-flat prototype
+    familiar: np.ndarray  # (N,) bool
+    fails: dict[str, np.ndarray]  # test -> (N,) bool
+    fam_record: dict[str, Any]
 
 
-def _rank_prototypes(
-    fw: _Forward, c: int, rows: np.ndarray, contribution: np.ndarray
-) -> np.ndarray:
-    """Class-specific: c's own prototypes by peak activation over `rows`; shared (or a class
-    without prototypes): all prototypes by contribution."""
-    own = np.flatnonzero(fw.proto_class == c)
-    if own.size == 0:
-        return np.argsort(-contribution, kind="stable")
-    peak = fw.act[rows][:, own].max(axis=0)
-    return own[np.argsort(-peak, kind="stable")]
-
-
-def _prototype_entry(
-    model: Any,
-    fw: _Forward,
-    j: int,
-    c: int,
-    covered: np.ndarray,
-    contribution: np.ndarray,
-    evidence: float,
-    record: Mapping[str, Any] | None,
-    examples: list[TrainingExample],
-) -> dict[str, Any]:
-    """The JSON entry of prototype j for the affordance of logit column c."""
-    rows = fw.prep.nearest_sample[covered]
-    local = fw.act[rows, j]
-    cls = int(fw.proto_class[j])
-    return {
-        "prototype": j,
-        "class": "shared" if cls < 0 else str(model.class_names[cls]),
-        "activation": float(local.max()),
-        "mean_activation": float(local.mean()),
-        "similarity": float(fw.sim[rows, j].max()),
-        "peak_point": int(np.flatnonzero(covered)[int(np.argmax(local))]),
-        "contribution": float(contribution[j]),
-        "share": float(contribution[j] / evidence) if evidence > 0 else None,
-        "weight": float(fw.weight[c, j]),
-        "mu": float(fw.mu[j]),
-        "sigma": float(fw.sigma[j]),
-        "projected": bool(record is not None and record.get("projected")),
-        "source": _source_json(record),
-        "training_examples": [
-            {
-                "shape_id": ex.shape_id,
-                "category": ex.category,
-                "activation": ex.activation,
-                "point_index": ex.point_index,
-                "patch_size": int(ex.patch.size),
-            }
-            for ex in examples
-        ],
-    }
-
-
-def _affordance_entry(
-    model: Any,
-    fw: _Forward,
-    a: int,
-    covered: np.ndarray,
-    top_k: int,
-    familiar: np.ndarray,
-    records: Mapping[int, Mapping[str, Any]],
-    labels: np.ndarray | None,
-    heatmaps: dict[int, np.ndarray],
-    examples: dict[int, list[TrainingExample]],
-) -> dict[str, Any]:
-    """The JSON entry of affordance a; fills `heatmaps` and `examples` for its prototypes."""
-    c = a  # the logit of affordance a is column a in both tasks
-    rows = fw.prep.nearest_sample[covered]  # the model point behind each covered original point
-    contribution = fw.weight[c] * fw.act[rows].mean(axis=0)  # (P,)
-    evidence = float(np.abs(contribution).sum())
-    chosen = [int(j) for j in _rank_prototypes(fw, c, rows, contribution)[:top_k]]
-    entries = []
-    for j in chosen:
-        heatmaps[j] = fw.prep.to_original(fw.act[:, j]).astype(np.float32)
-        examples[j] = _training_examples(records.get(j))
-        entries.append(
-            _prototype_entry(
-                model, fw, j, c, covered, contribution, evidence, records.get(j), examples[j]
-            )
-        )
-    entry: dict[str, Any] = {
-        "name": AFFORDANCES[a],
-        "class_index": c,
-        "score": float(np.nanmean(fw.probs[covered, a])),
-        "points": int(covered.sum()),
-        "fraction": float(covered.sum()) / fw.prep.num_original,
-        "unfamiliar_fraction": float((~familiar[covered]).mean()),
-        "logit": float(fw.logits[rows, c].mean()),
-        "bias": float(fw.bias[c]),
-        "other_contribution": float(contribution.sum() - contribution[chosen].sum()),
-        "sentence": "",
-        "prototypes": entries,
-    }
-    if labels is not None:
-        truth = np.asarray(labels)[:, a] >= 0.5
-        union = int((truth | covered).sum())
-        entry["ground_truth_points"] = int(truth.sum())
-        entry["iou"] = int((truth & covered).sum()) / union if union else None
-    return entry
-
-
-def explain_shape(
+def _forward_batch(
     model: Any,
     ckpt: Mapping[str, Any],
-    shape: Any,
-    *,
-    name: str | None = None,
-    index: int | None = None,
-    top_k: int = 3,
-    device: Any = "cpu",
-    min_fraction: float = 0.02,
-    familiarity: float | None = None,
-    remove_outliers: bool = False,
-    seed: int = 0,
-) -> Explanation:
-    """Explain the model's affordance prediction for one shape (see the module docstring).
-
-    Args:
-        model: an `XPointNet` with prototypes (put in eval mode here).
-        ckpt: its checkpoint dict (`load_model`'s second value): config (`data.num_points`),
-            `path` and, when projected, `projection`.
-        shape: a `LoadedShape`, an (M, 3) array, or a path `load_shape` reads.
-        name: the object's name in the sentence (default: the file stem; for an `.h5` shape its
-            category in lower case; "shape" for an array).
-        index: the shape of an `.h5` file.
-        top_k: prototypes reported per affordance.
-        device: where the model runs.
-        min_fraction: an affordance must cover more than this fraction of the points.
-        familiarity: the familiarity threshold on the best normalised similarity (default: the
-            projection's recorded quantile, else `DEFAULT_FAMILIARITY_THRESHOLD`).
-        remove_outliers: drop statistical outliers before resampling (scans).
-        seed: seeds the repeats drawn when the shape has fewer points than the model.
-
-    Returns:
-        An `Explanation`; `data` is the JSON document (schema `xpoint.explanation`, version 1),
-        its arrays are over the M original points.
-    """
+    xyz: np.ndarray,
+    device: Any,
+    calibration: FamiliarityCalibration | None,
+    familiarity: float | None,
+    batch_size: int = 32,
+) -> list[_Forward]:
+    """Run the model on model inputs xyz (B, N, 3), in chunks of `batch_size`."""
     import torch
 
-    from xpoint.data.preprocess import preprocess
-    from xpoint.runtime import provenance
-
-    if getattr(model, "prototypes", None) is None:
-        raise UsageError("this model has no prototypes (a baseline): it cannot explain itself")
-    if top_k < 1:
-        raise UsageError(f"--top-k must be >= 1, got {top_k}")
-    timing: dict[str, float] = {}
-    t0 = time.perf_counter()
-    loaded, fmt, path, index = _resolve_shape(shape, index)
-    timing["load_shape"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    num_points = _num_points(ckpt)
-    prep = preprocess(
-        loaded.points, num_points=num_points, remove_outliers=remove_outliers, seed=seed, path=path
-    )
-    timing["preprocess"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    device = torch.device(device) if not isinstance(device, torch.device) else device
-    fw = _forward(model, prep, device)
-    timing["forward"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    m, finite, near = prep.num_original, prep.finite, prep.nearest_sample
-    threshold, threshold_source = familiarity_threshold(ckpt, familiarity)
-    familiar = np.zeros(m, dtype=bool)
-    familiar[finite] = fw.sim.max(axis=1)[near[finite]] >= threshold
-    n_finite = int(finite.sum())
-    projection = ckpt.get("projection") or None
-    records = {int(r["prototype"]): r for r in (projection or {}).get("prototypes", [])}
-    heatmaps: dict[int, np.ndarray] = {}
-    examples: dict[int, list[TrainingExample]] = {}
-    affordances = []
-    for a in range(NUM_AFFORDANCES):
-        covered = _covered(fw, a, model.task)
-        if covered.sum() == 0 or covered.sum() / m <= min_fraction:
-            continue
-        affordances.append(
-            _affordance_entry(
-                model, fw, a, covered, top_k, familiar, records, loaded.labels, heatmaps, examples
+    dtype = next(model.parameters()).dtype
+    results: list[_Forward] = []
+    for start in range(0, len(xyz), batch_size):
+        x = torch.as_tensor(xyz[start : start + batch_size], dtype=dtype, device=device)
+        with torch.inference_mode():
+            out = model(x)
+            probs = model.affordance_probabilities(out.logits).float().cpu().numpy()
+            predicted = model.predict_classes(out.logits).cpu().numpy()
+            scores = compute_scores(model, x, out, calibration)
+            sim = model.prototypes.normalised_similarity(out.log_density).double().cpu().numpy()
+        familiar, fails, record = familiar_points(scores, calibration, ckpt, familiarity)
+        logits = out.logits.detach().cpu().double().numpy()
+        act = out.activations.detach().cpu().double().numpy()
+        for b in range(x.shape[0]):
+            results.append(
+                _Forward(
+                    logits=logits[b],
+                    act=act[b],
+                    sim=sim[b],
+                    probs=probs[b],
+                    predicted=predicted[b].astype(np.int64),
+                    logq=scores.log_similarity[b],
+                    familiar=familiar[b],
+                    fails={k: v[b] for k, v in fails.items()},
+                    fam_record=record,
+                )
             )
-        )
-    affordances.sort(key=lambda e: (-e["points"], e["class_index"]))
-    obj_name = name or _default_name(loaded, path)
-    for entry in affordances:
-        entry["sentence"] = _sentence(obj_name, entry, projection is not None)
+    return results
 
-    counts = np.bincount(fw.predicted[finite], minlength=len(CLASS_NAMES))
-    unfamiliar = int(n_finite - familiar.sum())
-    data: dict[str, Any] = {
-        "schema": SCHEMA,
-        "version": SCHEMA_VERSION,
-        "input": {
-            "path": path,
-            "name": obj_name,
-            "format": fmt,
-            "index": index if fmt == "h5" else None,
-            "shape_id": loaded.shape_id,
-            "category": loaded.category,
-            "original_points": m,
-            "finite_points": n_finite,
-            "model_points": num_points,
-            "centroid": [float(v) for v in prep.centroid],
-            "scale": float(prep.scale),
-            "has_labels": loaded.labels is not None,
-        },
-        "model": _model_info(model, ckpt),
-        "prediction": {
-            "classes": {CLASS_NAMES[i]: int(counts[i]) for i in range(len(counts)) if counts[i]}
-        },
-        "affordances": affordances,
-        "familiarity": {
-            "threshold": threshold,
-            "threshold_source": threshold_source,
-            "measure": "max over prototypes of exp(log p - log p_max)",
-            "unfamiliar_points": unfamiliar,
-            "unfamiliar_fraction": unfamiliar / n_finite if n_finite else 0.0,
-        },
-        "provenance": provenance(command="explain"),
-    }
-    timing["explain"] = time.perf_counter() - t0
-    data["provenance"]["timing_s"] = {k: round(v, 6) for k, v in timing.items()}
-    labels = np.asarray(loaded.labels, dtype=np.float32) if loaded.labels is not None else None
-    expl = Explanation(
-        data=data,
-        points=np.asarray(loaded.points),
-        probabilities=fw.probs,
-        predicted=fw.predicted,
-        familiar=familiar,
-        heatmaps=heatmaps,
-        examples=examples,
-        labels=labels,
+
+def orientation_score(fw: _Forward) -> float:
+    """How much model evidence a candidate orientation has (higher = more): the familiar share
+    of its model points plus 0.01 x the mean best log similarity (clipped at -10)."""
+    logq = np.clip(np.nan_to_num(fw.logq, neginf=-10.0), -10.0, 0.0)
+    return float(fw.familiar.mean() + 0.01 * logq.mean())
+
+
+def _oriented(prep: Any, up: str) -> Any:
+    """The `Preprocessed` with its model points (and centroid) turned so `up` becomes +y."""
+    if up == "y":
+        return prep
+    rot = rotation_to_y_up(up)
+    return dataclasses.replace(
+        prep,
+        points=(prep.points.astype(np.float64) @ rot.T).astype(np.float32),
+        centroid=rot @ np.asarray(prep.centroid, dtype=np.float64),
     )
-    data["summary"] = summary_text(expl)
-    return expl
+
+
+# ---------------------------------------------------------------------------------- evidence
 
 
 def _source_json(rec: Mapping[str, Any] | None) -> dict[str, Any] | None:
@@ -485,74 +417,477 @@ def _source_json(rec: Mapping[str, Any] | None) -> dict[str, Any] | None:
     }
 
 
-def _sentence(obj_name: str, entry: Mapping[str, Any], projected: bool) -> str:
-    verb = affordance_verb(str(entry["name"]))
-    head = f"This {obj_name} can {verb}"
-    if not projected:
-        return (
-            f"{head} (score {entry['score']:.2f}, {100 * entry['fraction']:.0f}% of its "
-            f"points); the model is not projected, so it has no training objects to show."
+def _prototype_evidence(
+    model: Any,
+    head: _Head,
+    fw: _Forward,
+    j: int,
+    c: int,
+    covered: np.ndarray,
+    rows: np.ndarray,
+    contribution: np.ndarray,
+    evidence: float,
+    record: Mapping[str, Any] | None,
+) -> PrototypeEvidence:
+    """Prototype j's evidence for the affordance of logit column c."""
+    local = fw.act[rows, j]
+    cls = int(head.proto_class[j])
+    cases = [
+        TrainingCase(
+            shape_id=str(ex["shape_id"]),
+            category=str(ex["category"]),
+            activation=float(ex["activation"]),
+            point_index=int(ex["point_index"]),
+            patch_size=int(np.asarray(ex["patch"]).size),
         )
-    protos = entry["prototypes"]
-    examples = protos[0]["training_examples"] if protos else []
-    if not examples:
-        return (
-            f"{head} (score {entry['score']:.2f}); its most active prototype has no "
-            f"training objects (it had no candidate points in the projection set)."
+        for ex in (record or {}).get("examples", [])
+    ]
+    return PrototypeEvidence(
+        prototype=j,
+        class_name="shared" if cls < 0 else str(model.class_names[cls]),
+        activation=float(local.max()),
+        mean_activation=float(local.mean()),
+        similarity=float(fw.sim[rows, j].max()),
+        peak_point=int(np.flatnonzero(covered)[int(np.argmax(local))]),
+        contribution=float(contribution[j]),
+        share=float(contribution[j] / evidence) if evidence > 0 else None,
+        weight=float(head.weight[c, j]),
+        mu=float(head.mu[j]),
+        sigma=float(head.sigma[j]),
+        projected=bool(record is not None and record.get("projected")),
+        source=_source_json(record),
+        training_examples=cases,
+        flat=bool(head.flat[j]),
+    )
+
+
+def _looks_like(weighted: list[tuple[float, PrototypeEvidence]]) -> list[CategoryGuess]:
+    """Categories behind positive evidence: each weight spread evenly over its training cases."""
+    totals: dict[str, float] = {}
+    for weight, proto in weighted:
+        cases = proto.training_examples
+        if weight <= 0 or not cases:
+            continue
+        for case in cases:
+            totals[case.category] = totals.get(case.category, 0.0) + weight / len(cases)
+    total = sum(totals.values())
+    if total <= 0:
+        return []
+    ranked = sorted(totals.items(), key=lambda kv: (-kv[1], kv[0]))
+    return [CategoryGuess(category=k, share=v / total) for k, v in ranked]
+
+
+def _affordance(
+    model: Any,
+    head: _Head,
+    fw: _Forward,
+    prep: Any,
+    a: int,
+    covered: np.ndarray,
+    familiar: np.ndarray,
+    top_k: int,
+    records: Mapping[int, Mapping[str, Any]],
+    labels: np.ndarray | None,
+    probs: np.ndarray,
+) -> tuple[AffordanceEvidence, list[tuple[float, PrototypeEvidence]]]:
+    """Affordance a's evidence, and (weight, prototype) pairs of all positive evidence."""
+    c = a  # the logit of affordance a is column a in both tasks
+    rows = prep.nearest_sample[covered]
+    contribution = head.weight[c] * fw.act[rows].mean(axis=0)  # (P,)
+    evidence = float(np.abs(contribution).sum())
+    own = np.flatnonzero(head.proto_class == c)
+    if own.size:
+        order = own[np.argsort(-fw.act[rows][:, own].max(axis=0), kind="stable")]
+    else:
+        order = np.argsort(-contribution, kind="stable")
+    chosen = [int(j) for j in order[:top_k]]
+    neg = [int(j) for j in np.argsort(contribution, kind="stable")[:top_k] if contribution[j] < 0]
+    positive = [int(j) for j in np.flatnonzero(contribution > 0)]
+
+    def ev(j: int) -> PrototypeEvidence:
+        return _prototype_evidence(
+            model, head, fw, j, c, covered, rows, contribution, evidence, records.get(j)
         )
-    listed = ", ".join(
-        f"{ex['category']} {ex['shape_id']} (activation {ex['activation']:.3g})"
+
+    weighted = [(float(contribution[j]), ev(j)) for j in positive]
+    entry = AffordanceEvidence(
+        name=AFFORDANCES[a],
+        class_index=c,
+        score=float(np.nanmean(probs[covered, a])),
+        points=int(covered.sum()),
+        fraction=float(covered.sum()) / prep.num_original,
+        unfamiliar_fraction=float((~familiar[covered]).mean()),
+        logit=float(fw.logits[rows, c].mean()),
+        bias=float(head.bias[c]),
+        other_contribution=float(contribution.sum() - contribution[chosen].sum()),
+        sentence="",
+        prototypes=[ev(j) for j in chosen],
+        evidence_for=float(contribution[contribution > 0].sum()),
+        evidence_against=float(contribution[contribution < 0].sum()),
+        against=[ev(j) for j in neg],
+        looks_like=_looks_like(weighted)[:LOOKS_LIKE_TOP],
+    )
+    if labels is not None:
+        truth = np.asarray(labels)[:, a] >= 0.5
+        union = int((truth | covered).sum())
+        entry.ground_truth_points = int(truth.sum())
+        entry.iou = int((truth & covered).sum()) / union if union else None
+    return entry, [(w * entry.points, p) for w, p in weighted]
+
+
+# --------------------------------------------------------------------------------- sentences
+
+
+def _cases_text(entry: AffordanceEvidence) -> str:
+    protos = entry.prototypes
+    examples = protos[0].training_examples if protos else []
+    return ", ".join(
+        f"{ex.category} {ex.shape_id} (activation {ex.activation:.2f})"
         for ex in examples[:SENTENCE_EXAMPLES]
     )
+
+
+def _sentence(obj: str, entry: AffordanceEvidence, projected: bool, unfamiliar: float) -> str:
+    """The plain-language sentence; hedged when most of the shape is unfamiliar."""
+    verb = affordance_verb(entry.name)
+    listed = _cases_text(entry) if projected else ""
+    if unfamiliar > MOSTLY_UNFAMILIAR:
+        head = (
+            f"xpoint has no training case for most of this {obj} ({fmt_pct(unfamiliar)} of "
+            f"its points are unfamiliar), so '{verb}' (score {fmt_score(entry.score)}) is a guess"
+        )
+        return f"{head}; the closest cases are {listed}." if listed else f"{head}."
+    head = f"This {obj} can {verb}"
+    if not projected:
+        return (
+            f"{head} (score {fmt_score(entry.score)}, {fmt_pct(entry.fraction)} of its "
+            f"points); the model is not projected, so it has no training objects to show."
+        )
+    if not listed:
+        return (
+            f"{head} (score {fmt_score(entry.score)}); its most active prototype has no "
+            f"training objects (it had no candidate points in the projection set)."
+        )
     return f"{head} like these training objects: {listed}."
 
 
+# ---------------------------------------------------------------------------------- assembly
+
+
+def _orientation_for(
+    requested: str, candidates: Sequence[str], fws: Sequence[_Forward]
+) -> tuple[int, OrientationRecord]:
+    """The chosen candidate's position and the orientation record."""
+    if requested != "auto":
+        return 0, OrientationRecord(requested=requested, up=requested)
+    scores = {u: round(orientation_score(fw), 6) for u, fw in zip(candidates, fws)}
+    best, margin, uncertain = choose_up(scores)
+    rec = OrientationRecord(
+        requested="auto", up=best, scores=scores, margin=round(margin, 6), uncertain=uncertain
+    )
+    return list(candidates).index(best), rec
+
+
+def _assemble(
+    model: Any,
+    ckpt: Mapping[str, Any],
+    head: _Head,
+    p: _Prepared,
+    prep: Any,
+    fw: _Forward,
+    orientation: OrientationRecord,
+    opt: ExplainOptions,
+    model_rec: ModelRecord,
+) -> Explanation:
+    """The `Explanation` of one prepared shape from its chosen forward pass."""
+    from xpoint.runtime import provenance
+
+    t0 = time.perf_counter()
+    m, finite, near = prep.num_original, prep.finite, prep.nearest_sample
+    probs = prep.to_original(fw.probs).astype(np.float32)
+    predicted = prep.to_original(fw.predicted, fill=NO_LABEL_INDEX).astype(np.int64)
+    familiar = np.zeros(m, dtype=bool)
+    familiar[finite] = fw.familiar[near[finite]]
+    n_finite = int(finite.sum())
+    unfamiliar = int(n_finite - familiar.sum())
+    unf_frac = unfamiliar / n_finite if n_finite else 0.0
+    projection = ckpt.get("projection") or None
+    records = {int(r["prototype"]): r for r in (projection or {}).get("prototypes", [])}
+    labels = np.asarray(p.loaded.labels, dtype=np.float32) if p.loaded.labels is not None else None
+    affordances, weighted = [], []
+    for a in range(NUM_AFFORDANCES):
+        if model.task == "multiclass":
+            covered = predicted == a
+        else:
+            covered = np.zeros(m, dtype=bool)
+            covered[finite] = probs[finite, a] >= 0.5
+        if covered.sum() == 0 or covered.sum() / m <= opt.min_fraction:
+            continue
+        entry, w = _affordance(
+            model, head, fw, prep, a, covered, familiar, opt.top_k, records, labels, probs
+        )
+        affordances.append(entry)
+        weighted += w
+    affordances.sort(key=lambda e: (-e.points, e.class_index))
+    for entry in affordances:
+        entry.sentence = _sentence(p.name, entry, projection is not None, unf_frac)
+    heatmaps: dict[int, np.ndarray] = {}
+    examples: dict[int, list[TrainingExample]] = {}
+    for entry in affordances:
+        for proto in entry.prototypes + entry.against:
+            j = proto.prototype
+            if j not in heatmaps:
+                heatmaps[j] = prep.to_original(fw.act[:, j]).astype(np.float32)
+                examples[j] = _training_examples(records.get(j))
+    fam = FamiliarityRecord(
+        unfamiliar_points=unfamiliar,
+        unfamiliar_fraction=unf_frac,
+        failed_points={
+            k: int(v[near[finite]].sum()) if n_finite else 0 for k, v in fw.fails.items()
+        },
+        mostly_unfamiliar=unf_frac > MOSTLY_UNFAMILIAR,
+        **fw.fam_record,
+    )
+    counts = np.bincount(predicted[finite], minlength=len(CLASS_NAMES))
+    rot = rotation_to_y_up(orientation.up)
+    inp = InputRecord(
+        path=p.path,
+        name=p.name,
+        format=p.fmt,
+        index=p.index if p.fmt == "h5" else None,
+        shape_id=p.loaded.shape_id,
+        category=p.loaded.category,
+        original_points=m,
+        finite_points=n_finite,
+        model_points=int(prep.points.shape[0]),
+        centroid=[float(v) for v in prep.centroid],
+        scale=float(prep.scale),
+        has_labels=labels is not None,
+        up=orientation.up,
+        removed=dict(p.removed),
+        warnings=list(p.warnings),
+    )
+    sim = np.full(m, np.nan)
+    sim[finite] = np.exp(fw.logq[near[finite]])
+    top = np.full(m, -1, dtype=np.int64)
+    top[finite] = fw.act.argmax(axis=1)[near[finite]]
+    prov = provenance(command=opt.command or "explain")
+    timing = dict(p.timing)
+    timing["explain"] = time.perf_counter() - t0
+    prov["timing_s"] = {k: round(v, 6) for k, v in timing.items()}
+    expl = Explanation(
+        points=(np.asarray(p.points, dtype=np.float64) @ rot.T).astype(np.asarray(p.points).dtype)
+        if orientation.up != "y"
+        else np.asarray(p.points),
+        probabilities=probs,
+        predicted=predicted,
+        familiar=familiar,
+        heatmaps=heatmaps,
+        examples=examples,
+        labels=labels,
+        similarity=sim,
+        top_prototype=top,
+        input=inp,
+        model=model_rec,
+        affordances=affordances,
+        familiarity=fam,
+        orientation=orientation,
+        looks_like=_looks_like(weighted)[:LOOKS_LIKE_TOP],
+        prediction={CLASS_NAMES[i]: int(counts[i]) for i in range(len(counts)) if counts[i]},
+        provenance=prov,
+    )
+    expl.summary = summary_text(expl)
+    expl.refresh()
+    return expl
+
+
+def explain_shapes(
+    model: Any,
+    ckpt: Mapping[str, Any],
+    shapes: Sequence[Any],
+    *,
+    names: Sequence[str | None] | None = None,
+    indices: Sequence[int | None] | None = None,
+    device: Any = "cpu",
+    batch_size: int = 32,
+    **options: Any,
+) -> list[Explanation]:
+    """Explain B shapes with one forward pass per `batch_size` model inputs (6 per shape with
+    `up="auto"`).
+
+    Args:
+        model: an `XPointNet` with prototypes (put in eval mode here; not moved).
+        ckpt: its checkpoint dict (`load_model`'s second value): config (`data.num_points`),
+            `path` and, when projected, `projection`.
+        shapes: each a path (`load_shape` reads it; `.h5` as `file.h5#I`), an (M, 3) array or
+            a `LoadedShape`.
+        names: the object's name per shape in the sentences (default: the file stem; an `.h5`
+            shape's category in lower case; "shape" for an array).
+        indices: the shape of an `.h5` file, per shape.
+        device: where the model runs (a torch device or its name; the model must be there).
+        batch_size: model inputs per forward pass.
+        **options: `ExplainOptions` fields: `up` ("y", "-y", "z", "-z", "x", "-x" or "auto";
+            default "y"), `top_k` (3), `min_fraction` (0.02), `familiarity` (override of the
+            prototype test's threshold, in [0, 1]), `remove_outliers`, `remove_plane`,
+            `largest_cluster` (False), `sample_points` (points sampled from a mesh, 10000),
+            `seed` (0), `command` (recorded in provenance).
+
+    Returns:
+        One `Explanation` per shape, in order.
+
+    Raises:
+        UsageError (a ValueError): bad options; DataError: unreadable or unusable shapes.
+    """
+    import torch
+
+    opt = ExplainOptions(**options)
+    opt.check()
+    if getattr(model, "prototypes", None) is None:
+        raise UsageError("this model has no prototypes (a baseline): it cannot explain itself")
+    model.eval()
+    device = torch.device(device) if not isinstance(device, torch.device) else device
+    n = _num_points(ckpt)
+    names = list(names) if names is not None else [None] * len(shapes)
+    indices = list(indices) if indices is not None else [None] * len(shapes)
+    prepared = [_prepare(s, nm, ix, opt, n) for s, nm, ix in zip(shapes, names, indices)]
+    candidates = list(CANDIDATE_UPS) if opt.up == "auto" else [opt.up]
+    preps = [[_oriented(p.prep, u) for u in candidates] for p in prepared]
+    xyz = np.stack([q.points for row in preps for q in row]) if preps else np.zeros((0, n, 3))
+    t0 = time.perf_counter()
+    calibration = calibration_for(model, ckpt)
+    fws = _forward_batch(model, ckpt, xyz, device, calibration, opt.familiarity, batch_size)
+    forward_s = (time.perf_counter() - t0) / max(1, len(prepared))
+    head, model_rec = _head(model), _model_record(model, ckpt)
+    out = []
+    k = len(candidates)
+    for i, p in enumerate(prepared):
+        pos, orientation = _orientation_for(opt.up, candidates, fws[i * k : (i + 1) * k])
+        p.timing["forward"] = forward_s
+        out.append(
+            _assemble(
+                model, ckpt, head, p, preps[i][pos], fws[i * k + pos], orientation, opt, model_rec
+            )
+        )
+    return out
+
+
+def explain_shape(
+    model: Any,
+    ckpt: Mapping[str, Any],
+    shape: Any,
+    *,
+    name: str | None = None,
+    index: int | None = None,
+    device: Any = "cpu",
+    **options: Any,
+) -> Explanation:
+    """Explain one shape: `explain_shapes([shape], ...)[0]` (see there for the options)."""
+    return explain_shapes(
+        model, ckpt, [shape], names=[name], indices=[index], device=device, **options
+    )[0]
+
+
+# ----------------------------------------------------------------------------------- summary
+
+
+def _looks_like_text(guesses: Sequence[CategoryGuess]) -> str:
+    return ", ".join(f"{g.category} {100 * g.share:.0f}%" for g in guesses)
+
+
+def _orientation_line(o: OrientationRecord | None) -> str | None:
+    if o is None:
+        return None
+    if o.requested != "auto":
+        note = " (the model's convention)" if o.up == "y" else ""
+        return f"Orientation: the file's {o.up} axis is up{note}."
+    ranked = sorted(o.scores.items(), key=lambda kv: -kv[1])
+    alts = ", ".join(f"{u} {s:.2f}" for u, s in ranked[:3])
+    verdict = "uncertain: check it, or pass --up" if o.uncertain else "clear"
+    return (
+        f"Orientation: chose {o.up} as up (--up auto; scores {alts}; margin "
+        f"{o.margin:.3f}, {verdict})."
+    )
+
+
+def _proto_line(proto: PrototypeEvidence) -> str:
+    share = "" if proto.share is None else f" ({100 * proto.share:+.0f}% of the evidence)"
+    flat = ", flat" if proto.flat else ""
+    return (
+        f"prototype {proto.prototype} ({proto.class_name}): activation {proto.activation:.3f}, "
+        f"contribution {proto.contribution:+.3f}{share}, weight {proto.weight:+.2f}, "
+        f"mu {proto.mu:.2f}, sigma {proto.sigma:.2f}{flat}"
+    )
+
+
+def _familiarity_line(fam: FamiliarityRecord) -> str:
+    failed = fam.failed_points or {}
+    why = {
+        "surface": "not a surface (noise or a volume)",
+        "feature": "unlike any training point",
+        "prototype": "no non-flat prototype fits",
+    }
+    parts = [f"{why.get(k, k)} {v}" for k, v in failed.items() if v]
+    detail = f" ({'; '.join(parts)} points)" if parts else ""
+    lead = (
+        "xpoint has no training case for most of this shape: treat the predictions as guesses. "
+        if fam.mostly_unfamiliar
+        else ""
+    )
+    return (
+        f"Familiarity: {lead}{fmt_pct(fam.unfamiliar_fraction)} of the points are unfamiliar, "
+        f"i.e. the model has seen nothing like them in training{detail}."
+    )
+
+
 def summary_text(expl: Explanation) -> str:
-    """The plain-text summary `xpoint explain` prints: sentences, prototypes, familiarity."""
-    d = expl.data
-    inp, mod, fam = d["input"], d["model"], d["familiarity"]
-    state = "projected" if mod["projected"] else "not projected"
+    """The plain-text summary `xpoint explain` prints: orientation, sentences, evidence for and
+    against each affordance (logit = bias + for + against), "looks most like", familiarity."""
+    inp, mod, fam = expl.input, expl.model, expl.familiarity
+    assert inp is not None and mod is not None and fam is not None
+    state = "projected" if mod.projected else "not projected"
     lines = [
-        f"{inp['path'] or inp['name']}: {inp['original_points']} points -> "
-        f"{inp['model_points']} model points ({mod['backbone']}, {mod['task']}, "
-        f"{mod['num_prototypes']} prototypes, {state})"
+        f"{inp.path or inp.name}: {inp.original_points} points -> {inp.model_points} model "
+        f"points ({mod.backbone}, {mod.task}, {mod.num_prototypes} prototypes, {state})"
     ]
-    if not d["affordances"]:
+    line = _orientation_line(expl.orientation)
+    if line:
+        lines.append(line)
+    for key, count in (inp.removed or {}).items():
+        lines.append(f"Removed before sampling: {count} points ({key}).")
+    for warning in inp.warnings:
+        lines.append(f"Warning: {warning}.")
+    if expl.looks_like:
+        lines.append(f"Looks most like (training objects behind the evidence): "
+                     f"{_looks_like_text(expl.looks_like)}.")  # fmt: skip
+    if not expl.affordances:
+        top = max(expl.prediction.items(), key=lambda kv: kv[1])[0] if expl.prediction else "-"
         lines.append(
             f"No affordance covers more than the minimum fraction of the points; "
-            f"the model predicts {_top_class(d)} for most of them."
+            f"the model predicts {top} for most of them."
         )
-    for entry in d["affordances"]:
-        lines.append(entry["sentence"])
+    for e in expl.affordances:
+        lines.append(e.sentence)
         lines.append(
-            f"  {entry['name']}: {entry['points']} points "
-            f"({100 * entry['fraction']:.1f}%), score {entry['score']:.2f}, "
-            f"mean logit {entry['logit']:.3g} = bias {entry['bias']:.3g} + prototypes, "
-            f"unfamiliar {100 * entry['unfamiliar_fraction']:.1f}%"
+            f"  {e.name}: {e.points} points ({fmt_pct(e.fraction)}), score {fmt_score(e.score)}, "
+            f"unfamiliar {fmt_pct(e.unfamiliar_fraction)}; mean logit {e.logit:+.3f} = bias "
+            f"{e.bias:+.3f} + for {e.evidence_for:+.3f} + against {e.evidence_against:+.3f}"
         )
-        for proto in entry["prototypes"]:
-            share = (
-                "" if proto["share"] is None else f" ({100 * proto['share']:+.0f}% of the evidence)"
-            )
-            lines.append(
-                f"    prototype {proto['prototype']} ({proto['class']}): activation "
-                f"{proto['activation']:.3g}, contribution {proto['contribution']:+.3g}"
-                f"{share}, weight {proto['weight']:+.2f}, mu {proto['mu']:.2f}, "
-                f"sigma {proto['sigma']:.2f}"
-            )
-    lines.append(
-        f"Familiarity: {100 * fam['unfamiliar_fraction']:.1f}% of the points are "
-        f"unfamiliar (no prototype's normalised similarity reaches "
-        f"{fam['threshold']:.3g}, {fam['threshold_source']})."
-    )
+        if e.looks_like:
+            lines.append(f"  evidence from: {_looks_like_text(e.looks_like)}")
+        for proto in e.prototypes:
+            lines.append(f"    for: {_proto_line(proto)}")
+        for proto in e.against:
+            lines.append(f"    against: {_proto_line(proto)}")
+    lines.append(_familiarity_line(fam))
     return "\n".join(lines)
 
 
-def _top_class(d: Mapping[str, Any]) -> str:
-    classes = d.get("prediction", {}).get("classes") or {}
-    if not classes:
-        return "nothing"
-    return max(classes.items(), key=lambda kv: kv[1])[0]
-
-
-__all__ = ["DEFAULT_FAMILIARITY_THRESHOLD", "affordance_verb", "explain_shape", "summary_text"]
+__all__ = [
+    "DEFAULT_FAMILIARITY_THRESHOLD",
+    "ExplainOptions",
+    "affordance_verb",
+    "explain_shape",
+    "explain_shapes",
+    "orientation_score",
+    "summary_text",
+]

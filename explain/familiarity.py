@@ -1,23 +1,46 @@
-"""Familiarity: where no prototype is active, i.e. where the model has no case for a point.
+"""Familiarity: where the model has no case for a point, i.e. where it extrapolates.
 
-Prototypes are densities over cosine similarity, so their normalised similarity
-q_j = exp(log p_j - log p_j,max) in (0, 1] says how typical a point is of prototype j. A point is
-*familiar* when its best q_j (over all prototypes) reaches a threshold:
+A point is *familiar* when three tests pass, each calibrated on training shapes so that about
+`CALIBRATION_QUANTILE` (0.5 %) of held-out training points fail it:
 
-- by default the projection set's `FAMILIARITY_QUANTILE` (1 %) quantile of that best q, recorded
-  by `xpoint project` from a histogram of log q (bins of 0.01 over [-60, 0], so bounded memory):
-  at most 1 % of the training points would count as unfamiliar;
-- for a model that was never projected, `DEFAULT_FAMILIARITY_THRESHOLD` (0.05: no prototype is
-  within 5 % of its peak density);
-- or a threshold the user gives.
+1. **surface**: the input looks like a sampled surface there. Local surface variation
+   lambda_min / (lambda_1 + lambda_2 + lambda_3) of the covariance of the point's 16 nearest
+   input points, then the median over its 64 nearest points (so sharp corners of real objects do
+   not count, while noise, blobs and clusters, which are volumes, do).
+2. **feature**: the backbone's feature of the point lies near training features: the distance to
+   its 5th nearest neighbour in a bank of training point features, averaged over its 64 nearest
+   input points.
+3. **prototype**: some prototype that is *not flat* explains the point: the best normalised
+   similarity q_j = exp(log p_j - log p_j,max) over prototypes with sigma below `FLAT_SIGMA`
+   (a prototype whose sigma sits near its cap of 1 has a density that is almost constant in the
+   cosine, so it "fits" every point and is no evidence of familiarity).
+
+The calibration (`FamiliarityCalibration`: the feature bank and the three thresholds) is computed
+from the training shapes a projected checkpoint records (its prototypes' top-k training cases,
+`ckpt["projection"]["prototypes"][j]["examples"]`: synthetic training data only), or from any
+set of training shapes with `calibrate`; `xpoint project` may store it as
+`ckpt["projection"]["familiarity_calibration"]` (`FamiliarityCalibration.to_record`). It is
+computed once per model and process and cached.
+
+For a model that was never projected the old rule remains: a point is familiar when its best
+normalised similarity over non-flat prototypes reaches `DEFAULT_FAMILIARITY_THRESHOLD` (0.05);
+the surface and feature tests need training shapes and are skipped.
+
+The projection-set histogram of the best normalised similarity (`add_to_histogram`,
+`histogram_record`) is still recorded by `xpoint project`; its 1 % quantile is the prototype
+threshold when no calibration can be computed.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import weakref
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -26,6 +49,20 @@ from xpoint.errors import UsageError
 DEFAULT_FAMILIARITY_THRESHOLD = 0.05
 FAMILIARITY_QUANTILE = 0.01
 """The projection-set quantile of the best normalised similarity used as the threshold."""
+FLAT_SIGMA = 0.9
+"""A prototype with sigma >= this is *flat* (the refits cap sigma at 1): no familiarity evidence."""
+CALIBRATION_QUANTILE = 0.005
+"""The share of held-out training points each familiarity test is calibrated to fail."""
+SURFACE_K = 16
+"""Neighbours of the local covariance in the surface test."""
+SMOOTH_K = 64
+"""Neighbours over which the surface (median) and feature (mean) statistics are pooled."""
+FEATURE_K = 5
+"""The feature test's distance is to the FEATURE_K-th nearest training feature."""
+MAX_CALIBRATION_SHAPES = 64
+"""Training shapes used to calibrate (half build the feature bank, half set the thresholds)."""
+MAX_BANK = 4096
+"""Training point features kept in the bank."""
 _LOGQ_LOW = -60.0
 _LOGQ_BINS = 6000
 
@@ -95,8 +132,336 @@ def familiarity_threshold(
     return DEFAULT_FAMILIARITY_THRESHOLD, "default"
 
 
+# --------------------------------------------------------------------------- calibrated tests
+
+
+def flat_prototypes(protos: Any) -> np.ndarray:
+    """(P,) bool: prototypes whose sigma is at least `FLAT_SIGMA` (near-constant densities)."""
+    return protos.sigma.detach().cpu().double().numpy() >= FLAT_SIGMA
+
+
+def _knn_indices(xyz: Tensor, k: int) -> Tensor:
+    """(B, N, k) indices of each point's k nearest points (itself included), xyz (B, N, 3)."""
+    k = min(k, xyz.shape[1])
+    return torch.cdist(xyz, xyz).topk(k, dim=-1, largest=False).indices
+
+
+def _gather(values: Tensor, idx: Tensor) -> Tensor:
+    """values (B, N, ...) gathered at idx (B, N, k) -> (B, N, k, ...)."""
+    b = torch.arange(values.shape[0], device=values.device).view(-1, 1, 1)
+    return values[b, idx]
+
+
+def surface_statistic(xyz: Tensor) -> Tensor:
+    """(B, N) the surface test's statistic for points xyz (B, N, 3): the median over the
+    `SMOOTH_K` nearest points of the local surface variation over `SURFACE_K` neighbours."""
+    xyz = xyz.double()
+    nb = _gather(xyz, _knn_indices(xyz, SURFACE_K))  # (B, N, k, 3)
+    nb = nb - nb.mean(dim=2, keepdim=True)
+    cov = nb.transpose(-1, -2) @ nb / nb.shape[2]
+    ev = torch.linalg.eigvalsh(cov)  # ascending
+    variation = ev[..., 0] / ev.sum(-1).clamp_min(1e-18)
+    return _gather(variation, _knn_indices(xyz, SMOOTH_K)).median(dim=-1).values
+
+
+def feature_statistic(xyz: Tensor, features: Tensor, bank: Tensor) -> Tensor:
+    """(B, N) the feature test's statistic: distance of each point feature (B, N, D) to its
+    `FEATURE_K`-th nearest bank feature (K, D), averaged over the `SMOOTH_K` nearest points."""
+    flat = features.reshape(-1, features.shape[-1]).float()
+    bank = bank.to(flat.device, torch.float32)
+    k = min(FEATURE_K, bank.shape[0])
+    dist = torch.cat(
+        [
+            torch.cdist(chunk, bank).topk(k, largest=False).values[:, -1]
+            for chunk in flat.split(4096)
+        ]
+    ).view(features.shape[:-1])
+    return _gather(dist.double(), _knn_indices(xyz.double(), SMOOTH_K)).mean(dim=-1)
+
+
+def best_log_similarity(protos: Any, log_density: Tensor, flat: np.ndarray) -> Tensor:
+    """(B, N) max over non-flat prototypes of log q_j = log p_j - log p_j,max (<= 0); -inf
+    where every prototype is flat."""
+    with torch.no_grad():
+        peak = protos.log_density(protos.mu.clamp(-1.0, 1.0))
+    logq = (log_density.double() - peak.to(log_density.device).double()).clamp(max=0.0)
+    keep = torch.as_tensor(~flat, device=logq.device)
+    if not bool(keep.any()):
+        return torch.full(logq.shape[:-1], -math.inf, dtype=torch.float64, device=logq.device)
+    return logq[..., keep].amax(-1)
+
+
+@dataclass
+class FamiliarityScores:
+    """The three statistics for B shapes of N model points (float64 NumPy arrays (B, N))."""
+
+    surface: np.ndarray | None
+    feature: np.ndarray | None
+    log_similarity: np.ndarray
+
+
+@dataclass
+class FamiliarityCalibration:
+    """The feature bank and the thresholds of the three familiarity tests (module docstring).
+
+    bank: (K, D) float32 training point features.
+    surface_threshold, feature_threshold: a point fails a test above its threshold.
+    similarity_threshold: a point fails the prototype test below it (normalised similarity).
+    shapes, points: training shapes and points the thresholds were set on.
+    source: where the training shapes came from.
+    """
+
+    bank: Tensor
+    surface_threshold: float
+    feature_threshold: float
+    similarity_threshold: float
+    shapes: int
+    points: int
+    source: str
+    quantile: float = CALIBRATION_QUANTILE
+
+    def to_record(self) -> dict[str, Any]:
+        """A checkpoint-friendly dict (bank as float16)."""
+        return {
+            "bank": self.bank.half(),
+            "surface_threshold": self.surface_threshold,
+            "feature_threshold": self.feature_threshold,
+            "similarity_threshold": self.similarity_threshold,
+            "shapes": self.shapes,
+            "points": self.points,
+            "source": self.source,
+            "quantile": self.quantile,
+        }
+
+    @classmethod
+    def from_record(cls, rec: Mapping[str, Any]) -> FamiliarityCalibration:
+        """The inverse of `to_record`."""
+        return cls(
+            bank=torch.as_tensor(rec["bank"]).float(),
+            surface_threshold=float(rec["surface_threshold"]),
+            feature_threshold=float(rec["feature_threshold"]),
+            similarity_threshold=float(rec["similarity_threshold"]),
+            shapes=int(rec["shapes"]),
+            points=int(rec["points"]),
+            source=str(rec["source"]),
+            quantile=float(rec.get("quantile", CALIBRATION_QUANTILE)),
+        )
+
+
+def compute_scores(
+    model: Any, xyz: Tensor, out: Any, calibration: FamiliarityCalibration | None
+) -> FamiliarityScores:
+    """The statistics of B shapes from the model input xyz (B, N, 3) and its `ModelOutput`."""
+    flat = flat_prototypes(model.prototypes)
+    logq = best_log_similarity(model.prototypes, out.log_density, flat).cpu().numpy()
+    if calibration is None:
+        return FamiliarityScores(None, None, logq)
+    surface = surface_statistic(xyz.cpu()).numpy()
+    feature = feature_statistic(xyz.cpu(), out.features.cpu(), calibration.bank).numpy()
+    return FamiliarityScores(surface, feature, logq)
+
+
+def calibrate(
+    model: Any, shapes: np.ndarray, source: str, batch_size: int = 16
+) -> FamiliarityCalibration:
+    """Calibrate the three tests on training shapes (S, N, 3), unit-sphere normalised model
+    inputs: the first half builds the feature bank, the second half sets the thresholds at the
+    `CALIBRATION_QUANTILE` of its points. Needs S >= 2."""
+    if shapes.ndim != 3 or shapes.shape[0] < 2:
+        raise ValueError(f"calibrate needs at least 2 shapes (S, N, 3), got {shapes.shape}")
+    dtype = next(model.parameters()).dtype
+    device = next(model.parameters()).device
+    outs = []
+    model.eval()
+    with torch.inference_mode():
+        for chunk in np.array_split(shapes, max(1, -(-len(shapes) // batch_size))):
+            xyz = torch.as_tensor(chunk, dtype=dtype, device=device)
+            outs.append((xyz.cpu(), model(xyz)))
+    feats = torch.cat([o.features.cpu().float() for _, o in outs])
+    half = len(shapes) // 2
+    bank = feats[:half].reshape(-1, feats.shape[-1])
+    if bank.shape[0] > MAX_BANK:
+        bank = bank[torch.linspace(0, bank.shape[0] - 1, MAX_BANK).long()]
+    cal = FamiliarityCalibration(bank, math.inf, math.inf, 0.0, len(shapes) - half, 0, source)
+    held = [compute_scores(model, x, o, cal) for x, o in outs]
+    surface = np.concatenate([h.surface for h in held])[half:].ravel()
+    feature = np.concatenate([h.feature for h in held])[half:].ravel()
+    logq = np.concatenate([h.log_similarity for h in held])[half:].ravel()
+    q = CALIBRATION_QUANTILE
+    cal.surface_threshold = float(np.quantile(surface, 1.0 - q))
+    cal.feature_threshold = float(np.quantile(feature, 1.0 - q))
+    cal.similarity_threshold = (
+        float(np.exp(np.quantile(logq, q))) if np.isfinite(logq).any() else 0.0
+    )
+    cal.points = int(surface.size)
+    return cal
+
+
+def recorded_training_shapes(ckpt: Mapping[str, Any]) -> tuple[np.ndarray, list[str]]:
+    """The distinct training shapes a projected checkpoint records (its prototypes' sources and
+    top-k cases), at most `MAX_CALIBRATION_SHAPES`, evenly spread over the sorted shape ids.
+
+    Returns:
+        coords (S, N, 3) float32 (S may be 0) and their shape ids.
+    """
+    found: dict[str, np.ndarray] = {}
+    for rec in (ckpt.get("projection") or {}).get("prototypes", []) or []:
+        for ex in [rec.get("source") or {}] + list(rec.get("examples") or []):
+            sid, coords = ex.get("shape_id"), ex.get("coords")
+            if sid is None or coords is None or sid in found:
+                continue
+            arr = coords.float().numpy() if hasattr(coords, "float") else np.asarray(coords)
+            found[str(sid)] = np.asarray(arr, dtype=np.float32)
+    ids = sorted(found)
+    sizes = {found[i].shape for i in ids}
+    if len(sizes) > 1:  # keep the most common point count
+        common = max(sizes, key=lambda s: sum(found[i].shape == s for i in ids))
+        ids = [i for i in ids if found[i].shape == common]
+    if len(ids) > MAX_CALIBRATION_SHAPES:
+        pick = np.linspace(0, len(ids) - 1, MAX_CALIBRATION_SHAPES).round().astype(int)
+        ids = [ids[i] for i in pick]
+    if not ids:
+        return np.zeros((0, 0, 3), dtype=np.float32), []
+    # interleave so that both halves of `calibrate` see every part of the id range
+    ids = ids[0::2] + ids[1::2]
+    return np.stack([found[i] for i in ids]), ids
+
+
+MEASURE = (
+    "a point is familiar when (1) the input is a surface there (median over 64 neighbours of "
+    "the local surface variation over 16 neighbours <= surface threshold), (2) its backbone "
+    "feature is near training features (distance to the 5th nearest of a bank of training "
+    "point features, mean over 64 neighbours <= feature threshold) and (3) a non-flat "
+    "prototype explains it (best normalised similarity exp(log p - log p_max) over prototypes "
+    "with sigma < 0.9 >= similarity threshold); thresholds: the 0.5 % tail of held-out "
+    "training points"
+)
+MEASURE_UNCALIBRATED = (
+    "a point is familiar when a non-flat prototype explains it: best normalised similarity "
+    "exp(log p - log p_max) over prototypes with sigma < 0.9 >= threshold"
+)
+
+
+def familiar_points(
+    scores: FamiliarityScores,
+    calibration: FamiliarityCalibration | None,
+    ckpt: Mapping[str, Any],
+    familiarity: float | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, Any]]:
+    """Decide familiarity per point from the statistics.
+
+    Args:
+        familiarity: overrides the prototype test's similarity threshold.
+
+    Returns:
+        familiar (B, N) bool; the failures per test name ("surface", "feature", "prototype"),
+        (B, N) bool each; and the record: thresholds, their source, the measure.
+    """
+    if familiarity is not None or calibration is None:
+        threshold, source = familiarity_threshold(ckpt, familiarity)
+    else:
+        threshold, source = calibration.similarity_threshold, "calibration"
+    log_t = math.log(threshold) if threshold > 0 else -math.inf
+    fails = {"prototype": scores.log_similarity < log_t}
+    record: dict[str, Any] = {
+        "threshold": float(threshold),
+        "threshold_source": source,
+        "measure": MEASURE if calibration is not None else MEASURE_UNCALIBRATED,
+        "flat_sigma": FLAT_SIGMA,
+    }
+    if calibration is not None and scores.surface is not None and scores.feature is not None:
+        fails["surface"] = scores.surface > calibration.surface_threshold
+        fails["feature"] = scores.feature > calibration.feature_threshold
+        record["surface_threshold"] = calibration.surface_threshold
+        record["feature_threshold"] = calibration.feature_threshold
+        record["calibration"] = {
+            "source": calibration.source,
+            "shapes": calibration.shapes,
+            "points": calibration.points,
+            "quantile": calibration.quantile,
+            "bank_points": int(calibration.bank.shape[0]),
+        }
+    familiar = ~np.logical_or.reduce(list(fails.values()))
+    return familiar, fails, record
+
+
+_CACHE: weakref.WeakKeyDictionary[Any, FamiliarityCalibration | None] = weakref.WeakKeyDictionary()
+
+
+def calibration_for(model: Any, ckpt: Mapping[str, Any]) -> FamiliarityCalibration | None:
+    """The model's familiarity calibration: stored in the checkpoint, else computed from its
+    recorded training shapes (once per model object and process), else None (unprojected)."""
+    projection = ckpt.get("projection") or {}
+    stored = projection.get("familiarity_calibration")
+    if stored:
+        return FamiliarityCalibration.from_record(stored)
+    if model in _CACHE:
+        return _CACHE[model]
+    cache = _disk_cache_path(ckpt)
+    cal = _read_disk_cache(cache)
+    if cal is None:
+        shapes, _ = recorded_training_shapes(ckpt)
+        if shapes.shape[0] >= 2:
+            cal = calibrate(model, shapes, "training shapes recorded by the projection")
+            _write_disk_cache(cache, cal)
+    _CACHE[model] = cal
+    return cal
+
+
+_CACHE_VERSION = 1
+
+
+def _disk_cache_path(ckpt: Mapping[str, Any]) -> Any:
+    """`<cache>/familiarity-v1-<sha256 of the checkpoint>.pt`, or None without a file."""
+    from pathlib import Path
+
+    from xpoint.runtime import file_sha256
+
+    path = ckpt.get("path")
+    if not path or not Path(path).is_file():
+        return None
+    root = os.environ.get("XPOINT_CACHE") or os.path.join(
+        os.path.expanduser("~"), ".cache", "xpoint"
+    )
+    return Path(root) / f"familiarity-v{_CACHE_VERSION}-{file_sha256(path)}.pt"
+
+
+def _read_disk_cache(path: Any) -> FamiliarityCalibration | None:
+    if path is None or not path.is_file():
+        return None
+    try:
+        return FamiliarityCalibration.from_record(torch.load(path, weights_only=True))
+    except Exception:  # a stale or broken cache is recomputed
+        return None
+
+
+def _write_disk_cache(path: Any, cal: FamiliarityCalibration) -> None:
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        torch.save(cal.to_record(), tmp)
+        os.replace(tmp, path)
+    except OSError:  # read-only home: compute again next time
+        return
+
+
 __all__ = [
+    "CALIBRATION_QUANTILE",
     "DEFAULT_FAMILIARITY_THRESHOLD",
+    "FLAT_SIGMA",
+    "FamiliarityCalibration",
+    "FamiliarityScores",
+    "best_log_similarity",
+    "calibrate",
+    "calibration_for",
+    "compute_scores",
+    "feature_statistic",
+    "familiar_points",
+    "flat_prototypes",
+    "recorded_training_shapes",
+    "surface_statistic",
     "FAMILIARITY_QUANTILE",
     "add_to_histogram",
     "empty_histogram",

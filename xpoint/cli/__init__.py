@@ -26,6 +26,41 @@ EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_AUDIT_FAILED = 0, 1, 2, 3
 log = logging.getLogger("xpoint")
 
 
+class DefaultsFormatter(argparse.RawDescriptionHelpFormatter):
+    """Help that shows every option's default (unless its help already names one, or the
+    default says nothing: None, False, a suppressed value)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text.lower()
+            or default is None
+            or default is False
+            or default == argparse.SUPPRESS
+            or isinstance(action, (argparse._HelpAction, argparse._VersionAction))
+        ):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Subcommand parsers: `DefaultsFormatter` unless a command asks for another."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        kwargs.setdefault("formatter_class", DefaultsFormatter)
+        super().__init__(*args, **kwargs)
+
+
+EPILOG = """example (the shipped example model, trained on synthetic shapes):
+  xpoint explain examples/models/xpointnet_pn2_synth.pt examples/shapes/mug.npy
+  xpoint explain examples/models/xpointnet_pn2_synth.pt scan.ply --up auto --save-points
+  xpoint explain examples/models/xpointnet_pn2_synth.pt shapes/ more/*.obj   # many at once
+
+Models expect +y up (pass --up z for z-up files, or --up auto). `xpoint COMMAND --help`
+shows each command's options and defaults."""
+
+
 def common_parser() -> argparse.ArgumentParser:
     """The flags every subcommand shares."""
     common = argparse.ArgumentParser(add_help=False)
@@ -61,9 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="xpoint",
         description="Interpretable affordance detection on 3D point clouds with "
         "probabilistic prototypes.",
+        epilog=EPILOG,
+        formatter_class=DefaultsFormatter,
     )
     parser.add_argument("--version", action="version", version=f"xpoint {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
     common = common_parser()
     for module in _command_modules():
         module.register(sub, common)
@@ -85,6 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        args.argv = list(argv) if argv is not None else sys.argv[1:]  # provenance: the command
         verbose = getattr(args, "verbose", 0)
         _setup_logging(verbose, getattr(args, "quiet", False))
         from xpoint.progress import set_quiet

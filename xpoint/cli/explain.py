@@ -1,14 +1,19 @@
-"""`xpoint explain MODEL.pt SHAPE`: why the model predicts these affordances on this shape.
+"""`xpoint explain MODEL.pt SHAPE [SHAPE ...]`: why the model predicts these affordances.
 
-Outputs go to `--out DIR`, by default `<shape stem>.explanation/` beside the shape file (for
-`data.h5#7` or `--index 7`: `data.7.explanation/`): `explanation.json`, `explanation.png` and
-`explanation.html`, written into a temporary folder that replaces DIR only when complete (an
-existing DIR needs `--overwrite`). The plain-text summary goes to stdout. With `--json` the JSON
-document goes to stdout instead and files are written only when `--out` is given.
+Each SHAPE is a file or a folder (its supported files, sorted, not recursive); all are explained
+in one process, in batches (one forward pass per batch), so start-up is paid once. Outputs go to
+`<stem>.explanation/` in the current directory (for `data.h5#7` or `--index 7`:
+`data.7.explanation/`), or with one shape to `--out DIR`, with several to `--out DIR/<stem>.
+explanation/`: `explanation.json`, `explanation.png`, `explanation.html`, and with
+`--save-points` `points.npz` + `points.ply`, written into a temporary folder that replaces the
+target only when complete (an existing one needs `--overwrite`). The plain-text summaries go to
+stdout; with `--json` the JSON document (a list for several shapes) instead, and files are
+written only when `--out` is given.
 
 Bad input (missing or unreadable files, unsupported formats, empty or non-finite clouds, too few
-points, files that are not xpoint checkpoints or would run code when loaded) ends with one line
-naming the file and the problem, exit code 1 (2 for usage errors), and no output folder.
+points, files that are not xpoint checkpoints or would run code when loaded, bad option values)
+ends with one line naming the file or option and the problem, exit code 1 (2 for usage errors),
+and no output folder.
 """
 
 from __future__ import annotations
@@ -16,10 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shlex
 import sys
 from pathlib import Path
 
 log = logging.getLogger("xpoint")
+
+FORMATS = ".npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl .glb .gltf .h5"
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -27,133 +35,267 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser(
         "explain",
         parents=[common],
-        help="explain the prediction for one shape",
-        description="Predict per-point affordances for one shape and explain them with the "
-        "model's prototypes: where each prototype fires, how much it contributes, "
-        "which training objects it was projected onto, and where no prototype is "
-        "active. Writes explanation.json/.png/.html and prints a summary.",
+        help="explain the prediction for one or more shapes",
+        description="Predict per-point affordances for shapes and explain them with the "
+        "model's prototypes: where each prototype fires, how much it adds to or takes from "
+        "each affordance, which training objects it stands for, and where the model has no "
+        "training case at all (unfamiliar points). Writes explanation.json/.png/.html per shape "
+        "and prints a summary.",
+        epilog="Models expect +y up (the benchmark's convention). Most CAD, YCB and ROS files "
+        "are z-up: pass --up z, or --up auto to let the model choose (the summary says how "
+        "sure it is).",
     )
     p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint (ideally projected)")
     p.add_argument(
-        "shape",
+        "shapes",
         metavar="SHAPE",
-        help="a shape file: .npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl "
-        ".glb .gltf, or an xpoint .h5 (FILE.h5#INDEX or --index)",
+        nargs="+",
+        help=f"shape files or folders of them: {FORMATS} (an xpoint .h5 as FILE.h5#INDEX "
+        "or with --index)",
     )
-    p.add_argument(
+    _output_options(p)
+    _model_options(p)
+    _scan_options(p)
+    p.set_defaults(func=run)
+
+
+def _output_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("output")
+    g.add_argument(
         "--out",
         default=None,
         metavar="DIR",
-        help="output folder (default: <shape stem>.explanation/ beside the shape)",
+        help="output folder (default: ./<shape stem>.explanation/ in the current directory; "
+        "with several shapes DIR holds one <stem>.explanation/ per shape)",
     )
-    p.add_argument(
+    g.add_argument(
         "--json",
         action="store_true",
         help="print the JSON document instead of the summary (files only with --out)",
     )
-    p.add_argument(
+    g.add_argument(
+        "--save-points",
+        action="store_true",
+        help="also write points.npz and a coloured points.ply: per original point the "
+        "predicted class, per-class probabilities, familiarity and top prototype",
+    )
+    g.add_argument("--no-png", action="store_true", help="skip explanation.png (faster)")
+    g.add_argument("--overwrite", action="store_true", help="replace existing output folders")
+
+
+def _model_options(p: argparse.ArgumentParser) -> None:
+    from xpoint.data.orient import UP_CHOICES
+
+    g = p.add_argument_group("explanation")
+    g.add_argument(
+        "--up",
+        choices=UP_CHOICES,
+        default="y",
+        help="the file's up axis; it is turned to +y, the model's convention. auto: try all "
+        "six and keep the one the model finds most familiar",
+    )
+    g.add_argument(
         "--top-k",
         type=int,
         default=3,
         metavar="K",
-        help="prototypes shown per affordance (default: 3)",
+        help="prototypes shown per affordance, for and against",
     )
-    p.add_argument(
-        "--name", default=None, help="the object's name in the sentence (default: the file stem)"
+    g.add_argument(
+        "--name", default=None, help="the object's name in the sentences (default: the file stem)"
     )
-    p.add_argument(
+    g.add_argument(
         "--index",
         type=int,
         default=None,
         metavar="I",
         help="which shape of an .h5 file (default: 0)",
     )
-    p.add_argument(
+    g.add_argument(
         "--min-fraction",
         type=float,
         default=0.02,
         metavar="F",
-        help="explain affordances covering more than this fraction (default: 0.02)",
+        help="explain affordances covering more than this fraction of the points",
     )
-    p.add_argument(
+    g.add_argument(
         "--familiarity",
         type=float,
         default=None,
         metavar="T",
-        help="familiarity threshold on the best normalised similarity (default: the "
-        "projection's recorded 1%% quantile, else 0.05)",
+        help="how closely a point must match a training case to count as familiar, 0..1 "
+        "(points below are 'unfamiliar': the model has seen nothing like them). Default: "
+        "calibrated on the model's training shapes",
     )
-    p.add_argument(
+    g.add_argument(
+        "--batch-size", type=int, default=32, metavar="B", help="model inputs per forward pass"
+    )
+
+
+def _scan_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scans and scenes")
+    g.add_argument(
+        "--sample-points",
+        type=int,
+        default=10000,
+        metavar="N",
+        help="points sampled from a mesh's surface (meshes only)",
+    )
+    g.add_argument(
         "--remove-outliers",
         action="store_true",
-        help="drop statistical outliers before resampling (noisy scans)",
+        help="drop statistical outliers before resampling (noisy scans); says how many",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    p.set_defaults(func=run)
+    g.add_argument(
+        "--remove-plane",
+        action="store_true",
+        help="remove the dominant plane (a table or floor; RANSAC, open3d)",
+    )
+    g.add_argument(
+        "--largest-cluster",
+        action="store_true",
+        help="keep only the largest cluster of points (DBSCAN, open3d): the object in a scene",
+    )
 
 
 def default_out_dir(shape: str | Path, index: int | None = None) -> Path:
-    """`<stem>.explanation` beside the shape (`<stem>.<index>.explanation` for an .h5 shape)."""
+    """`<stem>.explanation` in the current directory (`<stem>.<index>.explanation` for an .h5
+    shape)."""
     from xpoint.data.shapes import split_h5_index
 
     path, hash_index = split_h5_index(shape)
     index = hash_index if index is None else index
     stem = path.stem if index is None else f"{path.stem}.{index}"
-    return path.with_name(f"{stem}.explanation")
+    return Path(f"{stem}.explanation")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Load, explain, write, print."""
+def expand_shapes(items: list[str]) -> list[str]:
+    """Files as given; folders replaced by their supported files (sorted, not recursive)."""
+    from xpoint.data.shapes import SUPPORTED_EXTENSIONS, split_h5_index
+    from xpoint.errors import DataError
+
+    out: list[str] = []
+    for item in items:
+        path = split_h5_index(item)[0]
+        if path.is_dir():
+            files = sorted(
+                str(f)
+                for f in path.iterdir()
+                if f.is_file() and f.suffix.lower() in SUPPORTED_EXTENSIONS
+            )
+            if not files:
+                raise DataError(f"{path}: folder holds no supported shape files ({FORMATS})")
+            out += files
+        else:
+            out.append(item)
+    return out
+
+
+def _check_args(args: argparse.Namespace) -> None:
     from xpoint.errors import UsageError
 
     if args.top_k < 1:
         raise UsageError(f"--top-k must be >= 1, got {args.top_k}")
     if not 0.0 <= args.min_fraction < 1.0:
         raise UsageError(f"--min-fraction must be in [0, 1), got {args.min_fraction}")
-    write_files = args.out is not None or not args.json
-    out = Path(args.out) if args.out is not None else default_out_dir(args.shape, args.index)
-    if write_files:
+    if args.familiarity is not None and not 0.0 <= args.familiarity <= 1.0:
+        raise UsageError(f"--familiarity must be in [0, 1], got {args.familiarity}")
+    if args.sample_points < 16:
+        raise UsageError(f"--sample-points must be >= 16, got {args.sample_points}")
+    if args.batch_size < 1:
+        raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
+
+
+def _targets(args: argparse.Namespace, shapes: list[str]) -> list[Path]:
+    """The output folder of each shape (unique), checked before any work."""
+    from xpoint.errors import UsageError
+
+    if len(shapes) == 1:
+        outs = [Path(args.out) if args.out else default_out_dir(shapes[0], args.index)]
+    else:
+        base = Path(args.out) if args.out else Path(".")
+        outs, seen = [], set()
+        for s in shapes:
+            target = base / default_out_dir(s, args.index)
+            k = 2
+            while target in seen:
+                target = base / f"{default_out_dir(s, args.index).stem}-{k}.explanation"
+                k += 1
+            seen.add(target)
+            outs.append(target)
+    for out in outs:
         if out.exists() and not args.overwrite:
             raise UsageError(f"{out}: exists; pass --overwrite to replace it")
         if out.exists() and not out.is_dir():
             raise UsageError(f"{out}: exists and is not a folder")
+    return outs
+
+
+def run(args: argparse.Namespace) -> int:
+    """Load, explain (in batches), write, print."""
+    _check_args(args)
+    shapes = expand_shapes(args.shapes)
+    write_files = args.out is not None or not args.json
+    outs = _targets(args, shapes) if write_files else [None] * len(shapes)
 
     from xpoint.checkpoint import load_model
     from xpoint.data.shapes import load_shape, split_h5_index
-    from xpoint.explain.explanation import explain_shape, summary_text
+    from xpoint.explain.explanation import explain_shapes
     from xpoint.runtime import resolve_device
 
-    shape = load_shape(args.shape, index=args.index)  # bad shapes fail before the model loads
+    loaded = [  # bad shapes fail before the model loads
+        load_shape(s, index=args.index, mesh_samples=args.sample_points) for s in shapes
+    ]
     device = resolve_device(args.device)
     model, ckpt = load_model(args.model, device)
-    index = args.index if args.index is not None else split_h5_index(args.shape)[1]
-    expl = explain_shape(
+    command = "xpoint " + " ".join(
+        shlex.quote(a) for a in (getattr(args, "argv", None) or sys.argv[1:])
+    )
+    expls = explain_shapes(
         model,
         ckpt,
-        shape,
-        name=args.name,
-        index=index,
-        top_k=args.top_k,
+        loaded,
+        names=[args.name] * len(shapes),
+        indices=[args.index if args.index is not None else split_h5_index(s)[1] for s in shapes],
         device=device,
+        batch_size=args.batch_size,
+        up=args.up,
+        top_k=args.top_k,
         min_fraction=args.min_fraction,
         familiarity=args.familiarity,
         remove_outliers=args.remove_outliers,
+        remove_plane=args.remove_plane,
+        largest_cluster=args.largest_cluster,
+        sample_points=args.sample_points,
         seed=args.seed,
+        command=command,
     )
-    if write_files:
-        from xpoint.io import atomic_dir
-        from xpoint.reports.explanation_page import write_explanation_files
-
-        with atomic_dir(out, overwrite=args.overwrite) as tmp:
-            write_explanation_files(expl, tmp)
-        log.info("wrote %s", out)
+    for expl, out in zip(expls, outs):
+        if out is not None:
+            _write(expl, out, args)
     if args.json:
         from xpoint.io import to_jsonable
 
-        json.dump(to_jsonable(expl.data), sys.stdout, indent=2)
+        doc = expls[0].data if len(expls) == 1 else [e.data for e in expls]
+        json.dump(to_jsonable(doc), sys.stdout, indent=2)
         print()
     else:
-        print(summary_text(expl))
-        if write_files:
-            print(f"explanation: {out / 'explanation.html'}")
+        for expl, out in zip(expls, outs):
+            print(expl.summary)
+            if out is not None:
+                print(f"explanation: {out / 'explanation.html'}")
+            if len(expls) > 1:
+                print()
     return 0
+
+
+def _write(expl, out: Path, args: argparse.Namespace) -> None:  # noqa: ANN001
+    from xpoint.explain.points_export import write_points_files
+    from xpoint.io import atomic_dir
+    from xpoint.reports.explanation_page import write_explanation_files
+
+    with atomic_dir(out, overwrite=args.overwrite) as tmp:
+        if args.save_points:
+            write_points_files(expl, tmp)
+        write_explanation_files(expl, tmp, png=not args.no_png)
+    log.info("wrote %s", out)
