@@ -51,8 +51,16 @@ class _Record:
 
     @classmethod
     def _kwargs(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """Constructor arguments from a JSON dict; required fields it lacks become None (an
+        older or hand-built document)."""
+        from dataclasses import MISSING
+
         keys = {cls._KEYS.get(f.name, f.name): f.name for f in fields(cls)}  # type: ignore[arg-type]
-        return {keys[k]: v for k, v in d.items() if k in keys}
+        kw = {keys[k]: v for k, v in d.items() if k in keys}
+        for f in fields(cls):  # type: ignore[arg-type]
+            if f.name not in kw and f.default is MISSING and f.default_factory is MISSING:
+                kw[f.name] = None
+        return kw
 
 
 @dataclass

@@ -63,6 +63,22 @@ def _num(value: Any, digits: int = 3) -> str:
     return f"{v:.{digits}g}"
 
 
+def _score(value: Any) -> str:
+    """Jinja filter: scores and probabilities, always two decimals."""
+    if value is None:
+        return "–"
+    v = float(value)
+    return f"{v:.2f}" if math.isfinite(v) else "–"
+
+
+def _signed(value: Any) -> str:
+    """Jinja filter: a contribution or logit, signed, three decimals."""
+    if value is None:
+        return "–"
+    v = float(value)
+    return f"{v:+.3f}" if math.isfinite(v) else "–"
+
+
 def _pct(value: Any) -> str:
     """Jinja filter: a fraction as a percentage."""
     if value is None:
@@ -87,6 +103,8 @@ def environment() -> jinja2.Environment:
     )
     env.filters["num"] = _num
     env.filters["pct"] = _pct
+    env.filters["score"] = _score
+    env.filters["signed"] = _signed
     return env
 
 
@@ -177,7 +195,7 @@ def input_layers(expl: Explanation) -> dict[str, Layer]:
                 vmin=0.0,
             )
     layers["familiarity"] = Layer(
-        unfamiliar, "mask", labels=("familiar", "unfamiliar: no prototype active")
+        unfamiliar, "mask", labels=("familiar", "unfamiliar: no training case")
     )
     return layers
 
@@ -196,6 +214,78 @@ def _kv_rows(d: Mapping[str, Any], keys: list[tuple[str, str]]) -> list[tuple[st
             value = ", ".join(_num(v, 4) if isinstance(v, float) else str(v) for v in value)
         rows.append((label, str(value)))
     return rows
+
+
+def _proto_context(
+    expl: Explanation,
+    p: Mapping[str, Any],
+    i: int,
+    prefix: str,
+    main_id: str,
+    name: str,
+    top: float,
+    max_example_viewers: int,
+) -> dict[str, Any]:
+    """One prototype row of an affordance card, with its viewers."""
+    points = np.asarray(expl.points, dtype=np.float32)
+    unfamiliar = ~np.asarray(expl.familiar, dtype=bool)
+    j = int(p["prototype"])
+    heat = expl.heatmaps.get(j)
+    input_viewer = Markup("")
+    if heat is not None:
+        input_viewer = viewer_block(
+            f"{prefix}-a{i}-p{j}-input",
+            points,
+            {
+                f"prototype {j} activation": Layer(
+                    np.asarray(heat), "heatmap", mark=unfamiliar, mark_style="cross", vmin=0.0
+                ),
+                "predicted affordance": Layer(np.asarray(expl.predicted), "affordance"),
+            },
+            title=f"on this {name}: a={_num(p.get('activation'))}",
+            coords_from=main_id,
+            css_class="xp-small",
+        )
+    viewers = []
+    for k, ex in enumerate(expl.examples.get(j, [])[:max_example_viewers]):
+        patch = np.zeros(len(ex.coords), dtype=bool)
+        patch[np.asarray(ex.patch, dtype=np.int64)] = True
+        viewers.append(
+            viewer_block(
+                f"{prefix}-a{i}-p{j}-e{k}",
+                np.asarray(ex.coords, dtype=np.float32),
+                {
+                    f"prototype {j} activation": Layer(
+                        np.asarray(ex.heatmap), "heatmap", mark=patch, vmin=0.0
+                    ),
+                    "patch": Layer(patch, "mask", labels=("shape", "prototype's patch")),
+                },
+                title=f"{ex.category} {ex.shape_id} · a={_num(ex.activation)}",
+                css_class="xp-small",
+            )
+        )
+    return {
+        **p,
+        "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1),
+        "training_examples": list(p.get("training_examples") or []),
+        "input_viewer": input_viewer,
+        "example_viewers": viewers,
+        "examples_total": len(expl.examples.get(j, [])),
+    }
+
+
+def _orientation_text(o: Mapping[str, Any] | None) -> str | None:
+    """One sentence on how the shape was turned to y-up."""
+    if not o:
+        return None
+    if o.get("requested") != "auto":
+        return f"The file's {o.get('up', 'y')} axis is treated as up (--up {o.get('up', 'y')})."
+    margin = o.get("margin")
+    sure = "uncertain: check the pictures, or pass --up" if o.get("uncertain") else "clear"
+    return (
+        f"--up auto chose the file's {o.get('up')} axis as up (margin {_num(margin)} over the "
+        f"runner-up; {sure})."
+    )
 
 
 def explanation_context(
@@ -225,61 +315,17 @@ def explanation_context(
     affordances = []
     for i, aff in enumerate(data.get("affordances") or []):
         aname = str(aff.get("name", ""))
-        protos = []
-        contributions = [
-            abs(float(p.get("contribution") or 0.0)) for p in aff.get("prototypes") or []
+        listed = list(aff.get("prototypes") or [])
+        against = list(aff.get("against") or [])
+        top = max([abs(float(p.get("contribution") or 0.0)) for p in listed + against] + [1e-12])
+        protos = [
+            _proto_context(expl, p, i, prefix, main_id, name, top, max_example_viewers)
+            for p in listed
         ]
-        top = max(contributions + [1e-12])
-        for p in aff.get("prototypes") or []:
-            j = int(p["prototype"])
-            heat = expl.heatmaps.get(j)
-            input_viewer = Markup("")
-            if heat is not None:
-                input_viewer = viewer_block(
-                    f"{prefix}-a{i}-p{j}-input",
-                    points,
-                    {
-                        f"prototype {j} activation": Layer(
-                            np.asarray(heat),
-                            "heatmap",
-                            mark=unfamiliar,
-                            mark_style="cross",
-                            vmin=0.0,
-                        ),
-                        "predicted affordance": Layer(np.asarray(expl.predicted), "affordance"),
-                    },
-                    title=f"on this {name}: a={_num(p.get('activation'))}",
-                    coords_from=main_id,
-                    css_class="xp-small",
-                )
-            viewers = []
-            for k, ex in enumerate(expl.examples.get(j, [])[:max_example_viewers]):
-                patch = np.zeros(len(ex.coords), dtype=bool)
-                patch[np.asarray(ex.patch, dtype=np.int64)] = True
-                viewers.append(
-                    viewer_block(
-                        f"{prefix}-a{i}-p{j}-e{k}",
-                        np.asarray(ex.coords, dtype=np.float32),
-                        {
-                            f"prototype {j} activation": Layer(
-                                np.asarray(ex.heatmap), "heatmap", mark=patch, vmin=0.0
-                            ),
-                            "patch": Layer(patch, "mask", labels=("shape", "prototype's patch")),
-                        },
-                        title=f"{ex.category} {ex.shape_id} · a={_num(ex.activation)}",
-                        css_class="xp-small",
-                    )
-                )
-            protos.append(
-                {
-                    **p,
-                    "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1),
-                    "training_examples": list(p.get("training_examples") or []),
-                    "input_viewer": input_viewer,
-                    "example_viewers": viewers,
-                    "examples_total": len(expl.examples.get(j, [])),
-                }
-            )
+        against_rows = [
+            {**p, "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1)}
+            for p in against
+        ]
         affordances.append(
             {
                 "name": aname,
@@ -292,6 +338,12 @@ def explanation_context(
                 "unfamiliar_fraction": aff.get("unfamiliar_fraction"),
                 "sentence": str(aff.get("sentence") or ""),
                 "prototypes": protos,
+                "against": against_rows,
+                "logit": aff.get("logit"),
+                "bias": aff.get("bias"),
+                "evidence_for": aff.get("evidence_for"),
+                "evidence_against": aff.get("evidence_against"),
+                "looks_like": list(aff.get("looks_like") or []),
                 "png": affordance_png(i) if affordance_png else None,
             }
         )
@@ -332,6 +384,17 @@ def explanation_context(
             "unfamiliar_fraction", float(unfamiliar.mean()) if len(unfamiliar) else None
         ),
         "affordances": affordances,
+        "mostly_unfamiliar": bool(
+            fam.get("mostly_unfamiliar", (fam.get("unfamiliar_fraction") or 0.0) > 0.5)
+        ),
+        "orientation": _orientation_text(data.get("orientation")),
+        "orientation_uncertain": bool((data.get("orientation") or {}).get("uncertain")),
+        "warnings": list(inp.get("warnings") or [])
+        + [
+            f"{n} points removed before sampling ({k})"
+            for k, n in (inp.get("removed") or {}).items()
+        ],
+        "looks_like": list(data.get("looks_like") or []),
         "main_viewer": main_viewer,
         "input_rows": input_rows,
         "model_rows": model_rows,

@@ -21,6 +21,13 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_tiny_checkpoint(tmp_path_factory.mktemp("cli_model") / "tiny.pt")
 
 
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Outputs default to the current directory: run each test in its own folder."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XPOINT_CACHE", str(tmp_path / "cache"))
+
+
 def _cloud(path: Path, m: int = 200, seed: int = 0) -> Path:
     np.save(path, np.random.default_rng(seed).normal(size=(m, 3)).astype(np.float32))
     return path
@@ -31,7 +38,7 @@ def _leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if "explanation" in p.name)
 
 
-def test_writes_the_three_files_beside_the_shape(
+def test_writes_the_three_files_in_the_current_directory(
     model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     shape = _cloud(tmp_path / "mug.npy")

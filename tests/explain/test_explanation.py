@@ -140,7 +140,7 @@ def test_json_schema(models: dict[str, Path], tmp_path: Path) -> None:
     np.save(shape, _cloud(200).astype(np.float32))
     expl = explain_shape(model, ckpt, shape, min_fraction=0.0)
     data = json.loads(json.dumps(to_jsonable(expl.data)))
-    assert data["schema"] == SCHEMA and data["version"] == 1
+    assert data["schema"] == SCHEMA and data["version"] == 2
     for key in ("input", "model", "affordances", "familiarity", "provenance", "summary"):
         assert key in data
     for key in ("path", "name", "format", "original_points", "model_points", "centroid", "scale"):
@@ -163,7 +163,9 @@ def test_json_schema(models: dict[str, Path], tmp_path: Path) -> None:
             "prototypes",
         ):
             assert key in entry
-        assert entry["sentence"].startswith("This teapot can ")
+        assert entry["sentence"].startswith(
+            ("This teapot can ", "xpoint has no training case for most of this teapot")
+        )
         for proto in entry["prototypes"]:
             for key in (
                 "prototype",
@@ -212,23 +214,40 @@ def test_unprojected_model_says_it_has_no_training_objects(models: dict[str, Pat
 
 
 def test_familiarity(models: dict[str, Path]) -> None:
+    """Three calibrated tests (surface, feature, non-flat prototype), checked against a
+    reference computed here from the calibration and one plain forward pass."""
+    from xpoint.explain import familiarity as F
+
     model, ckpt = load_model(models["projected"])
     points = _cloud(120)
-    recorded = ckpt["projection"]["familiarity"]["threshold"]
+    cal = F.calibration_for(model, ckpt)
+    assert cal is not None and cal.source.startswith("training shapes recorded")
     expl = explain_shape(model, ckpt, points, min_fraction=0.0)
     fam = expl.data["familiarity"]
-    assert fam["threshold"] == pytest.approx(recorded)
-    assert fam["threshold_source"].startswith("projection set quantile")
+    assert fam["threshold"] == pytest.approx(cal.similarity_threshold)
+    assert fam["threshold_source"] == "calibration"
+    assert fam["surface_threshold"] == pytest.approx(cal.surface_threshold)
     prep, out = _reference(model, points)
-    best = model.prototypes.normalised_similarity(out.log_density)[0].amax(-1).detach().numpy()
-    np.testing.assert_array_equal(expl.familiar, best[prep.nearest_sample] >= recorded)
+    x = torch.as_tensor(prep.points).unsqueeze(0)
+    surface = F.surface_statistic(x)[0].numpy()
+    feature = F.feature_statistic(x, out.features, cal.bank)[0].numpy()
+    logq = F.best_log_similarity(
+        model.prototypes, out.log_density, F.flat_prototypes(model.prototypes)
+    )
+    ok = (
+        (surface <= cal.surface_threshold)
+        & (feature <= cal.feature_threshold)
+        & (logq[0].numpy() >= np.log(cal.similarity_threshold))
+    )
+    np.testing.assert_array_equal(expl.familiar, ok[prep.nearest_sample])
     assert fam["unfamiliar_points"] == int((~expl.familiar).sum())
     for entry in expl.data["affordances"]:
         c = AFFORDANCES.index(entry["name"])
         covered = expl.predicted == c
         assert entry["unfamiliar_fraction"] == pytest.approx((~expl.familiar[covered]).mean())
-    everything = explain_shape(model, ckpt, points, familiarity=0.0)
-    assert everything.familiar.all() and everything.data["familiarity"]["unfamiliar_points"] == 0
+    lenient = explain_shape(model, ckpt, points, familiarity=0.0)
+    assert lenient.data["familiarity"]["failed_points"]["prototype"] == 0
+    assert lenient.data["familiarity"]["threshold_source"] == "argument"
     strict = explain_shape(model, ckpt, points, familiarity=1.0)
     assert strict.data["familiarity"]["unfamiliar_fraction"] > 0.9
 
