@@ -110,14 +110,11 @@ def main() -> int:
     ap.add_argument("--per-kind", type=int, default=5, help="synthetic OOD inputs per kind")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the numbers here")
+    ap.add_argument("--parts", default="abc", help="which tables: any of a, b, c")
     args = ap.parse_args()
-    import h5py
     import torch
-    from xpoint.explain.explanation import explain_shapes
 
     from xpoint.checkpoint import load_model
-    from xpoint.data.orient import CANDIDATE_UPS, rotation_to_y_up
-    from xpoint.data.shapes import load_shape
 
     threads = os.environ.get("OMP_NUM_THREADS", "?")
     print(f"command: OMP_NUM_THREADS={threads} python {' '.join(map(shlex.quote, sys.argv))}")
@@ -128,7 +125,22 @@ def main() -> int:
     objs = real_objects()
     results: dict = {}
 
-    # (a) y-up
+    if "a" in args.parts:
+        results["y_up"] = part_a(model, ckpt, objs)
+    if "b" in args.parts:
+        results["auto"] = part_b(model, ckpt, objs, rng)
+    if "c" in args.parts:
+        results["ood"] = part_c(model, ckpt, objs, np.random.default_rng(args.seed + 1), args)
+    print(f"\ntotal {time.perf_counter() - t_start:.1f} s")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def part_a(model, ckpt, objs: list[dict]) -> dict:
+    """(a) the objects turned to y-up, up='y'."""
+    from xpoint.explain.explanation import explain_shapes
+
     ex = explain_shapes(model, ckpt, [o["y_up"] for o in objs], names=[o["file"] for o in objs])
     rows, fr = [], []
     for o, e in zip(objs, ex):
@@ -141,12 +153,15 @@ def main() -> int:
     print(table(rows, ["object", "category", "consistent", "unfamiliar", "looks most like"]))
     print(f"mean category-consistent fraction: {np.mean(fr):.3f} over {len(fr)} objects "
           f"({sum(f >= 0.9 for f in fr)} of {len(fr)} at >= 0.9)")  # fmt: skip
-    results["y_up"] = {
-        "mean": float(np.mean(fr)),
-        "per_object": dict(zip([o["file"] for o in objs], fr)),
-    }
+    return {"mean": float(np.mean(fr)), "per_object": dict(zip([o["file"] for o in objs], fr))}
 
-    # (b) re-oriented, up=auto
+
+def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
+    """(b) re-oriented, up='auto'."""
+    from xpoint.explain.explanation import explain_shapes
+
+    from xpoint.data.orient import CANDIDATE_UPS, rotation_to_y_up
+
     inputs, meta = [], []
     for o in objs:
         for u in CANDIDATE_UPS:
@@ -169,10 +184,17 @@ def main() -> int:
         f"mean category-consistent fraction: {np.mean(allf):.3f} over {len(allf)} inputs; "
         f"auto found the up axis in {found} of {len(allf)} ({uncertain} flagged uncertain)"
     )
-    results["auto"] = {"mean": float(np.mean(allf)), "found_up": found, "inputs": len(allf),
-                       "uncertain": uncertain}  # fmt: skip
+    return {"mean": float(np.mean(allf)), "found_up": found, "inputs": len(allf),
+            "uncertain": uncertain}  # fmt: skip
 
-    # (c) OOD
+
+def part_c(model, ckpt, objs: list[dict], rng: np.random.Generator, args) -> dict:
+    """(c) OOD vs ID unfamiliar fractions."""
+    import h5py
+    from xpoint.explain.explanation import explain_shapes
+
+    from xpoint.data.shapes import load_shape
+
     with h5py.File(args.val) as f:
         idx = np.linspace(0, len(f["coords"]) - 1, args.val_shapes).round().astype(int)
         val = [f["coords"][i] for i in idx]
@@ -209,7 +231,7 @@ def main() -> int:
         print(f"AUROC OOD vs {label}: {auroc(np.array(neg), np.array(oodv)):.3f}  "
               f"(OOD mean {np.mean(oodv):.3f}, n={len(oodv)}; ID mean {np.mean(neg):.3f}, "
               f"n={len(neg)})")  # fmt: skip
-    results["ood"] = {
+    return {
         "auroc_clean": auroc(np.array(idv_clean), np.array(oodv)),
         "auroc_with_scans": auroc(np.array(idv), np.array(oodv)),
         "ood_mean": float(np.mean(oodv)),
@@ -217,10 +239,6 @@ def main() -> int:
         "id_mean_with_scans": float(np.mean(idv)),
         "per_input": {g: v for g, v in unf.items()},
     }
-    print(f"\ntotal {time.perf_counter() - t_start:.1f} s")
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
-    return 0
 
 
 if __name__ == "__main__":

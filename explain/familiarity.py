@@ -61,7 +61,7 @@ FEATURE_K = 5
 """The feature test's distance is to the FEATURE_K-th nearest training feature."""
 MAX_CALIBRATION_SHAPES = 64
 """Training shapes used to calibrate (half build the feature bank, half set the thresholds)."""
-MAX_BANK = 4096
+MAX_BANK = 16384
 """Training point features kept in the bank."""
 _LOGQ_LOW = -60.0
 _LOGQ_BINS = 6000

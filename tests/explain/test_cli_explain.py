@@ -52,7 +52,7 @@ def test_writes_the_three_files_in_the_current_directory(
     text = capsys.readouterr().out
     assert "This mug can" in text and "Familiarity:" in text
     assert "no training objects to show" in text  # the tiny checkpoint is not projected
-    assert str(out / "explanation.html") in text
+    assert "explanation: mug.explanation/explanation.html" in text  # relative to the cwd
     data = json.loads((out / "explanation.json").read_text())
     assert data["schema"] == "xpoint.explanation" and data["input"]["name"] == "mug"
     assert _leftovers(tmp_path) == ["mug.explanation"]

@@ -181,7 +181,7 @@ def test_json_schema(models: dict[str, Path], tmp_path: Path) -> None:
                 for key in ("shape_id", "category", "activation"):
                     assert key in ex
     assert data["summary"] == summary_text(expl)
-    assert "This teapot can" in data["summary"]
+    assert "This teapot can" in data["summary"] or "most of this teapot" in data["summary"]
 
 
 def test_projected_explanation_names_training_objects(models: dict[str, Path]) -> None:

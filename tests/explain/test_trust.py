@@ -308,3 +308,14 @@ def test_help_shows_defaults_and_the_example_model(capsys) -> None:
     assert "(default: y)" in text and "(default: 10000)" in text and "unfamiliar" in text
     assert main(["--help"]) == 0
     assert "examples/models/xpointnet_pn2_synth.pt" in capsys.readouterr().out
+
+
+def test_load_shape_turns_the_file_to_y_up(tmp_path: Path) -> None:
+    from xpoint.data.shapes import load_shape
+
+    np.save(tmp_path / "z.npy", np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(
+        load_shape(tmp_path / "z.npy", up="z").points, [[0, 2, 0], [1, 0, 0]]
+    )
+    with pytest.raises(ValueError, match="up must be one of"):
+        load_shape(tmp_path / "z.npy", up="auto")

@@ -297,5 +297,5 @@ def _write(expl, out: Path, args: argparse.Namespace) -> None:  # noqa: ANN001
     with atomic_dir(out, overwrite=args.overwrite) as tmp:
         if args.save_points:
             write_points_files(expl, tmp)
-        write_explanation_files(expl, tmp, png=not args.no_png)
+        write_explanation_files(expl, tmp, **({"png": False} if args.no_png else {}))
     log.info("wrote %s", out)

@@ -92,7 +92,11 @@ def split_h5_index(path: str | os.PathLike[str]) -> tuple[Path, int | None]:
 
 
 def load_shape(
-    path: str | os.PathLike[str], index: int | None = None, mesh_samples: int = 10000, seed: int = 0
+    path: str | os.PathLike[str],
+    index: int | None = None,
+    mesh_samples: int = 10000,
+    seed: int = 0,
+    up: str = "y",
 ) -> LoadedShape:
     """Load one shape (see the module docstring for the formats).
 
@@ -102,6 +106,8 @@ def load_shape(
             other formats.
         mesh_samples: points sampled from a mesh surface.
         seed: seeds the surface sampling.
+        up: the file's up axis ("y", "-y", "z", "-z", "x", "-x"); points and vertices are
+            turned so that it becomes +y, the models' convention (`xpoint.data.orient`).
 
     Raises:
         DataError: missing file, unsupported extension, unreadable or mislabelled file, wrong
@@ -140,6 +146,12 @@ def load_shape(
         shape = _load_mesh(path, mesh_samples, seed)
     if shape.points.shape[0] == 0:
         raise DataError(f"{path}: holds no points")
+    if up != "y":
+        from xpoint.data.orient import orient_points
+
+        shape.points = orient_points(shape.points, up)
+        if shape.vertices is not None:
+            shape.vertices = orient_points(shape.vertices, up)
     return shape
 
 
