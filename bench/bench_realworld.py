@@ -10,6 +10,7 @@ familiarity tests were designed on synthetic data). Prints three tables:
 (a) real objects turned to y-up with MANIFEST.json's `to_y_up`: the *category-consistent
     fraction* per object = of the points predicted as some affordance (No Label excluded),
     the share whose affordance is in the object's category set (`CATEGORY_AFFORDANCES`).
+(a') the two noisy scans with each clean-up option.
 (b) the same objects re-oriented (each of the six up directions, a random yaw, a random tilt of
     up to 10 degrees) and explained with `up="auto"`: the same fraction, and how often auto
     found the up direction.
@@ -110,7 +111,7 @@ def main() -> int:
     ap.add_argument("--per-kind", type=int, default=5, help="synthetic OOD inputs per kind")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the numbers here")
-    ap.add_argument("--parts", default="abc", help="which tables: any of a, b, c")
+    ap.add_argument("--parts", default="asbc", help="which tables: any of a, s, b, c")
     args = ap.parse_args()
     import torch
 
@@ -127,6 +128,8 @@ def main() -> int:
 
     if "a" in args.parts:
         results["y_up"] = part_a(model, ckpt, objs)
+    if "s" in args.parts:
+        results["scans"] = part_s(model, ckpt, objs)
     if "b" in args.parts:
         results["auto"] = part_b(model, ckpt, objs, rng)
     if "c" in args.parts:
@@ -154,6 +157,28 @@ def part_a(model, ckpt, objs: list[dict]) -> dict:
     print(f"mean category-consistent fraction: {np.mean(fr):.3f} over {len(fr)} objects "
           f"({sum(f >= 0.9 for f in fr)} of {len(fr)} at >= 0.9)")  # fmt: skip
     return {"mean": float(np.mean(fr)), "per_object": dict(zip([o["file"] for o in objs], fr))}
+
+
+def part_s(model, ckpt, objs: list[dict]) -> dict:
+    """(a') the two noisy scans with each clean-up option (reported, nothing chosen)."""
+    from xpoint.explain.explanation import explain_shapes
+
+    scans = [o for o in objs if o["file"] in SCANS]
+    settings = {
+        "none": {},
+        "--remove-outliers": {"remove_outliers": True},
+        "--largest-cluster": {"largest_cluster": True},
+        "--remove-outliers --largest-cluster": {"remove_outliers": True, "largest_cluster": True},
+    }
+    rows, out = [], {}
+    for label, kw in settings.items():
+        ex = explain_shapes(model, ckpt, [o["y_up"] for o in scans], **kw)
+        fr = [consistent_fraction(e, o["category"]) for o, e in zip(scans, ex)]
+        out[label] = dict(zip([o["file"] for o in scans], fr))
+        rows.append([label] + [f"{f:.3f}" for f in fr])
+    print("\n(a') the two scans, y-up, with the clean-up options")
+    print(table(rows, ["options"] + [o["file"] for o in scans]))
+    return out
 
 
 def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:

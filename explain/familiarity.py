@@ -33,6 +33,7 @@ threshold when no calibration can be computed.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import weakref
@@ -59,8 +60,9 @@ SMOOTH_K = 64
 """Neighbours over which the surface (median) and feature (mean) statistics are pooled."""
 FEATURE_K = 5
 """The feature test's distance is to the FEATURE_K-th nearest training feature."""
-MAX_CALIBRATION_SHAPES = 64
-"""Training shapes used to calibrate (half build the feature bank, half set the thresholds)."""
+MAX_CALIBRATION_SHAPES = 144
+"""Training shapes used to calibrate (two thirds build the feature bank, one third sets the
+thresholds)."""
 MAX_BANK = 16384
 """Training point features kept in the bank."""
 _LOGQ_LOW = -60.0
@@ -265,28 +267,31 @@ def calibrate(
     model: Any, shapes: np.ndarray, source: str, batch_size: int = 16
 ) -> FamiliarityCalibration:
     """Calibrate the three tests on training shapes (S, N, 3), unit-sphere normalised model
-    inputs: the first half builds the feature bank, the second half sets the thresholds at the
+    inputs: the first two thirds build the feature bank, the rest sets the thresholds at the
     `CALIBRATION_QUANTILE` of its points. Needs S >= 2."""
     if shapes.ndim != 3 or shapes.shape[0] < 2:
         raise ValueError(f"calibrate needs at least 2 shapes (S, N, 3), got {shapes.shape}")
     dtype = next(model.parameters()).dtype
     device = next(model.parameters()).device
-    outs = []
     model.eval()
-    with torch.inference_mode():
-        for chunk in np.array_split(shapes, max(1, -(-len(shapes) // batch_size))):
+
+    def forward(group: np.ndarray):
+        for chunk in np.array_split(group, max(1, -(-len(group) // batch_size))):
             xyz = torch.as_tensor(chunk, dtype=dtype, device=device)
-            outs.append((xyz.cpu(), model(xyz)))
-    feats = torch.cat([o.features.cpu().float() for _, o in outs])
-    half = len(shapes) // 2
-    bank = feats[:half].reshape(-1, feats.shape[-1])
+            with torch.inference_mode():
+                yield xyz.cpu(), model(xyz)
+
+    split = max(1, (2 * len(shapes)) // 3)
+    bank = torch.cat([o.features.cpu().float() for _, o in forward(shapes[:split])])
+    bank = bank.reshape(-1, bank.shape[-1])
     if bank.shape[0] > MAX_BANK:
         bank = bank[torch.linspace(0, bank.shape[0] - 1, MAX_BANK).long()]
-    cal = FamiliarityCalibration(bank, math.inf, math.inf, 0.0, len(shapes) - half, 0, source)
-    held = [compute_scores(model, x, o, cal) for x, o in outs]
-    surface = np.concatenate([h.surface for h in held])[half:].ravel()
-    feature = np.concatenate([h.feature for h in held])[half:].ravel()
-    logq = np.concatenate([h.log_similarity for h in held])[half:].ravel()
+    held_out = shapes[split:]
+    cal = FamiliarityCalibration(bank, math.inf, math.inf, 0.0, len(held_out), 0, source)
+    held = [compute_scores(model, x, o, cal) for x, o in forward(held_out)]
+    surface = np.concatenate([h.surface for h in held]).ravel()
+    feature = np.concatenate([h.feature for h in held]).ravel()
+    logq = np.concatenate([h.log_similarity for h in held]).ravel()
     q = CALIBRATION_QUANTILE
     cal.surface_threshold = float(np.quantile(surface, 1.0 - q))
     cal.feature_threshold = float(np.quantile(feature, 1.0 - q))
@@ -322,8 +327,8 @@ def recorded_training_shapes(ckpt: Mapping[str, Any]) -> tuple[np.ndarray, list[
         ids = [ids[i] for i in pick]
     if not ids:
         return np.zeros((0, 0, 3), dtype=np.float32), []
-    # interleave so that both halves of `calibrate` see every part of the id range
-    ids = ids[0::2] + ids[1::2]
+    # interleave so that both parts of `calibrate` see every part of the id range
+    ids = [i for k, i in enumerate(ids) if k % 3 != 2] + ids[2::3]
     return np.stack([found[i] for i in ids]), ids
 
 
@@ -402,6 +407,11 @@ def calibration_for(model: Any, ckpt: Mapping[str, Any]) -> FamiliarityCalibrati
     if cal is None:
         shapes, _ = recorded_training_shapes(ckpt)
         if shapes.shape[0] >= 2:
+            logging.getLogger("xpoint").info(
+                "calibrating familiarity on %d training shapes (once per model; cached in %s)",
+                shapes.shape[0],
+                cache.parent if cache is not None else "memory",
+            )
             cal = calibrate(model, shapes, "training shapes recorded by the projection")
             _write_disk_cache(cache, cal)
     _CACHE[model] = cal

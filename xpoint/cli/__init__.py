@@ -26,7 +26,7 @@ EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_AUDIT_FAILED = 0, 1, 2, 3
 log = logging.getLogger("xpoint")
 
 
-class DefaultsFormatter(argparse.RawDescriptionHelpFormatter):
+class DefaultsFormatter(argparse.HelpFormatter):
     """Help that shows every option's default (unless its help already names one, or the
     default says nothing: None, False, a suppressed value)."""
 
@@ -42,6 +42,10 @@ class DefaultsFormatter(argparse.RawDescriptionHelpFormatter):
         ):
             return text
         return f"{text} (default: %(default)s)"
+
+
+class _TopFormatter(argparse.RawDescriptionHelpFormatter, DefaultsFormatter):
+    """`xpoint --help`: the example epilog keeps its line breaks."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -97,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Interpretable affordance detection on 3D point clouds with "
         "probabilistic prototypes.",
         epilog=EPILOG,
-        formatter_class=DefaultsFormatter,
+        formatter_class=_TopFormatter,
     )
     parser.add_argument("--version", action="version", version=f"xpoint {__version__}")
     sub = parser.add_subparsers(
