@@ -194,8 +194,12 @@ def test_projected_explanation_names_training_objects(models: dict[str, Path]) -
     if examples:  # the sentence lists the top prototype's cases, in order
         first = examples[0]
         assert f"{first['category']} {first['shape_id']}" in entry["sentence"]
-        assert entry["sentence"].startswith("This cup can ")
-        assert "like these training objects:" in entry["sentence"]
+        hedged = entry["sentence"].startswith("xpoint has no training case for most of this cup")
+        if hedged:  # random clouds and an untrained model: mostly unfamiliar
+            assert "the closest cases are" in entry["sentence"]
+        else:
+            assert entry["sentence"].startswith("This cup can ")
+            assert "like these training objects:" in entry["sentence"]
         ex = expl.examples[top["prototype"]][0]
         assert ex.coords.shape == (MODEL_POINTS, 3) and ex.heatmap.shape == (MODEL_POINTS,)
         assert ex.patch[0] == ex.point_index
