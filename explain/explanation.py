@@ -631,14 +631,7 @@ def _assemble(
     affordances.sort(key=lambda e: (-e.points, e.class_index))
     for entry in affordances:
         entry.sentence = _sentence(p.name, entry, projection is not None, unf_frac)
-    heatmaps: dict[int, np.ndarray] = {}
-    examples: dict[int, list[TrainingExample]] = {}
-    for entry in affordances:
-        for proto in entry.prototypes + entry.against:
-            j = proto.prototype
-            if j not in heatmaps:
-                heatmaps[j] = prep.to_original(fw.act[:, j]).astype(np.float32)
-                examples[j] = _training_examples(records.get(j))
+    heatmaps, examples = _heatmaps(affordances, prep, fw, records)
     fam = FamiliarityRecord(
         unfamiliar_points=unfamiliar,
         unfamiliar_fraction=unf_frac,
@@ -650,23 +643,7 @@ def _assemble(
     )
     counts = np.bincount(predicted[finite], minlength=len(CLASS_NAMES))
     rot = rotation_to_y_up(orientation.up)
-    inp = InputRecord(
-        path=p.path,
-        name=p.name,
-        format=p.fmt,
-        index=p.index if p.fmt == "h5" else None,
-        shape_id=p.loaded.shape_id,
-        category=p.loaded.category,
-        original_points=m,
-        finite_points=n_finite,
-        model_points=int(prep.points.shape[0]),
-        centroid=[float(v) for v in prep.centroid],
-        scale=float(prep.scale),
-        has_labels=labels is not None,
-        up=orientation.up,
-        removed=dict(p.removed),
-        warnings=list(p.warnings),
-    )
+    inp = _input_record(p, prep, orientation.up, labels is not None)
     sim = np.full(m, np.nan)
     sim[finite] = np.exp(fw.logq[near[finite]])
     top = np.full(m, -1, dtype=np.int64)
@@ -699,6 +676,45 @@ def _assemble(
     expl.summary = summary_text(expl)
     expl.refresh()
     return expl
+
+
+def _heatmaps(
+    affordances: list[AffordanceEvidence],
+    prep: Any,
+    fw: _Forward,
+    records: Mapping[int, Mapping[str, Any]],
+) -> tuple[dict[int, np.ndarray], dict[int, list[TrainingExample]]]:
+    """Heatmaps (on the original points) and training examples of every reported prototype."""
+    heatmaps: dict[int, np.ndarray] = {}
+    examples: dict[int, list[TrainingExample]] = {}
+    for entry in affordances:
+        for proto in entry.prototypes + entry.against:
+            j = proto.prototype
+            if j not in heatmaps:
+                heatmaps[j] = prep.to_original(fw.act[:, j]).astype(np.float32)
+                examples[j] = _training_examples(records.get(j))
+    return heatmaps, examples
+
+
+def _input_record(p: _Prepared, prep: Any, up: str, has_labels: bool) -> InputRecord:
+    """The `input` record of a prepared shape."""
+    return InputRecord(
+        path=p.path,
+        name=p.name,
+        format=p.fmt,
+        index=p.index if p.fmt == "h5" else None,
+        shape_id=p.loaded.shape_id,
+        category=p.loaded.category,
+        original_points=prep.num_original,
+        finite_points=int(prep.finite.sum()),
+        model_points=int(prep.points.shape[0]),
+        centroid=[float(v) for v in prep.centroid],
+        scale=float(prep.scale),
+        has_labels=has_labels,
+        up=up,
+        removed=dict(p.removed),
+        warnings=list(p.warnings),
+    )
 
 
 def explain_shapes(
