@@ -60,9 +60,8 @@ SMOOTH_K = 64
 """Neighbours over which the surface (median) and feature (mean) statistics are pooled."""
 FEATURE_K = 5
 """The feature test's distance is to the FEATURE_K-th nearest training feature."""
-MAX_CALIBRATION_SHAPES = 144
-"""Training shapes used to calibrate (two thirds build the feature bank, one third sets the
-thresholds)."""
+MAX_CALIBRATION_SHAPES = 64
+"""Training shapes used to calibrate (half build the feature bank, half set the thresholds)."""
 MAX_BANK = 16384
 """Training point features kept in the bank."""
 _LOGQ_LOW = -60.0
@@ -267,7 +266,7 @@ def calibrate(
     model: Any, shapes: np.ndarray, source: str, batch_size: int = 16
 ) -> FamiliarityCalibration:
     """Calibrate the three tests on training shapes (S, N, 3), unit-sphere normalised model
-    inputs: the first two thirds build the feature bank, the rest sets the thresholds at the
+    inputs: the first half builds the feature bank, the second half sets the thresholds at the
     `CALIBRATION_QUANTILE` of its points. Needs S >= 2."""
     if shapes.ndim != 3 or shapes.shape[0] < 2:
         raise ValueError(f"calibrate needs at least 2 shapes (S, N, 3), got {shapes.shape}")
@@ -281,7 +280,7 @@ def calibrate(
             with torch.inference_mode():
                 yield xyz.cpu(), model(xyz)
 
-    split = max(1, (2 * len(shapes)) // 3)
+    split = len(shapes) // 2
     bank = torch.cat([o.features.cpu().float() for _, o in forward(shapes[:split])])
     bank = bank.reshape(-1, bank.shape[-1])
     if bank.shape[0] > MAX_BANK:
@@ -327,8 +326,8 @@ def recorded_training_shapes(ckpt: Mapping[str, Any]) -> tuple[np.ndarray, list[
         ids = [ids[i] for i in pick]
     if not ids:
         return np.zeros((0, 0, 3), dtype=np.float32), []
-    # interleave so that both parts of `calibrate` see every part of the id range
-    ids = [i for k, i in enumerate(ids) if k % 3 != 2] + ids[2::3]
+    # interleave so that both halves of `calibrate` see every part of the id range
+    ids = ids[0::2] + ids[1::2]
     return np.stack([found[i] for i in ids]), ids
 
 

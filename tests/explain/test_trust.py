@@ -126,7 +126,7 @@ def test_calibrate_sets_thresholds_from_held_out_training_shapes(loaded) -> None
 
     shapes = np.stack([preprocess(_mug(seed=s), num_points=128).points for s in range(6)])
     cal = fam.calibrate(model, shapes, "test shapes")
-    assert cal.shapes == 2 and cal.points == 2 * 128 and cal.bank.shape[1] == model.feature_dim
+    assert cal.shapes == 3 and cal.points == 3 * 128 and cal.bank.shape[1] == model.feature_dim
     assert np.isfinite(cal.surface_threshold) and np.isfinite(cal.feature_threshold)
     again = fam.FamiliarityCalibration.from_record(cal.to_record())
     assert again.surface_threshold == cal.surface_threshold
