@@ -208,7 +208,6 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def _targets(args: argparse.Namespace, shapes: list[str]) -> list[Path]:
     """The output folder of each shape (unique), checked before any work."""
-    from xpoint.errors import UsageError
 
     if len(shapes) == 1:
         outs = [Path(args.out) if args.out else default_out_dir(shapes[0], args.index)]
@@ -223,11 +222,10 @@ def _targets(args: argparse.Namespace, shapes: list[str]) -> list[Path]:
                 k += 1
             seen.add(target)
             outs.append(target)
-    for out in outs:
-        if out.exists() and not args.overwrite:
-            raise UsageError(f"{out}: exists; pass --overwrite to replace it")
-        if out.exists() and not out.is_dir():
-            raise UsageError(f"{out}: exists and is not a folder")
+    from xpoint.io import check_output_dir
+
+    for out in outs:  # refused before any work: `--out .`, a folder holding an input, ...
+        check_output_dir(out, args.overwrite, inputs=(*shapes, args.model))
     return outs
 
 
