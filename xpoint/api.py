@@ -78,13 +78,15 @@ def load_shape(
     *,
     mesh_samples: int = 10000,
     seed: int = 0,
+    up: str = "y",
 ) -> LoadedShape:
     """Load one shape file: point clouds (.ply .pcd .xyz .txt .pts .csv .npy .npz), meshes
-    (.obj .stl .off .ply with faces, sampled), or one shape of an `.h5` split (`"val.h5#3"`).
+    (.obj .stl .off .ply with faces, sampled), or one shape of an `.h5` split (`"val.h5#3"`);
+    `up` names the file's up axis (`y`, `-y`, `z`, `-z`, `x`, `-x`), turned to y up.
 
     See `xpoint.data.shapes.load_shape`. Raises `xpoint.DataError` naming the file.
     """
-    return _load_shape(path, index=index, mesh_samples=mesh_samples, seed=seed)
+    return _load_shape(path, index=index, mesh_samples=mesh_samples, seed=seed, up=up)
 
 
 def _split(data: Any, name: str) -> tuple[Any, Path | None]:

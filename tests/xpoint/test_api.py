@@ -104,6 +104,8 @@ def test_explainer(setup: dict[str, Path]) -> None:
     assert xpoint.explain.__name__ == "xpoint.explain"  # the name is the explain layer
     again = xpoint.Explainer(setup["tiny"], device="cpu", top_k=2).explain(shape)
     np.testing.assert_allclose(expl.probabilities, again.probabilities, atol=1e-5)
+    assert explainer.explain(shape, up="z").data["input"]["up"] == "z"  # orientation passes through
+    assert xpoint.load_shape(setup["split"] / "val.h5", index=1, up="z").points.shape[1] == 3
     with pytest.raises(ValueError, match="^top_k must be >= 1, got 0$"):
         xpoint.Explainer(setup["tiny"], top_k=0).explain(shape)
 
