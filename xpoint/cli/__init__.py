@@ -38,12 +38,27 @@ def common_parser() -> argparse.ArgumentParser:
     )
     group.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     group.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="CPU threads for torch (default: $OMP_NUM_THREADS, else what bench/ measured "
+        "fastest for this command; see xpoint.tuning)",
+    )
+    group.add_argument(
         "-v", "--verbose", action="count", default=0, help="more logging; tracebacks on errors"
     )
     group.add_argument(
         "-q", "--quiet", action="store_true", help="no progress bars or info logging"
     )
     return common
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 #: The subcommands, in `xpoint --help` order; each is the module `xpoint.cli.<name>`.
@@ -86,6 +101,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         verbose = getattr(args, "verbose", 0)
+        from xpoint.tuning import apply as apply_tuning
+
+        apply_tuning(args.command, getattr(args, "threads", None))  # before torch is imported
         _setup_logging(verbose, getattr(args, "quiet", False))
         from xpoint.progress import set_quiet
 

@@ -1,0 +1,68 @@
+"""xpoint.tuning: thread, wait-policy and allocator settings applied by the CLI."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from xpoint import tuning
+from xpoint.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _child(code: str, **env: str) -> list[str]:
+    base = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
+    base.update(env, PYTHONPATH=str(ROOT))
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=base, capture_output=True, text=True, check=True
+    )
+    return out.stdout.split()
+
+
+_PROBE = (
+    "import os, sys; from xpoint.tuning import apply; s = apply(sys.argv[1] if len(sys.argv) > 1 "
+    "else 'explain', {threads}); import torch; "
+    "print(torch.get_num_threads(), os.environ.get('OMP_WAIT_POLICY', '-'), s.allocator_tuned)"
+)
+
+
+def test_before_torch_import_sets_threads_policy_and_allocator():
+    threads, policy, tuned = _child(_PROBE.format(threads="None"))
+    assert threads == "1"  # explain's default: one shape at a time
+    assert policy == "PASSIVE"
+    assert tuned == ("True" if sys.platform.startswith("linux") else "False")
+
+
+def test_explicit_threads_and_opt_out():
+    assert _child(_PROBE.format(threads="2"))[0] == "2"
+    threads, policy, tuned = _child(_PROBE.format(threads="None"), XPOINT_TUNING="0")
+    assert (policy, tuned) == ("-", "False")
+    assert threads == str(_child("import torch; print(torch.get_num_threads())")[0])
+
+
+def test_environment_wins_over_the_default(monkeypatch):
+    assert _child(_PROBE.format(threads="None"), OMP_NUM_THREADS="2")[0] == "2"
+    assert _child(_PROBE.format(threads="None"), OMP_WAIT_POLICY="ACTIVE")[1] == "ACTIVE"
+
+
+def test_defaults_and_validation():
+    assert tuning.default_threads("explain") == 1
+    assert tuning.default_threads("no-such-command") is None
+    with pytest.raises(ValueError, match="at least 1"):
+        tuning.apply("train", 0)
+
+
+def test_every_command_takes_threads(capsys):
+    from xpoint.cli import COMMANDS
+
+    for command in COMMANDS:
+        argv = [command, "synth"] if command == "data" else [command]  # data has actions
+        assert main([*argv, "--help"]) == 0
+        assert "--threads N" in capsys.readouterr().out, command
+    assert main(["info", "--threads", "0", "x.pt"]) == 2
+    assert "--threads: must be at least 1" in capsys.readouterr().err

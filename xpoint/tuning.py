@@ -1,0 +1,115 @@
+"""Process-wide speed settings: the glibc allocator, the OpenMP wait policy and the thread count.
+
+The CLI calls `apply` once, before any command imports torch, so every command runs in the
+configuration `bench/` measures (`bench/bench_models.py`, `bench/bench_train.py`):
+
+* **Allocator** (glibc Linux only): ``mallopt(M_MMAP_MAX=0, M_TRIM_THRESHOLD=2 GiB)``. By
+  default glibc gives every allocation above 32 MB fresh ``mmap`` pages and returns them on
+  free; in a VM each first touch of a 4 KiB page then costs microseconds, and a training step
+  that allocates gigabytes spends much of its time in page faults. With these settings large
+  tensors come from the heap and freed memory is kept for reuse (the price: a higher peak RSS,
+  freed memory stays in the process).
+* **OpenMP wait policy**: ``OMP_WAIT_POLICY=PASSIVE`` unless the environment sets one. With
+  the default policy idle OpenMP threads spin between parallel regions; when other processes
+  hold the cores, every region then waits for a descheduled spinner. It is read when OpenMP
+  starts (on ``import torch``), so it only takes effect when `apply` runs first.
+* **Threads**: ``--threads N`` when given, else ``OMP_NUM_THREADS`` when set, else the
+  per-command default in `DEFAULT_THREADS` (what the benchmark found fastest on a 2-core
+  machine: one shape at a time does not pay for waking a second thread).
+
+``XPOINT_TUNING=0`` in the environment turns all of it off (torch's defaults), which is how
+the benchmark measures the difference.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import platform
+import sys
+from dataclasses import dataclass
+
+__all__ = ["DEFAULT_THREADS", "Settings", "apply", "default_threads", "tune_glibc_allocator"]
+
+#: Threads per command when neither ``--threads`` nor ``OMP_NUM_THREADS`` says otherwise;
+#: None means "torch's choice" (all cores). Measured in bench/bench_train.py (train) and
+#: bench/bench_explain.py (one shape at a time).
+DEFAULT_THREADS: dict[str, int | None] = {
+    "train": None,
+    "evaluate": None,
+    "project": None,
+    "explain": 1,
+    "report": 1,
+    "audit": 1,
+    "data": None,
+    "info": 1,
+}
+
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What `apply` did: None where it left torch's default in place."""
+
+    threads: int | None
+    omp_wait_policy: str | None
+    allocator_tuned: bool
+
+
+def tune_glibc_allocator() -> bool:
+    """Serve large allocations from the heap and keep freed memory (glibc only).
+
+    Returns whether both settings took effect (False on other platforms and C libraries).
+    """
+    if platform.system() != "Linux":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def default_threads(command: str | None) -> int | None:
+    """The benchmark's thread count for `command` (None: torch's default)."""
+    return DEFAULT_THREADS.get(command or "", None)
+
+
+def _disabled() -> bool:
+    return os.environ.get("XPOINT_TUNING", "1").strip().lower() in ("0", "false", "no", "off")
+
+
+def apply(command: str | None, threads: int | None = None) -> Settings:
+    """Tune this process for `command`; call before torch is imported.
+
+    Args:
+        command: the subcommand (a key of `DEFAULT_THREADS`), or None.
+        threads: ``--threads``; None picks ``OMP_NUM_THREADS`` or the command's default.
+
+    Returns:
+        The settings applied. With ``XPOINT_TUNING=0`` only an explicit `threads` is applied.
+    """
+    if threads is not None and threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {threads}")
+    if _disabled():
+        if threads is not None:
+            _set_threads(threads)
+        return Settings(threads, None, False)
+    if threads is None and not os.environ.get("OMP_NUM_THREADS"):
+        threads = default_threads(command)
+    if threads is not None:
+        _set_threads(threads)
+    policy = None
+    if "torch" not in sys.modules and not os.environ.get("OMP_WAIT_POLICY"):
+        policy = os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    return Settings(threads, policy, tune_glibc_allocator())
+
+
+def _set_threads(threads: int) -> None:
+    """Before ``import torch`` through the environment (children inherit it), else directly."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(threads)
