@@ -92,11 +92,24 @@ class PrototypeHead(nn.Module):
 class PlainHead(nn.Module):
     """The benchmark's baseline head: C separate Conv1d(D,128) -> BN(128) -> Conv1d(128,1) heads.
 
-    Computed for all classes at once and exactly equivalent to C separate heads:
-    the C first convolutions stacked are one Linear(D, C*128); BatchNorm1d normalises each channel
-    independently, so one BatchNorm1d(C*128) over the stacked channels is the C BatchNorm1d(128)s;
-    the C second convolutions are a block-diagonal map, an einsum with weight (C, 128) and bias
-    (C,). Initialisation is PyTorch's Conv1d default for both convolutions (as the benchmark's).
+    The parameters are those of the C heads stacked (the checkpoint layout): the C first
+    convolutions are one Linear(D, C*128) (`hidden_layer`), the C BatchNorm1d(128) one
+    BatchNorm1d(C*128) (`norm`; it normalises each channel independently), the C second
+    convolutions a weight (C, 128) and a bias (C,).
+
+    There is no activation, so a head is affine in its input once the BatchNorm's statistics
+    are known, and the (rows, C*128) hidden tensor need not be built. With ``x_c`` the input
+    rows minus their mean, ``Σ = x_c^T x_c / R`` (D x D), and per hidden channel ``j`` of class
+    ``c`` the batch variance ``v_j = w1_j Σ w1_j^T``, the head is
+
+        logits[:, c] = x_c @ A_c + sum_k w2[c, k] beta[c, k] + b2[c],
+        A_c = sum_k w2[c, k] gamma[c, k] / sqrt(v_ck + eps) w1_ck
+
+    (the first bias cancels in the BatchNorm). In eval mode the running statistics take the
+    place of the batch's. This is about 20x fewer FLOPs than the stacked form at D = 128
+    (one D x D Gram matrix instead of a D x 2432 product per row) and the same function: the
+    running statistics are updated as `nn.BatchNorm1d` does. `stacked_forward` is the direct
+    form, kept as the test oracle.
 
     Args:
         dim: D, the feature size.
@@ -118,6 +131,13 @@ class PlainHead(nn.Module):
             self.out_weight.uniform_(-bound, bound)
             self.out_bias.uniform_(-bound, bound)
 
+    def _check(self, features: Tensor) -> None:
+        if features.shape[-1] != self.dim:
+            raise ValueError(
+                f"PlainHead: features have shape {tuple(features.shape)}, "
+                f"expected (..., {self.dim})"
+            )
+
     def forward(self, features: Tensor) -> Tensor:
         """Logits from point features.
 
@@ -127,11 +147,61 @@ class PlainHead(nn.Module):
         Returns:
             logits (B, N, C).
         """
-        if features.shape[-1] != self.dim:
-            raise ValueError(
-                f"PlainHead: features have shape {tuple(features.shape)}, "
-                f"expected (..., {self.dim})"
-            )
+        self._check(features)
+        lead = features.shape[:-1]
+        x = features.reshape(-1, self.dim)
+        norm = self.norm
+        w1 = self.hidden_layer.weight  # (C*H, D)
+        if self.training or norm.running_mean is None or norm.running_var is None:
+            rows = x.shape[0]
+            if rows < 2:
+                raise ValueError(
+                    "PlainHead: BatchNorm needs more than 1 value per channel when training, "
+                    f"got {rows} rows"
+                )
+            mean_x = x.mean(0)
+            x = x - mean_x
+            cov = x.t() @ x / rows  # (D, D)
+            var = ((w1 @ cov) * w1).sum(-1)  # (C*H,) biased batch variance of the hidden layer
+            if self.training:
+                self._update_running_stats(w1 @ mean_x + self.hidden_layer.bias, var, rows)
+            scale = torch.rsqrt(var + norm.eps)
+            offset = torch.zeros_like(scale)
+        else:
+            scale = torch.rsqrt(norm.running_var + norm.eps)
+            offset = (self.hidden_layer.bias - norm.running_mean) * scale  # (C*H,)
+        if norm.weight is not None:
+            scale, offset = scale * norm.weight, offset * norm.weight
+        if norm.bias is not None:
+            offset = offset + norm.bias
+        coef = (self.out_weight.reshape(-1) * scale).view(self.num_classes, self.hidden, 1)
+        a = (coef * w1.view(self.num_classes, self.hidden, self.dim)).sum(1)  # (C, D)
+        const = (self.out_weight * offset.view(self.num_classes, self.hidden)).sum(-1)
+        const = const + self.out_bias
+        if self.training:  # the first bias gets its (zero) gradient, as in the direct form
+            const = const + 0.0 * self.hidden_layer.bias.sum()
+        return torch.addmm(const, x, a.t()).view(*lead, self.num_classes)
+
+    @torch.no_grad()
+    def _update_running_stats(self, mean: Tensor, var: Tensor, rows: int) -> None:
+        """What `nn.BatchNorm1d` does in training with the batch's mean and biased variance."""
+        norm = self.norm
+        if not norm.track_running_stats or norm.running_mean is None:
+            return
+        assert norm.running_var is not None and norm.num_batches_tracked is not None
+        norm.num_batches_tracked.add_(1)
+        if norm.momentum is None:
+            factor = 1.0 / float(norm.num_batches_tracked)
+        else:
+            factor = norm.momentum
+        norm.running_mean.lerp_(mean.detach().to(norm.running_mean.dtype), factor)
+        unbiased = var.detach() * (rows / (rows - 1))
+        norm.running_var.lerp_(unbiased.to(norm.running_var.dtype), factor)
+
+    def stacked_forward(self, features: Tensor) -> Tensor:
+        """The direct form (the hidden tensor built, `nn.BatchNorm1d` applied): (B, N, D) ->
+        (B, N, C). Same function as `forward`, about 20x the FLOPs; a test oracle."""
+        self._check(features)
         lead = features.shape[:-1]
         h = self.hidden_layer(features.reshape(-1, self.dim))
         h = self.norm(h).reshape(*lead, self.num_classes, self.hidden)
