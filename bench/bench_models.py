@@ -59,8 +59,16 @@ DEFAULT_BACKBONES = ("pointnet2_msg", "pointnet2_ssg", "dgcnn")
 def tune_glibc_allocator() -> bool:
     """Keep freed heap memory for reuse instead of returning it to the OS (glibc only).
 
-    Returns whether both settings took effect.
+    The same call as `xpoint.tuning.tune_glibc_allocator`, which the CLI makes (used when the
+    tree under test has it; the copy below is for older trees). Returns whether both settings
+    took effect.
     """
+    try:
+        from xpoint.tuning import tune_glibc_allocator as from_xpoint
+    except ImportError:
+        pass
+    else:
+        return from_xpoint()
     if platform.system() != "Linux":
         return False
     try:
@@ -245,10 +253,12 @@ def matmul_gflops(
 # ----------------------------------------------------------------- driver
 
 
-def _spawn(job: Job, allocator: str, omp_wait_policy: str) -> dict[str, Any]:
-    env = dict(os.environ)
+def _spawn(job: Job, allocator: str, omp_wait_policy: str, src: str | None) -> dict[str, Any]:
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if omp_wait_policy != "default":
         env["OMP_WAIT_POLICY"] = omp_wait_policy.upper()
+    if src is not None:  # the xpoint tree to measure (default: the one this script is in)
+        env["PYTHONPATH"] = src
     payload = json.dumps(job.__dict__)
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", payload, "--allocator", allocator]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -266,16 +276,19 @@ def _build_model_available() -> bool:
     return True
 
 
-def _rows(results: list[tuple[Job, dict[str, Any]]], peak: float) -> list[list[str]]:
+def _rows(
+    results: list[tuple[Job, str, dict[str, Any]]], peaks: dict[int, float]
+) -> list[list[str]]:
     rows = []
-    for job, r in results:
-        head = [job.backbone, job.model, str(job.batch), job.mode]
+    for job, tree, r in results:
+        head = [job.backbone, job.model, str(job.batch), job.mode, tree, str(r.get("threads", ""))]
         if "error" in r:
             rows.append(head + ["n/a"] * (len(_HEADER) - len(head)))
             continue
         rate = job.batch / r["best_s"]
         gflop = r["flops_per_shape"] / 1e9
         achieved = gflop * rate
+        peak = peaks.get(r["threads"]) or max(peaks.values())
         rows.append(
             head
             + [
@@ -296,6 +309,8 @@ _HEADER = [
     "model",
     "B",
     "mode",
+    "tree",
+    "threads",
     "shapes/s",
     "best ms",
     "median ms",
@@ -356,7 +371,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--device", default="auto", help="auto, cpu, cuda[:i] (default: auto)")
     p.add_argument(
-        "--threads", type=int, default=None, help="torch threads (default: torch's choice)"
+        "--threads",
+        default=None,
+        help="comma-separated torch thread counts, each measured (default: torch's choice, "
+        "which is what `xpoint train` uses)",
+    )
+    p.add_argument(
+        "--before",
+        default=None,
+        metavar="DIR",
+        help="also measure the xpoint tree in DIR (e.g. a `git archive` of an older commit), "
+        "interleaved with this one: each repeat runs every variant once",
     )
     p.add_argument("--width", type=float, default=1.0, help="model.width (default: 1.0)")
     p.add_argument("--knn", type=int, default=20, help="DGCNN's k (default: 20)")
@@ -370,10 +395,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--omp-wait-policy",
         choices=("default", "passive", "active"),
-        default="default",
+        default="passive",
         help="OMP_WAIT_POLICY of the workers: passive threads sleep between "
         "parallel regions instead of spinning, which is much faster when "
-        "other processes share the cores (default: leave it unset)",
+        "other processes share the cores (default: passive, what the CLI sets; "
+        "`default` leaves it unset)",
     )
     p.add_argument(
         "--mm-seconds",
@@ -412,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--models: unknown {', '.join(unknown)}")
     if any(m != "backbone" for m in models) and not _build_model_available():
         p.error("--models proto/baseline need xpoint.models.build_model")
+    thread_counts = _csv(args.threads, int) if args.threads else [None]
     jobs = [
         Job(
             backbone=b,
@@ -421,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
             points=args.points,
             seconds=args.seconds,
             device=args.device,
-            threads=args.threads,
+            threads=t,
             width=args.width,
             knn=args.knn,
             feature_dim=args.feature_dim,
@@ -431,54 +458,70 @@ def main(argv: list[str] | None = None) -> int:
         for m in models
         for bs in _csv(args.batch_sizes, int)
         for mode in _csv(args.modes)
+        for t in thread_counts
     ]
+    trees = [("before", os.path.abspath(args.before))] if args.before else []
+    trees.append(("this", None))
 
-    peak_before = matmul_gflops(args.mm_seconds, args.threads, args.device)
-    results = []
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    peaks_before = {t: matmul_gflops(args.mm_seconds, t, args.device) for t in thread_counts}
+    results: list[tuple[Job, str, dict[str, Any]]] = []
     for job in jobs:
-        best: dict[str, Any] | None = None
-        for _ in range(max(1, args.repeat)):
-            r = _spawn(job, args.allocator, args.omp_wait_policy)
-            if best is None or (
-                "error" not in r and ("error" in best or r["best_s"] < best["best_s"])
-            ):
-                best = r
-        assert best is not None
-        results.append((job, best))
-        print(
-            f"# {job.backbone} {job.model} B={job.batch} {job.mode}: "
-            + (best.get("error") or f"{job.batch / best['best_s']:.2f} shapes/s"),
-            file=sys.stderr,
-            flush=True,
-        )
-    peak_after = matmul_gflops(args.mm_seconds, args.threads, args.device)
-    peak = max(peak_before, peak_after)
+        best: dict[str, dict[str, Any]] = {}
+        for _ in range(max(1, args.repeat)):  # interleaved: every tree once per repeat
+            for tree, src in trees:
+                r = _spawn(job, args.allocator, args.omp_wait_policy, src)
+                old = best.get(tree)
+                if old is None or (
+                    "error" not in r and ("error" in old or r["best_s"] < old["best_s"])
+                ):
+                    best[tree] = r
+        for tree, _ in trees:
+            results.append((job, tree, best[tree]))
+            shown = best[tree].get("error") or f"{job.batch / best[tree]['best_s']:.2f} shapes/s"
+            print(
+                f"# {job.backbone} {job.model} B={job.batch} {job.mode} {tree} "
+                f"threads={job.threads}: {shown}",
+                file=sys.stderr,
+                flush=True,
+            )
+    peaks_after = {t: matmul_gflops(args.mm_seconds, t, args.device) for t in thread_counts}
+    peaks = {}
+    for t in thread_counts:
+        actual = t or torch.get_num_threads()
+        peaks[actual] = max(peaks_before[t], peaks_after[t])
 
-    threads = next((r["threads"] for _, r in results if "threads" in r), None)
-    device = next((r["device"] for _, r in results if "device" in r), args.device)
+    device = next((r["device"] for _, _, r in results if "device" in r), args.device)
     print(
-        f"# torch {torch.__version__}, device {device}, threads {threads}, "
-        f"allocator {args.allocator}, OMP_WAIT_POLICY {args.omp_wait_policy}, "
-        f"N={args.points}, width {args.width}, k {args.knn}, "
-        f"D {args.feature_dim}"
+        f"# {started}: torch {torch.__version__}, device {device}, allocator {args.allocator}, "
+        f"OMP_WAIT_POLICY {args.omp_wait_policy}, N={args.points}, width {args.width}, "
+        f"k {args.knn}, D {args.feature_dim}, best of {args.repeat} fresh processes"
+        + (f", interleaved with {args.before}" if args.before else "")
     )
-    print(
-        f"# float32 matmul (2048x2048 torch.mm): {peak_before:.0f} GFLOP/s before, "
-        f"{peak_after:.0f} after the runs; the % column uses {peak:.0f}"
-    )
+    for t in thread_counts:
+        actual = t or torch.get_num_threads()
+        print(
+            f"# float32 matmul (2048x2048 torch.mm) at {actual} threads: "
+            f"{peaks_before[t]:.0f} GFLOP/s before, {peaks_after[t]:.0f} after the runs; "
+            f"the % column uses {peaks[actual]:.0f}"
+        )
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     if load:
         print(
             f"# load average at the end: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
-            f"on {os.cpu_count()} CPUs"
+            f"on {os.cpu_count()} CPUs (a machine shared with other jobs)"
         )
-    _print_table(_rows(results, peak), args.markdown)
-    errors = sorted({r["error"] for _, r in results if "error" in r})
+    print("# command: bench/bench_models.py " + " ".join(sys.argv[1:] if argv is None else argv))
+    _print_table(_rows(results, peaks), args.markdown)
+    errors = sorted({r["error"] for _, _, r in results if "error" in r})
     for message in errors:
         print(f"# n/a: {message}")
-    for job, r in results:
+    for job, tree, r in results:
         if r.get("profile"):
-            print(f"\n## profile: {job.backbone} {job.model} B={job.batch} {job.mode}\n")
+            print(
+                f"\n## profile: {job.backbone} {job.model} B={job.batch} {job.mode} {tree} "
+                f"threads {r.get('threads')}\n"
+            )
             print(r["profile"])
     if args.json:
         from xpoint.io import write_json
@@ -486,10 +529,10 @@ def main(argv: list[str] | None = None) -> int:
         write_json(
             args.json,
             {
-                "matmul_gflops": peak,
+                "matmul_gflops": {str(t): v for t, v in peaks.items()},
                 "allocator": args.allocator,
                 "omp_wait_policy": args.omp_wait_policy,
-                "results": [{**job.__dict__, **r} for job, r in results],
+                "results": [{**job.__dict__, "tree": tree, **r} for job, tree, r in results],
             },
         )
     return 0
