@@ -257,8 +257,9 @@ def _spawn(job: Job, allocator: str, omp_wait_policy: str, src: str | None) -> d
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if omp_wait_policy != "default":
         env["OMP_WAIT_POLICY"] = omp_wait_policy.upper()
-    if src is not None:  # the xpoint tree to measure (default: the one this script is in)
-        env["PYTHONPATH"] = src
+    # The xpoint tree to measure: `src`, else the checkout this script is in (not whatever
+    # xpoint the interpreter would import, e.g. another checkout installed in editable mode).
+    env["PYTHONPATH"] = src or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     payload = json.dumps(job.__dict__)
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", payload, "--allocator", allocator]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
