@@ -440,26 +440,28 @@ def main(argv: list[str] | None = None) -> int:
     if any(m != "backbone" for m in models) and not _build_model_available():
         p.error("--models proto/baseline need xpoint.models.build_model")
     thread_counts = _csv(args.threads, int) if args.threads else [None]
-    jobs = [
-        Job(
-            backbone=b,
-            model=m,
-            batch=bs,
-            mode=mode,
-            points=args.points,
-            seconds=args.seconds,
-            device=args.device,
-            threads=t,
-            width=args.width,
-            knn=args.knn,
-            feature_dim=args.feature_dim,
-            profile=args.profile,
-        )
+    groups = [  # the variants of one configuration (thread counts, trees) run interleaved
+        [
+            Job(
+                backbone=b,
+                model=m,
+                batch=bs,
+                mode=mode,
+                points=args.points,
+                seconds=args.seconds,
+                device=args.device,
+                threads=t,
+                width=args.width,
+                knn=args.knn,
+                feature_dim=args.feature_dim,
+                profile=args.profile,
+            )
+            for t in thread_counts
+        ]
         for b in _csv(args.backbones)
         for m in models
         for bs in _csv(args.batch_sizes, int)
         for mode in _csv(args.modes)
-        for t in thread_counts
     ]
     trees = [("before", os.path.abspath(args.before))] if args.before else []
     trees.append(("this", None))
@@ -467,25 +469,28 @@ def main(argv: list[str] | None = None) -> int:
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     peaks_before = {t: matmul_gflops(args.mm_seconds, t, args.device) for t in thread_counts}
     results: list[tuple[Job, str, dict[str, Any]]] = []
-    for job in jobs:
-        best: dict[str, dict[str, Any]] = {}
-        for _ in range(max(1, args.repeat)):  # interleaved: every tree once per repeat
-            for tree, src in trees:
-                r = _spawn(job, args.allocator, args.omp_wait_policy, src)
-                old = best.get(tree)
-                if old is None or (
-                    "error" not in r and ("error" in old or r["best_s"] < old["best_s"])
-                ):
-                    best[tree] = r
-        for tree, _ in trees:
-            results.append((job, tree, best[tree]))
-            shown = best[tree].get("error") or f"{job.batch / best[tree]['best_s']:.2f} shapes/s"
-            print(
-                f"# {job.backbone} {job.model} B={job.batch} {job.mode} {tree} "
-                f"threads={job.threads}: {shown}",
-                file=sys.stderr,
-                flush=True,
-            )
+    for group in groups:
+        best: dict[tuple[int, str], dict[str, Any]] = {}
+        for _ in range(max(1, args.repeat)):  # interleaved: every variant once per repeat
+            for i, job in enumerate(group):
+                for tree, src in trees:
+                    r = _spawn(job, args.allocator, args.omp_wait_policy, src)
+                    old = best.get((i, tree))
+                    if old is None or (
+                        "error" not in r and ("error" in old or r["best_s"] < old["best_s"])
+                    ):
+                        best[(i, tree)] = r
+        for i, job in enumerate(group):
+            for tree, _ in trees:
+                r = best[(i, tree)]
+                results.append((job, tree, r))
+                shown = r.get("error") or f"{job.batch / r['best_s']:.2f} shapes/s"
+                print(
+                    f"# {job.backbone} {job.model} B={job.batch} {job.mode} {tree} "
+                    f"threads={job.threads}: {shown}",
+                    file=sys.stderr,
+                    flush=True,
+                )
     peaks_after = {t: matmul_gflops(args.mm_seconds, t, args.device) for t in thread_counts}
     peaks = {}
     for t in thread_counts:
