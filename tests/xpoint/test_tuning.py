@@ -38,6 +38,7 @@ def test_before_torch_import_sets_threads_policy_and_allocator():
     assert tuned == ("True" if sys.platform.startswith("linux") else "False")
 
 
+@pytest.mark.slow  # three fresh interpreters importing torch
 def test_explicit_threads_and_opt_out():
     assert _child(_PROBE.format(threads="2"))[0] == "2"
     threads, policy, tuned = _child(_PROBE.format(threads="None"), XPOINT_TUNING="0")
@@ -45,7 +46,8 @@ def test_explicit_threads_and_opt_out():
     assert threads == str(_child("import torch; print(torch.get_num_threads())")[0])
 
 
-def test_environment_wins_over_the_default(monkeypatch):
+@pytest.mark.slow  # two fresh interpreters importing torch
+def test_environment_wins_over_the_default():
     assert _child(_PROBE.format(threads="None"), OMP_NUM_THREADS="2")[0] == "2"
     assert _child(_PROBE.format(threads="None"), OMP_WAIT_POLICY="ACTIVE")[1] == "ACTIVE"
 
