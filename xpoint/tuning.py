@@ -32,8 +32,10 @@ from dataclasses import dataclass
 __all__ = ["DEFAULT_THREADS", "Settings", "apply", "default_threads", "tune_glibc_allocator"]
 
 #: Threads per command when neither ``--threads`` nor ``OMP_NUM_THREADS`` says otherwise;
-#: None means "torch's choice" (all cores). Measured in bench/bench_train.py (train) and
-#: bench/bench_explain.py (one shape at a time).
+#: None means "torch's choice" (all cores). From bench/README.md: training epochs are faster
+#: with 2 threads than 1 (bench/bench_train.py); a one-shape `explain` takes the same wall time
+#: with 1 or 2 threads under the passive policy (bench/bench_threads.py), so the one-shape
+#: commands use 1 and leave the other core free (report's worker processes inherit it).
 DEFAULT_THREADS: dict[str, int | None] = {
     "train": None,
     "evaluate": None,
