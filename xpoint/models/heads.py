@@ -106,7 +106,7 @@ class PlainHead(nn.Module):
         A_c = sum_k w2[c, k] gamma[c, k] / sqrt(v_ck + eps) w1_ck
 
     (the first bias cancels in the BatchNorm). In eval mode the running statistics take the
-    place of the batch's. This is about 20x fewer FLOPs than the stacked form at D = 128
+    place of the batch's. This is about 15x fewer FLOPs than the stacked form at D = 128
     (one D x D Gram matrix instead of a D x 2432 product per row) and the same function: the
     running statistics are updated as `nn.BatchNorm1d` does. `stacked_forward` is the direct
     form, kept as the test oracle.
@@ -200,7 +200,7 @@ class PlainHead(nn.Module):
 
     def stacked_forward(self, features: Tensor) -> Tensor:
         """The direct form (the hidden tensor built, `nn.BatchNorm1d` applied): (B, N, D) ->
-        (B, N, C). Same function as `forward`, about 20x the FLOPs; a test oracle."""
+        (B, N, C). Same function as `forward`, about 15x the FLOPs; a test oracle."""
         self._check(features)
         lead = features.shape[:-1]
         h = self.hidden_layer(features.reshape(-1, self.dim))
