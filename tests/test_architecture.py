@@ -85,11 +85,9 @@ MAX_FUNCTION_LINES = 80
 #: Functions still longer, being split (issue 9), with the most lines each may have: one may only
 #: shrink, and a function not listed may not grow past MAX_FUNCTION_LINES.
 LONG_FUNCTIONS = {
-    "explain/audit/run.py::_audit": 316,
-    "explain/explanation.py::explain_shape": 99,
     "explain/projection.py::project_prototypes": 112,
     "reports/audit_page.py::audit_context": 94,
-    "reports/explanation_page.py::explanation_context": 127,
+    "reports/explanation_page.py::explanation_context": 100,
     "reports/report.py::build_report": 146,
     "xpoint/cli/audit.py::register": 87,
     "xpoint/train.py::train": 189,  # 170 here; 189 on the DDP branch (h13)
