@@ -17,7 +17,7 @@ from typing import Any
 _EXPORTS = {
     "ProjectionResult": "xpoint.explain.projection",
     "apply_projection": "xpoint.explain.projection",
-    "fit_truncated_normal": "xpoint.explain.refit",
+    "fit_truncated_normal": "xpoint.models.refit",
     "project_prototypes": "xpoint.explain.projection",
     "explain_shape": "xpoint.explain.explanation",
     "summary_text": "xpoint.explain.explanation",

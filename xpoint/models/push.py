@@ -1,0 +1,275 @@
+"""The push of prototype training: move every anchor onto a real training point, refit (mu, sigma).
+
+    sources = push_prototypes(model, dataset, refit="cap")   # in place; returns the sources
+
+Shared by training (the push epochs of the prototype schedule, `xpoint.train`) and by
+`xpoint project` (`xpoint.explain.projection`, which adds the top-k cases, patches and
+familiarity on top). Method (details in `xpoint.explain.projection`):
+
+1. Candidates of prototype j of class c: the points whose ground truth carries c
+   (`candidate_mask`).
+2. Pass 1: per prototype the candidate with the highest cosine to the anchor (its feature kept).
+3. Push: the anchor is set to that feature (normalised).
+4. Pass 2: (mu, sigma) refitted (`xpoint.models.refit`; `cap`: mu = 1, sigma by least squares
+   against the activations before the push).
+
+Memory is O(P D) plus the refit statistics (O(P * MATCH_BINS)), whatever the number of shapes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from xpoint.models.refit import RefitStatistics
+from xpoint.models.topk import RunningTopK
+
+
+def candidate_mask(labels: Tensor, prototype_class: Tensor, task: str) -> Tensor:
+    """Which points are candidates of which prototype.
+
+    Args:
+        labels: (B, N, 18) soft ground-truth scores.
+        prototype_class: (P,) class of each prototype (-1 = shared: every point is a candidate).
+        task: "multiclass" (class = the multi-class target, No Label included) or "multilabel"
+            (class c = affordance c with score >= 0.5).
+
+    Returns:
+        (B, N, P) bool.
+    """
+    from xpoint.data.transforms import multiclass_targets
+
+    cls = prototype_class.to(labels.device)
+    shared = (cls < 0).view(1, 1, -1)
+    if task == "multiclass":
+        target = multiclass_targets(labels)  # (B, N)
+        own = target.unsqueeze(-1) == cls.view(1, 1, -1)
+    else:
+        positive = labels >= 0.5  # (B, N, 18)
+        own = positive[..., cls.clamp(min=0)]
+    return own | shared
+
+
+def _loader(dataset: Any, batch_size: int, shuffle: bool = False, seed: int = 0) -> Any:
+    from torch.utils.data import DataLoader
+
+    generator = torch.Generator().manual_seed(seed) if shuffle else None
+    return DataLoader(
+        dataset, batch_size=batch_size, shuffle=shuffle, num_workers=0, generator=generator
+    )
+
+
+def _batches(
+    model: Any, dataset: Any, batch_size: int, device: Any, desc: str, progress: bool
+) -> Iterable[tuple[Tensor, Tensor, Any]]:
+    """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order."""
+    from xpoint.progress import progress as progress_bar
+
+    dtype = next(model.parameters()).dtype
+    loader = _loader(dataset, batch_size)
+    iterable = (
+        progress_bar(loader, desc=desc, total=len(loader), unit="batch") if progress else loader
+    )
+    start = 0
+    for batch in iterable:
+        xyz = batch["points"].to(device=device, dtype=dtype)
+        labels = batch["labels"].to(device=device, dtype=dtype)
+        index = torch.arange(start, start + xyz.shape[0], device=device)
+        start += xyz.shape[0]
+        with torch.inference_mode():
+            out = model(xyz)
+        here = _stats_device(xyz.device)
+        if here != xyz.device:  # float64 bookkeeping needs a device that has it
+            out = type(out)(*(t.to(here) if t is not None else None for t in out))
+            index, labels = index.to(here), labels.to(here)
+        yield index, labels, out
+
+
+def _stats_device(device: Any) -> torch.device:
+    """Where the float64 streaming state lives: the model's device, except Apple's MPS (no
+    float64), whose outputs are moved to the CPU."""
+    device = torch.device(device)
+    return torch.device("cpu") if device.type == "mps" else device
+
+
+# -- the result ---------------------------------------------------------------------------------
+
+
+@dataclass
+class _Sources:
+    """Per prototype, the training point its anchor sits on after the push (P,) each."""
+
+    shape: Tensor
+    point: Tensor
+    cosine_before: Tensor
+    activation_before: Tensor
+    has_candidates: Tensor
+
+
+def _pass_before(
+    model: Any, dataset: Any, k: int, keep_maps: bool, batch_size: int, device: Any, progress: bool
+) -> tuple[RunningTopK, RunningTopK]:
+    """Pass 1: per prototype the max-cosine candidate (with its feature and activation) and the
+    top-k candidates by activation, with the model as it is."""
+    protos = model.prototypes
+    p, n = protos.num_prototypes, _num_points(dataset)
+    here = _stats_device(device)
+    near = RunningTopK(p, 1, vector_dim=protos.dim, extras=("activation",), device=here)
+    best = RunningTopK(p, k, map_points=n if keep_maps else 0, device=here)
+    for index, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: before", progress
+    ):
+        mask = candidate_mask(labels, protos.prototype_class, model.task)
+        near.update(
+            out.cosine.masked_fill(~mask, -math.inf),
+            index,
+            vectors=out.features,
+            extras={"activation": out.activations},
+        )
+        best.update(
+            out.log_density.masked_fill(~mask, -math.inf),
+            index,
+            maps=out.activations if keep_maps else None,
+        )
+    return near, best
+
+
+def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sources:
+    """Move each anchor with candidates onto its max-cosine candidate's feature (or, without
+    push, only name the best case as the source)."""
+    has = best.shape[:, 0] >= 0
+    if not push:
+        return _Sources(
+            best.shape[:, 0].clone(),
+            best.point[:, 0].clone(),
+            torch.full_like(best.value[:, 0], math.nan),
+            best.value[:, 0].exp(),
+            has,
+        )
+    for j in torch.nonzero(has).flatten().tolist():
+        protos.set_anchor(j, near.vectors[j, 0].to(protos.anchor_param.dtype))
+    return _Sources(
+        near.shape[:, 0].clone(),
+        near.point[:, 0].clone(),
+        near.value[:, 0].clone(),
+        near.extras["activation"][:, 0].clone(),
+        has,
+    )
+
+
+def _pass_refit(
+    model: Any,
+    dataset: Any,
+    refit: str,
+    old_anchors: Tensor,
+    start: tuple[Tensor, Tensor],
+    has_candidates: Tensor,
+    batch_size: int,
+    device: Any,
+    progress: bool,
+) -> tuple[dict[int, dict[str, Any]], int]:
+    """Pass 2: refit (mu, sigma) of every pushed prototype; returns the fit records and the
+    bytes the statistics held."""
+    from xpoint.models.prototypes import truncated_normal_log_pdf, untruncated_log_kernel
+
+    protos = model.prototypes
+    here = _stats_device(device)
+    stats = RefitStatistics(refit, protos.num_prototypes, device=here)
+    anchors = old_anchors.to(here).double()
+    mu, sigma = start[0].to(here), start[1].to(here)
+    log_density = truncated_normal_log_pdf if protos.truncated else untruncated_log_kernel
+    for _, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: refit", progress
+    ):
+        mask = candidate_mask(labels, protos.prototype_class, model.task)
+        # the model already has the new anchors: the old prototypes' view of these points is
+        # recomputed from the features with the old anchors and (mu, sigma)
+        unit = torch.nn.functional.normalize(out.features.double(), dim=-1)
+        with torch.no_grad():
+            old_log = log_density((unit @ anchors.T).clamp(-1.0, 1.0), mu, sigma)
+        stats.update(mask, old_log, out.cosine)
+    fits = {}
+    for j in torch.nonzero(has_candidates).flatten().tolist():
+        mu, sigma, fits[j] = stats.fit(
+            j,
+            (float(start[0][j]), float(start[1][j])),
+            sigma_min=float(protos.sigma_min),
+            truncated=protos.truncated,
+        )
+        protos.set_mu_sigma(j, mu, sigma)
+    return fits, stats.nbytes()
+
+
+def _num_points(dataset: Any) -> int:
+    return int(dataset[0]["points"].shape[0])
+
+
+def duplicate_sources(shape: Tensor, point: Tensor, valid: Tensor) -> list[list[int]]:
+    """Groups (>= 2) of prototypes whose source is the same (shape, point)."""
+    groups: dict[tuple[int, int], list[int]] = {}
+    for j in range(shape.shape[0]):
+        if bool(valid[j]):
+            groups.setdefault((int(shape[j]), int(point[j])), []).append(j)
+    return [g for g in groups.values() if len(g) > 1]
+
+
+def push_prototypes(
+    model: Any,
+    dataset: Any,
+    *,
+    refit: str = "cap",
+    batch_size: int = 16,
+    device: Any = "cpu",
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Push every prototype with candidates onto its max-cosine candidate and refit (mu, sigma).
+
+    The model is changed in place and left in eval mode.
+
+    Args:
+        model: an `XPointNet` with prototypes.
+        dataset: the projection set (map-style, sample dicts with `points` (N, 3) and `labels`
+            (N, 18)), read in order.
+        refit: "cap", "match", "owned", "class" or "keep" (`xpoint.models.refit.REFITS`).
+
+    Returns:
+        `{"shape": (P,) int64, "point": (P,) int64, "has_candidates": (P,) bool,
+        "duplicates": groups of prototypes sharing a source point}` on the CPU.
+    """
+    protos = model.prototypes
+    device = torch.device(device) if not isinstance(device, torch.device) else device
+    model.eval()
+    start = (
+        protos.mu.detach().cpu().double().clone(),
+        protos.sigma.detach().cpu().double().clone(),
+    )
+    old_anchors = protos.anchors.detach().clone()
+    near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
+    sources = _push(protos, near, best, True)
+    if refit != "keep":
+        _pass_refit(
+            model,
+            dataset,
+            refit,
+            old_anchors,
+            start,
+            sources.has_candidates,
+            batch_size,
+            device,
+            progress,
+        )
+    has = sources.has_candidates.cpu()
+    return {
+        "shape": sources.shape.cpu(),
+        "point": sources.point.cpu(),
+        "has_candidates": has,
+        "duplicates": duplicate_sources(sources.shape.cpu(), sources.point.cpu(), has),
+    }
+
+
+__all__ = ["candidate_mask", "duplicate_sources", "push_prototypes"]
