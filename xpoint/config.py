@@ -64,6 +64,11 @@ class DataConfig:
     val_fraction: float = 0.1
     """When `xpoint train --data` is one .h5 file: the share of each category held out for
     validation (seeded by `seed`; see `xpoint.train.holdout_split`)."""
+    select_fraction: float = 0.1
+    """The share of each category of the *training* split held out for selection (best epoch,
+    prototype health), seeded by `seed`; the model never trains on it. Validation is then
+    for reporting only. 0: select on validation (the benchmark's habit, which lets the reported
+    number choose the model)."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +91,15 @@ class LossConfig:
     dice: float = 1.0
     cluster: float = 1.0
     separation: float = 1.0
+    dice_form: Literal["auto", "benchmark", "stable"] = "auto"
+    """The Dice term's form (`xpoint.losses.stable_dice_terms`): `auto` = stable for the
+    multi-class head (the benchmark's form collapses rare classes under the softmax) and the
+    benchmark's exact form for multi-label (what reproducing the benchmark needs). `loss.dice`
+    stays the weight."""
+    diversity: float = 0.0
+    """Weight of `xpoint.losses.diversity_loss` between same-class anchors (0: off)."""
+    last_layer_l1: float = 1e-4
+    """Weight of the L1 on off-class head weights in the last-layer phase (ProtoPNet's 1e-4)."""
 
 
 @dataclass(frozen=True)
@@ -101,6 +115,31 @@ class TrainConfig:
     """Learning-rate schedule, stepped once per epoch: constant (the paper) or cosine decay
     to `min_lr` over `epochs`."""
     min_lr: float = 0.0
+    select_metric: Literal["mIoU+mAP", "mAP", "mIoU"] = "mIoU+mAP"
+    """What picks best.pt on the selection holdout: the mean of mIoU and mAP (default; mAP alone
+    cannot see a class whose probability never reaches the aIoU thresholds), or one of them."""
+    val_every: int = 1
+    """Evaluate on val (for the log only) every this many epochs; 0: only best.pt, at the end."""
+    warmup_epochs: int = 0
+    """Prototype models: the first epochs train backbone and prototypes with the head frozen at
+    its initialisation (+1 own class / -0.5 others), as ProtoPNet's warm-up."""
+    push_epochs: list[int] = field(default_factory=list)
+    """Prototype models: after these epochs, push (project every prototype onto training points,
+    `xpoint.models.push`) and run the last-layer phase."""
+    push_at_end: bool = True
+    """Prototype models: push after the last epoch too, so best.pt is a projected model (best.pt
+    is then chosen among the pushed states only)."""
+    push_refit: Literal["cap", "match", "owned", "class", "keep"] = "cap"
+    """How (mu, sigma) are refitted at a push (`xpoint.models.refit`)."""
+    last_layer_epochs: int = 5
+    """Epochs of head-only training after each push (L1 `loss.last_layer_l1` on off-class
+    weights; backbone and prototypes frozen)."""
+    last_layer_lr: float = 1e-3
+    """Adam learning rate of the last-layer phase."""
+    reseed_dead: bool = False
+    """At a push, move prototypes that are dead on the selection holdout (see
+    `xpoint.health`) onto the training points of their class their class's prototypes cover
+    worst, instead of their max-cosine point."""
     self_check: int = 20
     """Shapes of the self-check split: when the training data comes from the synthetic
     generator, `best.pt` records its metrics on this many freshly generated shapes (seed and
@@ -200,6 +239,14 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         if isinstance(value, str):
             return value
         raise UsageError(f"{where}: expected a string, got {value!r}")
+    if origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise UsageError(f"{where}: expected a list, got {value!r}")
+        return (
+            [_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value)]
+            if args
+            else list(value)
+        )
     return value
 
 

@@ -2,8 +2,11 @@
 
 - `affordancenet_loss`: 3D-AffordanceNet's `EstimationLoss` (reference notes section 3.1) on sigmoid
   outputs against soft targets, for the multi-label task.
-- `multiclass_ce_dice`: cross-entropy over the 19 classes plus the same Dice form on softmax
-  probabilities against one-hot targets, for the paper's multi-class task.
+- `multiclass_ce_dice`: cross-entropy over the 19 classes plus a Dice term on softmax
+  probabilities against one-hot targets, for the paper's multi-class task: `stable` by default
+  (`stable_dice_terms`), the benchmark's exact form on request.
+- `diversity_loss`: penalises same-class anchors that point the same way (keeps prototypes
+  distinct); `off_class_l1`: the last-layer phase's L1 on weights to other classes.
 - `cluster_loss`, `separation_loss`: the paper's equations 1 and 2 on the prototype activations.
 - `total_loss`: the weighted sum (all weights 1 = the paper's unweighted sum).
 """
@@ -49,6 +52,38 @@ def _dice_terms(p: Tensor, y: Tensor) -> Tensor:
     return (_DICE_CONSTANT - d_pos - d_neg).mean(0).sum()
 
 
+def stable_dice_terms(p: Tensor, y: Tensor) -> Tensor:
+    """The Dice term with 1e-6 in the denominators only: sum_c mean_b (1.5 - Dpos - Dneg).
+
+    Dpos[b, c] = sum_n p y / (sum_n (|p| + |y|) + 1e-6)
+    Dneg[b, c] = sum_n (1-p)(1-y) / (sum_n (2 - |p| - |y|) + 1e-6)
+
+    Why: in the benchmark's form (`_dice_terms`) a class absent from a shape (y = 0 everywhere)
+    has Dpos = 1e-6 / (sum p + 1e-6), which approaches 1 as the class's total probability goes to
+    0: the loss pays up to 1.0 per absent class for pushing that class below 1e-6 everywhere.
+    Under a softmax the head collects this for rare classes by lowering their logits on every
+    point, so their probability never reaches the aIoU thresholds (aIoU ~ 0) while the ranking (AP)
+    survives. Here an absent class has Dpos = 0 whatever p is: nothing rewards the collapse.
+    Present classes get the benchmark's values up to 1e-6 / sum. Same argument shapes as
+    `_dice_terms`.
+    """
+    d_pos = (p * y).sum(1) / ((p.abs() + y.abs()).sum(1) + _EPS)
+    d_neg = ((1 - p) * (1 - y)).sum(1) / ((2 - p.abs() - y.abs()).sum(1) + _EPS)
+    return (_DICE_CONSTANT - d_pos - d_neg).mean(0).sum()
+
+
+DICE_FORMS = ("benchmark", "stable")
+
+
+def dice_terms(p: Tensor, y: Tensor, form: str = "benchmark") -> Tensor:
+    """The Dice term in `form`: "benchmark" (`_dice_terms`) or "stable" (`stable_dice_terms`)."""
+    if form == "benchmark":
+        return _dice_terms(p, y)
+    if form == "stable":
+        return stable_dice_terms(p, y)
+    raise ValueError(f"dice form must be one of {', '.join(DICE_FORMS)}, got {form!r}")
+
+
 def affordancenet_loss(probs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor]:
     """3D-AffordanceNet's `EstimationLoss` (gamma = 0), exactly.
 
@@ -72,17 +107,21 @@ def affordancenet_loss(probs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor]:
     return bce, _dice_terms(probs, y)
 
 
-def multiclass_ce_dice(logits: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
-    """Cross-entropy plus the benchmark's Dice form for the multi-class task.
+def multiclass_ce_dice(
+    logits: Tensor, target: Tensor, dice_form: str = "stable"
+) -> tuple[Tensor, Tensor]:
+    """Cross-entropy plus a Dice term for the multi-class task.
 
     CE   = mean over all B*N points of -log softmax(logits)[target]
-    DICE = sum_c mean_b (1.5 - Dpos[b, c] - Dneg[b, c]), the formula of `affordancenet_loss` with
-           p = softmax(logits) (B, N, C) and y = one_hot(target, C), summed over all C classes
-           (No Label included).
+    DICE = sum_c mean_b (1.5 - Dpos[b, c] - Dneg[b, c]) with p = softmax(logits) (B, N, C) and
+           y = one_hot(target, C), summed over all C classes (No Label included), in `dice_form`:
+           "stable" (default, `stable_dice_terms`) or "benchmark" (`_dice_terms`, which collapses
+           rare classes under the softmax; see `stable_dice_terms`).
 
     Args:
         logits: (B, N, C).
         target: (B, N) int64 class indices in [0, C).
+        dice_form: "stable" or "benchmark".
 
     Returns:
         (ce, dice), two scalars.
@@ -96,7 +135,7 @@ def multiclass_ce_dice(logits: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
     ce = F.cross_entropy(logits.reshape(-1, num_classes), target.reshape(-1))
     probs = logits.softmax(-1)
     one_hot = F.one_hot(target, num_classes).to(probs.dtype)
-    return ce, _dice_terms(probs, one_hot)
+    return ce, dice_terms(probs, one_hot, dice_form)
 
 
 # -- prototype losses ---------------------------------------------------------------------------
@@ -213,11 +252,53 @@ def separation_loss(
     return _prototype_terms(activations, class_target, prototype_class, num_classes, own=False)
 
 
+def diversity_loss(anchors: Tensor, prototype_class: Tensor, margin: float = 0.0) -> Tensor:
+    """Mean over same-class pairs (j != k) of relu(cos(alpha_j, alpha_k) - margin)^2.
+
+    Zero when every two anchors of a class are at least 90 degrees apart (margin 0); shared
+    prototypes (class -1) are left out. Keeps a class's prototypes from collapsing onto one
+    direction (the duplicates a push then turns into identical prototypes).
+
+    Args:
+        anchors: (P, D) unit anchors.
+        prototype_class: (P,) int64.
+    """
+    cls = prototype_class.to(anchors.device)
+    same = (cls.unsqueeze(0) == cls.unsqueeze(1)) & (cls >= 0).unsqueeze(0)
+    same &= ~torch.eye(len(cls), dtype=torch.bool, device=anchors.device)
+    if not bool(same.any()):
+        return anchors.sum() * 0.0
+    cos = anchors @ anchors.T
+    return torch.relu(cos[same] - margin).pow(2).mean()
+
+
+def off_class_l1(weight: Tensor, prototype_class: Tensor) -> Tensor:
+    """Sum of |w[c, j]| over classes c other than prototype j's own (ProtoPNet's last layer).
+
+    Args:
+        weight: (C, P) head weights.
+        prototype_class: (P,) int64 (-1 = shared: those columns are left out).
+    """
+    cls = prototype_class.to(weight.device)
+    own = cls.unsqueeze(0) == torch.arange(weight.shape[0], device=weight.device).unsqueeze(1)
+    off = ~own & (cls >= 0).unsqueeze(0)
+    return (weight.abs() * off).sum()
+
+
+def resolve_dice_form(form: str, task: str) -> str:
+    """`auto` -> stable for the multi-class head, the benchmark's form for multi-label."""
+    if form == "auto":
+        return "stable" if task == "multiclass" else "benchmark"
+    return form
+
+
 def total_loss(
     output: ModelOutput, batch_labels: Tensor, model: XPointNet, weights: LossConfig
 ) -> dict[str, Tensor]:
     """The training objective of `model` on one batch.
 
+    The Dice form is `weights.dice_form` (`auto`: stable for multi-class, the benchmark's for
+    multi-label; `resolve_dice_form`); `weights.diversity` > 0 adds `diversity_loss`.
     Multi-class: CE + Dice (`multiclass_ce_dice`) against `multiclass_targets(labels)` (No Label
     when no affordance reaches 0.5), cluster and separation over the 19 classes.
     Multi-label: the benchmark's BCE + Dice (`affordancenet_loss`, reported as "ce") on
@@ -244,9 +325,13 @@ def total_loss(
     labels = batch_labels.to(device=logits.device, dtype=logits.dtype)
     if model.task == "multiclass":
         class_target = multiclass_targets(labels)
-        ce, dice = multiclass_ce_dice(logits, class_target)
+        form = resolve_dice_form(getattr(weights, "dice_form", "auto"), "multiclass")
+        ce, dice = multiclass_ce_dice(logits, class_target, form)
     else:
-        ce, dice = affordancenet_loss(torch.sigmoid(logits), labels)
+        form = resolve_dice_form(getattr(weights, "dice_form", "auto"), "multilabel")
+        probs = torch.sigmoid(logits)
+        ce, _ = affordancenet_loss(probs, labels)
+        dice = dice_terms(probs, labels.to(probs.dtype), form)
         class_target = labels >= 0.5
     terms = {"ce": ce, "dice": dice}
     total = weights.ce * ce + weights.dice * dice
@@ -267,4 +352,7 @@ def total_loss(
             zero = logits.new_zeros(())
             terms["cluster"] = zero
             terms["separation"] = zero
+        if getattr(weights, "diversity", 0.0) > 0:
+            terms["diversity"] = diversity_loss(prototypes.anchors, prototypes.prototype_class)
+            total = total + weights.diversity * terms["diversity"]
     return {"loss": total, **terms}

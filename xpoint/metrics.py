@@ -283,6 +283,33 @@ def multiclass_no_label_metrics(
     return result["per_class"][NO_LABEL]
 
 
+def with_no_label_averages(metrics: dict[str, Any], no_label: dict[str, Any]) -> dict[str, float]:
+    """The paper's "Average" row: the mean of its 19 rows (18 affordances and No Label).
+
+    That arithmetic reproduces the paper's 18.6/21.5 mIoU, 46.5/50.9 mAP and 79.9/83.1 mAUC
+    exactly; `affordancenet_metrics`' mIoU / mAP / mAUC average the 18 affordances. Classes with
+    an undefined (NaN) value are left out, as there.
+
+    Returns:
+        {"mIoU_19", "mAP_19", "mAUC_19", "MSE_mean_19"} (fractions).
+    """
+    rows = [*metrics["per_class"].values(), no_label]
+    out = {}
+    for key, name in (
+        ("aIoU", "mIoU_19"),
+        ("AP", "mAP_19"),
+        ("AUC", "mAUC_19"),
+        ("MSE", "MSE_mean_19"),
+    ):
+        values = np.asarray([_nan(row.get(key)) for row in rows], dtype=np.float64)
+        out[name] = _class_mean(values)
+    return out
+
+
+def _nan(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
 def to_json(metrics: Any) -> Any:
     """A JSON-friendly copy: NaN and infinities become None, NumPy scalars Python numbers."""
     if isinstance(metrics, dict):

@@ -45,9 +45,6 @@ log = logging.getLogger("xpoint")
 RESUME_FREE_KEYS: frozenset[str] = frozenset({"data.workers"})
 """Config keys that may differ on resume: they change speed, never results."""
 
-_SELF_CHECK_SEED_OFFSET = 1_000_003
-"""The self-check split uses the data generator's seed plus this, so its shapes are new."""
-
 
 @dataclass
 class _Splits:
@@ -60,6 +57,10 @@ class _Splits:
     val_indices: list[int] | None
     holdout: dict[str, Any] | None
     """How a single file was split (fraction, seed, counts), or None for a folder."""
+    select_indices: list[int] | None = None
+    """Shapes of `train_file` held out for selection (never trained on); None: select on val."""
+    selection: dict[str, Any] | None = None
+    """How the selection holdout was carved (fraction, seed, counts, indices)."""
 
 
 # --- data ---------------------------------------------------------------------------------------
@@ -150,8 +151,47 @@ def _resolve_data(data: str | os.PathLike[str], cfg: Any) -> _Splits:
     return _Splits(path, path, train_indices, val_indices, holdout)
 
 
+_SELECTION_SEED_OFFSET = 7_919
+"""The selection holdout is drawn with `seed + this`, so it is not the val split's draw."""
+
+
+def _carve_selection(splits: _Splits, cfg: Any) -> _Splits:
+    """Hold out `cfg.data.select_fraction` of each category of the training shapes for selection
+    (`holdout_split` with seed `cfg.seed + _SELECTION_SEED_OFFSET`). Too few shapes to hold any
+    out, or a fraction of 0: selection falls back to val (recorded as such)."""
+    from xpoint.data.h5 import ShapeDataset
+
+    fraction = cfg.data.select_fraction
+    if fraction <= 0:
+        splits.selection = {"split": "val", "reason": "data.select_fraction is 0"}
+        return splits
+    categories = ShapeDataset(splits.train_file).categories
+    pool = splits.train_indices if splits.train_indices is not None else range(len(categories))
+    pool = list(pool)
+    seed = cfg.seed + _SELECTION_SEED_OFFSET
+    keep, held = holdout_split([categories[i] for i in pool], fraction, seed)
+    if not held or not keep:
+        splits.selection = {"split": "val", "reason": f"{len(pool)} training shapes are too few"}
+        return splits
+    splits.train_indices = [pool[i] for i in keep]
+    splits.select_indices = [pool[i] for i in held]
+    splits.selection = {
+        "split": "selection",
+        "fraction": fraction,
+        "seed": seed,
+        "stratified": "category",
+        "train_shapes": len(splits.train_indices),
+        "selection_shapes": len(splits.select_indices),
+        "indices": splits.select_indices,
+    }
+    return splits
+
+
 def _datasets(splits: _Splits, cfg: Any) -> tuple[Any, Any, Any, Any]:
-    """(train dataset, val dataset, the underlying train ShapeDataset, val ShapeDataset)."""
+    """(train dataset, val dataset, the underlying train ShapeDataset, val ShapeDataset).
+
+    The val dataset is at the model's input size (the per-epoch log); the final report on val
+    is over the annotated points (`xpoint.evaluate.AnnotatedPoints`)."""
     from torch.utils.data import Subset
 
     from xpoint.data.h5 import ShapeDataset
@@ -202,7 +242,12 @@ def _data_provenance(
         val = {**train, "shapes": val_len}
     else:
         val = describe(splits.val_file, val_base, val_len)
-    return {"train": train, "val": val, "holdout": splits.holdout}
+    return {
+        "train": train,
+        "val": val,
+        "holdout": splits.holdout,
+        "selection": splits.selection,
+    }
 
 
 # --- config and run folder ----------------------------------------------------------------------
@@ -367,6 +412,13 @@ def _validate_config(cfg: Any) -> None:
         raise UsageError(f"data.workers must be >= 0, got {cfg.data.workers}")
     if t.grad_clip is not None and not t.grad_clip > 0:
         raise UsageError(f"train.grad_clip must be > 0 or null, got {t.grad_clip}")
+    if not 0.0 <= cfg.data.select_fraction < 1.0:
+        raise UsageError(f"data.select_fraction must be in [0, 1), got {cfg.data.select_fraction}")
+    if t.warmup_epochs < 0 or t.last_layer_epochs < 0 or t.val_every < 0:
+        raise UsageError("train.warmup_epochs, last_layer_epochs and val_every must be >= 0")
+    bad = [e for e in t.push_epochs if not 1 <= e <= t.epochs]
+    if bad:
+        raise UsageError(f"train.push_epochs {bad}: each must be an epoch in 1..{t.epochs}")
 
 
 def _train_epoch(
@@ -413,7 +465,8 @@ def _train_epoch(
 
 
 def _is_better(value: float, best: float | None) -> bool:
-    """The benchmark's rule: a new best when val mAP >= the best so far (NaN never wins)."""
+    """A new best when the score >= the best so far (`>=` like the benchmark, so a tie goes to the
+    later epoch; NaN never wins)."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return best is None
     return best is None or value >= best
@@ -445,45 +498,455 @@ def _write_log(path: Path, records: list[dict[str, Any]]) -> None:
     )
 
 
-# --- the self-check -----------------------------------------------------------------------------
+# --- the self-check (moved to xpoint.self_check; the name stays importable from here) ----------
 
 
 def self_check_spec(data_provenance: Mapping[str, Any], cfg: Any) -> dict[str, Any] | None:
-    """The self-check split for data made by the synthetic generator, else None.
+    """See `xpoint.self_check.self_check_spec`."""
+    from xpoint.self_check import self_check_spec as spec
 
-    The split is `cfg.train.self_check` shapes from `xpoint.data.synth.generate_split` with the
-    training data's generator seed plus a fixed offset, split "val", at the training file's
-    point count and categories. It is recorded in `best.pt` with the model's metrics on it.
-    """
-    if cfg.train.self_check <= 0:
-        return None
-    source = data_provenance.get("train", {}).get("source", {})
-    generator = str(source.get("generator", ""))
-    if not (generator.startswith("xpoint.data.synth") or source.get("source") == "synthetic"):
-        return None
-    seed = source.get("seed")
-    if not isinstance(seed, int):
-        return None
-    return {
-        "generator": "xpoint.data.synth.generate_split",
-        "shapes": int(cfg.train.self_check),
-        "seed": seed + _SELF_CHECK_SEED_OFFSET,
-        "split": "val",
-        "num_points": int(data_provenance["train"]["file_num_points"]),
-        "categories": source.get("categories"),
-    }
+    return spec(data_provenance, cfg)
 
 
-def _record_self_check(best_path: Path, spec: Mapping[str, Any], cfg: Any, device: Any) -> dict:
-    """Evaluate best.pt on the self-check split and store spec + metrics in it."""
-    from xpoint.evaluate import record_self_check
+# --- one run ------------------------------------------------------------------------------------
 
-    return record_self_check(
-        best_path, spec=spec, batch_size=cfg.train.eval_batch_size, device=device
+
+@dataclass
+class _Run:
+    """Everything one training run holds between epochs (set up by `_setup`)."""
+
+    cfg: Any
+    out_dir: Path
+    device: Any
+    splits: _Splits
+    train_ds: Any
+    select_ds: Any
+    """The selection holdout at the model's input size (val when there is none)."""
+    val_ds: Any
+    model: Any
+    optimizer: Any
+    scheduler: Any
+    generator: Any
+    loader: Any
+    train_base: Any
+    data_prov: dict[str, Any]
+    base_prov: dict[str, Any]
+    records: list[dict[str, Any]]
+    start_epoch: int = 0
+    best_score: float | None = None
+    best_epoch: int | None = None
+    progress: bool = True
+
+    @property
+    def select_split(self) -> str:
+        """`selection` (the holdout carved from the training split) or `val` (no holdout)."""
+        return "selection" if self.splits.select_indices is not None else "val"
+
+    @property
+    def paths(self) -> dict[str, Path]:
+        d = self.out_dir
+        return {
+            "best": d / "best.pt",
+            "last": d / "last.pt",
+            "log": d / "metrics.jsonl",
+            "config": d / "config.yaml",
+            "unprojected": d / "unprojected.pt",
+        }
+
+
+def _check_resume_data(resume_ckpt: Mapping[str, Any], data_prov: Mapping[str, Any], out_dir: Path):
+    from xpoint.errors import DataError
+
+    recorded = resume_ckpt.get("provenance", {}).get("data", {})
+    for split in ("train", "val"):
+        want = recorded.get(split, {}).get("sha256")
+        if want is not None and want != data_prov[split]["sha256"]:
+            raise DataError(
+                f"{data_prov[split]['path']}: differs from the {split} data the "
+                f"run in {out_dir} was trained on (sha256 {want[:12]}...); "
+                f"resume with the same data"
+            )
+
+
+def _selection_dataset(splits: _Splits, cfg: Any, val_ds: Any) -> Any:
+    """The selection holdout (no augmentation, the model's input size), or val without one."""
+    from torch.utils.data import Subset
+
+    from xpoint.data.h5 import ShapeDataset
+
+    if splits.select_indices is None:
+        return val_ds
+    base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
+    return Subset(base, splits.select_indices)
+
+
+def projection_set(cfg: Any, data: str | os.PathLike[str]) -> Any:
+    """The training shapes a run pushes onto (no augmentation, the model's input size, the
+    selection holdout left out), for recording a pushed model's cases afterwards."""
+    from torch.utils.data import Subset
+
+    from xpoint.data.h5 import ShapeDataset
+
+    splits = _carve_selection(_resolve_data(data, cfg), cfg)
+    base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
+    return base if splits.train_indices is None else Subset(base, splits.train_indices)
+
+
+def _push_dataset(run: _Run) -> Any:
+    """The training shapes without augmentation (what a push and the last layer see)."""
+    from torch.utils.data import Subset
+
+    from xpoint.data.h5 import ShapeDataset
+
+    cfg = run.cfg
+    base = ShapeDataset(run.splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
+    idx = run.splits.train_indices
+    return base if idx is None else Subset(base, idx)
+
+
+def _setup(cfg, data, out_dir, device, resume, progress, command) -> _Run:
+    """Validate, resolve the data, build model / optimiser / loader, restore a resumed state."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from xpoint.config import dump_yaml, to_dict
+    from xpoint.io import write_text
+    from xpoint.models import build_model
+    from xpoint.runtime import resolve_device, seed_everything
+
+    _validate_config(cfg)
+    out_dir = Path(out_dir)
+    cfg_dict = to_dict(cfg)
+    resume_ckpt = _check_out_dir(out_dir, cfg_dict, resume)
+    if not isinstance(device, torch.device):
+        device = resolve_device(str(device))
+    splits = _carve_selection(_resolve_data(data, cfg), cfg)
+    train_ds, val_ds, train_base, val_base = _datasets(splits, cfg)
+    data_prov = _data_provenance(splits, train_base, val_base, len(train_ds), len(val_ds))
+    if resume_ckpt is not None:
+        _check_resume_data(resume_ckpt, data_prov, out_dir)
+    seed_everything(cfg.seed)
+    model = build_model(cfg.model).to(device)
+    optimizer = make_optimizer(model, cfg.train)
+    generator = torch.Generator()
+    generator.manual_seed(cfg.seed)
+    loader = DataLoader(
+        train_ds,
+        batch_size=cfg.train.batch_size,
+        shuffle=True,
+        drop_last=len(train_ds) > cfg.train.batch_size,
+        num_workers=cfg.data.workers,
+        generator=generator,
+        pin_memory=device.type == "cuda",
+        persistent_workers=False,
+    )
+    if isinstance(command, (list, tuple)):
+        command = " ".join(str(c) for c in command)
+    run = _Run(
+        cfg=cfg,
+        out_dir=out_dir,
+        device=device,
+        splits=splits,
+        train_ds=train_ds,
+        select_ds=_selection_dataset(splits, cfg, val_ds),
+        val_ds=val_ds,
+        model=model,
+        optimizer=optimizer,
+        scheduler=make_scheduler(optimizer, cfg.train),
+        generator=generator,
+        loader=loader,
+        train_base=train_base,
+        data_prov=data_prov,
+        base_prov={
+            "data": data_prov,
+            "data_source": str(Path(data).resolve()),
+            "seed": cfg.seed,
+            "command": command,
+            "device": str(device),
+            "torch_threads": torch.get_num_threads(),
+            "epochs": cfg.train.epochs,
+        },
+        records=[],
+        progress=progress,
+    )
+    if resume_ckpt is not None:
+        _restore(run, resume_ckpt)
+    else:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    write_text(run.paths["config"], dump_yaml(cfg))
+    return run
+
+
+def _restore(run: _Run, ckpt: Mapping[str, Any]) -> None:
+    """Load a resumed run's weights, optimiser, scheduler, RNG states and best-so-far."""
+    run.model.load_state_dict(ckpt["state_dict"])
+    run.optimizer.load_state_dict(ckpt["optimizer"])
+    if run.scheduler is not None and "scheduler" in ckpt:
+        run.scheduler.load_state_dict(ckpt["scheduler"])
+    _restore_rng(ckpt["rng"], run.generator, run.device)
+    run.start_epoch = int(ckpt["epoch"])
+    extra = ckpt.get("extra", {})
+    run.best_score = extra.get("best_score", extra.get("best_map"))
+    run.best_epoch = extra.get("best_epoch")
+    run.records = _read_log(run.paths["log"], run.start_epoch)
+    log.info("resuming %s after epoch %d of %d", run.out_dir, run.start_epoch, run.cfg.train.epochs)
+
+
+def selection_score(metrics: Mapping[str, Any], criterion: str) -> float:
+    """The number that picks best.pt: mean of mIoU and mAP ("mIoU+mAP"), or one of them."""
+    if criterion == "mIoU+mAP":
+        values = [metrics.get("mIoU"), metrics.get("mAP")]
+        if any(v is None for v in values):
+            return math.nan
+        return 0.5 * (float(values[0]) + float(values[1]))
+    value = metrics.get(criterion)
+    return math.nan if value is None else float(value)
+
+
+def _evaluate(run: _Run, dataset: Any) -> dict[str, Any]:
+    from xpoint.evaluate import evaluate_model
+    from xpoint.metrics import to_json
+
+    return to_json(
+        evaluate_model(
+            run.model,
+            dataset,
+            batch_size=run.cfg.train.eval_batch_size,
+            device=run.device,
+            progress=run.progress,
+        )
     )
 
 
-# --- the loop -----------------------------------------------------------------------------------
+def _health(run: _Run, sources: list[list[int]] | None = None) -> dict[str, Any] | None:
+    from xpoint.health import prototype_health
+
+    if run.model.prototypes is None:
+        return None
+    return prototype_health(
+        run.model,
+        run.select_ds,
+        batch_size=run.cfg.train.eval_batch_size,
+        device=run.device,
+        sources=sources,
+    )
+
+
+def _brief(metrics: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """Headline numbers (+ No Label aIoU) of a metrics dict, for the log."""
+    from xpoint.evaluate import headline
+
+    if metrics is None:
+        return None
+    out = dict(headline(metrics))
+    if isinstance(metrics.get("no_label"), dict):
+        out["no_label_aIoU"] = metrics["no_label"].get("aIoU")
+    return out
+
+
+def _health_brief(health: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    if health is None:
+        return None
+    return {
+        **health["counts"],
+        "purity": health["purity"],
+        "dead_prototypes": health["dead"],
+        "duplicates": health["duplicates"],
+        "flat_prototypes": health["flat"],
+    }
+
+
+def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Push (re-seeding the dead when configured) and the last-layer phase, in place."""
+    from xpoint import prototype_schedule as schedule
+    from xpoint.checkpoint import save_checkpoint
+
+    tic = time.perf_counter()
+    if epoch == run.cfg.train.epochs:  # the model as it was before the final push
+        save_checkpoint(
+            run.paths["unprojected"],
+            run.model,
+            run.cfg,
+            provenance={**run.base_prov, "epochs_done": epoch, "stage": "before the final push"},
+        )
+    dataset = _push_dataset(run)
+    dead = list(health["dead"]) if health is not None else []
+    info = schedule.push(run.model, dataset, run.cfg, device=run.device, dead=dead)
+    info["last_layer"] = schedule.last_layer(
+        run.model, dataset, run.cfg, device=run.device, epoch=epoch
+    )
+    info["seconds"] = round(time.perf_counter() - tic, 3)
+    return info
+
+
+def _run_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], dict[str, Any], bool]:
+    """Train one epoch (+ a push when scheduled), evaluate, pick; returns the log record, the
+    selection metrics and whether this epoch is the new best."""
+    from xpoint import prototype_schedule as schedule
+
+    cfg, model = run.cfg, run.model
+    tic = time.perf_counter()
+    run.train_base.set_epoch(epoch - 1)
+    lr = float(run.optimizer.param_groups[0]["lr"])
+    stage = schedule.phase(epoch, cfg) if model.prototypes is not None else "joint"
+    if model.prototypes is not None:
+        schedule.set_head_trainable(model, stage != "warmup")
+    losses = _train_epoch(model, run.loader, run.optimizer, cfg, run.device, epoch, run.progress)
+    if run.scheduler is not None:
+        run.scheduler.step()
+    selection = _evaluate(run, run.select_ds)
+    health = _health(run)
+    record: dict[str, Any] = {"epoch": epoch, "phase": stage, "train": losses}
+    pushed = model.prototypes is not None and schedule.pushes_after(epoch, cfg)
+    if pushed:
+        record["before_push"] = {"selection": _brief(selection), "health": _health_brief(health)}
+        record["push"] = _push_phase(run, epoch, health)
+        selection = _evaluate(run, run.select_ds)
+        health = _health(run, record["push"]["duplicate_sources"])
+    every = cfg.train.val_every
+    val = _evaluate(run, run.val_ds) if every > 0 and epoch % every == 0 else None
+    candidate = pushed or not schedule.has_pushes(cfg)
+    score = selection_score(selection, cfg.train.select_metric)
+    improved = candidate and _is_better(score, run.best_score)
+    if improved:
+        run.best_score = None if math.isnan(score) else score
+        run.best_epoch = epoch
+    record.update(
+        {
+            "selection": _brief(selection),
+            "selection_score": None if math.isnan(score) else score,
+            "health": _health_brief(health),
+            "val": _brief(val),
+            "seconds": round(time.perf_counter() - tic, 3),
+            "lr": lr,
+            "best": bool(improved),
+        }
+    )
+    metrics = {**selection, "epoch": epoch, "split": run.select_split}
+    if val is not None:
+        metrics["val"] = {**val, "epoch": epoch, "split": "val"}
+    if health is not None:
+        metrics["health"] = _health_brief(health)
+    return record, metrics, improved
+
+
+def _save_epoch(run: _Run, epoch: int, record: dict, metrics: dict, improved: bool) -> None:
+    """best.pt (when improved), metrics.jsonl and last.pt (with the resume state)."""
+    from xpoint.checkpoint import save_checkpoint
+
+    provenance = {**run.base_prov, "epochs_done": epoch}
+    if improved:
+        save_checkpoint(
+            run.paths["best"], run.model, run.cfg, metrics=metrics, provenance=provenance
+        )
+    run.records.append(record)
+    _write_log(run.paths["log"], run.records)
+    save_checkpoint(
+        run.paths["last"],
+        run.model,
+        run.cfg,
+        metrics=metrics,
+        provenance=provenance,
+        optimizer=run.optimizer,
+        scheduler=run.scheduler,
+        epoch=epoch,
+        rng_state=_rng_state(run.generator, run.device),
+        extra={"best_score": run.best_score, "best_epoch": run.best_epoch},
+    )
+
+
+def _log_epoch(run: _Run, record: Mapping[str, Any]) -> None:
+    from xpoint.health import health_line
+
+    sel = record["selection"] or {}
+    val = record.get("val") or {}
+    health = record.get("health")
+    log.info(
+        "epoch %d/%d  loss %.4f  %s mIoU %.1f mAP %.1f%s%s%s  %.1f s%s",
+        record["epoch"],
+        run.cfg.train.epochs,
+        record["train"].get("loss", math.nan),
+        run.select_split,
+        100 * _or_nan(sel.get("mIoU")),
+        100 * _or_nan(sel.get("mAP")),
+        f"  val mIoU {100 * _or_nan(val.get('mIoU')):.1f}" if val else "",
+        f"  [{health_line({'counts': health, 'purity': health['purity']})}]" if health else "",
+        "  pushed" if "push" in record else "",
+        record["seconds"],
+        "  (best)" if record["best"] else "",
+    )
+
+
+def _final_val(run: _Run) -> dict[str, Any] | None:
+    """best.pt on val over the annotated points (`AnnotatedPoints`), stored in best.pt."""
+    from xpoint.checkpoint import load_checkpoint, load_model, write_checkpoint_dict
+    from xpoint.evaluate import AnnotatedPoints, evaluate_model
+    from xpoint.metrics import to_json
+
+    best = run.paths["best"]
+    if not best.is_file():
+        return None
+    ckpt = load_checkpoint(best)
+    if (ckpt.get("metrics") or {}).get("val_annotated") is not None:
+        return ckpt["metrics"]["val_annotated"]
+    model, _ = load_model(ckpt, device=run.device)
+    dataset = AnnotatedPoints(
+        run.splits.val_file, run.cfg.data.num_points, run.cfg.seed, run.splits.val_indices
+    )
+    try:
+        metrics = to_json(
+            evaluate_model(
+                model,
+                dataset,
+                batch_size=run.cfg.train.eval_batch_size,
+                device=run.device,
+                progress=run.progress,
+            )
+        )
+    finally:
+        dataset.close()
+    metrics["split"] = "val"
+    ckpt["metrics"] = {**(ckpt.get("metrics") or {}), "val_annotated": metrics}
+    write_checkpoint_dict(best, ckpt)
+    return metrics
+
+
+def _summary(run: _Run, started: float) -> dict[str, Any]:
+    from xpoint.checkpoint import load_checkpoint
+    from xpoint.evaluate import headline
+    from xpoint.self_check import record_self_check, self_check_spec
+
+    records, paths = run.records, run.paths
+    summary: dict[str, Any] = {
+        "run_dir": str(run.out_dir),
+        "epochs": run.cfg.train.epochs,
+        "epochs_done": records[-1]["epoch"] if records else run.start_epoch,
+        "best_epoch": run.best_epoch,
+        "selection_split": run.select_split,
+        "best": next((r["selection"] for r in records if r["epoch"] == run.best_epoch), None),
+        "last": records[-1]["selection"] if records else None,
+        "checkpoints": {"best": str(paths["best"]), "last": str(paths["last"])},
+        "metrics_log": str(paths["log"]),
+        "config_file": str(paths["config"]),
+    }
+    if paths["unprojected"].is_file():
+        summary["checkpoints"]["unprojected"] = str(paths["unprojected"])
+    val = _final_val(run)
+    if val is not None:
+        summary["val"] = _brief(val)
+    spec = self_check_spec(run.data_prov, run.cfg)
+    if spec is not None and paths["best"].is_file():
+        existing = load_checkpoint(paths["best"]).get("metrics", {}).get("self_check")
+        if existing is None or existing.get("spec") != spec:
+            existing = record_self_check(
+                paths["best"],
+                spec=spec,
+                batch_size=run.cfg.train.eval_batch_size,
+                device=run.device,
+            )
+        summary["self_check"] = {"spec": existing["spec"], **headline(existing["metrics"])}
+    summary["seconds"] = round(time.perf_counter() - started, 3)
+    return summary
 
 
 def train(
@@ -497,7 +960,7 @@ def train(
     command: Sequence[str] | str | None = None,
     callback: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
-    """Train the model `cfg` describes on `data`, validating after every epoch.
+    """Train the model `cfg` describes on `data`, picking best.pt on the selection holdout.
 
     Args:
         cfg: a resolved `xpoint.config.Config`.
@@ -513,180 +976,20 @@ def train(
             the run as an interruption would: the finished epochs are kept).
 
     Returns:
-        A JSON-able summary: `run_dir`, `epochs`, `epochs_done`, `best_epoch`, `best` (the
-        best epoch's val mAP / mIoU / mAUC / MSE), `last` (the last epoch's), `checkpoints`
-        (`best`, `last`), `metrics_log`, `config_file`, `seconds`, and `self_check` when recorded.
+        A JSON-able summary: `run_dir`, `epochs`, `epochs_done`, `best_epoch`,
+        `selection_split`, `best` (the best epoch's selection metrics), `last`, `val` (best.pt on
+        val over the annotated points), `checkpoints` (`best`, `last`, and `unprojected` for a
+        pushed run), `metrics_log`, `config_file`, `seconds`, and `self_check` when recorded.
     """
-    import torch
-    from torch.utils.data import DataLoader
-
-    from xpoint.checkpoint import save_checkpoint
-    from xpoint.config import dump_yaml, to_dict
-    from xpoint.errors import DataError
-    from xpoint.evaluate import evaluate_model, headline
-    from xpoint.io import write_text
-    from xpoint.metrics import to_json
-    from xpoint.models import build_model
-    from xpoint.runtime import resolve_device, seed_everything
-
-    _validate_config(cfg)
     started = time.perf_counter()
-    out_dir = Path(out_dir)
-    cfg_dict = to_dict(cfg)
-    resume_ckpt = _check_out_dir(out_dir, cfg_dict, resume)
-    if not isinstance(device, torch.device):
-        device = resolve_device(str(device))
-
-    splits = _resolve_data(data, cfg)
-    train_ds, val_ds, train_base, val_base = _datasets(splits, cfg)
-    data_prov = _data_provenance(splits, train_base, val_base, len(train_ds), len(val_ds))
-    if resume_ckpt is not None:
-        recorded = resume_ckpt.get("provenance", {}).get("data", {})
-        for split in ("train", "val"):
-            want = recorded.get(split, {}).get("sha256")
-            if want is not None and want != data_prov[split]["sha256"]:
-                raise DataError(
-                    f"{data_prov[split]['path']}: differs from the {split} data the "
-                    f"run in {out_dir} was trained on (sha256 {want[:12]}...); "
-                    f"resume with the same data"
-                )
-
-    seed_everything(cfg.seed)
-    model = build_model(cfg.model).to(device)
-    optimizer = make_optimizer(model, cfg.train)
-    scheduler = make_scheduler(optimizer, cfg.train)
-    generator = torch.Generator()
-    generator.manual_seed(cfg.seed)
-    loader = DataLoader(
-        train_ds,
-        batch_size=cfg.train.batch_size,
-        shuffle=True,
-        drop_last=len(train_ds) > cfg.train.batch_size,
-        num_workers=cfg.data.workers,
-        generator=generator,
-        pin_memory=device.type == "cuda",
-        persistent_workers=False,
-    )
-
-    start_epoch, best_map, best_epoch = 0, None, None
-    log_path, config_path = out_dir / "metrics.jsonl", out_dir / "config.yaml"
-    best_path, last_path = out_dir / "best.pt", out_dir / "last.pt"
-    if resume_ckpt is not None:
-        model.load_state_dict(resume_ckpt["state_dict"])
-        optimizer.load_state_dict(resume_ckpt["optimizer"])
-        if scheduler is not None and "scheduler" in resume_ckpt:
-            scheduler.load_state_dict(resume_ckpt["scheduler"])
-        _restore_rng(resume_ckpt["rng"], generator, device)
-        start_epoch = int(resume_ckpt["epoch"])
-        extra = resume_ckpt.get("extra", {})
-        best_map, best_epoch = extra.get("best_map"), extra.get("best_epoch")
-        records = _read_log(log_path, start_epoch)
-        log.info("resuming %s after epoch %d of %d", out_dir, start_epoch, cfg.train.epochs)
-    else:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        records = []
-    write_text(config_path, dump_yaml(cfg))
-    if isinstance(command, (list, tuple)):
-        command = " ".join(str(c) for c in command)
-    base_prov = {
-        "data": data_prov,
-        "data_source": str(Path(data).resolve()),
-        "seed": cfg.seed,
-        "command": command,
-        "device": str(device),
-        "torch_threads": torch.get_num_threads(),
-        "epochs": cfg.train.epochs,
-    }
-
-    for epoch in range(start_epoch + 1, cfg.train.epochs + 1):
-        tic = time.perf_counter()
-        train_base.set_epoch(epoch - 1)
-        lr = float(optimizer.param_groups[0]["lr"])
-        losses = _train_epoch(model, loader, optimizer, cfg, device, epoch, progress)
-        if scheduler is not None:
-            scheduler.step()
-        val_metrics = to_json(
-            evaluate_model(
-                model,
-                val_ds,
-                batch_size=cfg.train.eval_batch_size,
-                device=device,
-                progress=progress,
-            )
-        )
-        val_map = val_metrics.get("mAP")
-        improved = _is_better(math.nan if val_map is None else val_map, best_map)
-        if improved:
-            best_map = val_map if val_map is not None else best_map
-            best_epoch = epoch
-        record = {
-            "epoch": epoch,
-            "train": losses,
-            "val": {
-                **headline(val_metrics),
-                **(
-                    {"no_label_aIoU": val_metrics["no_label"].get("aIoU")}
-                    if isinstance(val_metrics.get("no_label"), dict)
-                    else {}
-                ),
-            },
-            "seconds": round(time.perf_counter() - tic, 3),
-            "lr": lr,
-            "best": bool(improved),
-        }
-        provenance = {**base_prov, "epochs_done": epoch}
-        metrics = {**val_metrics, "epoch": epoch, "split": "val"}
-        if improved:
-            save_checkpoint(best_path, model, cfg, metrics=metrics, provenance=provenance)
-        records.append(record)
-        _write_log(log_path, records)
-        save_checkpoint(
-            last_path,
-            model,
-            cfg,
-            metrics=metrics,
-            provenance=provenance,
-            optimizer=optimizer,
-            scheduler=scheduler,
-            epoch=epoch,
-            rng_state=_rng_state(generator, device),
-            extra={"best_map": best_map, "best_epoch": best_epoch},
-        )
-        log.info(
-            "epoch %d/%d  loss %.4f  val mAP %.1f mIoU %.1f mAUC %.1f  %.1f s%s",
-            epoch,
-            cfg.train.epochs,
-            losses.get("loss", math.nan),
-            100 * _or_nan(val_metrics.get("mAP")),
-            100 * _or_nan(val_metrics.get("mIoU")),
-            100 * _or_nan(val_metrics.get("mAUC")),
-            record["seconds"],
-            "  (best)" if improved else "",
-        )
+    run = _setup(cfg, data, out_dir, device, resume, progress, command)
+    for epoch in range(run.start_epoch + 1, cfg.train.epochs + 1):
+        record, metrics, improved = _run_epoch(run, epoch)
+        _save_epoch(run, epoch, record, metrics, improved)
+        _log_epoch(run, record)
         if callback is not None:
             callback(record)
-
-    summary: dict[str, Any] = {
-        "run_dir": str(out_dir),
-        "epochs": cfg.train.epochs,
-        "epochs_done": records[-1]["epoch"] if records else start_epoch,
-        "best_epoch": best_epoch,
-        "best": next((r["val"] for r in records if r["epoch"] == best_epoch), None),
-        "last": records[-1]["val"] if records else None,
-        "checkpoints": {"best": str(best_path), "last": str(last_path)},
-        "metrics_log": str(log_path),
-        "config_file": str(config_path),
-    }
-    spec = self_check_spec(data_prov, cfg)
-    if spec is not None and best_path.is_file():
-        from xpoint.checkpoint import load_checkpoint
-
-        existing = load_checkpoint(best_path).get("metrics", {}).get("self_check")
-        if existing is None or existing.get("spec") != spec:
-            existing = _record_self_check(best_path, spec, cfg, device)
-        summary["self_check"] = {"spec": existing["spec"], **headline(existing["metrics"])}
-    summary["seconds"] = round(time.perf_counter() - started, 3)
-    return summary
+    return _summary(run, started)
 
 
 def _or_nan(value: Any) -> float:
@@ -699,6 +1002,8 @@ __all__ = [
     "holdout_split",
     "make_optimizer",
     "make_scheduler",
+    "projection_set",
+    "selection_score",
     "self_check_spec",
     "train",
 ]

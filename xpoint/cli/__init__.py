@@ -47,7 +47,17 @@ def common_parser() -> argparse.ArgumentParser:
 
 
 #: The subcommands, in `xpoint --help` order; each is the module `xpoint.cli.<name>`.
-COMMANDS = ("data", "train", "evaluate", "info", "project", "explain", "report", "audit")
+COMMANDS = (
+    "data",
+    "train",
+    "evaluate",
+    "info",
+    "project",
+    "explain",
+    "report",
+    "audit",
+    "study",
+)
 
 
 def _command_modules():

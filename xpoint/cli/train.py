@@ -17,7 +17,14 @@ Train XPointNet on an xpoint dataset. DIR_OR_H5 is a folder with train.h5 and va
 Config precedence: defaults < --preset < --config FILE < --set KEY=VALUE < the dedicated flags
 (--backbone, --baseline, --multi-label, --prototypes-per-class, --epochs, --batch-size, --seed;
 --seed 0, the shared default, leaves a seed set by --config or --set in place).
-RUN_DIR receives config.yaml, metrics.jsonl, last.pt (every epoch) and best.pt (best val mAP).
+A share of the training split (data.select_fraction, 10%, seeded) is held out for selection:
+best.pt is the epoch with the best mean of mIoU and mAP there (train.select_metric); val is only
+reported. Prototype models follow the prototype schedule (xpoint.prototype_schedule): warm-up,
+joint training, pushes onto training points at train.push_epochs and after the last epoch,
+each followed by a last-layer phase; best.pt is then a projected model with its training cases
+recorded (as `xpoint project` would), unprojected.pt the model before the final push.
+RUN_DIR receives config.yaml, metrics.jsonl (per epoch: losses, selection metrics, prototype
+health, val), last.pt (every epoch) and best.pt.
 --resume RUN_DIR continues an interrupted run exactly, with its config and data.
 Prints a JSON summary (best epoch, its val metrics, the paths) on stdout."""
 
@@ -202,6 +209,46 @@ def _train(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         command=_command_line(args),
     )
+    from xpoint.prototype_schedule import has_pushes
+
+    best = Path(summary["checkpoints"]["best"])
+    if has_pushes(cfg) and best.is_file():
+        record_cases(best, cfg, data)
     json.dump(summary, sys.stdout, indent=2)
     print()
     return 0
+
+
+def record_cases(best: Path, cfg: Any, data: Any) -> None:
+    """Store the projection record of a model pushed during training in `best` (in place).
+
+    The push already happened in training (`xpoint.models.push`); this retrieves each
+    prototype's source and top-k training cases, patches and the familiarity reference with
+    `xpoint.explain.projection.project_prototypes(push=False)` on the same training shapes, so
+    nothing moves: the weights and recorded metrics stay the model's own.
+    """
+    from xpoint.checkpoint import (
+        load_checkpoint,
+        load_model,
+        with_projection,
+        write_checkpoint_dict,
+    )
+    from xpoint.explain.projection import project_prototypes
+    from xpoint.train import projection_set
+
+    ckpt = load_checkpoint(best)
+    if ckpt.get("projection") is not None:
+        return
+    model, _ = load_model(ckpt, device="cpu")
+    dataset = projection_set(cfg, data)
+    result = project_prototypes(
+        model, dataset, push=False, batch_size=cfg.train.eval_batch_size, progress=False
+    )
+    record = dict(result.record)
+    record["settings"] = {
+        **record["settings"],
+        "pushed_in_training": True,
+        "refit": cfg.train.push_refit,
+        "push_epochs": sorted({*cfg.train.push_epochs, cfg.train.epochs}),
+    }
+    write_checkpoint_dict(best, with_projection(ckpt, record))

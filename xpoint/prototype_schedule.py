@@ -1,0 +1,199 @@
+"""The prototype training schedule of ProtoPNet-family models, as `xpoint train` runs it.
+
+    warm-up (head frozen) -> joint (everything) -> push -> last layer (head only) -> joint -> ...
+
+- **warm-up** (`train.warmup_epochs`): backbone and prototypes train, the head stays at its
+  initialisation (+1 own class, -0.5 others), so prototypes first learn to fire on their class.
+- **joint**: every parameter trains on the full loss.
+- **push** (after each epoch in `train.push_epochs`, and after the last one when
+  `train.push_at_end`): every prototype is projected onto its max-cosine training point of its
+  class and (mu, sigma) are refitted (`xpoint.models.push.push_prototypes`); prototypes dead on the
+  selection holdout can be re-seeded first (`train.reseed_dead`, `reseed_prototypes`).
+- **last layer** (`train.last_layer_epochs` after each push): the head alone trains on CE + Dice
+  plus `loss.last_layer_l1` times the L1 of the weights from a prototype to classes other than
+  its own (`xpoint.losses.off_class_l1`), on activations computed once with the frozen model
+  (no augmentation: backbone and prototypes do not change in this phase).
+
+Everything is seeded by (seed, epoch), so a resumed run repeats it exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+from xpoint.models.push import candidate_mask, push_prototypes
+
+
+def phase(epoch: int, cfg: Any) -> str:
+    """`warmup` or `joint` for a training epoch (1-based)."""
+    return "warmup" if epoch <= cfg.train.warmup_epochs else "joint"
+
+
+def pushes_after(epoch: int, cfg: Any) -> bool:
+    """Whether a push (and a last-layer phase) follows epoch `epoch`."""
+    return epoch in set(cfg.train.push_epochs) or (
+        cfg.train.push_at_end and epoch == cfg.train.epochs
+    )
+
+
+def has_pushes(cfg: Any) -> bool:
+    """Whether the schedule pushes at all (then best.pt is chosen among the pushed states)."""
+    return bool(cfg.model.prototypes) and (
+        bool(cfg.train.push_at_end) or bool(cfg.train.push_epochs)
+    )
+
+
+def set_head_trainable(model: Any, trainable: bool) -> None:
+    """Freeze (warm-up) or release the prototype head."""
+    for p in model.head.parameters():
+        p.requires_grad_(trainable)
+
+
+@torch.no_grad()
+def reseed_prototypes(
+    model: Any, dataset: Any, dead: list[int], *, batch_size: int, device: Any
+) -> list[int]:
+    """Move each dead prototype's anchor onto the candidate point of its class that its class's
+    prototypes cover worst (lowest max cosine), from distinct shapes per class.
+
+    Returns:
+        The prototypes moved.
+    """
+    from torch.utils.data import DataLoader
+
+    from xpoint.models.topk import RunningTopK
+
+    protos = model.prototypes
+    if not dead:
+        return []
+    cls = protos.prototype_class.to(device)
+    k = int(max(torch.bincount(cls[cls >= 0]).max().item(), 1))
+    worst = RunningTopK(protos.num_prototypes, k, vector_dim=protos.dim, device=device)
+    same = cls.unsqueeze(0) == cls.unsqueeze(1)  # (P, P)
+    start = 0
+    model.eval()
+    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0):
+        xyz = batch["points"].to(device)
+        out = model(xyz)
+        # per point and prototype j: the best cosine among j's class's prototypes
+        cover = (out.cosine.unsqueeze(-1) + torch.where(same, 0.0, -math.inf)).amax(-2)
+        mask = candidate_mask(batch["labels"].to(device), protos.prototype_class, model.task)
+        index = torch.arange(start, start + xyz.shape[0], device=device)
+        start += xyz.shape[0]
+        worst.update((-cover.double()).masked_fill(~mask, -math.inf), index, vectors=out.features)
+    moved, used = [], {}
+    for j in dead:
+        c = int(protos.prototype_class[j])
+        r = used.get(c, 0)
+        if c < 0 or r >= k or int(worst.shape[j, r]) < 0:
+            continue
+        protos.set_anchor(j, worst.vectors[j, r].to(protos.anchor_param.dtype))
+        used[c] = r + 1
+        moved.append(j)
+    return moved
+
+
+def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) -> dict[str, Any]:
+    """Re-seed the dead (when configured), then push every prototype (in place).
+
+    Returns:
+        JSON-able: `reseeded`, `duplicate_sources` (groups sharing a source point),
+        `unprojected` (prototypes without candidates).
+    """
+    bs = cfg.train.eval_batch_size
+    reseeded = (
+        reseed_prototypes(model, dataset, dead, batch_size=bs, device=device)
+        if cfg.train.reseed_dead
+        else []
+    )
+    sources = push_prototypes(
+        model, dataset, refit=cfg.train.push_refit, batch_size=bs, device=device
+    )
+    has = sources["has_candidates"]
+    return {
+        "reseeded": reseeded,
+        "duplicate_sources": sources["duplicates"],
+        "unprojected": [j for j in range(len(has)) if not bool(has[j])],
+    }
+
+
+@torch.no_grad()
+def _cached_activations(model: Any, dataset: Any, batch_size: int, device: Any) -> tuple:
+    """(activations (S, N, P), labels (S, N, 18)) of the frozen model over `dataset`."""
+    from torch.utils.data import DataLoader
+
+    model.eval()
+    acts, labels = [], []
+    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0):
+        out = model(batch["points"].to(device))
+        acts.append(out.activations.float())
+        labels.append(batch["labels"].to(device))
+    return torch.cat(acts), torch.cat(labels)
+
+
+def last_layer(
+    model: Any, dataset: Any, cfg: Any, *, device: Any, epoch: int
+) -> list[dict[str, float]]:
+    """`cfg.train.last_layer_epochs` epochs of the head alone (module docstring).
+
+    Returns:
+        Per epoch the mean `loss`, `task` (CE + Dice) and `l1` over the shapes.
+    """
+    from xpoint.config import replace
+    from xpoint.losses import off_class_l1, total_loss
+    from xpoint.models.xpointnet import ModelOutput
+
+    epochs = int(cfg.train.last_layer_epochs)
+    if epochs <= 0:
+        return []
+    acts, labels = _cached_activations(model, dataset, cfg.train.eval_batch_size, device)
+    weights = replace(cfg.loss, cluster=0.0, separation=0.0, diversity=0.0)
+    head = model.head
+    set_head_trainable(model, True)
+    optimiser = torch.optim.Adam(head.parameters(), lr=cfg.train.last_layer_lr)
+    generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
+    history = []
+    for _ in range(epochs):
+        order = torch.randperm(len(acts), generator=generator)
+        sums = {"loss": 0.0, "task": 0.0, "l1": 0.0}
+        for start in range(0, len(order), cfg.train.batch_size):
+            idx = order[start : start + cfg.train.batch_size].to(acts.device)
+            a = acts[idx]
+            logits = head(a)
+            out = ModelOutput(logits, a, a)
+            task = total_loss(out, labels[idx], _HeadOnly(model), weights)["loss"]
+            l1 = off_class_l1(head.weight, head.prototype_class)
+            loss = task + cfg.loss.last_layer_l1 * l1
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            b = len(idx)
+            sums["loss"] += float(loss.detach()) * b
+            sums["task"] += float(task.detach()) * b
+            sums["l1"] += float(l1.detach()) * b
+        history.append({k: round(v / len(order), 6) for k, v in sums.items()})
+    model.eval()
+    return history
+
+
+class _HeadOnly:
+    """What `total_loss` reads of a model, without prototypes (the prototype terms are off)."""
+
+    def __init__(self, model: Any) -> None:
+        self.task = model.task
+        self.num_classes = model.num_classes
+        self.prototypes = None
+
+
+__all__ = [
+    "has_pushes",
+    "last_layer",
+    "phase",
+    "push",
+    "pushes_after",
+    "reseed_prototypes",
+    "set_head_trainable",
+]
