@@ -12,7 +12,7 @@ The YAML (every key but `variants` optional):
     set: {train.val_every: 0}        # overrides for every cell (dotted keys)
     seeds: [0, 1, 2]
     threads: 1                       # torch threads per cell
-    audit: {shapes: 100}             # audit every prototype cell on this many val shapes (0: off)
+    audit: {shapes: 100, stability: false}   # audit each prototype cell on 100 val shapes
     variants:
       proto: {}
       baseline: {set: {model.prototypes: false}}
@@ -69,6 +69,7 @@ class StudySpec:
     seeds: tuple[int, ...]
     threads: int | None
     audit_shapes: int
+    audit_stability: bool
     variants: tuple[Variant, ...]
     tables: dict[str, list[str]]
 
@@ -86,11 +87,11 @@ class StudyHooks:
     """What the study needs from layers above core (the CLI passes them in).
 
     finalize(best_pt, cfg, data): after training a prototype cell (records its projection).
-    audit(best_pt, val_h5, shapes) -> summary dict, or None to skip audits.
+    audit(best_pt, val_h5, shapes, stability) -> summary dict, or None to skip audits.
     """
 
     finalize: Callable[[Path, Any, Path], None] | None = None
-    audit: Callable[[Path, Path, int], dict[str, Any]] | None = None
+    audit: Callable[[Path, Path, int, bool], dict[str, Any]] | None = None
     progress: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -145,6 +146,7 @@ def load_study(path: str | os.PathLike[str]) -> StudySpec:
         seeds=seeds,
         threads=int(raw["threads"]) if raw.get("threads") is not None else None,
         audit_shapes=int(audit.get("shapes", 0)),
+        audit_stability=bool(audit.get("stability", True)),
         variants=tuple(variants),
         tables=tables,
     )
@@ -262,7 +264,10 @@ def run_cell(spec: StudySpec, out: Path, variant: Variant, seed: int, hooks: Stu
     audit_file = cell / "audit.json"
     if cfg.model.prototypes and spec.audit_shapes > 0 and hooks.audit is not None:
         if not audit_file.is_file():
-            _write_json(audit_file, hooks.audit(run_dir / "best.pt", val_file, spec.audit_shapes))
+            _write_json(
+                audit_file,
+                hooks.audit(run_dir / "best.pt", val_file, spec.audit_shapes, spec.audit_stability),
+            )
         results["audit"] = json.loads(audit_file.read_text())
     record = {
         "variant": variant.name,

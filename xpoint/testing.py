@@ -22,7 +22,14 @@ TINY_OVERRIDES: dict[str, Any] = {
     "model": {"backbone": "tiny", "feature_dim": 16, "width": 0.5, "prototypes_per_class": 2},
     "data": {"num_points": 128},
     "augment": {"jitter": 0.01},
-    "train": {"epochs": 2, "batch_size": 4, "eval_batch_size": 8, "lr": 3e-3, "self_check": 0},
+    "train": {
+        "epochs": 2,
+        "batch_size": 4,
+        "eval_batch_size": 8,
+        "lr": 3e-3,
+        "self_check": 0,
+        "last_layer_epochs": 1,
+    },
 }
 """What `tiny_config` changes from the defaults."""
 

@@ -454,7 +454,7 @@ def test_project_command_bad_inputs(
 def test_project_command_re_measures_a_recorded_self_check(
     tmp_path: Path, split: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from xpoint.evaluate import record_self_check
+    from xpoint.self_check import record_self_check
 
     ckpt = make_tiny_checkpoint(tmp_path / "tiny.pt")
     spec = {

@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 
 from xpoint.checkpoint import checkpoint_info, load_checkpoint
-from xpoint.evaluate import verify_self_check
+from xpoint.self_check import verify_self_check
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 MODEL = EXAMPLES / "models" / "xpointnet_pn2_synth.pt"

@@ -9,10 +9,16 @@ import torch
 
 from xpoint.config import LossConfig, ModelConfig
 from xpoint.losses import (
+    _dice_terms,
     affordancenet_loss,
     cluster_loss,
+    dice_terms,
+    diversity_loss,
     multiclass_ce_dice,
+    off_class_l1,
+    resolve_dice_form,
     separation_loss,
+    stable_dice_terms,
     total_loss,
 )
 from xpoint.models.tiny import TinyBackbone
@@ -72,7 +78,7 @@ def test_multiclass_ce_dice_matches_loop() -> None:
     gen = torch.Generator().manual_seed(1)
     logits = torch.randn(2, 4, 3, generator=gen, dtype=torch.float64)
     target = torch.tensor([[0, 2, 2, 1], [1, 1, 0, 2]])
-    ce, dice = multiclass_ce_dice(logits, target)
+    ce, dice = multiclass_ce_dice(logits, target, "benchmark")
     expected_ce = 0.0
     for b in range(2):
         for n in range(4):
@@ -85,6 +91,77 @@ def test_multiclass_ce_dice_matches_loop() -> None:
             one_hot[b, n, target[b, n]] = 1.0
     _, ref_dice = _loop_benchmark_loss(logits.softmax(-1), one_hot)
     assert dice.item() == pytest.approx(ref_dice, rel=1e-12)
+
+
+def test_stable_dice_gives_no_reward_for_an_absent_class() -> None:
+    # one shape, a class absent from it (y = 0): the benchmark's form pays up to ~1 for pushing
+    # its probability to 0, the stable form's Dpos term is 0 whatever p is
+    y = torch.zeros(1, 64, 1)
+    high, low = torch.full((1, 64, 1), 0.05), torch.full((1, 64, 1), 1e-12)
+    bench_gain = float(_dice_terms(high, y) - _dice_terms(low, y))
+    stable_gain = float(stable_dice_terms(high, y) - stable_dice_terms(low, y))
+    assert bench_gain > 0.9  # the reward of the collapse
+    assert abs(stable_gain) < 0.03  # only Dneg moves, by (1 - p) / (2 - p) at most
+    # on a present class both forms agree up to 1e-6 / sum
+    y_on = (torch.rand(2, 64, 3, generator=torch.Generator().manual_seed(0)) > 0.5).double()
+    p = torch.rand(2, 64, 3, generator=torch.Generator().manual_seed(1)).double()
+    assert float(stable_dice_terms(p, y_on)) == pytest.approx(float(_dice_terms(p, y_on)), abs=1e-6)
+
+
+def _rare_class_probability(form: str, steps: int = 100) -> float:
+    """A linear head over random features, 19 classes, class 3 on 16 points of one shape of
+    eight, its logit bias started low (p ~ 4e-8 per point, where the benchmark's Dice rewards
+    the absent shapes). Returns the mean p(class 3) on its own points after training."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(8, 32, 8, generator=g)
+    target = torch.randint(0, 19, (8, 32), generator=g)
+    target[target == 3] = 18
+    target[0, :16] = 3
+    x[0, :16, 0] += 1.0  # a weak signal that tells the rare points apart
+    weight = torch.zeros(8, 19, requires_grad=True)
+    bias0 = torch.zeros(19)
+    bias0[3] = -14.0
+    bias = bias0.requires_grad_(True)
+    opt = torch.optim.Adam([weight, bias], lr=0.05)
+    for _ in range(steps):
+        ce, dice = multiclass_ce_dice(x @ weight + bias, target, form)
+        opt.zero_grad()
+        (ce + dice).backward()
+        opt.step()
+    with torch.no_grad():
+        return float((x @ weight + bias).softmax(-1)[0, :16, 3].mean())
+
+
+@pytest.mark.slow
+def test_the_benchmark_dice_collapses_a_rare_class_and_the_stable_one_does_not() -> None:
+    # the mechanism of the shipped model's aIoU ~ 0 classes, on a tiny model: once a rare class's
+    # total probability nears 1e-6 the benchmark's Dice holds it there (the reward of the absent
+    # shapes outweighs CE on the few present points); the stable form lets CE bring it back
+    collapsed = _rare_class_probability("benchmark")
+    recovered = _rare_class_probability("stable")
+    assert collapsed < 1e-6
+    assert recovered > 1 / 19  # above the first aIoU threshold
+
+
+def test_auto_dice_form_is_stable_for_multiclass_and_benchmark_for_multilabel() -> None:
+    assert resolve_dice_form("auto", "multiclass") == "stable"
+    assert resolve_dice_form("auto", "multilabel") == "benchmark"
+    assert LossConfig().dice_form == "auto"
+    with pytest.raises(ValueError):
+        dice_terms(torch.rand(1, 2, 3), torch.rand(1, 2, 3), "other")
+
+
+def test_diversity_and_off_class_l1() -> None:
+    anchors = torch.nn.functional.normalize(
+        torch.tensor([[1.0, 0.0], [1.0, 0.1], [0.0, 1.0]]), dim=1
+    )
+    cls = torch.tensor([0, 0, 1])
+    cos01 = float(anchors[0] @ anchors[1])
+    assert float(diversity_loss(anchors, cls)) == pytest.approx(cos01**2)
+    assert float(diversity_loss(anchors, torch.tensor([0, 1, 2]))) == 0.0
+    weight = torch.tensor([[1.0, 2.0, -3.0], [-0.5, 4.0, 5.0]])  # (C=2, P=3)
+    # off-class entries: w[1, 0], w[1, 1], w[0, 2]
+    assert float(off_class_l1(weight, cls)) == pytest.approx(0.5 + 4.0 + 3.0)
 
 
 def test_loss_shape_errors() -> None:

@@ -14,7 +14,7 @@ from xpoint.checkpoint import load_checkpoint, load_model
 from xpoint.config import from_dict, to_dict
 from xpoint.data.h5 import ShapeDataset
 from xpoint.errors import DataError, UsageError
-from xpoint.evaluate import record_self_check, verify_self_check
+from xpoint.self_check import record_self_check, verify_self_check
 from xpoint.losses import total_loss
 from xpoint.models import build_model
 from xpoint.testing import make_synthetic_split, tiny_config
@@ -23,9 +23,22 @@ from xpoint.train import config_differences, holdout_split, train
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # four categories, so 10 % of each (at least one shape) can be held out for selection
     return make_synthetic_split(
-        tmp_path_factory.mktemp("data"), n_train=16, n_val=6, num_points=128, seed=0
+        tmp_path_factory.mktemp("data"),
+        n_train=16,
+        n_val=6,
+        num_points=128,
+        seed=0,
+        categories=["Bag", "Bottle", "Chair", "Mug"],
     )
+
+
+def _timeless(record):
+    """A log record without its wall times (at any depth)."""
+    if isinstance(record, dict):
+        return {k: _timeless(v) for k, v in record.items() if k != "seconds"}
+    return record
 
 
 class _Interrupt(Exception):
@@ -76,21 +89,24 @@ def test_the_run_folder(run3: tuple[Path, dict, object]) -> None:
         "config.yaml",
         "last.pt",
         "metrics.jsonl",
+        "unprojected.pt",  # the model before the final push
     ]
     assert from_dict(yaml.safe_load((run / "config.yaml").read_text())) == cfg
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in records] == [1, 2, 3]
     for r in records:
-        assert set(r) >= {"epoch", "train", "val", "seconds", "lr", "best"}
+        assert set(r) >= {"epoch", "train", "selection", "health", "val", "seconds", "lr", "best"}
         assert set(r["train"]) >= {"loss", "ce", "dice", "cluster", "separation"}
-        assert set(r["val"]) >= {"mAP", "mIoU", "mAUC", "MSE_sum", "MSE_mean"}
-    # best.pt is the last epoch with the highest val mAP (>=, like the benchmark)
-    maps = [r["val"]["mAP"] for r in records]
-    best_epoch = max(i for i, m in enumerate(maps, 1) if m == max(maps))
+        for split in ("selection", "val"):
+            assert set(r[split]) >= {"mAP", "mIoU", "mAUC", "MSE_sum", "MSE_mean", "mIoU_19"}
+        assert set(r["health"]) >= {"dead", "duplicate_clusters", "flat", "purity", "prototypes"}
+    # the default schedule pushes after the last epoch only: best.pt is that pushed state
+    assert "push" in records[-1] and all("push" not in r for r in records[:-1])
+    assert summary["best_epoch"] == 3 and records[-1]["best"]
     best = load_checkpoint(run / "best.pt")
-    assert summary["best_epoch"] == best_epoch == best["metrics"]["epoch"]
-    assert best["metrics"]["mAP"] == max(maps)
-    assert [r["epoch"] for r in records if r["best"]][-1] == best_epoch
+    assert best["metrics"]["epoch"] == 3 and best["metrics"]["split"] == "selection"
+    assert best["metrics"]["mAP"] == records[-1]["selection"]["mAP"]
+    assert best["metrics"]["val_annotated"]["points_evaluated"] == "annotated"
     assert "optimizer" not in load_checkpoint(run / "best.pt", allow_resume_state=True)
     last = load_checkpoint(run / "last.pt", allow_resume_state=True)
     assert last["epoch"] == 3 and "optimizer" in last and "rng" in last
@@ -99,6 +115,60 @@ def test_the_run_folder(run3: tuple[Path, dict, object]) -> None:
     assert prov["command"] == "xpoint train ..."
     assert len(prov["data"]["train"]["sha256"]) == 64 and prov["data"]["val"]["shapes"] == 6
     assert summary["checkpoints"]["best"] == str(run / "best.pt")
+
+
+def test_selection_holdout_is_carved_from_train_and_recorded(run3) -> None:
+    run, summary, cfg = run3
+    prov = load_checkpoint(run / "last.pt", allow_resume_state=True)["provenance"]["data"]
+    sel = prov["selection"]
+    assert sel["split"] == "selection" and sel["selection_shapes"] >= 1
+    assert sel["train_shapes"] + sel["selection_shapes"] == 16
+    assert sel["selection_shapes"] == 4  # one per category
+    assert prov["train"]["shapes"] == sel["train_shapes"]  # never trained on
+    assert summary["selection_split"] == "selection"
+
+
+def test_without_pushes_best_is_the_best_selection_score(tmp_path: Path, data: Path) -> None:
+    cfg = tiny_config(train={"epochs": 3, "push_at_end": False, "val_every": 0})
+    summary = train(cfg, data, tmp_path / "run", device="cpu", progress=False)
+    records = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    scores = [r["selection_score"] for r in records]
+    for r in records:
+        assert r["selection_score"] == pytest.approx(
+            0.5 * (r["selection"]["mIoU"] + r["selection"]["mAP"])
+        )
+        assert r["val"] is None  # val_every 0: val only for best.pt, at the end
+    best_epoch = max(i for i, v in enumerate(scores, 1) if v == max(scores))
+    assert summary["best_epoch"] == best_epoch
+    assert not (tmp_path / "run" / "unprojected.pt").exists()
+    assert summary["val"]["mIoU"] is not None
+
+
+def test_pushed_best_pt_anchors_sit_on_training_points(run3) -> None:
+    from xpoint.models.push import candidate_mask
+    from xpoint.train import projection_set
+
+    run, summary, cfg = run3
+    model, _ = load_model(run / "best.pt")
+    data = Path(load_checkpoint(run / "best.pt")["provenance"]["data_source"])
+    dataset = projection_set(cfg, data)
+    batch = torch.utils.data.default_collate([dataset[i] for i in range(len(dataset))])
+    with torch.no_grad():
+        out = model(batch["points"])
+    mask = candidate_mask(batch["labels"], model.prototypes.prototype_class, model.task)
+    best = out.cosine.masked_fill(~mask, -2.0).amax(dim=(0, 1))
+    has = mask.any(dim=1).any(dim=0)
+    assert bool(has.any())
+    assert torch.allclose(best[has], torch.ones_like(best[has]), atol=1e-5)
+
+
+def test_warm_up_keeps_the_head_at_its_initialisation(tmp_path: Path, data: Path) -> None:
+    cfg = tiny_config(train={"epochs": 1, "warmup_epochs": 1, "push_at_end": False})
+    train(cfg, data, tmp_path / "run", device="cpu", progress=False)
+    model, _ = load_model(tmp_path / "run" / "last.pt")
+    fresh = build_model(cfg.model)
+    assert torch.equal(model.head.weight, fresh.head.weight)
+    assert not torch.equal(model.prototypes.anchor_param, fresh.prototypes.anchor_param)
 
 
 def test_resume_is_bit_identical(tmp_path: Path, data: Path) -> None:
@@ -118,8 +188,7 @@ def test_resume_is_bit_identical(tmp_path: Path, data: Path) -> None:
         assert all(torch.equal(sa[k], sb[k]) for k in sa)
     la = (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()
     lb = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
-    strip = [{k: v for k, v in json.loads(x).items() if k != "seconds"} for x in la]
-    assert strip == [{k: v for k, v in json.loads(x).items() if k != "seconds"} for x in lb]
+    assert [_timeless(json.loads(x)) for x in la] == [_timeless(json.loads(x)) for x in lb]
     assert straight["best_epoch"] == resumed["best_epoch"]
 
 

@@ -11,7 +11,10 @@ from typing import Any
 DESCRIPTION = """\
 Evaluate MODEL.pt on an xpoint dataset with the 3D-AffordanceNet protocol (per-class AP, AUC,
 aIoU over 20 thresholds, MSE; means over shapes, then classes) and print the paper's per-class
-table: mIoU / mAP / mAUC in %, MSE. With --compare, both models side by side and the change in
+table: mIoU / mAP / mAUC in %, MSE, with two averages: over the 18 affordances (the
+benchmark's) and the paper's mean of its 19 rows with No Label (JSON keys mIoU_19, mAP_19,
+mAUC_19). Scores are taken on every annotated point: a model with fewer input points predicts
+on its own sample and each point gets its nearest sampled point's scores. With --compare, both models side by side and the change in
 mIoU (a baseline goes left). --json prints the metrics dict(s) instead (fractions).
 Numbers are on the split given; for 3D-AffordanceNet that is val (the test split is unreleased)."""
 
@@ -61,11 +64,12 @@ def _split_file(data: str) -> Path:
 
 
 def _evaluate_one(model_path: str, data: Path, args: argparse.Namespace) -> dict[str, Any]:
-    """Metrics of one checkpoint; inputs are resampled to the model's own point count."""
+    """Metrics of one checkpoint over every annotated point: the model predicts on its own
+    sample of each shape (resampled to its point count) and the scores are carried to all points
+    (`xpoint.evaluate.AnnotatedPoints`)."""
     from xpoint.checkpoint import checkpoint_config, load_model
-    from xpoint.data.h5 import ShapeDataset
     from xpoint.errors import UsageError
-    from xpoint.evaluate import evaluate_model
+    from xpoint.evaluate import AnnotatedPoints, evaluate_model
     from xpoint.metrics import to_json
     from xpoint.runtime import resolve_device
 
@@ -74,15 +78,18 @@ def _evaluate_one(model_path: str, data: Path, args: argparse.Namespace) -> dict
     device = resolve_device(args.device)
     model, ckpt = load_model(model_path, device=device)
     cfg = checkpoint_config(ckpt)
-    dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
-    metrics = evaluate_model(
-        model,
-        dataset,
-        batch_size=args.batch_size,
-        device=device,
-        thresholds=args.thresholds,
-        progress=not args.quiet,
-    )
+    dataset = AnnotatedPoints(data, cfg.data.num_points, cfg.seed)
+    try:
+        metrics = evaluate_model(
+            model,
+            dataset,
+            batch_size=args.batch_size,
+            device=device,
+            thresholds=args.thresholds,
+            progress=not args.quiet,
+        )
+    finally:
+        dataset.close()
     metrics = to_json(metrics)
     metrics["checkpoint"] = str(model_path)
     metrics["data"] = str(data)
@@ -92,7 +99,7 @@ def _evaluate_one(model_path: str, data: Path, args: argparse.Namespace) -> dict
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from xpoint.evaluate import format_table
+    from xpoint.tables import format_table
 
     data = _split_file(args.data)
     main = _evaluate_one(args.model, data, args)

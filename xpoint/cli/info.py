@@ -61,7 +61,8 @@ def format_info(info: dict[str, Any]) -> str:
     metrics = info.get("metrics") or {}
     if any(k in metrics for k in ("mIoU", "mAP")):
         epoch = metrics.get("epoch")
-        where = f"val, epoch {epoch}" if epoch is not None else "recorded"
+        split = metrics.get("split", "val")
+        where = f"{split}, epoch {epoch}" if epoch is not None else "recorded"
         lines.append(f"metrics     ({where}) {_metrics_line(metrics)}")
     before = metrics.get("before_projection") or {}
     if any(k in before for k in ("mIoU", "mAP")):
@@ -70,6 +71,9 @@ def format_info(info: dict[str, Any]) -> str:
         lines.append(f"metrics     ({where}, before projection) {_metrics_line(before)}")
     for stage, values in (metrics.get("projection") or {}).items():
         lines.append(f"projection  (val, {stage}) {_metrics_line(values)}")
+    annotated = metrics.get("val_annotated")
+    if isinstance(annotated, dict):
+        lines.append(f"val         (annotated points) {_metrics_line(annotated)}")
     check = metrics.get("self_check")
     if isinstance(check, dict):
         lines.append(f"self-check  {_metrics_line(check)}")

@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     if isinstance((ckpt.get("metrics") or {}).get("self_check"), dict):
         # the recorded self-check described the weights before projection: measure it again
-        from xpoint.evaluate import record_self_check
+        from xpoint.self_check import record_self_check
 
         check = record_self_check(out, batch_size=args.batch_size, device=device)
         metrics = check.get("metrics", check)

@@ -42,7 +42,7 @@ def record_cases(best: Path, cfg: Any, data: Path) -> None:
     record(best, cfg, data)
 
 
-def audit(best: Path, val_file: Path, shapes: int) -> dict[str, Any]:
+def audit(best: Path, val_file: Path, shapes: int, stability: bool = True) -> dict[str, Any]:
     """`xpoint audit`'s summary of best.pt on the first `shapes` val shapes."""
     from xpoint.checkpoint import checkpoint_config, load_model
     from xpoint.data.h5 import ShapeDataset
@@ -52,12 +52,13 @@ def audit(best: Path, val_file: Path, shapes: int) -> dict[str, Any]:
     cfg = checkpoint_config(ckpt)
     dataset = ShapeDataset(val_file, num_points=cfg.data.num_points, seed=cfg.seed)
     try:
-        result = audit_model(model, dataset, ckpt=ckpt, limit=shapes, device="cpu")
+        result = audit_model(
+            model, dataset, ckpt=ckpt, limit=shapes, device="cpu", stability=stability
+        )
     finally:
         dataset.close()
-    from xpoint.metrics import to_json
-
     from xpoint.health import FLAT_SIGMA
+    from xpoint.metrics import to_json
 
     summary = to_json(json.loads(json.dumps(result.summary, default=str)))
     sigma = model.prototypes.sigma.detach()
