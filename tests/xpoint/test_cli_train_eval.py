@@ -150,9 +150,10 @@ def test_evaluate_prints_table_2(
         == 0
     )
     metrics = json.loads(capsys.readouterr().out)
-    recorded = load_checkpoint(workspace["proto"])["metrics"]
-    assert metrics["num_samples"] == 5
-    for key in ("mAP", "mIoU", "mAUC", "MSE_sum"):  # the run's own validation numbers
+    recorded = load_checkpoint(workspace["proto"])["metrics"]["val_annotated"]
+    assert metrics["num_samples"] == 5 and metrics["points_evaluated"] == "annotated"
+    assert "mIoU_19" in metrics and "mIoU" in metrics  # both averages
+    for key in ("mAP", "mIoU", "mAUC", "MSE_sum"):  # the run's own val numbers (all points)
         assert metrics[key] == pytest.approx(recorded[key], abs=1e-6), key
 
 

@@ -11,7 +11,7 @@ import torch
 
 from xpoint.affordances import AFFORDANCES
 from xpoint.data.h5 import ShapeDataset, write_dataset
-from xpoint.evaluate import evaluate_model, format_table, predict
+from xpoint.evaluate import AnnotatedPoints, evaluate_model, format_table, predict
 from xpoint.metrics import affordancenet_metrics
 from xpoint.models import build_model
 from xpoint.testing import tiny_config
@@ -143,3 +143,59 @@ def test_format_table_compare_has_the_signed_change_column() -> None:
     assert len(rows["Grasp"]) == 1 + 4 + 4 + 1
     with pytest.raises(ValueError, match="two headings"):
         format_table(left, right, names=("only one",))
+
+
+def test_annotated_points_carry_the_sample_scores_to_every_point(tmp_path: Path) -> None:
+    path = _split(tmp_path / "val.h5", shapes=4, points=96)
+    view = AnnotatedPoints(path, num_points=32, seed=0)
+    sampled = ShapeDataset(path, num_points=32, seed=0)
+    raw = ShapeDataset(path, normalize=False)
+    item = view[1]
+    assert item["points"].shape == (32, 3) and item["labels"].shape == (96, 18)
+    assert torch.equal(item["points"], sampled[1]["points"])  # the model sees its own sample
+    assert torch.equal(item["labels"], torch.as_tensor(raw.read_raw(1)["labels"]))
+    # the oracle: for every file point, the nearest of the sampled points, by a plain loop
+    pts = raw.read_raw(1)["points"].astype(np.float64)
+    from xpoint.data.preprocess import resample_indices
+
+    pick = resample_indices(96, 32, raw.read_raw(1)["points"], np.random.default_rng([0, 1]))
+    expected = [int(np.argmin(((pts[pick] - p) ** 2).sum(-1))) for p in pts]
+    assert item["nn_index"].tolist() == expected
+    model = _bn_model()
+    model.eval()
+    small, _, _ = predict(model, sampled, batch_size=2, progress=False)
+    full, targets, _ = predict(model, view, batch_size=3, progress=False)
+    assert full.shape == (4, 96, 18) and targets.shape == (4, 96, 18)
+    for s in range(4):
+        nn = view[s]["nn_index"].numpy()
+        np.testing.assert_allclose(full[s], small[s][nn], rtol=0, atol=1e-6)
+    metrics = evaluate_model(model, view, progress=False)
+    assert metrics["points_evaluated"] == "annotated" and metrics["num_points"] == 96
+    view.close()
+
+
+def test_both_averages_are_reported() -> None:
+    from xpoint.metrics import with_no_label_averages
+
+    metrics = _fake_metrics(0.186, no_label=True)
+    out = with_no_label_averages(metrics, metrics["no_label"])
+    # 17 defined affordances (lift is skipped) and No Label: the paper's 19-row mean
+    assert out["mIoU_19"] == pytest.approx((17 * 0.186 + 0.552) / 18)
+    assert out["mAP_19"] == pytest.approx((17 * 0.5 + 0.844) / 18)
+    metrics.update(out)
+    rows = {line.split("  ")[0].strip(): line for line in format_table(metrics).splitlines()}
+    assert rows["Average (19 rows)"].split()[-4:-1] == [
+        f"{100 * out['mIoU_19']:.1f}",
+        f"{100 * out['mAP_19']:.1f}",
+        f"{100 * out['mAUC_19']:.1f}",
+    ]
+    assert rows["Average"].split()[-4:] == ["18.6", "50.0", "75.0", "0.012"]
+
+
+def test_evaluate_model_has_the_19_row_means_for_multiclass(tmp_path: Path) -> None:
+    dataset = ShapeDataset(_split(tmp_path / "val.h5"))
+    metrics = evaluate_model(_bn_model(), dataset, progress=False)
+    rows = [v["aIoU"] for v in metrics["per_class"].values()] + [metrics["no_label"]["aIoU"]]
+    assert metrics["mIoU_19"] == pytest.approx(np.nanmean(rows))
+    assert metrics["points_evaluated"] == "model input"
+    assert "mIoU_19" not in evaluate_model(_bn_model("multilabel"), dataset, progress=False)

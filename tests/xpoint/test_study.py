@@ -1,0 +1,116 @@
+"""The study runner on a tiny grid: cells, resume, tables with mean +- std over seeds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from xpoint.errors import UsageError
+from xpoint.study import StudyHooks, aggregate, load_cells, load_study, run_study, write_tables
+
+TINY = """\
+data: {data}
+make_data: {{train: 16, val: 4, seed: 0, points: 128, categories: [Bag, Bottle, Chair, Mug]}}
+set:
+  model.backbone: tiny
+  model.feature_dim: 16
+  model.prototypes_per_class: 1
+  data.num_points: 64
+  train.epochs: 1
+  train.batch_size: 4
+  train.eval_batch_size: 8
+  train.self_check: 0
+  train.last_layer_epochs: 1
+seeds: [0, 1]
+threads: 1
+audit: {{shapes: 2}}
+variants:
+  proto: {{}}
+  baseline: {{set: {{model.prototypes: false}}}}
+  proto-pa2: {{set: {{model.prototypes_per_class: 2}}, seeds: [0]}}
+tables:
+  headline: [baseline, proto]
+  pa: [proto, proto-pa2]
+"""
+
+
+def _spec(tmp_path: Path):
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.format(data=tmp_path / "data"))
+    return load_study(path)
+
+
+def test_cells_run_headline_first(tmp_path: Path) -> None:
+    spec = _spec(tmp_path)
+    order = [(v.name, s) for v, s in spec.cells()]
+    assert order == [
+        ("proto", 0),
+        ("baseline", 0),
+        ("proto", 1),
+        ("baseline", 1),
+        ("proto-pa2", 0),
+    ]
+
+
+def test_bad_study_files_are_refused(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("variants: {a: {}}\ntables: {headline: [a, b]}\n")
+    with pytest.raises(UsageError, match="unknown variant"):
+        load_study(bad)
+    bad.write_text("variants: {a: {sett: {}}}\n")
+    with pytest.raises(UsageError, match="only `set` and `seeds`"):
+        load_study(bad)
+
+
+@pytest.mark.slow
+def test_a_tiny_grid_runs_resumes_and_tabulates(tmp_path: Path) -> None:
+    spec = _spec(tmp_path)
+    audits = []
+
+    def audit(best: Path, val: Path, shapes: int, stability: bool) -> dict:
+        audits.append(best)
+        return {
+            "counts": {
+                "dead": 1,
+                "duplicate_clusters": 0,
+                "consistent": 1,
+                "consistency_defined": 2,
+            },
+            "means": {"purity": 0.5},
+            "data": {"shapes": shapes},
+        }
+
+    out = tmp_path / "study"
+    done = run_study(spec, out, StudyHooks(audit=audit))
+    assert done == [
+        "proto/seed0",
+        "baseline/seed0",
+        "proto/seed1",
+        "baseline/seed1",
+        "proto-pa2/seed0",
+    ]
+    assert len(audits) == 3  # prototype cells only
+    cell = json.loads((out / "cells" / "proto" / "seed0" / "cell.json").read_text())
+    assert cell["val"]["points_evaluated"] == "annotated" and "mIoU_19" in cell["val"]
+    assert cell["unprojected"]["mIoU"] is not None  # the same run before its final push
+    assert cell["selection_split"] == "selection"
+    # resumable per cell: a finished grid runs nothing; a removed cell runs again alone
+    assert run_study(spec, out, StudyHooks(audit=audit)) == []
+    (out / "cells" / "baseline" / "seed1" / "cell.json").unlink()
+    assert run_study(spec, out, StudyHooks(audit=audit)) == ["baseline/seed1"]
+    result = write_tables(spec, out, command="xpoint study tiny.yaml --out study")
+    agg = result["variants"]
+    values = agg["proto"]["mIoU"]["values"]
+    assert agg["proto"]["mIoU"]["n"] == 2 and len(values) == 2
+    mean = sum(values) / 2
+    assert agg["proto"]["mIoU"]["mean"] == pytest.approx(mean)
+    assert agg["proto"]["mIoU"]["std"] == pytest.approx(abs(values[0] - values[1]) / 2**0.5)
+    md = (out / "study.md").read_text()
+    assert "Per class (Table 2 layout)" in md and "Prototypes per class" in md
+    assert "| Grasp |" in md and "**Average** (19 rows)" in md and "xpoint study tiny.yaml" in md
+    assert "Prototype audit" in md
+    assert (
+        aggregate(load_cells(spec, out)) == json.loads((out / "study.json").read_text())["variants"]
+    )
