@@ -12,6 +12,7 @@ The YAML (every key but `variants` optional):
     set: {train.val_every: 0}        # overrides for every cell (dotted keys)
     seeds: [0, 1, 2]
     threads: 1                       # torch threads per cell
+    device: cpu                      # or cuda / auto
     audit: {shapes: 100, stability: false}   # audit each prototype cell on 100 val shapes
     variants:
       proto: {}
@@ -68,6 +69,7 @@ class StudySpec:
     overrides: dict[str, Any]
     seeds: tuple[int, ...]
     threads: int | None
+    device: str
     audit_shapes: int
     audit_stability: bool
     variants: tuple[Variant, ...]
@@ -110,7 +112,17 @@ def load_study(path: str | os.PathLike[str]) -> StudySpec:
 
     path = Path(path)
     raw = load_yaml(path)
-    known = {"data", "make_data", "preset", "set", "seeds", "threads", "audit", "variants"}
+    known = {
+        "data",
+        "make_data",
+        "preset",
+        "set",
+        "seeds",
+        "threads",
+        "audit",
+        "variants",
+        "device",
+    }
     known |= {"tables", "description"}
     unknown = sorted(set(raw) - known)
     if unknown:
@@ -145,6 +157,7 @@ def load_study(path: str | os.PathLike[str]) -> StudySpec:
         overrides=_dotted(raw.get("set"), f"{path}: set"),
         seeds=seeds,
         threads=int(raw["threads"]) if raw.get("threads") is not None else None,
+        device=str(raw.get("device", "cpu")),
         audit_shapes=int(audit.get("shapes", 0)),
         audit_stability=bool(audit.get("stability", True)),
         variants=tuple(variants),
@@ -158,6 +171,20 @@ def cell_config(spec: StudySpec, variant: Variant, seed: int) -> Any:
 
     overrides = [f"{k}={json.dumps(v)}" for k, v in {**spec.overrides, **variant.overrides}.items()]
     return resolve_config(spec.preset, None, [*overrides, f"seed={seed}"])
+
+
+def train_command(spec: StudySpec, variant: Variant, seed: int, run_dir: Path) -> str:
+    """The `xpoint train` command that trains the same model as the cell (recorded in its
+    checkpoints' provenance)."""
+    import shlex
+
+    parts = ["xpoint", "train", "--data", str(spec.data), "--out", str(run_dir)]
+    if spec.preset:
+        parts += ["--preset", spec.preset]
+    for key, value in {**spec.overrides, **variant.overrides}.items():
+        parts += ["--set", f"{key}={json.dumps(value)}"]
+    parts += ["--seed", str(seed)]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def ensure_data(spec: StudySpec) -> Path:
@@ -247,7 +274,16 @@ def run_cell(spec: StudySpec, out: Path, variant: Variant, seed: int, hooks: Stu
     summary_file = cell / "train.json"
     if not summary_file.is_file():
         resume = (run_dir / "last.pt").is_file()
-        summary = train(cfg, data, run_dir, device="cpu", resume=resume, progress=hooks.progress)
+        command = train_command(spec, variant, seed, run_dir)
+        summary = train(
+            cfg,
+            data,
+            run_dir,
+            device=spec.device,
+            resume=resume,
+            progress=hooks.progress,
+            command=command,
+        )
         if cfg.model.prototypes and hooks.finalize is not None:
             hooks.finalize(run_dir / "best.pt", cfg, data)
         _write_json(summary_file, summary)

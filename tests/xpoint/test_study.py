@@ -114,3 +114,15 @@ def test_a_tiny_grid_runs_resumes_and_tabulates(tmp_path: Path) -> None:
     assert (
         aggregate(load_cells(spec, out)) == json.loads((out / "study.json").read_text())["variants"]
     )
+
+
+@pytest.mark.parametrize("name", ["cpu-small.yaml", "paper.yaml"])
+def test_the_shipped_studies_resolve(name: str) -> None:
+    from xpoint.study import cell_config
+
+    spec = load_study(Path(__file__).resolve().parents[2] / "studies" / name)
+    for variant, seed in spec.cells():
+        cfg = cell_config(spec, variant, seed)
+        assert cfg.seed == seed
+    assert {"proto", "baseline"} <= {v.name for v in spec.variants}
+    assert len(spec.seeds) >= 3

@@ -244,7 +244,10 @@ def record_cases(best: Path, cfg: Any, data: Any) -> None:
     result = project_prototypes(
         model, dataset, push=False, batch_size=cfg.train.eval_batch_size, progress=False
     )
+    from xpoint.runtime import file_sha256
+
     record = dict(result.record)
+    record["source_checkpoint"] = {"path": str(best), "sha256": file_sha256(best)}
     record["settings"] = {
         **record["settings"],
         "pushed_in_training": True,
