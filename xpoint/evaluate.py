@@ -227,23 +227,6 @@ def headline(metrics: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
-_MOVED = {
-    "record_self_check": "xpoint.self_check",
-    "self_check_dataset": "xpoint.self_check",
-    "self_check_metrics": "xpoint.self_check",
-    "verify_self_check": "xpoint.self_check",
-}
-
-
-def __getattr__(name: str) -> Any:
-    """The self-check functions' old home (they live in `xpoint.self_check` now)."""
-    if name in _MOVED:
-        import importlib
-
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module 'xpoint.evaluate' has no attribute {name!r}")
-
-
 __all__ = [
     "TABLE_COLUMNS",
     "AnnotatedPoints",

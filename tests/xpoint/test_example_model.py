@@ -17,6 +17,7 @@ from xpoint.self_check import verify_self_check
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 MODEL = EXAMPLES / "models" / "xpointnet_pn2_synth.pt"
 BASELINE = EXAMPLES / "models" / "baseline_pn2_synth.json"
+BASELINE_MODEL = EXAMPLES / "models" / "baseline_pn2_synth.pt"
 
 
 def test_the_shipped_model_reproduces_its_recorded_self_check() -> None:
@@ -36,8 +37,11 @@ def test_the_shipped_model_is_the_documented_one() -> None:
     prov = ckpt["provenance"]
     assert prov["command"].startswith("xpoint train") and "--preset cpu-small" in prov["command"]
     metrics = ckpt["metrics"]
-    assert prov["epochs_done"] >= metrics["before_projection"]["epoch"] >= 1
-    assert ckpt["projection"]["source_checkpoint"]["sha256"]  # projected from a recorded file
+    assert prov["epochs_done"] >= metrics["epoch"] >= 1
+    assert metrics["split"] == "selection"  # picked on the training holdout, not on val
+    projection = ckpt["projection"]
+    assert projection["settings"]["pushed_in_training"]  # the evaluated model is the projected one
+    assert projection["source_checkpoint"]["sha256"]
     check = metrics["self_check"]
     assert check["spec"]["shapes"] == 20 and check["spec"]["generator"].startswith("xpoint.data")
 
@@ -50,7 +54,17 @@ def test_the_baseline_numbers_and_the_readme_agree() -> None:
     assert len(baseline["per_class"]) == 18
     readme = (EXAMPLES / "README.md").read_text()
     recorded = load_checkpoint(MODEL)["metrics"]
-    shipped_val = list(recorded["projection"].values())[-1]  # the last stage is what ships
+    shipped_val = recorded["val_annotated"]  # best.pt on val over the annotated points
+    assert baseline["points_evaluated"] == shipped_val["points_evaluated"] == "annotated"
     for metrics in (baseline, shipped_val, recorded["self_check"]["metrics"]):
         for key in ("mIoU", "mAP", "mAUC"):
             assert f"{100 * metrics[key]:.1f}" in readme, (key, metrics[key])
+
+
+def test_the_baseline_twin_ships_as_a_checkpoint() -> None:
+    info = checkpoint_info(BASELINE_MODEL)
+    assert info["baseline"] and info["size_bytes"] < 5_000_000
+    shipped = load_checkpoint(MODEL)["config"]
+    twin = load_checkpoint(BASELINE_MODEL)["config"]
+    assert twin["model"]["backbone"] == shipped["model"]["backbone"]
+    assert twin["train"] == shipped["train"] and twin["seed"] == shipped["seed"]
