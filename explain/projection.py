@@ -482,8 +482,6 @@ def project_prototypes(
         normalised similarity per point over the set, `threshold`, `quantile`), `metrics`
         (`before`, `after`, `finetuned` when computed) and `head_losses`.
     """
-    from xpoint.runtime import now_iso
-
     _validate(model, dataset, top_k, batch_size, refit, patch_fraction)
     protos = model.prototypes
     device = torch.device(device) if not isinstance(device, torch.device) else device
@@ -496,13 +494,13 @@ def project_prototypes(
         protos.sigma.detach().cpu().double().clone(),
     )
     old_anchors = protos.anchors.detach().clone()
-    passes: list[str] = []
 
     metrics: dict[str, Any] = {}
     if val_dataset is not None:
         metrics["before"] = _metrics(model, val_dataset, batch_size, device, progress)
         log.info("validation before projection: %s", _fmt(headline(metrics["before"])))
 
+    passes: list[str] = []
     near, before = _pass_before(model, dataset, top_k, not push, batch_size, device, progress)
     passes.append("before")
     state_bytes = near.nbytes() + before.nbytes()
@@ -510,23 +508,20 @@ def project_prototypes(
     fits: dict[int, dict[str, Any]] = {}
     after: _After | None = None
     if push:
-        if refit != "keep":
-            fits, held = _pass_refit(
-                model,
-                dataset,
-                refit,
-                old_anchors,
-                start,
-                sources.has_candidates,
-                batch_size,
-                device,
-                progress,
-            )
-            passes.append("refit")
-            state_bytes = max(state_bytes, held)
-        after = _pass_after(model, dataset, top_k, sources, batch_size, device, progress)
-        passes.append("after")
-        state_bytes = max(state_bytes, after.nbytes())
+        fits, after, held = _refit_and_retrieve(
+            model,
+            dataset,
+            refit,
+            top_k,
+            old_anchors,
+            start,
+            sources,
+            passes,
+            batch_size,
+            device,
+            progress,
+        )
+        state_bytes = max(state_bytes, held)
         familiarity = after.familiarity
         if val_dataset is not None:
             metrics["after"] = _metrics(model, val_dataset, batch_size, device, progress)
@@ -554,34 +549,20 @@ def project_prototypes(
     records = _prototype_records(
         model, dataset, before, sources, after, start, fits, push, patch_fraction, patch_size
     )
-    has = sources.has_candidates.cpu()
-    record: dict[str, Any] = {
-        "format_version": PROJECTION_VERSION,
-        "created": now_iso(),
-        "settings": {
-            "top_k": int(top_k),
-            "batch_size": int(batch_size),
-            "push": bool(push),
-            "refit": refit if push else "keep",
-            "source_rule": "max_cosine" if push else "max_activation",
-            "patch_fraction": float(patch_fraction),
-            "patch_size": patch_size,
-            "finetune_head_epochs": int(finetune_head_epochs),
-            "finetune_lr": float(finetune_lr),
-            "seed": int(seed),
-        },
-        "projection_set": {
-            "shapes": len(dataset),
-            "points": num_points,
-            "path": str(getattr(dataset, "path", "")) or None,
-        },
-        "prototypes": records,
-        "duplicates": duplicate_sources(sources.shape.cpu(), sources.point.cpu(), has),
-        "unprojected": [j for j in range(protos.num_prototypes) if not bool(has[j])],
-        "familiarity": histogram_record(familiarity.cpu()),
-        "metrics": metrics,
-        "head_losses": head_losses,
+    settings = {
+        "top_k": int(top_k),
+        "batch_size": int(batch_size),
+        "push": bool(push),
+        "refit": refit if push else "keep",
+        "source_rule": "max_cosine" if push else "max_activation",
+        "patch_fraction": float(patch_fraction),
+        "patch_size": patch_size,
+        "finetune_head_epochs": int(finetune_head_epochs),
+        "finetune_lr": float(finetune_lr),
+        "seed": int(seed),
     }
+    record = _record(model, dataset, settings, records, sources, familiarity, metrics)
+    record["head_losses"] = head_losses
     top = after.top if after is not None else before
     model.eval()
     state = {name: t.detach().cpu().clone() for name, t in model.state_dict().items()}
@@ -594,6 +575,75 @@ def project_prototypes(
         state_bytes=int(state_bytes),
         passes=passes,
     )
+
+
+def _record(
+    model: Any,
+    dataset: Any,
+    settings: dict[str, Any],
+    records: list[dict[str, Any]],
+    sources: _Sources,
+    familiarity: Tensor,
+    metrics: dict[str, Any],
+) -> dict[str, Any]:
+    """The checkpoint's "projection" dict (documented in `project_prototypes`)."""
+    from xpoint.runtime import now_iso
+
+    has = sources.has_candidates.cpu()
+    return {
+        "format_version": PROJECTION_VERSION,
+        "created": now_iso(),
+        "settings": settings,
+        "projection_set": {
+            "shapes": len(dataset),
+            "points": _num_points(dataset),
+            "path": str(getattr(dataset, "path", "")) or None,
+        },
+        "prototypes": records,
+        "duplicates": duplicate_sources(sources.shape.cpu(), sources.point.cpu(), has),
+        "unprojected": [j for j in range(len(has)) if not bool(has[j])],
+        "familiarity": histogram_record(familiarity.cpu()),
+        "metrics": metrics,
+    }
+
+
+def _refit_and_retrieve(
+    model: Any,
+    dataset: Any,
+    refit: str,
+    top_k: int,
+    old_anchors: Tensor,
+    start: tuple[Tensor, Tensor],
+    sources: _Sources,
+    passes: list[str],
+    batch_size: int,
+    device: Any,
+    progress: bool,
+) -> tuple[dict[int, dict[str, Any]], _After, int]:
+    """Passes 2 and 3 after a push: the refit (unless "keep") and the cases after projection.
+
+    Returns:
+        (fit records, pass 3's findings, the most bytes the statistics held); appends the pass
+        names to `passes`.
+    """
+    fits: dict[int, dict[str, Any]] = {}
+    held = 0
+    if refit != "keep":
+        fits, held = _pass_refit(
+            model,
+            dataset,
+            refit,
+            old_anchors,
+            start,
+            sources.has_candidates,
+            batch_size,
+            device,
+            progress,
+        )
+        passes.append("refit")
+    after = _pass_after(model, dataset, top_k, sources, batch_size, device, progress)
+    passes.append("after")
+    return fits, after, max(held, after.nbytes())
 
 
 def _exp(log_value: Tensor | float) -> float | None:
