@@ -236,6 +236,58 @@ def render(ctx: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _verdict(agg: dict[str, Any]) -> str:
+    """Which of the two wins on each mean over seeds (both averages), in words."""
+    words = []
+    for key in ("mIoU", "mAP", "mAUC", "mIoU_19", "mAP_19", "mAUC_19"):
+        p = (agg.get("proto") or {}).get(key, {}).get("mean")
+        b = (agg.get("baseline") or {}).get(key, {}).get("mean")
+        if p is not None and b is not None:
+            words.append(f"{key} {'≥' if p >= b else '<'}")
+    return "Prototypical vs baseline, mean over seeds: " + ", ".join(words) + "."
+
+
+def _readme_section(ctx: dict[str, Any]) -> None:
+    """Fill the README's example-model section between its markers."""
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    begin = "<!-- example-model:begin (written by examples/make_example_models.py) -->"
+    end = "<!-- example-model:end -->"
+    a, b = text.index(begin) + len(begin), text.index(end)
+    p, base = ctx["shipped"], ctx["baseline"]
+    agg = ctx["study"]["variants"]
+    audit = ctx["audit"]
+    seeds = agg.get("proto", {}).get("seeds", [])
+    body = [
+        "",
+        "`examples/models/xpointnet_pn2_synth.pt` is the prototypical PointNet++ (SSG, `cpu-small`"
+        " recipe with the prototype schedule, so it is projected) trained on the synthetic "
+        "benchmark; `examples/models/baseline_pn2_synth.pt` is its baseline twin (same backbone "
+        "and recipe, the benchmark's head). Both are cell seed 0 of `studies/cpu-small.yaml`; "
+        "[examples/README.md](examples/README.md) has the commands, the per-class table, the "
+        "audit and the times, [docs/study-cpu-small.md](docs/study-cpu-small.md) the study. On "
+        "the 200 synthetic val shapes (all 2048 annotated points): shipped mIoU "
+        f"{_pct(p['mIoU'])} / mAP {_pct(p['mAP'])} / mAUC {_pct(p['mAUC'])} (19-row means "
+        f"{_pct(p['mIoU_19'])} / {_pct(p['mAP_19'])} / {_pct(p['mAUC_19'])}) against the "
+        f"baseline's {_pct(base['mIoU'])} / {_pct(base['mAP'])} / {_pct(base['mAUC'])} "
+        f"({_pct(base['mIoU_19'])} / {_pct(base['mAP_19'])} / {_pct(base['mAUC_19'])}). Over "
+        f"seeds {', '.join(map(str, seeds))}: prototypical mIoU {_pm(agg['proto']['mIoU'])}, "
+        f"baseline {_pm((agg.get('baseline') or {}).get('mIoU', {}))}. {_verdict(agg)}",
+    ]
+    if audit:
+        c = audit["counts"]
+        body.append(
+            f"`xpoint audit` on {audit['data']['shapes']} val shapes: mean purity "
+            f"{audit['means']['purity']:.2f}, {c['dead']} dead, {c['duplicate_clusters']} "
+            f"duplicate clusters, {c['consistent']}/{c['consistency_defined']} consistent."
+        )
+    body.append(
+        "These are synthetic shapes: the numbers say the pipeline learns, they are not "
+        "comparable with the paper's 3D-AffordanceNet tables."
+    )
+    readme.write_text(text[:a] + "\n".join(body) + "\n" + text[b:])
+
+
 def main() -> int:
     from xpoint.self_check import verify_self_check
     from xpoint.study import load_study
@@ -285,6 +337,7 @@ def main() -> int:
         "times": times,
     }
     (ROOT / "examples" / "README.md").write_text(render(ctx) + "\n")
+    _readme_section(ctx)
     print("wrote", SHIPPED, BASELINE, BASELINE_JSON, "examples/README.md, docs/study-cpu-small.*")
     return 0
 
