@@ -67,6 +67,23 @@ def _evaluate(model: Path, val: Path) -> dict[str, Any]:
     return metrics
 
 
+def _from_cell(cell: Path, model: Path, val: Path, baseline: bool) -> dict[str, Any]:
+    """The study's evaluation of a cell's best.pt on val (the code of `xpoint evaluate`), with
+    the keys `xpoint evaluate --json` adds."""
+    metrics = json.loads((cell / "val.json").read_text())
+    metrics["checkpoint"] = str(model.relative_to(ROOT))
+    metrics["data"] = str(val)
+    metrics["baseline"] = baseline
+    from xpoint.checkpoint import load_checkpoint
+
+    metrics["backbone"] = load_checkpoint(model)["config"]["model"]["backbone"]
+    return metrics
+
+
+def _num(x: Any) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
 def _pct(x: Any) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
@@ -80,6 +97,20 @@ def _pm(stat: dict[str, Any]) -> str:
 def _last_health(cell: Path) -> dict[str, Any] | None:
     lines = (cell / "run" / "metrics.jsonl").read_text().splitlines()
     return json.loads(lines[-1]).get("health") if lines else None
+
+
+def _audit_with_flat(path: Path) -> dict[str, Any] | None:
+    """The audit summary of the shipped model plus its flat count (sigma >= 1, `xpoint.health`),
+    which the audit does not report."""
+    from xpoint.checkpoint import load_model
+    from xpoint.health import FLAT_SIGMA
+
+    if not path.is_file():
+        return None
+    audit = json.loads(path.read_text())
+    model, _ = load_model(SHIPPED, device="cpu")
+    audit["counts"]["flat"] = int((model.prototypes.sigma.detach() >= FLAT_SIGMA - 1e-6).sum())
+    return audit
 
 
 def _row(name: str, m: dict[str, Any]) -> str:
@@ -101,8 +132,8 @@ def _audit_lines(audit: dict[str, Any] | None) -> list[str]:
         f"| {audit['data']['shapes']} | {m['purity']:.3f} | {c['dead']} | "
         f"{c['duplicate_clusters']} ({c['redundant']}) | {c.get('flat', '-')} | "
         f"{c['consistent']}/{defined} ({share}) | "
-        f"{(faith.get('deletion') or {}).get('area')} | "
-        f"{(faith.get('insertion') or {}).get('area')} |",
+        f"{_num((faith.get('deletion') or {}).get('area'))} | "
+        f"{_num((faith.get('insertion') or {}).get('area'))} |",
     ]
 
 
@@ -152,7 +183,7 @@ def render(ctx: dict[str, Any]) -> str:
         ctx["command"],
         "```",
         "",
-        "(the study records this command in the checkpoint). The recipe (`cpu-small` plus the "
+        "(recorded in the checkpoint's provenance, with the study cell). The recipe (`cpu-small` plus the "
         "study's overrides): PointNet++ SSG at width 0.5, D = 64, 512 points, AdamW lr 2e-3 with "
         "cosine decay, batch 16, jitter 0.01, shuffle and up-axis rotation, the stable Dice; "
         f"{ctx['epochs']} epochs on the first 400 training shapes, of which 10 % per category "
@@ -297,6 +328,11 @@ def main() -> int:
     ap.add_argument("--study", required=True, type=Path, help="the finished study folder")
     ap.add_argument("--data", default=ROOT / "data" / "synth", type=Path)
     ap.add_argument("--audit", default=ROOT / "docs" / "audit-shipped.json", type=Path)
+    ap.add_argument(
+        "--evaluate",
+        action="store_true",
+        help="re-run xpoint evaluate on both models instead of reading the study's val.json",
+    )
     args = ap.parse_args()
     spec = load_study(STUDY_FILE)
     cells = args.study / "cells"
@@ -304,7 +340,11 @@ def main() -> int:
     _ship(proto_cell, SHIPPED, spec, "proto", 0)
     _ship(base_cell, BASELINE, spec, "baseline", 0)
     val = args.data / "val.h5"
-    shipped, baseline = _evaluate(SHIPPED, val), _evaluate(BASELINE, val)
+    if args.evaluate:  # measure again; by default the study's own evaluation of the cells
+        shipped, baseline = _evaluate(SHIPPED, val), _evaluate(BASELINE, val)
+    else:
+        shipped = _from_cell(proto_cell, SHIPPED, val, baseline=False)
+        baseline = _from_cell(base_cell, BASELINE, val, baseline=True)
     BASELINE_JSON.write_text(json.dumps(baseline, indent=2) + "\n")
     unprojected = json.loads((proto_cell / "unprojected.json").read_text())
     docs = ROOT / "docs"
@@ -330,7 +370,7 @@ def main() -> int:
         "table": format_table(baseline, shipped),
         "command": load_checkpoint(SHIPPED)["provenance"]["command"],
         "epochs": load_checkpoint(SHIPPED)["config"]["train"]["epochs"],
-        "audit": json.loads(args.audit.read_text()) if args.audit.is_file() else None,
+        "audit": _audit_with_flat(args.audit),
         "audit_command": "xpoint audit examples/models/xpointnet_pn2_synth.pt --data "
         "data/synth/val.h5 --limit 100 --out runs/audit-shipped",
         "sizes": {"shipped": SHIPPED.stat().st_size, "baseline": BASELINE.stat().st_size},
