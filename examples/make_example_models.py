@@ -183,8 +183,9 @@ def render(ctx: dict[str, Any]) -> str:
         ctx["command"],
         "```",
         "",
-        "(recorded in the checkpoint's provenance, with the study cell). The recipe (`cpu-small` plus the "
-        "study's overrides): PointNet++ SSG at width 0.5, D = 64, 512 points, AdamW lr 2e-3 with "
+        "(recorded in the checkpoint's provenance, with the study cell). The recipe "
+        "(`cpu-small` plus the study's overrides): PointNet++ SSG at width 0.5, D = 64, "
+        "512 points, AdamW lr 2e-3 with "
         "cosine decay, batch 16, jitter 0.01, shuffle and up-axis rotation, the stable Dice; "
         f"{ctx['epochs']} epochs on the first 400 training shapes, of which 10 % per category "
         "(40 shapes) are held out for selection; after the last epoch a push (every prototype "
