@@ -171,7 +171,9 @@ def _carve_selection(splits: _Splits, cfg: Any) -> _Splits:
     seed = cfg.seed + _SELECTION_SEED_OFFSET
     keep, held = holdout_split([categories[i] for i in pool], fraction, seed)
     if not held or not keep:
-        splits.selection = {"split": "val", "reason": f"{len(pool)} training shapes are too few"}
+        reason = f"{len(pool)} training shapes are too few to hold out 2+ per category"
+        log.warning("selecting on val: %s (data.select_fraction %s)", reason, fraction)
+        splits.selection = {"split": "val", "reason": reason}
         return splits
     splits.train_indices = [pool[i] for i in keep]
     splits.select_indices = [pool[i] for i in held]
