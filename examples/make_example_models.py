@@ -27,18 +27,20 @@ BASELINE_JSON = MODELS / "baseline_pn2_synth.json"
 STUDY_CMD = "xpoint study studies/cpu-small.yaml --out runs/study-cpu-small --jobs 2"
 
 
-def _ship(cell: Path, target: Path, spec: Any, variant: str, seed: int) -> dict[str, Any]:
-    """Copy a cell's best.pt, making sure its provenance names the equivalent train command."""
+def _ship(run: Path, target: Path, spec: Any, variant: str | None, seed: int) -> dict[str, Any]:
+    """Copy a run's best.pt (a study cell's when `variant` is given), making sure its provenance
+    names the `xpoint train` command that makes it."""
     from xpoint.checkpoint import load_checkpoint, write_checkpoint_dict
     from xpoint.runtime import file_sha256
     from xpoint.study import train_command
 
-    best = cell / "run" / "best.pt"
+    best = run / "best.pt"
     ckpt = load_checkpoint(best)
     prov = dict(ckpt.get("provenance") or {})
-    v = next(x for x in spec.variants if x.name == variant)
-    prov["command"] = prov.get("command") or train_command(spec, v, seed, Path("runs/pn2"))
-    prov["study"] = {"config": "studies/cpu-small.yaml", "cell": f"{variant}/seed{seed}"}
+    if variant is not None:
+        v = next(x for x in spec.variants if x.name == variant)
+        prov["command"] = prov.get("command") or train_command(spec, v, seed, Path("runs/pn2"))
+        prov["study"] = {"config": "studies/cpu-small.yaml", "cell": f"{variant}/seed{seed}"}
     ckpt["provenance"] = prov
     projection = ckpt.get("projection")
     if isinstance(projection, dict) and not projection.get("source_checkpoint"):
@@ -94,8 +96,8 @@ def _pm(stat: dict[str, Any]) -> str:
     return f"{100 * stat['mean']:.1f} ± {100 * stat['std']:.1f}"
 
 
-def _last_health(cell: Path) -> dict[str, Any] | None:
-    lines = (cell / "run" / "metrics.jsonl").read_text().splitlines()
+def _last_health(run: Path) -> dict[str, Any] | None:
+    lines = (run / "metrics.jsonl").read_text().splitlines()
     return json.loads(lines[-1]).get("health") if lines else None
 
 
@@ -154,8 +156,8 @@ def render(ctx: dict[str, Any]) -> str:
         f"| `models/xpointnet_pn2_synth.pt` | the shipped example model: prototypical PointNet++ "
         f"(SSG, half width, D 64, 57 prototypes = 3 per class of 19, 512 input points), "
         f"multi-class, trained on the synthetic benchmark with the prototype schedule (push at the "
-        f"end + last-layer phase, so it is projected), cell `proto/seed0` of "
-        f"`studies/cpu-small.yaml` ({ctx['sizes']['shipped'] / 1e6:.1f} MB) |",
+        f"end + last-layer phase, so it is projected), {ctx['proto_source']} "
+        f"({ctx['sizes']['shipped'] / 1e6:.1f} MB) |",
         f"| `models/baseline_pn2_synth.pt` | its baseline twin (same backbone and recipe, the "
         f"benchmark's plain head, no prototypes), cell `baseline/seed0` "
         f"({ctx['sizes']['baseline'] / 1e6:.1f} MB) |",
@@ -189,7 +191,8 @@ def render(ctx: dict[str, Any]) -> str:
         "cosine decay, batch 16, jitter 0.01, shuffle and up-axis rotation, the stable Dice; "
         f"{ctx['epochs']} epochs on the first 400 training shapes, of which 10 % per category "
         "(40 shapes) are held out for selection; after the last epoch a push (every prototype "
-        "onto its max-cosine training point of its class, `cap` refit) and 5 head-only epochs "
+        f"onto its max-cosine training point of its class, `{ctx['refit']}` refit) and 5 "
+        "head-only epochs "
         "with L1 on off-class weights. best.pt is picked on the selection holdout by the mean of "
         "mIoU and mAP; val is not used for any choice.",
         "",
@@ -334,20 +337,36 @@ def main() -> int:
         action="store_true",
         help="re-run xpoint evaluate on both models instead of reading the study's val.json",
     )
+    ap.add_argument(
+        "--proto-run",
+        type=Path,
+        default=None,
+        help="ship this run's best.pt instead of the study's proto/seed0 (an `xpoint train` "
+        "run of the same recipe with other settings, e.g. another push refit)",
+    )
     args = ap.parse_args()
     spec = load_study(STUDY_FILE)
     cells = args.study / "cells"
     proto_cell, base_cell = cells / "proto" / "seed0", cells / "baseline" / "seed0"
-    _ship(proto_cell, SHIPPED, spec, "proto", 0)
-    _ship(base_cell, BASELINE, spec, "baseline", 0)
+    proto_run = args.proto_run if args.proto_run is not None else proto_cell / "run"
+    _ship(proto_run, SHIPPED, spec, None if args.proto_run else "proto", 0)
+    _ship(base_cell / "run", BASELINE, spec, "baseline", 0)
     val = args.data / "val.h5"
     if args.evaluate:  # measure again; by default the study's own evaluation of the cells
         shipped, baseline = _evaluate(SHIPPED, val), _evaluate(BASELINE, val)
     else:
-        shipped = _from_cell(proto_cell, SHIPPED, val, baseline=False)
+        shipped = (
+            _from_cell(proto_cell, SHIPPED, val, baseline=False)
+            if args.proto_run is None
+            else _evaluate(SHIPPED, val)
+        )
         baseline = _from_cell(base_cell, BASELINE, val, baseline=True)
     BASELINE_JSON.write_text(json.dumps(baseline, indent=2) + "\n")
-    unprojected = json.loads((proto_cell / "unprojected.json").read_text())
+    unprojected = (
+        json.loads((proto_cell / "unprojected.json").read_text())
+        if args.proto_run is None
+        else _evaluate(proto_run / "unprojected.pt", val)
+    )
     docs = ROOT / "docs"
     for ext in ("md", "json"):
         shutil.copyfile(args.study / f"study.{ext}", docs / f"study-cpu-small.{ext}")
@@ -357,6 +376,9 @@ def main() -> int:
     from xpoint.checkpoint import load_checkpoint
 
     times = {}
+    if args.proto_run is not None:
+        log = [json.loads(x) for x in (proto_run / "metrics.jsonl").read_text().splitlines()]
+        times[f"{args.proto_run} (sum of epochs)"] = round(sum(r["seconds"] for r in log), 1)
     for cell in sorted(cells.glob("*/seed*")):
         summary = cell / "train.json"
         if summary.is_file():
@@ -366,7 +388,13 @@ def main() -> int:
         "baseline": baseline,
         "unprojected": unprojected,
         "study": study,
-        "health": _last_health(proto_cell),
+        "health": _last_health(proto_run),
+        "proto_source": "cell `proto/seed0` of `studies/cpu-small.yaml`"
+        if args.proto_run is None
+        else f"`{args.proto_run}` (the cell's recipe with "
+        f"`train.push_refit: {load_checkpoint(SHIPPED)['config']['train']['push_refit']}`, "
+        "chosen on the selection holdout, see docs/push-refit-cpu-small.md)",
+        "refit": load_checkpoint(SHIPPED)["config"]["train"]["push_refit"],
         "self_check": check["recorded"],
         "table": format_table(baseline, shipped),
         "command": load_checkpoint(SHIPPED)["provenance"]["command"],

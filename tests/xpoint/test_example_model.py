@@ -67,4 +67,7 @@ def test_the_baseline_twin_ships_as_a_checkpoint() -> None:
     shipped = load_checkpoint(MODEL)["config"]
     twin = load_checkpoint(BASELINE_MODEL)["config"]
     assert twin["model"]["backbone"] == shipped["model"]["backbone"]
-    assert twin["train"] == shipped["train"] and twin["seed"] == shipped["seed"]
+    # the same recipe; the push refit only applies to prototypes
+    same = {k: v for k, v in twin["train"].items() if k != "push_refit"}
+    assert same == {k: v for k, v in shipped["train"].items() if k != "push_refit"}
+    assert twin["seed"] == shipped["seed"] and twin["data"] == shipped["data"]
