@@ -17,12 +17,22 @@ Formats (by extension, case-insensitive):
 
 NumPy files are always read with `allow_pickle=False`. Every refusal is a `DataError` that
 names the file and says why.
+
+Untrusted-input bounds: only regular files are opened (a FIFO would block, `/dev/zero` never
+ends); text point files larger than `MAX_TEXT_BYTES` and `.npz` members that expand beyond
+`MAX_ARRAY_BYTES` are refused before they are read; finite coordinates beyond
+`xpoint.data.h5.MAX_ABS_COORD` in magnitude are refused (non-finite points are kept here and
+dropped by `preprocess`; a cloud with no finite point is refused).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import sys
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +46,12 @@ POINT_CLOUD_EXTENSIONS = (".npy", ".npz", ".txt", ".xyz", ".pts", ".csv", ".pcd"
 MESH_EXTENSIONS = (".obj", ".off", ".stl", ".glb", ".gltf")
 SUPPORTED_EXTENSIONS = POINT_CLOUD_EXTENSIONS + (".ply",) + MESH_EXTENSIONS + (".h5", ".hdf5")
 """Every extension `load_shape` reads."""
+
+MAX_TEXT_BYTES = 256 << 20
+"""Largest text point file read (about 8 million xyz rows)."""
+
+MAX_ARRAY_BYTES = 2 << 30
+"""Largest uncompressed array read from an `.npz` archive."""
 
 _H5_INDEX = re.compile(r"^(?P<file>.+\.(?:h5|hdf5))#(?P<index>-?\d+)$", re.IGNORECASE)
 _NPZ_KEYS = ("points", "coords", "xyz")
@@ -112,10 +128,11 @@ def load_shape(
         if index is not None and index != hash_index:
             raise DataError(f"{path}: index {index} given, but the path selects #{hash_index}")
         index = hash_index
+    from xpoint.io import require_regular_file
+
     if path.is_dir():
         raise DataError(f"{path}: is a folder, not a shape file")
-    if not path.exists():
-        raise DataError(f"{path}: no such file")
+    size = require_regular_file(path, "a shape file").st_size
     ext = path.suffix.lower()
     if ext not in SUPPORTED_EXTENSIONS:
         raise DataError(
@@ -131,6 +148,11 @@ def load_shape(
     elif ext == ".npz":
         shape = _load_npz(path)
     elif ext in (".txt", ".xyz", ".pts", ".csv"):
+        if size > MAX_TEXT_BYTES:
+            raise DataError(
+                f"{path}: a {size >> 20} MiB text file; refused (text point files are read up "
+                f"to {MAX_TEXT_BYTES >> 20} MiB; save large clouds as .npy or .ply)"
+            )
         shape = LoadedShape(_xyz(_load_text(path), path), path, ext[1:])
     elif ext == ".pcd" or (ext == ".ply" and not _ply_has_faces(path)):
         shape = _load_open3d_cloud(path)
@@ -140,7 +162,23 @@ def load_shape(
         shape = _load_mesh(path, mesh_samples, seed)
     if shape.points.shape[0] == 0:
         raise DataError(f"{path}: holds no points")
+    _check_magnitudes(shape.points, path)
     return shape
+
+
+def _check_magnitudes(points: np.ndarray, path: Path) -> None:
+    """Refuse a cloud without finite points or with finite coordinates beyond `MAX_ABS_COORD`."""
+    from xpoint.data.h5 import MAX_ABS_COORD
+
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.any():
+        raise DataError(f"{path}: none of its {points.shape[0]} points has finite coordinates")
+    biggest = float(np.abs(points[finite]).max())
+    if biggest > MAX_ABS_COORD:
+        raise DataError(
+            f"{path}: coordinates up to {biggest:.3g} in magnitude; refused (at most "
+            f"{MAX_ABS_COORD:g}; rescale the cloud)"
+        )
 
 
 # --- arrays -------------------------------------------------------------------------------------
@@ -176,6 +214,9 @@ def _np_load(path: Path) -> Any:
         )
     else:
         raise DataError(f"{path}: not a valid {path.suffix} file (no NumPy or zip magic bytes)")
+    if kind == ".npy array":
+        with open(path, "rb") as f:
+            _check_npy_header(f, path.stat().st_size, path, "the array")
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
@@ -186,6 +227,30 @@ def _np_load(path: Path) -> Any:
         raise DataError(f"{path}: not a valid {kind} ({exc})") from None
     except (OSError, EOFError) as exc:
         raise DataError(f"{path}: not a valid {kind} ({exc})") from None
+
+
+def _check_npy_header(fp: Any, available: int, path: Path, what: str) -> None:
+    """Refuse a `.npy` header whose shape needs more bytes than the file (or zip member) holds,
+    before NumPy allocates the array."""
+    from numpy.lib import format as npformat
+
+    try:
+        version = npformat.read_magic(fp)
+        read = (
+            npformat.read_array_header_1_0 if version == (1, 0) else npformat.read_array_header_2_0
+        )
+        shape, _fortran, dtype = read(fp)
+    except (ValueError, OSError, EOFError, SyntaxError):
+        return  # a malformed header: np.load reports it
+    count = 1
+    for d in shape:
+        count *= int(d)
+    need = count * dtype.itemsize
+    if need > available:
+        raise DataError(
+            f"{path}: {what} declares shape {tuple(shape)} {dtype} ({need} bytes) but the file "
+            f"holds {available}; refused"
+        )
 
 
 def _load_npy(path: Path) -> LoadedShape:
@@ -209,6 +274,18 @@ def _load_npz(path: Path) -> LoadedShape:
                     f"{path}: no array named {', '.join(_NPZ_KEYS)} among {keys or 'no arrays'}"
                 )
             key = keys[0]
+        for k in (key, "labels", "part_id"):
+            member = (
+                archive.zip.getinfo(f"{k}.npy") if f"{k}.npy" in archive.zip.namelist() else None
+            )
+            if member is not None and member.file_size > MAX_ARRAY_BYTES:
+                raise DataError(
+                    f"{path}: array {k!r} expands to {member.file_size >> 20} MiB; refused "
+                    f"(at most {MAX_ARRAY_BYTES >> 20} MiB)"
+                )
+            if member is not None:
+                with archive.zip.open(member) as fp:
+                    _check_npy_header(fp, member.file_size, path, f"array {k!r}")
         try:
             arrays = {k: archive[k] for k in (key, "labels", "part_id") if k in keys}
         except ValueError:
@@ -262,25 +339,84 @@ def _load_text(path: Path) -> np.ndarray:
 # --- open3d / trimesh ---------------------------------------------------------------------------
 
 
+_PLY_SIZES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+    "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+    "double": 8, "float64": 8,
+}  # fmt: skip
+_MAX_PLY_ELEMENTS = 100_000_000
+
+
 def _ply_has_faces(path: Path) -> bool:
-    """Read the PLY header: does it declare a non-empty `face` element?"""
+    """Read the PLY header: does it declare a non-empty `face` element? Refuse a header whose
+    element counts need more data than the file holds (open3d would invent the missing points)."""
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise DataError(f"{path}: not a PLY file (no 'ply' magic line)")
+        fmt, elements = b"", []  # [name, count, minimal bytes a row]
         for _ in range(10000):
             line = f.readline()
             if not line:
                 break
             words = line.split()
             if words[:1] == [b"end_header"]:
-                return False
-            if len(words) == 3 and words[0] == b"element" and words[1] == b"face":
+                _check_ply_sizes(path, fmt, elements, f.tell())
+                return any(name == b"face" and count > 0 for name, count, _ in elements)
+            if words[:1] == [b"format"] and len(words) >= 2:
+                fmt = words[1]
+            elif len(words) == 3 and words[0] == b"element":
                 try:
-                    if int(words[2]) > 0:
-                        return True
+                    count = int(words[2])
                 except ValueError:
-                    raise DataError(f"{path}: malformed PLY header line {line!r}") from None
+                    raise DataError(f"{path}: malformed PLY header line {line[:80]!r}") from None
+                if not 0 <= count <= _MAX_PLY_ELEMENTS:
+                    raise DataError(f"{path}: PLY header declares {count} {words[1].decode()}s")
+                elements.append([words[1], count, 0])
+            elif words[:1] == [b"property"] and elements and len(words) >= 3:
+                kind = words[2] if words[1] == b"list" else words[1]  # a list: its count type
+                elements[-1][2] += _PLY_SIZES.get(kind.decode("ascii", "replace"), 1)
     raise DataError(f"{path}: malformed PLY header (no end_header)")
+
+
+def _check_ply_sizes(path: Path, fmt: bytes, elements: list, header_bytes: int) -> None:
+    """Refuse element counts that the data after the header cannot hold."""
+    data_bytes = path.stat().st_size - header_bytes
+    if fmt.startswith(b"binary"):
+        need = sum(count * row for _, count, row in elements)
+    else:  # ascii: one line a row at least two bytes ("0\n")
+        need = 2 * sum(count for _, count, _ in elements)
+    if need > data_bytes:
+        declared = ", ".join(
+            f"{count} {name.decode('ascii', 'replace')!r} elements" for name, count, _ in elements
+        )
+        raise DataError(
+            f"{path}: PLY header declares {declared}, which needs at least {need} bytes, but "
+            f"the file holds {data_bytes} after the header (truncated or malformed)"
+        )
+
+
+@contextlib.contextmanager
+def _captured_stderr() -> Iterator[list[str]]:
+    """Collect what C libraries write to file descriptor 2 inside the block (the list is filled
+    when the block ends), so their multi-line messages become one `DataError`."""
+    import tempfile
+
+    lines: list[str] = []
+    with _STDERR_LOCK:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        with tempfile.TemporaryFile() as sink:
+            os.dup2(sink.fileno(), 2)
+            try:
+                yield lines
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                sink.seek(0)
+                lines.extend(sink.read(1 << 16).decode("utf-8", "replace").splitlines())
+
+
+_STDERR_LOCK = threading.Lock()
 
 
 def _load_open3d_cloud(path: Path) -> LoadedShape:
@@ -289,17 +425,75 @@ def _load_open3d_cloud(path: Path) -> LoadedShape:
     level = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        cloud = o3d.io.read_point_cloud(str(path), format="auto")
+        with _captured_stderr() as messages:  # RPly / open3d print parse errors to fd 2
+            cloud = o3d.io.read_point_cloud(str(path), format="auto")
     finally:
         o3d.utility.set_verbosity_level(level)
+    errors = [line.strip() for line in messages if line.strip().startswith(("RPly", "[Open3D"))]
+    others = [line for line in messages if line.strip() and line.strip() not in errors]
+    if others:  # not ours (another thread wrote meanwhile): pass it on
+        print("\n".join(others), file=sys.stderr)
+    if errors:
+        raise DataError(f"{path}: not a valid {path.suffix} file ({errors[0][:160]})")
     points = np.asarray(cloud.points, dtype=np.float64)
     if points.shape[0] == 0:
         raise DataError(f"{path}: open3d read no points (empty or not a valid {path.suffix} file)")
     return LoadedShape(points.reshape(-1, 3), path, path.suffix[1:].lower())
 
 
+def _gltf_json(path: Path) -> Any:
+    """The JSON part of a `.gltf` file or of a `.glb` container (None when unreadable)."""
+    import json
+    import struct
+
+    with open(path, "rb") as f:
+        if path.suffix.lower() == ".glb":
+            head = f.read(20)
+            if len(head) < 20 or head[:4] != b"glTF" or head[16:20] != b"JSON":
+                return None
+            (length,) = struct.unpack("<I", head[12:16])
+            raw = f.read(min(length, MAX_TEXT_BYTES))
+        else:
+            raw = f.read(MAX_TEXT_BYTES)
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        return None
+
+
+def _check_gltf_references(path: Path) -> None:
+    """Refuse a glTF whose buffers or images are read from other files than plain regular files
+    beside it (an absolute or `../` URI, or a symlink, would pull another file's bytes into the
+    points, as HDF5 external links would)."""
+    doc = _gltf_json(path)
+    if not isinstance(doc, dict):
+        return  # trimesh reports it
+    for kind in ("buffers", "images"):
+        for i, entry in enumerate(doc.get(kind) or []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if not isinstance(uri, str) or uri.startswith("data:"):
+                continue
+            name = uri.split("?")[0]
+            companion = path.parent / name
+            if (
+                "/" in name
+                or "\\" in name
+                or ":" in name
+                or name.startswith(".")
+                or companion.is_symlink()
+                or not companion.is_file()
+            ):
+                raise DataError(
+                    f"{path}: {kind[:-1]} {i} refers to {uri[:80]!r}; refused: only data: URIs "
+                    f"and plain files beside the glTF are read"
+                )
+
+
 def _load_mesh(path: Path, mesh_samples: int, seed: int) -> LoadedShape:
     import trimesh
+
+    if path.suffix.lower() in (".gltf", ".glb"):
+        _check_gltf_references(path)
 
     try:
         loaded = trimesh.load(str(path), process=False)
@@ -328,7 +522,7 @@ def _load_mesh(path: Path, mesh_samples: int, seed: int) -> LoadedShape:
 
 
 def _load_h5(path: Path, index: int) -> LoadedShape:
-    from xpoint.data.h5 import open_checked
+    from xpoint.data.h5 import check_values, open_checked
 
     with open_checked(path) as f:
         s = f["coords"].shape[0]
@@ -340,6 +534,7 @@ def _load_h5(path: Path, index: int) -> LoadedShape:
         part_id = np.asarray(f["part_id"][index], dtype=np.int64) if "part_id" in f else None
         shape_id = str(f["shape_id"].asstr()[index])
         category = str(f["category"].asstr()[index])
+    check_values(path, points[None], labels[None], [shape_id], [index])
     return LoadedShape(
         points, path, "h5", labels=labels, part_id=part_id, category=category, shape_id=shape_id
     )
