@@ -10,6 +10,8 @@ data: data/synth
 make_data: {train: 800, val: 200, seed: 0}
 preset: cpu-small
 set:
+  train.push_refit: cap       # what these cells ran with (the default then); the default is now
+                              # class, chosen on their selection holdouts (docs/push-refit-cpu-small.md)
   data.max_train_shapes: 400
   train.epochs: 8
   train.val_every: 0          # val is evaluated once, on best.pt (over the annotated points)

@@ -129,8 +129,12 @@ class TrainConfig:
     push_at_end: bool = True
     """Prototype models: push after the last epoch too, so best.pt is a projected model (best.pt
     is then chosen among the pushed states only)."""
-    push_refit: Literal["cap", "match", "owned", "class", "keep"] = "cap"
-    """How (mu, sigma) are refitted at a push (`xpoint.models.refit`)."""
+    push_refit: Literal["cap", "match", "owned", "class", "keep"] = "class"
+    """How (mu, sigma) are refitted at a push (`xpoint.models.refit`). `class` (truncated-normal
+    fit to the cosines of the class's training points): on the cpu-small study's selection
+    holdout it beat `cap` in all 3 seeds (mean of mIoU and mAP 34.8/40.5/38.4 against
+    28.0/30.8/30.3; `cap` left 29-34 of 57 prototypes flat at sigma 1, `class` none;
+    docs/push-refit-cpu-small.md)."""
     last_layer_epochs: int = 5
     """Epochs of head-only training after each push (L1 `loss.last_layer_l1` on off-class
     weights; backbone and prototypes frozen)."""
