@@ -62,7 +62,7 @@ def _evaluate(model: Path, val: Path) -> dict[str, Any]:
         metrics = to_json(evaluate_model(net, dataset, batch_size=16, progress=False))
     finally:
         dataset.close()
-    metrics["checkpoint"] = str(model.relative_to(ROOT))
+    metrics["checkpoint"] = _rel(model)
     metrics["data"] = str(val)
     metrics["baseline"] = not cfg.model.prototypes
     metrics["backbone"] = cfg.model.backbone
@@ -73,13 +73,18 @@ def _from_cell(cell: Path, model: Path, val: Path, baseline: bool) -> dict[str, 
     """The study's evaluation of a cell's best.pt on val (the code of `xpoint evaluate`), with
     the keys `xpoint evaluate --json` adds."""
     metrics = json.loads((cell / "val.json").read_text())
-    metrics["checkpoint"] = str(model.relative_to(ROOT))
+    metrics["checkpoint"] = _rel(model)
     metrics["data"] = str(val)
     metrics["baseline"] = baseline
     from xpoint.checkpoint import load_checkpoint
 
     metrics["backbone"] = load_checkpoint(model)["config"]["model"]["backbone"]
     return metrics
+
+
+def _rel(path: Path) -> str:
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
 def _num(x: Any) -> str:
