@@ -181,7 +181,9 @@ def render(ctx: dict[str, Any]) -> str:
         "export OMP_NUM_THREADS=1      # one thread per process was faster on the shared machine",
         "xpoint data synth --out data/synth --train 800 --val 200 --seed 0",
         STUDY_CMD,
-        "python examples/make_example_models.py --study runs/study-cpu-small",
+        *([ctx["command"]] if ctx["proto_run"] else []),
+        "python examples/make_example_models.py --study runs/study-cpu-small"
+        + (f" --proto-run {ctx['proto_run']}" if ctx["proto_run"] else ""),
         "```",
         "",
         "Each cell's model is what one `xpoint train` makes; the shipped one is",
@@ -287,6 +289,26 @@ def _verdict(agg: dict[str, Any]) -> str:
     return "Prototypical vs baseline, mean over seeds: " + ", ".join(words) + "."
 
 
+def _class_refit_seeds(shipped: dict[str, Any]) -> str:
+    """The `class` refit over the three seeds: seed 0 is the shipped model, seeds 1 and 2 from
+    studies/push_refit.py (docs/push-refit-cpu-small-seed*.json)."""
+    rows = [shipped]
+    for seed in (1, 2):
+        path = ROOT / "docs" / f"push-refit-cpu-small-seed{seed}.json"
+        if path.is_file():
+            rows += [r["val"] for r in json.loads(path.read_text()) if r["refit"] == "class"]
+    parts = []
+    for key in ("mIoU", "mAP", "mAUC"):
+        xs = [100 * r[key] for r in rows]
+        mean = sum(xs) / len(xs)
+        std = (sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else 0.0
+        parts.append(f"{key} {mean:.1f} ± {std:.1f}")
+    return (
+        f"With the `class` refit (seeds 0-{len(rows) - 1}, "
+        "[docs/push-refit-cpu-small.md](docs/push-refit-cpu-small.md)): " + ", ".join(parts) + "."
+    )
+
+
 def _readme_section(ctx: dict[str, Any]) -> None:
     """Fill the README's example-model section between its markers."""
     readme = ROOT / "README.md"
@@ -303,7 +325,8 @@ def _readme_section(ctx: dict[str, Any]) -> None:
         "`examples/models/xpointnet_pn2_synth.pt` is the prototypical PointNet++ (SSG, `cpu-small`"
         " recipe with the prototype schedule, so it is projected) trained on the synthetic "
         "benchmark; `examples/models/baseline_pn2_synth.pt` is its baseline twin (same backbone "
-        "and recipe, the benchmark's head). Both are cell seed 0 of `studies/cpu-small.yaml`; "
+        f"and recipe, the benchmark's head, cell `baseline/seed0` of `studies/cpu-small.yaml`); "
+        f"the prototypical one is {ctx['proto_source']}; "
         "[examples/README.md](examples/README.md) has the commands, the per-class table, the "
         "audit and the times, [docs/study-cpu-small.md](docs/study-cpu-small.md) the study. On "
         "the 200 synthetic val shapes (all 2048 annotated points): shipped mIoU "
@@ -312,7 +335,8 @@ def _readme_section(ctx: dict[str, Any]) -> None:
         f"baseline's {_pct(base['mIoU'])} / {_pct(base['mAP'])} / {_pct(base['mAUC'])} "
         f"({_pct(base['mIoU_19'])} / {_pct(base['mAP_19'])} / {_pct(base['mAUC_19'])}). Over "
         f"seeds {', '.join(map(str, seeds))}: prototypical mIoU {_pm(agg['proto']['mIoU'])}, "
-        f"baseline {_pm((agg.get('baseline') or {}).get('mIoU', {}))}. {_verdict(agg)}",
+        f"baseline {_pm((agg.get('baseline') or {}).get('mIoU', {}))} (study cells, `cap` "
+        f"refit). {_verdict(agg)} {_class_refit_seeds(p)}",
     ]
     if audit:
         c = audit["counts"]
@@ -400,6 +424,7 @@ def main() -> int:
         f"`train.push_refit: {load_checkpoint(SHIPPED)['config']['train']['push_refit']}`, "
         "chosen on the selection holdout, see docs/push-refit-cpu-small.md)",
         "refit": load_checkpoint(SHIPPED)["config"]["train"]["push_refit"],
+        "proto_run": str(args.proto_run) if args.proto_run is not None else None,
         "self_check": check["recorded"],
         "table": format_table(baseline, shipped),
         "command": load_checkpoint(SHIPPED)["provenance"]["command"],

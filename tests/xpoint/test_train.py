@@ -14,9 +14,9 @@ from xpoint.checkpoint import load_checkpoint, load_model
 from xpoint.config import from_dict, to_dict
 from xpoint.data.h5 import ShapeDataset
 from xpoint.errors import DataError, UsageError
-from xpoint.self_check import record_self_check, verify_self_check
 from xpoint.losses import total_loss
 from xpoint.models import build_model
+from xpoint.self_check import record_self_check, verify_self_check
 from xpoint.testing import make_synthetic_split, tiny_config
 from xpoint.train import config_differences, holdout_split, train
 
@@ -74,7 +74,7 @@ def test_training_lowers_the_loss(data: Path, run3: tuple[Path, dict, object]) -
     run, summary, cfg = run3
     torch.manual_seed(cfg.seed)  # train() seeds the same way, so this is its initial model
     initial = _fixed_batch_loss(build_model(cfg.model), cfg, data)
-    trained, _ = load_model(run / "last.pt")
+    trained, _ = load_model(run / "unprojected.pt")  # what the epochs trained, before the push
     after = _fixed_batch_loss(trained, cfg, data)
     assert after < 0.96 * initial, (initial, after)
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
