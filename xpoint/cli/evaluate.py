@@ -14,8 +14,9 @@ aIoU over 20 thresholds, MSE; means over shapes, then classes) and print the pap
 table: mIoU / mAP / mAUC in %, MSE, with two averages: over the 18 affordances (the
 benchmark's) and the paper's mean of its 19 rows with No Label (JSON keys mIoU_19, mAP_19,
 mAUC_19). Scores are taken on every annotated point: a model with fewer input points predicts
-on its own sample and each point gets its nearest sampled point's scores. With --compare, both models side by side and the change in
-mIoU (a baseline goes left). --json prints the metrics dict(s) instead (fractions).
+on its own sample and each point gets its nearest sampled point's scores. With --compare, both
+models side by side and the change in mIoU (a baseline goes left). --json prints the metrics
+dict(s) instead (fractions).
 Numbers are on the split given; for 3D-AffordanceNet that is val (the test split is unreleased)."""
 
 
