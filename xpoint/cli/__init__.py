@@ -108,7 +108,17 @@ def _positive_int(text: str) -> int:
 
 
 #: The subcommands, in `xpoint --help` order; each is the module `xpoint.cli.<name>`.
-COMMANDS = ("data", "train", "evaluate", "info", "project", "explain", "report", "audit")
+COMMANDS = (
+    "data",
+    "train",
+    "evaluate",
+    "info",
+    "project",
+    "explain",
+    "report",
+    "audit",
+    "study",
+)
 
 
 def _command_modules():
