@@ -2,7 +2,7 @@
 projected onto (from the checkpoint's projection record), as PNGs or small viewers.
 
 PNGs go to `DIR/prototypes/prototype-<j>.png`, rendered once per model (a `done.json` records
-the model's SHA-256).
+the model's SHA-256), in the report's rendering processes and only through its `ReportFolder`.
 """
 
 from __future__ import annotations
@@ -88,48 +88,62 @@ def prototype_gallery(model: Any, ckpt: Mapping[str, Any]) -> list[dict[str, Any
     return gallery
 
 
-def _gallery_png(args: tuple[Path, dict[str, Any]]) -> str:
+def _gallery_png(args: tuple[Path, str, dict[str, Any]]) -> str:
     from xpoint.reports.figures import render_values_png
+    from xpoint.reports.report_folder import ReportFolder
 
-    path, entry = args
+    root, rel, entry = args
     src = entry["source"]
-    render_values_png(
-        entry["patch_coords"],
-        path,
-        f"{src['category']} {src['shape_id']}, point {src['point_index']}",
-        values=entry["patch_heat"],
-        highlight=entry["patch_index"],
-    )
-    return path.name
+    with ReportFolder(root).writing(rel) as tmp:
+        render_values_png(
+            entry["patch_coords"],
+            tmp,
+            f"{src['category']} {src['shape_id']}, point {src['point_index']}",
+            values=entry["patch_heat"],
+            highlight=entry["patch_index"],
+        )
+    return rel
 
 
 def render_gallery(
-    out: Path, gallery: list[dict[str, Any]], png: bool, model_sha: str, pool: cf.Executor | None
-) -> None:
-    """prototypes/prototype-<j>.png for every projected prototype (skipped when up to date)."""
-    from xpoint.io import write_json
+    folder: Any, gallery: list[dict[str, Any]], png: bool, model_sha: str, pool: cf.Executor
+) -> list[dict[str, str]]:
+    """prototypes/prototype-<j>.png for every projected prototype (skipped when up to date).
 
-    folder = out / "prototypes"
-    marker = folder / MARKER
+    Args:
+        folder: the `ReportFolder` (every write goes through it).
+        pool: where the PNGs are drawn (the report's rendering processes).
+
+    Returns:
+        The prototypes whose picture failed: [{"shape": "prototype j", "error": ...}].
+    """
     todo = [e for e in gallery if e["patch_coords"] is not None]
     if not png or not todo:
-        return
+        return []
+    rels = {e["prototype"]: f"prototypes/prototype-{e['prototype']}.png" for e in todo}
     try:
-        if json.loads(marker.read_text(encoding="utf-8")).get("model_sha256") == model_sha and all(
-            (folder / f"prototype-{e['prototype']}.png").is_file() for e in todo
-        ):
-            return
-    except (OSError, ValueError):
-        pass
-    folder.mkdir(parents=True, exist_ok=True)
-    marker.unlink(missing_ok=True)
-    args = [(folder / f"prototype-{e['prototype']}.png", e) for e in todo]
-    if pool is None:
-        for a in args:
-            _gallery_png(a)
-    else:
-        list(pool.map(_gallery_png, args, chunksize=max(1, len(args) // 8)))
-    write_json(marker, {"model_sha256": model_sha, "prototypes": len(todo)})
+        marker = json.loads(folder.read_text(f"prototypes/{MARKER}") or "{}")
+    except ValueError:
+        marker = {}
+    if marker.get("model_sha256") == model_sha and all(folder.exists(r) for r in rels.values()):
+        return []
+    folder.write_json(f"prototypes/{MARKER}", {"model_sha256": None, "complete": False})
+    futures = {pool.submit(_gallery_png, (folder.root, rels[e["prototype"]], e)): e for e in todo}
+    failed = []
+    for fut, entry in futures.items():
+        exc = fut.exception()
+        if exc is not None:
+            failed.append({"shape": f"prototype {entry['prototype']}", "error": _reason(exc)})
+    if not failed:
+        folder.write_json(
+            f"prototypes/{MARKER}", {"model_sha256": model_sha, "prototypes": len(todo)}
+        )
+    return failed
+
+
+def _reason(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def gallery_cards(gallery: list[dict[str, Any]], png: bool) -> Iterator[dict[str, Any]]:

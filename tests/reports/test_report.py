@@ -1,4 +1,6 @@
-"""`xpoint report`: pages, PNGs, metrics, resumability, --overwrite, --no-png, folders, CLI."""
+"""`xpoint report`: pages, PNGs, metrics, resumability, --overwrite, --no-png, folders, CLI.
+
+The report's survival (kills, links, locks, failures) is tested in test_report_survival.py."""
 
 from __future__ import annotations
 
@@ -56,7 +58,7 @@ def _inodes(folder: Path) -> dict[str, int]:
 @pytest.fixture(scope="module")
 def built(setup, tmp_path_factory):
     out = tmp_path_factory.mktemp("out") / "rep"
-    summary = report.build_report(setup / "proj.pt", setup / "val.h5", out)
+    summary = report.build_report(setup / "proj.pt", setup / "val.h5", out, workers=1)
     return summary, out
 
 
@@ -72,7 +74,7 @@ def test_report_writes_index_pages_and_pngs(built):
         data = json.loads((folder / "explanation.json").read_text())
         pngs = sorted(p.name for p in folder.glob("*.png"))
         assert pngs == sorted(
-            ["prediction.png"]
+            ["prediction.png", "thumbnail.png"]
             + [f"affordance-{i + 1}-{a['name']}.png" for i, a in enumerate(data["affordances"])]
         )
         html = page.read_text()
@@ -85,7 +87,14 @@ def test_report_writes_index_pages_and_pngs(built):
     se.assert_offline(index)
     for page in pages:
         assert f'href="shapes/{page.name}"' in index
-    assert "Metrics per affordance" in index and "Prototypes" in index
+        assert f'src="shapes/{page.stem}/thumbnail.png"' in index
+    assert "Metrics per affordance" in index and 'href="prototypes.html"' in index
+    # the shapes come first: before the metrics, the gallery link and the provenance
+    assert index.index('id="shapes"') < index.index('id="metrics"') < index.index('id="provenance"')
+    assert (out / "xpoint-report.json").is_file()
+    listed = set((out / "manifest.txt").read_text().split())
+    written = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}
+    assert written - listed == {"xpoint-report.json", ".xpoint-report.lock", "manifest.txt"}
 
 
 def test_gallery_shows_every_projected_prototype(built, setup):
@@ -101,9 +110,10 @@ def test_gallery_shows_every_projected_prototype(built, setup):
     assert projected, "the fixture should project some prototypes"
     pngs = {int(p.stem.split("-")[1]) for p in (out / "prototypes").glob("prototype-*.png")}
     assert pngs == projected
-    index = (out / "index.html").read_text()
+    gallery = (out / "prototypes.html").read_text()
+    se.assert_offline(gallery)
     for j in projected:
-        assert f'src="prototypes/prototype-{j}.png"' in index
+        assert f'src="prototypes/prototype-{j}.png"' in gallery
 
 
 def test_metrics_match_the_benchmark_function(built, setup):
@@ -163,36 +173,39 @@ def test_aggregate_metrics_equals_stacked_benchmark_metrics():
 
 def test_rerun_skips_done_shapes_and_overwrite_renders_again(setup, tmp_path):
     out = tmp_path / "rep"
-    first = report.build_report(setup / "proj.pt", setup / "val.h5", out, limit=2)
+    first = report.build_report(setup / "proj.pt", setup / "val.h5", out, limit=2, workers=0)
     before = _inodes(out / "shapes")
-    again = report.build_report(setup / "proj.pt", setup / "val.h5", out, limit=2)
+    again = report.build_report(setup / "proj.pt", setup / "val.h5", out, limit=2, workers=0)
     assert (again.rendered, again.skipped) == (0, 2)
     assert _inodes(out / "shapes") == before  # not one file rewritten
     assert again.metrics["mIoU"] == pytest.approx(first.metrics["mIoU"])
-    redo = report.build_report(setup / "proj.pt", setup / "val.h5", out, limit=2, overwrite=True)
+    redo = report.build_report(
+        setup / "proj.pt", setup / "val.h5", out, limit=2, overwrite=True, workers=0
+    )
     assert (redo.rendered, redo.skipped) == (2, 0)
     after = _inodes(out / "shapes")
     assert set(after) == set(before)
     assert all(after[name] != ino for name, ino in before.items())  # every file replaced
-    more = report.build_report(setup / "proj.pt", setup / "val.h5", out, png=False)
+    more = report.build_report(setup / "proj.pt", setup / "val.h5", out, png=False, workers=0)
     assert (more.rendered, more.skipped) == (1, 2)  # only the new shape
     other_k = report.build_report(
-        setup / "proj.pt", setup / "val.h5", out, top_k=1, png=False, limit=1
+        setup / "proj.pt", setup / "val.h5", out, top_k=1, png=False, limit=1, workers=0
     )
     assert other_k.rendered == 1  # a different setting is not "done" (PNGs already were)
 
 
 def test_no_png_writes_no_pictures(setup, tmp_path):
     out = tmp_path / "rep"
-    summary = report.build_report(setup / "proj.pt", setup / "val.h5", out, png=False)
+    summary = report.build_report(setup / "proj.pt", setup / "val.h5", out, png=False, workers=0)
     assert summary.rendered == 3
     assert not list(out.rglob("*.png"))
-    index = (out / "index.html").read_text()
-    assert 'class="xp-viewer xp-small" id="g-' in index  # the gallery draws interactively
+    gallery = (out / "prototypes.html").read_text()
+    assert 'class="xp-viewer xp-small" id="g-' in gallery  # the gallery draws interactively
+    assert "no picture (--no-png)" in (out / "index.html").read_text()
     page = next((out / "shapes").glob("*.html")).read_text()
     assert ".png" not in page and "xp-viewer" in page
     # a later run that wants PNGs renders the shapes again
-    assert report.build_report(setup / "proj.pt", setup / "val.h5", out).rendered == 3
+    assert report.build_report(setup / "proj.pt", setup / "val.h5", out, workers=0).rendered == 3
     assert list((out / "shapes").rglob("prediction.png"))
 
 
@@ -225,10 +238,12 @@ def test_folder_of_shape_files(setup, tmp_path):
     (shapes / "notes.md").write_text("not a shape")
     assert [s.key for s in report.list_shapes(shapes)] == ["cup.npy", "cup.xyz", "other-mug"]
     out = tmp_path / "rep"
-    summary = report.build_report(setup / "proj.pt", shapes, out, png=False)
+    summary = report.build_report(setup / "proj.pt", shapes, out, png=False, workers=0)
     assert (summary.rendered, summary.failed, summary.metrics) == (3, [], None)
+    assert summary.passed_over == [{"file": "notes.md", "reason": "not a shape file (.md)"}]
     index = (out / "index.html").read_text()
     assert "Metrics per affordance" not in index
+    assert "notes.md" in index and "not a shape file (.md)" in index
     page = (out / "shapes" / "cup.xyz.html").read_text()
     assert 'data-points="200"' in page and "Prediction vs ground truth" not in page
 
@@ -240,9 +255,10 @@ def test_an_unreadable_shape_fails_alone(setup, tmp_path):
     shapes.mkdir()
     np.save(shapes / "good.npy", se.mug(200, np.random.default_rng(0))[0])
     (shapes / "bad.npy").write_bytes(b"this is not a numpy file")
-    summary = report.build_report(setup / "proj.pt", shapes, tmp_path / "rep", png=False)
+    summary = report.build_report(setup / "proj.pt", shapes, tmp_path / "rep", png=False, workers=0)
     assert summary.rendered == 1
     assert [f["shape"] for f in summary.failed] == ["bad.npy"]
+    assert summary.failed[0]["stage"] == "reading"
     assert "bad.npy" in (tmp_path / "rep" / "index.html").read_text()
     assert (
         main(
@@ -270,7 +286,7 @@ def test_refuses_a_folder_that_is_not_a_report(setup, tmp_path):
 
 @pytest.mark.parametrize(
     "kwargs, message",
-    [({"workers": 0}, "--workers"), ({"top_k": 0}, "--top-k"), ({"limit": 0}, "--limit")],
+    [({"workers": -1}, "workers"), ({"top_k": 0}, "top_k"), ({"limit": 0}, "limit")],
 )
 def test_bad_settings_are_usage_errors(setup, tmp_path, kwargs, message):
     with pytest.raises(UsageError, match=message):
@@ -294,6 +310,8 @@ def test_cli_prints_a_summary(setup, tmp_path, capsys):
             "--no-png",
             "--top-k",
             "2",
+            "--workers",
+            "0",
             "-q",
         ]
     )
@@ -311,7 +329,7 @@ def test_cli_prints_a_summary(setup, tmp_path, capsys):
                 "--out",
                 str(out),
                 "--workers",
-                "0",
+                "-1",
                 "-q",
             ]
         )
@@ -338,6 +356,7 @@ def test_parallel_workers_render_the_same_files(setup, built, tmp_path):
     _, serial = built
     out = tmp_path / "rep"
     summary = report.build_report(setup / "proj.pt", setup / "val.h5", out, workers=2, limit=2)
+    assert summary.failed == []
     assert summary.rendered == 2
     keys = [s.key for s in report.list_shapes(setup / "val.h5", limit=2)]
 

@@ -1,9 +1,11 @@
 """`xpoint report MODEL.pt --data VAL.h5|SHAPES_DIR --out DIR`: a browsable offline report.
 
-DIR/index.html holds the provenance, the metrics per affordance (labelled data), the prototype
-gallery and the list of shapes; DIR/shapes/<id>.html one page per shape. Re-running into the same
-folder renders only the shapes not done yet (same model, data and settings), unless
-`--overwrite`. See `xpoint.reports.report` for the layout.
+DIR/index.html opens with the shapes (thumbnail, predicted affordances, familiarity), then what
+failed or was skipped, the metrics per affordance (labelled data) and the provenance;
+DIR/prototypes.html is the prototype gallery; DIR/shapes/<id>.html one page per shape.
+Re-running the same command into the same folder renders only the shapes not done yet (same
+model, data and settings), also after a kill, unless `--overwrite`. See `xpoint.reports.report`
+for the layout.
 """
 
 from __future__ import annotations
@@ -15,6 +17,10 @@ import sys
 
 log = logging.getLogger("xpoint")
 
+DEFAULT_WORKERS = 2
+"""Rendering processes by default: on two cores two renderers beside the model's process are
+faster than one (bench/bench_report.py)."""
+
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `report` subcommand."""
@@ -23,10 +29,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         parents=[common],
         help="explain a whole split as an offline HTML/PNG report",
         description="Explain every shape of an .h5 split or a folder of shape files and write "
-        "an offline report: DIR/index.html (provenance, metrics per affordance when "
-        "the data has labels, prototype gallery, shape list) and one page per shape "
-        "with interactive 3D viewers and PNG figures. Resumable: shapes already "
-        "done are skipped unless --overwrite.",
+        "an offline report: DIR/index.html (the shapes with thumbnails and predicted "
+        "affordances first, then failed and skipped files, metrics per affordance when the "
+        "data has labels, provenance), DIR/prototypes.html (the prototype gallery) and one "
+        "page per shape with interactive 3D viewers and PNG figures. Resumable: re-run the "
+        "same command after an interruption and the shapes already done are skipped "
+        "(unless --overwrite). One run at a time per folder (a second one is refused).",
     )
     p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint (ideally projected)")
     p.add_argument(
@@ -36,16 +44,31 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="an xpoint .h5 split (labelled) or a folder of shape files",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="the report folder")
-    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N shapes")
+    p.add_argument(
+        "--limit",
+        type=int,
+        default=None,
+        metavar="N",
+        help="only the first N shapes (default: all)",
+    )
+    p.add_argument(
+        "--recursive",
+        action="store_true",
+        help="with a folder as --data: its subfolders too (links to folders are not followed)",
+    )
     p.add_argument(
         "--workers",
         type=int,
-        default=1,
+        default=DEFAULT_WORKERS,
         metavar="K",
-        help="processes rendering pages and PNGs in parallel (default: 1)",
+        help="processes rendering pages and PNGs beside the model's process "
+        f"(0: render in the model's process; default: {DEFAULT_WORKERS})",
     )
     p.add_argument(
-        "--overwrite", action="store_true", help="render every shape again, even those already done"
+        "--overwrite",
+        action="store_true",
+        help="render every shape again, even those already done (only files the report's "
+        "manifest lists are ever deleted)",
     )
     p.add_argument(
         "--no-png",
@@ -72,21 +95,24 @@ def run(args: argparse.Namespace) -> int:
         args.data,
         args.out,
         limit=args.limit,
+        recursive=args.recursive,
         workers=args.workers,
         overwrite=args.overwrite,
         png=args.png,
         top_k=args.top_k,
         device=args.device,
         seed=args.seed,
+        up=getattr(args, "up", None),
         command=" ".join(["xpoint", *sys.argv[1:]]),
     )
     json.dump(summary.to_json(), sys.stdout, indent=2)
     print()
     log.info(
-        "report: %s (%d rendered, %d already done)",
+        "report: %s (%d rendered, %d already done, %d file(s) skipped)",
         summary.index,
         summary.rendered,
         summary.skipped,
+        len(summary.passed_over),
     )
     if summary.failed:
         log.error("report: %d shape(s) failed; see %s", len(summary.failed), summary.index)
