@@ -176,7 +176,9 @@ def _weights_sha256(ckpt: Mapping[str, Any]) -> str:
     return "weights:" + h.hexdigest()
 
 
-def _check_settings(workers: int, top_k: int) -> None:
+def _check_settings(workers: int, top_k: int, batch_size: int) -> None:
+    if batch_size < 1:
+        raise UsageError(f"batch_size must be >= 1, got {batch_size}")
     if workers < 0:
         raise UsageError(f"workers must be >= 0, got {workers}")
     if top_k < 1:
@@ -213,6 +215,7 @@ class _Run:
         self.png: bool = opts["png"]
         self.top_k: int = opts["top_k"]
         self.overwrite: bool = opts["overwrite"]
+        self.batch_size: int = opts["batch_size"]
         self.rows: dict[str, dict[str, Any]] = {}
         self.metrics: dict[str, dict[str, Any] | None] = {}
         self.failed: list[dict[str, str]] = []
@@ -229,8 +232,8 @@ class _Run:
                 yield src.key
             else:
                 todo.append(src)
-        for start in range(0, len(todo), BATCH_SIZE):
-            batch = todo[start : start + BATCH_SIZE]
+        for start in range(0, len(todo), self.batch_size):
+            batch = todo[start : start + self.batch_size]
             for src, expl, seconds in self._explain(batch):
                 if isinstance(expl, BaseException):
                     self._fail(src, "explaining", expl)
@@ -362,6 +365,7 @@ def build_report(
     device: Any = "cpu",
     seed: int = 0,
     up: str | None = None,
+    batch_size: int = BATCH_SIZE,
     explain: Callable[..., Explanation] | None = None,
     command: str | None = None,
 ) -> ReportSummary:
@@ -380,6 +384,7 @@ def build_report(
         device: where the model runs.
         seed: seeds resampling of shapes with fewer points than the model.
         up: the up axis of the shapes, passed to the explanation (None: its default).
+        batch_size: shapes explained together (a run cut off loses at most one batch).
         explain: the explanation function (default `xpoint.explain.explanation.explain_shape`).
         command: the command line, for the provenance (default: this function's call).
 
@@ -390,7 +395,7 @@ def build_report(
     from xpoint.runtime import resolve_device
 
     t_start = time.perf_counter()
-    _check_settings(workers, top_k)
+    _check_settings(workers, top_k, batch_size)
     scan = scan_shapes(data, limit, recursive)
     device = resolve_device(str(device)) if isinstance(device, str) else device
     m = _load(model, device)
@@ -401,11 +406,13 @@ def build_report(
     )  # fmt: skip
     settings = {
         "top_k": top_k, "png": png, "workers": workers, "device": str(device), "seed": seed,
-        "limit": limit, "recursive": recursive, "up": up, "batch_size": BATCH_SIZE,
+        "limit": limit, "recursive": recursive, "up": up, "batch_size": batch_size,
     }  # fmt: skip
     with ReportFolder.open(out, command=command) as folder:
         _write_assets(folder)
-        run = _Run(folder, m, explainer, png=png, top_k=top_k, overwrite=overwrite)
+        run = _Run(
+            folder, m, explainer, png=png, top_k=top_k, overwrite=overwrite, batch_size=batch_size
+        )
         with torch_threads(1), RenderPool(workers) as pool:
             for _ in progress(run.steps(scan.shapes, pool), "report", len(scan.shapes), "shape"):
                 pass
