@@ -54,7 +54,7 @@ from xpoint.reports.report_index import (
     model_record,
     write_pages,
 )
-from xpoint.reports.report_metrics import aggregate_metrics, shape_metrics
+from xpoint.reports.report_metrics import aggregate_metrics
 from xpoint.reports.report_pool import RenderPool
 from xpoint.reports.report_render import (
     REPORT_FORMAT,
@@ -63,6 +63,7 @@ from xpoint.reports.report_render import (
     is_done,
     read_marker,
     render_shape,
+    warm_up,
 )
 from xpoint.reports.report_shapes import (
     ShapeScan,
@@ -241,7 +242,7 @@ class _Run:
                     continue
                 self.explain_s += seconds
                 self._submit(pool, src, expl, seconds)
-                while len(self.pending) >= pool.capacity:
+                while len(self.pending) >= pool.capacity + self.batch_size:
                     yield from self._collect(cf.FIRST_COMPLETED)
         while self.pending:
             yield from self._collect(cf.ALL_COMPLETED)
@@ -272,15 +273,8 @@ class _Run:
         return sorted(results, key=lambda r: order[r[0].key])
 
     def _submit(self, pool: RenderPool, src: ShapeSource, expl: Explanation, dt: float) -> None:
-        try:
-            metrics = shape_metrics(expl)
-        except Exception as exc:
-            self._fail(src, "scoring", exc)
-            return
         previous = {r for r in self.manifest if r.startswith(f"shapes/{src.key}/")}
-        job = ShapeJob(
-            src, self.folder.root, expl, self.png, self.top_k, self.m.sha256, metrics, dt
-        )
+        job = ShapeJob(src, self.folder.root, expl, self.png, self.top_k, self.m.sha256, dt)
         job.previous = previous
         self.pending[pool.submit(render_shape, job)] = job
 
@@ -292,8 +286,9 @@ class _Run:
             if exc is not None:
                 self._fail(job.source, "rendering", exc)
             else:
-                self.rows[job.source.key] = fut.result()
-                self.metrics[job.source.key] = job.metrics
+                result = fut.result()
+                self.rows[job.source.key] = result["row"]
+                self.metrics[job.source.key] = result["metrics"]
                 self.rendered += 1
             yield job.source.key
 
@@ -397,29 +392,33 @@ def build_report(
     t_start = time.perf_counter()
     _check_settings(workers, top_k, batch_size)
     scan = scan_shapes(data, limit, recursive)
-    device = resolve_device(str(device)) if isinstance(device, str) else device
-    m = _load(model, device)
     command = command or f"xpoint.reports.build_report(data={str(data)!r}, out={str(out)!r})"
-    explainer = ReportExplainer(
-        m.model, m.ckpt, path=m.path, sha256=m.sha256, top_k=top_k, device=device, seed=seed,
-        up=up, explain=explain,
-    )  # fmt: skip
     settings = {
         "top_k": top_k, "png": png, "workers": workers, "device": str(device), "seed": seed,
         "limit": limit, "recursive": recursive, "up": up, "batch_size": batch_size,
     }  # fmt: skip
-    with ReportFolder.open(out, command=command) as folder:
-        _write_assets(folder)
-        run = _Run(
-            folder, m, explainer, png=png, top_k=top_k, overwrite=overwrite, batch_size=batch_size
-        )
-        with torch_threads(1), RenderPool(workers) as pool:
-            for _ in progress(run.steps(scan.shapes, pool), "report", len(scan.shapes), "shape"):
-                pass
+    with RenderPool(workers, warm=(warm_up, png)) as pool:  # renderers start while the model loads
+        device = resolve_device(str(device)) if isinstance(device, str) else device
+        m = _load(model, device)
+        explainer = ReportExplainer(
+            m.model, m.ckpt, path=m.path, sha256=m.sha256, top_k=top_k, device=device,
+            seed=seed, up=up, explain=explain,
+        )  # fmt: skip
+        with ReportFolder.open(out, command=command) as folder:
+            _write_assets(folder)
+            run = _Run(
+                folder, m, explainer, png=png, top_k=top_k, overwrite=overwrite,
+                batch_size=batch_size,
+            )  # fmt: skip
+            with torch_threads(1):
+                for _ in progress(
+                    run.steps(scan.shapes, pool), "report", len(scan.shapes), "shape"
+                ):
+                    pass
             gallery = prototype_gallery(m.model, m.ckpt)
             run.failed += render_gallery(folder, gallery, png, m.sha256, pool)
-        info = _report_info(run, scan, data, settings, command=command, t_start=t_start)
-        index = write_pages(folder, info, gallery, png)
+            info = _report_info(run, scan, data, settings, command=command, t_start=t_start)
+            index = write_pages(folder, info, gallery, png)
     return ReportSummary(
         out=Path(out),
         index=index,

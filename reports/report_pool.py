@@ -48,8 +48,11 @@ class InlineExecutor(cf.Executor):
 class RenderPool:
     """`workers` rendering processes (see the module docstring)."""
 
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, warm: tuple[Callable[..., Any], Any] | None = None):
+        """`warm`: (fn, arg) run once per process right away (imports, while the caller does
+        something else)."""
         self.workers = int(workers)
+        self.warm = warm
         self.executor: cf.Executor = self._start()
 
     @property
@@ -60,11 +63,15 @@ class RenderPool:
     def _start(self) -> cf.Executor:
         if self.workers <= 0:
             return InlineExecutor()
-        return cf.ProcessPoolExecutor(
+        executor = cf.ProcessPoolExecutor(
             max_workers=self.workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
         )
+        if self.warm is not None:
+            for _ in range(self.workers):  # each submit starts one more process
+                executor.submit(*self.warm)
+        return executor
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> cf.Future[Any]:
         """`fn(*args)` in a rendering process; a broken pool is started again first."""

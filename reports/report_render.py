@@ -52,9 +52,9 @@ class ShapeJob:
     png: bool
     top_k: int
     model_sha256: str
-    metrics: dict[str, Any] | None
     explain_s: float
     previous: set[str] = field(default_factory=set)
+    metrics: dict[str, Any] | None = None
 
     @property
     def base(self) -> str:
@@ -236,10 +236,13 @@ def _marker(job: ShapeJob, complete: bool, **extra: Any) -> dict[str, Any]:
 
 
 def render_shape(job: ShapeJob) -> dict[str, Any]:
-    """Write one shape's files (see the module docstring); return its index row."""
+    """Score the shape (labelled: `report_metrics.shape_metrics`), write its files (see the
+    module docstring); return {"row": its index row, "metrics": its metrics or None}."""
     from xpoint.reports.explanation_page import json_text
+    from xpoint.reports.report_metrics import shape_metrics
 
     t0 = time.perf_counter()
+    job.metrics = shape_metrics(job.expl)
     folder = ReportFolder(job.out)
     base = job.base
     folder.write_json(f"{base}/{SHAPE_MARKER}", _marker(job, complete=False))
@@ -259,7 +262,19 @@ def render_shape(job: ShapeJob) -> dict[str, Any]:
     row["explain_s"] = job.explain_s
     marker = _marker(job, complete=True, row=row, metrics=job.metrics, files=sorted(written))
     folder.write_json(f"{base}/{SHAPE_MARKER}", marker)
-    return row
+    return {"row": row, "metrics": job.metrics}
+
+
+def warm_up(png: bool) -> None:
+    """Import what rendering needs (run once per rendering process while the model loads)."""
+    from xpoint.reports import explanation_page
+
+    explanation_page.environment().get_template("report_shape.html.j2")
+    if png:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot  # noqa: F401
 
 
 def read_marker(folder: ReportFolder, src: ShapeSource) -> dict[str, Any] | None:

@@ -177,7 +177,7 @@ def test_a_full_disk_stops_with_one_line_and_the_rerun_resumes(tiny, tmp_path, m
         _build(tiny, out)
     monkeypatch.setattr(ReportFolder, "write_text", real)
     again = _build(tiny, out)
-    assert (again.skipped, again.rendered, again.failed) == (2, 4, [])
+    assert (again.skipped, again.rendered, again.failed) == (5, 1, [])  # only the cut-off one
 
 
 # ---------------------------------------------------------------------------- failing shapes
