@@ -7,7 +7,9 @@ The page is one self-contained offline file: the site stylesheet is inlined, the
 matplotlib plots (purity per affordance, the (mu, sigma) scatter of caps and rings, the
 deletion / insertion curves) are PNG data URIs, and nothing is loaded from the network. The
 template is rendered by Jinja2 with autoescaping on, so every string from the data (shape ids,
-paths, names) is escaped.
+paths, names) is escaped. Beside every quantity the page says what good and bad values look like
+and gives a verdict (`xpoint.reports.audit_verdicts`); the template is
+`reports/templates/audit.html.j2`, rendered by the pages' one Jinja2 environment.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from xpoint.reports.audit_verdicts import THRESHOLD_LABELS, overall, summary_rows
 
 from xpoint.affordances import CLASS_NAMES
 
@@ -49,110 +52,6 @@ _TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("top_shape", "top shape"),
 )
 """Columns of the page's prototype table (the CSV has them all) and their headings."""
-
-_TEMPLATE = """<!doctype html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<meta name="viewport" content="width=device-width, initial-scale=1">
-<meta name="generator" content="xpoint {{ version }}">
-<title>{{ title }}</title>
-<style>{{ css }}
-.xp-pass { color: var(--good, #15803d); font-weight: 600; }
-.xp-fail { color: #b91c1c; font-weight: 600; }
-img.xp-plot { max-width: 100%; height: auto; border: 1px solid #e3e5eb; border-radius: 8px; }
-tr.xp-flag td { background: #fff4db; }
-</style>
-</head>
-<body>
-<header class="xp-top"><div class="xp-wrap">
-<h1>{{ title }}</h1>
-<div class="xp-sub">{{ subtitle }}</div>
-</div></header>
-<main><div class="xp-wrap">
-
-<section class="xp-card" id="verdict">
-<h2>Verdict</h2>
-{% if thresholds %}
-<p>{% if passed %}<span class="xp-pass">All requested thresholds pass.</span>{% else %}
-<span class="xp-fail">At least one requested threshold fails.</span>{% endif %}</p>
-<table class="xp-table"><tr><th>threshold</th><th class="num">value</th><th class="num">limit</th>
-<th>result</th></tr>
-{% for t in thresholds %}<tr><td>{{ t.name }}</td><td class="num">{{ t.value|num }}</td>
-<td class="num">{{ t.threshold|num }}</td><td>{% if t.passed %}<span class="xp-pass">pass</span>
-{% else %}<span class="xp-fail">fail</span>{% endif %}</td></tr>
-{% endfor %}</table>
-{% else %}<p class="xp-muted">No thresholds were requested (see <code>xpoint audit --help</code>:
---min-purity, --min-consistency, --max-dead, --max-duplicates).</p>{% endif %}
-</section>
-
-<section class="xp-card" id="summary">
-<h2>Summary</h2>
-<div class="xp-split">
-<table class="xp-table">
-{% for key, value in counts %}<tr><td>{{ key }}</td><td class="num">{{ value }}</td></tr>
-{% endfor %}</table>
-<table class="xp-table">
-{% for key, value in means %}<tr><td>{{ key }}</td><td class="num">{{ value|num }}</td></tr>
-{% endfor %}</table>
-</div>
-</section>
-
-<section class="xp-card" id="plots">
-<h2>Plots</h2>
-{% for plot in plots %}<h3>{{ plot.title }}</h3>
-<p class="xp-muted">{{ plot.caption }}</p>
-<img class="xp-plot" alt="{{ plot.title }}" src="{{ plot.src }}">
-{% endfor %}
-</section>
-
-<section class="xp-card" id="affordances">
-<h2>Per affordance</h2>
-<table class="xp-table"><tr><th>class</th><th class="num">prototypes</th>
-<th class="num">mean purity</th><th class="num">mean consistency</th><th class="num">dead</th>
-<th class="num">deletion area</th><th class="num">insertion area</th></tr>
-{% for row in affordances %}<tr><td>{{ row.name }}</td><td class="num">{{ row.prototypes }}</td>
-<td class="num">{{ row.purity|num }}</td><td class="num">{{ row.consistency|num }}</td>
-<td class="num">{{ row.dead }}</td><td class="num">{{ row.deletion|num }}</td>
-<td class="num">{{ row.insertion|num }}</td></tr>
-{% endfor %}</table>
-</section>
-
-<section class="xp-card" id="prototypes">
-<h2>Prototypes</h2>
-<p class="xp-muted">Highlighted rows: dead, duplicate, firing on few points, or purity below
-0.5. Every column is in audit.csv.</p>
-<div class="xp-scroll"><table class="xp-table">
-<tr>{% for _, head in columns %}<th>{{ head }}</th>{% endfor %}</tr>
-{% for row in rows %}<tr{% if row.flag %} class="xp-flag"{% endif %}>
-{% for cell in row.cells %}<td{% if cell.num %} class="num"{% endif %}>{{ cell.text }}</td>
-{% endfor %}
-</tr>
-{% endfor %}</table></div>
-</section>
-
-<section class="xp-card" id="duplicates">
-<h2>Duplicates</h2>
-{% if clusters %}<ul>{% for c in clusters %}<li>prototypes {{ c|join(", ") }}</li>{% endfor %}</ul>
-{% else %}<p class="xp-muted">No duplicate prototypes.</p>{% endif %}
-</section>
-
-<section class="xp-card" id="definitions">
-<h2>Definitions</h2>
-<ul>
-{% for name, text in definitions %}<li><b>{{ name }}</b>: {{ text }}</li>
-{% endfor %}</ul>
-</section>
-
-<section class="xp-card" id="provenance">
-<h2>Provenance and options</h2>
-<pre class="xp-json">{{ provenance }}</pre>
-</section>
-<p class="xp-muted">Made by xpoint {{ version }} — a self-contained offline page.</p>
-</div></main>
-</body>
-</html>
-"""
 
 DEFINITIONS: tuple[tuple[str, str], ...] = (
     (
@@ -378,6 +277,10 @@ def audit_context(
             "src": _png(purity_figure(table, limits.get("min_purity"))),
             "caption": "Bars: the mean purity of the class's prototypes; dots: one per prototype "
             "(hollow = dead).",
+            "good": "bars and dots high (near 1): each prototype's strongest points lie on its "
+            "own affordance.",
+            "bad": "dots below 0.5 (the prototype mostly looks at another affordance), hollow "
+            "dots (dead prototypes).",
         },
         {
             "title": "(μ, σ) of the prototypes: caps and rings",
@@ -385,6 +288,10 @@ def audit_context(
             "caption": f"Caps have μ ≥ {options.get('cap_mu', 0.9)} (the density peaks at the "
             "anchor); rings have smaller μ (they fire at a fixed angle from it). "
             "x = dead.",
+            "good": "most prototypes caps (right of the dotted line), σ spread over a moderate "
+            "range.",
+            "bad": "many rings or crosses (dead), or all σ at the floor (flat, near-constant "
+            "densities).",
         },
     ]
     faith = summary.get("faithfulness")
@@ -396,6 +303,10 @@ def audit_context(
                 "caption": f"Over {faith['overall']['pairs']} (shape, affordance) pairs: "
                 "the mean probability of the affordance on the covered points "
                 "that remain (deletion) or were inserted (insertion).",
+                "good": "deletion: the evidence-order curve falls below the random one; "
+                "insertion: it rises above it (positive areas).",
+                "bad": "the curves on top of each other or crossed (areas ≤ 0): the evidence "
+                "does not explain the prediction.",
             }
         )
     per_faith = (faith or {}).get("per_affordance", {})
@@ -406,6 +317,7 @@ def audit_context(
             {
                 **row,
                 "name": name,
+                "label": str(name).replace("_", " "),
                 "deletion": f["deletion"]["area"] if f else None,
                 "insertion": f["insertion"]["area"] if f else None,
             }
@@ -431,11 +343,15 @@ def audit_context(
         f"{model.get('num_prototypes', '?')} prototypes ({model.get('task', '?')}) on "
         f"{data.get('shapes', '?')} shapes of {data.get('points_per_shape', '?')} points"
     )
-    metrics = summary.get("metrics") or {}
-    counts = list((summary.get("counts") or {}).items())
-    means = [(f"model {k} on the audit data", v) for k, v in metrics.items()]
-    means += [("consistency score (share consistent)", summary.get("consistency_score"))]
-    means += [(f"mean {k}", v) for k, v in (summary.get("means") or {}).items()]
+    rows_summary = summary_rows(summary)
+    counts = summary.get("counts") or {}
+    counts_text = (
+        f"{counts.get('prototypes', '?')} prototypes on {data.get('shapes', '?')} shapes; "
+        f"{counts.get('consistency_defined', '?')} prototypes could be judged for consistency, "
+        f"{counts.get('duplicate_clusters', 0)} duplicate cluster(s); every number is in "
+        "audit.json"
+    )
+    thresholds = [{**t, "label": THRESHOLD_LABELS.get(t["name"], t["name"])} for t in thresholds]
     provenance = {
         "provenance": summary.get("provenance"),
         "options": options,
@@ -447,8 +363,9 @@ def audit_context(
         "version": xpoint.__version__,
         "thresholds": thresholds,
         "passed": bool(summary.get("passed", True)),
-        "counts": counts,
-        "means": means,
+        "summary_rows": rows_summary,
+        "glance": overall(rows_summary),
+        "counts_text": counts_text,
         "plots": plots,
         "affordances": affordances,
         "columns": _TABLE_COLUMNS,
@@ -467,14 +384,14 @@ def render_audit_html(table: Any, summary: Mapping[str, Any], title: str | None 
         summary: the audit's summary dict.
         title: the page title (default "xpoint prototype audit").
     """
-    import jinja2
     from markupsafe import Markup
+    from xpoint.reports.explanation_page import environment
     from xpoint.reports.viewer import page_css
 
-    env = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined)
-    env.filters["num"] = _num
+    env = environment().overlay(cache_size=0)  # its own cache: templates bind their filters
+    env.filters = {**env.filters, "anum": _num}  # the audit's own number format
     context = audit_context(table, summary, title)
-    return env.from_string(_TEMPLATE).render(css=Markup(page_css()), **context)
+    return env.get_template("audit.html.j2").render(css=Markup(page_css()), **context)
 
 
 def write_audit_files(

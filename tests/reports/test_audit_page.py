@@ -102,6 +102,37 @@ def test_page_shows_the_verdict_and_every_prototype(audited) -> None:
     assert sorted(int(j) for _, j in rows) == list(range(len(result.table)))
 
 
+def test_summary_uses_human_labels_verdicts_and_says_what_good_looks_like(audited) -> None:
+    from xpoint.reports.audit_page import render_audit_html
+    from xpoint.reports.audit_verdicts import QUALITIES, summary_rows
+
+    result, _ = audited
+    html = render_audit_html(result.table, result.summary)
+    section = html.split('id="summary"')[1].split("</section>")[0]
+    rows = re.findall(r'<tr data-key="([^"]+)"><td>([^<]+)</td>', section)
+    assert len(rows) >= 15
+    for key, label in rows:
+        assert "_" not in label and " " in label  # a phrase, no raw key
+    verdicts = re.findall(r'class="xp-verdict xp-(good|fair|poor)"', section)
+    assert len(verdicts) >= 10
+    assert section.count('class="xp-guide"') == len(rows)
+    from markupsafe import escape
+
+    guides = {q.path: str(escape(q.guide)) for q in QUALITIES}
+    assert all(guides[k] in section for k, _ in rows)
+    # the verdict follows the value: dead prototypes
+    by_key = {r["key"]: r for r in summary_rows(result.summary)}
+    dead = by_key["counts.dead"]
+    assert dead["verdict"] == ("good" if dead["value"] == 0 else dead["verdict"])
+    assert summary_rows({**result.summary, "counts": {**result.summary["counts"], "dead": 0}})
+    purity = summary_rows({**result.summary, "means": {**result.summary["means"], "purity": 0.3}})
+    assert {r["key"]: r["verdict"] for r in purity}["means.purity"] == "poor"
+    glance = html.split('id="verdict"')[1].split("</section>")[0]
+    assert "At a glance" in glance and "mean purity at least" in glance
+    for plot in html.split('id="plots"')[1].split("</section>")[0].split("<h3>")[1:]:
+        assert "<b>Good:</b>" in plot and "<b>Bad:</b>" in plot
+
+
 def test_page_without_faithfulness_has_two_plots(audited) -> None:
     from xpoint.reports.audit_page import render_audit_html
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -205,6 +206,25 @@ def run(args: argparse.Namespace) -> int:
     model, ckpt = load_model(model_path, device=device)
     cfg = checkpoint_config(ckpt)
     dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
+    stages = [
+        name
+        for name, on in (
+            ("stability", not args.no_stability),
+            ("faithfulness", not args.no_faithfulness),
+            ("suppression", not args.no_suppression),
+        )
+        if on
+    ]
+    total = len(dataset) if args.limit is None else min(len(dataset), args.limit)
+    log.info(
+        "audit: %d shapes of %s with %s (purity, specificity, duplicates%s); "
+        "a progress bar follows in a terminal",
+        total,
+        data,
+        model_path.name,
+        "".join(f", {s}" for s in stages),
+    )
+    t0 = time.perf_counter()
     thresholds = AuditThresholds(
         min_purity=args.min_purity,
         min_consistency=args.min_consistency,
@@ -235,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
             "data_sha256": file_sha256(data),
         }
     )
+    log.info("audit: computed in %.1f s; writing %s", time.perf_counter() - t0, out_dir)
     with atomic_dir(out_dir, overwrite=args.overwrite) as tmp:
         write_audit_files(result, tmp, title=f"Prototype audit of {model_path.name}")
     print(format_summary(result.summary, out_dir))
