@@ -139,3 +139,74 @@ def test_log_parsing():
     )
     check = browser.parse_dom(dom)
     assert (check.drawn, check.console_errors, check.title) == ([5, -1], ["bad <thing>"], "a & b")
+
+
+_PROBE = """<script>
+window.addEventListener("load", function () {
+  var screen = 800, out = {cards: 0, thumbs: 0, verdicts: 0, firstSection: ""};
+  document.querySelectorAll(".xp-shape-card").forEach(function (card) {
+    var r = card.getBoundingClientRect();
+    if (r.top < screen && r.bottom > 0) {
+      out.cards += 1;
+      var img = card.querySelector("img.xp-thumb");
+      if (img && img.complete && img.naturalWidth > 0 && img.getBoundingClientRect().top < screen)
+        out.thumbs += 1;
+    }
+  });
+  document.querySelectorAll(".xp-verdict").forEach(function (v) {
+    if (v.offsetParent !== null && v.getBoundingClientRect().top < screen) out.verdicts += 1;
+  });
+  var first = document.querySelector("main section");
+  out.firstSection = first ? first.id : "";
+  document.title = JSON.stringify(out);
+});
+</script></body>"""
+
+
+def _first_screen(page):
+    """What the first 800 px of `page` show in Chromium (1280 px wide): shape cards, loaded
+    thumbnails among them, visible verdicts, the first section's id."""
+    import json
+
+    probe = page.with_name(f"probe-{page.name}")
+    probe.write_text(page.read_text().replace("</body>", _PROBE, 1))
+    check = browser.check_page(probe)
+    assert check.console_errors == []
+    return json.loads(check.title)
+
+
+def test_report_index_opens_with_shapes_and_their_thumbnails(tmp_path):
+    from xpoint.reports.report import build_report
+
+    from xpoint.testing import make_tiny_checkpoint
+
+    se.write_mugs(tmp_path / "val.h5", 8, 128, seed=5)
+    make_tiny_checkpoint(tmp_path / "tiny.pt")
+    summary = build_report(tmp_path / "tiny.pt", tmp_path / "val.h5", tmp_path / "rep", workers=0)
+    seen = _first_screen(summary.index)
+    assert seen["firstSection"] == "shapes"
+    assert seen["cards"] >= 4 and seen["thumbs"] == seen["cards"], seen
+    # the probe can tell: without PNGs the cards have no thumbnails
+    bare = build_report(tmp_path / "tiny.pt", tmp_path / "val.h5", tmp_path / "bare", png=False)
+    seen = _first_screen(bare.index)
+    assert seen["cards"] >= 4 and seen["thumbs"] == 0, seen
+
+
+def test_audit_page_shows_verdicts_on_its_first_screen(tmp_path):
+    from xpoint.explain.audit import AuditThresholds, audit_model
+    from xpoint.reports.audit_page import write_audit_files
+
+    from xpoint.checkpoint import load_model
+    from xpoint.data.h5 import ShapeDataset
+    from xpoint.testing import make_tiny_checkpoint
+
+    se.write_mugs(tmp_path / "val.h5", 4, 128, seed=6)
+    model, ckpt = load_model(make_tiny_checkpoint(tmp_path / "tiny.pt"))
+    result = audit_model(
+        model, ShapeDataset(tmp_path / "val.h5"), ckpt=ckpt, top_k=2, stability=False,
+        thresholds=AuditThresholds(max_dead=0),
+    )  # fmt: skip
+    page = write_audit_files(result, tmp_path / "audit")["html"]
+    seen = _first_screen(page)
+    assert seen["firstSection"] == "verdict"
+    assert seen["verdicts"] >= 3, seen
