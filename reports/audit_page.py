@@ -258,19 +258,10 @@ def _is_num(value: Any) -> bool:
     )
 
 
-def audit_context(
-    table: Any, summary: Mapping[str, Any], title: str | None = None
-) -> dict[str, Any]:
-    """The template variables of audit.html (plots rendered to data URIs)."""
-    import json
-
-    from xpoint.reports.viewer import nan_to_none
-
-    import xpoint
-
-    thresholds = summary.get("thresholds") or []
-    limits = {t["name"]: t["threshold"] for t in thresholds}
-    options = summary.get("options", {})
+def _plots(table: Any, summary: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The page's plots as data URIs, each with its caption and what good and bad look like."""
+    limits = {t["name"]: t["threshold"] for t in summary.get("thresholds") or []}
+    cap_mu = summary.get("options", {}).get("cap_mu", 0.9)
     plots = [
         {
             "title": "Purity per affordance",
@@ -284,8 +275,8 @@ def audit_context(
         },
         {
             "title": "(μ, σ) of the prototypes: caps and rings",
-            "src": _png(mu_sigma_figure(table, options.get("cap_mu", 0.9))),
-            "caption": f"Caps have μ ≥ {options.get('cap_mu', 0.9)} (the density peaks at the "
+            "src": _png(mu_sigma_figure(table, cap_mu)),
+            "caption": f"Caps have μ ≥ {cap_mu} (the density peaks at the "
             "anchor); rings have smaller μ (they fire at a fixed angle from it). "
             "x = dead.",
             "good": "most prototypes caps (right of the dotted line), σ spread over a moderate "
@@ -309,11 +300,15 @@ def audit_context(
                 "does not explain the prediction.",
             }
         )
-    per_faith = (faith or {}).get("per_affordance", {})
-    affordances = []
+    return plots
+
+
+def _affordance_rows(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
+    per_faith = (summary.get("faithfulness") or {}).get("per_affordance", {})
+    rows = []
     for name, row in (summary.get("per_affordance") or {}).items():
         f = per_faith.get(name)
-        affordances.append(
+        rows.append(
             {
                 **row,
                 "name": name,
@@ -322,6 +317,10 @@ def audit_context(
                 "insertion": f["insertion"]["area"] if f else None,
             }
         )
+    return rows
+
+
+def _prototype_rows(table: Any) -> list[dict[str, Any]]:
     rows = []
     for record in table.to_dict("records"):
         flag = (
@@ -337,39 +336,47 @@ def audit_context(
             text = _num(value) if num else ("–" if value is None else str(value))
             cells.append({"text": text, "num": num})
         rows.append({"flag": flag, "cells": cells})
-    data = summary.get("data", {})
-    model = summary.get("model", {})
-    subtitle = (
-        f"{model.get('num_prototypes', '?')} prototypes ({model.get('task', '?')}) on "
-        f"{data.get('shapes', '?')} shapes of {data.get('points_per_shape', '?')} points"
-    )
-    rows_summary = summary_rows(summary)
+    return rows
+
+
+def audit_context(
+    table: Any, summary: Mapping[str, Any], title: str | None = None
+) -> dict[str, Any]:
+    """The template variables of audit.html (plots rendered to data URIs)."""
+    import json
+
+    from xpoint.reports.viewer import nan_to_none
+
+    import xpoint
+
+    data, model = summary.get("data", {}), summary.get("model", {})
     counts = summary.get("counts") or {}
-    counts_text = (
-        f"{counts.get('prototypes', '?')} prototypes on {data.get('shapes', '?')} shapes; "
-        f"{counts.get('consistency_defined', '?')} prototypes could be judged for consistency, "
-        f"{counts.get('duplicate_clusters', 0)} duplicate cluster(s); every number is in "
-        "audit.json"
-    )
-    thresholds = [{**t, "label": THRESHOLD_LABELS.get(t["name"], t["name"])} for t in thresholds]
+    rows_summary = summary_rows(summary)
     provenance = {
         "provenance": summary.get("provenance"),
-        "options": options,
+        "options": summary.get("options", {}),
         "threshold_options": summary.get("threshold_options"),
     }
     return {
         "title": title or "xpoint prototype audit",
-        "subtitle": subtitle,
+        "subtitle": f"{model.get('num_prototypes', '?')} prototypes ({model.get('task', '?')}) "
+        f"on {data.get('shapes', '?')} shapes of {data.get('points_per_shape', '?')} points",
         "version": xpoint.__version__,
-        "thresholds": thresholds,
+        "thresholds": [
+            {**t, "label": THRESHOLD_LABELS.get(t["name"], t["name"])}
+            for t in summary.get("thresholds") or []
+        ],
         "passed": bool(summary.get("passed", True)),
         "summary_rows": rows_summary,
         "glance": overall(rows_summary),
-        "counts_text": counts_text,
-        "plots": plots,
-        "affordances": affordances,
+        "counts_text": f"{counts.get('prototypes', '?')} prototypes on {data.get('shapes', '?')} "
+        f"shapes; {counts.get('consistency_defined', '?')} prototypes could be judged for "
+        f"consistency, {counts.get('duplicate_clusters', 0)} duplicate cluster(s); every number "
+        "is in audit.json",
+        "plots": _plots(table, summary),
+        "affordances": _affordance_rows(summary),
         "columns": _TABLE_COLUMNS,
-        "rows": rows,
+        "rows": _prototype_rows(table),
         "clusters": (summary.get("duplicates") or {}).get("clusters", []),
         "definitions": DEFINITIONS,
         "provenance": json.dumps(nan_to_none(provenance), indent=2, ensure_ascii=False),

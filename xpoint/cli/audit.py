@@ -183,6 +183,28 @@ def format_summary(summary: dict[str, Any], out_dir: Path) -> str:
     return "\n".join(lines)
 
 
+def _say_what(args: argparse.Namespace, model_path: Path, data: Path, shapes: int) -> None:
+    """One line on stderr: what the audit computes (it runs for a while)."""
+    stages = [
+        name
+        for name, on in (
+            ("stability", not args.no_stability),
+            ("faithfulness", not args.no_faithfulness),
+            ("suppression", not args.no_suppression),
+        )
+        if on
+    ]
+    total = shapes if args.limit is None else min(shapes, args.limit)
+    log.info(
+        "audit: %d shapes of %s with %s (purity, specificity, duplicates%s); "
+        "a progress bar follows in a terminal",
+        total,
+        data,
+        model_path.name,
+        "".join(f", {s}" for s in stages),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Run `xpoint audit`; returns the exit code."""
     from xpoint.checkpoint import checkpoint_config, load_model
@@ -206,24 +228,7 @@ def run(args: argparse.Namespace) -> int:
     model, ckpt = load_model(model_path, device=device)
     cfg = checkpoint_config(ckpt)
     dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
-    stages = [
-        name
-        for name, on in (
-            ("stability", not args.no_stability),
-            ("faithfulness", not args.no_faithfulness),
-            ("suppression", not args.no_suppression),
-        )
-        if on
-    ]
-    total = len(dataset) if args.limit is None else min(len(dataset), args.limit)
-    log.info(
-        "audit: %d shapes of %s with %s (purity, specificity, duplicates%s); "
-        "a progress bar follows in a terminal",
-        total,
-        data,
-        model_path.name,
-        "".join(f", {s}" for s in stages),
-    )
+    _say_what(args, model_path, data, len(dataset))
     t0 = time.perf_counter()
     thresholds = AuditThresholds(
         min_purity=args.min_purity,
