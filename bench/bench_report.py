@@ -103,10 +103,10 @@ def _figure_time(model: Path, data: Path, repeat: int = 3) -> dict[str, Any]:
     }
 
 
-def _run(cmd: list[str], code: Path = ROOT) -> tuple[float, dict[str, Any]]:
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "PYTHONPATH": str(code)}
+def _run(cmd: list[str]) -> tuple[float, dict[str, Any]]:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=code)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()}")
@@ -129,20 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="K of the parallel runs")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    parser.add_argument(
-        "--code",
-        type=Path,
-        default=ROOT,
-        help="run the xpoint of this checkout (PYTHONPATH), e.g. an older commit exported with "
-        "`git archive`, to compare implementations in one sitting",
-    )
-    parser.add_argument(
-        "--configs",
-        default="png1,nopng1,pngK,nopngK,resumed,figure",
-        help="comma-separated subset of png1,nopng1,pngK,nopngK,resumed,figure",
-    )
     args = parser.parse_args(argv)
-    wanted = set(args.configs.split(","))
 
     with tempfile.TemporaryDirectory(prefix="xpoint-bench-report-") as tmp:
         folder = Path(tmp)
@@ -161,22 +148,16 @@ def main(argv: list[str] | None = None) -> int:
             "-q",
         ]
         configs = [
-            ("png1", "PNG + HTML, 1 worker", ["--workers", "1"]),
-            ("nopng1", "HTML only (--no-png), 1 worker", ["--no-png", "--workers", "1"]),
-            ("pngK", f"PNG + HTML, {args.workers} workers", ["--workers", str(args.workers)]),
-            (
-                "nopngK",
-                f"HTML only, {args.workers} workers",
-                ["--no-png", "--workers", str(args.workers)],
-            ),
+            ("PNG + HTML, 1 worker", []),
+            ("HTML only (--no-png), 1 worker", ["--no-png"]),
+            (f"PNG + HTML, {args.workers} workers", ["--workers", str(args.workers)]),
+            (f"HTML only, {args.workers} workers", ["--no-png", "--workers", str(args.workers)]),
         ]
         rows = []
-        for i, (key, name, extra) in enumerate(configs):
-            if key not in wanted:
-                continue
+        for i, (name, extra) in enumerate(configs):
             out = folder / f"report{i}"
             cmd = [*base, "--out", str(out), *extra]
-            wall, summary = _run(cmd, args.code)
+            wall, summary = _run(cmd)
             rows.append(
                 {
                     "config": name,
@@ -189,29 +170,25 @@ def main(argv: list[str] | None = None) -> int:
                     "explain_s": summary["explain_seconds"],
                 }
             )
-        figure = _figure_time(model, data) if "figure" in wanted else None
-        if "resumed" in wanted and "png1" in wanted:
-            wall, summary = _run(
-                [*base, "--out", str(folder / "report0"), "--workers", "1"], args.code
-            )
-            rows.append(
-                {
-                    "config": "resumed (all done), 1 worker",
-                    "command": "same as the first",
-                    "shapes": summary["shapes"],
-                    "rendered": summary["rendered"],
-                    "wall_s": wall,
-                    "shapes_per_s": None,
-                    "in_process_s": summary["seconds"],
-                    "explain_s": summary["explain_seconds"],
-                }
-            )
+        figure = _figure_time(model, data)
+        wall, summary = _run([*base, "--out", str(folder / "report0")])
+        rows.append(
+            {
+                "config": "resumed (all done), 1 worker",
+                "command": "same as the first",
+                "shapes": summary["shapes"],
+                "rendered": summary["rendered"],
+                "wall_s": wall,
+                "shapes_per_s": None,
+                "in_process_s": summary["seconds"],
+                "explain_s": summary["explain_seconds"],
+            }
+        )
     result = {
         "machine": f"{platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs, {platform.platform()}",
         "load_average_1min": os.getloadavg()[0],
         "model": str(args.model or f"untrained {args.preset}"),
-        "code": str(args.code),
         "rows": rows,
         "explanation_png": figure,
     }
@@ -221,17 +198,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{result['machine']}; load average {result['load_average_1min']:.1f}; model "
-        f"{result['model']}; {args.shapes} shapes; code {args.code}"
+        f"{result['model']}; {args.shapes} shapes"
     )
     print("| configuration | shapes/s | wall s | of which explaining s |")
     print("|---|---:|---:|---:|")
     for r in rows:
         rate = "–" if r["shapes_per_s"] is None else f"{r['shapes_per_s']:.2f}"
         print(f"| {r['config']} | {rate} | {r['wall_s']:.1f} | {r['explain_s']:.1f} |")
-        print(f"|   `{r['command']}` | | | |")
     f = result["explanation_png"]
-    if f is None:
-        return 0
     print(
         f"explanation.png of one {f['points']}-point shape ({f['affordance_rows']} affordance "
         f"rows, {f['panels']} panels): {f['wall_s']:.2f} s wall, {f['cpu_s']:.2f} s CPU; "
