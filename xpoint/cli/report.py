@@ -17,9 +17,9 @@ import sys
 
 log = logging.getLogger("xpoint")
 
-DEFAULT_WORKERS = 2
-"""Rendering processes by default: on two cores two renderers beside the model's process are
-faster than one (bench/bench_report.py)."""
+DEFAULT_WORKERS = 1
+"""Rendering processes by default: one beside the model's process, so the model and the
+rendering overlap; on a machine with free cores more are faster (bench/bench_report.py)."""
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
