@@ -112,7 +112,12 @@ class ReportExplainer:
         return src, self._stamp(expl), time.perf_counter() - t0
 
     def _stamp(self, expl: Any) -> Any:
-        model = expl.data.get("model")
+        """The report's checkpoint path and hash in the explanation's model record (the typed
+        record when the explanation has one, and its JSON)."""
+        record = getattr(expl, "model", None)
+        if record is not None and hasattr(record, "sha256"):
+            record.path, record.sha256 = self.path, self.sha256
+        model = (expl.data or {}).get("model")
         if isinstance(model, dict):
             model["path"], model["sha256"] = self.path, self.sha256
         return expl

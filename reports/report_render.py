@@ -96,6 +96,8 @@ def shape_row(job: ShapeJob, thumbnail: str | None) -> dict[str, Any]:
         "thumbnail": thumbnail,
         "category": data.get("input", {}).get("category"),
         "looks_like": category_guess(data),
+        "up": (data.get("orientation") or {}).get("up"),
+        "up_uncertain": bool((data.get("orientation") or {}).get("uncertain")),
         "points": int(pred.shape[0]),
         "unfamiliar_fraction": (data.get("familiarity") or {}).get("unfamiliar_fraction"),
         "affordances": [
