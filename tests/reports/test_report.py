@@ -372,3 +372,24 @@ def test_parallel_workers_render_the_same_files(setup, built, tmp_path):
         )
 
     assert files(out) == files(serial)
+
+
+def test_category_guess_and_orientation_reach_the_cards(setup, tmp_path):
+    from xpoint.explain.explanation import explain_shape
+
+    def explain(*args, **kwargs):
+        expl = explain_shape(*args, **kwargs)
+        expl.data["looks_like"] = [
+            {"category": "Mug", "share": 0.62},
+            {"category": "Vase", "share": 0.2},
+        ]
+        expl.data["orientation"] = {"asked": "auto", "up": "z", "uncertain": True}
+        return expl
+
+    out = tmp_path / "rep"
+    report.build_report(
+        setup / "proj.pt", setup / "val.h5", out, png=False, workers=0, limit=1, explain=explain
+    )
+    index = (out / "index.html").read_text()
+    assert "looks like Mug 62%, Vase 20%" in " ".join(index.split())
+    assert "up z" in index and "orientation uncertain" in index
