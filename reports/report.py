@@ -35,6 +35,7 @@ this process.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import errno
 import logging
 import os
@@ -205,6 +206,24 @@ def _no_space(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
+def _full_disk(folder: ReportFolder, exc: BaseException) -> XPointError:
+    return XPointError(
+        f"{folder.root}: no space left on the device ({exc}); free some space and run the same "
+        "command again: the report resumes where it stopped"
+    )
+
+
+@contextlib.contextmanager
+def _disk_full_is_one_line(folder: ReportFolder) -> Iterator[None]:
+    """A full disk while writing the report's own pages: one line, not an OSError."""
+    try:
+        yield
+    except OSError as exc:
+        if _no_space(exc):
+            raise _full_disk(folder, exc) from exc
+        raise
+
+
 # ---------------------------------------------------------------------------- one run
 
 
@@ -296,10 +315,7 @@ class _Run:
         if isinstance(exc, _Stage):
             stage, exc = exc.stage, exc.error
         if _no_space(exc):
-            raise XPointError(
-                f"{self.folder.root}: no space left on the device ({exc}); free some space and "
-                "run the same command again: the report resumes where it stopped"
-            ) from exc
+            raise _full_disk(self.folder, exc) from exc
         reason = f"{stage}: {_reason(exc)}"
         log.warning("report: %s failed (%s)", src.label, reason)
         self.failed.append({"shape": src.label, "key": src.key, "stage": stage, "error": reason})
@@ -404,7 +420,7 @@ def build_report(
             m.model, m.ckpt, path=m.path, sha256=m.sha256, top_k=top_k, device=device,
             seed=seed, up=up, explain=explain,
         )  # fmt: skip
-        with ReportFolder.open(out, command=command) as folder:
+        with ReportFolder.open(out, command=command) as folder, _disk_full_is_one_line(folder):
             _write_assets(folder)
             run = _Run(
                 folder, m, explainer, png=png, top_k=top_k, overwrite=overwrite,

@@ -111,7 +111,7 @@ def test_summary_uses_human_labels_verdicts_and_says_what_good_looks_like(audite
     section = html.split('id="summary"')[1].split("</section>")[0]
     rows = re.findall(r'<tr data-key="([^"]+)"><td>([^<]+)</td>', section)
     assert len(rows) >= 15
-    for key, label in rows:
+    for _key, label in rows:
         assert "_" not in label and " " in label  # a phrase, no raw key
     verdicts = re.findall(r'class="xp-verdict xp-(good|fair|poor)"', section)
     assert len(verdicts) >= 10

@@ -179,6 +179,15 @@ def test_a_full_disk_stops_with_one_line_and_the_rerun_resumes(tiny, tmp_path, m
     again = _build(tiny, out)
     assert (again.skipped, again.rendered, again.failed) == (5, 1, [])  # only the cut-off one
 
+    def index_full(self, rel, text):
+        if rel == "index.html":
+            raise OSError(errno.ENOSPC, "No space left on device", rel)
+        return real(self, rel, text)
+
+    monkeypatch.setattr(ReportFolder, "write_text", index_full)
+    with pytest.raises(XPointError, match="no space left on the device"):
+        _build(tiny, out)
+
 
 # ---------------------------------------------------------------------------- failing shapes
 
