@@ -23,7 +23,7 @@ from typing import Any
 _PR_SET_PDEATHSIG = 1
 
 
-def _init_worker() -> None:
+def _init_worker(warm: tuple[Callable[..., Any], Any] | None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         import ctypes
@@ -31,6 +31,8 @@ def _init_worker() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     except (OSError, AttributeError):  # not Linux: the worker ends when its queue closes
         pass
+    if warm is not None:
+        warm[0](warm[1])
 
 
 class InlineExecutor(cf.Executor):
@@ -49,8 +51,8 @@ class RenderPool:
     """`workers` rendering processes (see the module docstring)."""
 
     def __init__(self, workers: int, warm: tuple[Callable[..., Any], Any] | None = None):
-        """`warm`: (fn, arg) run once per process right away (imports, while the caller does
-        something else)."""
+        """`warm`: (fn, arg) run once in each process as it starts (imports, while the caller
+        does something else)."""
         self.workers = int(workers)
         self.warm = warm
         self.executor: cf.Executor = self._start()
@@ -67,10 +69,10 @@ class RenderPool:
             max_workers=self.workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
+            initargs=(self.warm,),
         )
-        if self.warm is not None:
-            for _ in range(self.workers):  # each submit starts one more process
-                executor.submit(*self.warm)
+        for _ in range(self.workers):  # each submit starts one more process: start them all now
+            executor.submit(int)
         return executor
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> cf.Future[Any]:

@@ -268,7 +268,12 @@ def render_shape(job: ShapeJob) -> dict[str, Any]:
 
 
 def warm_up(png: bool) -> None:
-    """Import what rendering needs (run once per rendering process while the model loads)."""
+    """Import what rendering needs (run once per rendering process while the model loads), then
+    freeze the imported objects out of the garbage collector's generations: matplotlib's many
+    small allocations otherwise trigger collections that walk them all. This is the rendering
+    process's own state (the caller's process is never frozen)."""
+    import gc
+
     from xpoint.reports import explanation_page
 
     explanation_page.environment().get_template("report_shape.html.j2")
@@ -277,6 +282,7 @@ def warm_up(png: bool) -> None:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot  # noqa: F401
+    gc.freeze()
 
 
 def read_marker(folder: ReportFolder, src: ShapeSource) -> dict[str, Any] | None:
