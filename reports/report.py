@@ -166,6 +166,21 @@ def _load(ckpt_or_path: Any, device: Any) -> _Model:
     return _Model(model, ckpt, str(path) if path else None, sha or _weights_sha256(ckpt))
 
 
+def _work_left(model: Any, out: Path, shapes: list[ShapeSource], **settings: Any) -> bool:
+    """False when every shape of `out` is already done for this model file and settings (a
+    resumed run then starts no rendering process); True when unsure (not a file, no folder)."""
+    from xpoint.runtime import file_sha256
+
+    if settings.pop("overwrite") or not isinstance(model, (str, os.PathLike)):
+        return True
+    if not Path(model).is_file() or not ReportFolder.is_report(out):
+        return True
+    folder, sha = ReportFolder(out), file_sha256(model)
+    return not all(
+        is_done(read_marker(folder, s), s, folder, model_sha=sha, **settings) for s in shapes
+    )
+
+
 def _weights_sha256(ckpt: Mapping[str, Any]) -> str:
     """SHA-256 over the state dict (names, shapes, bytes) of a checkpoint only in memory."""
     import hashlib
@@ -413,7 +428,8 @@ def build_report(
         "top_k": top_k, "png": png, "workers": workers, "device": str(device), "seed": seed,
         "limit": limit, "recursive": recursive, "up": up, "batch_size": batch_size,
     }  # fmt: skip
-    with RenderPool(workers, warm=(warm_up, png)) as pool:  # renderers start while the model loads
+    busy = _work_left(model, Path(out), scan.shapes, top_k=top_k, png=png, overwrite=overwrite)
+    with RenderPool(workers if busy else 0, warm=(warm_up, png)) as pool:  # start while loading
         device = resolve_device(str(device)) if isinstance(device, str) else device
         m = _load(model, device)
         explainer = ReportExplainer(
