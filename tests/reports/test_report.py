@@ -139,7 +139,8 @@ def test_metrics_match_the_benchmark_function(built, setup):
         targets.append(expl.labels)
     ref = affordancenet_metrics(np.stack(scores), np.stack(targets))
     for key in ("mAP", "mAUC", "mIoU", "MSE_mean"):
-        assert info["metrics"][key] == pytest.approx(ref[key], rel=1e-9, abs=1e-12)
+        # a batched forward pass may round differently from one shape at a time
+        assert info["metrics"][key] == pytest.approx(ref[key], rel=1e-5, abs=1e-7)
     assert info["metrics"]["skipped_classes"] == ref["skipped_classes"]
 
 

@@ -142,22 +142,20 @@ def test_killed_mid_report_then_the_same_command_finishes(tiny, tmp_path, sig, w
     assert not [p for p in out.rglob(".*.tmp")], "temporary files of the killed run are cleaned"
 
 
-def test_sigint_on_the_cli_is_one_line_and_exit_130(tiny, tmp_path):
+def test_sigint_on_the_cli_is_one_line_and_exit_130(tiny, tmp_path, monkeypatch, capsys):
+    from xpoint.explain import explanation
+
     from xpoint.cli import main
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
-    from xpoint.explain import explanation
-
-    original = explanation.explain_shape
-    explanation.explain_shape = interrupt
-    try:
-        code = main(["report", str(tiny / "tiny.pt"), "--data", str(tiny / "val.h5"), "--out",
-                     str(tmp_path / "rep"), "--workers", "0", "--no-png", "-q"])  # fmt: skip
-    finally:
-        explanation.explain_shape = original
+    monkeypatch.setattr(explanation, "explain_shape", interrupt)
+    monkeypatch.setattr(explanation, "explain_shapes", interrupt, raising=False)
+    code = main(["report", str(tiny / "tiny.pt"), "--data", str(tiny / "val.h5"), "--out",
+                 str(tmp_path / "rep"), "--workers", "0", "--no-png", "-q"])  # fmt: skip
     assert code == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["xpoint: interrupted"]
 
 
 def test_a_full_disk_stops_with_one_line_and_the_rerun_resumes(tiny, tmp_path, monkeypatch):
