@@ -394,3 +394,30 @@ def test_category_guess_and_orientation_reach_the_cards(setup, tmp_path):
     index = (out / "index.html").read_text()
     assert "looks like Mug 62%, Vase 20%" in " ".join(index.split())
     assert "up z" in index and "orientation uncertain" in index
+
+
+def test_up_is_passed_to_the_explanation(setup, tmp_path):
+    from xpoint.explain.explanation import explain_shape
+
+    seen = []
+
+    def explain(model, ckpt, shape, up="y", **kwargs):
+        seen.append(up)
+        return explain_shape(model, ckpt, shape, **kwargs)
+
+    report.build_report(
+        setup / "proj.pt", setup / "val.h5", tmp_path / "r", png=False, workers=0, limit=2,
+        up="z", explain=explain,
+    )  # fmt: skip
+    assert seen == ["z", "z"]
+    info = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert info["settings"]["up"] == "z"
+
+    def no_up(model, ckpt, shape, index=None, top_k=3, device="cpu", seed=0):
+        return explain_shape(model, ckpt, shape, index=index, top_k=top_k, device=device, seed=seed)
+
+    with pytest.raises(UsageError, match="up: this version of xpoint.explain"):
+        report.build_report(
+            setup / "proj.pt", setup / "val.h5", tmp_path / "r2", up="z", explain=no_up, workers=0
+        )
+    assert not (tmp_path / "r2").exists()  # refused before anything is written

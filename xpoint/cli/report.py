@@ -83,6 +83,14 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="K",
         help="prototypes shown per affordance (default: 3)",
     )
+    p.add_argument(
+        "--up",
+        default=None,
+        choices=["y", "-y", "z", "-z", "x", "-x", "auto"],
+        help="the shapes' up axis, passed to the explanation (default: the explanation's own, "
+        "y; auto: the orientation with the most model evidence); needs an xpoint.explain with "
+        "orientation support, else exit 2",
+    )
     p.set_defaults(func=run)
 
 
@@ -102,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         top_k=args.top_k,
         device=args.device,
         seed=args.seed,
-        up=getattr(args, "up", None),
+        up=args.up,
         command=" ".join(["xpoint", *sys.argv[1:]]),
     )
     json.dump(summary.to_json(), sys.stdout, indent=2)
