@@ -80,6 +80,8 @@ def _compare(new: Path, old: Path) -> dict[str, Any]:
         docs = [strip(json.loads(p.read_text(encoding="utf-8"))) for p in (path, other)]
         same = same and json.dumps(docs[0]) == json.dumps(docs[1])
     for path in sorted((new / "shapes").glob("*/*.png")):
+        if not (old / path.relative_to(new)).is_file():
+            continue  # a picture the old code does not make (the report's thumbnail.png)
         a = np.round(mpimg.imread(path)[..., :3] * 255.0)
         b = np.round(mpimg.imread(old / path.relative_to(new))[..., :3] * 255.0)
         d = np.abs(a - b).max(axis=-1) if a.shape == b.shape else np.full(1, 255.0)
