@@ -144,44 +144,20 @@ def truth_rows(expl: Explanation, metrics: Mapping[str, Any] | None) -> list[dic
     return rows
 
 
-def render_thumbnail_png(expl: Explanation, path: str | Path, size: int = THUMBNAIL_SIZE) -> None:
-    """A small picture of the shape coloured by predicted affordance, drawn with NumPy (no
-    matplotlib figure): the figures' camera, painter's order, 2x2-pixel points, depth fade.
-
-    `xpoint.reports.figures.render_thumbnail_png` is used instead when it exists.
-    """
-    from PIL import Image
-    from xpoint.reports.figures import affordance_rgb, project_points
+def _thumbnail(expl: Explanation, path: Path) -> None:
+    """thumbnail.png: the shape coloured by predicted affordance (`figures.render_thumbnail`,
+    NumPy only); unfamiliar points crossed as on the pages' figures."""
+    from xpoint.reports.figures import affordance_rgb, render_thumbnail
 
     pts = np.asarray(expl.points, dtype=np.float64)
     keep = np.isfinite(pts).all(axis=1)
-    pts, classes = pts[keep], np.asarray(expl.predicted)[keep]
-    img = np.ones((size, size, 3))
-    if len(pts):
-        if len(pts) > 4096:
-            pick = np.random.default_rng(0).choice(len(pts), 4096, replace=False)
-            pts, classes = pts[pick], classes[pick]
-        cam = project_points(pts)
-        extent = max(float(np.ptp(cam[:, 0])), float(np.ptp(cam[:, 1])), 1e-12)
-        order = np.argsort(cam[:, 2], kind="stable")  # far (small z) first
-        cam, colors = cam[order], affordance_rgb(classes[order])
-        depth = (cam[:, 2] - cam[:, 2].min()) / max(float(np.ptp(cam[:, 2])), 1e-12)
-        colors = colors + (1.0 - colors) * (0.35 * (1.0 - depth))[:, None]
-        scale = 0.9 * (size - 2) / extent
-        col = np.clip((cam[:, 0] * scale + size / 2 - 1).astype(np.int64), 0, size - 2)
-        row = np.clip((size / 2 - 1 - cam[:, 1] * scale).astype(np.int64), 0, size - 2)
-        for dr in (0, 1):
-            for dc in (0, 1):
-                img[row + dr, col + dc] = colors
-    with open(path, "wb") as f:
-        Image.fromarray((img * 255).round().astype(np.uint8)).save(f, format="png")
-
-
-def _thumbnail(expl: Explanation, path: Path) -> None:
-    from xpoint.reports import figures
-
-    fn = getattr(figures, "render_thumbnail_png", None) or render_thumbnail_png
-    fn(expl, path)
+    data = render_thumbnail(
+        pts[keep],
+        colors=affordance_rgb(np.asarray(expl.predicted)[keep]),
+        size=THUMBNAIL_SIZE,
+        unfamiliar=~np.asarray(expl.familiar, dtype=bool)[keep],
+    )
+    Path(path).write_bytes(data)
 
 
 def _write_pngs(job: ShapeJob, folder: ReportFolder) -> tuple[dict[int, str], list[str]]:

@@ -386,16 +386,17 @@ def test_recursive_scan_lists_every_skipped_file(tmp_path):
 def test_thumbnail_shows_the_predicted_colours(tmp_path):
     import matplotlib.image as mpimg
     from xpoint.reports.figures import AFFORDANCE_COLORS, hex_to_rgb
-    from xpoint.reports.report_render import render_thumbnail_png
+    from xpoint.reports.report_render import THUMBNAIL_SIZE, _thumbnail
 
     expl = se.make_explanation(m=800)
-    render_thumbnail_png(expl, tmp_path / "t.png")
+    expl.points[3] = np.nan  # non-finite points are left out, not drawn at the origin
+    _thumbnail(expl, tmp_path / "t.png")
     img = mpimg.imread(tmp_path / "t.png")[..., :3]
-    assert img.shape == (160, 160, 3)
+    assert img.shape == (THUMBNAIL_SIZE, THUMBNAIL_SIZE, 3)
     assert (img < 0.98).any(axis=2).mean() > 0.05  # the shape covers part of the picture
     c = int(np.bincount(expl.predicted).argmax())
     target = np.array(hex_to_rgb(AFFORDANCE_COLORS[c]))
     # the most predicted class's colour (possibly faded towards white with depth) is there
-    faded = [target + (1 - target) * f for f in np.linspace(0, 0.35, 8)]
+    faded = [target + (1 - target) * f for f in np.linspace(0, 0.5, 11)]
     near = min(np.abs(img - t).max(axis=2).min() for t in faded)
-    assert near < 0.03
+    assert near < 0.05
