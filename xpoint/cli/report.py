@@ -88,8 +88,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         default=None,
         choices=["y", "-y", "z", "-z", "x", "-x", "auto"],
         help="the shapes' up axis, passed to the explanation (default: the explanation's own, "
-        "y; auto: the orientation with the most model evidence); needs an xpoint.explain with "
-        "orientation support, else exit 2",
+        "y; auto: the orientation with the most model evidence, recorded per shape)",
     )
     p.set_defaults(func=run)
 
