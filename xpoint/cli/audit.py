@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -182,10 +183,33 @@ def format_summary(summary: dict[str, Any], out_dir: Path) -> str:
     return "\n".join(lines)
 
 
+def _say_what(args: argparse.Namespace, model_path: Path, data: Path, shapes: int) -> None:
+    """One line on stderr: what the audit computes (it runs for a while)."""
+    stages = [
+        name
+        for name, on in (
+            ("stability", not args.no_stability),
+            ("faithfulness", not args.no_faithfulness),
+            ("suppression", not args.no_suppression),
+        )
+        if on
+    ]
+    total = shapes if args.limit is None else min(shapes, args.limit)
+    log.info(
+        "audit: %d shapes of %s with %s (purity, specificity, duplicates%s); "
+        "a progress bar follows in a terminal",
+        total,
+        data,
+        model_path.name,
+        "".join(f", {s}" for s in stages),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     """Run `xpoint audit`; returns the exit code."""
     from xpoint.api import audit
     from xpoint.cli import EXIT_AUDIT_FAILED, EXIT_OK
+    from xpoint.data.h5 import ShapeDataset
     from xpoint.errors import DataError
     from xpoint.explain.audit import AuditThresholds
     from xpoint.io import atomic_dir, check_output_dir
@@ -198,6 +222,12 @@ def run(args: argparse.Namespace) -> int:
     data = _data_file(args.data)
     if not data.is_file():
         raise DataError(f"{data}: no such data file")
+    dataset = ShapeDataset(data)  # the count only, for the line below
+    try:
+        _say_what(args, model_path, data, len(dataset))
+    finally:
+        dataset.close()
+    t0 = time.perf_counter()
     thresholds = AuditThresholds(
         min_purity=args.min_purity,
         min_consistency=args.min_consistency,
@@ -219,6 +249,7 @@ def run(args: argparse.Namespace) -> int:
         thresholds=thresholds,
         faithfulness_shapes=args.faithfulness_shapes,
     )
+    log.info("audit: computed in %.1f s; writing %s", time.perf_counter() - t0, out_dir)
     with atomic_dir(out_dir, overwrite=args.overwrite) as tmp:
         write_audit_files(result, tmp, title=f"Prototype audit of {model_path.name}")
     print(format_summary(result.summary, out_dir))
