@@ -104,3 +104,39 @@ def three_nn_interpolate_ref(xyz: Tensor, known_xyz: Tensor, known_feats: Tensor
             for w, (_, j) in zip(weights, nearest):
                 out[b, i] += (w / total) * feats[b, j]
     return torch.from_numpy(out)
+
+
+def submanifold_conv3d_ref(
+    coords: Tensor, features: Tensor, weight: Tensor, bias: Tensor | None = None
+) -> Tensor:
+    """A dense `Conv3d` on the occupied bounding grid, read at the active sites.
+
+    The oracle of `xpoint.ops.sparse_conv.submanifold_conv3d`: per batch element the features
+    are scattered into a dense zero grid spanning the sites (plus the kernel's reach), convolved
+    with padding k // 2 and read back at the active sites, so inactive sites count as zero and
+    no site is created. Differentiable (autograd through the dense convolution).
+
+    Args:
+        coords: (V, 4) integer (batch, x, y, z) of distinct sites.
+        features: (V, C_in).
+        weight: (K, C_in, C_out) with K = k**3 in `kernel_offsets` order (x slowest).
+        bias: optional (C_out,).
+
+    Returns:
+        (V, C_out) in the dtype of `features`.
+    """
+    k = round(weight.shape[0] ** (1 / 3))
+    c_in, c_out = weight.shape[1], weight.shape[2]
+    dense_weight = weight.reshape(k, k, k, c_in, c_out).permute(4, 3, 0, 1, 2)
+    coords = coords.long()
+    out = features.new_zeros(features.shape[0], c_out)
+    for b in coords[:, 0].unique().tolist():
+        rows = (coords[:, 0] == b).nonzero().flatten()
+        xyz = coords[rows, 1:]
+        xyz = xyz - xyz.amin(0)
+        size = (xyz.amax(0) + 1).tolist()
+        grid = features.new_zeros(1, c_in, *size)
+        grid[0, :, xyz[:, 0], xyz[:, 1], xyz[:, 2]] = features[rows].t()
+        conv = torch.nn.functional.conv3d(grid, dense_weight, bias, padding=k // 2)
+        out = out.index_copy(0, rows, conv[0, :, xyz[:, 0], xyz[:, 1], xyz[:, 2]].t())
+    return out
