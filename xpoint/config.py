@@ -20,6 +20,35 @@ Task = Literal["multiclass", "multilabel"]
 
 
 @dataclass(frozen=True)
+class PTv3Config:
+    """PointTransformerV3's layout (`xpoint.models.ptv3`); read only when backbone is ptv3.
+
+    The defaults are PTv3 as Pointcept defines it (the paper's size): five encoder stages,
+    four decoder stages, patches of 1024 voxels, a 0.02 grid on the unit-sphere shape.
+    """
+
+    grid_size: float = 0.02
+    """Voxel edge of the grid sampling, in the normalised (unit-sphere) shape's units."""
+    orders: list[str] = field(default_factory=lambda: ["z", "z-trans", "hilbert", "hilbert-trans"])
+    shuffle_orders: bool = True
+    """Shuffle the orders across blocks at every resolution (training only)."""
+    enc_depths: list[int] = field(default_factory=lambda: [2, 2, 2, 6, 2])
+    enc_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256, 512])
+    enc_heads: list[int] = field(default_factory=lambda: [2, 4, 8, 16, 32])
+    enc_patch_size: int = 1024
+    dec_depths: list[int] = field(default_factory=lambda: [2, 2, 2, 2])
+    dec_channels: list[int] = field(default_factory=lambda: [64, 64, 128, 256])
+    dec_heads: list[int] = field(default_factory=lambda: [4, 4, 8, 16])
+    dec_patch_size: int = 1024
+    mlp_ratio: float = 4.0
+    qkv_bias: bool = True
+    drop_path: float = 0.3
+    attn_drop: float = 0.0
+    embed_kernel: int = 5
+    """Kernel of the embedding's submanifold convolution (Pointcept: 5)."""
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     """What to build. `prototypes=False` is the baseline (same backbone, plain head)."""
 
@@ -45,6 +74,8 @@ class ModelConfig:
     truncated: bool = True
     """True: truncated-Gaussian density on [-1, 1] (the paper); False: the untruncated log-kernel
     of the public HyperPG code, for comparison."""
+    ptv3: PTv3Config = field(default_factory=PTv3Config)
+    """The ptv3 backbone's layout (ignored by the other backbones)."""
 
     def uses_shared_prototypes(self) -> bool:
         if self.shared_prototypes is None:
@@ -126,6 +157,38 @@ PRESETS: dict[str, dict[str, Any]] = {
     # shipped example model (examples/README.md) was trained with it in about 7 minutes.
     "cpu-small": {
         "model": {"backbone": "pointnet2_ssg", "width": 0.5, "feature_dim": 64},
+        "data": {"num_points": 512},
+        "train": {
+            "epochs": 16,
+            "batch_size": 16,
+            "lr": 2e-3,
+            "eval_batch_size": 32,
+            "scheduler": "cosine",
+        },
+        "augment": {"jitter": 0.01},
+    },
+    # PointTransformerV3 at the size Pointcept defines it, with the paper's training settings.
+    "ptv3": {"model": {"backbone": "ptv3"}},
+    # A PTv3 that trains on a CPU: cpu-small's schedule, four thin stages, 0.05 grid, 128-voxel
+    # patches (see bench/README.md, "PointTransformerV3").
+    "ptv3-cpu-small": {
+        "model": {
+            "backbone": "ptv3",
+            "feature_dim": 64,
+            "ptv3": {
+                "grid_size": 0.05,
+                "enc_depths": [1, 1, 1, 1],
+                "enc_channels": [16, 32, 64, 128],
+                "enc_heads": [1, 2, 4, 8],
+                "enc_patch_size": 128,
+                "dec_depths": [1, 1, 1],
+                "dec_channels": [32, 32, 64],
+                "dec_heads": [2, 2, 4],
+                "dec_patch_size": 128,
+                "drop_path": 0.1,
+                "embed_kernel": 3,
+            },
+        },
         "data": {"num_points": 512},
         "train": {
             "epochs": 16,
@@ -282,6 +345,7 @@ __all__ = [
     "LossConfig",
     "ModelConfig",
     "PRESETS",
+    "PTv3Config",
     "TrainConfig",
     "deep_merge",
     "dump_yaml",

@@ -5,8 +5,8 @@ returns per-point features (B, N, D) with `D = cfg.feature_dim`, and whose attri
 `out_dim == D`. The CLI reads its `--backbone` choices from `available_backbones()`.
 
 Registered here (by importing their modules): ``pointnet2_msg``, ``pointnet2_ssg``
-(`xpoint.models.pointnet2`), ``dgcnn`` (`xpoint.models.dgcnn`) and ``tiny``
-(`xpoint.models.tiny`, for tests).
+(`xpoint.models.pointnet2`), ``dgcnn`` (`xpoint.models.dgcnn`), ``ptv3``
+(`xpoint.models.ptv3`, PointTransformerV3) and ``tiny`` (`xpoint.models.tiny`, for tests).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ F = TypeVar("F", bound=BackboneFactory)
 BACKBONES: dict[str, BackboneFactory] = {}
 """Backbone name -> factory `(ModelConfig) -> nn.Module`."""
 
-_BACKBONE_MODULES = ("xpoint.models.pointnet2", "xpoint.models.dgcnn")
+_BACKBONE_MODULES = ("xpoint.models.pointnet2", "xpoint.models.dgcnn", "xpoint.models.ptv3")
 _OPTIONAL_MODULES = ("xpoint.models.tiny",)
 
 

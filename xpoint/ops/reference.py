@@ -140,3 +140,48 @@ def submanifold_conv3d_ref(
         conv = torch.nn.functional.conv3d(grid, dense_weight, bias, padding=k // 2)
         out = out.index_copy(0, rows, conv[0, :, xyz[:, 0], xyz[:, 1], xyz[:, 2]].t())
     return out
+
+
+def z_order_encode_ref(grid: Tensor, depth: int) -> Tensor:
+    """Morton codes by building each code's bit string: x, y, z bit per level, top level first."""
+    out = []
+    for x, y, z in grid.tolist():
+        bits = ""
+        for level in reversed(range(depth)):
+            bits += f"{(x >> level) & 1}{(y >> level) & 1}{(z >> level) & 1}"
+        out.append(int(bits, 2))
+    return torch.tensor(out, dtype=torch.long)
+
+
+def hilbert_encode_ref(grid: Tensor, depth: int) -> Tensor:
+    """Hilbert codes point by point: Skilling's AxesToTranspose, then the bit interleave."""
+    out = []
+    for cell in grid.tolist():
+        x = list(cell)
+        m = 1 << (depth - 1)
+        q = m
+        while q > 1:
+            p = q - 1
+            for i in range(3):
+                if x[i] & q:
+                    x[0] ^= p
+                else:
+                    t = (x[0] ^ x[i]) & p
+                    x[0] ^= t
+                    x[i] ^= t
+            q >>= 1
+        for i in range(1, 3):
+            x[i] ^= x[i - 1]
+        t = 0
+        q = m
+        while q > 1:
+            if x[2] & q:
+                t ^= q - 1
+            q >>= 1
+        x = [v ^ t for v in x]
+        code = 0
+        for level in reversed(range(depth)):
+            for i in range(3):
+                code = (code << 1) | ((x[i] >> level) & 1)
+        out.append(code)
+    return torch.tensor(out, dtype=torch.long)
