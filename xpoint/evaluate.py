@@ -114,16 +114,26 @@ def evaluate_model(
         paper's No Label row, multi-class models only), `num_samples` (S), `task` and
         `thresholds`.
     """
-    from xpoint.metrics import affordancenet_metrics, multiclass_no_label_metrics
-
     scores, targets, extra = predict(
         model, dataset, batch_size=batch_size, device=device, progress=progress
     )
+    return metrics_from_predictions(
+        scores, targets, extra, task=getattr(model, "task", "multiclass"), thresholds=thresholds
+    )
+
+
+def metrics_from_predictions(
+    scores: Any, targets: Any, extra: Mapping[str, Any], *, task: str, thresholds: str = "code"
+) -> dict[str, Any]:
+    """`evaluate_model`'s dict from `predict`'s (scores, targets, extra) (also used to merge
+    the shards of a distributed evaluation, `xpoint.distributed.evaluate_distributed`)."""
+    from xpoint.metrics import affordancenet_metrics, multiclass_no_label_metrics
+
     metrics = dict(affordancenet_metrics(scores, targets, thresholds=thresholds))
-    if extra["probs"] is not None:
+    if extra.get("probs") is not None:
         metrics["no_label"] = multiclass_no_label_metrics(extra["probs"], targets)
     metrics["num_samples"] = int(scores.shape[0])
-    metrics["task"] = getattr(model, "task", "multiclass")
+    metrics["task"] = task
     metrics["thresholds"] = thresholds
     return metrics
 
@@ -491,6 +501,7 @@ __all__ = [
     "evaluate_model",
     "format_table",
     "headline",
+    "metrics_from_predictions",
     "predict",
     "record_self_check",
     "self_check_dataset",

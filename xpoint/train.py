@@ -370,16 +370,29 @@ def _validate_config(cfg: Any) -> None:
 
 
 def _train_epoch(
-    model: Any, loader: Any, optimizer: Any, cfg: Any, device: Any, epoch: int, show_progress: bool
+    model: Any,
+    loader: Any,
+    optimizer: Any,
+    cfg: Any,
+    device: Any,
+    epoch: int,
+    show_progress: bool,
+    net: Any = None,
+    scaler: Any = None,
 ) -> dict[str, float]:
-    """One pass over the training loader; the mean of each loss term over the shapes."""
+    """One pass over the training loader; the mean of each loss term over the shapes.
+
+    `net` is what runs the forward (the DDP wrapper of `model` when distributed); `scaler` the
+    fp16 GradScaler (`xpoint.precision`)."""
     import torch
 
     from xpoint.errors import XPointError
     from xpoint.losses import total_loss
+    from xpoint.precision import optimizer_step
     from xpoint.progress import progress
 
-    model.train()
+    net = model if net is None else net
+    net.train()
     sums: dict[str, float] = {}
     shapes = 0
     bar = (
@@ -390,7 +403,7 @@ def _train_epoch(
     for step, batch in enumerate(bar):
         xyz = batch["points"].to(device, non_blocking=True)
         labels = batch["labels"].to(device, non_blocking=True)
-        output = model(xyz)
+        output = net(xyz)
         losses = total_loss(output, labels, model, cfg.loss)
         loss = losses["loss"]
         if not bool(torch.isfinite(loss)):
@@ -399,10 +412,7 @@ def _train_epoch(
                 f"batch {step + 1}; lower train.lr or set train.grad_clip"
             )
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.train.grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-        optimizer.step()
+        optimizer_step(loss, optimizer, model.parameters(), scaler, cfg.train.grad_clip)
         b = int(xyz.shape[0])
         shapes += b
         for key, value in losses.items():
@@ -496,8 +506,14 @@ def train(
     progress: bool = True,
     command: Sequence[str] | str | None = None,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    precision: str | None = None,
+    sync_bn: bool = False,
 ) -> dict[str, Any]:
     """Train the model `cfg` describes on `data`, validating after every epoch.
+
+    Under torchrun (a process group initialised by `xpoint.distributed.init_distributed`) this
+    trains data-parallel: see `xpoint.distributed` for the sharding, the gathered validation and
+    which rank writes what.
 
     Args:
         cfg: a resolved `xpoint.config.Config`.
@@ -511,6 +527,9 @@ def train(
         command: the command line, recorded in the checkpoints' provenance.
         callback: called with each epoch's record after `last.pt` is written (raising in it stops
             the run as an interruption would: the finished epochs are kept).
+        precision: the backbone's autocast precision, fp32 / bf16 / fp16 (`xpoint.precision`);
+            None: fp32, or on resume the precision the run was started with.
+        sync_bn: convert BatchNorm to SyncBatchNorm when distributed (CUDA only).
 
     Returns:
         A JSON-able summary: `run_dir`, `epochs`, `epochs_done`, `best_epoch`, `best` (the
@@ -518,15 +537,16 @@ def train(
         (`best`, `last`), `metrics_log`, `config_file`, `seconds`, and `self_check` when recorded.
     """
     import torch
-    from torch.utils.data import DataLoader
 
+    from xpoint import distributed as dist
     from xpoint.checkpoint import save_checkpoint
     from xpoint.config import dump_yaml, to_dict
     from xpoint.errors import DataError
-    from xpoint.evaluate import evaluate_model, headline
+    from xpoint.evaluate import headline
     from xpoint.io import write_text
     from xpoint.metrics import to_json
     from xpoint.models import build_model
+    from xpoint.precision import grad_scaler, set_precision
     from xpoint.runtime import resolve_device, seed_everything
 
     _validate_config(cfg)
@@ -534,6 +554,7 @@ def train(
     out_dir = Path(out_dir)
     cfg_dict = to_dict(cfg)
     resume_ckpt = _check_out_dir(out_dir, cfg_dict, resume)
+    dist.barrier()  # every rank has checked the folder before rank 0 writes into it
     if not isinstance(device, torch.device):
         device = resolve_device(str(device))
 
@@ -551,22 +572,19 @@ def train(
                     f"resume with the same data"
                 )
 
+    ctx = dist.context()
+    if precision is None:
+        recorded = (resume_ckpt or {}).get("provenance", {}).get("precision")
+        precision = recorded if isinstance(recorded, str) else "fp32"
     seed_everything(cfg.seed)
-    model = build_model(cfg.model).to(device)
+    model = set_precision(build_model(cfg.model).to(device), precision)
+    net = dist.wrap_model(model, device, sync_bn)
     optimizer = make_optimizer(model, cfg.train)
     scheduler = make_scheduler(optimizer, cfg.train)
+    scaler = grad_scaler(precision, device)
     generator = torch.Generator()
     generator.manual_seed(cfg.seed)
-    loader = DataLoader(
-        train_ds,
-        batch_size=cfg.train.batch_size,
-        shuffle=True,
-        drop_last=len(train_ds) > cfg.train.batch_size,
-        num_workers=cfg.data.workers,
-        generator=generator,
-        pin_memory=device.type == "cuda",
-        persistent_workers=False,
-    )
+    loader, sampler = dist.train_loader(train_ds, cfg, generator, device)
 
     start_epoch, best_map, best_epoch = 0, None, None
     log_path, config_path = out_dir / "metrics.jsonl", out_dir / "config.yaml"
@@ -576,16 +594,20 @@ def train(
         optimizer.load_state_dict(resume_ckpt["optimizer"])
         if scheduler is not None and "scheduler" in resume_ckpt:
             scheduler.load_state_dict(resume_ckpt["scheduler"])
-        _restore_rng(resume_ckpt["rng"], generator, device)
-        start_epoch = int(resume_ckpt["epoch"])
         extra = resume_ckpt.get("extra", {})
+        _restore_rng(dist.rank_rng_state(extra, resume_ckpt["rng"]), generator, device)
+        if scaler.is_enabled() and "grad_scaler" in extra:
+            scaler.load_state_dict(extra["grad_scaler"])
+        start_epoch = int(resume_ckpt["epoch"])
         best_map, best_epoch = extra.get("best_map"), extra.get("best_epoch")
         records = _read_log(log_path, start_epoch)
         log.info("resuming %s after epoch %d of %d", out_dir, start_epoch, cfg.train.epochs)
     else:
-        out_dir.mkdir(parents=True, exist_ok=True)
+        if ctx.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
         records = []
-    write_text(config_path, dump_yaml(cfg))
+    if ctx.is_main:
+        write_text(config_path, dump_yaml(cfg))
     if isinstance(command, (list, tuple)):
         command = " ".join(str(c) for c in command)
     base_prov = {
@@ -596,22 +618,30 @@ def train(
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
         "epochs": cfg.train.epochs,
+        "precision": precision,
+        "world_size": ctx.world_size,
     }
 
     for epoch in range(start_epoch + 1, cfg.train.epochs + 1):
         tic = time.perf_counter()
         train_base.set_epoch(epoch - 1)
+        if sampler is not None:
+            sampler.set_epoch(epoch - 1)
         lr = float(optimizer.param_groups[0]["lr"])
-        losses = _train_epoch(model, loader, optimizer, cfg, device, epoch, progress)
+        losses = _train_epoch(
+            model, loader, optimizer, cfg, device, epoch, progress and ctx.is_main, net, scaler
+        )
+        if ctx.enabled:  # each rank's mean losses over its shard -> the mean over all shapes
+            losses = {k: sum(v) / len(v) for k, v in _gather_losses(losses, dist).items()}
         if scheduler is not None:
             scheduler.step()
         val_metrics = to_json(
-            evaluate_model(
+            dist.evaluate_distributed(
                 model,
                 val_ds,
                 batch_size=cfg.train.eval_batch_size,
                 device=device,
-                progress=progress,
+                progress=progress and ctx.is_main,
             )
         )
         val_map = val_metrics.get("mAP")
@@ -636,22 +666,29 @@ def train(
         }
         provenance = {**base_prov, "epochs_done": epoch}
         metrics = {**val_metrics, "epoch": epoch, "split": "val"}
-        if improved:
-            save_checkpoint(best_path, model, cfg, metrics=metrics, provenance=provenance)
         records.append(record)
-        _write_log(log_path, records)
-        save_checkpoint(
-            last_path,
-            model,
-            cfg,
-            metrics=metrics,
-            provenance=provenance,
-            optimizer=optimizer,
-            scheduler=scheduler,
-            epoch=epoch,
-            rng_state=_rng_state(generator, device),
-            extra={"best_map": best_map, "best_epoch": best_epoch},
-        )
+        extra = {"best_map": best_map, "best_epoch": best_epoch}
+        if scaler.is_enabled():
+            extra["grad_scaler"] = scaler.state_dict()
+        if ctx.enabled:
+            extra["rank_rng"] = dist.gather_rng_states(_rng_state(generator, device))
+        if ctx.is_main:
+            if improved:
+                save_checkpoint(best_path, model, cfg, metrics=metrics, provenance=provenance)
+            _write_log(log_path, records)
+            save_checkpoint(
+                last_path,
+                model,
+                cfg,
+                metrics=metrics,
+                provenance=provenance,
+                optimizer=optimizer,
+                scheduler=scheduler,
+                epoch=epoch,
+                rng_state=_rng_state(generator, device),
+                extra=extra,
+            )
+        dist.barrier()  # every rank has finished the epoch once rank 0 has written it
         log.info(
             "epoch %d/%d  loss %.4f  val mAP %.1f mIoU %.1f mAUC %.1f  %.1f s%s",
             epoch,
@@ -678,15 +715,25 @@ def train(
         "config_file": str(config_path),
     }
     spec = self_check_spec(data_prov, cfg)
-    if spec is not None and best_path.is_file():
+    if spec is not None and best_path.is_file() and ctx.is_main:
         from xpoint.checkpoint import load_checkpoint
 
         existing = load_checkpoint(best_path).get("metrics", {}).get("self_check")
         if existing is None or existing.get("spec") != spec:
             existing = _record_self_check(best_path, spec, cfg, device)
         summary["self_check"] = {"spec": existing["spec"], **headline(existing["metrics"])}
+    dist.barrier()
     summary["seconds"] = round(time.perf_counter() - started, 3)
     return summary
+
+
+def _gather_losses(losses: dict[str, float], dist: Any) -> dict[str, list[float]]:
+    """Each loss term's per-rank means, over all ranks (equal shards: their mean is the mean)."""
+    out: dict[str, list[float]] = {}
+    for rank_losses in dist.all_gather_objects(losses):
+        for key, value in rank_losses.items():
+            out.setdefault(key, []).append(value)
+    return out
 
 
 def _or_nan(value: Any) -> float:

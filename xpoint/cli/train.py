@@ -10,6 +10,7 @@ from typing import Any
 
 from xpoint.config import PRESETS
 from xpoint.errors import UsageError
+from xpoint.precision import add_precision_argument
 
 DESCRIPTION = """\
 Train XPointNet on an xpoint dataset. DIR_OR_H5 is a folder with train.h5 and val.h5, or one
@@ -19,7 +20,9 @@ Config precedence: defaults < --preset < --config FILE < --set KEY=VALUE < the d
 --seed 0, the shared default, leaves a seed set by --config or --set in place).
 RUN_DIR receives config.yaml, metrics.jsonl, last.pt (every epoch) and best.pt (best val mAP).
 --resume RUN_DIR continues an interrupted run exactly, with its config and data.
-Prints a JSON summary (best epoch, its val metrics, the paths) on stdout."""
+Prints a JSON summary (best epoch, its val metrics, the paths) on stdout.
+Data-parallel on several processes or GPUs: torchrun --nproc_per_node=N -m xpoint train ...
+(gloo on the CPU, nccl on CUDA; rank 0 writes the files and prints the summary)."""
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -85,6 +88,12 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         default=None,
         help="continue the run in RUN_DIR after its last finished epoch",
     )
+    add_precision_argument(p, default=None)
+    p.add_argument(
+        "--sync-bn",
+        action="store_true",
+        help="under torchrun: synchronise BatchNorm statistics over the processes (CUDA only)",
+    )
     p.set_defaults(func=_train)
 
 
@@ -145,6 +154,8 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--set", text]
     parts += ["--baseline"] if args.baseline else []
     parts += ["--multi-label"] if args.multi_label else []
+    parts += ["--precision", args.precision] if args.precision else []
+    parts += ["--sync-bn"] if args.sync_bn else []
     parts += ["--seed", str(args.seed), "--device", str(args.device)]
     return " ".join(shlex.quote(part) for part in parts)
 
@@ -193,15 +204,24 @@ def _train(args: argparse.Namespace) -> int:
         cfg = _resolve(args, None)
         data = args.data
     _check_backbone(cfg.model.backbone)
-    summary = train(
-        cfg,
-        data,
-        run_dir,
-        device=args.device,
-        resume=args.resume is not None,
-        progress=not args.quiet,
-        command=_command_line(args),
-    )
-    json.dump(summary, sys.stdout, indent=2)
-    print()
+    from xpoint.distributed import init_distributed, shutdown
+
+    ctx, device = init_distributed(args.device)
+    try:
+        summary = train(
+            cfg,
+            data,
+            run_dir,
+            device=device,
+            resume=args.resume is not None,
+            progress=not args.quiet,
+            command=_command_line(args),
+            precision=args.precision,
+            sync_bn=args.sync_bn,
+        )
+    finally:
+        shutdown()
+    if ctx.is_main:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
     return 0

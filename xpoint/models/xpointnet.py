@@ -23,6 +23,7 @@ from xpoint.config import ModelConfig
 from xpoint.models.heads import PlainHead, PrototypeHead
 from xpoint.models.prototypes import HyperPGPrototypes
 from xpoint.models.registry import create_backbone
+from xpoint.precision import backbone_autocast, fp32_region
 
 
 class ModelOutput(NamedTuple):
@@ -67,7 +68,11 @@ class XPointNet(nn.Module):
         backbone: module mapping xyz (B, N, 3) to features (B, N, D), with `out_dim` = D.
         prototypes: `HyperPGPrototypes` or None (baseline).
         head: `PrototypeHead` or `PlainHead`.
+        precision: "fp32", "bf16" or "fp16": the autocast dtype of the backbone
+            (`xpoint.precision.set_precision`); prototypes and head always run in fp32.
     """
+
+    precision: str = "fp32"
 
     def __init__(self, cfg: ModelConfig, backbone: nn.Module) -> None:
         super().__init__()
@@ -104,11 +109,14 @@ class XPointNet(nn.Module):
         """
         if xyz.ndim != 3 or xyz.shape[-1] != 3:
             raise ValueError(f"XPointNet: points have shape {tuple(xyz.shape)}, expected (B, N, 3)")
-        features = self.backbone(xyz)
-        if self.prototypes is None:
-            return ModelOutput(self.head(features), features)
-        cosine, log_density, activations = self.prototypes(features)
-        return ModelOutput(self.head(activations), features, activations, cosine, log_density)
+        with backbone_autocast(self.precision, xyz.device):
+            features = self.backbone(xyz)
+        features = features.float()  # prototypes, densities, head (and so losses) stay fp32
+        with fp32_region(xyz.device):
+            if self.prototypes is None:
+                return ModelOutput(self.head(features), features)
+            cosine, log_density, activations = self.prototypes(features)
+            return ModelOutput(self.head(activations), features, activations, cosine, log_density)
 
     def affordance_probabilities(self, logits: Tensor) -> Tensor:
         """(B, N, 18) per-affordance probabilities from logits (B, N, C).

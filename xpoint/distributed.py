@@ -1,0 +1,341 @@
+"""Data-parallel training on torch.distributed: ``torchrun --nproc_per_node=N -m xpoint train``.
+
+torchrun (or any launcher that sets ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``
+and ``MASTER_PORT``; multi-node through torchrun's rendezvous) starts N copies of the command.
+`init_distributed` joins them into one process group — ``nccl`` when the processes run on CUDA
+(each on ``cuda:LOCAL_RANK``), ``gloo`` on the CPU — and without those variables everything
+stays single-process and nothing here changes behaviour.
+
+What a distributed `xpoint train` does (`xpoint.train.train` calls these hooks):
+
+* **Model**: `wrap_model` puts the model in `DistributedDataParallel` (gradients averaged over
+  ranks after every backward), optionally converting BatchNorm to `SyncBatchNorm` first (CUDA
+  only: PyTorch's SyncBatchNorm has no CPU kernel). Checkpoints hold the unwrapped model.
+* **Data**: `ShardSampler` gives every rank a disjoint shard of each epoch's permutation; the
+  permutation depends only on (seed, epoch), the shard only on (rank, world size). The global
+  batch is ``train.batch_size``; each rank takes ``batch_size // world_size`` shapes per step.
+* **Validation**: `evaluate_distributed` predicts a strided shard per rank (shape ``i`` on rank
+  ``i % world``), gathers the per-point scores on every rank in dataset order and computes the
+  metrics once over all shapes: the same numbers as a single-process evaluation (eval-mode
+  inference does not depend on the batch).
+* **Files**: only rank 0 writes (config, metrics log, checkpoints, the self-check) and logs; a
+  barrier after each epoch's writes keeps the ranks together, so a run killed at any time
+  resumes from the last epoch every rank finished.
+* **Resume**: every rank loads ``last.pt``; each rank's RNG states are gathered into it
+  (``extra["rank_rng"]``) and restored per rank, so a resumed run continues exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Sampler
+
+from xpoint.errors import UsageError
+
+log = logging.getLogger("xpoint")
+
+__all__ = [
+    "DistContext",
+    "ShardSampler",
+    "all_gather_objects",
+    "barrier",
+    "context",
+    "evaluate_distributed",
+    "init_distributed",
+    "launched_by_torchrun",
+    "shutdown",
+    "train_loader",
+    "wrap_model",
+]
+
+
+@dataclass(frozen=True)
+class DistContext:
+    """Where this process stands: rank, world size, local rank and the backend (None: single)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    backend: str | None = None
+
+    @property
+    def enabled(self) -> bool:
+        """True inside an initialised process group (even of one process)."""
+        return self.backend is not None
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def launched_by_torchrun() -> bool:
+    """True when the environment holds a launcher's RANK and WORLD_SIZE."""
+    return "RANK" in os.environ and "WORLD_SIZE" in os.environ
+
+
+def context() -> DistContext:
+    """The current process group's context (single-process when none is initialised)."""
+    dist = torch.distributed
+    if not (dist.is_available() and dist.is_initialized()):
+        return DistContext()
+    return DistContext(
+        rank=dist.get_rank(),
+        world_size=dist.get_world_size(),
+        local_rank=int(os.environ.get("LOCAL_RANK", dist.get_rank())),
+        backend=str(dist.get_backend()),
+    )
+
+
+def _device_for(spec: str, local_rank: int) -> torch.device:
+    from xpoint.runtime import resolve_device
+
+    device = resolve_device(spec)
+    if device.type == "cuda" and device.index is None:
+        return torch.device("cuda", local_rank % max(1, torch.cuda.device_count()))
+    return device
+
+
+def init_distributed(device_spec: str = "auto") -> tuple[DistContext, torch.device]:
+    """Join the process group when launched by torchrun; return the context and this rank's device.
+
+    Without a launcher's environment this is `resolve_device(device_spec)` and a single-process
+    context. Under torchrun, `auto`/`cuda` picks ``cuda:LOCAL_RANK`` and the nccl backend when
+    CUDA is available, else the CPU and gloo. Ranks other than 0 log only warnings.
+    """
+    if not launched_by_torchrun():
+        return DistContext(), _device_for(device_spec, 0)
+    dist = torch.distributed
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = _device_for(device_spec, local_rank)
+    if not dist.is_initialized():
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        kwargs: dict[str, Any] = {"device_id": device} if device.type == "cuda" else {}
+        dist.init_process_group(backend, **kwargs)
+    ctx = context()
+    if not ctx.is_main:
+        log.setLevel(logging.WARNING)
+    return ctx, device
+
+
+def shutdown() -> None:
+    """Leave the process group (a no-op when single-process)."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def barrier() -> None:
+    """Wait for every rank (a no-op when single-process)."""
+    if context().enabled:
+        torch.distributed.barrier()
+
+
+def all_gather_objects(obj: Any) -> list[Any]:
+    """Every rank's `obj` (picklable), in rank order, on every rank; ``[obj]`` when single."""
+    ctx = context()
+    if not ctx.enabled:
+        return [obj]
+    out: list[Any] = [None] * ctx.world_size
+    torch.distributed.all_gather_object(out, obj)
+    return out
+
+
+class ShardSampler(Sampler[int]):
+    """Each rank's shard of a seeded per-epoch permutation of ``range(size)``.
+
+    The permutation is a function of (seed, epoch) only; it is padded by wrapping around to a
+    multiple of the world size, and rank r takes positions ``r, r + W, r + 2W, ...``. So every
+    rank sees ``ceil(size / W)`` indices and the shards of one epoch cover every index.
+
+    Args:
+        size: the dataset length.
+        seed: the run's seed.
+        rank: this process's rank.
+        world_size: W.
+        shuffle: False keeps the dataset order (for evaluation).
+    """
+
+    def __init__(
+        self, size: int, *, seed: int, rank: int, world_size: int, shuffle: bool = True
+    ) -> None:
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in a world of size {world_size}")
+        self.size, self.seed = int(size), int(seed)
+        self.rank, self.world_size = int(rank), int(world_size)
+        self.shuffle = shuffle
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def permutation(self) -> list[int]:
+        """The epoch's permutation of ``range(size)`` (the same on every rank)."""
+        if not self.shuffle:
+            return list(range(self.size))
+        state = np.random.SeedSequence([self.seed, self.epoch]).generate_state(2, np.uint32)
+        generator = torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+        return torch.randperm(self.size, generator=generator).tolist()
+
+    def __iter__(self) -> Iterator[int]:
+        order = self.permutation()
+        total = len(self) * self.world_size
+        if order and total > len(order):
+            order = (order * (total // len(order) + 1))[:total]
+        return iter(order[self.rank : total : self.world_size])
+
+    def __len__(self) -> int:
+        return -(-self.size // self.world_size)
+
+
+def wrap_model(model: torch.nn.Module, device: torch.device, sync_bn: bool = False) -> Any:
+    """`model` in DistributedDataParallel (SyncBatchNorm first when asked); itself when single."""
+    ctx = context()
+    if sync_bn and device.type != "cuda":
+        raise UsageError("--sync-bn needs CUDA: PyTorch's SyncBatchNorm has no CPU implementation")
+    if not ctx.enabled:
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+
+    if sync_bn:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    ids = [device.index] if device.type == "cuda" else None
+    return DistributedDataParallel(model, device_ids=ids)
+
+
+def per_rank_batch(batch_size: int) -> int:
+    """The shapes per step on each rank for a global batch of `batch_size`."""
+    ctx = context()
+    if batch_size % ctx.world_size:
+        log.warning(
+            "train.batch_size %d is not divisible by %d processes; each takes %d",
+            batch_size,
+            ctx.world_size,
+            max(1, batch_size // ctx.world_size),
+        )
+    if batch_size < ctx.world_size:
+        raise UsageError(
+            f"train.batch_size {batch_size} is smaller than the {ctx.world_size} processes"
+        )
+    return batch_size // ctx.world_size
+
+
+def train_loader(dataset: Any, cfg: Any, generator: Any, device: torch.device) -> tuple[Any, Any]:
+    """The training DataLoader and its `ShardSampler` (None when single-process)."""
+    from torch.utils.data import DataLoader
+
+    ctx = context()
+    common = {
+        "num_workers": cfg.data.workers,
+        "generator": generator,
+        "pin_memory": device.type == "cuda",
+        "persistent_workers": False,
+    }
+    if not ctx.enabled:
+        batch = cfg.train.batch_size
+        loader = DataLoader(
+            dataset, batch_size=batch, shuffle=True, drop_last=len(dataset) > batch, **common
+        )
+        return loader, None
+    batch = per_rank_batch(cfg.train.batch_size)
+    sampler = ShardSampler(
+        len(dataset), seed=cfg.seed, rank=ctx.rank, world_size=ctx.world_size, shuffle=True
+    )
+    loader = DataLoader(
+        dataset, batch_size=batch, sampler=sampler, drop_last=len(sampler) > batch, **common
+    )
+    return loader, sampler
+
+
+def _shard(size: int, ctx: DistContext) -> list[int]:
+    return list(range(ctx.rank, size, ctx.world_size))
+
+
+def evaluate_distributed(
+    model: Any,
+    dataset: Any,
+    *,
+    batch_size: int = 16,
+    device: Any = "cpu",
+    thresholds: str = "code",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """`xpoint.evaluate.evaluate_model` with the shapes sharded over the ranks.
+
+    Rank r predicts shapes ``r, r + W, ...``; the predictions are gathered on every rank and put
+    back in dataset order, then the metrics are computed once over all shapes (every rank gets
+    the same dict). Single-process: exactly `evaluate_model`.
+    """
+    from torch.utils.data import Subset
+
+    from xpoint.evaluate import evaluate_model, metrics_from_predictions, predict
+
+    ctx = context()
+    inner = getattr(model, "module", model)
+    if not ctx.enabled or ctx.world_size == 1:
+        return evaluate_model(
+            inner,
+            dataset,
+            batch_size=batch_size,
+            device=device,
+            thresholds=thresholds,
+            progress=progress,
+        )
+    indices = _shard(len(dataset), ctx)
+    part = None
+    if indices:
+        scores, targets, extra = predict(
+            inner,
+            Subset(dataset, indices),
+            batch_size=batch_size,
+            device=device,
+            progress=progress and ctx.is_main,
+        )
+        part = (indices, scores, targets, extra)
+    parts = [p for p in all_gather_objects(part) if p is not None]
+    scores, targets, extra = _merge(parts, len(dataset))
+    return metrics_from_predictions(
+        scores, targets, extra, task=getattr(inner, "task", "multiclass"), thresholds=thresholds
+    )
+
+
+def _merge(parts: Sequence[Any], size: int) -> tuple[Any, Any, dict[str, Any]]:
+    """Put the ranks' (indices, scores, targets, extra) back into dataset order."""
+    order = np.concatenate([np.asarray(p[0]) for p in parts])
+    place = np.argsort(order, kind="stable")
+    if len(order) != size or not np.array_equal(order[place], np.arange(size)):
+        raise RuntimeError("evaluate_distributed: the ranks' shards do not cover the dataset")
+    scores = np.concatenate([p[1] for p in parts])[place]
+    targets = np.concatenate([p[2] for p in parts])[place]
+    probs = None if parts[0][3]["probs"] is None else np.concatenate([p[3]["probs"] for p in parts])
+    extra = {
+        "probs": None if probs is None else probs[place],
+        "shape_ids": [s for p in parts for s in p[3]["shape_ids"]],
+        "categories": [c for p in parts for c in p[3]["categories"]],
+    }
+    for key in ("shape_ids", "categories"):
+        if len(extra[key]) == size:
+            extra[key] = [extra[key][i] for i in place]
+    return scores, targets, extra
+
+
+def gather_rng_states(state: Any) -> list[Any]:
+    """Every rank's RNG state dict (for `last.pt`), in rank order."""
+    return all_gather_objects(state)
+
+
+def rank_rng_state(extra: Any, fallback: Any) -> Any:
+    """This rank's saved RNG state from a checkpoint's `extra`, else `fallback` (rank 0's)."""
+    ctx = context()
+    states = extra.get("rank_rng") if isinstance(extra, dict) else None
+    if ctx.enabled and isinstance(states, list) and len(states) == ctx.world_size:
+        return states[ctx.rank]
+    return fallback
