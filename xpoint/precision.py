@@ -20,11 +20,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 from collections.abc import Iterator
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from xpoint.errors import UsageError
+
+if TYPE_CHECKING:  # torch is imported lazily: the CLI adds --precision before it loads torch
+    import torch
 
 __all__ = [
     "PRECISIONS",
@@ -38,23 +39,28 @@ __all__ = [
 ]
 
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "fp16")
-_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def autocast_dtype(precision: str) -> torch.dtype | None:
     """The autocast dtype of `precision` (None for fp32)."""
+    import torch
+
     if precision not in PRECISIONS:
         raise UsageError(f"--precision {precision!r}: choose one of {', '.join(PRECISIONS)}")
-    return _DTYPES.get(precision)
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
 
 
 def _device_type(device: Any) -> str:
+    import torch
+
     return device.type if isinstance(device, torch.device) else torch.device(device).type
 
 
 @contextlib.contextmanager
 def backbone_autocast(precision: str, device: Any) -> Iterator[None]:
     """Autocast to `precision` on `device` (a no-op for fp32 or devices autocast lacks)."""
+    import torch
+
     dtype = autocast_dtype(precision)
     kind = _device_type(device)
     if dtype is None or kind not in ("cpu", "cuda"):
@@ -67,6 +73,8 @@ def backbone_autocast(precision: str, device: Any) -> Iterator[None]:
 @contextlib.contextmanager
 def fp32_region(device: Any) -> Iterator[None]:
     """Autocast off on `device` for the enclosed ops (a no-op when it is not on)."""
+    import torch
+
     kind = _device_type(device)
     if kind in ("cpu", "cuda") and torch.is_autocast_enabled(kind):
         with torch.autocast(kind, enabled=False):
@@ -85,6 +93,8 @@ def set_precision(model: torch.nn.Module, precision: str) -> torch.nn.Module:
 
 def grad_scaler(precision: str, device: Any) -> torch.amp.GradScaler:
     """A GradScaler, enabled only for fp16 (fp16 gradients underflow without loss scaling)."""
+    import torch
+
     kind = _device_type(device)
     enabled = autocast_dtype(precision) is torch.float16 and kind in ("cpu", "cuda")
     return torch.amp.GradScaler(kind if kind in ("cpu", "cuda") else "cpu", enabled=enabled)
@@ -98,6 +108,8 @@ def optimizer_step(
     grad_clip: float | None,
 ) -> None:
     """backward + (unscale, clip) + step, with loss scaling when `scaler` is enabled."""
+    import torch
+
     if scaler is None or not scaler.is_enabled():
         loss.backward()
         if grad_clip is not None:

@@ -8,12 +8,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from xpoint.precision import add_precision_argument
+
 DESCRIPTION = """\
 Evaluate MODEL.pt on an xpoint dataset with the 3D-AffordanceNet protocol (per-class AP, AUC,
 aIoU over 20 thresholds, MSE; means over shapes, then classes) and print the paper's per-class
 table: mIoU / mAP / mAUC in %, MSE. With --compare, both models side by side and the change in
 mIoU (a baseline goes left). --json prints the metrics dict(s) instead (fractions).
-Numbers are on the split given; for 3D-AffordanceNet that is val (the test split is unreleased)."""
+Numbers are on the split given; for 3D-AffordanceNet that is val (the test split is unreleased).
+Under torchrun (torchrun --nproc_per_node=N -m xpoint evaluate ...) each process predicts a shard
+of the shapes and rank 0 prints the metrics over all of them (the same numbers)."""
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -52,6 +56,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="aIoU threshold grid: the benchmark's code (20 steps, default) or its "
         "web page (100 steps)",
     )
+    add_precision_argument(p)
     p.set_defaults(func=_evaluate)
 
 
@@ -64,18 +69,19 @@ def _evaluate_one(model_path: str, data: Path, args: argparse.Namespace) -> dict
     """Metrics of one checkpoint; inputs are resampled to the model's own point count."""
     from xpoint.checkpoint import checkpoint_config, load_model
     from xpoint.data.h5 import ShapeDataset
+    from xpoint.distributed import evaluate_distributed, init_distributed
     from xpoint.errors import UsageError
-    from xpoint.evaluate import evaluate_model
     from xpoint.metrics import to_json
-    from xpoint.runtime import resolve_device
+    from xpoint.precision import set_precision
 
     if args.batch_size < 1:
         raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
-    device = resolve_device(args.device)
+    _, device = init_distributed(args.device)  # under torchrun: each rank predicts a shard
     model, ckpt = load_model(model_path, device=device)
+    set_precision(model, args.precision)
     cfg = checkpoint_config(ckpt)
     dataset = ShapeDataset(data, num_points=cfg.data.num_points, seed=cfg.seed)
-    metrics = evaluate_model(
+    metrics = evaluate_distributed(
         model,
         dataset,
         batch_size=args.batch_size,
@@ -88,15 +94,34 @@ def _evaluate_one(model_path: str, data: Path, args: argparse.Namespace) -> dict
     metrics["data"] = str(data)
     metrics["baseline"] = not cfg.model.prototypes
     metrics["backbone"] = cfg.model.backbone
+    metrics["precision"] = args.precision
     return metrics
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from xpoint.evaluate import format_table
+    from xpoint.distributed import shutdown
+
+    try:
+        results = _evaluate_all(args)
+    finally:
+        shutdown()
+    return 0 if results is None else _print(args, *results)
+
+
+def _evaluate_all(args: argparse.Namespace) -> tuple[Path, dict[str, Any], Any] | None:
+    """The metrics of MODEL (and --compare); None on ranks other than 0 of a torchrun."""
+    from xpoint.distributed import context
 
     data = _split_file(args.data)
     main = _evaluate_one(args.model, data, args)
-    if args.compare is None:
+    other = None if args.compare is None else _evaluate_one(args.compare, data, args)
+    return (data, main, other) if context().is_main else None
+
+
+def _print(args: argparse.Namespace, data: Path, main: dict[str, Any], other: Any) -> int:
+    from xpoint.evaluate import format_table
+
+    if other is None:
         if args.json:
             json.dump(main, sys.stdout, indent=2)
             print()
@@ -104,7 +129,6 @@ def _evaluate(args: argparse.Namespace) -> int:
             print(f"{args.model} on {data}")
             print(format_table(main))
         return 0
-    other = _evaluate_one(args.compare, data, args)
     left, right = main, other
     if other["baseline"] and not main["baseline"]:  # the paper: baseline left, prototypes right
         left, right = other, main

@@ -19,6 +19,8 @@ import logging
 import sys
 from pathlib import Path
 
+from xpoint.precision import add_precision_argument, set_precision
+
 log = logging.getLogger("xpoint")
 
 
@@ -89,6 +91,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="drop statistical outliers before resampling (noisy scans)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    add_precision_argument(p)
     p.set_defaults(func=run)
 
 
@@ -126,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
     shape = load_shape(args.shape, index=args.index)  # bad shapes fail before the model loads
     device = resolve_device(args.device)
     model, ckpt = load_model(args.model, device)
+    set_precision(model, args.precision)
     index = args.index if args.index is not None else split_h5_index(args.shape)[1]
     expl = explain_shape(
         model,

@@ -12,6 +12,8 @@ import argparse
 import logging
 from pathlib import Path
 
+from xpoint.precision import add_precision_argument, set_precision
+
 log = logging.getLogger("xpoint")
 
 
@@ -82,6 +84,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="shapes per forward pass (default: 16; the result does not depend on it)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    add_precision_argument(p)
     p.set_defaults(func=run)
 
 
@@ -106,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     seed_everything(args.seed)
     device = resolve_device(args.device)
     model, ckpt = load_model(args.model, device)
+    set_precision(model, args.precision)
     cfg = checkpoint_config(ckpt)
     num_points = cfg.data.num_points
     data = Path(args.data) / "train.h5" if Path(args.data).is_dir() else Path(args.data)

@@ -83,8 +83,20 @@ def square_distance(a: Tensor, b: Tensor) -> Tensor:
         (B, N, M): ``|a_i - b_j|²`` as ``|a_i|² - 2 a_i·b_j + |b_j|²`` (may be slightly
         negative for coincident points).
     """
+    if _reduced_precision(a):  # geometry stays fp32 under mixed precision (xpoint.precision)
+        with torch.autocast(a.device.type, enabled=False):
+            return square_distance(a.float(), b.float())
     d = torch.baddbmm((b * b).sum(-1).unsqueeze(1), a, b.transpose(1, 2), alpha=-2.0)
     return d.add_((a * a).sum(-1).unsqueeze(-1))
+
+
+def _reduced_precision(x: Tensor) -> bool:
+    """True when x is fp16/bf16 or autocast is on for its device: distances would lose digits
+    (and fp16 underflows 1e-8), so the neighbour searches compute in fp32."""
+    if x.dtype in (torch.float16, torch.bfloat16):
+        return True
+    kind = x.device.type
+    return kind in ("cpu", "cuda") and torch.is_autocast_enabled(kind)
 
 
 _GRAIN_SIZE = 32768
@@ -258,6 +270,9 @@ def knn(x: Tensor, k: int, query: Tensor | None = None, *, block_size: int | Non
         raise ValueError(f"k must be in [1, {n}] for {n} points, got {k}")
     m = query.shape[1]
     x, query = x.detach(), query.detach()
+    if _reduced_precision(x):  # rank neighbours in fp32 under mixed precision
+        with torch.autocast(x.device.type, enabled=False):
+            return knn(x.float(), k, query.float(), block_size=block_size)
     step = _block_rows(block_size, batch, n, m)
     # One GEMM per block on augmented coordinates: [x, |x|²/2] . [-q, 1] = (|x - q|² - |q|²) / 2,
     # which ranks the points like the distance (|q|² is constant per query).
