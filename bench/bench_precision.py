@@ -1,0 +1,206 @@
+"""bf16 (and fp16) against fp32: training and inference throughput of full XPointNet models.
+
+For every backbone, precision and (mode, batch) this builds the prototypical XPointNet
+(`xpoint.models.build_model`, P_a 3, multi-class, D 128), sets `xpoint.precision.set_precision`
+(the backbone under ``torch.autocast``; prototypes, losses stay fp32) and measures shapes/s:
+
+* ``train``: the real training loss (`xpoint.losses.total_loss`: CE + Dice + cluster +
+  separation) + backward + AdamW step, in train mode (fp16 with the GradScaler);
+* ``infer``: the forward pass in eval mode under ``torch.inference_mode``.
+
+Every configuration runs in a fresh subprocess, fp32 and bf16 of one configuration one after the
+other, so both see the same machine load; each row reports the best and the median of the timed
+iterations. ``ptv3`` is PointTransformerV3 at the size Pointcept defines (the ``ptv3`` preset),
+``ptv3-cpu-small`` the ``ptv3-cpu-small`` preset's layout (at the same N here).
+
+The forward FLOPs per shape (``torch.utils.flop_counter.FlopCounterMode``, fp32, eval mode)
+are printed once per backbone.
+
+Examples::
+
+    .venv/bin/python bench/bench_precision.py --markdown
+    .venv/bin/python bench/bench_precision.py --backbones ptv3-cpu-small --seconds 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+DEFAULT_BACKBONES = ("pointnet2_msg", "dgcnn", "ptv3", "ptv3-cpu-small")
+DEFAULT_RUNS = ("train:8", "infer:1", "infer:8")
+
+
+def _config(backbone: str):
+    from xpoint.config import resolve_config
+
+    if backbone.startswith("ptv3"):
+        preset = "ptv3-cpu-small" if backbone == "ptv3-cpu-small" else "ptv3"
+        cfg = resolve_config(preset, None, ["model.feature_dim=128"])
+    else:
+        cfg = resolve_config(None, None, [f"model.backbone={backbone}"])
+    return cfg
+
+
+def run_job(job: dict[str, Any]) -> dict[str, Any]:
+    """Measure one (backbone, precision, mode, batch) in this process."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from xpoint.losses import total_loss
+    from xpoint.models import build_model
+    from xpoint.precision import grad_scaler, optimizer_step, set_precision
+
+    if job["threads"]:
+        torch.set_num_threads(job["threads"])
+    torch.manual_seed(0)
+    cfg = _config(job["backbone"])
+    model = set_precision(build_model(cfg.model), job["precision"])
+    g = torch.Generator().manual_seed(0)
+    b, n = job["batch"], job["points"]
+    xyz = torch.nn.functional.normalize(torch.randn(b, n, 3, generator=g), dim=-1)
+    xyz = xyz * torch.rand(b, n, 1, generator=g) ** (1 / 3)
+    labels = (torch.rand(b, n, 18, generator=g) > 0.8).float()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    scaler = grad_scaler(job["precision"], "cpu")
+    training = job["mode"] == "train"
+    model.train(training)
+
+    def step() -> None:
+        if training:
+            optimizer.zero_grad(set_to_none=True)
+            loss = total_loss(model(xyz), labels, model, cfg.loss)["loss"]
+            optimizer_step(loss, optimizer, model.parameters(), scaler, None)
+        else:
+            with torch.inference_mode():
+                model(xyz)
+
+    try:
+        step()
+    except ValueError as exc:
+        return {"error": str(exc)}
+    times: list[float] = []
+    start = time.perf_counter()
+    while time.perf_counter() - start < job["seconds"] or len(times) < job["min_iters"]:
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    times.sort()
+    out: dict[str, Any] = {
+        "best_s": times[0],
+        "median_s": times[len(times) // 2],
+        "iterations": len(times),
+        "threads": torch.get_num_threads(),
+    }
+    if job.get("flops"):
+        model.eval()
+        set_precision(model, "fp32")
+        one = xyz[:1]
+        counter = FlopCounterMode(display=False)
+        with counter, torch.inference_mode():
+            model(one)
+        out["gflop_per_shape"] = counter.get_total_flops() / 1e9
+        out["parameters"] = sum(p.numel() for p in model.backbone.parameters())
+    return out
+
+
+def _spawn(job: dict[str, Any], omp_wait_policy: str) -> dict[str, Any]:
+    env = dict(os.environ)
+    if omp_wait_policy != "default":
+        env["OMP_WAIT_POLICY"] = omp_wait_policy.upper()
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", json.dumps(job)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+        return {"error": f"worker failed ({proc.returncode}): {tail[0]}"}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _table(rows: list[list[str]], header: list[str], markdown: bool) -> None:
+    if markdown:
+        print("| " + " | ".join(header) + " |")
+        print("|" + "|".join("---" for _ in header) + "|")
+        for r in rows:
+            print("| " + " | ".join(r) + " |")
+        return
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    print("  ".join(h.rjust(w) for h, w in zip(header, widths)))
+    for r in rows:
+        print("  ".join(c.rjust(w) for c, w in zip(r, widths)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    p.add_argument("--backbones", default=",".join(DEFAULT_BACKBONES))
+    p.add_argument("--runs", default=",".join(DEFAULT_RUNS), help="mode:batch list")
+    p.add_argument("--precisions", default="fp32,bf16", help="compared against the first")
+    p.add_argument("--points", type=int, default=2048)
+    p.add_argument("--seconds", type=float, default=5.0, help="timed seconds per row")
+    p.add_argument("--min-iters", type=int, default=3)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--omp-wait-policy", choices=("default", "passive", "active"), default="passive")
+    p.add_argument("--markdown", action="store_true")
+    args = p.parse_args(argv)
+    if args.worker:
+        print(json.dumps(run_job(json.loads(args.worker))))
+        return 0
+    precisions = [s for s in args.precisions.split(",") if s]
+    runs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs.split(",") if r]
+    print(
+        f"# {time.strftime('%Y-%m-%d %H:%M:%S')}  load average {os.getloadavg()[0]:.2f}  "
+        f"N={args.points}  command: {' '.join([sys.argv[0], *(argv or sys.argv[1:])])}"
+    )
+    header = ["backbone", "mode", "B"]
+    for prec in precisions:
+        header += [f"{prec} shapes/s", f"{prec} median ms"]
+    header += [f"{prec}/{precisions[0]}" for prec in precisions[1:]]
+    rows, flops = [], []
+    for backbone in [s for s in args.backbones.split(",") if s]:
+        for i, (mode, batch) in enumerate(runs):
+            row, rates = [backbone, mode, str(batch)], []
+            for prec in precisions:
+                job = {
+                    "backbone": backbone,
+                    "precision": prec,
+                    "mode": mode,
+                    "batch": batch,
+                    "points": args.points,
+                    "seconds": args.seconds,
+                    "min_iters": args.min_iters,
+                    "threads": args.threads,
+                    "flops": i == 0 and prec == precisions[0],
+                }
+                r = _spawn(job, args.omp_wait_policy)
+                if "error" in r:
+                    row += ["n/a", "n/a"]
+                    rates.append(None)
+                    print(f"# {backbone} {prec} {mode} B={batch}: {r['error']}", file=sys.stderr)
+                    continue
+                if "gflop_per_shape" in r:
+                    flops.append((backbone, r["gflop_per_shape"], r["parameters"]))
+                rates.append(batch / r["best_s"])
+                row += [f"{rates[-1]:.2f}", f"{r['median_s'] * 1e3:.0f}"]
+            for rate in rates[1:]:
+                ok = rate is not None and rates[0] is not None
+                row.append(f"{rate / rates[0]:.2f}x" if ok else "n/a")
+            rows.append(row)
+            print("# " + "  ".join(row), file=sys.stderr, flush=True)
+    _table(rows, header, args.markdown)
+    print()
+    _table(
+        [[b, f"{f:.2f}", f"{n / 1e6:.2f}"] for b, f, n in flops],
+        ["backbone", "forward GFLOP/shape (fp32)", "backbone params (M)"],
+        args.markdown,
+    )
+    print(f"# finished {time.strftime('%H:%M:%S')}  load average {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
