@@ -201,3 +201,21 @@ def test_cuda_matches_cpu() -> None:
         cpu = model(xyz)
         gpu = model.cuda()(xyz.cuda()).cpu()
     torch.testing.assert_close(gpu, cpu, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_autocast_forward_and_backward(dtype: torch.dtype) -> None:
+    model = _model().train()
+    xyz = _shapes(10, 2, 200)
+    with torch.autocast("cpu", dtype=dtype):
+        out = model(xyz)
+    assert out.dtype == dtype  # the output Linear ran in the autocast dtype
+    out.float().square().mean().backward()
+    assert all(
+        p.grad is not None and bool(torch.isfinite(p.grad).all()) for p in model.parameters()
+    )
+    with torch.no_grad():
+        reference = _model().eval()(xyz)
+        with torch.autocast("cpu", dtype=dtype):
+            reduced = _model().eval()(xyz).float()
+    assert float((reduced - reference).abs().max()) < 0.1 * float(reference.abs().max())
