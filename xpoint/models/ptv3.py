@@ -219,12 +219,24 @@ class SerializedAttention(nn.Module):
         for start, stop, k in groups:
             part = qkv[start:stop].reshape(-1, k, 3, h, c // h).permute(2, 0, 3, 1, 4)
             q, key_, value = part.unbind(0)  # (patches, H, k, C/H)
-            out = F.scaled_dot_product_attention(
-                q, key_, value, dropout_p=self.attn_drop if self.training else 0.0
-            )
-            outs.append(out.transpose(1, 2).reshape(-1, c))
+            outs.append(self._attend(q, key_, value).transpose(1, 2).reshape(-1, c))
         out = torch.cat(outs)[unpad][inverse]
         return self.proj(out)
+
+    def _attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        """SDPA over (patches, H, k, C/H). When gradients flow on a CPU in reduced precision it
+        runs in fp32: there PyTorch's bf16 attention backward is ~6x slower than the fp32 one
+        (bench/README.md, "Mixed precision"); the bf16 forward is faster and is kept for
+        inference."""
+        drop = self.attn_drop if self.training else 0.0
+        reduced = q.dtype in (torch.bfloat16, torch.float16)
+        if q.device.type == "cpu" and reduced and torch.is_grad_enabled() and q.requires_grad:
+            with torch.autocast("cpu", enabled=False):
+                out = F.scaled_dot_product_attention(
+                    q.float(), k.float(), v.float(), dropout_p=drop
+                )
+            return out.to(q.dtype)
+        return F.scaled_dot_product_attention(q, k, v, dropout_p=drop)
 
 
 # --- blocks -------------------------------------------------------------------------------------
