@@ -109,6 +109,32 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def sdpa_rows(patches: int = 60, length: int = 128, repeats: int = 5) -> list[list[str]]:
+    """Forward and backward ms of `F.scaled_dot_product_attention` in fp32 and bf16 (best of
+    `repeats`), on ptv3-cpu-small-like patches: (patches, heads, length, head dim)."""
+    import torch
+    import torch.nn.functional as F
+
+    rows = []
+    for heads, dim in ((2, 8), (4, 16)):
+        for dtype in (torch.float32, torch.bfloat16):
+            q, k, v = (
+                torch.randn(patches, heads, length, dim, dtype=dtype, requires_grad=True)
+                for _ in range(3)
+            )
+            fwd = bwd = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                out = F.scaled_dot_product_attention(q, k, v)
+                t1 = time.perf_counter()
+                out.sum().backward()
+                fwd, bwd = min(fwd, t1 - t0), min(bwd, time.perf_counter() - t1)
+            name = str(dtype).replace("torch.", "")
+            shape = f"{patches}x{heads}x{length}x{dim}"
+            rows.append([shape, name, f"{fwd * 1e3:.1f}", f"{bwd * 1e3:.1f}"])
+    return rows
+
+
 def _spawn(job: dict[str, Any], omp_wait_policy: str) -> dict[str, Any]:
     env = dict(os.environ)
     if omp_wait_policy != "default":
@@ -146,9 +172,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--omp-wait-policy", choices=("default", "passive", "active"), default="passive")
     p.add_argument("--markdown", action="store_true")
+    p.add_argument(
+        "--sdpa", action="store_true", help="only time scaled_dot_product_attention fp32 vs bf16"
+    )
     args = p.parse_args(argv)
     if args.worker:
         print(json.dumps(run_job(json.loads(args.worker))))
+        return 0
+    if args.sdpa:
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        header = ["q/k/v shape", "dtype", "forward ms", "backward ms"]
+        _table(sdpa_rows(), header, args.markdown)
+        print(f"# load average {os.getloadavg()[0]:.2f}")
         return 0
     precisions = [s for s in args.precisions.split(",") if s]
     runs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs.split(",") if r]

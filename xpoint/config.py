@@ -170,7 +170,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # PointTransformerV3 at the size Pointcept defines it, with the paper's training settings.
     "ptv3": {"model": {"backbone": "ptv3"}},
     # A PTv3 that trains on a CPU: cpu-small's schedule, four thin stages, 0.05 grid, 128-voxel
-    # patches (see bench/README.md, "PointTransformerV3").
+    # patches (speed: bench/README.md, "Mixed precision and PointTransformerV3").
     "ptv3-cpu-small": {
         "model": {
             "backbone": "ptv3",

@@ -225,7 +225,7 @@ class SerializedAttention(nn.Module):
 
     def _attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
         """SDPA over (patches, H, k, C/H). When gradients flow on a CPU in reduced precision it
-        runs in fp32: there PyTorch's bf16 attention backward is ~6x slower than the fp32 one
+        runs in fp32: there PyTorch's bf16 attention backward is 6-15x slower than fp32's
         (bench/README.md, "Mixed precision"); the bf16 forward is faster and is kept for
         inference."""
         drop = self.attn_drop if self.training else 0.0
