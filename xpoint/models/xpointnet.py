@@ -111,7 +111,8 @@ class XPointNet(nn.Module):
             raise ValueError(f"XPointNet: points have shape {tuple(xyz.shape)}, expected (B, N, 3)")
         with backbone_autocast(self.precision, xyz.device):
             features = self.backbone(xyz)
-        features = features.float()  # prototypes, densities, head (and so losses) stay fp32
+        if features.dtype in (torch.float16, torch.bfloat16):
+            features = features.float()  # prototypes, densities, head (and so losses) stay fp32
         with fp32_region(xyz.device):
             if self.prototypes is None:
                 return ModelOutput(self.head(features), features)
