@@ -366,6 +366,13 @@ def _check_layout(cfg: PTv3Config) -> None:
         raise ValueError(f"ptv3: grid_size must be > 0, got {cfg.grid_size}")
 
 
+def _linspace(end: float, count: int) -> list[float]:
+    """`count` evenly spaced drop-path rates from 0 to `end` (plain floats: buildable on meta)."""
+    if count <= 1:
+        return [0.0] * count
+    return [end * i / (count - 1) for i in range(count)]
+
+
 def _stage(
     channels: int, heads: int, depth: int, patch: int, cfg: PTv3Config, rates: list[float]
 ) -> nn.ModuleList:
@@ -388,8 +395,8 @@ class PTv3(nn.Module):
         enc, dec = list(cfg.enc_channels), list(cfg.dec_channels)
         self.embedding = SubMConv3d(3, enc[0], cfg.embed_kernel, bias=False)
         self.embedding_norm = nn.BatchNorm1d(enc[0])
-        enc_rates = torch.linspace(0, cfg.drop_path, sum(cfg.enc_depths)).tolist()
-        dec_rates = torch.linspace(0, cfg.drop_path, max(1, sum(cfg.dec_depths))).tolist()
+        enc_rates = _linspace(cfg.drop_path, sum(cfg.enc_depths))
+        dec_rates = _linspace(cfg.drop_path, sum(cfg.dec_depths))
         self.pools = nn.ModuleList()
         self.encoder = nn.ModuleList()
         done = 0

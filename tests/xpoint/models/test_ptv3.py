@@ -219,3 +219,10 @@ def test_autocast_forward_and_backward(dtype: torch.dtype) -> None:
         with torch.autocast("cpu", dtype=dtype):
             reduced = _model().eval()(xyz).float()
     assert float((reduced - reference).abs().max()) < 0.1 * float(reference.abs().max())
+
+
+def test_builds_on_the_meta_device() -> None:
+    """The checkpoint loader sizes a config's backbone on meta before allocating it."""
+    with torch.device("meta"):
+        backbone = create_backbone(ModelConfig(backbone="ptv3", feature_dim=16))
+    assert sum(t.numel() for t in backbone.state_dict().values()) > 40_000_000
