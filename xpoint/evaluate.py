@@ -194,25 +194,51 @@ def evaluate_model(
         ("annotated" or "model input"), `num_points` (points per shape scored), `task` and
         `thresholds`.
     """
+    scores, targets, extra = predict(
+        model, dataset, batch_size=batch_size, device=device, progress=progress
+    )
+    return metrics_from_predictions(
+        scores,
+        targets,
+        extra,
+        task=getattr(model, "task", "multiclass"),
+        thresholds=thresholds,
+        points_evaluated=points_evaluated(dataset),
+    )
+
+
+def points_evaluated(dataset: Any) -> str:
+    """ "annotated" for an `AnnotatedPoints` dataset (or a `Subset` of one), else "model input"."""
+    inner = getattr(dataset, "dataset", dataset)
+    return "annotated" if isinstance(inner, AnnotatedPoints) else "model input"
+
+
+def metrics_from_predictions(
+    scores: Any,
+    targets: Any,
+    extra: Mapping[str, Any],
+    *,
+    task: str,
+    thresholds: str = "code",
+    points_evaluated: str = "model input",
+) -> dict[str, Any]:
+    """`evaluate_model`'s dict from `predict`'s (scores, targets, extra) (also used to merge
+    the shards of a distributed evaluation, `xpoint.distributed.evaluate_distributed`);
+    `points_evaluated` is recorded as given ("annotated" or "model input")."""
     from xpoint.metrics import (
         affordancenet_metrics,
         multiclass_no_label_metrics,
         with_no_label_averages,
     )
 
-    scores, targets, extra = predict(
-        model, dataset, batch_size=batch_size, device=device, progress=progress
-    )
     metrics = dict(affordancenet_metrics(scores, targets, thresholds=thresholds))
-    if extra["probs"] is not None:
+    if extra.get("probs") is not None:
         metrics["no_label"] = multiclass_no_label_metrics(extra["probs"], targets)
         metrics.update(with_no_label_averages(metrics, metrics["no_label"]))
     metrics["num_samples"] = int(scores.shape[0])
-    metrics["points_evaluated"] = (
-        "annotated" if isinstance(dataset, AnnotatedPoints) else "model input"
-    )
+    metrics["points_evaluated"] = points_evaluated
     metrics["num_points"] = int(scores.shape[1])
-    metrics["task"] = getattr(model, "task", "multiclass")
+    metrics["task"] = task
     metrics["thresholds"] = thresholds
     return metrics
 
@@ -233,5 +259,7 @@ __all__ = [
     "evaluate_model",
     "format_table",
     "headline",
+    "metrics_from_predictions",
+    "points_evaluated",
     "predict",
 ]

@@ -426,16 +426,29 @@ def _validate_config(cfg: Any) -> None:
 
 
 def _train_epoch(
-    model: Any, loader: Any, optimizer: Any, cfg: Any, device: Any, epoch: int, show_progress: bool
+    model: Any,
+    loader: Any,
+    optimizer: Any,
+    cfg: Any,
+    device: Any,
+    epoch: int,
+    show_progress: bool,
+    net: Any = None,
+    scaler: Any = None,
 ) -> dict[str, float]:
-    """One pass over the training loader; the mean of each loss term over the shapes."""
+    """One pass over the training loader; the mean of each loss term over the shapes.
+
+    `net` is what runs the forward (the DDP wrapper of `model` when distributed); `scaler` the
+    fp16 GradScaler (`xpoint.precision`)."""
     import torch
 
     from xpoint.errors import XPointError
     from xpoint.losses import total_loss
+    from xpoint.precision import optimizer_step
     from xpoint.progress import progress
 
-    model.train()
+    net = model if net is None else net
+    net.train()
     sums: dict[str, float] = {}
     shapes = 0
     bar = (
@@ -446,7 +459,7 @@ def _train_epoch(
     for step, batch in enumerate(bar):
         xyz = batch["points"].to(device, non_blocking=True)
         labels = batch["labels"].to(device, non_blocking=True)
-        output = model(xyz)
+        output = net(xyz)
         losses = total_loss(output, labels, model, cfg.loss)
         loss = losses["loss"]
         if not bool(torch.isfinite(loss)):
@@ -455,10 +468,7 @@ def _train_epoch(
                 f"batch {step + 1}; lower train.lr or set train.grad_clip"
             )
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.train.grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-        optimizer.step()
+        optimizer_step(loss, optimizer, model.parameters(), scaler, cfg.train.grad_clip)
         b = int(xyz.shape[0])
         shapes += b
         for key, value in losses.items():
@@ -540,6 +550,19 @@ class _Run:
     best_score: float | None = None
     best_epoch: int | None = None
     progress: bool = True
+    net: Any = None
+    """What runs the training forward: the DDP wrapper of `model` under torchrun, else `model`."""
+    scaler: Any = None
+    """The fp16 GradScaler (disabled for fp32 / bf16), `xpoint.precision.grad_scaler`."""
+    sampler: Any = None
+    """The training `ShardSampler` under torchrun (None single-process)."""
+    ctx: Any = None
+    """`xpoint.distributed.context()` of this process."""
+
+    @property
+    def is_main(self) -> bool:
+        """Whether this process writes the files and logs (rank 0, or single-process)."""
+        return self.ctx is None or self.ctx.is_main
 
     @property
     def select_split(self) -> str:
@@ -608,20 +631,29 @@ def _push_dataset(run: _Run) -> Any:
     return base if idx is None else Subset(base, idx)
 
 
-def _setup(cfg, data, out_dir, device, resume, progress, command) -> _Run:
-    """Validate, resolve the data, build model / optimiser / loader, restore a resumed state."""
-    import torch
-    from torch.utils.data import DataLoader
+def _setup(cfg, data, out_dir, device, resume, progress, command, precision, sync_bn) -> _Run:
+    """Validate, resolve the data, build model / optimiser / loader, restore a resumed state.
 
+    Under torchrun every rank builds the same run; the model is wrapped in DDP, the loader
+    shards the epoch (`xpoint.distributed`) and only rank 0 creates the folder and writes."""
+    import torch
+
+    from xpoint import distributed as dist
     from xpoint.config import dump_yaml, to_dict
     from xpoint.io import write_text
     from xpoint.models import build_model
+    from xpoint.precision import grad_scaler, set_precision
     from xpoint.runtime import resolve_device, seed_everything
 
     _validate_config(cfg)
     out_dir = Path(out_dir)
     cfg_dict = to_dict(cfg)
     resume_ckpt = _check_out_dir(out_dir, cfg_dict, resume)
+    dist.barrier()  # every rank has checked the folder before rank 0 writes into it
+    ctx = dist.context()
+    if precision is None:
+        recorded = (resume_ckpt or {}).get("provenance", {}).get("precision")
+        precision = recorded if isinstance(recorded, str) else "fp32"
     if not isinstance(device, torch.device):
         device = resolve_device(str(device))
     splits = _carve_selection(_resolve_data(data, cfg), cfg)
@@ -630,20 +662,14 @@ def _setup(cfg, data, out_dir, device, resume, progress, command) -> _Run:
     if resume_ckpt is not None:
         _check_resume_data(resume_ckpt, data_prov, out_dir)
     seed_everything(cfg.seed)
-    model = build_model(cfg.model).to(device)
+    model = set_precision(build_model(cfg.model).to(device), precision)
+    # warm-up freezes the head: DDP must then tolerate parameters without gradients
+    frozen = bool(cfg.model.prototypes) and cfg.train.warmup_epochs > 0
+    net = dist.wrap_model(model, device, sync_bn, find_unused=frozen)
     optimizer = make_optimizer(model, cfg.train)
     generator = torch.Generator()
     generator.manual_seed(cfg.seed)
-    loader = DataLoader(
-        train_ds,
-        batch_size=cfg.train.batch_size,
-        shuffle=True,
-        drop_last=len(train_ds) > cfg.train.batch_size,
-        num_workers=cfg.data.workers,
-        generator=generator,
-        pin_memory=device.type == "cuda",
-        persistent_workers=False,
-    )
+    loader, sampler = dist.train_loader(train_ds, cfg, generator, device)
     if isinstance(command, (list, tuple)):
         command = " ".join(str(c) for c in command)
     run = _Run(
@@ -669,15 +695,22 @@ def _setup(cfg, data, out_dir, device, resume, progress, command) -> _Run:
             "device": str(device),
             "torch_threads": torch.get_num_threads(),
             "epochs": cfg.train.epochs,
+            "precision": precision,
+            "world_size": ctx.world_size,
         },
         records=[],
-        progress=progress,
+        progress=progress and ctx.is_main,
+        net=net,
+        scaler=grad_scaler(precision, device),
+        sampler=sampler,
+        ctx=ctx,
     )
     if resume_ckpt is not None:
         _restore(run, resume_ckpt)
-    else:
+    elif ctx.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
-    write_text(run.paths["config"], dump_yaml(cfg))
+    if ctx.is_main:
+        write_text(run.paths["config"], dump_yaml(cfg))
     return run
 
 
@@ -687,9 +720,13 @@ def _restore(run: _Run, ckpt: Mapping[str, Any]) -> None:
     run.optimizer.load_state_dict(ckpt["optimizer"])
     if run.scheduler is not None and "scheduler" in ckpt:
         run.scheduler.load_state_dict(ckpt["scheduler"])
-    _restore_rng(ckpt["rng"], run.generator, run.device)
-    run.start_epoch = int(ckpt["epoch"])
+    from xpoint import distributed as dist
+
     extra = ckpt.get("extra", {})
+    _restore_rng(dist.rank_rng_state(extra, ckpt["rng"]), run.generator, run.device)
+    if run.scaler is not None and run.scaler.is_enabled() and "grad_scaler" in extra:
+        run.scaler.load_state_dict(extra["grad_scaler"])
+    run.start_epoch = int(ckpt["epoch"])
     run.best_score = extra.get("best_score", extra.get("best_map"))
     run.best_epoch = extra.get("best_epoch")
     run.records = _read_log(run.paths["log"], run.start_epoch)
@@ -708,11 +745,12 @@ def selection_score(metrics: Mapping[str, Any], criterion: str) -> float:
 
 
 def _evaluate(run: _Run, dataset: Any) -> dict[str, Any]:
-    from xpoint.evaluate import evaluate_model
+    """Metrics of the run's model on `dataset`, sharded over the ranks under torchrun."""
+    from xpoint.distributed import evaluate_distributed
     from xpoint.metrics import to_json
 
     return to_json(
-        evaluate_model(
+        evaluate_distributed(
             run.model,
             dataset,
             batch_size=run.cfg.train.eval_batch_size,
@@ -762,11 +800,12 @@ def _health_brief(health: Mapping[str, Any] | None) -> dict[str, Any] | None:
 
 def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict[str, Any]:
     """Push (re-seeding the dead when configured) and the last-layer phase, in place."""
+    from xpoint import distributed as dist
     from xpoint import prototype_schedule as schedule
     from xpoint.checkpoint import save_checkpoint
 
     tic = time.perf_counter()
-    if epoch == run.cfg.train.epochs:  # the model as it was before the final push
+    if epoch == run.cfg.train.epochs and run.is_main:  # the model before the final push
         save_checkpoint(
             run.paths["unprojected"],
             run.model,
@@ -779,6 +818,8 @@ def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict
     info["last_layer"] = schedule.last_layer(
         run.model, dataset, run.cfg, device=run.device, epoch=epoch
     )
+    # every rank pushed the same model on the same shapes; rank 0's result is made everyone's
+    dist.broadcast_module(run.model)
     info["seconds"] = round(time.perf_counter() - tic, 3)
     return info
 
@@ -791,11 +832,17 @@ def _run_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], dict[str, Any], b
     cfg, model = run.cfg, run.model
     tic = time.perf_counter()
     run.train_base.set_epoch(epoch - 1)
+    if run.sampler is not None:
+        run.sampler.set_epoch(epoch - 1)
     lr = float(run.optimizer.param_groups[0]["lr"])
     stage = schedule.phase(epoch, cfg) if model.prototypes is not None else "joint"
     if model.prototypes is not None:
         schedule.set_head_trainable(model, stage != "warmup")
-    losses = _train_epoch(model, run.loader, run.optimizer, cfg, run.device, epoch, run.progress)
+    losses = _train_epoch(
+        model, run.loader, run.optimizer, cfg, run.device, epoch, run.progress, run.net, run.scaler
+    )
+    if run.ctx is not None and run.ctx.enabled:  # per-rank means -> the mean over all shapes
+        losses = {k: sum(v) / len(v) for k, v in _gather_losses(losses).items()}
     if run.scheduler is not None:
         run.scheduler.step()
     selection = _evaluate(run, run.select_ds)
@@ -835,15 +882,31 @@ def _run_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], dict[str, Any], b
 
 
 def _save_epoch(run: _Run, epoch: int, record: dict, metrics: dict, improved: bool) -> None:
-    """best.pt (when improved), metrics.jsonl and last.pt (with the resume state)."""
-    from xpoint.checkpoint import save_checkpoint
+    """best.pt (when improved), metrics.jsonl and last.pt (with the resume state); rank 0
+    writes, after gathering every rank's RNG state, and all ranks meet at a barrier after."""
+    from xpoint import distributed as dist
 
     provenance = {**run.base_prov, "epochs_done": epoch}
+    run.records.append(record)
+    extra: dict[str, Any] = {"best_score": run.best_score, "best_epoch": run.best_epoch}
+    if run.scaler is not None and run.scaler.is_enabled():
+        extra["grad_scaler"] = run.scaler.state_dict()
+    if run.ctx is not None and run.ctx.enabled:
+        extra["rank_rng"] = dist.gather_rng_states(_rng_state(run.generator, run.device))
+    if run.is_main:
+        _write_files(run, epoch, metrics, provenance, extra, improved)
+    dist.barrier()  # every rank has finished the epoch once rank 0 has written it
+
+
+def _write_files(
+    run: _Run, epoch: int, metrics: dict, provenance: dict, extra: dict, improved: bool
+) -> None:
+    from xpoint.checkpoint import save_checkpoint
+
     if improved:
         save_checkpoint(
             run.paths["best"], run.model, run.cfg, metrics=metrics, provenance=provenance
         )
-    run.records.append(record)
     _write_log(run.paths["log"], run.records)
     save_checkpoint(
         run.paths["last"],
@@ -855,7 +918,7 @@ def _save_epoch(run: _Run, epoch: int, record: dict, metrics: dict, improved: bo
         scheduler=run.scheduler,
         epoch=epoch,
         rng_state=_rng_state(run.generator, run.device),
-        extra={"best_score": run.best_score, "best_epoch": run.best_epoch},
+        extra=extra,
     )
 
 
@@ -882,9 +945,12 @@ def _log_epoch(run: _Run, record: Mapping[str, Any]) -> None:
 
 
 def _final_val(run: _Run) -> dict[str, Any] | None:
-    """best.pt on val over the annotated points (`AnnotatedPoints`), stored in best.pt."""
+    """best.pt on val over the annotated points (`AnnotatedPoints`), stored in best.pt (sharded
+    over the ranks under torchrun; rank 0 writes)."""
+    from xpoint import distributed as dist
     from xpoint.checkpoint import load_checkpoint, load_model, write_checkpoint_dict
-    from xpoint.evaluate import AnnotatedPoints, evaluate_model
+    from xpoint.distributed import evaluate_distributed
+    from xpoint.evaluate import AnnotatedPoints
     from xpoint.metrics import to_json
 
     best = run.paths["best"]
@@ -899,7 +965,7 @@ def _final_val(run: _Run) -> dict[str, Any] | None:
     )
     try:
         metrics = to_json(
-            evaluate_model(
+            evaluate_distributed(
                 model,
                 dataset,
                 batch_size=run.cfg.train.eval_batch_size,
@@ -911,11 +977,14 @@ def _final_val(run: _Run) -> dict[str, Any] | None:
         dataset.close()
     metrics["split"] = "val"
     ckpt["metrics"] = {**(ckpt.get("metrics") or {}), "val_annotated": metrics}
-    write_checkpoint_dict(best, ckpt)
+    if run.is_main:
+        write_checkpoint_dict(best, ckpt)
+    dist.barrier()
     return metrics
 
 
 def _summary(run: _Run, started: float) -> dict[str, Any]:
+    from xpoint import distributed as dist
     from xpoint.checkpoint import load_checkpoint
     from xpoint.evaluate import headline
     from xpoint.self_check import record_self_check, self_check_spec
@@ -939,7 +1008,7 @@ def _summary(run: _Run, started: float) -> dict[str, Any]:
     if val is not None:
         summary["val"] = _brief(val)
     spec = self_check_spec(run.data_prov, run.cfg)
-    if spec is not None and paths["best"].is_file():
+    if spec is not None and paths["best"].is_file() and run.is_main:
         existing = load_checkpoint(paths["best"]).get("metrics", {}).get("self_check")
         if existing is None or existing.get("spec") != spec:
             existing = record_self_check(
@@ -949,6 +1018,7 @@ def _summary(run: _Run, started: float) -> dict[str, Any]:
                 device=run.device,
             )
         summary["self_check"] = {"spec": existing["spec"], **headline(existing["metrics"])}
+    dist.barrier()
     summary["seconds"] = round(time.perf_counter() - started, 3)
     return summary
 
@@ -963,8 +1033,14 @@ def train(
     progress: bool = True,
     command: Sequence[str] | str | None = None,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    precision: str | None = None,
+    sync_bn: bool = False,
 ) -> dict[str, Any]:
     """Train the model `cfg` describes on `data`, picking best.pt on the selection holdout.
+
+    Under torchrun (a process group initialised by `xpoint.distributed.init_distributed`) this
+    trains data-parallel: see `xpoint.distributed` for the sharding, the gathered evaluations
+    (selection holdout, val, best.pt on the annotated val points) and which rank writes what.
 
     Args:
         cfg: a resolved `xpoint.config.Config`.
@@ -978,6 +1054,9 @@ def train(
         command: the command line, recorded in the checkpoints' provenance.
         callback: called with each epoch's record after `last.pt` is written (raising in it stops
             the run as an interruption would: the finished epochs are kept).
+        precision: the backbone's autocast precision, fp32 / bf16 / fp16 (`xpoint.precision`);
+            None: fp32, or on resume the precision the run was started with.
+        sync_bn: convert BatchNorm to SyncBatchNorm when distributed (CUDA only).
 
     Returns:
         A JSON-able summary: `run_dir`, `epochs`, `epochs_done`, `best_epoch`,
@@ -986,7 +1065,7 @@ def train(
         pushed run), `metrics_log`, `config_file`, `seconds`, and `self_check` when recorded.
     """
     started = time.perf_counter()
-    run = _setup(cfg, data, out_dir, device, resume, progress, command)
+    run = _setup(cfg, data, out_dir, device, resume, progress, command, precision, sync_bn)
     for epoch in range(run.start_epoch + 1, cfg.train.epochs + 1):
         record, metrics, improved = _run_epoch(run, epoch)
         _save_epoch(run, epoch, record, metrics, improved)
@@ -994,6 +1073,17 @@ def train(
         if callback is not None:
             callback(record)
     return _summary(run, started)
+
+
+def _gather_losses(losses: dict[str, float]) -> dict[str, list[float]]:
+    """Each loss term's per-rank means, over all ranks (equal shards: their mean is the mean)."""
+    from xpoint import distributed as dist
+
+    out: dict[str, list[float]] = {}
+    for rank_losses in dist.all_gather_objects(losses):
+        for key, value in rank_losses.items():
+            out.setdefault(key, []).append(value)
+    return out
 
 
 def _or_nan(value: Any) -> float:

@@ -25,6 +25,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from xpoint.precision import add_precision_argument, set_precision
+
 log = logging.getLogger("xpoint")
 
 FORMATS = ".npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl .glb .gltf .h5"
@@ -56,6 +58,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     _output_options(p)
     _model_options(p)
     _scan_options(p)
+    add_precision_argument(p)
     p.set_defaults(func=run)
 
 
@@ -246,6 +249,7 @@ def run(args: argparse.Namespace) -> int:
     ]
     device = resolve_device(args.device)
     model, ckpt = load_model(args.model, device)
+    set_precision(model, args.precision)
     command = "xpoint " + " ".join(
         shlex.quote(a) for a in (getattr(args, "argv", None) or sys.argv[1:])
     )
