@@ -158,3 +158,26 @@ def test_two_process_torchrun_training_evaluates_like_one_process_and_resumes(
     b = load_checkpoint(crashed / "last.pt")["state_dict"]
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.slow
+def test_two_process_training_with_a_warm_up_and_a_mid_run_push(tmp_path: Path) -> None:
+    """The head frozen for warm-up (DDP with unused parameters) and a push after epoch 1 (run
+    on every rank, rank 0's model broadcast): the ranks stay in step and the run finishes."""
+    from xpoint.checkpoint import load_checkpoint
+    from xpoint.config import dump_yaml
+    from xpoint.testing import make_synthetic_split, tiny_config
+
+    data = make_synthetic_split(tmp_path, n_train=16, n_val=5, num_points=128)
+    config = tmp_path / "tiny.yaml"
+    cfg = tiny_config(train={"epochs": 2, "batch_size": 4, "warmup_epochs": 1, "push_epochs": [1]})
+    config.write_text(dump_yaml(cfg))
+    run = tmp_path / "run"
+    args = ["-m", "xpoint", "train", "--data", str(data), "--config", str(config)]
+    done = _torchrun([*args, "--out", str(run), "--device", "cpu", "-q"], tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout)["epochs_done"] == 2
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["phase"] for r in records] == ["warmup", "joint"]
+    assert "push" in records[0] and "push" in records[1]
+    assert load_checkpoint(run / "last.pt", allow_resume_state=True)["epoch"] == 2
