@@ -631,6 +631,14 @@ def _push_dataset(run: _Run) -> Any:
     return base if idx is None else Subset(base, idx)
 
 
+def _run_precision(precision: str | None, resume_ckpt: Mapping[str, Any] | None) -> str:
+    """`precision` as asked; None: the precision a resumed run was started with, else fp32."""
+    if precision is not None:
+        return precision
+    recorded = (resume_ckpt or {}).get("provenance", {}).get("precision")
+    return recorded if isinstance(recorded, str) else "fp32"
+
+
 def _setup(cfg, data, out_dir, device, resume, progress, command, precision, sync_bn) -> _Run:
     """Validate, resolve the data, build model / optimiser / loader, restore a resumed state.
 
@@ -651,9 +659,7 @@ def _setup(cfg, data, out_dir, device, resume, progress, command, precision, syn
     resume_ckpt = _check_out_dir(out_dir, cfg_dict, resume)
     dist.barrier()  # every rank has checked the folder before rank 0 writes into it
     ctx = dist.context()
-    if precision is None:
-        recorded = (resume_ckpt or {}).get("provenance", {}).get("precision")
-        precision = recorded if isinstance(recorded, str) else "fp32"
+    precision = _run_precision(precision, resume_ckpt)
     if not isinstance(device, torch.device):
         device = resolve_device(str(device))
     splits = _carve_selection(_resolve_data(data, cfg), cfg)
