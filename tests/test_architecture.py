@@ -88,7 +88,6 @@ LONG_FUNCTIONS = {
     "explain/projection.py::project_prototypes": 112,
     "reports/audit_page.py::audit_context": 94,
     "reports/explanation_page.py::explanation_context": 100,
-    "reports/report.py::build_report": 146,
     "xpoint/cli/audit.py::register": 87,
     "xpoint/train.py::train": 189,  # 170 here; 189 on the DDP branch (h13)
 }

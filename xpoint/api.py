@@ -255,6 +255,7 @@ def project(
     device: Any = "auto",
     seed: int = 0,
     progress: bool = False,
+    precision: str = "fp32",
 ) -> Checkpoint:
     """Project every prototype onto training points; return the projected checkpoint.
 
@@ -278,7 +279,10 @@ def project(
         device: where the model runs.
         seed: seeds the fine-tuning's shuffling.
         progress: progress bars on stderr.
+        precision: the backbone's autocast precision, fp32 / bf16 / fp16 (`xpoint.precision`).
     """
+    from xpoint.precision import set_precision
+
     check_at_least("finetune_epochs", finetune_epochs, 0)
     source = Checkpoint.of(ckpt)
     dev = resolve_device(device)
@@ -286,7 +290,7 @@ def project(
         _dataset(data, source, "train.h5", seeded=False) as (train, train_path),
         _dataset(val, source, "val.h5", seeded=False) as (val_ds, val_path),
     ):
-        model = source.model(dev)
+        model = set_precision(source.model(dev), precision)
         result = project_prototypes(
             model,
             train,

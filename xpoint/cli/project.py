@@ -12,6 +12,8 @@ import argparse
 import logging
 from pathlib import Path
 
+from xpoint.precision import add_precision_argument
+
 log = logging.getLogger("xpoint")
 
 
@@ -82,6 +84,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="shapes per forward pass (default: 16; the result does not depend on it)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    add_precision_argument(p)
     p.set_defaults(func=run)
 
 
@@ -113,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         seed=args.seed,
         progress=not args.quiet,
+        precision=args.precision,
     )
     projected.save(out)
     for line in summary_lines(projected.data["projection"]):
