@@ -113,7 +113,7 @@ def write_pages(
     folder.write_json("report.json", nan_to_none(info))
     name = Path(info["model"]["path"] or "model").name
     cards = list(gallery_cards(gallery, png))
-    common = {"assets_href": "assets", "info": info, "colors": _colors()}
+    common: dict[str, Any] = {"assets_href": "assets", "info": info, "colors": _colors()}
     folder.write_text(
         "prototypes.html",
         render_page(

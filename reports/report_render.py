@@ -87,7 +87,7 @@ def shape_row(job: ShapeJob, thumbnail: str | None) -> dict[str, Any]:
     from xpoint.reports.figures import label_classes
 
     expl = job.expl
-    data = expl.data
+    data: dict[str, Any] = expl.data or {}
     pred = np.asarray(expl.predicted)
     row: dict[str, Any] = {
         "key": job.source.key,
@@ -170,7 +170,7 @@ def _write_pngs(job: ShapeJob, folder: ReportFolder) -> tuple[dict[int, str], li
         render_prediction_png(job.expl, tmp)
     written.append(f"{base}/prediction.png")
     pngs: dict[int, str] = {}
-    for i, aff in enumerate(job.expl.data.get("affordances") or []):
+    for i, aff in enumerate((job.expl.data or {}).get("affordances") or []):
         name = f"affordance-{i + 1}-{safe_id(str(aff.get('name', '')))}.png"
         with folder.writing(f"{base}/{name}") as tmp:
             render_affordance_png(job.expl, aff, tmp)
@@ -224,7 +224,7 @@ def render_shape(job: ShapeJob) -> dict[str, Any]:
     folder = ReportFolder(job.out)
     base = job.base
     folder.write_json(f"{base}/{SHAPE_MARKER}", _marker(job, complete=False))
-    folder.write_text(f"{base}/explanation.json", json_text(job.expl.data) + "\n")
+    folder.write_text(f"{base}/explanation.json", json_text(job.expl.data or {}) + "\n")
     written = [f"{base}/{SHAPE_MARKER}", f"{base}/explanation.json"]
     pngs: dict[int, str] = {}
     if job.png:
@@ -286,7 +286,8 @@ def is_done(
 ) -> bool:
     """Whether the shape's files are complete for these settings (PNGs count as a superset)."""
     return (
-        bool(marker)
+        marker is not None
+        and bool(marker)
         and marker.get("complete", True) is True
         and isinstance(marker.get("row"), dict)
         and marker.get("model_sha256") == model_sha

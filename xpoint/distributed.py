@@ -349,7 +349,7 @@ def _merge(parts: Sequence[Any], size: int) -> tuple[Any, Any, dict[str, Any]]:
     scores = np.concatenate([p[1] for p in parts])[place]
     targets = np.concatenate([p[2] for p in parts])[place]
     probs = None if parts[0][3]["probs"] is None else np.concatenate([p[3]["probs"] for p in parts])
-    extra = {
+    extra: dict[str, Any] = {
         "probs": None if probs is None else probs[place],
         "shape_ids": [s for p in parts for s in p[3]["shape_ids"]],
         "categories": [c for p in parts for c in p[3]["categories"]],

@@ -38,6 +38,7 @@ fixed-size SDPA batches grouped by patch length instead of flash-attn's variable
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -84,7 +85,7 @@ class SparsePoints:
     order: Tensor
     inverse: Tensor
     depth: int
-    cache: dict[object, Tensor] = field(default_factory=dict)
+    cache: dict[object, Any] = field(default_factory=dict)
 
     def neighbours(self) -> Tensor:
         """The (27, V) submanifold 3x3x3 neighbour table of this grid (built once)."""
@@ -154,7 +155,9 @@ def patch_padding(
         (V,) the padded slot of each serialized position; groups: runs of padded slots
         ``(start, stop, k)`` whose patches all have k voxels.
     """
-    pads, unpads, groups = [], [], []
+    pads: list[Tensor] = []
+    unpads: list[Tensor] = []
+    groups: list[tuple[int, int, int]] = []
     start = start_pad = 0
     for n in counts:
         k = max(1, min(patch, n))
@@ -436,13 +439,13 @@ class PTv3(nn.Module):
             if s > 0:
                 stack.append((points, cluster))
                 points, cluster = self.pools[s - 1](points)
-            for block in blocks:
+            for block in blocks:  # type: ignore[attr-defined]  # a ModuleList of ModuleLists
                 points = block(points)
         for unpool, blocks in zip(self.unpools, self.decoder):
             fine, fine_cluster = stack.pop()
             points = unpool(points, fine, cluster)
             cluster = fine_cluster
-            for block in blocks:
+            for block in blocks:  # type: ignore[attr-defined]  # a ModuleList of ModuleLists
                 points = block(points)
         return self.output(points.feat[inverse]).reshape(b, n, self.out_dim)
 
