@@ -74,6 +74,13 @@ def scale_channels(channels: int, width: float) -> int:
     return max(8, int(round(channels * width / 8.0)) * 8)
 
 
+def _xavier_normal(weight: Tensor) -> None:
+    """xavier_normal_ init; skipped on the meta device, where values mean nothing (the checkpoint
+    loader sizes models there, and normal_ on meta tensors would import torch's compiler, ~1 s)."""
+    if not weight.is_meta:
+        nn.init.xavier_normal_(weight)
+
+
 class PointwiseLayer(nn.Module):
     """Linear (no bias) -> BatchNorm -> ReLU or LeakyReLU(0.2), on channels-last rows.
 
@@ -260,7 +267,7 @@ class SetAbstraction(nn.Module):
         self.out_channels = sum(mlp[-1] for mlp in mlps)
         for branch in self.branches:  # the benchmark's xavier_normal init of its Conv2d layers
             for layer in branch:
-                nn.init.xavier_normal_(layer.linear.weight)
+                _xavier_normal(layer.linear.weight)
 
     def centres(self, n: int) -> int:
         """How many centres for `n` input points."""
@@ -316,7 +323,7 @@ class GlobalAbstraction(nn.Module):
         self.layers = _mlp(in_channels + 3, mlp)
         self.out_channels = mlp[-1]
         for layer in self.layers:
-            nn.init.xavier_normal_(layer.linear.weight)
+            _xavier_normal(layer.linear.weight)
 
     def forward(self, xyz: Tensor, feats: Tensor) -> Tensor:
         """xyz (B, S, 3), feats (B, S, C) -> (B, 1, C_out)."""
