@@ -85,11 +85,9 @@ MAX_FUNCTION_LINES = 80
 #: Functions still longer, being split (issue 9), with the most lines each may have: one may only
 #: shrink, and a function not listed may not grow past MAX_FUNCTION_LINES.
 LONG_FUNCTIONS = {
-    "explain/projection.py::project_prototypes": 112,
-    "reports/audit_page.py::audit_context": 94,
+    "explain/projection.py::project_prototypes": 95,
     "reports/explanation_page.py::explanation_context": 100,
     "xpoint/cli/audit.py::register": 87,
-    "xpoint/train.py::train": 189,  # 170 here; 189 on the DDP branch (h13)
 }
 
 
