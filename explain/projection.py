@@ -222,8 +222,9 @@ def _finetune_head(
             xyz = batch["points"].to(device=device, dtype=dtype)
             labels = batch["labels"].to(device=device, dtype=dtype)
             with torch.no_grad():
-                features = model.backbone(xyz)
-                cosine, log_density, activations = model.prototypes(features)
+                frozen = model(xyz)
+            features, activations = frozen.features, frozen.activations
+            cosine, log_density = frozen.cosine, frozen.log_density
             model.head.train()
             logits = model.head(activations)
             out = ModelOutput(logits, features, activations, cosine, log_density)

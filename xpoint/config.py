@@ -71,6 +71,18 @@ class ModelConfig:
     """Multiclass only: give No Label its own P_a prototypes (P = 19 P_a) instead of none."""
     sigma_min: float = 0.05
     """Floor on each prototype's sigma (the density peak grows like 1/sigma)."""
+    add_on: bool = False
+    """Prototype models: a linear layer (D -> D, ProtoPNet's add-on layer) between the backbone
+    and the prototypes, so the latent space the anchors live in is not confined to the cone of
+    the backbone's ReLU outputs. `ModelOutput.features` are then its outputs."""
+    learn_mu: bool = True
+    """True: every prototype learns its mean cosine mu (HyperPG; the density may peak on a shell
+    around the anchor). False: mu stays at 1, the density peaks at the anchor itself, so the
+    cluster loss pulls a class's points onto its anchors and the push moves them little."""
+    head_init: float = 1.0
+    """Scale of the prototype head's initial weights: +head_init to a prototype's own class,
+    -head_init/2 to the others (ProtoPNet's +1/-0.5 at 1.0). Densities are O(1), so at 1.0 the
+    initial logits span about one unit and the softmax starts near uniform."""
     truncated: bool = True
     """True: truncated-Gaussian density on [-1, 1] (the paper); False: the untruncated log-kernel
     of the public HyperPG code, for comparison."""
@@ -127,6 +139,12 @@ class LossConfig:
     multi-class head (the benchmark's form collapses rare classes under the softmax) and the
     benchmark's exact form for multi-label (what reproducing the benchmark needs). `loss.dice`
     stays the weight."""
+    cluster_form: Literal["paper", "per_prototype", "per_point"] = "paper"
+    """`paper`: the paper's cluster loss (max over a class's points and prototypes, so only the
+    best prototype of a class is pulled); `per_prototype`: every prototype is pulled towards its
+    best point of its class (`xpoint.losses.per_prototype_cluster_loss`); `per_point`:
+    ProtoPNet's form, every point towards its best own prototype
+    (`xpoint.losses.per_point_cluster_loss`)."""
     diversity: float = 0.0
     """Weight of `xpoint.losses.diversity_loss` between same-class anchors (0: off)."""
     last_layer_l1: float = 1e-4
@@ -170,6 +188,14 @@ class TrainConfig:
     """Epochs of head-only training after each push (L1 `loss.last_layer_l1` on off-class
     weights; backbone and prototypes frozen)."""
     last_layer_lr: float = 1e-3
+    init_anchors: Literal["random", "data"] = "random"
+    """Prototype models: `random` keeps the layer's initialisation (Kaiming-normal anchors);
+    `data` puts every anchor on a training point of its class before the first epoch
+    (`xpoint.prototype_schedule.init_anchors_from_data`)."""
+    last_layer_sigma: bool = False
+    """Train each prototype's sigma with the head in the last-layer phase (anchors stay on their
+    training points, so the model stays projected): the push moves an anchor, and the width its
+    density had around the old anchor need not fit the new one."""
     """Adam learning rate of the last-layer phase."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see

@@ -236,6 +236,83 @@ def cluster_loss(
     return -_prototype_terms(activations, class_target, prototype_class, num_classes, own=True)
 
 
+def per_prototype_cluster_loss(
+    activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int
+) -> Tensor:
+    """A cluster loss that reaches every prototype, not only the best one of each class.
+
+    L = -1/|I| sum_i 1/|P_i| sum_{p in P_i} max_{n in Z_{i,a(p)}} phi(z_{i,n}, p)
+
+    where P_i are the class-specific prototypes whose class a(p) has points in shape i. The
+    paper's loss (`cluster_loss`) takes the max over a class's prototypes too, so only the one
+    prototype that already fires best on a class gets a gradient and the others of the class can
+    stay dead; here each prototype is pulled towards its own best point of its class.
+    Arguments as `cluster_loss`; returns 0 when no prototype has a class present.
+
+    Returns:
+        A scalar, <= 0.
+    """
+    if activations.ndim != 3:
+        raise ValueError(f"activations have shape {tuple(activations.shape)}, expected (B, N, P)")
+    prototype_class = prototype_class.to(activations.device)
+    member = _membership(class_target, num_classes).to(activations.device)  # (B, N, K)
+    if member.shape[:2] != activations.shape[:2]:
+        raise ValueError(
+            f"activations {tuple(activations.shape)} and class target "
+            f"{tuple(class_target.shape)} disagree on (B, N)"
+        )
+    owned = (prototype_class >= 0) & (prototype_class < num_classes)
+    if not bool(owned.any()):
+        return activations.sum() * 0.0
+    acts = activations[..., owned]  # (B, N, P')
+    own_member = member[..., prototype_class[owned]]  # (B, N, P'): point n is of p's class
+    best = torch.where(own_member, acts, torch.full_like(acts, -torch.inf)).amax(dim=1)
+    valid = own_member.any(dim=1)  # (B, P')
+    values = torch.where(valid, best, torch.zeros_like(best))
+    count = valid.sum(dim=1)
+    shapes = count > 0
+    if not bool(shapes.any()):
+        return activations.sum() * 0.0
+    return -(values.sum(dim=1)[shapes] / count[shapes]).mean()
+
+
+def per_point_cluster_loss(
+    activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int
+) -> Tensor:
+    """ProtoPNet's form of the cluster loss: every point is pulled towards its best own prototype.
+
+    L = -1/|I| sum_i 1/|Z_i| sum_{n in Z_i} max_{p in P_{a(n)}} phi(z_{i,n}, p)
+
+    where Z_i are the points of shape i whose class owns prototypes (a multi-label point counts
+    once per such class). The paper's loss (`cluster_loss`) pulls one point per class and shape;
+    this one pulls all of them, so a class's points gather around its anchors and the push (which
+    moves each anchor onto its nearest training point) changes little. Arguments as
+    `cluster_loss`; 0 when no point has a class with prototypes.
+
+    Returns:
+        A scalar, <= 0.
+    """
+    if activations.ndim != 3:
+        raise ValueError(f"activations have shape {tuple(activations.shape)}, expected (B, N, P)")
+    prototype_class = prototype_class.to(activations.device)
+    member = _membership(class_target, num_classes).to(activations.device)  # (B, N, K)
+    if member.shape[:2] != activations.shape[:2]:
+        raise ValueError(
+            f"activations {tuple(activations.shape)} and class target "
+            f"{tuple(class_target.shape)} disagree on (B, N)"
+        )
+    has_prototypes = torch.zeros(num_classes, dtype=torch.bool, device=activations.device)
+    has_prototypes[prototype_class[(prototype_class >= 0) & (prototype_class < num_classes)]] = True
+    groups = _group_max(activations, prototype_class, num_classes)[..., :num_classes]
+    valid = member & has_prototypes  # (B, N, K)
+    values = torch.where(valid, groups, torch.zeros_like(groups)).sum(dim=(1, 2))
+    count = valid.sum(dim=(1, 2))
+    shapes = count > 0
+    if not bool(shapes.any()):
+        return activations.sum() * 0.0
+    return -(values[shapes] / count[shapes]).mean()
+
+
 def separation_loss(
     activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int
 ) -> Tensor:
@@ -283,6 +360,14 @@ def off_class_l1(weight: Tensor, prototype_class: Tensor) -> Tensor:
     own = cls.unsqueeze(0) == torch.arange(weight.shape[0], device=weight.device).unsqueeze(1)
     off = ~own & (cls >= 0).unsqueeze(0)
     return (weight.abs() * off).sum()
+
+
+CLUSTER_FORMS = {
+    "paper": cluster_loss,
+    "per_prototype": per_prototype_cluster_loss,
+    "per_point": per_point_cluster_loss,
+}
+"""`loss.cluster_form` -> the cluster loss it names."""
 
 
 def resolve_dice_form(form: str, task: str) -> str:
@@ -341,7 +426,8 @@ def total_loss(
             raise ValueError("total_loss: a prototype model's output must carry activations")
         if bool((prototypes.prototype_class >= 0).any()):
             args = (output.activations, class_target, prototypes.prototype_class, model.num_classes)
-            terms["cluster"] = cluster_loss(*args)
+            cluster = CLUSTER_FORMS[getattr(weights, "cluster_form", "paper")]
+            terms["cluster"] = cluster(*args)
             terms["separation"] = separation_loss(*args)
             total = (
                 total

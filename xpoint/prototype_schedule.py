@@ -2,6 +2,8 @@
 
     warm-up (head frozen) -> joint (everything) -> push -> last layer (head only) -> joint -> ...
 
+- **anchor initialisation** (`train.init_anchors: data`, fresh runs only): before epoch 1 every
+  anchor is put on a training point of its class (`init_anchors_from_data`).
 - **warm-up** (`train.warmup_epochs`): backbone and prototypes train, the head stays at its
   initialisation (+1 own class, -0.5 others), so prototypes first learn to fire on their class.
 - **joint**: every parameter trains on the full loss.
@@ -9,10 +11,12 @@
   `train.push_at_end`): every prototype is projected onto its max-cosine training point of its
   class and (mu, sigma) are refitted (`xpoint.models.push.push_prototypes`); prototypes dead on the
   selection holdout can be re-seeded first (`train.reseed_dead`, `reseed_prototypes`).
-- **last layer** (`train.last_layer_epochs` after each push): the head alone trains on CE + Dice
-  plus `loss.last_layer_l1` times the L1 of the weights from a prototype to classes other than
-  its own (`xpoint.losses.off_class_l1`), on activations computed once with the frozen model
-  (no augmentation: backbone and prototypes do not change in this phase).
+- **last layer** (`train.last_layer_epochs` after each push): the head (and, with
+  `train.last_layer_sigma`, each prototype's sigma) trains on CE + Dice plus
+  `loss.last_layer_l1` times the L1 of the weights from a prototype to classes other than its
+  own (`xpoint.losses.off_class_l1`), on cosines computed once with the frozen model (no
+  augmentation: backbone and anchors do not change in this phase, so every anchor stays on its
+  training point and the model stays projected).
 
 Everything is seeded by (seed, epoch), so a resumed run repeats it exactly.
 """
@@ -96,6 +100,28 @@ def reseed_prototypes(
     return moved
 
 
+def init_anchors_from_data(model: Any, dataset: Any, cfg: Any, *, device: Any) -> dict[str, Any]:
+    """`train.init_anchors: data`: before the first epoch, put every anchor on a training point of
+    its class (its max-cosine candidate under the random initial anchors; mu and sigma kept).
+
+    Backbone features are often confined to a cone (PointNet++'s are ReLU outputs, >= 0), where
+    randomly initialised anchors are not; starting on real features lets the cluster loss pull
+    a class's points onto its anchors from the first step, so the pushes later move them little.
+
+    Returns:
+        JSON-able: `duplicate_sources`, `unprojected` (prototypes without candidates).
+    """
+    sources = push_prototypes(
+        model, dataset, refit="keep", batch_size=cfg.train.eval_batch_size, device=device
+    )
+    has = sources["has_candidates"]
+    model.train()
+    return {
+        "duplicate_sources": sources["duplicates"],
+        "unprojected": [j for j in range(len(has)) if not bool(has[j])],
+    }
+
+
 def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) -> dict[str, Any]:
     """Re-seed the dead (when configured), then push every prototype (in place).
 
@@ -121,23 +147,23 @@ def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) ->
 
 
 @torch.no_grad()
-def _cached_activations(model: Any, dataset: Any, batch_size: int, device: Any) -> tuple:
-    """(activations (S, N, P), labels (S, N, 18)) of the frozen model over `dataset`."""
+def _cached_cosines(model: Any, dataset: Any, batch_size: int, device: Any) -> tuple:
+    """(cosines (S, N, P), labels (S, N, 18)) of the frozen model over `dataset`."""
     from torch.utils.data import DataLoader
 
     model.eval()
-    acts, labels = [], []
+    cosines, labels = [], []
     for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0):
         out = model(batch["points"].to(device))
-        acts.append(out.activations.float())
+        cosines.append(out.cosine.float())
         labels.append(batch["labels"].to(device))
-    return torch.cat(acts), torch.cat(labels)
+    return torch.cat(cosines), torch.cat(labels)
 
 
 def last_layer(
     model: Any, dataset: Any, cfg: Any, *, device: Any, epoch: int
 ) -> list[dict[str, float]]:
-    """`cfg.train.last_layer_epochs` epochs of the head alone (module docstring).
+    """`cfg.train.last_layer_epochs` epochs of the head (and sigma) alone (module docstring).
 
     Returns:
         Per epoch the mean `loss`, `task` (CE + Dice) and `l1` over the shapes.
@@ -149,19 +175,22 @@ def last_layer(
     epochs = int(cfg.train.last_layer_epochs)
     if epochs <= 0:
         return []
-    acts, labels = _cached_activations(model, dataset, cfg.train.eval_batch_size, device)
+    cosines, labels = _cached_cosines(model, dataset, cfg.train.eval_batch_size, device)
     weights = replace(cfg.loss, cluster=0.0, separation=0.0, diversity=0.0)
-    head = model.head
+    head, protos = model.head, model.prototypes
     set_head_trainable(model, True)
-    optimiser = torch.optim.Adam(head.parameters(), lr=cfg.train.last_layer_lr)
+    params = list(head.parameters())
+    if cfg.train.last_layer_sigma:
+        params.append(protos.sigma_param)
+    optimiser = torch.optim.Adam(params, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
     history = []
     for _ in range(epochs):
-        order = torch.randperm(len(acts), generator=generator)
+        order = torch.randperm(len(cosines), generator=generator)
         sums = {"loss": 0.0, "task": 0.0, "l1": 0.0}
         for start in range(0, len(order), cfg.train.batch_size):
-            idx = order[start : start + cfg.train.batch_size].to(acts.device)
-            a = acts[idx]
+            idx = order[start : start + cfg.train.batch_size].to(cosines.device)
+            a = torch.exp(protos.log_density(cosines[idx]))
             logits = head(a)
             out = ModelOutput(logits, a, a)
             task = total_loss(out, labels[idx], _HeadOnly(model), weights)["loss"]
@@ -190,6 +219,7 @@ class _HeadOnly:
 
 __all__ = [
     "has_pushes",
+    "init_anchors_from_data",
     "last_layer",
     "phase",
     "push",

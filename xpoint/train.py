@@ -804,6 +804,22 @@ def _health_brief(health: Mapping[str, Any] | None) -> dict[str, Any] | None:
     }
 
 
+def _init_anchors(run: _Run) -> None:
+    """`train.init_anchors: data` on a fresh prototype run: anchors onto training points."""
+    from xpoint import distributed as dist
+    from xpoint import prototype_schedule as schedule
+
+    if run.model.prototypes is None or run.cfg.train.init_anchors != "data":
+        return
+    info = schedule.init_anchors_from_data(
+        run.model, _push_dataset(run), run.cfg, device=run.device
+    )
+    dist.broadcast_module(run.model)
+    log.info(
+        "anchors initialised on training points (%d without candidates)", len(info["unprojected"])
+    )
+
+
 def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict[str, Any]:
     """Push (re-seeding the dead when configured) and the last-layer phase, in place."""
     from xpoint import distributed as dist
@@ -1072,6 +1088,8 @@ def train(
     """
     started = time.perf_counter()
     run = _setup(cfg, data, out_dir, device, resume, progress, command, precision, sync_bn)
+    if run.start_epoch == 0:
+        _init_anchors(run)
     for epoch in range(run.start_epoch + 1, cfg.train.epochs + 1):
         record, metrics, improved = _run_epoch(run, epoch)
         _save_epoch(run, epoch, record, metrics, improved)

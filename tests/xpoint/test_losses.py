@@ -16,6 +16,7 @@ from xpoint.losses import (
     diversity_loss,
     multiclass_ce_dice,
     off_class_l1,
+    per_prototype_cluster_loss,
     resolve_dice_form,
     separation_loss,
     stable_dice_terms,
@@ -230,6 +231,65 @@ def test_cluster_and_separation_match_loops(seed: int) -> None:
     sep = separation_loss(phi, multi, owners, classes).item()
     assert clst == pytest.approx(-_loop_prototype_terms(phi, multi, owners, True), rel=1e-12)
     assert sep == pytest.approx(_loop_prototype_terms(phi, multi, owners, False), rel=1e-12)
+
+
+def _loop_per_prototype(phi: torch.Tensor, member: torch.Tensor, owners: torch.Tensor) -> float:
+    """The per-prototype cluster loss with explicit loops: shapes, prototypes, points."""
+    per_shape = []
+    for i in range(phi.shape[0]):
+        values = []
+        for j in range(phi.shape[2]):
+            a = int(owners[j])
+            points = [n for n in range(phi.shape[1]) if a >= 0 and member[i, n, a]]
+            if points:
+                values.append(max(float(phi[i, n, j]) for n in points))
+        if values:
+            per_shape.append(sum(values) / len(values))
+    return -sum(per_shape) / len(per_shape) if per_shape else 0.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_per_prototype_cluster_matches_loops_and_reaches_every_prototype(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    classes = 5
+    owners = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3, -1])
+    phi = (torch.rand(3, 12, 9, generator=gen, dtype=torch.float64) * 4).requires_grad_()
+    target = torch.randint(0, classes, (3, 12), generator=gen)
+    target[0, :classes] = torch.arange(classes)  # every class present in shape 0
+    target[2] = 4  # only the class without prototypes: left out
+    member = torch.nn.functional.one_hot(target, classes).bool()
+    value = per_prototype_cluster_loss(phi, target, owners, classes)
+    expected = _loop_per_prototype(phi.detach(), member, owners)
+    assert value.item() == pytest.approx(expected, rel=1e-12)
+    multi = torch.rand(3, 12, classes, generator=gen) < 0.35
+    multi_value = per_prototype_cluster_loss(phi, multi, owners, classes).item()
+    assert multi_value == pytest.approx(_loop_per_prototype(phi.detach(), multi, owners), rel=1e-12)
+    value.backward()
+    # every class-specific prototype whose class is present gets a gradient; the paper's loss
+    # reaches only one prototype per class
+    assert phi.grad is not None
+    reached = (phi.grad != 0).any(dim=1).any(dim=0)
+    assert reached[:8].all() and not reached[8]
+    paper = phi.detach().clone().requires_grad_()
+    cluster_loss(paper, target, owners, classes).backward()
+    assert paper.grad is not None
+    assert int((paper.grad[0] != 0).any(dim=0).sum()) <= 4
+
+
+def test_total_loss_uses_the_configured_cluster_form() -> None:
+    model = _model("multiclass", True)
+    labels = torch.zeros(2, 16, 18)
+    labels[:, :8, 0] = 1.0
+    output = model(torch.randn(2, 16, 3, generator=torch.Generator().manual_seed(0)))
+    assert output.activations is not None
+    target = torch.where(labels.amax(-1) >= 0.5, 0, 18)
+    owners = model.prototypes.prototype_class  # type: ignore[union-attr]
+    paper = total_loss(output, labels, model, LossConfig())["cluster"]
+    per = total_loss(output, labels, model, LossConfig(cluster_form="per_prototype"))["cluster"]
+    torch.testing.assert_close(paper, cluster_loss(output.activations, target, owners, 19))
+    torch.testing.assert_close(
+        per, per_prototype_cluster_loss(output.activations, target, owners, 19)
+    )
 
 
 def test_prototype_losses_zero_in_shared_mode() -> None:

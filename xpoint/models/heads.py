@@ -27,12 +27,22 @@ class PrototypeHead(nn.Module):
         num_prototypes: P.
         num_classes: C.
         prototype_class: (P,) int64 class of each prototype (-1 = shared).
+        init_scale: s in the +s / -s/2 initialisation (1.0 is ProtoPNet's).
     """
 
     prototype_class: Tensor
 
-    def __init__(self, num_prototypes: int, num_classes: int, prototype_class: Tensor) -> None:
+    def __init__(
+        self,
+        num_prototypes: int,
+        num_classes: int,
+        prototype_class: Tensor,
+        init_scale: float = 1.0,
+    ) -> None:
         super().__init__()
+        if not init_scale > 0:
+            raise ValueError(f"PrototypeHead: init_scale must be > 0, got {init_scale}")
+        self.init_scale = float(init_scale)
         prototype_class = torch.as_tensor(prototype_class, dtype=torch.long)
         if prototype_class.shape != (num_prototypes,):
             raise ValueError(
@@ -50,9 +60,11 @@ class PrototypeHead(nn.Module):
 
     @torch.no_grad()
     def reset_parameters(self) -> None:
-        """+1 own class / -0.5 other classes; small random for shared prototypes; bias 0."""
+        """+s own class / -s/2 other classes (s = init_scale); small random for shared
+        prototypes; bias 0."""
         own = self.prototype_class.unsqueeze(0) == torch.arange(self.num_classes).unsqueeze(1)
-        self.weight.copy_(torch.where(own, 1.0, -0.5))
+        scale = self.init_scale
+        self.weight.copy_(torch.where(own, scale, -0.5 * scale))
         shared = self.prototype_class < 0
         if bool(shared.any()):
             bound = 1.0 / math.sqrt(self.num_prototypes)

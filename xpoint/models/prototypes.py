@@ -127,6 +127,7 @@ class HyperPGPrototypes(nn.Module):
         sigma_min: floor on sigma.
         truncated: True for the truncated Gaussian density (the paper); False for the public code's
             untruncated log-kernel.
+        learn_mu: False keeps mu at 1 (the density peaks at the anchor; `mu_param` is frozen).
     """
 
     prototype_class: Tensor
@@ -138,6 +139,7 @@ class HyperPGPrototypes(nn.Module):
         prototype_class: Tensor,
         sigma_min: float = 0.05,
         truncated: bool = True,
+        learn_mu: bool = True,
     ) -> None:
         super().__init__()
         prototype_class = torch.as_tensor(prototype_class, dtype=torch.long)
@@ -160,15 +162,18 @@ class HyperPGPrototypes(nn.Module):
         self.truncated = bool(truncated)
         self.register_buffer("prototype_class", prototype_class.clone())
         self.anchor_param = nn.Parameter(torch.empty(num_prototypes, dim))
-        self.mu_param = nn.Parameter(torch.empty(num_prototypes))
+        self.mu_param = nn.Parameter(torch.empty(num_prototypes), requires_grad=bool(learn_mu))
         self.sigma_param = nn.Parameter(torch.empty(num_prototypes))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """HyperPG code's init: anchors Kaiming-normal, mu ~ U[0, 1), sigma = 0.5."""
+        """HyperPG code's init: anchors Kaiming-normal, mu ~ U[0, 1) (1 when mu is not learnt),
+        sigma = 0.5."""
         with torch.no_grad():
             nn.init.kaiming_normal_(self.anchor_param)
             mu = torch.rand(self.num_prototypes).clamp(max=1.0 - _MU_EPS)
+            if not self.mu_param.requires_grad:
+                mu = torch.full_like(mu, 1.0 - _MU_EPS)
             self.mu_param.copy_(torch.atanh(mu))
             sigma = torch.full((self.num_prototypes,), 0.5)
             self.sigma_param.copy_(self._sigma_to_param(sigma))

@@ -87,12 +87,22 @@ class XPointNet(nn.Module):
         self.feature_dim = dim
         self.prototypes: HyperPGPrototypes | None
         self.head: PrototypeHead | PlainHead
+        self.add_on: nn.Linear | None = (
+            nn.Linear(dim, dim) if cfg.prototypes and cfg.add_on else None
+        )
         if cfg.prototypes:
             owners = prototype_classes(cfg)
             self.prototypes = HyperPGPrototypes(
-                len(owners), dim, owners, sigma_min=cfg.sigma_min, truncated=cfg.truncated
+                len(owners),
+                dim,
+                owners,
+                sigma_min=cfg.sigma_min,
+                truncated=cfg.truncated,
+                learn_mu=cfg.learn_mu,
             )
-            self.head = PrototypeHead(len(owners), self.num_classes, owners)
+            self.head = PrototypeHead(
+                len(owners), self.num_classes, owners, init_scale=cfg.head_init
+            )
         else:
             self.prototypes = None
             self.head = PlainHead(dim, self.num_classes)
@@ -114,6 +124,8 @@ class XPointNet(nn.Module):
         if features.dtype in (torch.float16, torch.bfloat16):
             features = features.float()  # prototypes, densities, head (and so losses) stay fp32
         with fp32_region(xyz.device):
+            if self.add_on is not None:
+                features = self.add_on(features)
             if self.prototypes is None:
                 return ModelOutput(self.head(features), features)
             cosine, log_density, activations = self.prototypes(features)

@@ -143,6 +143,25 @@ def test_parametrisation_ranges_and_init() -> None:
     assert "prototype_class" in dict(layer.named_buffers())
 
 
+def test_fixed_mu_stays_at_one_under_training() -> None:
+    torch.manual_seed(0)
+    layer = HyperPGPrototypes(6, 8, torch.arange(6) % 3, learn_mu=False)
+    assert not layer.mu_param.requires_grad
+    torch.testing.assert_close(layer.mu, torch.ones(6), atol=1e-5, rtol=0)
+    optimiser = torch.optim.AdamW([p for p in layer.parameters() if p.requires_grad], lr=0.1)
+    before = layer.sigma.detach().clone()
+    for _ in range(3):
+        _, log_density, _ = layer(torch.randn(2, 5, 8))
+        optimiser.zero_grad()
+        (-log_density.mean()).backward()
+        optimiser.step()
+    torch.testing.assert_close(layer.mu, torch.ones(6), atol=1e-5, rtol=0)
+    assert not torch.equal(layer.sigma, before)  # sigma and the anchors still learn
+    # the density then peaks at the anchor: cosine 1 is the most likely similarity
+    cosine = torch.linspace(-1, 1, 21).unsqueeze(-1).expand(-1, 6)
+    assert int(layer.log_density(cosine).argmax(0).min()) == 20
+
+
 def test_gradients_finite_for_saturated_layer() -> None:
     layer = _layer()
     with torch.no_grad():

@@ -36,6 +36,15 @@ def test_prototype_head_class_specific_init() -> None:
     assert torch.equal(head.bias.detach(), torch.zeros(3))
 
 
+def test_prototype_head_init_scale_multiplies_the_class_pattern() -> None:
+    owners = torch.tensor([0, 0, 1, 1, 2, 2])
+    unit, scaled = PrototypeHead(6, 3, owners), PrototypeHead(6, 3, owners, init_scale=8.0)
+    torch.testing.assert_close(scaled.weight.detach(), 8.0 * unit.weight.detach())
+    assert torch.equal(scaled.bias.detach(), torch.zeros(3))
+    with pytest.raises(ValueError, match="init_scale"):
+        PrototypeHead(6, 3, owners, init_scale=0.0)
+
+
 def test_prototype_head_shared_init_is_small_random() -> None:
     torch.manual_seed(0)
     head = PrototypeHead(54, 18, torch.full((54,), -1))
@@ -181,6 +190,18 @@ def test_model_trains_with_the_untruncated_kernel() -> None:
     out = model(torch.randn(1, 32, 3))
     assert torch.isfinite(out.logits).all()
     assert not model.prototypes.truncated
+
+
+def test_add_on_layer_maps_backbone_features_into_the_prototype_space() -> None:
+    torch.manual_seed(0)
+    model = build_model(_cfg("multiclass", True, add_on=True))
+    assert isinstance(model.add_on, nn.Linear)
+    xyz = torch.randn(1, 32, 3)
+    out = model(xyz)
+    torch.testing.assert_close(out.features, model.add_on(model.backbone(xyz)))
+    torch.testing.assert_close(out.cosine, model.prototypes.cosine(out.features))
+    assert build_model(_cfg("multiclass", True)).add_on is None
+    assert build_model(_cfg("multiclass", False, add_on=True)).add_on is None  # baselines: none
 
 
 def test_model_rejects_bad_points() -> None:

@@ -1,0 +1,76 @@
+"""The prototype schedule's phases on a tiny model: anchor initialisation and the last layer."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from xpoint.config import replace
+from xpoint.data.transforms import multiclass_targets
+from xpoint.models.xpointnet import build_model
+from xpoint.prototype_schedule import init_anchors_from_data, last_layer
+from xpoint.testing import tiny_config
+
+
+def _dataset(shapes: int = 6, points: int = 64, seed: int = 0) -> list[dict[str, torch.Tensor]]:
+    """Random clouds; the (x, y) quadrant picks grasp, contain, wrap grasp or none."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(shapes):
+        xyz = rng.normal(size=(points, 3)).astype(np.float32)
+        labels = np.zeros((points, 18), np.float32)
+        region = (xyz[:, 0] > 0).astype(int) + 2 * (xyz[:, 1] > 0)
+        for r, a in enumerate([0, 1, 7]):
+            labels[region == r, a] = 1.0
+        out.append({"points": torch.from_numpy(xyz), "labels": torch.from_numpy(labels)})
+    return out
+
+
+def _model(**train: object):
+    cfg = tiny_config(train={"last_layer_epochs": 3, "last_layer_lr": 0.05, **train})
+    torch.manual_seed(0)
+    return build_model(cfg.model), cfg
+
+
+def test_init_anchors_puts_every_anchor_on_a_point_of_its_class() -> None:
+    model, cfg = _model()
+    data = _dataset()
+    info = init_anchors_from_data(model, data, cfg, device=torch.device("cpu"))
+    protos = model.prototypes
+    assert protos is not None
+    with torch.no_grad():
+        feats = torch.nn.functional.normalize(
+            torch.cat([model(d["points"][None]).features for d in data]), dim=-1
+        )  # (S, N, D)
+    target = multiclass_targets(torch.stack([d["labels"] for d in data]))
+    present = set(target.unique().tolist())
+    for j, c in enumerate(protos.prototype_class.tolist()):
+        if c not in present:
+            assert j in info["unprojected"]
+            continue
+        best = (feats[target == c] @ protos.anchors[j].detach()).max()
+        assert float(best) > 1 - 1e-5  # the anchor is the feature of a point of its class
+
+
+def test_last_layer_trains_sigma_only_when_asked_and_keeps_the_anchors() -> None:
+    data = _dataset()
+    for with_sigma in (False, True):
+        model, cfg = _model(last_layer_sigma=with_sigma)
+        protos = model.prototypes
+        assert protos is not None
+        anchors, sigma = protos.anchors.detach().clone(), protos.sigma.detach().clone()
+        weight = model.head.weight.detach().clone()
+        history = last_layer(model, data, cfg, device=torch.device("cpu"), epoch=1)
+        assert len(history) == 3 and history[-1]["task"] < history[0]["task"]
+        assert torch.equal(protos.anchors, anchors)
+        assert not torch.equal(model.head.weight, weight)
+        assert torch.equal(protos.sigma, sigma) != with_sigma
+
+
+def test_last_layer_off_is_a_no_op() -> None:
+    model, cfg = _model()
+    cfg = replace(cfg, train=replace(cfg.train, last_layer_epochs=0))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    assert last_layer(model, _dataset(), cfg, device=torch.device("cpu"), epoch=1) == []
+    after = model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
