@@ -1,17 +1,20 @@
 description: >
-  The prototypical model against its baseline twin on the synthetic benchmark, 3 seeds, sized for
-  this project's 2-core machine while it is shared (load ~16): the cpu-small preset on the first
-  400 training shapes (360 train + 40 selection holdout) for 8 epochs, val = all 200 val shapes
-  over their 2048 annotated points. Run with
+  The prototypical model (the recipe of xpoint's defaults: a linear add-on layer, anchors started
+  on training points, mu fixed at 1, ProtoPNet's per-point cluster loss, head initialised at
+  +8/-4, sigma learnt with the head after the final push) against its baseline twin on the
+  synthetic benchmark, 3 seeds, sized for this project's 2-core machine: the cpu-small preset on
+  the first 400 training shapes (360 train + 40 selection holdout) for 8 epochs, val = all 200
+  val shapes over their 2048 annotated points. Run with
   `OMP_NUM_THREADS=1 xpoint study studies/cpu-small.yaml --out runs/study-cpu-small --jobs 2`.
   best.pt of every run is picked on the selection holdout (10 % of the training shapes); every
-  number in the tables is on val. The single-seed ablations run after the headline cells.
+  number in the tables is on val. The single-seed ablations each turn one part of the recipe
+  back to what it was before (the paper's cluster loss, the +1/-0.5 head, a learnt mu with the
+  class refit, random anchors, no add-on layer, a head-only last layer) or change P_a / the Dice
+  form; they run after the headline cells.
 data: data/synth
 make_data: {train: 800, val: 200, seed: 0}
 preset: cpu-small
 set:
-  train.push_refit: cap       # what these cells ran with (the default then); the default is now
-                              # class, chosen on their selection holdouts (docs/push-refit-cpu-small.md)
   data.max_train_shapes: 400
   train.epochs: 8
   train.val_every: 0          # val is evaluated once, on best.pt (over the annotated points)
@@ -21,11 +24,16 @@ audit: {shapes: 100, stability: false}
 variants:
   proto: {}
   baseline: {set: {model.prototypes: false}}
-  proto-benchmark-dice: {set: {loss.dice_form: benchmark}, seeds: [0]}
-  proto-diversity: {set: {loss.diversity: 0.5}, seeds: [0]}
-  proto-reseed: {set: {train.push_epochs: [6], train.reseed_dead: true}, seeds: [0]}
+  proto-paper-cluster: {set: {loss.cluster_form: paper}, seeds: [0]}
+  proto-head1: {set: {model.head_init: 1.0}, seeds: [0]}
+  proto-learnt-mu: {set: {model.learn_mu: true, train.push_refit: class}, seeds: [0]}
+  proto-random-anchors: {set: {train.init_anchors: random}, seeds: [0]}
+  proto-no-add-on: {set: {model.add_on: false}, seeds: [0]}
+  proto-head-only-last-layer: {set: {train.last_layer_sigma: false}, seeds: [0]}
   proto-pa1: {set: {model.prototypes_per_class: 1}, seeds: [0]}
+  proto-pa5: {set: {model.prototypes_per_class: 5}, seeds: [0]}
+  proto-benchmark-dice: {set: {loss.dice_form: benchmark}, seeds: [0]}
 tables:
   headline: [baseline, proto]
-  pa: [proto-pa1, proto]
-  ablations: [proto, proto-benchmark-dice, proto-diversity, proto-reseed]
+  pa: [proto-pa1, proto, proto-pa5]
+  ablations: [proto, proto-paper-cluster, proto-head1, proto-learnt-mu, proto-random-anchors, proto-no-add-on, proto-head-only-last-layer, proto-benchmark-dice]

@@ -3,7 +3,7 @@
 A checkpoint is what `torch.save` writes for a dict like
 
     {
-      "format": "xpoint.checkpoint", "format_version": 1,
+      "format": "xpoint.checkpoint", "format_version": 2,
       "versions": {"xpoint": ..., "torch": ..., "python": ..., "numpy": ...},
       "created": "2025-01-01T00:00:00+00:00",
       "config": {...},                   # xpoint.config.to_dict(cfg): the resolved config
@@ -36,7 +36,7 @@ from typing import Any
 from xpoint.errors import CheckpointError, UsageError
 
 FORMAT = "xpoint.checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 RESUME_KEYS: tuple[str, ...] = ("optimizer", "scheduler", "epoch", "rng")
 """Entries that only `xpoint train --resume` needs; dropped by `load_checkpoint` by default."""
@@ -53,11 +53,31 @@ MODEL_LIMITS: dict[str, tuple[float, float]] = {
 }
 """Sane ranges for the config values that size a model, checked before it is built."""
 
-_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {}
-"""`_MIGRATIONS[v]` turns a version-`v` checkpoint dict into a version-`v + 1` one.
+V1_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {
+    "model": {"add_on": False, "learn_mu": True, "head_init": 1.0},
+    "loss": {"cluster_form": "paper"},
+    "train": {"init_anchors": "random", "last_layer_sigma": False},
+}
+"""The config keys version 2 added, at the values that reproduce a version-1 model and run."""
 
-Version 1 is the first format, so there is nothing to migrate yet; the loader applies every
-step from the file's version up to `FORMAT_VERSION` (a missing step is an error).
+
+def _v1_to_v2(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """Version 2 added prototype-recipe keys (model.add_on, ...) whose new defaults differ from
+    what version-1 files were made with: write those files' values in explicitly."""
+    config = ckpt.get("config")
+    if isinstance(config, dict):
+        config = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
+        for section, values in V1_CONFIG_DEFAULTS.items():
+            if isinstance(config.get(section), dict):
+                for key, value in values.items():
+                    config[section].setdefault(key, value)
+        ckpt = {**ckpt, "config": config}
+    return ckpt
+
+
+_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _v1_to_v2}
+"""`_MIGRATIONS[v]` turns a version-`v` checkpoint dict into a version-`v + 1` one; the loader
+applies every step from the file's version up to `FORMAT_VERSION` (a missing step is an error).
 """
 
 

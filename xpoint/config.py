@@ -71,15 +71,17 @@ class ModelConfig:
     """Multiclass only: give No Label its own P_a prototypes (P = 19 P_a) instead of none."""
     sigma_min: float = 0.05
     """Floor on each prototype's sigma (the density peak grows like 1/sigma)."""
-    add_on: bool = False
+    add_on: bool = True
     """Prototype models: a linear layer (D -> D, ProtoPNet's add-on layer) between the backbone
     and the prototypes, so the latent space the anchors live in is not confined to the cone of
     the backbone's ReLU outputs. `ModelOutput.features` are then its outputs."""
-    learn_mu: bool = True
+    add_on_centre: bool = False
+    """A BatchNorm before the add-on's linear map (`xpoint.models.xpointnet.AddOn`)."""
+    learn_mu: bool = False
     """True: every prototype learns its mean cosine mu (HyperPG; the density may peak on a shell
     around the anchor). False: mu stays at 1, the density peaks at the anchor itself, so the
     cluster loss pulls a class's points onto its anchors and the push moves them little."""
-    head_init: float = 1.0
+    head_init: float = 8.0
     """Scale of the prototype head's initial weights: +head_init to a prototype's own class,
     -head_init/2 to the others (ProtoPNet's +1/-0.5 at 1.0). Densities are O(1), so at 1.0 the
     initial logits span about one unit and the softmax starts near uniform."""
@@ -139,7 +141,7 @@ class LossConfig:
     multi-class head (the benchmark's form collapses rare classes under the softmax) and the
     benchmark's exact form for multi-label (what reproducing the benchmark needs). `loss.dice`
     stays the weight."""
-    cluster_form: Literal["paper", "per_prototype", "per_point"] = "paper"
+    cluster_form: Literal["paper", "per_prototype", "per_point"] = "per_point"
     """`paper`: the paper's cluster loss (max over a class's points and prototypes, so only the
     best prototype of a class is pulled); `per_prototype`: every prototype is pulled towards its
     best point of its class (`xpoint.losses.per_prototype_cluster_loss`); `per_point`:
@@ -178,21 +180,22 @@ class TrainConfig:
     push_at_end: bool = True
     """Prototype models: push after the last epoch too, so best.pt is a projected model (best.pt
     is then chosen among the pushed states only)."""
-    push_refit: Literal["cap", "match", "owned", "class", "keep"] = "class"
-    """How (mu, sigma) are refitted at a push (`xpoint.models.refit`). `class` (truncated-normal
-    fit to the cosines of the class's training points): on the cpu-small study's selection
-    holdout it beat `cap` in all 3 seeds (mean of mIoU and mAP 34.8/40.5/38.4 against
-    28.0/30.8/30.3; `cap` left 29-34 of 57 prototypes flat at sigma 1, `class` none;
-    docs/push-refit-cpu-small.md)."""
-    last_layer_epochs: int = 5
-    """Epochs of head-only training after each push (L1 `loss.last_layer_l1` on off-class
-    weights; backbone and prototypes frozen)."""
-    last_layer_lr: float = 1e-3
-    init_anchors: Literal["random", "data"] = "random"
+    push_refit: Literal["cap", "match", "owned", "class", "keep"] = "keep"
+    """How (mu, sigma) are refitted at a push (`xpoint.models.refit`). `keep` (the recipe's): mu
+    stays at 1 (`model.learn_mu` false) and sigma is learnt afterwards in the last-layer phase
+    (`last_layer_sigma`) against the task loss, not fitted to a heuristic; docs/recipe-search.md.
+    With a learnt mu, `class` (truncated-normal fit to the cosines of the class's training
+    points) beat `cap` on the cpu-small selection holdouts (docs/push-refit-cpu-small.md)."""
+    last_layer_epochs: int = 10
+    """Epochs of the last-layer phase after each push: the head (and sigma with
+    `last_layer_sigma`) on CE + Dice + L1 `loss.last_layer_l1` on off-class weights; backbone
+    and anchors frozen, so the model stays projected."""
+    last_layer_lr: float = 1e-2
+    init_anchors: Literal["random", "data"] = "data"
     """Prototype models: `random` keeps the layer's initialisation (Kaiming-normal anchors);
     `data` puts every anchor on a training point of its class before the first epoch
     (`xpoint.prototype_schedule.init_anchors_from_data`)."""
-    last_layer_sigma: bool = False
+    last_layer_sigma: bool = True
     """Train each prototype's sigma with the head in the last-layer phase (anchors stay on their
     training points, so the model stays projected): the push moves an anchor, and the width its
     density had around the old anchor need not fit the new one."""

@@ -100,26 +100,77 @@ def reseed_prototypes(
     return moved
 
 
+INIT_SHAPES = 64
+"""How many training shapes (the first ones) `init_anchors_from_data` picks its points from."""
+
+
+@torch.no_grad()
+def _start_add_on_statistics(model: Any, subset: Any, batch_size: int, device: Any) -> None:
+    """Give the add-on layer's BatchNorm (when it has one) the per-channel mean and variance of
+    the backbone's features over `subset`, so that the anchors chosen next are chosen among
+    centred features (untrained ReLU features are nearly parallel: anchors picked among them
+    start as near-duplicates, cosine > 0.95)."""
+    from torch.utils.data import DataLoader
+
+    norm = getattr(getattr(model, "add_on", None), "norm", None)
+    if norm is None or norm.running_mean is None or norm.running_var is None:
+        return
+    feats = [
+        model.backbone(batch["points"].to(device)).float().flatten(0, 1)
+        for batch in DataLoader(subset, batch_size=batch_size, shuffle=False)
+    ]
+    z = torch.cat(feats)
+    norm.running_mean.copy_(z.mean(0))
+    norm.running_var.copy_(z.var(0))
+
+
+@torch.no_grad()
 def init_anchors_from_data(model: Any, dataset: Any, cfg: Any, *, device: Any) -> dict[str, Any]:
     """`train.init_anchors: data`: before the first epoch, put every anchor on a training point of
-    its class (its max-cosine candidate under the random initial anchors; mu and sigma kept).
+    its class, the P_a anchors of a class on points as different as the class offers.
 
     Backbone features are often confined to a cone (PointNet++'s are ReLU outputs, >= 0), where
     randomly initialised anchors are not; starting on real features lets the cluster loss pull
     a class's points onto its anchors from the first step, so the pushes later move them little.
+    Per class, among its points in the first `INIT_SHAPES` training shapes: the first anchor is
+    the point nearest (cosine) the class's mean direction, each next one the point least similar
+    to the anchors chosen so far (farthest-point sampling on the sphere), so that same-class
+    prototypes do not start as duplicates (identical prototypes get identical gradients except
+    where one is the max, and stay duplicates). mu and sigma are kept.
 
     Returns:
-        JSON-able: `duplicate_sources`, `unprojected` (prototypes without candidates).
+        JSON-able: `unprojected` (prototypes whose class has no point in those shapes).
     """
-    sources = push_prototypes(
-        model, dataset, refit="keep", batch_size=cfg.train.eval_batch_size, device=device
-    )
-    has = sources["has_candidates"]
+    from torch.utils.data import DataLoader, Subset
+
+    protos = model.prototypes
+    model.eval()
+    subset = Subset(dataset, range(min(INIT_SHAPES, len(dataset))))
+    _start_add_on_statistics(model, subset, cfg.train.eval_batch_size, device)
+    feats, targets = [], []
+    for batch in DataLoader(subset, batch_size=cfg.train.eval_batch_size, shuffle=False):
+        out = model(batch["points"].to(device))
+        feats.append(torch.nn.functional.normalize(out.features.float(), dim=-1).flatten(0, 1))
+        cls = candidate_mask(batch["labels"].to(device), protos.prototype_class, model.task)
+        targets.append(cls.flatten(0, 1))  # (B*N, P): point n is a candidate of prototype j
+    z, candidates = torch.cat(feats), torch.cat(targets)
+    unprojected = []
+    for c in protos.prototype_class.unique().tolist():
+        members = (protos.prototype_class == c).nonzero().flatten().tolist()
+        pool = z[candidates[:, members[0]]]
+        if len(pool) == 0:
+            unprojected.extend(members)
+            continue
+        mean = torch.nn.functional.normalize(pool.mean(0), dim=0)
+        chosen = [int((pool @ mean).argmax())]
+        nearest = pool @ pool[chosen[0]]  # each point's max cosine to the chosen anchors
+        for _ in members[1:]:
+            chosen.append(int(nearest.argmin()))
+            nearest = torch.maximum(nearest, pool @ pool[chosen[-1]])
+        for j, i in zip(members, chosen, strict=True):
+            protos.set_anchor(j, pool[i].to(protos.anchor_param.dtype))
     model.train()
-    return {
-        "duplicate_sources": sources["duplicates"],
-        "unprojected": [j for j in range(len(has)) if not bool(has[j])],
-    }
+    return {"unprojected": sorted(unprojected)}
 
 
 def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) -> dict[str, Any]:

@@ -241,11 +241,17 @@ def test_familiarity(models: dict[str, Path]) -> None:
     assert strict.data["familiarity"]["unfamiliar_fraction"] > 0.9
 
 
-def test_min_fraction_filters_small_affordances(models: dict[str, Path]) -> None:
-    model, ckpt = load_model(models["plain"])
+def test_min_fraction_filters_small_affordances(tmp_path: Path) -> None:
+    # an untrained model that predicts several affordances on this cloud (with the recipe's
+    # add-on layer and mu = 1 an untrained tiny model predicts one class everywhere)
+    varied = make_tiny_checkpoint(
+        tmp_path / "varied.pt", seed=0, model={"add_on": False, "learn_mu": True}
+    )
+    model, ckpt = load_model(varied)
     points = _cloud(200)
     all_of_them = explain_shape(model, ckpt, points, min_fraction=0.0)
     fractions = sorted(e["fraction"] for e in all_of_them.data["affordances"])
+    assert len(fractions) >= 2
     cut = fractions[0]
     fewer = explain_shape(model, ckpt, points, min_fraction=cut)
     assert all(e["fraction"] > cut for e in fewer.data["affordances"])

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from xpoint.checkpoint import load_checkpoint
+from xpoint.checkpoint import FORMAT_VERSION, load_checkpoint
 from xpoint.cli import main
 from xpoint.config import dump_yaml
 from xpoint.testing import make_synthetic_split, tiny_config
@@ -154,7 +154,9 @@ def test_evaluate_prints_table_2(
     assert metrics["num_samples"] == 5 and metrics["points_evaluated"] == "annotated"
     assert "mIoU_19" in metrics and "mIoU" in metrics  # both averages
     for key in ("mAP", "mIoU", "mAUC", "MSE_sum"):  # the run's own val numbers (all points)
-        assert metrics[key] == pytest.approx(recorded[key], abs=1e-6), key
+        # float rounding differs with the batch size (2 here, 32 in training); the recipe's
+        # +8/-4 head scales logits, and so rounding, by 8, and AUC counts the reordered ties
+        assert metrics[key] == pytest.approx(recorded[key], abs=1e-4), key
 
 
 def test_evaluate_compare_puts_the_baseline_left(
@@ -202,7 +204,11 @@ def test_info_human_and_json(
 ) -> None:
     assert main(["info", str(workspace["proto"])]) == 0
     out = capsys.readouterr().out
-    assert "xpoint.checkpoint v1" in out and "tiny multiclass" in out and "prototypes" in out
+    assert (
+        f"xpoint.checkpoint v{FORMAT_VERSION}" in out
+        and "tiny multiclass" in out
+        and "prototypes" in out
+    )
     assert main(["info", str(workspace["proto"]), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["format"] == "xpoint.checkpoint" and info["backbone"] == "tiny"

@@ -55,7 +55,9 @@ def test_batched_prediction_equals_batch_size_one(tmp_path: Path, task: str) -> 
     s1, t1, e1 = predict(model, dataset, batch_size=1, progress=False)
     s4, t4, e4 = predict(model, dataset, batch_size=4, progress=False)
     assert s1.shape == (7, 96, 18) and s1.dtype == np.float32
-    np.testing.assert_allclose(s4, s1, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(
+        s4, s1, rtol=0, atol=1e-5
+    )  # rounding; the +8/-4 head scales logits by 8
     assert np.array_equal(t1, t4)
     assert e1["shape_ids"] == [f"s{i}" for i in range(7)] == e4["shape_ids"]
     if task == "multiclass":
@@ -168,7 +170,7 @@ def test_annotated_points_carry_the_sample_scores_to_every_point(tmp_path: Path)
     assert full.shape == (4, 96, 18) and targets.shape == (4, 96, 18)
     for s in range(4):
         nn = view[s]["nn_index"].numpy()
-        np.testing.assert_allclose(full[s], small[s][nn], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(full[s], small[s][nn], rtol=0, atol=1e-5)
     metrics = evaluate_model(model, view, progress=False)
     assert metrics["points_evaluated"] == "annotated" and metrics["num_points"] == 96
     view.close()

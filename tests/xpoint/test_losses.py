@@ -16,6 +16,7 @@ from xpoint.losses import (
     diversity_loss,
     multiclass_ce_dice,
     off_class_l1,
+    per_point_cluster_loss,
     per_prototype_cluster_loss,
     resolve_dice_form,
     separation_loss,
@@ -284,12 +285,44 @@ def test_total_loss_uses_the_configured_cluster_form() -> None:
     assert output.activations is not None
     target = torch.where(labels.amax(-1) >= 0.5, 0, 18)
     owners = model.prototypes.prototype_class  # type: ignore[union-attr]
-    paper = total_loss(output, labels, model, LossConfig())["cluster"]
-    per = total_loss(output, labels, model, LossConfig(cluster_form="per_prototype"))["cluster"]
-    torch.testing.assert_close(paper, cluster_loss(output.activations, target, owners, 19))
-    torch.testing.assert_close(
-        per, per_prototype_cluster_loss(output.activations, target, owners, 19)
-    )
+    for form, loss in (
+        ("paper", cluster_loss),
+        ("per_prototype", per_prototype_cluster_loss),
+        ("per_point", per_point_cluster_loss),
+    ):
+        value = total_loss(output, labels, model, LossConfig(cluster_form=form))["cluster"]
+        torch.testing.assert_close(value, loss(output.activations, target, owners, 19))
+
+
+def _loop_per_point(phi: torch.Tensor, member: torch.Tensor, owners: torch.Tensor) -> float:
+    """The per-point cluster loss with explicit loops: shapes, points, classes, prototypes."""
+    per_shape = []
+    for i in range(phi.shape[0]):
+        values = []
+        for n in range(phi.shape[1]):
+            for a in range(member.shape[-1]):
+                protos = [j for j in range(phi.shape[2]) if owners[j] == a]
+                if member[i, n, a] and protos:
+                    values.append(max(float(phi[i, n, j]) for j in protos))
+        if values:
+            per_shape.append(sum(values) / len(values))
+    return -sum(per_shape) / len(per_shape) if per_shape else 0.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_per_point_cluster_matches_loops(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    classes = 5
+    owners = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3, -1])  # class 4 owns none
+    phi = torch.rand(3, 12, 9, generator=gen, dtype=torch.float64) * 4
+    target = torch.randint(0, classes, (3, 12), generator=gen)
+    target[2] = 4  # only the class without prototypes: left out
+    member = torch.nn.functional.one_hot(target, classes).bool()
+    value = per_point_cluster_loss(phi, target, owners, classes).item()
+    assert value == pytest.approx(_loop_per_point(phi, member, owners), rel=1e-12)
+    multi = torch.rand(3, 12, classes, generator=gen) < 0.35
+    value = per_point_cluster_loss(phi, multi, owners, classes).item()
+    assert value == pytest.approx(_loop_per_point(phi, multi, owners), rel=1e-12)
 
 
 def test_prototype_losses_zero_in_shared_mode() -> None:
@@ -331,7 +364,9 @@ def test_total_loss_multiclass_weighted_sum() -> None:
     owners = model.prototypes.prototype_class
     torch.testing.assert_close(terms["ce"], ce)
     torch.testing.assert_close(terms["dice"], dice)
-    torch.testing.assert_close(terms["cluster"], cluster_loss(out.activations, target, owners, 19))
+    torch.testing.assert_close(  # the default form: ProtoPNet's per-point cluster loss
+        terms["cluster"], per_point_cluster_loss(out.activations, target, owners, 19)
+    )
     torch.testing.assert_close(
         terms["separation"], separation_loss(out.activations, target, owners, 19)
     )

@@ -50,6 +50,10 @@ def test_init_anchors_puts_every_anchor_on_a_point_of_its_class() -> None:
             continue
         best = (feats[target == c] @ protos.anchors[j].detach()).max()
         assert float(best) > 1 - 1e-5  # the anchor is the feature of a point of its class
+    for c in present:  # a class's anchors start on different points
+        anchors = protos.anchors.detach()[protos.prototype_class == c]
+        if len(anchors) > 1:
+            assert float((anchors[0] @ anchors[1:].T).max()) < 1 - 1e-5
 
 
 def test_last_layer_trains_sigma_only_when_asked_and_keeps_the_anchors() -> None:
@@ -74,3 +78,18 @@ def test_last_layer_off_is_a_no_op() -> None:
     assert last_layer(model, _dataset(), cfg, device=torch.device("cpu"), epoch=1) == []
     after = model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_init_anchors_starts_a_centred_add_on_on_the_features_statistics() -> None:
+    cfg = tiny_config(model={"add_on_centre": True})
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    data = _dataset()
+    init_anchors_from_data(model, data, cfg, device=torch.device("cpu"))
+    norm = model.add_on.norm  # type: ignore[union-attr]
+    with torch.no_grad():
+        z = torch.cat([model.backbone(d["points"][None])[0] for d in data])
+    torch.testing.assert_close(norm.running_mean, z.mean(0))
+    torch.testing.assert_close(norm.running_var, z.var(0))
+    anchors = model.prototypes.anchors.detach()  # type: ignore[union-attr]
+    assert float((anchors @ anchors.T).median()) < 0.9  # centred: not all nearly parallel

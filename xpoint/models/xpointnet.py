@@ -57,6 +57,32 @@ def prototype_classes(cfg: ModelConfig) -> Tensor:
     return torch.arange(owners).repeat_interleave(per_class)
 
 
+class AddOn(nn.Linear):
+    """ProtoPNet's add-on layer, channels-last: (optionally) BatchNorm, then Linear(D, D).
+
+    Backbone features of ReLU networks are >= 0 and, untrained, nearly parallel (cosine ~1
+    between any two points), so anchors started on them start as duplicates; centring them per
+    channel first (BatchNorm, running statistics in eval mode) spreads them over the sphere.
+    The linear map's parameters are this module's own `weight` and `bias` (checkpoint keys
+    `add_on.weight`, `add_on.bias`; the norm's under `add_on.norm.`).
+
+    Args:
+        dim: D.
+        centre: put a BatchNorm1d(D) before the linear map.
+    """
+
+    def __init__(self, dim: int, centre: bool = False) -> None:
+        super().__init__(dim, dim)
+        self.norm = nn.BatchNorm1d(dim) if centre else None
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(B, N, D) -> (B, N, D)."""
+        if self.norm is not None:
+            lead = features.shape[:-1]
+            features = self.norm(features.reshape(-1, features.shape[-1])).view(*lead, -1)
+        return super().forward(features)
+
+
 class XPointNet(nn.Module):
     """The prototypical point-cloud affordance model (or its baseline with `cfg.prototypes=False`).
 
@@ -87,8 +113,8 @@ class XPointNet(nn.Module):
         self.feature_dim = dim
         self.prototypes: HyperPGPrototypes | None
         self.head: PrototypeHead | PlainHead
-        self.add_on: nn.Linear | None = (
-            nn.Linear(dim, dim) if cfg.prototypes and cfg.add_on else None
+        self.add_on: AddOn | None = (
+            AddOn(dim, centre=cfg.add_on_centre) if cfg.prototypes and cfg.add_on else None
         )
         if cfg.prototypes:
             owners = prototype_classes(cfg)

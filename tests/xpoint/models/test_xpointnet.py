@@ -162,6 +162,9 @@ def test_model_shapes_and_gradients(
     terms = total_loss(out, labels, model, LossConfig())
     terms["loss"].backward()
     for name, param in model.named_parameters():
+        if not param.requires_grad:  # mu, when it is fixed at 1 (model.learn_mu false)
+            assert name.endswith("mu_param") and param.grad is None
+            continue
         assert param.grad is not None, name
         assert torch.isfinite(param.grad).all(), name
     assert model.backbone.local[0].weight.grad.abs().sum() > 0  # reaches the backbone
@@ -195,13 +198,30 @@ def test_model_trains_with_the_untruncated_kernel() -> None:
 def test_add_on_layer_maps_backbone_features_into_the_prototype_space() -> None:
     torch.manual_seed(0)
     model = build_model(_cfg("multiclass", True, add_on=True))
-    assert isinstance(model.add_on, nn.Linear)
+    assert isinstance(model.add_on, nn.Linear) and model.add_on.norm is None
     xyz = torch.randn(1, 32, 3)
     out = model(xyz)
     torch.testing.assert_close(out.features, model.add_on(model.backbone(xyz)))
     torch.testing.assert_close(out.cosine, model.prototypes.cosine(out.features))
-    assert build_model(_cfg("multiclass", True)).add_on is None
+    assert build_model(_cfg("multiclass", True, add_on=False)).add_on is None
     assert build_model(_cfg("multiclass", False, add_on=True)).add_on is None  # baselines: none
+
+
+def test_centred_add_on_normalises_before_the_linear_map() -> None:
+    torch.manual_seed(0)
+    model = build_model(_cfg("multiclass", True, add_on=True, add_on_centre=True)).eval()
+    assert model.add_on is not None and isinstance(model.add_on.norm, nn.BatchNorm1d)
+    assert {"add_on.weight", "add_on.bias", "add_on.norm.running_mean"} <= set(model.state_dict())
+    with torch.no_grad():
+        model.add_on.norm.running_mean.fill_(0.5)
+        xyz = torch.randn(2, 32, 3)
+        z = model.backbone(xyz)
+        expected = torch.nn.functional.linear(
+            model.add_on.norm(z.reshape(-1, 16)).view(2, 32, 16),
+            model.add_on.weight,
+            model.add_on.bias,
+        )
+        torch.testing.assert_close(model(xyz).features, expected)
 
 
 def test_model_rejects_bad_points() -> None:

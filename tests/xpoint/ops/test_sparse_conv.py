@@ -132,6 +132,7 @@ def test_empty_grid() -> None:
 @pytest.mark.skipif(importlib.util.find_spec("spconv") is None, reason="spconv not installed")
 def test_matches_spconv_cpu_forward() -> None:
     spconv = pytest.importorskip("spconv.pytorch")
+    torch.manual_seed(0)  # features and weights independent of the tests that ran before
     coords = _sparse_grid(11, batch=2, extent=12, density=0.1)
     coords[:, 1:] -= coords[:, 1:].amin(0)  # spconv wants non-negative indices
     feats = torch.randn(len(coords), 4)
