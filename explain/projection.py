@@ -82,9 +82,10 @@ from xpoint.models.push import (
     _loader,
     _num_points,
     _pass_before,
-    _pass_refit,
     _push,
+    _refit_unless_keep,
     _Sources,
+    _start_state,
     _stats_device,
     candidate_mask,
     duplicate_sources,
@@ -488,18 +489,10 @@ def project_prototypes(
     device = resolve_device(device)
     model.to(device)
     model.eval()
-    num_points = _num_points(dataset)
-    patch_size = int(patch_size or math.ceil(0.05 * num_points))
-    start = (
-        protos.mu.detach().cpu().double().clone(),
-        protos.sigma.detach().cpu().double().clone(),
-    )
-    old_anchors = protos.anchors.detach().clone()
-
-    metrics: dict[str, Any] = {}
-    if val_dataset is not None:
-        metrics["before"] = _metrics(model, val_dataset, batch_size, device, progress)
-        log.info("validation before projection: %s", _fmt(headline(metrics["before"])))
+    patch_size = int(patch_size or math.ceil(0.05 * _num_points(dataset)))
+    start, old_anchors = _start_state(protos)
+    val = _Validation(model, val_dataset, batch_size, device, progress)
+    val.measure("before", "validation before projection: %s")
 
     passes: list[str] = []
     near, before = _pass_before(model, dataset, top_k, not push, batch_size, device, progress)
@@ -524,9 +517,7 @@ def project_prototypes(
         )
         state_bytes = max(state_bytes, held)
         familiarity = after.familiarity
-        if val_dataset is not None:
-            metrics["after"] = _metrics(model, val_dataset, batch_size, device, progress)
-            log.info("validation after projection:  %s", _fmt(headline(metrics["after"])))
+        val.measure("after", "validation after projection:  %s")
     else:  # nothing moved: pass 1 already holds the cases
         familiarity = _pass_familiarity(model, dataset, batch_size, device, progress)
         passes.append("familiarity")
@@ -543,14 +534,61 @@ def project_prototypes(
             seed,
             progress,
         )
-        if val_dataset is not None:
-            metrics["finetuned"] = _metrics(model, val_dataset, batch_size, device, progress)
-            log.info("validation after head fine-tuning: %s", _fmt(headline(metrics["finetuned"])))
+        val.measure("finetuned", "validation after head fine-tuning: %s")
 
     records = _prototype_records(
         model, dataset, before, sources, after, start, fits, push, patch_fraction, patch_size
     )
-    settings = {
+    settings = _settings(
+        top_k,
+        batch_size,
+        push,
+        refit,
+        patch_fraction,
+        patch_size,
+        finetune_head_epochs,
+        finetune_lr,
+        seed,
+    )
+    record = _record(model, dataset, settings, records, sources, familiarity, val.metrics)
+    record["head_losses"] = head_losses
+    top = after.top if after is not None else before
+    return _result(model, record, top, state_bytes, passes)
+
+
+class _Validation:
+    """Validation metrics at the stages of a projection (nothing without a validation set)."""
+
+    def __init__(
+        self, model: Any, val_dataset: Any, batch_size: int, device: Any, progress: bool
+    ) -> None:
+        self.model, self.val_dataset = model, val_dataset
+        self.batch_size, self.device, self.progress = batch_size, device, progress
+        self.metrics: dict[str, Any] = {}
+
+    def measure(self, stage: str, message: str) -> None:
+        """Record `metrics[stage]` and log its headline with `message` (one `%s`)."""
+        if self.val_dataset is None:
+            return
+        self.metrics[stage] = _metrics(
+            self.model, self.val_dataset, self.batch_size, self.device, self.progress
+        )
+        log.info(message, _fmt(headline(self.metrics[stage])))
+
+
+def _settings(
+    top_k: int,
+    batch_size: int,
+    push: bool,
+    refit: str,
+    patch_fraction: float,
+    patch_size: int,
+    finetune_head_epochs: int,
+    finetune_lr: float,
+    seed: int,
+) -> dict[str, Any]:
+    """The record's "settings": the arguments, with the rules they imply."""
+    return {
         "top_k": int(top_k),
         "batch_size": int(batch_size),
         "push": bool(push),
@@ -562,9 +600,12 @@ def project_prototypes(
         "finetune_lr": float(finetune_lr),
         "seed": int(seed),
     }
-    record = _record(model, dataset, settings, records, sources, familiarity, metrics)
-    record["head_losses"] = head_losses
-    top = after.top if after is not None else before
+
+
+def _result(
+    model: Any, record: dict[str, Any], top: RunningTopK, state_bytes: int, passes: list[str]
+) -> ProjectionResult:
+    """The `ProjectionResult`: the record, the model's weights (CPU) and the final top-k."""
     model.eval()
     state = {name: t.detach().cpu().clone() for name, t in model.state_dict().items()}
     return ProjectionResult(
@@ -629,18 +670,11 @@ def _refit_and_retrieve(
     """
     fits: dict[int, dict[str, Any]] = {}
     held = 0
-    if refit != "keep":
-        fits, held = _pass_refit(
-            model,
-            dataset,
-            refit,
-            old_anchors,
-            start,
-            sources.has_candidates,
-            batch_size,
-            device,
-            progress,
-        )
+    refitted = _refit_unless_keep(
+        model, dataset, refit, old_anchors, start, sources, batch_size, device, progress
+    )
+    if refitted is not None:
+        fits, held = refitted
         passes.append("refit")
     after = _pass_after(model, dataset, top_k, sources, batch_size, device, progress)
     passes.append("after")

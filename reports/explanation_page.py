@@ -175,7 +175,7 @@ def input_layers(expl: Explanation) -> dict[str, Layer]:
     if expl.labels is not None:
         layers["ground truth"] = Layer(label_classes(expl.labels), "affordance")
     seen: set[int] = set()
-    for aff in expl.data.get("affordances") or []:
+    for aff in explanation_data(expl).get("affordances") or []:
         name = str(aff.get("name", ""))
         if name in AFFORDANCES:
             col = AFFORDANCES.index(name)
@@ -266,7 +266,7 @@ def _proto_context(
         )
     return {
         **p,
-        "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1),
+        "bar": _bar(p, top),
         "training_examples": list(p.get("training_examples") or []),
         "input_viewer": input_viewer,
         "example_viewers": viewers,
@@ -288,6 +288,83 @@ def _orientation_text(o: Mapping[str, Any] | None) -> str | None:
     )
 
 
+INPUT_ROWS = [
+    ("path", "file"),
+    ("format", "format"),
+    ("category", "category"),
+    ("shape_id", "shape id"),
+    ("original_points", "points"),
+    ("model_points", "model points"),
+    ("centroid", "centroid"),
+    ("scale", "scale"),
+]
+"""(key, label) of the input table's rows."""
+MODEL_ROWS = [
+    ("path", "file"),
+    ("sha256", "sha256"),
+    ("backbone", "backbone"),
+    ("task", "task"),
+    ("num_prototypes", "prototypes"),
+    ("projected", "projected"),
+]
+"""(key, label) of the model table's rows (then `FAMILIARITY_ROWS`)."""
+FAMILIARITY_ROWS = [
+    ("threshold", "familiarity threshold"),
+    ("threshold_source", "threshold from"),
+]
+
+
+def explanation_data(expl: Explanation) -> dict[str, Any]:
+    """The explanation's JSON dict (`expl.data`); a ValueError for an empty `Explanation`."""
+    if expl.data is None:
+        raise ValueError("the explanation has no data (neither a JSON dict nor records)")
+    return expl.data
+
+
+def _bar(p: Mapping[str, Any], top: float) -> float:
+    """A contribution's bar length in percent of the largest one, `top`."""
+    return round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1)
+
+
+def _affordance_context(
+    expl: Explanation,
+    aff: Mapping[str, Any],
+    i: int,
+    prefix: str,
+    main_id: str,
+    name: str,
+    max_example_viewers: int,
+    affordance_png: Callable[[int], str | None] | None,
+) -> dict[str, Any]:
+    """One affordance card: its numbers, prototype rows (with viewers) and evidence against."""
+    aname = str(aff.get("name", ""))
+    listed = list(aff.get("prototypes") or [])
+    against = list(aff.get("against") or [])
+    top = max([abs(float(p.get("contribution") or 0.0)) for p in listed + against] + [1e-12])
+    protos = [
+        _proto_context(expl, p, i, prefix, main_id, name, top, max_example_viewers) for p in listed
+    ]
+    return {
+        "name": aname,
+        "label": _label(aname),
+        "color": _color(aname),
+        "score": aff.get("score"),
+        "points": aff.get("points"),
+        "fraction": aff.get("fraction"),
+        "iou": aff.get("iou"),
+        "unfamiliar_fraction": aff.get("unfamiliar_fraction"),
+        "sentence": str(aff.get("sentence") or ""),
+        "prototypes": protos,
+        "against": [{**p, "bar": _bar(p, top)} for p in against],
+        "logit": aff.get("logit"),
+        "bias": aff.get("bias"),
+        "evidence_for": aff.get("evidence_for"),
+        "evidence_against": aff.get("evidence_against"),
+        "looks_like": list(aff.get("looks_like") or []),
+        "png": affordance_png(i) if affordance_png else None,
+    }
+
+
 def explanation_context(
     expl: Explanation,
     *,
@@ -303,7 +380,7 @@ def explanation_context(
         affordance_png: i -> the image src of affordance i's PNG row, or None for none.
         max_example_viewers: interactive training-example viewers per prototype.
     """
-    data = expl.data
+    data = explanation_data(expl)
     inp = dict(data.get("input") or {})
     model = dict(data.get("model") or {})
     fam = dict(data.get("familiarity") or {})
@@ -312,69 +389,15 @@ def explanation_context(
     main_id = f"{prefix}-input"
     unfamiliar = ~np.asarray(expl.familiar, dtype=bool)
     main_viewer = viewer_block(main_id, points, input_layers(expl), title=name)
-    affordances = []
-    for i, aff in enumerate(data.get("affordances") or []):
-        aname = str(aff.get("name", ""))
-        listed = list(aff.get("prototypes") or [])
-        against = list(aff.get("against") or [])
-        top = max([abs(float(p.get("contribution") or 0.0)) for p in listed + against] + [1e-12])
-        protos = [
-            _proto_context(expl, p, i, prefix, main_id, name, top, max_example_viewers)
-            for p in listed
-        ]
-        against_rows = [
-            {**p, "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1)}
-            for p in against
-        ]
-        affordances.append(
-            {
-                "name": aname,
-                "label": _label(aname),
-                "color": _color(aname),
-                "score": aff.get("score"),
-                "points": aff.get("points"),
-                "fraction": aff.get("fraction"),
-                "iou": aff.get("iou"),
-                "unfamiliar_fraction": aff.get("unfamiliar_fraction"),
-                "sentence": str(aff.get("sentence") or ""),
-                "prototypes": protos,
-                "against": against_rows,
-                "logit": aff.get("logit"),
-                "bias": aff.get("bias"),
-                "evidence_for": aff.get("evidence_for"),
-                "evidence_against": aff.get("evidence_against"),
-                "looks_like": list(aff.get("looks_like") or []),
-                "png": affordance_png(i) if affordance_png else None,
-            }
+    affordances = [
+        _affordance_context(
+            expl, aff, i, prefix, main_id, name, max_example_viewers, affordance_png
         )
+        for i, aff in enumerate(data.get("affordances") or [])
+    ]
     text = json_text(data)
-    input_rows = _kv_rows(
-        inp,
-        [
-            ("path", "file"),
-            ("format", "format"),
-            ("category", "category"),
-            ("shape_id", "shape id"),
-            ("original_points", "points"),
-            ("model_points", "model points"),
-            ("centroid", "centroid"),
-            ("scale", "scale"),
-        ],
-    )
-    model_rows = _kv_rows(
-        model,
-        [
-            ("path", "file"),
-            ("sha256", "sha256"),
-            ("backbone", "backbone"),
-            ("task", "task"),
-            ("num_prototypes", "prototypes"),
-            ("projected", "projected"),
-        ],
-    )
-    model_rows += _kv_rows(
-        fam, [("threshold", "familiarity threshold"), ("threshold_source", "threshold from")]
-    )
+    input_rows = _kv_rows(inp, INPUT_ROWS)
+    model_rows = _kv_rows(model, MODEL_ROWS) + _kv_rows(fam, FAMILIARITY_ROWS)
     return {
         "name": name,
         "points": int(points.shape[0]),
@@ -438,7 +461,7 @@ def write_explanation_files(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {"json": out / "explanation.json"}
-    write_text(files["json"], json_text(expl.data) + "\n")
+    write_text(files["json"], json_text(explanation_data(expl)) + "\n")
     figure = None
     if png:
         files["png"] = out / "explanation.png"

@@ -22,6 +22,7 @@ from __future__ import annotations
 import base64
 import json
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -142,7 +143,7 @@ def _layer(
 def viewer_block(
     viewer_id: str,
     points: np.ndarray,
-    layers: dict[str, Layer | tuple[Any, str]],
+    layers: Mapping[str, Layer | tuple[Any, str]],
     title: str = "",
     max_points: int = MAX_VIEWER_POINTS,
     css_class: str = "",

@@ -82,14 +82,6 @@ def test_scikit_learn_is_only_a_dev_dependency() -> None:
 MAX_FUNCTION_LINES = 80
 """Lines of a function's body without its docstring (the quality bar: no function over ~80)."""
 
-#: Functions still longer, being split (issue 9), with the most lines each may have: one may only
-#: shrink, and a function not listed may not grow past MAX_FUNCTION_LINES.
-LONG_FUNCTIONS = {
-    "explain/projection.py::project_prototypes": 95,
-    "reports/explanation_page.py::explanation_context": 100,
-    "xpoint/cli/audit.py::register": 87,
-}
-
 
 def _body_lines(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
     first = node.body[0]
@@ -109,7 +101,7 @@ def test_no_long_functions() -> None:
                 if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                     key = f"{path.relative_to(ROOT).as_posix()}::{node.name}"
                     lines = _body_lines(node)
-                    if lines > LONG_FUNCTIONS.get(key, MAX_FUNCTION_LINES):
+                    if lines > MAX_FUNCTION_LINES:
                         too_long.append(f"{key}:{node.lineno} has {lines} lines")
     assert not too_long, "split these by concept:\n" + "\n".join(too_long)
 

@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from xpoint.cli.arguments import add_batch_size, add_command, add_model_and_data, add_overwrite
+
 log = logging.getLogger("xpoint")
 
 DESCRIPTION = """\
@@ -29,19 +31,14 @@ audit.json and audit.html. Exit code 3 when a requested threshold fails."""
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `audit` subcommand."""
-    p = sub.add_parser(
-        "audit",
-        parents=[common],
-        help="audit a model's prototypes",
-        description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = add_command(
+        sub, common, "audit", help="audit a model's prototypes", description=DESCRIPTION, raw=True
     )
-    p.add_argument("model", metavar="MODEL.pt", help="an xpoint prototype checkpoint")
-    p.add_argument(
-        "--data",
-        required=True,
-        metavar="DATA.h5",
-        help="a labelled xpoint split (a folder means its val.h5); pass the training "
+    add_model_and_data(
+        p,
+        "an xpoint prototype checkpoint",
+        data_metavar="DATA.h5",
+        data_help="a labelled xpoint split (a folder means its val.h5); pass the training "
         "split to audit against the training examples",
     )
     p.add_argument(
@@ -50,6 +47,19 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="DIR",
         help="output folder (default: <model stem>.audit/ beside the model)",
     )
+    _threshold_options(p)
+    _measurement_options(p)
+    p.add_argument("--no-stability", action="store_true", help="skip the stability tests")
+    p.add_argument(
+        "--no-faithfulness", action="store_true", help="skip the deletion / insertion curves"
+    )
+    p.add_argument("--no-suppression", action="store_true", help="skip the suppression test")
+    add_overwrite(p, "replace an existing output folder")
+    p.set_defaults(func=run)
+
+
+def _threshold_options(p: argparse.ArgumentParser) -> None:
+    """The gates: a failed one makes the exit code 3."""
     p.add_argument(
         "--min-purity",
         type=float,
@@ -78,6 +88,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="N",
         help="fail when more than N prototypes are redundant duplicates",
     )
+
+
+def _measurement_options(p: argparse.ArgumentParser) -> None:
+    """How much is measured: top shapes, support size, shapes, batches, faithfulness curves."""
     p.add_argument(
         "--top-k",
         type=int,
@@ -95,13 +109,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument(
         "--limit", type=int, default=None, metavar="N", help="audit only the first N shapes"
     )
-    p.add_argument(
-        "--batch-size",
-        type=int,
-        default=16,
-        metavar="B",
-        help="shapes per forward pass (default: 16; results do not depend on it)",
-    )
+    add_batch_size(p, "shapes per forward pass (default: 16; results do not depend on it)")
     p.add_argument(
         "--faithfulness-shapes",
         type=int,
@@ -109,13 +117,6 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         metavar="N",
         help="deletion / insertion curves on the first N shapes (default: 16)",
     )
-    p.add_argument("--no-stability", action="store_true", help="skip the stability tests")
-    p.add_argument(
-        "--no-faithfulness", action="store_true", help="skip the deletion / insertion curves"
-    )
-    p.add_argument("--no-suppression", action="store_true", help="skip the suppression test")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    p.set_defaults(func=run)
 
 
 def default_out_dir(model: str | Path) -> Path:

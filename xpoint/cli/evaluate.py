@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from xpoint.cli.arguments import add_batch_size, add_command, add_model_and_data
 from xpoint.precision import add_precision_argument
 
 DESCRIPTION = """\
@@ -25,19 +26,19 @@ of the shapes and rank 0 prints the metrics over all of them (the same numbers).
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
+        common,
         "evaluate",
-        parents=[common],
         help="benchmark metrics of a checkpoint",
         description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        raw=True,
     )
-    p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint")
-    p.add_argument(
-        "--data",
-        required=True,
-        metavar="VAL.h5",
-        help="the split to evaluate on (a folder means its val.h5)",
+    add_model_and_data(
+        p,
+        "an xpoint checkpoint",
+        data_metavar="VAL.h5",
+        data_help="the split to evaluate on (a folder means its val.h5)",
     )
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument(
@@ -46,13 +47,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         default=None,
         help="a second checkpoint, shown side by side",
     )
-    p.add_argument(
-        "--batch-size",
-        type=int,
-        default=16,
-        metavar="B",
-        help="shapes per forward pass (the numbers do not depend on it; default 16)",
-    )
+    add_batch_size(p, "shapes per forward pass (the numbers do not depend on it; default 16)")
     p.add_argument(
         "--thresholds",
         choices=["code", "page"],

@@ -25,6 +25,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from xpoint.cli.arguments import add_batch_size, add_command, add_model, add_overwrite
 from xpoint.precision import add_precision_argument, set_precision
 
 log = logging.getLogger("xpoint")
@@ -34,9 +35,10 @@ FORMATS = ".npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl .glb .gltf .h5
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `explain` subcommand."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
+        common,
         "explain",
-        parents=[common],
         help="explain the prediction for one or more shapes",
         description="Predict per-point affordances for shapes and explain them with the "
         "model's prototypes: where each prototype fires, how much it adds to or takes from "
@@ -47,7 +49,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "are z-up: pass --up z, or --up auto to let the model choose (the summary says how "
         "sure it is).",
     )
-    p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint (ideally projected)")
+    add_model(p, "an xpoint checkpoint (ideally projected)")
     p.add_argument(
         "shapes",
         metavar="SHAPE",
@@ -83,7 +85,7 @@ def _output_options(p: argparse.ArgumentParser) -> None:
         "predicted class, per-class probabilities, familiarity and top prototype",
     )
     g.add_argument("--no-png", action="store_true", help="skip explanation.png (faster)")
-    g.add_argument("--overwrite", action="store_true", help="replace existing output folders")
+    add_overwrite(g, "replace existing output folders")
 
 
 def _model_options(p: argparse.ArgumentParser) -> None:
@@ -130,9 +132,7 @@ def _model_options(p: argparse.ArgumentParser) -> None:
         "(points below are 'unfamiliar': the model has seen nothing like them). Default: "
         "calibrated on the model's training shapes",
     )
-    g.add_argument(
-        "--batch-size", type=int, default=32, metavar="B", help="model inputs per forward pass"
-    )
+    add_batch_size(g, "model inputs per forward pass", default=32)
 
 
 def _scan_options(p: argparse.ArgumentParser) -> None:

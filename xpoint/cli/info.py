@@ -7,17 +7,20 @@ import json
 import sys
 from typing import Any
 
+from xpoint.cli.arguments import add_command, add_model
+
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
+        common,
         "info",
-        parents=[common],
         help="describe a checkpoint",
         description="Print a checkpoint's metadata: format, versions, model, "
         "metrics, training provenance. Loaded safely "
         "(weights_only); nothing in it is executed.",
     )
-    p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint")
+    add_model(p, "an xpoint checkpoint")
     p.add_argument("--json", action="store_true", help="print everything as JSON")
     p.set_defaults(func=_info)
 

@@ -12,6 +12,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from xpoint.cli.arguments import add_batch_size, add_command, add_model_and_data, add_overwrite
 from xpoint.precision import add_precision_argument
 
 log = logging.getLogger("xpoint")
@@ -19,20 +20,20 @@ log = logging.getLogger("xpoint")
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `project` subcommand."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
+        common,
         "project",
-        parents=[common],
         help="project prototypes onto training points",
         description="Move every prototype's anchor onto a training point of its class, refit its "
         "(mu, sigma), record its top-k training cases with their patches inside the "
         "checkpoint, and report what projection costs on a validation split.",
     )
-    p.add_argument("model", metavar="MODEL.pt", help="a trained xpoint checkpoint")
-    p.add_argument(
-        "--data",
-        required=True,
-        metavar="TRAIN.h5",
-        help="the projection set (usually the training split; a folder means its train.h5)",
+    add_model_and_data(
+        p,
+        "a trained xpoint checkpoint",
+        data_metavar="TRAIN.h5",
+        data_help="the projection set (usually the training split; a folder means its train.h5)",
     )
     p.add_argument("--out", required=True, metavar="PROJECTED.pt", help="the checkpoint to write")
     p.add_argument(
@@ -76,14 +77,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         action="store_true",
         help="keep the prototypes; only retrieve and record their training cases",
     )
-    p.add_argument(
-        "--batch-size",
-        type=int,
-        default=16,
-        metavar="B",
-        help="shapes per forward pass (default: 16; the result does not depend on it)",
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    add_batch_size(p, "shapes per forward pass (default: 16; the result does not depend on it)")
+    add_overwrite(p, "replace --out if it exists")
     add_precision_argument(p)
     p.set_defaults(func=run)
 

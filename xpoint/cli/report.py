@@ -15,6 +15,8 @@ import json
 import logging
 import sys
 
+from xpoint.cli.arguments import add_command, add_model_and_data, add_overwrite
+
 log = logging.getLogger("xpoint")
 
 DEFAULT_WORKERS = 1
@@ -24,9 +26,10 @@ rendering overlap; on a machine with free cores more are faster (bench/bench_rep
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `report` subcommand."""
-    p = sub.add_parser(
+    p = add_command(
+        sub,
+        common,
         "report",
-        parents=[common],
         help="explain a whole split as an offline HTML/PNG report",
         description="Explain every shape of an .h5 split or a folder of shape files and write "
         "an offline report: DIR/index.html (the shapes with thumbnails and predicted "
@@ -36,12 +39,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         "same command after an interruption and the shapes already done are skipped "
         "(unless --overwrite). One run at a time per folder (a second one is refused).",
     )
-    p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint (ideally projected)")
-    p.add_argument(
-        "--data",
-        required=True,
-        metavar="VAL.h5|SHAPES_DIR",
-        help="an xpoint .h5 split (labelled) or a folder of shape files",
+    add_model_and_data(
+        p,
+        "an xpoint checkpoint (ideally projected)",
+        data_metavar="VAL.h5|SHAPES_DIR",
+        data_help="an xpoint .h5 split (labelled) or a folder of shape files",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="the report folder")
     p.add_argument(
@@ -64,10 +66,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         help="processes rendering pages and PNGs beside the model's process "
         f"(0: render in the model's process; default: {DEFAULT_WORKERS})",
     )
-    p.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="render every shape again, even those already done (only files the report's "
+    add_overwrite(
+        p,
+        "render every shape again, even those already done (only files the report's "
         "manifest lists are ever deleted)",
     )
     p.add_argument(

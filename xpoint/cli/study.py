@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from xpoint.cli.arguments import add_command
+
 DESCRIPTION = """\
 Train and evaluate every (variant, seed) cell of the study CONFIG.yaml describes (see
 xpoint.study), each in DIR/cells/<variant>/seed<k>/, resuming cells that were interrupted and
@@ -19,12 +21,13 @@ from the finished cells."""
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
+        common,
         "study",
-        parents=[common],
         help="run a grid of seeds x variants and tabulate it",
         description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        raw=True,
     )
     p.add_argument("config", metavar="CONFIG.yaml", help="the study description")
     p.add_argument("--out", required=True, metavar="DIR", help="the study folder")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from xpoint.cli.arguments import add_command
 from xpoint.config import PRESETS
 from xpoint.errors import UsageError
 from xpoint.precision import add_precision_argument
@@ -33,12 +34,13 @@ Data-parallel on several processes or GPUs: torchrun --nproc_per_node=N -m xpoin
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
+        common,
         "train",
-        parents=[common],
         help="train a model (prototypical or baseline)",
         description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        raw=True,
     )
     p.add_argument(
         "--data",

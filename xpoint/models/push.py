@@ -205,6 +205,42 @@ def _pass_refit(
     return fits, stats.nbytes()
 
 
+def _start_state(protos: Any) -> tuple[tuple[Tensor, Tensor], Tensor]:
+    """((mu, sigma) float64 (P,) on the CPU, anchors (P, D)): copies from before the push."""
+    start = (
+        protos.mu.detach().cpu().double().clone(),
+        protos.sigma.detach().cpu().double().clone(),
+    )
+    return start, protos.anchors.detach().clone()
+
+
+def _refit_unless_keep(
+    model: Any,
+    dataset: Any,
+    refit: str,
+    old_anchors: Tensor,
+    start: tuple[Tensor, Tensor],
+    sources: _Sources,
+    batch_size: int,
+    device: Any,
+    progress: bool,
+) -> tuple[dict[int, dict[str, Any]], int] | None:
+    """Pass 2 (`_pass_refit`) for the pushed prototypes, or None with refit "keep"."""
+    if refit == "keep":
+        return None
+    return _pass_refit(
+        model,
+        dataset,
+        refit,
+        old_anchors,
+        start,
+        sources.has_candidates,
+        batch_size,
+        device,
+        progress,
+    )
+
+
 def _num_points(dataset: Any) -> int:
     return int(dataset[0]["points"].shape[0])
 
@@ -244,25 +280,12 @@ def push_prototypes(
     protos = model.prototypes
     device = torch.device(device) if not isinstance(device, torch.device) else device
     model.eval()
-    start = (
-        protos.mu.detach().cpu().double().clone(),
-        protos.sigma.detach().cpu().double().clone(),
-    )
-    old_anchors = protos.anchors.detach().clone()
+    start, old_anchors = _start_state(protos)
     near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
     sources = _push(protos, near, best, True)
-    if refit != "keep":
-        _pass_refit(
-            model,
-            dataset,
-            refit,
-            old_anchors,
-            start,
-            sources.has_candidates,
-            batch_size,
-            device,
-            progress,
-        )
+    _refit_unless_keep(
+        model, dataset, refit, old_anchors, start, sources, batch_size, device, progress
+    )
     has = sources.has_candidates.cpu()
     return {
         "shape": sources.shape.cpu(),

@@ -1,0 +1,61 @@
+"""Argument boilerplate the subcommands share (not a command: it is not in `COMMANDS`).
+
+    p = add_command(sub, common, "audit", help="...", description=DESCRIPTION, raw=True)
+    add_model_and_data(p, "an xpoint checkpoint", data_metavar="VAL.h5", data_help="...")
+    add_batch_size(p, "shapes per forward pass (default: 16; results do not depend on it)")
+
+Every help text stays the command's own: these helpers only fix the flags, types, metavars and
+defaults that the commands have in common.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_command(
+    sub: argparse._SubParsersAction,
+    common: argparse.ArgumentParser,
+    name: str,
+    *,
+    help: str,
+    description: str,
+    epilog: str | None = None,
+    raw: bool = False,
+) -> argparse.ArgumentParser:
+    """The subcommand's parser, with the common flags (`parents=[common]`).
+
+    Args:
+        raw: keep the description's line breaks (`RawDescriptionHelpFormatter`); otherwise
+            the CLI's default formatter (`xpoint.cli.DefaultsFormatter`).
+    """
+    kwargs = {"formatter_class": argparse.RawDescriptionHelpFormatter} if raw else {}
+    return sub.add_parser(
+        name, parents=[common], help=help, description=description, epilog=epilog, **kwargs
+    )
+
+
+def add_model(p: argparse.ArgumentParser, help: str) -> None:
+    """The positional checkpoint, `MODEL.pt`."""
+    p.add_argument("model", metavar="MODEL.pt", help=help)
+
+
+def add_model_and_data(
+    p: argparse.ArgumentParser, model_help: str, *, data_metavar: str, data_help: str
+) -> None:
+    """`MODEL.pt` and the required `--data`."""
+    add_model(p, model_help)
+    p.add_argument("--data", required=True, metavar=data_metavar, help=data_help)
+
+
+def add_batch_size(p: argparse.ArgumentParser, help: str, default: int = 16) -> None:
+    """`--batch-size B`: shapes (or model inputs) per forward pass."""
+    p.add_argument("--batch-size", type=int, default=default, metavar="B", help=help)
+
+
+def add_overwrite(p: argparse.ArgumentParser | argparse._ArgumentGroup, help: str) -> None:
+    """`--overwrite`: replace existing output."""
+    p.add_argument("--overwrite", action="store_true", help=help)
+
+
+__all__ = ["add_batch_size", "add_command", "add_model", "add_model_and_data", "add_overwrite"]
