@@ -77,6 +77,7 @@ from torch import Tensor
 from xpoint.explain.familiarity import add_to_histogram, empty_histogram, histogram_record
 
 from xpoint.errors import UsageError, check_at_least, check_in_range
+from xpoint.metrics import HEADLINE, pick
 from xpoint.models.push import (
     _batches,
     _loader,
@@ -182,11 +183,7 @@ def _plain(obj: Any) -> Any:
 
 def headline(metrics: Mapping[str, Any]) -> dict[str, float]:
     """The four headline numbers of a metrics dict (mIoU, mAP, mAUC, MSE_mean) that it has."""
-    return {
-        key: float(metrics[key])
-        for key in ("mIoU", "mAP", "mAUC", "MSE_mean")
-        if key in metrics and metrics[key] is not None
-    }
+    return {key: float(v) for key, v in pick(metrics, HEADLINE).items() if v is not None}
 
 
 def _finetune_head(

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 from xpoint.reports.audit_verdicts import THRESHOLD_LABELS, overall, summary_rows
+from xpoint.reports.explanation_page import short_number
 
 from xpoint.affordances import CLASS_NAMES
 
@@ -236,20 +237,8 @@ def faithfulness_figure(faithfulness: Mapping[str, Any]) -> Any:
 
 
 def _num(value: Any, digits: int = 3) -> str:
-    """Jinja filter: a short number; '–' for None and NaN."""
-    if value is None or isinstance(value, (bool, np.bool_)):
-        return "–" if value is None else str(bool(value))
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    if not math.isfinite(v):
-        return "–"
-    if v == int(v) and abs(v) < 10**6:
-        return str(int(v))
-    if abs(v) < 10 ** -(digits - 1) or abs(v) >= 10**5:
-        return f"{v:.{digits - 1}e}"
-    return f"{v:.{digits}g}"
+    """Jinja filter `anum`: `short_number` with integers and booleans as such."""
+    return short_number(value, digits, integers=True)
 
 
 def _is_num(value: Any) -> bool:

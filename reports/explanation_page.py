@@ -48,19 +48,32 @@ MAX_EXAMPLE_VIEWERS = 3
 # ---------------------------------------------------------------------------- templates
 
 
-def _num(value: Any, digits: int = 3) -> str:
-    """Jinja filter: a short number; '–' for None and NaN."""
+def short_number(value: Any, digits: int = 3, *, integers: bool = False) -> str:
+    """A short number for a page: `digits` significant digits, scientific notation below
+    10^-(digits-1) and from 10^5; '–' for None, NaN and infinities; a non-number as its text.
+
+    With `integers` (the audit's format), booleans print as True / False and whole numbers
+    below 10^6 as integers."""
     if value is None:
         return "–"
+    if integers and isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
     try:
         v = float(value)
     except (TypeError, ValueError):
         return str(value)
     if not math.isfinite(v):
         return "–"
+    if integers and v == int(v) and abs(v) < 10**6:
+        return str(int(v))
     if v != 0 and (abs(v) < 10 ** -(digits - 1) or abs(v) >= 10**5):
         return f"{v:.{digits - 1}e}"
     return f"{v:.{digits}g}"
+
+
+def _num(value: Any, digits: int = 3) -> str:
+    """Jinja filter `num`: `short_number`."""
+    return short_number(value, digits)
 
 
 def _score(value: Any) -> str:

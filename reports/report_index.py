@@ -15,6 +15,7 @@ from typing import Any
 from xpoint.reports.gallery import gallery_cards
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
+from xpoint.metrics import HEADLINE, nested_metrics, pick
 
 REPORT_VERSION = 2
 """report.json version: 2 adds `skipped`, `data.recursive`/`sha256`, shape thumbnails and the
@@ -36,11 +37,10 @@ def headline(metrics: Any) -> dict[str, Any] | None:
     """The checkpoint's headline metrics (and its val metrics) for the provenance table."""
     if not isinstance(metrics, Mapping):
         return None
-    keep = {k: metrics[k] for k in ("mIoU", "mAP", "mAUC", "MSE_mean", "epoch") if k in metrics}
-    val = metrics.get("val")
-    if isinstance(val, Mapping):
-        inner = val.get("metrics", val)
-        keep["val"] = {k: inner[k] for k in ("mIoU", "mAP", "mAUC", "MSE_mean") if k in inner}
+    keep = pick(metrics, (*HEADLINE, "epoch"))
+    val = nested_metrics(metrics.get("val"))
+    if val is not None:
+        keep["val"] = pick(val, HEADLINE)
     return keep or None
 
 

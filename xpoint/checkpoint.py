@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from xpoint.errors import CheckpointError, UsageError
+from xpoint.metrics import nested_metrics, pick
 
 FORMAT = "xpoint.checkpoint"
 FORMAT_VERSION = 1
@@ -179,40 +180,17 @@ def write_checkpoint_dict(path: str | os.PathLike[str], ckpt: Mapping[str, Any])
     return path
 
 
-def save_checkpoint(
-    path: str | os.PathLike[str],
-    model: Any,
-    cfg: Any,
-    *,
-    metrics: Mapping[str, Any] | None = None,
-    provenance: Mapping[str, Any] | None = None,
-    optimizer: Any = None,
-    scheduler: Any = None,
-    epoch: int | None = None,
-    rng_state: Mapping[str, Any] | None = None,
-    projection: Mapping[str, Any] | None = None,
-    extra: Mapping[str, Any] | None = None,
-) -> Path:
+def save_checkpoint(path: str | os.PathLike[str], model: Any, cfg: Any, **parts: Any) -> Path:
     """Write `model` and its `cfg` to `path` atomically as an xpoint checkpoint.
 
-    See `build_checkpoint` for the arguments and the module docstring for the layout.
+    `parts` are `build_checkpoint`'s keyword arguments (`metrics`, `provenance`, `optimizer`,
+    `scheduler`, `epoch`, `rng_state`, `projection`, `extra`); see the module docstring for the
+    layout.
 
     Returns:
         `path`.
     """
-    ckpt = build_checkpoint(
-        model,
-        cfg,
-        metrics=metrics,
-        provenance=provenance,
-        optimizer=optimizer,
-        scheduler=scheduler,
-        epoch=epoch,
-        rng_state=rng_state,
-        projection=projection,
-        extra=extra,
-    )
-    return write_checkpoint_dict(path, ckpt)
+    return write_checkpoint_dict(path, build_checkpoint(model, cfg, **parts))
 
 
 def _safe_torch_load(path: Path) -> Any:
@@ -543,21 +521,18 @@ def load_model(
 def _metrics_summary(metrics: Mapping[str, Any]) -> dict[str, Any]:
     """The headline numbers of a metrics dict (validation and self-check)."""
     keys = ("mIoU", "mAP", "mAUC", "MSE_sum", "MSE_mean", "num_samples", "epoch")
-    out: dict[str, Any] = {key: metrics[key] for key in keys if key in metrics}
+    out = pick(metrics, keys)
     for name in ("val", "self_check"):
-        sub = metrics.get(name)
-        if isinstance(sub, Mapping):
-            inner = sub.get("metrics", sub)
-            out[name] = {key: inner[key] for key in keys if key in inner}
+        inner = nested_metrics(metrics.get(name))
+        if inner is not None:
+            out[name] = pick(inner, keys)
     before = metrics.get("before_projection")
     if isinstance(before, Mapping):
         out["before_projection"] = _metrics_summary(before)
     stages = metrics.get("projection")
     if isinstance(stages, Mapping):
         out["projection"] = {
-            stage: {key: m[key] for key in keys if key in m}
-            for stage, m in stages.items()
-            if isinstance(m, Mapping)
+            stage: pick(m, keys) for stage, m in stages.items() if isinstance(m, Mapping)
         }
     return out
 

@@ -191,15 +191,10 @@ class Config:
     seed: int = 0
 
 
-PRESETS: dict[str, dict[str, Any]] = {
-    # The paper's settings (section 4): AdamW 1e-3, wd 1e-8, 25 epochs, batch 96, D 128, P_a 3.
-    "paper": {},
-    # What trains to a useful model on the synthetic benchmark in minutes on two CPU cores:
-    # PointNet++ SSG at half width, D 64, 512 points, 16 epochs with cosine decay. On the
-    # synthetic benchmark (800 train / 200 val shapes) one epoch takes ~20 s on one core; the
-    # shipped example model (examples/README.md) was trained with it in about 7 minutes.
-    "cpu-small": {
-        "model": {"backbone": "pointnet2_ssg", "width": 0.5, "feature_dim": 64},
+def _cpu_schedule() -> dict[str, Any]:
+    """The data, schedule and augmentation of the presets that train on a CPU (a fresh dict):
+    512 points, 16 epochs of batch 16 at lr 2e-3 with cosine decay, jitter 0.01."""
+    return {
         "data": {"num_points": 512},
         "train": {
             "epochs": 16,
@@ -209,6 +204,19 @@ PRESETS: dict[str, dict[str, Any]] = {
             "scheduler": "cosine",
         },
         "augment": {"jitter": 0.01},
+    }
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's settings (section 4): AdamW 1e-3, wd 1e-8, 25 epochs, batch 96, D 128, P_a 3.
+    "paper": {},
+    # What trains to a useful model on the synthetic benchmark in minutes on two CPU cores:
+    # PointNet++ SSG at half width, D 64, 512 points, 16 epochs with cosine decay. On the
+    # synthetic benchmark (800 train / 200 val shapes) one epoch takes ~20 s on one core; the
+    # shipped example model (examples/README.md) was trained with it in about 7 minutes.
+    "cpu-small": {
+        "model": {"backbone": "pointnet2_ssg", "width": 0.5, "feature_dim": 64},
+        **_cpu_schedule(),
     },
     # PointTransformerV3 at the size Pointcept defines it, with the paper's training settings.
     "ptv3": {"model": {"backbone": "ptv3"}},
@@ -232,15 +240,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "embed_kernel": 3,
             },
         },
-        "data": {"num_points": 512},
-        "train": {
-            "epochs": 16,
-            "batch_size": 16,
-            "lr": 2e-3,
-            "eval_batch_size": 32,
-            "scheduler": "cosine",
-        },
-        "augment": {"jitter": 0.01},
+        **_cpu_schedule(),
     },
 }
 
@@ -264,7 +264,7 @@ def from_dict(data: dict[str, Any], cls: type = Config, where: str = "config") -
     values = {}
     for name, value in data.items():
         tp = hints[name]
-        if is_dataclass(tp):
+        if isinstance(tp, type) and is_dataclass(tp):
             values[name] = from_dict(value, tp, f"{where}.{name}")
         else:
             values[name] = _coerce(value, tp, f"{where}.{name}")

@@ -35,13 +35,16 @@ import logging
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch.utils.data import Sampler
 
 from xpoint.errors import UsageError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from xpoint.metrics import Thresholds
 
 log = logging.getLogger("xpoint")
 
@@ -286,7 +289,7 @@ def evaluate_distributed(
     *,
     batch_size: int = 16,
     device: Any = "cpu",
-    thresholds: str = "code",
+    thresholds: Thresholds = "code",
     progress: bool = True,
 ) -> dict[str, Any]:
     """`xpoint.evaluate.evaluate_model` with the shapes sharded over the ranks.
@@ -299,12 +302,7 @@ def evaluate_distributed(
     """
     from torch.utils.data import Subset
 
-    from xpoint.evaluate import (
-        evaluate_model,
-        metrics_from_predictions,
-        points_evaluated,
-        predict,
-    )
+    from xpoint.evaluate import dataset_metrics, evaluate_model, predict
 
     ctx = context()
     inner = getattr(model, "module", model)
@@ -329,15 +327,7 @@ def evaluate_distributed(
         )
         part = (indices, scores, targets, extra)
     parts = [p for p in all_gather_objects(part) if p is not None]
-    scores, targets, extra = _merge(parts, len(dataset))
-    return metrics_from_predictions(
-        scores,
-        targets,
-        extra,
-        task=getattr(inner, "task", "multiclass"),
-        thresholds=thresholds,
-        points_evaluated=points_evaluated(dataset),
-    )
+    return dataset_metrics(inner, dataset, _merge(parts, len(dataset)), thresholds=thresholds)
 
 
 def _merge(parts: Sequence[Any], size: int) -> tuple[Any, Any, dict[str, Any]]:

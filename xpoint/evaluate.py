@@ -24,9 +24,16 @@ batch only changes the order of floating-point work (differences of order 1e-7).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from xpoint.metrics import pick
 from xpoint.tables import TABLE_COLUMNS, format_table
+
+NO_LABEL_MEANS = ("mIoU_19", "mAP_19", "mAUC_19")
+"""The paper's 19-row means (with No Label) that `headline` keeps when present."""
+
+if TYPE_CHECKING:  # pragma: no cover
+    from xpoint.metrics import Thresholds
 
 
 class AnnotatedPoints:
@@ -177,7 +184,7 @@ def evaluate_model(
     *,
     batch_size: int = 16,
     device: Any = "cpu",
-    thresholds: str = "code",
+    thresholds: Thresholds = "code",
     progress: bool = True,
 ) -> dict[str, Any]:
     """The benchmark's metrics for `model` on `dataset` (see `xpoint.metrics`).
@@ -194,9 +201,20 @@ def evaluate_model(
         ("annotated" or "model input"), `num_points` (points per shape scored), `task` and
         `thresholds`.
     """
-    scores, targets, extra = predict(
-        model, dataset, batch_size=batch_size, device=device, progress=progress
-    )
+    predictions = predict(model, dataset, batch_size=batch_size, device=device, progress=progress)
+    return dataset_metrics(model, dataset, predictions, thresholds=thresholds)
+
+
+def dataset_metrics(
+    model: Any,
+    dataset: Any,
+    predictions: tuple[Any, Any, Mapping[str, Any]],
+    *,
+    thresholds: Thresholds = "code",
+) -> dict[str, Any]:
+    """`metrics_from_predictions` of `model`'s `predict` output (scores, targets, extra) on
+    all of `dataset`: the task is the model's, `points_evaluated` the dataset's."""
+    scores, targets, extra = predictions
     return metrics_from_predictions(
         scores,
         targets,
@@ -219,7 +237,7 @@ def metrics_from_predictions(
     extra: Mapping[str, Any],
     *,
     task: str,
-    thresholds: str = "code",
+    thresholds: Thresholds = "code",
     points_evaluated: str = "model input",
 ) -> dict[str, Any]:
     """`evaluate_model`'s dict from `predict`'s (scores, targets, extra) (also used to merge
@@ -246,16 +264,13 @@ def metrics_from_predictions(
 def headline(metrics: Mapping[str, Any]) -> dict[str, Any]:
     """The averages of a metrics dict: mIoU, mAP, mAUC, MSE_sum, MSE_mean (fractions, over the
     18 affordances) and, when present, the paper's 19-row means mIoU_19, mAP_19, mAUC_19."""
-    return {
-        key: metrics[key]
-        for key in ("mIoU", "mAP", "mAUC", "MSE_sum", "MSE_mean", "mIoU_19", "mAP_19", "mAUC_19")
-        if key in metrics
-    }
+    return pick(metrics, ("mIoU", "mAP", "mAUC", "MSE_sum", "MSE_mean", *NO_LABEL_MEANS))
 
 
 __all__ = [
     "TABLE_COLUMNS",
     "AnnotatedPoints",
+    "dataset_metrics",
     "evaluate_model",
     "format_table",
     "headline",

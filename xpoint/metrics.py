@@ -25,7 +25,7 @@ orders of magnitude faster.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import PurePath
 from typing import Any, Literal
 
@@ -34,6 +34,25 @@ import numpy as np
 from xpoint.affordances import AFFORDANCES, NO_LABEL, NO_LABEL_INDEX, NUM_AFFORDANCES
 
 Thresholds = Literal["code", "page"]
+
+HEADLINE = ("mIoU", "mAP", "mAUC", "MSE_mean")
+"""The headline numbers of a metrics dict (fractions over the 18 affordances; `MSE_mean` per
+point). Summaries pick these, with a few more keys each, through `pick`."""
+
+
+def pick(metrics: Mapping[str, Any], keys: Iterable[str]) -> dict[str, Any]:
+    """The entries of `metrics` named in `keys` that it has, in the order of `keys`."""
+    return {key: metrics[key] for key in keys if key in metrics}
+
+
+def nested_metrics(value: Any) -> Mapping[str, Any] | None:
+    """A nested metrics entry (`metrics["val"]`, `metrics["self_check"]`): its `"metrics"`
+    dict when it wraps one, else itself; None when it is not a mapping."""
+    if not isinstance(value, Mapping):
+        return None
+    inner = value.get("metrics", value)
+    return inner if isinstance(inner, Mapping) else None
+
 
 _CHUNK_ELEMENTS = 1 << 18
 """Scores processed per chunk (samples x classes x points): small enough to stay in cache

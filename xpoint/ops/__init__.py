@@ -1,27 +1,10 @@
 """Point-cloud ops: sampling, neighbourhoods, gathers and interpolation (pure PyTorch).
 
-The fast, batched versions live in `xpoint.ops.sampling`; `xpoint.ops.reference` holds slow,
-obviously correct loop versions used as test oracles.
+The fast, batched versions live in `xpoint.ops.sampling` (its `__all__` is this package's);
+`xpoint.ops.reference` holds slow, obviously correct loop versions used as test oracles.
 """
 
-from xpoint.ops.sampling import (
-    ball_query,
-    farthest_point_sample,
-    gather,
-    knn,
-    multi_ball_query,
-    square_distance,
-    three_nn,
-    three_nn_interpolate,
-)
+from xpoint.ops import sampling
+from xpoint.ops.sampling import *  # noqa: F403  (the names of sampling.__all__)
 
-__all__ = [
-    "ball_query",
-    "farthest_point_sample",
-    "gather",
-    "knn",
-    "multi_ball_query",
-    "square_distance",
-    "three_nn",
-    "three_nn_interpolate",
-]
+__all__ = list(sampling.__all__)
