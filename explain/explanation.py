@@ -71,7 +71,7 @@ from xpoint.explain.types import (
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
 from xpoint.data.orient import CANDIDATE_UPS, check_up, choose_up, rotation_to_y_up
-from xpoint.errors import CheckpointError, UsageError
+from xpoint.errors import CheckpointError, UsageError, check_at_least, check_in_range
 
 SENTENCE_EXAMPLES = 3
 """How many training objects the sentence names."""
@@ -203,14 +203,10 @@ class ExplainOptions:
     def check(self) -> None:
         """ValueError (UsageError) naming the parameter for an invalid setting."""
         check_up_or_raise(self.up)
-        if self.top_k < 1:
-            raise UsageError(f"top_k must be >= 1, got {self.top_k}")
-        if not 0.0 <= self.min_fraction < 1.0:
-            raise UsageError(f"min_fraction must be in [0, 1), got {self.min_fraction}")
-        if self.familiarity is not None and not 0.0 <= self.familiarity <= 1.0:
-            raise UsageError(f"familiarity must be in [0, 1], got {self.familiarity}")
-        if self.sample_points < 16:
-            raise UsageError(f"sample_points must be >= 16, got {self.sample_points}")
+        check_at_least("top_k", self.top_k, 1)
+        check_in_range("min_fraction", self.min_fraction, 0.0, 1.0, high_open=True)
+        check_in_range("familiarity", self.familiarity, 0.0, 1.0)
+        check_at_least("sample_points", self.sample_points, 16)
 
 
 def check_up_or_raise(up: str) -> str:

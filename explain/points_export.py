@@ -24,20 +24,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from xpoint.explain.palette import AFFORDANCE_COLORS
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
 from xpoint.data.orient import rotation_to_y_up
 
 UNFAMILIAR_GREY = (150, 150, 150)
-
-# The report palette (reports/figures.py AFFORDANCE_COLORS), kept here so the explain layer
-# does not import reports; a test checks they agree.
-PALETTE: tuple[str, ...] = (
-    "#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4",
-    "#f032e6", "#9dc81e", "#469990", "#9a6324", "#000075", "#800000",
-    "#808000", "#e6b800", "#b58ce6", "#2ecc8f", "#ff7fa8", "#d9a066",
-    "#c4c4c8",
-)  # fmt: skip
 
 
 def _rgb(classes: np.ndarray, familiar: np.ndarray, palette: tuple[str, ...]) -> np.ndarray:
@@ -123,7 +115,7 @@ def write_points_files(expl: Any, out_dir: str | Path) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     arrays = points_arrays(expl)
     np.savez_compressed(out / "points.npz", **arrays)
-    written = write_ply(out / "points.ply", arrays, PALETTE)
+    written = write_ply(out / "points.ply", arrays, AFFORDANCE_COLORS)
     expl.points_files = {
         "npz": "points.npz",
         "ply": "points.ply",

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from markupsafe import Markup
+from xpoint.explain.palette import AFFORDANCE_COLORS
 from xpoint.reports.viewer import (
     Layer,
     nan_to_none,
@@ -167,8 +168,6 @@ def _label(name: str) -> str:
 
 
 def _color(name: str) -> str:
-    from xpoint.reports.figures import AFFORDANCE_COLORS
-
     try:
         return AFFORDANCE_COLORS[CLASS_NAMES.index(name)]
     except ValueError:

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from xpoint.explain.palette import AFFORDANCE_COLORS
 
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
 
@@ -41,13 +42,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
     from xpoint.explain.types import Explanation
 
-AFFORDANCE_COLORS: tuple[str, ...] = (
-    "#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4",
-    "#f032e6", "#9dc81e", "#469990", "#9a6324", "#000075", "#800000",
-    "#808000", "#e6b800", "#b58ce6", "#2ecc8f", "#ff7fa8", "#d9a066",
-    "#c4c4c8",
-)  # fmt: skip
-"""One colour per CLASS_NAMES entry (19): 18 distinct affordance colours, then grey (No Label)."""
 
 HEAT_STOPS: tuple[str, ...] = ("#e4e5ec", "#fdd49e", "#fc8d59", "#d7301f", "#7f0000")
 """The sequential heatmap colour map, low to high: light grey (inactive) to dark red."""

@@ -14,16 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from xpoint.explain.palette import AFFORDANCE_COLORS
 
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
 
 MARKER = "done.json"
-
-
-def _color(c: int) -> str:
-    from xpoint.reports.figures import AFFORDANCE_COLORS
-
-    return AFFORDANCE_COLORS[c]
 
 
 def _tensor_np(x: Any, dtype: Any) -> np.ndarray:
@@ -55,7 +50,7 @@ def prototype_gallery(model: Any, ckpt: Mapping[str, Any]) -> list[dict[str, Any
         entry: dict[str, Any] = {
             "prototype": j,
             "class": names[c] if 0 <= c < len(names) else "shared",
-            "color": _color(c if 0 <= c < len(CLASS_NAMES) else NO_LABEL_INDEX),
+            "color": AFFORDANCE_COLORS[c if 0 <= c < len(CLASS_NAMES) else NO_LABEL_INDEX],
             "mu": float(mu[j]),
             "sigma": float(sigma[j]),
             "projected": bool(rec.get("projected")),

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from xpoint.explain.palette import AFFORDANCE_COLORS
 from xpoint.reports.gallery import gallery_cards
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
@@ -20,12 +21,6 @@ from xpoint.metrics import HEADLINE, nested_metrics, pick
 REPORT_VERSION = 2
 """report.json version: 2 adds `skipped`, `data.recursive`/`sha256`, shape thumbnails and the
 gallery page (every version-1 key is kept)."""
-
-
-def _color(c: int) -> str:
-    from xpoint.reports.figures import AFFORDANCE_COLORS
-
-    return AFFORDANCE_COLORS[c]
 
 
 def finite_or_none(v: Any) -> float | None:
@@ -92,7 +87,7 @@ def _metric_rows(metrics: Mapping[str, Any] | None) -> list[dict[str, Any]]:
         {
             "name": name,
             "label": name.replace("_", " "),
-            "color": _color(c),
+            "color": AFFORDANCE_COLORS[c],
             **metrics["per_class"][name],
         }
         for c, name in enumerate(AFFORDANCES)
@@ -100,7 +95,7 @@ def _metric_rows(metrics: Mapping[str, Any] | None) -> list[dict[str, Any]]:
 
 
 def _colors() -> dict[str, str]:
-    return dict(zip(CLASS_NAMES, map(_color, range(len(CLASS_NAMES)))))
+    return dict(zip(CLASS_NAMES, AFFORDANCE_COLORS))
 
 
 def write_pages(

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from xpoint.explain.palette import AFFORDANCE_COLORS
 from xpoint.reports.report_folder import ReportFolder
 from xpoint.reports.report_shapes import ShapeSource, safe_id
 
@@ -60,12 +61,6 @@ class ShapeJob:
     def base(self) -> str:
         """`shapes/<key>`: the shape's folder, relative to the report."""
         return f"shapes/{self.source.key}"
-
-
-def _color(c: int) -> str:
-    from xpoint.reports.figures import AFFORDANCE_COLORS
-
-    return AFFORDANCE_COLORS[c]
 
 
 def category_guess(data: Mapping[str, Any]) -> list[dict[str, Any]]:
@@ -132,7 +127,7 @@ def truth_rows(expl: Explanation, metrics: Mapping[str, Any] | None) -> list[dic
         rows.append(
             {
                 "name": name,
-                "color": _color(c),
+                "color": AFFORDANCE_COLORS[c],
                 "truth": int(t.sum()),
                 "predicted": int(p.sum()),
                 "iou": int((t & p).sum()) / union if union else None,

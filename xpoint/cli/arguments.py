@@ -1,6 +1,6 @@
 """Argument boilerplate the subcommands share (not a command: it is not in `COMMANDS`).
 
-    p = add_command(sub, common, "audit", help="...", description=DESCRIPTION, raw=True)
+    p = add_command(sub, common, "audit", HELP, DESCRIPTION, raw=True)
     add_model_and_data(p, "an xpoint checkpoint", data_metavar="VAL.h5", data_help="...")
     add_batch_size(p, "shapes per forward pass (default: 16; results do not depend on it)")
 
@@ -17,15 +17,16 @@ def add_command(
     sub: argparse._SubParsersAction,
     common: argparse.ArgumentParser,
     name: str,
-    *,
     help: str,
     description: str,
+    *,
     epilog: str | None = None,
     raw: bool = False,
 ) -> argparse.ArgumentParser:
     """The subcommand's parser, with the common flags (`parents=[common]`).
 
     Args:
+        help: the line in `xpoint --help`; description: the text of `xpoint NAME --help`.
         raw: keep the description's line breaks (`RawDescriptionHelpFormatter`); otherwise
             the CLI's default formatter (`xpoint.cli.DefaultsFormatter`).
     """

@@ -29,11 +29,12 @@ rings), deletion / insertion faithfulness and the suppression test. Writes audit
 audit.json and audit.html. Exit code 3 when a requested threshold fails."""
 
 
+HELP = "audit a model's prototypes"
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `audit` subcommand."""
-    p = add_command(
-        sub, common, "audit", help="audit a model's prototypes", description=DESCRIPTION, raw=True
-    )
+    p = add_command(sub, common, "audit", HELP, DESCRIPTION, raw=True)
     add_model_and_data(
         p,
         "an xpoint prototype checkpoint",

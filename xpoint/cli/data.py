@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from xpoint.cli.arguments import add_command, add_overwrite
+
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     data = sub.add_parser(
@@ -15,12 +17,13 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     )
     dsub = data.add_subparsers(dest="data_command", required=True, metavar="ACTION")
 
-    synth = dsub.add_parser(
+    synth = add_command(
+        dsub,
+        common,
         "synth",
-        parents=[common],
-        help="write the synthetic benchmark",
-        description="Write DIR/train.h5 and DIR/val.h5: procedurally built "
-        "objects with known affordance regions.",
+        "write the synthetic benchmark",
+        "Write DIR/train.h5 and DIR/val.h5: procedurally built objects with known affordance "
+        "regions.",
     )
     synth.add_argument("--out", required=True, metavar="DIR", help="output folder")
     # dests are write_benchmark's parameter names, so its errors are said about these flags
@@ -45,15 +48,16 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         action="store_true",
         help="also write the official pickle structure (full_shape_*_data.pkl)",
     )
-    synth.add_argument("--overwrite", action="store_true", help="replace existing files")
+    add_overwrite(synth, "replace existing files")
     synth.set_defaults(func=_synth)
 
-    convert = dsub.add_parser(
+    convert = add_command(
+        dsub,
+        common,
         "convert",
-        parents=[common],
-        help="official 3D-AffordanceNet pickles -> HDF5",
-        description="Convert an official 3D-AffordanceNet pickle "
-        "(full_shape_*, partial_*, rotate_*) to the HDF5 format.",
+        "official 3D-AffordanceNet pickles -> HDF5",
+        "Convert an official 3D-AffordanceNet pickle (full_shape_*, partial_*, rotate_*) to the "
+        "HDF5 format.",
     )
     convert.add_argument("src", metavar="SRC", help="a .pkl file")
     convert.add_argument("dst", metavar="DST.h5", help="the HDF5 file to write")
@@ -69,15 +73,15 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         default="z",
         help="for rotate_* files: which stored matrices to apply",
     )
-    convert.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
+    add_overwrite(convert, "replace DST if it exists")
     convert.set_defaults(func=_convert)
 
-    info = dsub.add_parser(
+    info = add_command(
+        dsub,
+        common,
         "info",
-        parents=[common],
-        help="summarise a dataset as JSON",
-        description="Print a JSON summary of an HDF5 dataset (or a folder "
-        "holding train.h5 / val.h5).",
+        "summarise a dataset as JSON",
+        "Print a JSON summary of an HDF5 dataset (or a folder holding train.h5 / val.h5).",
     )
     info.add_argument("path", metavar="PATH")
     info.set_defaults(func=_info)

@@ -25,15 +25,11 @@ Under torchrun (torchrun --nproc_per_node=N -m xpoint evaluate ...) each process
 of the shapes and rank 0 prints the metrics over all of them (the same numbers)."""
 
 
+HELP = "benchmark metrics of a checkpoint"
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = add_command(
-        sub,
-        common,
-        "evaluate",
-        help="benchmark metrics of a checkpoint",
-        description=DESCRIPTION,
-        raw=True,
-    )
+    p = add_command(sub, common, "evaluate", HELP, DESCRIPTION, raw=True)
     add_model_and_data(
         p,
         "an xpoint checkpoint",

@@ -33,22 +33,26 @@ log = logging.getLogger("xpoint")
 FORMATS = ".npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl .glb .gltf .h5"
 
 
+HELP = "explain the prediction for one or more shapes"
+
+DESCRIPTION = (
+    "Predict per-point affordances for shapes and explain them with the "
+    "model's prototypes: where each prototype fires, how much it adds to or takes from "
+    "each affordance, which training objects it stands for, and where the model has no "
+    "training case at all (unfamiliar points). Writes explanation.json/.png/.html per shape "
+    "and prints a summary."
+)
+
+EPILOG = (
+    "Models expect +y up (the benchmark's convention). Most CAD, YCB and ROS files "
+    "are z-up: pass --up z, or --up auto to let the model choose (the summary says how "
+    "sure it is)."
+)
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `explain` subcommand."""
-    p = add_command(
-        sub,
-        common,
-        "explain",
-        help="explain the prediction for one or more shapes",
-        description="Predict per-point affordances for shapes and explain them with the "
-        "model's prototypes: where each prototype fires, how much it adds to or takes from "
-        "each affordance, which training objects it stands for, and where the model has no "
-        "training case at all (unfamiliar points). Writes explanation.json/.png/.html per shape "
-        "and prints a summary.",
-        epilog="Models expect +y up (the benchmark's convention). Most CAD, YCB and ROS files "
-        "are z-up: pass --up z, or --up auto to let the model choose (the summary says how "
-        "sure it is).",
-    )
+    p = add_command(sub, common, "explain", HELP, DESCRIPTION, epilog=EPILOG)
     add_model(p, "an xpoint checkpoint (ideally projected)")
     p.add_argument(
         "shapes",
@@ -195,18 +199,18 @@ def expand_shapes(items: list[str]) -> list[str]:
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    from xpoint.errors import UsageError
+    """The settings checked before any work, by the library's own checks (`ExplainOptions.check`;
+    `xpoint.cli` says their errors about the flags: `--top-k must be >= 1, got 0`)."""
+    from xpoint.errors import check_at_least
+    from xpoint.explain.explanation import ExplainOptions
 
-    if args.top_k < 1:
-        raise UsageError(f"--top-k must be >= 1, got {args.top_k}")
-    if not 0.0 <= args.min_fraction < 1.0:
-        raise UsageError(f"--min-fraction must be in [0, 1), got {args.min_fraction}")
-    if args.familiarity is not None and not 0.0 <= args.familiarity <= 1.0:
-        raise UsageError(f"--familiarity must be in [0, 1], got {args.familiarity}")
-    if args.sample_points < 16:
-        raise UsageError(f"--sample-points must be >= 16, got {args.sample_points}")
-    if args.batch_size < 1:
-        raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
+    ExplainOptions(
+        top_k=args.top_k,
+        min_fraction=args.min_fraction,
+        familiarity=args.familiarity,
+        sample_points=args.sample_points,
+    ).check()
+    check_at_least("batch_size", args.batch_size, 1)
 
 
 def _targets(args: argparse.Namespace, shapes: list[str]) -> list[Path]:

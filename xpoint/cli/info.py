@@ -9,17 +9,17 @@ from typing import Any
 
 from xpoint.cli.arguments import add_command, add_model
 
+HELP = "describe a checkpoint"
+
+DESCRIPTION = (
+    "Print a checkpoint's metadata: format, versions, model, "
+    "metrics, training provenance. Loaded safely "
+    "(weights_only); nothing in it is executed."
+)
+
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = add_command(
-        sub,
-        common,
-        "info",
-        help="describe a checkpoint",
-        description="Print a checkpoint's metadata: format, versions, model, "
-        "metrics, training provenance. Loaded safely "
-        "(weights_only); nothing in it is executed.",
-    )
+    p = add_command(sub, common, "info", HELP, DESCRIPTION)
     add_model(p, "an xpoint checkpoint")
     p.add_argument("--json", action="store_true", help="print everything as JSON")
     p.set_defaults(func=_info)

@@ -18,17 +18,18 @@ from xpoint.precision import add_precision_argument
 log = logging.getLogger("xpoint")
 
 
+HELP = "project prototypes onto training points"
+
+DESCRIPTION = (
+    "Move every prototype's anchor onto a training point of its class, refit its "
+    "(mu, sigma), record its top-k training cases with their patches inside the "
+    "checkpoint, and report what projection costs on a validation split."
+)
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `project` subcommand."""
-    p = add_command(
-        sub,
-        common,
-        "project",
-        help="project prototypes onto training points",
-        description="Move every prototype's anchor onto a training point of its class, refit its "
-        "(mu, sigma), record its top-k training cases with their patches inside the "
-        "checkpoint, and report what projection costs on a validation split.",
-    )
+    p = add_command(sub, common, "project", HELP, DESCRIPTION)
     add_model_and_data(
         p,
         "a trained xpoint checkpoint",

@@ -24,21 +24,22 @@ DEFAULT_WORKERS = 1
 rendering overlap; on a machine with free cores more are faster (bench/bench_report.py)."""
 
 
+HELP = "explain a whole split as an offline HTML/PNG report"
+
+DESCRIPTION = (
+    "Explain every shape of an .h5 split or a folder of shape files and write "
+    "an offline report: DIR/index.html (the shapes with thumbnails and predicted "
+    "affordances first, then failed and skipped files, metrics per affordance when the "
+    "data has labels, provenance), DIR/prototypes.html (the prototype gallery) and one "
+    "page per shape with interactive 3D viewers and PNG figures. Resumable: re-run the "
+    "same command after an interruption and the shapes already done are skipped "
+    "(unless --overwrite). One run at a time per folder (a second one is refused)."
+)
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `report` subcommand."""
-    p = add_command(
-        sub,
-        common,
-        "report",
-        help="explain a whole split as an offline HTML/PNG report",
-        description="Explain every shape of an .h5 split or a folder of shape files and write "
-        "an offline report: DIR/index.html (the shapes with thumbnails and predicted "
-        "affordances first, then failed and skipped files, metrics per affordance when the "
-        "data has labels, provenance), DIR/prototypes.html (the prototype gallery) and one "
-        "page per shape with interactive 3D viewers and PNG figures. Resumable: re-run the "
-        "same command after an interruption and the shapes already done are skipped "
-        "(unless --overwrite). One run at a time per folder (a second one is refused).",
-    )
+    p = add_command(sub, common, "report", HELP, DESCRIPTION)
     add_model_and_data(
         p,
         "an xpoint checkpoint (ideally projected)",

@@ -20,15 +20,11 @@ cell). --jobs N runs N worker processes that share the grid. --tables-only rewri
 from the finished cells."""
 
 
+HELP = "run a grid of seeds x variants and tabulate it"
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = add_command(
-        sub,
-        common,
-        "study",
-        help="run a grid of seeds x variants and tabulate it",
-        description=DESCRIPTION,
-        raw=True,
-    )
+    p = add_command(sub, common, "study", HELP, DESCRIPTION, raw=True)
     p.add_argument("config", metavar="CONFIG.yaml", help="the study description")
     p.add_argument("--out", required=True, metavar="DIR", help="the study folder")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (1)")

@@ -33,15 +33,11 @@ Data-parallel on several processes or GPUs: torchrun --nproc_per_node=N -m xpoin
 (gloo on the CPU, nccl on CUDA; rank 0 writes the files and prints the summary)."""
 
 
+HELP = "train a model (prototypical or baseline)"
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = add_command(
-        sub,
-        common,
-        "train",
-        help="train a model (prototypical or baseline)",
-        description=DESCRIPTION,
-        raw=True,
-    )
+    p = add_command(sub, common, "train", HELP, DESCRIPTION, raw=True)
     p.add_argument(
         "--data",
         metavar="DIR_OR_H5",
