@@ -88,7 +88,7 @@ def write_ply(path: Path, arrays: dict[str, np.ndarray], palette: tuple[str, ...
         + [f"property float p_{a}" for a in AFFORDANCES]
         + ["end_header"]
     )
-    cols = [
+    cols: list[np.ndarray] = [
         pts[idx].astype(np.float32),
         rgb.astype(np.int64),
         np.stack([arrays[k][idx].astype(np.float64) for k in props], axis=1),
@@ -114,7 +114,8 @@ def write_points_files(expl: Any, out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     arrays = points_arrays(expl)
-    np.savez_compressed(out / "points.npz", **arrays)
+    named: dict[str, Any] = dict(arrays)  # name -> array (no name is one of savez's options)
+    np.savez_compressed(out / "points.npz", **named)
     written = write_ply(out / "points.ply", arrays, AFFORDANCE_COLORS)
     expl.points_files = {
         "npz": "points.npz",

@@ -350,10 +350,10 @@ def _prototype_records(
     """One record per prototype (see `project_prototypes`)."""
     protos = model.prototypes
     top = after.top if after is not None else before
-    source_heat = (after.source_heat if after is not None else before.maps[:, 0]).cpu()
+    source_heat = (after.source_heat if after is not None else before.kept_maps()[:, 0]).cpu()
     source_act = (after.source_activation if after is not None else sources.activation_before).cpu()
     value, shape, point = top.value.cpu(), top.shape.cpu(), top.point.cpu()
-    maps = top.maps.cpu()
+    maps = top.kept_maps().cpu()
     mu, sigma = protos.mu.detach().cpu().double(), protos.sigma.detach().cpu().double()
     shapes = _ShapeCache(dataset)
     records = []

@@ -247,7 +247,7 @@ class InputRecord(_Record):
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> InputRecord:
-        kw = {
+        kw: dict[str, Any] = {
             "path": None,
             "name": "shape",
             "format": "array",
@@ -296,7 +296,7 @@ class ModelRecord(_Record):
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> ModelRecord:
-        kw = {
+        kw: dict[str, Any] = {
             "path": None,
             "sha256": None,
             "backbone": None,
@@ -341,7 +341,7 @@ class FamiliarityRecord(_Record):
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> FamiliarityRecord:
-        kw = {
+        kw: dict[str, Any] = {
             "threshold": 0.0,
             "threshold_source": "default",
             "measure": "",
@@ -443,6 +443,13 @@ class Explanation:
         out["points_files"] = _json(self.points_files)
         out["provenance"] = _json(self.provenance)
         return out
+
+    def json_dict(self) -> dict[str, Any]:
+        """`data`, the JSON dict; a ValueError for an empty `Explanation` (made from neither a
+        dict nor records)."""
+        if self.data is None:
+            raise ValueError("the explanation has no data (neither a JSON dict nor records)")
+        return self.data
 
     def refresh(self) -> dict[str, Any]:
         """Rebuild `data` from the records (after changing one) and return it."""

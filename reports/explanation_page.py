@@ -187,7 +187,7 @@ def input_layers(expl: Explanation) -> dict[str, Layer]:
     if expl.labels is not None:
         layers["ground truth"] = Layer(label_classes(expl.labels), "affordance")
     seen: set[int] = set()
-    for aff in explanation_data(expl).get("affordances") or []:
+    for aff in expl.json_dict().get("affordances") or []:
         name = str(aff.get("name", ""))
         if name in AFFORDANCES:
             col = AFFORDANCES.index(name)
@@ -326,13 +326,6 @@ FAMILIARITY_ROWS = [
 ]
 
 
-def explanation_data(expl: Explanation) -> dict[str, Any]:
-    """The explanation's JSON dict (`expl.data`); a ValueError for an empty `Explanation`."""
-    if expl.data is None:
-        raise ValueError("the explanation has no data (neither a JSON dict nor records)")
-    return expl.data
-
-
 def _bar(p: Mapping[str, Any], top: float) -> float:
     """A contribution's bar length in percent of the largest one, `top`."""
     return round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1)
@@ -392,7 +385,7 @@ def explanation_context(
         affordance_png: i -> the image src of affordance i's PNG row, or None for none.
         max_example_viewers: interactive training-example viewers per prototype.
     """
-    data = explanation_data(expl)
+    data = expl.json_dict()
     inp = dict(data.get("input") or {})
     model = dict(data.get("model") or {})
     fam = dict(data.get("familiarity") or {})
@@ -473,7 +466,7 @@ def write_explanation_files(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {"json": out / "explanation.json"}
-    write_text(files["json"], json_text(explanation_data(expl)) + "\n")
+    write_text(files["json"], json_text(expl.json_dict()) + "\n")
     figure = None
     if png:
         files["png"] = out / "explanation.png"

@@ -39,6 +39,7 @@ from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from xpoint.explain.types import Explanation
 
@@ -354,15 +355,9 @@ def affordance_legend(
         )
         for c in classes
     ]
-    legend = ax.legend(
-        handles=handles,
-        loc=loc,
-        fontsize=fontsize,
-        frameon=False,
-        handletextpad=0.3,
-        borderaxespad=0.0,
-        **kwargs,
-    )
+    options: dict[str, Any] = {"loc": loc, "fontsize": fontsize, "frameon": False}
+    options.update(handletextpad=0.3, borderaxespad=0.0, **kwargs)
+    legend = ax.legend(handles=handles, **options)
     for text in legend.get_texts():
         text.set_parse_math(False)
     return legend
@@ -487,7 +482,7 @@ def prediction_row(layout: Layout, row: Box, expl: Explanation, columns: int) ->
     """Row 0: the input coloured by predicted affordance (and the ground truth when known),
     familiarity, and the legend of the affordances shown."""
     pred = np.asarray(expl.predicted)
-    name = str(expl.data.get("input", {}).get("name", "input"))
+    name = str(expl.json_dict().get("input", {}).get("name", "input"))
     unfamiliar = ~np.asarray(expl.familiar, dtype=bool)
     unf = float(np.mean(unfamiliar)) if len(pred) else 0.0
     cells = _row_cells(layout, row, columns, f"{name}: {len(pred)} points, {unf:.0%} unfamiliar")
@@ -581,7 +576,7 @@ def explanation_layout(expl: Explanation, max_examples: int = 3) -> Layout:
         expl: the explanation (arrays per original point, M).
         max_examples: training examples shown per affordance (columns = 1 + max_examples).
     """
-    affordances = list(expl.data.get("affordances") or [])
+    affordances = list(expl.json_dict().get("affordances") or [])
     columns = max(3, 1 + max_examples)
     rows = 1 + max(len(affordances), 1)
     layout = Layout(columns * _PANEL, rows * (_PANEL + _ROW_TITLE))
@@ -644,6 +639,16 @@ def _new_figure(width: float, height: float, dpi: float = 100.0) -> Figure:
     fig = Figure(figsize=(width, height), dpi=dpi, facecolor="white")
     FigureCanvasAgg(fig)
     return fig
+
+
+def _agg_canvas(fig: Figure) -> FigureCanvasAgg:
+    """The Agg canvas of a `_new_figure` (its pixels and renderer)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = fig.canvas
+    if not isinstance(canvas, FigureCanvasAgg):
+        raise TypeError(f"expected a figure on the Agg canvas, got {type(canvas).__name__}")
+    return canvas
 
 
 def _draw_panel(image: np.ndarray, panel: _Panel, dpi: float, fig_px: tuple[float, float]):
@@ -719,11 +724,12 @@ def _draw_texts(layout: Layout, dpi: float) -> np.ndarray:
         [i for i in missing if i < n_texts],
         [i - n_texts for i in missing if i >= n_texts],
     )
-    fig.canvas.draw()
-    rgba = np.array(fig.canvas.buffer_rgba())  # (H, W, 4) uint8, white where nothing is
+    canvas = _agg_canvas(fig)
+    canvas.draw()
+    rgba = np.array(canvas.buffer_rgba())  # (H, W, 4) uint8, white where nothing is
     height, width = rgba.shape[:2]
     if missing:
-        renderer = fig.canvas.get_renderer()
+        renderer = canvas.get_renderer()
         boxes = []
         for artist in artists:
             ext = artist.get_window_extent(renderer)
@@ -763,8 +769,9 @@ def render_layout(layout: Layout, dpi: float = 100.0, texts: bool = True) -> np.
         rgba = _draw_texts(layout, dpi)
     else:
         fig, _ = _text_figure(layout, dpi, texts=[], legends=[])
-        fig.canvas.draw()
-        rgba = np.array(fig.canvas.buffer_rgba())
+        canvas = _agg_canvas(fig)
+        canvas.draw()
+        rgba = np.array(canvas.buffer_rgba())
     height, width = rgba.shape[:2]
     fig_px = (layout.width * dpi, layout.height * dpi)
     for panel in layout.panels:
@@ -809,10 +816,13 @@ def explanation_figure(expl: Explanation, max_examples: int = 3, dpi: float = 10
 
 def save_figure(fig: Figure, path: str | os.PathLike[str], dpi: int = 100) -> None:
     """Write `fig` as a PNG atomically (never a half-written file)."""
+    from matplotlib.text import Text
+
     from xpoint.io import atomic_path
 
-    for text in fig.findobj(lambda a: hasattr(a, "set_parse_math")):
-        text.set_parse_math(False)  # names come from files: `$...$` is text, never mathtext
+    for text in fig.findobj(Text):  # names come from files: `$...$` is text, never mathtext
+        if isinstance(text, Text):
+            text.set_parse_math(False)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi, facecolor="white")
 
@@ -869,7 +879,7 @@ def render_values_png(
     """A single panel (one cloud, one map) as a PNG: heatmaps, familiarity, prototypes."""
     layout = Layout(_PANEL * (1.25 if colorbar else 1.0), _PANEL + 0.3)
     cell = (0.02, 0.02, 0.76 if colorbar else 0.96, 0.84)
-    kwargs = {"values": values, "colors": colors, "highlight": highlight}
+    kwargs: dict[str, Any] = {"values": values, "colors": colors, "highlight": highlight}
     kwargs.update(unfamiliar=unfamiliar, vmin=0.0 if values is not None else None)
     _cloud(layout, cell, points, title, 30, **kwargs)
     if not (colorbar and values is not None):

@@ -11,12 +11,15 @@ import concurrent.futures as cf
 import json
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from xpoint.explain.palette import AFFORDANCE_COLORS
 
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
+
+if TYPE_CHECKING:  # pragma: no cover
+    from xpoint.reports.report_pool import RenderPool
 
 MARKER = "done.json"
 
@@ -101,7 +104,11 @@ def _gallery_png(args: tuple[Path, str, dict[str, Any]]) -> str:
 
 
 def render_gallery(
-    folder: Any, gallery: list[dict[str, Any]], png: bool, model_sha: str, pool: cf.Executor
+    folder: Any,
+    gallery: list[dict[str, Any]],
+    png: bool,
+    model_sha: str,
+    pool: cf.Executor | RenderPool,
 ) -> list[dict[str, str]]:
     """prototypes/prototype-<j>.png for every projected prototype (skipped when up to date).
 

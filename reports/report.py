@@ -288,7 +288,7 @@ class _Run:
         done = is_done(
             marker, src, self.folder, model_sha=self.m.sha256, top_k=self.top_k, png=self.png
         )
-        if done:
+        if done and marker is not None:  # done implies a marker
             self.rows[src.key] = marker["row"]
             self.metrics[src.key] = marker.get("metrics")
             self.skipped += 1
@@ -353,7 +353,7 @@ def _report_info(
     from xpoint.runtime import provenance
 
     shapes = scan.shapes
-    metrics = aggregate_metrics([run.metrics[s.key] for s in shapes if run.metrics.get(s.key)])
+    metrics = aggregate_metrics([m for s in shapes if (m := run.metrics.get(s.key))])
     return {
         "format": REPORT_FORMAT,
         "version": REPORT_VERSION,

@@ -47,7 +47,7 @@ from xpoint.explain.audit import AuditResult, AuditThresholds, audit_model
 from xpoint.explain.explanation import explain_shape
 from xpoint.explain.projection import apply_projection, project_prototypes
 from xpoint.explain.types import Explanation
-from xpoint.metrics import to_json
+from xpoint.metrics import Thresholds, to_json
 from xpoint.records import Checkpoint
 from xpoint.runtime import file_sha256, preserved_rng, resolve_device
 
@@ -374,7 +374,7 @@ def evaluate(
     *,
     device: Any = "auto",
     batch_size: int = 16,
-    thresholds: str = "code",
+    thresholds: Thresholds = "code",
     progress: bool = False,
 ) -> dict[str, Any]:
     """The benchmark's metrics of a model on a labelled split (a folder means its `val.h5`).

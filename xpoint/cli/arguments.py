@@ -30,10 +30,21 @@ def add_command(
         raw: keep the description's line breaks (`RawDescriptionHelpFormatter`); otherwise
             the CLI's default formatter (`xpoint.cli.DefaultsFormatter`).
     """
-    kwargs = {"formatter_class": argparse.RawDescriptionHelpFormatter} if raw else {}
-    return sub.add_parser(
-        name, parents=[common], help=help, description=description, epilog=epilog, **kwargs
-    )
+    parser: argparse.ArgumentParser
+    if raw:
+        parser = sub.add_parser(
+            name,
+            parents=[common],
+            help=help,
+            description=description,
+            epilog=epilog,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+    else:
+        parser = sub.add_parser(
+            name, parents=[common], help=help, description=description, epilog=epilog
+        )
+    return parser
 
 
 def add_model(p: argparse.ArgumentParser, help: str) -> None:
@@ -49,7 +60,9 @@ def add_model_and_data(
     p.add_argument("--data", required=True, metavar=data_metavar, help=data_help)
 
 
-def add_batch_size(p: argparse.ArgumentParser, help: str, default: int = 16) -> None:
+def add_batch_size(
+    p: argparse.ArgumentParser | argparse._ArgumentGroup, help: str, default: int = 16
+) -> None:
     """`--batch-size B`: shapes (or model inputs) per forward pass."""
     p.add_argument("--batch-size", type=int, default=default, metavar="B", help=help)
 

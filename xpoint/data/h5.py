@@ -178,8 +178,8 @@ class DatasetWriter:
         self,
         coords: np.ndarray,
         labels: np.ndarray,
-        shape_id: Sequence[str],
-        category: Sequence[str],
+        shape_id: Sequence[str] | np.ndarray,
+        category: Sequence[str] | np.ndarray,
         part_id: np.ndarray | None = None,
     ) -> None:
         """Append S shapes.
@@ -253,8 +253,8 @@ def write_dataset(
     path: str | os.PathLike[str],
     coords: np.ndarray,
     labels: np.ndarray,
-    shape_id: Sequence[str],
-    category: Sequence[str],
+    shape_id: Sequence[str] | np.ndarray,
+    category: Sequence[str] | np.ndarray,
     part_id: np.ndarray | None = None,
     provenance: dict[str, Any] | None = None,
     overwrite: bool = False,

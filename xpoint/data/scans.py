@@ -155,7 +155,9 @@ def scene_warnings(points: np.ndarray, seed: int = 0) -> list[str]:
     sub = pts[_subsample(len(pts))]
     out = []
     labels = cluster_labels(sub)
-    sizes = np.sort(np.bincount(labels[labels >= 0]))[::-1] if (labels >= 0).any() else []
+    sizes: np.ndarray | list[int] = (
+        np.sort(np.bincount(labels[labels >= 0]))[::-1] if (labels >= 0).any() else []
+    )
     big = [s for s in sizes if s >= SCENE_CLUSTER_SHARE * len(sub)]
     plane = float(plane_inliers(sub, seed).mean())
     if len(big) >= 3 or (len(big) >= 2 and plane >= PLANE_SHARE):

@@ -365,7 +365,8 @@ def _ply_has_faces(path: Path) -> bool:
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise DataError(f"{path}: not a PLY file (no 'ply' magic line)")
-        fmt, elements = b"", []  # [name, count, minimal bytes a row]
+        fmt = b""
+        elements: list[list[Any]] = []  # [name, count, minimal bytes a row]
         for _ in range(10000):
             line = f.readline()
             if not line:
@@ -438,7 +439,8 @@ def _load_open3d_cloud(path: Path) -> LoadedShape:
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
         with _captured_stderr() as messages:  # RPly / open3d print parse errors to fd 2
-            cloud = o3d.io.read_point_cloud(str(path), format="auto")
+            # a str: open3d's stubs say PathLike, but older releases (>= 0.17) take str only
+            cloud = o3d.io.read_point_cloud(str(path), format="auto")  # type: ignore[arg-type]
     finally:
         o3d.utility.set_verbosity_level(level)
     errors = [line.strip() for line in messages if line.strip().startswith(("RPly", "[Open3D"))]
@@ -508,7 +510,7 @@ def _load_mesh(path: Path, mesh_samples: int, seed: int) -> LoadedShape:
         _check_gltf_references(path)
 
     try:
-        loaded = trimesh.load(str(path), process=False)
+        loaded: Any = trimesh.load(str(path), process=False)  # a Trimesh, Scene or PointCloud
     except Exception as exc:  # trimesh raises many kinds on malformed files
         raise DataError(f"{path}: cannot read as a mesh ({type(exc).__name__}: {exc})") from None
     if isinstance(loaded, trimesh.Scene):

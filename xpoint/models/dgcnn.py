@@ -46,6 +46,7 @@ from torch import Tensor, nn
 
 from xpoint.config import ModelConfig
 from xpoint.models.pointnet2 import (
+    Layers,
     PointwiseLayer,
     pool_then_activate,
     run_layers,
@@ -68,7 +69,7 @@ class EdgeConv(nn.Module):
     def __init__(self, in_channels: int, channels: Sequence[int]) -> None:
         super().__init__()
         self.in_channels = in_channels
-        self.layers = nn.ModuleList()
+        self.layers: Layers[PointwiseLayer] = Layers()
         c = 2 * in_channels
         for out_channels in channels:
             self.layers.append(PointwiseLayer(c, out_channels, "leaky_relu"))

@@ -42,7 +42,8 @@ What makes these fast (same function as the benchmark's layout, fewer operations
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from typing import Generic, TypeVar, cast, overload
 
 import torch
 import torch.nn.functional as F
@@ -55,6 +56,7 @@ from xpoint.ops.sampling import farthest_point_sample, gather, multi_ball_query,
 
 __all__ = [
     "FeaturePropagation",
+    "Layers",
     "PointNet2",
     "PointwiseLayer",
     "SetAbstraction",
@@ -212,21 +214,46 @@ def max_pool(x: Tensor, dim: int) -> Tensor:
     return F.max_pool2d(x.permute(0, 3, 1, 2), (1, x.shape[2])).squeeze(-1).permute(0, 2, 1)
 
 
+M = TypeVar("M", bound=nn.Module)
+
+
+class Layers(nn.ModuleList, Generic[M]):
+    """An `nn.ModuleList` that holds only `M`s (what `append` and the constructor are given), so
+    that indexing, slicing and iteration are typed as such. The same modules and state-dict keys
+    as an `nn.ModuleList`."""
+
+    @overload
+    def __getitem__(self, idx: slice) -> Layers[M]: ...
+
+    @overload
+    def __getitem__(self, idx: int) -> M: ...
+
+    def __getitem__(self, idx: int | slice) -> M | Layers[M]:
+        return cast("M | Layers[M]", super().__getitem__(idx))
+
+    def __iter__(self) -> Iterator[M]:
+        return cast("Iterator[M]", super().__iter__())
+
+
 def pool_then_activate(layer: PointwiseLayer, pre_activation: Tensor, dim: int) -> Tensor:
     """``max_dim act(z) == act(max_dim z)`` for the monotone activations used here, so the
     activation runs on the pooled tensor only."""
     return layer.activate_(max_pool(pre_activation, dim))
 
 
-def run_layers(layers: Sequence[PointwiseLayer], h: Tensor, pool_dim: int) -> Tensor:
+def run_layers(
+    layers: Sequence[PointwiseLayer] | Layers[PointwiseLayer], h: Tensor, pool_dim: int
+) -> Tensor:
     """Apply `layers` to h (..., C_in), then max-pool over `pool_dim` (activation last)."""
     for layer in layers[:-1]:
         h = layer(h)
     return pool_then_activate(layers[-1], layers[-1](h, activate=False), pool_dim)
 
 
-def _mlp(in_channels: int, channels: Sequence[int], activation: str = "relu") -> nn.ModuleList:
-    layers = nn.ModuleList()
+def _mlp(
+    in_channels: int, channels: Sequence[int], activation: str = "relu"
+) -> Layers[PointwiseLayer]:
+    layers: Layers[PointwiseLayer] = Layers()
     for out_channels in channels:
         layers.append(PointwiseLayer(in_channels, out_channels, activation))
         in_channels = out_channels
@@ -263,7 +290,9 @@ class SetAbstraction(nn.Module):
         self.radii = tuple(float(r) for r in radii)
         self.nsamples = tuple(int(k) for k in nsamples)
         self.in_channels = in_channels
-        self.branches = nn.ModuleList(_mlp(in_channels + 3, mlp) for mlp in mlps)
+        self.branches: Layers[Layers[PointwiseLayer]] = Layers(
+            _mlp(in_channels + 3, mlp) for mlp in mlps
+        )
         self.out_channels = sum(mlp[-1] for mlp in mlps)
         for branch in self.branches:  # the benchmark's xavier_normal init of its Conv2d layers
             for layer in branch:

@@ -152,7 +152,7 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
             has,
         )
     for j in torch.nonzero(has).flatten().tolist():
-        protos.set_anchor(j, near.vectors[j, 0].to(protos.anchor_param.dtype))
+        protos.set_anchor(j, near.kept_vectors()[j, 0].to(protos.anchor_param.dtype))
     return _Sources(
         near.shape[:, 0].clone(),
         near.point[:, 0].clone(),
@@ -195,13 +195,13 @@ def _pass_refit(
         stats.update(mask, old_log, out.cosine)
     fits = {}
     for j in torch.nonzero(has_candidates).flatten().tolist():
-        mu, sigma, fits[j] = stats.fit(
+        mu_j, sigma_j, fits[j] = stats.fit(
             j,
             (float(start[0][j]), float(start[1][j])),
             sigma_min=float(protos.sigma_min),
             truncated=protos.truncated,
         )
-        protos.set_mu_sigma(j, mu, sigma)
+        protos.set_mu_sigma(j, mu_j, sigma_j)
     return fits, stats.nbytes()
 
 

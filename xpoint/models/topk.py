@@ -49,6 +49,18 @@ class RunningTopK:
             for name in extras
         }
 
+    def kept_maps(self) -> Tensor:
+        """The whole-shape maps (P, K, N); a ValueError when this top-k keeps none."""
+        if self.maps is None:
+            raise ValueError("RunningTopK: this top-k keeps no maps (map_points=0)")
+        return self.maps
+
+    def kept_vectors(self) -> Tensor:
+        """The point vectors (P, K, D); a ValueError when this top-k keeps none."""
+        if self.vectors is None:
+            raise ValueError("RunningTopK: this top-k keeps no vectors (vector_dim=0)")
+        return self.vectors
+
     def nbytes(self) -> int:
         """Bytes held by the state (independent of how many shapes were seen)."""
         tensors = [self.value, self.shape, self.point, *self.extras.values()]
