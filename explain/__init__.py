@@ -11,8 +11,9 @@ Public API (imported lazily, so `import explain` and `xpoint --help` do not load
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
+
+from xpoint.lazy import lazy_attribute as _lazy_attribute
 
 _EXPORTS = {
     "ProjectionResult": "xpoint.explain.projection",
@@ -29,12 +30,7 @@ __all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'xpoint.explain' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+    return _lazy_attribute("xpoint.explain", _EXPORTS, globals(), name)
 
 
 def __dir__() -> list[str]:

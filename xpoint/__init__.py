@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 from xpoint.affordances import AFFORDANCES, CATEGORY_AFFORDANCES, CLASS_NAMES, NO_LABEL
 from xpoint.errors import CheckpointError, DataError, UsageError, XPointError
+from xpoint.lazy import lazy_attribute as _lazy_attribute
 
 _ROOT = _Path(__file__).resolve().parent.parent
 if (_ROOT / "pyproject.toml").is_file() and (_ROOT / "explain" / "__init__.py").is_file():
@@ -106,12 +107,7 @@ if TYPE_CHECKING:
 def __getattr__(name: str) -> Any:
     if name in _CALLABLE_MODULES:
         return _importlib.import_module(f"xpoint.{name}")  # bound (callable) by _Package
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'xpoint' has no attribute {name!r}")
-    value = getattr(_importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+    return _lazy_attribute("xpoint", _LAZY, globals(), name)
 
 
 def __dir__() -> list[str]:
