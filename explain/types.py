@@ -16,8 +16,9 @@ prototypes excluded), hence the bump. No key of version 1 was removed or renamed
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -38,6 +39,9 @@ def _json(obj: Any) -> Any:
     return obj
 
 
+R = TypeVar("R", bound="_Record")
+
+
 class _Record:
     """Mixin: `to_json()` is the fields by name (`_KEYS` renames), `from_json` the inverse."""
 
@@ -48,6 +52,16 @@ class _Record:
         for f in fields(self):  # type: ignore[arg-type]
             out[self._KEYS.get(f.name, f.name)] = _json(getattr(self, f.name))
         return out
+
+    _DEFAULTS: ClassVar[dict[str, Any]] = {}
+    """Values `from_json` starts from (then the document's, see `_kwargs`)."""
+
+    @classmethod
+    def from_json(cls: type[R], d: dict[str, Any]) -> R:
+        """The record of a JSON dict (the inverse of `to_json`)."""
+        kw = copy.deepcopy(cls._DEFAULTS)
+        kw.update(cls._kwargs(d))
+        return cls(**kw)
 
     @classmethod
     def _kwargs(cls, d: dict[str, Any]) -> dict[str, Any]:
@@ -245,24 +259,20 @@ class InputRecord(_Record):
     warnings: list[str] = field(default_factory=list)
     """Warnings about the input (looks like a scene or a partial view, ...)."""
 
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> InputRecord:
-        kw: dict[str, Any] = {
-            "path": None,
-            "name": "shape",
-            "format": "array",
-            "index": None,
-            "shape_id": None,
-            "category": None,
-            "original_points": 0,
-            "finite_points": 0,
-            "model_points": 0,
-            "centroid": [0.0, 0.0, 0.0],
-            "scale": 1.0,
-            "has_labels": False,
-        }
-        kw.update(cls._kwargs(d))
-        return cls(**kw)
+    _DEFAULTS = {
+        "path": None,
+        "name": "shape",
+        "format": "array",
+        "index": None,
+        "shape_id": None,
+        "category": None,
+        "original_points": 0,
+        "finite_points": 0,
+        "model_points": 0,
+        "centroid": [0.0, 0.0, 0.0],
+        "scale": 1.0,
+        "has_labels": False,
+    }
 
 
 @dataclass
@@ -294,22 +304,18 @@ class ModelRecord(_Record):
     flat_prototypes: list[int] = field(default_factory=list)
     """Prototypes with sigma >= 0.9 (flat densities)."""
 
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> ModelRecord:
-        kw: dict[str, Any] = {
-            "path": None,
-            "sha256": None,
-            "backbone": None,
-            "task": "multiclass",
-            "projected": False,
-            "num_prototypes": 0,
-            "prototypes_per_class": None,
-            "shared_prototypes": False,
-            "num_points": 0,
-            "class_names": [],
-        }
-        kw.update(cls._kwargs(d))
-        return cls(**kw)
+    _DEFAULTS = {
+        "path": None,
+        "sha256": None,
+        "backbone": None,
+        "task": "multiclass",
+        "projected": False,
+        "num_prototypes": 0,
+        "prototypes_per_class": None,
+        "shared_prototypes": False,
+        "num_points": 0,
+        "class_names": [],
+    }
 
 
 @dataclass
@@ -339,17 +345,13 @@ class FamiliarityRecord(_Record):
     mostly_unfamiliar: bool = False
     """More than half of the points are unfamiliar: the sentences are hedged."""
 
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> FamiliarityRecord:
-        kw: dict[str, Any] = {
-            "threshold": 0.0,
-            "threshold_source": "default",
-            "measure": "",
-            "unfamiliar_points": 0,
-            "unfamiliar_fraction": 0.0,
-        }
-        kw.update(cls._kwargs(d))
-        return cls(**kw)
+    _DEFAULTS = {
+        "threshold": 0.0,
+        "threshold_source": "default",
+        "measure": "",
+        "unfamiliar_points": 0,
+        "unfamiliar_fraction": 0.0,
+    }
 
 
 @dataclass
