@@ -72,6 +72,7 @@ from xpoint.explain.types import (
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
 from xpoint.data.orient import CANDIDATE_UPS, check_up, choose_up, rotation_to_y_up
 from xpoint.errors import CheckpointError, UsageError, check_at_least, check_in_range
+from xpoint.tables import percent
 
 SENTENCE_EXAMPLES = 3
 """How many training objects the sentence names."""
@@ -98,11 +99,6 @@ def affordance_verb(name: str) -> str:
 def fmt_score(x: float) -> str:
     """Scores and probabilities: always two decimals."""
     return f"{x:.2f}"
-
-
-def fmt_pct(x: float) -> str:
-    """Shares: a percentage with one decimal."""
-    return f"{100 * x:.1f}%"
 
 
 # ------------------------------------------------------------------------------------ inputs
@@ -549,14 +545,14 @@ def _sentence(obj: str, entry: AffordanceEvidence, projected: bool, unfamiliar: 
     listed = _cases_text(entry) if projected else ""
     if unfamiliar > MOSTLY_UNFAMILIAR:
         head = (
-            f"xpoint has no training case for most of this {obj} ({fmt_pct(unfamiliar)} of "
+            f"xpoint has no training case for most of this {obj} ({percent(unfamiliar)} of "
             f"its points are unfamiliar), so '{verb}' (score {fmt_score(entry.score)}) is a guess"
         )
         return f"{head}; the closest cases are {listed}." if listed else f"{head}."
     head = f"This {obj} can {verb}"
     if not projected:
         return (
-            f"{head} (score {fmt_score(entry.score)}, {fmt_pct(entry.fraction)} of its "
+            f"{head} (score {fmt_score(entry.score)}, {percent(entry.fraction)} of its "
             f"points); the model is not projected, so it has no training objects to show."
         )
     if not listed:
@@ -847,7 +843,7 @@ def _familiarity_line(fam: FamiliarityRecord) -> str:
         else ""
     )
     return (
-        f"Familiarity: {lead}{fmt_pct(fam.unfamiliar_fraction)} of the points are unfamiliar, "
+        f"Familiarity: {lead}{percent(fam.unfamiliar_fraction)} of the points are unfamiliar, "
         f"i.e. the model has seen nothing like them in training{detail}."
     )
 
@@ -881,8 +877,8 @@ def summary_text(expl: Explanation) -> str:
     for e in expl.affordances:
         lines.append(e.sentence)
         lines.append(
-            f"  {e.name}: {e.points} points ({fmt_pct(e.fraction)}), score {fmt_score(e.score)}, "
-            f"unfamiliar {fmt_pct(e.unfamiliar_fraction)}; mean logit {e.logit:+.3f} = bias "
+            f"  {e.name}: {e.points} points ({percent(e.fraction)}), score {fmt_score(e.score)}, "
+            f"unfamiliar {percent(e.unfamiliar_fraction)}; mean logit {e.logit:+.3f} = bias "
             f"{e.bias:+.3f} + for {e.evidence_for:+.3f} + against {e.evidence_against:+.3f}"
         )
         if e.looks_like:

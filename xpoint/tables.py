@@ -174,4 +174,9 @@ def _footer(models: Sequence[Mapping[str, Any]], names: Sequence[str] | None) ->
     return out
 
 
-__all__ = ["AVERAGE_LABELS", "TABLE_COLUMNS", "format_table"]
+def percent(share: float) -> str:
+    """A share as a percentage with one decimal: 0.1234 -> "12.3%"."""
+    return f"{100 * share:.1f}%"
+
+
+__all__ = ["AVERAGE_LABELS", "TABLE_COLUMNS", "format_table", "percent"]

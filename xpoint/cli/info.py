@@ -8,6 +8,7 @@ import sys
 from typing import Any
 
 from xpoint.cli.arguments import add_command, add_model
+from xpoint.tables import percent
 
 HELP = "describe a checkpoint"
 
@@ -26,7 +27,7 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def _pct(value: Any) -> str:
-    return "-" if value is None else f"{100.0 * float(value):.1f}%"
+    return "-" if value is None else percent(float(value))
 
 
 def _metrics_line(metrics: dict[str, Any]) -> str:
