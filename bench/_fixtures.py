@@ -25,11 +25,11 @@ def projected_model(folder: Path, preset: str, seed: int, points: int | None = N
     """An untrained `preset` model (at `points` points, default the preset's) projected onto 8
     random shapes (top-k 5): the cost of explaining and reporting, without training first."""
     import torch
-    from xpoint.explain.projection import apply_projection, project_prototypes
 
     from xpoint.checkpoint import load_checkpoint, save_checkpoint, write_checkpoint_dict
     from xpoint.config import resolve_config
     from xpoint.data.h5 import ShapeDataset, write_dataset
+    from xpoint.explain.projection import apply_projection, project_prototypes
     from xpoint.models import build_model
 
     overrides = [] if points is None else [f"data.num_points={points}"]

@@ -183,9 +183,8 @@ def part_s(model, ckpt, objs: list[dict]) -> dict:
 
 def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
     """(b) re-oriented, up='auto'."""
-    from xpoint.explain.explanation import explain_shapes
-
     from xpoint.data.orient import CANDIDATE_UPS, rotation_to_y_up
+    from xpoint.explain.explanation import explain_shapes
 
     inputs, meta = [], []
     for o in objs:
@@ -216,9 +215,9 @@ def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
 def part_c(model, ckpt, objs: list[dict], rng: np.random.Generator, args) -> dict:
     """(c) OOD vs ID unfamiliar fractions."""
     import h5py
-    from xpoint.explain.explanation import explain_shapes
 
     from xpoint.data.shapes import load_shape
+    from xpoint.explain.explanation import explain_shapes
 
     with h5py.File(args.val) as f:
         idx = np.linspace(0, len(f["coords"]) - 1, args.val_shapes).round().astype(int)

@@ -17,9 +17,8 @@ import math
 import tempfile
 from pathlib import Path
 
-from xpoint.reports.audit_page import write_audit_files
-
 import xpoint
+from xpoint.reports.audit_page import write_audit_files
 from xpoint.testing import make_synthetic_split
 
 HERE = Path(__file__).resolve().parent

@@ -14,10 +14,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import xpoint
 from xpoint.explain import summary_text
 from xpoint.reports import write_explanation_files
-
-import xpoint
 
 HERE = Path(__file__).resolve().parent
 

@@ -48,6 +48,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
+from xpoint.data.orient import CANDIDATE_UPS, check_up, choose_up, rotation_to_y_up
+from xpoint.errors import CheckpointError, UsageError, check_at_least, check_in_range
 from xpoint.explain.familiarity import (
     DEFAULT_FAMILIARITY_THRESHOLD,
     FamiliarityCalibration,
@@ -68,10 +72,6 @@ from xpoint.explain.types import (
     TrainingCase,
     TrainingExample,
 )
-
-from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
-from xpoint.data.orient import CANDIDATE_UPS, check_up, choose_up, rotation_to_y_up
-from xpoint.errors import CheckpointError, UsageError, check_at_least, check_in_range
 from xpoint.tables import percent
 
 SENTENCE_EXAMPLES = 3

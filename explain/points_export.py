@@ -24,10 +24,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from xpoint.explain.palette import AFFORDANCE_COLORS
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
 from xpoint.data.orient import rotation_to_y_up
+from xpoint.explain.palette import AFFORDANCE_COLORS
 
 UNFAMILIAR_GREY = (150, 150, 150)
 

@@ -74,9 +74,9 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
-from xpoint.explain.familiarity import add_to_histogram, empty_histogram, histogram_record
 
 from xpoint.errors import UsageError, check_at_least, check_in_range
+from xpoint.explain.familiarity import add_to_histogram, empty_histogram, histogram_record
 from xpoint.metrics import HEADLINE, pick
 from xpoint.models.push import (
     _batches,

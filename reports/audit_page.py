@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from xpoint.reports.audit_verdicts import THRESHOLD_LABELS, overall, summary_rows
-from xpoint.reports.explanation_page import short_number
 
 from xpoint.affordances import CLASS_NAMES
+from xpoint.reports.audit_verdicts import THRESHOLD_LABELS, overall, summary_rows
+from xpoint.reports.explanation_page import short_number
 
 CAP_COLOR = "#c2410c"
 RING_COLOR = "#1d4ed8"
@@ -334,9 +334,8 @@ def audit_context(
     """The template variables of audit.html (plots rendered to data URIs)."""
     import json
 
-    from xpoint.reports.viewer import nan_to_none
-
     import xpoint
+    from xpoint.reports.viewer import nan_to_none
 
     data, model = summary.get("data", {}), summary.get("model", {})
     counts = summary.get("counts") or {}
@@ -381,6 +380,7 @@ def render_audit_html(table: Any, summary: Mapping[str, Any], title: str | None 
         title: the page title (default "xpoint prototype audit").
     """
     from markupsafe import Markup
+
     from xpoint.reports.explanation_page import environment
     from xpoint.reports.viewer import page_css
 

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from markupsafe import Markup
+
+from xpoint.affordances import AFFORDANCES, CLASS_NAMES
 from xpoint.explain.palette import AFFORDANCE_COLORS
 from xpoint.reports.viewer import (
     Layer,
@@ -36,10 +38,9 @@ from xpoint.reports.viewer import (
     viewer_js,
 )
 
-from xpoint.affordances import AFFORDANCES, CLASS_NAMES
-
 if TYPE_CHECKING:  # pragma: no cover
     import jinja2
+
     from xpoint.explain.types import Explanation
 
 MAX_EXAMPLE_VIEWERS = 3
@@ -459,9 +460,8 @@ def write_explanation_files(
     Returns:
         {"json": path, "png": path, "html": path} (no "png" when `png=False`).
     """
-    from xpoint.reports.figures import render_explanation_png
-
     from xpoint.io import write_text
+    from xpoint.reports.figures import render_explanation_png
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -33,14 +33,15 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from xpoint.explain.palette import AFFORDANCE_COLORS
 
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
+from xpoint.explain.palette import AFFORDANCE_COLORS
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+
     from xpoint.explain.types import Explanation
 
 
@@ -794,9 +795,8 @@ def render_layout(layout: Layout, dpi: float = 100.0, texts: bool = True) -> np.
 
 def _write_png(rgba: np.ndarray, path: str | os.PathLike[str], dpi: float) -> None:
     """Write the RGB channels of an opaque RGBA image as a PNG, atomically."""
-    from xpoint.reports.raster import encode_png
-
     from xpoint.io import atomic_path
+    from xpoint.reports.raster import encode_png
 
     data = encode_png(rgba[..., :3], dpi=dpi, text={"Software": "xpoint (matplotlib text)"})
     with atomic_path(path) as tmp:

@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from xpoint.explain.palette import AFFORDANCE_COLORS
 
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
+from xpoint.explain.palette import AFFORDANCE_COLORS
 
 if TYPE_CHECKING:  # pragma: no cover
     from xpoint.reports.report_pool import RenderPool

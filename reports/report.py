@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from xpoint.errors import UsageError, XPointError
 from xpoint.reports.gallery import prototype_gallery, render_gallery
 from xpoint.reports.report_explain import BATCH_SIZE, ReportExplainer, torch_threads
 from xpoint.reports.report_folder import ReportFolder
@@ -74,8 +75,6 @@ from xpoint.reports.report_shapes import (
     safe_id,
     scan_shapes,
 )
-
-from xpoint.errors import UsageError, XPointError
 
 if TYPE_CHECKING:  # pragma: no cover
     from xpoint.explain.types import Explanation

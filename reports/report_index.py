@@ -12,11 +12,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from xpoint.explain.palette import AFFORDANCE_COLORS
-from xpoint.reports.gallery import gallery_cards
-
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
+from xpoint.explain.palette import AFFORDANCE_COLORS
 from xpoint.metrics import HEADLINE, nested_metrics, pick
+from xpoint.reports.gallery import gallery_cards
 
 REPORT_VERSION = 2
 """report.json version: 2 adds `skipped`, `data.recursive`/`sha256`, shape thumbnails and the

@@ -24,11 +24,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from xpoint.affordances import AFFORDANCES
 from xpoint.explain.palette import AFFORDANCE_COLORS
 from xpoint.reports.report_folder import ReportFolder
 from xpoint.reports.report_shapes import ShapeSource, safe_id
-
-from xpoint.affordances import AFFORDANCES
 
 if TYPE_CHECKING:  # pragma: no cover
     from xpoint.explain.types import Explanation

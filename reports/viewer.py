@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 from markupsafe import Markup, escape
-from xpoint.reports.figures import AFFORDANCE_COLORS, DEFAULT_VIEW, HEAT_STOPS
 
 from xpoint.affordances import CLASS_NAMES
 from xpoint.metrics import to_json
+from xpoint.reports.figures import AFFORDANCE_COLORS, DEFAULT_VIEW, HEAT_STOPS
 
 KINDS = ("affordance", "heatmap", "mask")
 

@@ -113,10 +113,9 @@ def test_no_generic_top_level_names() -> None:
 
 
 def test_the_three_packages_have_docstrings() -> None:
+    import xpoint
     import xpoint.explain
     import xpoint.reports
-
-    import xpoint
 
     for module in (xpoint, xpoint.explain, xpoint.reports):
         assert module.__doc__ and module.__doc__.strip()

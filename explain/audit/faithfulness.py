@@ -36,6 +36,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from torch import Tensor
+
 from xpoint.explain.audit import _model
 
 DELETION_FRACTIONS: tuple[float, ...] = tuple(i / 10 for i in range(10))

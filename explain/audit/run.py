@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from xpoint.errors import DataError, UsageError
 from xpoint.explain.audit import _model
 from xpoint.explain.audit.faithfulness import (
     DELETION_FRACTIONS,
@@ -57,8 +59,6 @@ from xpoint.explain.audit.support import (
     support_mask,
     support_size,
 )
-
-from xpoint.errors import DataError, UsageError
 from xpoint.records import AuditSummary
 
 SCHEMA = "xpoint.audit"

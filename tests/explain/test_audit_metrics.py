@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+
+from xpoint.affordances import AFFORDANCES
 from xpoint.explain.audit import (
     TopKShapes,
     activation_energy,
@@ -35,8 +37,6 @@ from xpoint.explain.audit import (
     win_counts,
 )
 from xpoint.explain.audit.stability import eligible, jitter, resample, rotation
-
-from xpoint.affordances import AFFORDANCES
 
 # --- support sets ------------------------------------------------------------------------------
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
-from xpoint.explain.audit import TABLE_COLUMNS, AuditThresholds, audit_model
 
 from xpoint.affordances import CLASS_NAMES
+from xpoint.explain.audit import TABLE_COLUMNS, AuditThresholds, audit_model
 
 
 class _Out(NamedTuple):

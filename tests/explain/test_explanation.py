@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from xpoint.explain.explanation import explain_shape, summary_text
-from xpoint.explain.projection import apply_projection, project_prototypes
-from xpoint.explain.types import SCHEMA, Explanation
 
 from xpoint.affordances import AFFORDANCES, NO_LABEL_INDEX
 from xpoint.checkpoint import load_model, write_checkpoint_dict
 from xpoint.data.h5 import ShapeDataset
 from xpoint.data.preprocess import preprocess
+from xpoint.explain.explanation import explain_shape, summary_text
+from xpoint.explain.projection import apply_projection, project_prototypes
+from xpoint.explain.types import SCHEMA, Explanation
 from xpoint.io import to_jsonable
 from xpoint.testing import make_tiny_checkpoint, toy_split
 

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from xpoint.explain.projection import apply_projection, candidate_mask, project_prototypes
-from xpoint.explain.refit import MATCH_BINS, fit_truncated_normal, truncated_normal_nll
 
 from xpoint.checkpoint import load_checkpoint, load_model, write_checkpoint_dict
 from xpoint.cli import main
 from xpoint.data.h5 import ShapeDataset
 from xpoint.data.transforms import multiclass_targets
+from xpoint.explain.projection import apply_projection, candidate_mask, project_prototypes
+from xpoint.explain.refit import MATCH_BINS, fit_truncated_normal, truncated_normal_nll
 from xpoint.models import build_model
 from xpoint.testing import make_tiny_checkpoint, tiny_config, toy_split
 
@@ -383,7 +383,6 @@ def test_refit_density_is_the_layers_and_its_gradient_is_right(
     mu: float, sigma: float, truncated: bool
 ) -> None:
     from xpoint.explain.refit import _log_density_and_grad, activation_density
-
     from xpoint.models.prototypes import truncated_normal_log_pdf, untruncated_log_kernel
 
     x = np.linspace(-1.0, 1.0, 41)

@@ -10,14 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from xpoint.explain import familiarity as fam
-from xpoint.explain.explanation import explain_shape, explain_shapes, summary_text
-from xpoint.explain.types import SCHEMA_VERSION, Explanation
 
 from xpoint.checkpoint import load_model
 from xpoint.cli import main
 from xpoint.data.orient import CANDIDATE_UPS, check_up, choose_up, orient_points, rotation_to_y_up
 from xpoint.data.scans import clean_scan, scene_warnings
+from xpoint.explain import familiarity as fam
+from xpoint.explain.explanation import explain_shape, explain_shapes, summary_text
+from xpoint.explain.types import SCHEMA_VERSION, Explanation
 from xpoint.testing import make_tiny_checkpoint
 
 

@@ -47,10 +47,9 @@ def _checkpoint(path: Path, duplicate: bool) -> Path:
 
 @pytest.fixture(scope="module")
 def audited(tmp_path_factory: pytest.TempPathFactory):
-    from xpoint.explain.audit import AuditThresholds, audit_model
-
     from xpoint.checkpoint import load_model
     from xpoint.data.h5 import ShapeDataset
+    from xpoint.explain.audit import AuditThresholds, audit_model
 
     tmp = tmp_path_factory.mktemp("audit_page")
     data = _write_split(tmp / "val.h5")

@@ -10,9 +10,9 @@ import os
 import re
 
 import pytest
-from xpoint.reports import browser
 
 import xpoint.testing.explanations as se
+from xpoint.reports import browser
 
 pytestmark = pytest.mark.browser
 
@@ -97,6 +97,7 @@ def test_errors_in_a_page_are_reported(tmp_path):
 
 def test_screenshot(tmp_path):
     import matplotlib.image as mpimg
+
     from xpoint.reports.explanation_page import write_explanation_files
 
     page = write_explanation_files(se.make_explanation(m=300, n_examples=1), tmp_path, png=False)[
@@ -178,7 +179,6 @@ def _first_screen(page):
 
 def test_report_index_opens_with_shapes_and_their_thumbnails(tmp_path):
     from xpoint.reports.report import build_report
-
     from xpoint.testing import make_tiny_checkpoint
 
     se.write_mugs(tmp_path / "val.h5", 8, 128, seed=5)
@@ -194,11 +194,10 @@ def test_report_index_opens_with_shapes_and_their_thumbnails(tmp_path):
 
 
 def test_audit_page_shows_verdicts_on_its_first_screen(tmp_path):
-    from xpoint.explain.audit import AuditThresholds, audit_model
-    from xpoint.reports.audit_page import write_audit_files
-
     from xpoint.checkpoint import load_model
     from xpoint.data.h5 import ShapeDataset
+    from xpoint.explain.audit import AuditThresholds, audit_model
+    from xpoint.reports.audit_page import write_audit_files
     from xpoint.testing import make_tiny_checkpoint
 
     se.write_mugs(tmp_path / "val.h5", 4, 128, seed=6)

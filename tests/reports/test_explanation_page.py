@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
-from xpoint.reports.explanation_page import write_explanation_files
-from xpoint.reports.viewer import decode_f32
 
 import xpoint.testing.explanations as se
+from xpoint.reports.explanation_page import write_explanation_files
+from xpoint.reports.viewer import decode_f32
 
 HOSTILE = "</script><img src=x onerror=alert(1)>"
 

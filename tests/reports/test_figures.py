@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from xpoint.reports import figures
 
 import xpoint.testing.explanations as se
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
+from xpoint.reports import figures
 
 
 def _axes():

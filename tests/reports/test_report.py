@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from xpoint.reports import report, report_metrics
 
 import xpoint.testing.explanations as se
 from xpoint.affordances import AFFORDANCES
 from xpoint.errors import UsageError
+from xpoint.reports import report, report_metrics
 
 HOSTILE = "</script><img src=x onerror=alert(1)>"
 
@@ -128,9 +128,8 @@ def test_metrics_match_the_benchmark_function(built, setup):
         marker = json.loads((out / "shapes" / row["key"] / "done.json").read_text())
         assert marker["metrics"]["points"] == 128
     # recompute from the explanations' own probabilities
-    from xpoint.explain.explanation import explain_shape
-
     from xpoint.checkpoint import load_model
+    from xpoint.explain.explanation import explain_shape
 
     model, ckpt = load_model(setup / "proj.pt")
     for src in report.list_shapes(setup / "val.h5"):

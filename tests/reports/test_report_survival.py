@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from xpoint.reports import report
-from xpoint.reports.report_folder import ReportFolder, ReportFolderError
 
 import xpoint.testing.explanations as se
 from xpoint.errors import UsageError, XPointError
+from xpoint.reports import report
+from xpoint.reports.report_folder import ReportFolder, ReportFolderError
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -143,9 +143,8 @@ def test_killed_mid_report_then_the_same_command_finishes(tiny, tmp_path, sig, w
 
 
 def test_sigint_on_the_cli_is_one_line_and_exit_130(tiny, tmp_path, monkeypatch, capsys):
-    from xpoint.explain import explanation
-
     from xpoint.cli import main
+    from xpoint.explain import explanation
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
@@ -385,6 +384,7 @@ def test_recursive_scan_lists_every_skipped_file(tmp_path):
 
 def test_thumbnail_shows_the_predicted_colours(tmp_path):
     import matplotlib.image as mpimg
+
     from xpoint.reports.figures import AFFORDANCE_COLORS, hex_to_rgb
     from xpoint.reports.report_render import THUMBNAIL_SIZE, _thumbnail
 

@@ -7,10 +7,10 @@ import re
 
 import numpy as np
 import pytest
-from xpoint.reports import viewer
-from xpoint.reports.figures import AFFORDANCE_COLORS, HEAT_STOPS
 
 from xpoint.affordances import CLASS_NAMES
+from xpoint.reports import viewer
+from xpoint.reports.figures import AFFORDANCE_COLORS, HEAT_STOPS
 
 
 def _payload(html: str) -> dict:

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from xpoint.explain.explanation import explain_shape
 
 import xpoint
 from xpoint.checkpoint import load_checkpoint, load_model
 from xpoint.cli import main
 from xpoint.errors import UsageError
+from xpoint.explain.explanation import explain_shape
 from xpoint.records import AuditSummary, Checkpoint, ProjectionRecord
 from xpoint.runtime import file_sha256, placed, resolve_device
 from xpoint.testing import make_synthetic_split, make_tiny_checkpoint

@@ -7,9 +7,9 @@ import math
 from pathlib import Path
 
 import numpy as np
-from xpoint.reports.viewer import nan_to_none
 
 from xpoint.metrics import to_json
+from xpoint.reports.viewer import nan_to_none
 
 
 def test_json_safe_gives_strict_json() -> None:
