@@ -27,17 +27,9 @@ import numpy as np
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
 from xpoint.data.orient import rotation_to_y_up
+from xpoint.explain.palette import AFFORDANCE_COLORS
 
 UNFAMILIAR_GREY = (150, 150, 150)
-
-# The report palette (reports/figures.py AFFORDANCE_COLORS), kept here so the explain layer
-# does not import reports; a test checks they agree.
-PALETTE: tuple[str, ...] = (
-    "#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4",
-    "#f032e6", "#9dc81e", "#469990", "#9a6324", "#000075", "#800000",
-    "#808000", "#e6b800", "#b58ce6", "#2ecc8f", "#ff7fa8", "#d9a066",
-    "#c4c4c8",
-)  # fmt: skip
 
 
 def _rgb(classes: np.ndarray, familiar: np.ndarray, palette: tuple[str, ...]) -> np.ndarray:
@@ -96,7 +88,7 @@ def write_ply(path: Path, arrays: dict[str, np.ndarray], palette: tuple[str, ...
         + [f"property float p_{a}" for a in AFFORDANCES]
         + ["end_header"]
     )
-    cols = [
+    cols: list[np.ndarray] = [
         pts[idx].astype(np.float32),
         rgb.astype(np.int64),
         np.stack([arrays[k][idx].astype(np.float64) for k in props], axis=1),
@@ -122,8 +114,9 @@ def write_points_files(expl: Any, out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     arrays = points_arrays(expl)
-    np.savez_compressed(out / "points.npz", **arrays)
-    written = write_ply(out / "points.ply", arrays, PALETTE)
+    named: dict[str, Any] = dict(arrays)  # name -> array (no name is one of savez's options)
+    np.savez_compressed(out / "points.npz", **named)
+    written = write_ply(out / "points.ply", arrays, AFFORDANCE_COLORS)
     expl.points_files = {
         "npz": "points.npz",
         "ply": "points.ply",

@@ -22,9 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from xpoint.reports.audit_verdicts import THRESHOLD_LABELS, overall, summary_rows
 
 from xpoint.affordances import CLASS_NAMES
+from xpoint.reports.audit_verdicts import THRESHOLD_LABELS, overall, summary_rows
+from xpoint.reports.explanation_page import short_number
 
 CAP_COLOR = "#c2410c"
 RING_COLOR = "#1d4ed8"
@@ -236,20 +237,8 @@ def faithfulness_figure(faithfulness: Mapping[str, Any]) -> Any:
 
 
 def _num(value: Any, digits: int = 3) -> str:
-    """Jinja filter: a short number; '–' for None and NaN."""
-    if value is None or isinstance(value, (bool, np.bool_)):
-        return "–" if value is None else str(bool(value))
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    if not math.isfinite(v):
-        return "–"
-    if v == int(v) and abs(v) < 10**6:
-        return str(int(v))
-    if abs(v) < 10 ** -(digits - 1) or abs(v) >= 10**5:
-        return f"{v:.{digits - 1}e}"
-    return f"{v:.{digits}g}"
+    """Jinja filter `anum`: `short_number` with integers and booleans as such."""
+    return short_number(value, digits, integers=True)
 
 
 def _is_num(value: Any) -> bool:
@@ -345,9 +334,8 @@ def audit_context(
     """The template variables of audit.html (plots rendered to data URIs)."""
     import json
 
-    from xpoint.reports.viewer import nan_to_none
-
     import xpoint
+    from xpoint.reports.viewer import nan_to_none
 
     data, model = summary.get("data", {}), summary.get("model", {})
     counts = summary.get("counts") or {}
@@ -392,6 +380,7 @@ def render_audit_html(table: Any, summary: Mapping[str, Any], title: str | None 
         title: the page title (default "xpoint prototype audit").
     """
     from markupsafe import Markup
+
     from xpoint.reports.explanation_page import environment
     from xpoint.reports.viewer import page_css
 

@@ -26,6 +26,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from markupsafe import Markup
+
+from xpoint.affordances import AFFORDANCES, CLASS_NAMES
+from xpoint.explain.palette import AFFORDANCE_COLORS
 from xpoint.reports.viewer import (
     Layer,
     nan_to_none,
@@ -35,10 +38,9 @@ from xpoint.reports.viewer import (
     viewer_js,
 )
 
-from xpoint.affordances import AFFORDANCES, CLASS_NAMES
-
 if TYPE_CHECKING:  # pragma: no cover
     import jinja2
+
     from xpoint.explain.types import Explanation
 
 MAX_EXAMPLE_VIEWERS = 3
@@ -48,19 +50,32 @@ MAX_EXAMPLE_VIEWERS = 3
 # ---------------------------------------------------------------------------- templates
 
 
-def _num(value: Any, digits: int = 3) -> str:
-    """Jinja filter: a short number; '–' for None and NaN."""
+def short_number(value: Any, digits: int = 3, *, integers: bool = False) -> str:
+    """A short number for a page: `digits` significant digits, scientific notation below
+    10^-(digits-1) and from 10^5; '–' for None, NaN and infinities; a non-number as its text.
+
+    With `integers` (the audit's format), booleans print as True / False and whole numbers
+    below 10^6 as integers."""
     if value is None:
         return "–"
+    if integers and isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
     try:
         v = float(value)
     except (TypeError, ValueError):
         return str(value)
     if not math.isfinite(v):
         return "–"
+    if integers and v == int(v) and abs(v) < 10**6:
+        return str(int(v))
     if v != 0 and (abs(v) < 10 ** -(digits - 1) or abs(v) >= 10**5):
         return f"{v:.{digits - 1}e}"
     return f"{v:.{digits}g}"
+
+
+def _num(value: Any, digits: int = 3) -> str:
+    """Jinja filter `num`: `short_number`."""
+    return short_number(value, digits)
 
 
 def _score(value: Any) -> str:
@@ -154,8 +169,6 @@ def _label(name: str) -> str:
 
 
 def _color(name: str) -> str:
-    from xpoint.reports.figures import AFFORDANCE_COLORS
-
     try:
         return AFFORDANCE_COLORS[CLASS_NAMES.index(name)]
     except ValueError:
@@ -175,7 +188,7 @@ def input_layers(expl: Explanation) -> dict[str, Layer]:
     if expl.labels is not None:
         layers["ground truth"] = Layer(label_classes(expl.labels), "affordance")
     seen: set[int] = set()
-    for aff in expl.data.get("affordances") or []:
+    for aff in expl.json_dict().get("affordances") or []:
         name = str(aff.get("name", ""))
         if name in AFFORDANCES:
             col = AFFORDANCES.index(name)
@@ -266,7 +279,7 @@ def _proto_context(
         )
     return {
         **p,
-        "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1),
+        "bar": _bar(p, top),
         "training_examples": list(p.get("training_examples") or []),
         "input_viewer": input_viewer,
         "example_viewers": viewers,
@@ -288,6 +301,76 @@ def _orientation_text(o: Mapping[str, Any] | None) -> str | None:
     )
 
 
+INPUT_ROWS = [
+    ("path", "file"),
+    ("format", "format"),
+    ("category", "category"),
+    ("shape_id", "shape id"),
+    ("original_points", "points"),
+    ("model_points", "model points"),
+    ("centroid", "centroid"),
+    ("scale", "scale"),
+]
+"""(key, label) of the input table's rows."""
+MODEL_ROWS = [
+    ("path", "file"),
+    ("sha256", "sha256"),
+    ("backbone", "backbone"),
+    ("task", "task"),
+    ("num_prototypes", "prototypes"),
+    ("projected", "projected"),
+]
+"""(key, label) of the model table's rows (then `FAMILIARITY_ROWS`)."""
+FAMILIARITY_ROWS = [
+    ("threshold", "familiarity threshold"),
+    ("threshold_source", "threshold from"),
+]
+
+
+def _bar(p: Mapping[str, Any], top: float) -> float:
+    """A contribution's bar length in percent of the largest one, `top`."""
+    return round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1)
+
+
+def _affordance_context(
+    expl: Explanation,
+    aff: Mapping[str, Any],
+    i: int,
+    prefix: str,
+    main_id: str,
+    name: str,
+    max_example_viewers: int,
+    affordance_png: Callable[[int], str | None] | None,
+) -> dict[str, Any]:
+    """One affordance card: its numbers, prototype rows (with viewers) and evidence against."""
+    aname = str(aff.get("name", ""))
+    listed = list(aff.get("prototypes") or [])
+    against = list(aff.get("against") or [])
+    top = max([abs(float(p.get("contribution") or 0.0)) for p in listed + against] + [1e-12])
+    protos = [
+        _proto_context(expl, p, i, prefix, main_id, name, top, max_example_viewers) for p in listed
+    ]
+    return {
+        "name": aname,
+        "label": _label(aname),
+        "color": _color(aname),
+        "score": aff.get("score"),
+        "points": aff.get("points"),
+        "fraction": aff.get("fraction"),
+        "iou": aff.get("iou"),
+        "unfamiliar_fraction": aff.get("unfamiliar_fraction"),
+        "sentence": str(aff.get("sentence") or ""),
+        "prototypes": protos,
+        "against": [{**p, "bar": _bar(p, top)} for p in against],
+        "logit": aff.get("logit"),
+        "bias": aff.get("bias"),
+        "evidence_for": aff.get("evidence_for"),
+        "evidence_against": aff.get("evidence_against"),
+        "looks_like": list(aff.get("looks_like") or []),
+        "png": affordance_png(i) if affordance_png else None,
+    }
+
+
 def explanation_context(
     expl: Explanation,
     *,
@@ -303,7 +386,7 @@ def explanation_context(
         affordance_png: i -> the image src of affordance i's PNG row, or None for none.
         max_example_viewers: interactive training-example viewers per prototype.
     """
-    data = expl.data
+    data = expl.json_dict()
     inp = dict(data.get("input") or {})
     model = dict(data.get("model") or {})
     fam = dict(data.get("familiarity") or {})
@@ -312,69 +395,15 @@ def explanation_context(
     main_id = f"{prefix}-input"
     unfamiliar = ~np.asarray(expl.familiar, dtype=bool)
     main_viewer = viewer_block(main_id, points, input_layers(expl), title=name)
-    affordances = []
-    for i, aff in enumerate(data.get("affordances") or []):
-        aname = str(aff.get("name", ""))
-        listed = list(aff.get("prototypes") or [])
-        against = list(aff.get("against") or [])
-        top = max([abs(float(p.get("contribution") or 0.0)) for p in listed + against] + [1e-12])
-        protos = [
-            _proto_context(expl, p, i, prefix, main_id, name, top, max_example_viewers)
-            for p in listed
-        ]
-        against_rows = [
-            {**p, "bar": round(100 * abs(float(p.get("contribution") or 0.0)) / top, 1)}
-            for p in against
-        ]
-        affordances.append(
-            {
-                "name": aname,
-                "label": _label(aname),
-                "color": _color(aname),
-                "score": aff.get("score"),
-                "points": aff.get("points"),
-                "fraction": aff.get("fraction"),
-                "iou": aff.get("iou"),
-                "unfamiliar_fraction": aff.get("unfamiliar_fraction"),
-                "sentence": str(aff.get("sentence") or ""),
-                "prototypes": protos,
-                "against": against_rows,
-                "logit": aff.get("logit"),
-                "bias": aff.get("bias"),
-                "evidence_for": aff.get("evidence_for"),
-                "evidence_against": aff.get("evidence_against"),
-                "looks_like": list(aff.get("looks_like") or []),
-                "png": affordance_png(i) if affordance_png else None,
-            }
+    affordances = [
+        _affordance_context(
+            expl, aff, i, prefix, main_id, name, max_example_viewers, affordance_png
         )
+        for i, aff in enumerate(data.get("affordances") or [])
+    ]
     text = json_text(data)
-    input_rows = _kv_rows(
-        inp,
-        [
-            ("path", "file"),
-            ("format", "format"),
-            ("category", "category"),
-            ("shape_id", "shape id"),
-            ("original_points", "points"),
-            ("model_points", "model points"),
-            ("centroid", "centroid"),
-            ("scale", "scale"),
-        ],
-    )
-    model_rows = _kv_rows(
-        model,
-        [
-            ("path", "file"),
-            ("sha256", "sha256"),
-            ("backbone", "backbone"),
-            ("task", "task"),
-            ("num_prototypes", "prototypes"),
-            ("projected", "projected"),
-        ],
-    )
-    model_rows += _kv_rows(
-        fam, [("threshold", "familiarity threshold"), ("threshold_source", "threshold from")]
-    )
+    input_rows = _kv_rows(inp, INPUT_ROWS)
+    model_rows = _kv_rows(model, MODEL_ROWS) + _kv_rows(fam, FAMILIARITY_ROWS)
     return {
         "name": name,
         "points": int(points.shape[0]),
@@ -431,14 +460,13 @@ def write_explanation_files(
     Returns:
         {"json": path, "png": path, "html": path} (no "png" when `png=False`).
     """
-    from xpoint.reports.figures import render_explanation_png
-
     from xpoint.io import write_text
+    from xpoint.reports.figures import render_explanation_png
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {"json": out / "explanation.json"}
-    write_text(files["json"], json_text(expl.data) + "\n")
+    write_text(files["json"], json_text(expl.json_dict()) + "\n")
     figure = None
     if png:
         files["png"] = out / "explanation.png"

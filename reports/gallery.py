@@ -11,19 +11,17 @@ import concurrent.futures as cf
 import json
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from xpoint.affordances import CLASS_NAMES, NO_LABEL_INDEX
+from xpoint.explain.palette import AFFORDANCE_COLORS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from xpoint.reports.report_pool import RenderPool
 
 MARKER = "done.json"
-
-
-def _color(c: int) -> str:
-    from xpoint.reports.figures import AFFORDANCE_COLORS
-
-    return AFFORDANCE_COLORS[c]
 
 
 def _tensor_np(x: Any, dtype: Any) -> np.ndarray:
@@ -55,7 +53,7 @@ def prototype_gallery(model: Any, ckpt: Mapping[str, Any]) -> list[dict[str, Any
         entry: dict[str, Any] = {
             "prototype": j,
             "class": names[c] if 0 <= c < len(names) else "shared",
-            "color": _color(c if 0 <= c < len(CLASS_NAMES) else NO_LABEL_INDEX),
+            "color": AFFORDANCE_COLORS[c if 0 <= c < len(CLASS_NAMES) else NO_LABEL_INDEX],
             "mu": float(mu[j]),
             "sigma": float(sigma[j]),
             "projected": bool(rec.get("projected")),
@@ -106,7 +104,11 @@ def _gallery_png(args: tuple[Path, str, dict[str, Any]]) -> str:
 
 
 def render_gallery(
-    folder: Any, gallery: list[dict[str, Any]], png: bool, model_sha: str, pool: cf.Executor
+    folder: Any,
+    gallery: list[dict[str, Any]],
+    png: bool,
+    model_sha: str,
+    pool: cf.Executor | RenderPool,
 ) -> list[dict[str, str]]:
     """prototypes/prototype-<j>.png for every projected prototype (skipped when up to date).
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from xpoint.errors import UsageError, XPointError
 from xpoint.reports.gallery import prototype_gallery, render_gallery
 from xpoint.reports.report_explain import BATCH_SIZE, ReportExplainer, torch_threads
 from xpoint.reports.report_folder import ReportFolder
@@ -74,8 +75,6 @@ from xpoint.reports.report_shapes import (
     safe_id,
     scan_shapes,
 )
-
-from xpoint.errors import UsageError, XPointError
 
 if TYPE_CHECKING:  # pragma: no cover
     from xpoint.explain.types import Explanation
@@ -288,7 +287,7 @@ class _Run:
         done = is_done(
             marker, src, self.folder, model_sha=self.m.sha256, top_k=self.top_k, png=self.png
         )
-        if done:
+        if done and marker is not None:  # done implies a marker
             self.rows[src.key] = marker["row"]
             self.metrics[src.key] = marker.get("metrics")
             self.skipped += 1
@@ -353,7 +352,7 @@ def _report_info(
     from xpoint.runtime import provenance
 
     shapes = scan.shapes
-    metrics = aggregate_metrics([run.metrics[s.key] for s in shapes if run.metrics.get(s.key)])
+    metrics = aggregate_metrics([m for s in shapes if (m := run.metrics.get(s.key))])
     return {
         "format": REPORT_FORMAT,
         "version": REPORT_VERSION,

@@ -12,19 +12,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from xpoint.reports.gallery import gallery_cards
-
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES
+from xpoint.explain.palette import AFFORDANCE_COLORS
+from xpoint.metrics import HEADLINE, nested_metrics, pick
+from xpoint.reports.gallery import gallery_cards
 
 REPORT_VERSION = 2
 """report.json version: 2 adds `skipped`, `data.recursive`/`sha256`, shape thumbnails and the
 gallery page (every version-1 key is kept)."""
-
-
-def _color(c: int) -> str:
-    from xpoint.reports.figures import AFFORDANCE_COLORS
-
-    return AFFORDANCE_COLORS[c]
 
 
 def finite_or_none(v: Any) -> float | None:
@@ -36,11 +31,10 @@ def headline(metrics: Any) -> dict[str, Any] | None:
     """The checkpoint's headline metrics (and its val metrics) for the provenance table."""
     if not isinstance(metrics, Mapping):
         return None
-    keep = {k: metrics[k] for k in ("mIoU", "mAP", "mAUC", "MSE_mean", "epoch") if k in metrics}
-    val = metrics.get("val")
-    if isinstance(val, Mapping):
-        inner = val.get("metrics", val)
-        keep["val"] = {k: inner[k] for k in ("mIoU", "mAP", "mAUC", "MSE_mean") if k in inner}
+    keep = pick(metrics, (*HEADLINE, "epoch"))
+    val = nested_metrics(metrics.get("val"))
+    if val is not None:
+        keep["val"] = pick(val, HEADLINE)
     return keep or None
 
 
@@ -92,7 +86,7 @@ def _metric_rows(metrics: Mapping[str, Any] | None) -> list[dict[str, Any]]:
         {
             "name": name,
             "label": name.replace("_", " "),
-            "color": _color(c),
+            "color": AFFORDANCE_COLORS[c],
             **metrics["per_class"][name],
         }
         for c, name in enumerate(AFFORDANCES)
@@ -100,7 +94,7 @@ def _metric_rows(metrics: Mapping[str, Any] | None) -> list[dict[str, Any]]:
 
 
 def _colors() -> dict[str, str]:
-    return dict(zip(CLASS_NAMES, map(_color, range(len(CLASS_NAMES)))))
+    return dict(zip(CLASS_NAMES, AFFORDANCE_COLORS))
 
 
 def write_pages(

@@ -25,6 +25,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from xpoint.cli.arguments import add_batch_size, add_command, add_model, add_overwrite
 from xpoint.precision import add_precision_argument, set_precision
 
 log = logging.getLogger("xpoint")
@@ -32,22 +33,27 @@ log = logging.getLogger("xpoint")
 FORMATS = ".npy .npz .txt .xyz .pts .csv .ply .pcd .obj .off .stl .glb .gltf .h5"
 
 
+HELP = "explain the prediction for one or more shapes"
+
+DESCRIPTION = (
+    "Predict per-point affordances for shapes and explain them with the "
+    "model's prototypes: where each prototype fires, how much it adds to or takes from "
+    "each affordance, which training objects it stands for, and where the model has no "
+    "training case at all (unfamiliar points). Writes explanation.json/.png/.html per shape "
+    "and prints a summary."
+)
+
+EPILOG = (
+    "Models expect +y up (the benchmark's convention). Most CAD, YCB and ROS files "
+    "are z-up: pass --up z, or --up auto to let the model choose (the summary says how "
+    "sure it is)."
+)
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """Add the `explain` subcommand."""
-    p = sub.add_parser(
-        "explain",
-        parents=[common],
-        help="explain the prediction for one or more shapes",
-        description="Predict per-point affordances for shapes and explain them with the "
-        "model's prototypes: where each prototype fires, how much it adds to or takes from "
-        "each affordance, which training objects it stands for, and where the model has no "
-        "training case at all (unfamiliar points). Writes explanation.json/.png/.html per shape "
-        "and prints a summary.",
-        epilog="Models expect +y up (the benchmark's convention). Most CAD, YCB and ROS files "
-        "are z-up: pass --up z, or --up auto to let the model choose (the summary says how "
-        "sure it is).",
-    )
-    p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint (ideally projected)")
+    p = add_command(sub, common, "explain", HELP, DESCRIPTION, epilog=EPILOG)
+    add_model(p, "an xpoint checkpoint (ideally projected)")
     p.add_argument(
         "shapes",
         metavar="SHAPE",
@@ -83,7 +89,7 @@ def _output_options(p: argparse.ArgumentParser) -> None:
         "predicted class, per-class probabilities, familiarity and top prototype",
     )
     g.add_argument("--no-png", action="store_true", help="skip explanation.png (faster)")
-    g.add_argument("--overwrite", action="store_true", help="replace existing output folders")
+    add_overwrite(g, "replace existing output folders")
 
 
 def _model_options(p: argparse.ArgumentParser) -> None:
@@ -130,9 +136,7 @@ def _model_options(p: argparse.ArgumentParser) -> None:
         "(points below are 'unfamiliar': the model has seen nothing like them). Default: "
         "calibrated on the model's training shapes",
     )
-    g.add_argument(
-        "--batch-size", type=int, default=32, metavar="B", help="model inputs per forward pass"
-    )
+    add_batch_size(g, "model inputs per forward pass", default=32)
 
 
 def _scan_options(p: argparse.ArgumentParser) -> None:
@@ -195,18 +199,18 @@ def expand_shapes(items: list[str]) -> list[str]:
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    from xpoint.errors import UsageError
+    """The settings checked before any work, by the library's own checks (`ExplainOptions.check`;
+    `xpoint.cli` says their errors about the flags: `--top-k must be >= 1, got 0`)."""
+    from xpoint.errors import check_at_least
+    from xpoint.explain.explanation import ExplainOptions
 
-    if args.top_k < 1:
-        raise UsageError(f"--top-k must be >= 1, got {args.top_k}")
-    if not 0.0 <= args.min_fraction < 1.0:
-        raise UsageError(f"--min-fraction must be in [0, 1), got {args.min_fraction}")
-    if args.familiarity is not None and not 0.0 <= args.familiarity <= 1.0:
-        raise UsageError(f"--familiarity must be in [0, 1], got {args.familiarity}")
-    if args.sample_points < 16:
-        raise UsageError(f"--sample-points must be >= 16, got {args.sample_points}")
-    if args.batch_size < 1:
-        raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
+    ExplainOptions(
+        top_k=args.top_k,
+        min_fraction=args.min_fraction,
+        familiarity=args.familiarity,
+        sample_points=args.sample_points,
+    ).check()
+    check_at_least("batch_size", args.batch_size, 1)
 
 
 def _targets(args: argparse.Namespace, shapes: list[str]) -> list[Path]:

@@ -7,23 +7,27 @@ import json
 import sys
 from typing import Any
 
+from xpoint.cli.arguments import add_command, add_model
+from xpoint.tables import percent
+
+HELP = "describe a checkpoint"
+
+DESCRIPTION = (
+    "Print a checkpoint's metadata: format, versions, model, "
+    "metrics, training provenance. Loaded safely "
+    "(weights_only); nothing in it is executed."
+)
+
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
-        "info",
-        parents=[common],
-        help="describe a checkpoint",
-        description="Print a checkpoint's metadata: format, versions, model, "
-        "metrics, training provenance. Loaded safely "
-        "(weights_only); nothing in it is executed.",
-    )
-    p.add_argument("model", metavar="MODEL.pt", help="an xpoint checkpoint")
+    p = add_command(sub, common, "info", HELP, DESCRIPTION)
+    add_model(p, "an xpoint checkpoint")
     p.add_argument("--json", action="store_true", help="print everything as JSON")
     p.set_defaults(func=_info)
 
 
 def _pct(value: Any) -> str:
-    return "-" if value is None else f"{100.0 * float(value):.1f}%"
+    return "-" if value is None else percent(float(value))
 
 
 def _metrics_line(metrics: dict[str, Any]) -> str:

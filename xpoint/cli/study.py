@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from xpoint.cli.arguments import add_command
+
 DESCRIPTION = """\
 Train and evaluate every (variant, seed) cell of the study CONFIG.yaml describes (see
 xpoint.study), each in DIR/cells/<variant>/seed<k>/, resuming cells that were interrupted and
@@ -18,14 +20,11 @@ cell). --jobs N runs N worker processes that share the grid. --tables-only rewri
 from the finished cells."""
 
 
+HELP = "run a grid of seeds x variants and tabulate it"
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
-        "study",
-        parents=[common],
-        help="run a grid of seeds x variants and tabulate it",
-        description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_command(sub, common, "study", HELP, DESCRIPTION, raw=True)
     p.add_argument("config", metavar="CONFIG.yaml", help="the study description")
     p.add_argument("--out", required=True, metavar="DIR", help="the study folder")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (1)")

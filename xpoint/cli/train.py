@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from xpoint.cli.arguments import add_command
 from xpoint.config import PRESETS
 from xpoint.errors import UsageError
 from xpoint.precision import add_precision_argument
@@ -32,14 +33,11 @@ Data-parallel on several processes or GPUs: torchrun --nproc_per_node=N -m xpoin
 (gloo on the CPU, nccl on CUDA; rank 0 writes the files and prints the summary)."""
 
 
+HELP = "train a model (prototypical or baseline)"
+
+
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
-        "train",
-        parents=[common],
-        help="train a model (prototypical or baseline)",
-        description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_command(sub, common, "train", HELP, DESCRIPTION, raw=True)
     p.add_argument(
         "--data",
         metavar="DIR_OR_H5",
