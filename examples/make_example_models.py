@@ -120,6 +120,34 @@ def _audit_with_flat(path: Path) -> dict[str, Any] | None:
     return audit
 
 
+def _recipe_words(cfg: dict[str, Any]) -> str:
+    """The prototype part of a run's recipe, in words, from its config."""
+    model, loss, train = cfg["model"], cfg["loss"], cfg["train"]
+    cluster = {
+        "paper": "the paper's cluster loss",
+        "per_prototype": "a per-prototype cluster loss",
+        "per_point": "ProtoPNet's per-point cluster loss (every point towards its best own "
+        "prototype)",
+    }[loss["cluster_form"]]
+    parts = [
+        "a linear add-on layer between backbone and prototypes" if model["add_on"] else "",
+        "anchors started on training points of their class (farthest-point sampled per class)"
+        if train["init_anchors"] == "data"
+        else "",
+        "mu fixed at 1 (each density peaks at its anchor)" if not model["learn_mu"] else "",
+        f"the head initialised at +{model['head_init']:g} / -{model['head_init'] / 2:g}",
+        f"{cluster} and the separation loss",
+    ]
+    sigma = " and each prototype's sigma" if train["last_layer_sigma"] else ""
+    return (
+        "Prototypes: "
+        + ", ".join(x for x in parts if x)
+        + "; after the last epoch a push (every anchor onto its max-cosine training point of its "
+        f"class, `{train['push_refit']}` refit) and {train['last_layer_epochs']} epochs of the "
+        f"head{sigma} alone (lr {train['last_layer_lr']:g}, L1 on off-class weights)."
+    )
+
+
 def _row(name: str, m: dict[str, Any]) -> str:
     keys = ("mIoU", "mAP", "mAUC", "mIoU_19", "mAP_19", "mAUC_19")
     return f"| {name} | " + " | ".join(_pct(m.get(k)) for k in keys) + " |"
@@ -197,11 +225,10 @@ def render(ctx: dict[str, Any]) -> str:
         "512 points, AdamW lr 2e-3 with "
         "cosine decay, batch 16, jitter 0.01, shuffle and up-axis rotation, the stable Dice; "
         f"{ctx['epochs']} epochs on the first 400 training shapes, of which 10 % per category "
-        "(40 shapes) are held out for selection; after the last epoch a push (every prototype "
-        f"onto its max-cosine training point of its class, `{ctx['refit']}` refit) and 5 "
-        "head-only epochs "
-        "with L1 on off-class weights. best.pt is picked on the selection holdout by the mean of "
-        "mIoU and mAP; val is not used for any choice.",
+        f"(40 shapes) are held out for selection. {ctx['recipe']} best.pt is picked on the "
+        "selection holdout by the mean of mIoU and mAP; val is not used for any choice "
+        "([docs/recipe-search.md](../docs/recipe-search.md) has the single-seed runs, on their "
+        "selection holdouts, that chose the recipe).",
         "",
         "## Validation metrics (measured)",
         "",
@@ -289,26 +316,6 @@ def _verdict(agg: dict[str, Any]) -> str:
     return "Prototypical vs baseline, mean over seeds: " + ", ".join(words) + "."
 
 
-def _class_refit_seeds(shipped: dict[str, Any]) -> str:
-    """The `class` refit over the three seeds: seed 0 is the shipped model, seeds 1 and 2 from
-    studies/push_refit.py (docs/push-refit-cpu-small-seed*.json)."""
-    rows = [shipped]
-    for seed in (1, 2):
-        path = ROOT / "docs" / f"push-refit-cpu-small-seed{seed}.json"
-        if path.is_file():
-            rows += [r["val"] for r in json.loads(path.read_text()) if r["refit"] == "class"]
-    parts = []
-    for key in ("mIoU", "mAP", "mAUC"):
-        xs = [100 * r[key] for r in rows]
-        mean = sum(xs) / len(xs)
-        std = (sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else 0.0
-        parts.append(f"{key} {mean:.1f} ± {std:.1f}")
-    return (
-        f"With the `class` refit (seeds 0-{len(rows) - 1}, "
-        "[docs/push-refit-cpu-small.md](docs/push-refit-cpu-small.md)): " + ", ".join(parts) + "."
-    )
-
-
 def _readme_section(ctx: dict[str, Any]) -> None:
     """Fill the README's example-model section between its markers."""
     readme = ROOT / "README.md"
@@ -334,9 +341,12 @@ def _readme_section(ctx: dict[str, Any]) -> None:
         f"{_pct(p['mIoU_19'])} / {_pct(p['mAP_19'])} / {_pct(p['mAUC_19'])}) against the "
         f"baseline's {_pct(base['mIoU'])} / {_pct(base['mAP'])} / {_pct(base['mAUC'])} "
         f"({_pct(base['mIoU_19'])} / {_pct(base['mAP_19'])} / {_pct(base['mAUC_19'])}). Over "
-        f"seeds {', '.join(map(str, seeds))}: prototypical mIoU {_pm(agg['proto']['mIoU'])}, "
-        f"baseline {_pm((agg.get('baseline') or {}).get('mIoU', {}))} (study cells, `cap` "
-        f"refit). {_verdict(agg)} {_class_refit_seeds(p)}",
+        f"seeds {', '.join(map(str, seeds))}: prototypical mIoU / mAP / mAUC "
+        f"{_pm(agg['proto']['mIoU'])} / {_pm(agg['proto']['mAP'])} / "
+        f"{_pm(agg['proto']['mAUC'])}, baseline "
+        f"{_pm((agg.get('baseline') or {}).get('mIoU', {}))} / "
+        f"{_pm((agg.get('baseline') or {}).get('mAP', {}))} / "
+        f"{_pm((agg.get('baseline') or {}).get('mAUC', {}))} (study cells). {_verdict(agg)}",
     ]
     if audit:
         c = audit["counts"]
@@ -420,10 +430,9 @@ def main() -> int:
         "health": _last_health(proto_run),
         "proto_source": "cell `proto/seed0` of `studies/cpu-small.yaml`"
         if args.proto_run is None
-        else f"`{args.proto_run}` (the cell's recipe with "
-        f"`train.push_refit: {load_checkpoint(SHIPPED)['config']['train']['push_refit']}`, "
-        "chosen on the selection holdout, see docs/push-refit-cpu-small.md)",
-        "refit": load_checkpoint(SHIPPED)["config"]["train"]["push_refit"],
+        else f"`{args.proto_run}` (an `xpoint train` run outside the study; its command is "
+        "in examples/README.md)",
+        "recipe": _recipe_words(load_checkpoint(SHIPPED)["config"]),
         "proto_run": str(args.proto_run) if args.proto_run is not None else None,
         "self_check": check["recorded"],
         "table": format_table(baseline, shipped),

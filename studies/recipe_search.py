@@ -1,6 +1,8 @@
 """Tabulate the single-seed runs that chose the prototype recipe, on their selection holdouts.
 
-    python studies/recipe_search.py runs/hi/s1 runs/hi/s8 ... > docs/recipe-search.md
+    python studies/recipe_search.py runs/hi/s1 'runs/hi/F::a note' ... > docs/recipe-search.md
+
+A `RUN::NOTE` argument adds a note on code that changed between runs (the config cannot show it).
 
 Every run is `xpoint train --preset cpu-small` on the first 400 synthetic training shapes for 8
 epochs, seed 0 (its exact command is read from its best.pt). The recipe (xpoint's defaults since
@@ -36,7 +38,7 @@ def _recipe() -> dict[str, Any]:
     return _flat(to_dict(cfg))
 
 
-def _row(run: Path, recipe: dict[str, Any]) -> list[str]:
+def _row(run: Path, recipe: dict[str, Any], note: str) -> list[str]:
     from xpoint.checkpoint import V1_CONFIG_DEFAULTS, load_checkpoint
     from xpoint.config import load_yaml
 
@@ -64,18 +66,20 @@ def _row(run: Path, recipe: dict[str, Any]) -> list[str]:
         m(after),
         f"{100 * score:.1f}",
         f"{health.get('dead', '-')} / {health.get('duplicate_clusters', '-')}",
+        note,
         f"`{command}`",
     ]
 
 
 def main(argv: list[str]) -> int:
-    runs = [Path(a) for a in argv]
+    runs = [Path(a.split("::", 1)[0]) for a in argv]
+    notes = [a.split("::", 1)[1] if "::" in a else "" for a in argv]
     recipe = _recipe()
     print("# How the prototype recipe was chosen (selection holdouts, seed 0)\n")
     print(__doc__.split("\n\n", 1)[1].strip() + "\n")
     print(
         "Made with `python studies/recipe_search.py "
-        + " ".join(str(r) for r in runs)
+        + " ".join(f"'{a}'" if "::" in a else a for a in argv)
         + "`.\n\nColumns: holdout mIoU / mAP / mAUC (%) of the model before the final push and "
         "of best.pt (pushed, after the last-layer phase); the selection score (mean of best.pt's "
         "mIoU and mAP, what `xpoint train` selects by); dead prototypes / duplicate clusters of "
@@ -92,8 +96,8 @@ def main(argv: list[str]) -> int:
     ]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
-    for run in runs:
-        print("| " + " | ".join(_row(run, recipe)) + " |")
+    for run, note in zip(runs, notes, strict=True):
+        print("| " + " | ".join(_row(run, recipe, note)) + " |")
     return 0
 
 

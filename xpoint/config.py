@@ -195,10 +195,10 @@ class TrainConfig:
     """Prototype models: `random` keeps the layer's initialisation (Kaiming-normal anchors);
     `data` puts every anchor on a training point of its class before the first epoch
     (`xpoint.prototype_schedule.init_anchors_from_data`)."""
-    last_layer_sigma: bool = True
+    last_layer_sigma: bool = False
     """Train each prototype's sigma with the head in the last-layer phase (anchors stay on their
-    training points, so the model stays projected): the push moves an anchor, and the width its
-    density had around the old anchor need not fit the new one."""
+    training points, so the model stays projected). Off: in the cpu-small study the head-only
+    last layer scored higher on the selection holdout (docs/study-cpu-small.md, ablations)."""
     """Adam learning rate of the last-layer phase."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see

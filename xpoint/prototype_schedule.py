@@ -24,7 +24,7 @@ Everything is seeded by (seed, epoch), so a resumed run repeats it exactly.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -88,13 +88,16 @@ def reseed_prototypes(
         index = torch.arange(start, start + xyz.shape[0], device=device)
         start += xyz.shape[0]
         worst.update((-cover.double()).masked_fill(~mask, -math.inf), index, vectors=out.features)
-    moved, used = [], {}
+    moved: list[int] = []
+    used: dict[int, int] = {}
+    vectors = worst.vectors
+    assert vectors is not None  # kept: update() was given vectors
     for j in dead:
         c = int(protos.prototype_class[j])
         r = used.get(c, 0)
         if c < 0 or r >= k or int(worst.shape[j, r]) < 0:
             continue
-        protos.set_anchor(j, worst.vectors[j, r].to(protos.anchor_param.dtype))
+        protos.set_anchor(j, vectors[j, r].to(protos.anchor_param.dtype))
         used[c] = r + 1
         moved.append(j)
     return moved
@@ -244,7 +247,7 @@ def last_layer(
             a = torch.exp(protos.log_density(cosines[idx]))
             logits = head(a)
             out = ModelOutput(logits, a, a)
-            task = total_loss(out, labels[idx], _HeadOnly(model), weights)["loss"]
+            task = total_loss(out, labels[idx], cast(Any, _HeadOnly(model)), weights)["loss"]
             l1 = off_class_l1(head.weight, head.prototype_class)
             loss = task + cfg.loss.last_layer_l1 * l1
             optimiser.zero_grad(set_to_none=True)

@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from xpoint.errors import UsageError
 
@@ -206,10 +206,14 @@ def _datasets(splits: _Splits, cfg: Any) -> tuple[Any, Any, Any, Any]:
         seed=cfg.seed,
     )
     val_base = ShapeDataset(splits.val_file, num_points=cfg.data.num_points, seed=cfg.seed)
-    train_ds = (
-        train_base if splits.train_indices is None else Subset(train_base, splits.train_indices)
+    train_ds: Any = (
+        train_base
+        if splits.train_indices is None
+        else Subset(cast(Any, train_base), splits.train_indices)
     )
-    val_ds = val_base if splits.val_indices is None else Subset(val_base, splits.val_indices)
+    val_ds: Any = (
+        val_base if splits.val_indices is None else Subset(cast(Any, val_base), splits.val_indices)
+    )
     if len(train_ds) == 0:
         raise UsageError(f"{splits.train_file}: no training shapes")
     if len(val_ds) == 0:
@@ -303,12 +307,13 @@ def _check_out_dir(out_dir: Path, cfg_dict: dict[str, Any], resume: bool) -> dic
     # a run killed before its first checkpoint leaves only config.yaml (and temporaries): re-run
     if out_dir.is_dir() and not holds_only(out_dir, ("config.yaml",)):
         if last.is_file():
+            previous: dict[str, Any] | None
             try:
-                ckpt = load_checkpoint(last, allow_resume_state=True)
+                previous = load_checkpoint(last, allow_resume_state=True)
             except Exception:
-                ckpt = None
-            if ckpt is not None and not config_differences(ckpt["config"], cfg_dict):
-                epochs = ckpt.get("epoch", "?")
+                previous = None
+            if previous is not None and not config_differences(previous["config"], cfg_dict):
+                epochs = previous.get("epoch", "?")
                 raise UsageError(
                     f"{out_dir}: already holds a run of this config ({epochs} of "
                     f"{cfg_dict['train']['epochs']} epochs done); continue it with "
@@ -604,7 +609,7 @@ def _selection_dataset(splits: _Splits, cfg: Any, val_ds: Any) -> Any:
     if splits.select_indices is None:
         return val_ds
     base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
-    return Subset(base, splits.select_indices)
+    return Subset(cast(Any, base), splits.select_indices)
 
 
 def projection_set(cfg: Any, data: str | os.PathLike[str]) -> Any:
@@ -616,7 +621,7 @@ def projection_set(cfg: Any, data: str | os.PathLike[str]) -> Any:
 
     splits = _carve_selection(_resolve_data(data, cfg), cfg)
     base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
-    return base if splits.train_indices is None else Subset(base, splits.train_indices)
+    return base if splits.train_indices is None else Subset(cast(Any, base), splits.train_indices)
 
 
 def _push_dataset(run: _Run) -> Any:
@@ -628,7 +633,7 @@ def _push_dataset(run: _Run) -> Any:
     cfg = run.cfg
     base = ShapeDataset(run.splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
     idx = run.splits.train_indices
-    return base if idx is None else Subset(base, idx)
+    return base if idx is None else Subset(cast(Any, base), idx)
 
 
 def _run_precision(precision: str | None, resume_ckpt: Mapping[str, Any] | None) -> str:
@@ -742,10 +747,10 @@ def _restore(run: _Run, ckpt: Mapping[str, Any]) -> None:
 def selection_score(metrics: Mapping[str, Any], criterion: str) -> float:
     """The number that picks best.pt: mean of mIoU and mAP ("mIoU+mAP"), or one of them."""
     if criterion == "mIoU+mAP":
-        values = [metrics.get("mIoU"), metrics.get("mAP")]
-        if any(v is None for v in values):
+        miou, map_ = metrics.get("mIoU"), metrics.get("mAP")
+        if miou is None or map_ is None:
             return math.nan
-        return 0.5 * (float(values[0]) + float(values[1]))
+        return 0.5 * (float(miou) + float(map_))
     value = metrics.get(criterion)
     return math.nan if value is None else float(value)
 
