@@ -21,7 +21,7 @@ $PY - "$OUT" <<'PY'
 import sys
 from pathlib import Path
 
-from reports.browser import screenshot
+from xpoint.reports.browser import screenshot
 
 out = Path(sys.argv[1])
 screenshot(out / "report" / "index.html", "docs/images/report_index.png", size=(1280, 1500))

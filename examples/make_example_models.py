@@ -120,6 +120,12 @@ def _audit_with_flat(path: Path) -> dict[str, Any] | None:
     return audit
 
 
+def _train_shapes(cfg: dict[str, Any]) -> str:
+    """'the first 400' or 'all' of the training split, from a run's config."""
+    limit = cfg["data"]["max_train_shapes"]
+    return "all" if limit is None else f"the first {limit}"
+
+
 def _recipe_words(cfg: dict[str, Any]) -> str:
     """The prototype part of a run's recipe, in words, from its config."""
     model, loss, train = cfg["model"], cfg["loss"], cfg["train"]
@@ -192,7 +198,7 @@ def render(ctx: dict[str, Any]) -> str:
         f"end + last-layer phase, so it is projected), {ctx['proto_source']} "
         f"({ctx['sizes']['shipped'] / 1e6:.1f} MB) |",
         f"| `models/baseline_pn2_synth.pt` | its baseline twin (same backbone and recipe, the "
-        f"benchmark's plain head, no prototypes), cell `baseline/seed0` "
+        f"benchmark's plain head, no prototypes), {ctx['base_source']} "
         f"({ctx['sizes']['baseline'] / 1e6:.1f} MB) |",
         "| `models/baseline_pn2_synth.json` | the baseline's `xpoint evaluate --json` output on "
         "`data/synth/val.h5` |",
@@ -210,22 +216,29 @@ def render(ctx: dict[str, Any]) -> str:
         "xpoint data synth --out data/synth --train 800 --val 200 --seed 0",
         STUDY_CMD,
         *([ctx["command"]] if ctx["proto_run"] else []),
+        *([ctx["base_command"]] if ctx["base_run"] else []),
         "python examples/make_example_models.py --study runs/study-cpu-small"
-        + (f" --proto-run {ctx['proto_run']}" if ctx["proto_run"] else ""),
+        + (f" --proto-run {ctx['proto_run']}" if ctx["proto_run"] else "")
+        + (f" --base-run {ctx['base_run']}" if ctx["base_run"] else ""),
         "```",
         "",
-        "Each cell's model is what one `xpoint train` makes; the shipped one is",
+        "Each model is what one `xpoint train` makes; the shipped one is",
         "",
         "```bash",
         ctx["command"],
         "```",
         "",
-        "(recorded in the checkpoint's provenance, with the study cell). The recipe "
-        "(`cpu-small` plus the study's overrides): PointNet++ SSG at width 0.5, D = 64, "
-        "512 points, AdamW lr 2e-3 with "
+        "and its baseline twin",
+        "",
+        "```bash",
+        ctx["base_command"],
+        "```",
+        "",
+        "(recorded in the checkpoints' provenance). The recipe: PointNet++ SSG at width 0.5, "
+        "D = 64, 512 points, AdamW lr 2e-3 with "
         "cosine decay, batch 16, jitter 0.01, shuffle and up-axis rotation, the stable Dice; "
-        f"{ctx['epochs']} epochs on the first 400 training shapes, of which 10 % per category "
-        f"(40 shapes) are held out for selection. {ctx['recipe']} best.pt is picked on the "
+        f"{ctx['epochs']} epochs on {ctx['train_shapes']} training shapes, of which 10 % per "
+        f"category are held out for selection. {ctx['recipe']} best.pt is picked on the "
         "selection holdout by the mean of mIoU and mAP; val is not used for any choice "
         "([docs/recipe-search.md](../docs/recipe-search.md) has the single-seed runs, on their "
         "selection holdouts, that chose the recipe).",
@@ -332,7 +345,7 @@ def _readme_section(ctx: dict[str, Any]) -> None:
         "`examples/models/xpointnet_pn2_synth.pt` is the prototypical PointNet++ (SSG, `cpu-small`"
         " recipe with the prototype schedule, so it is projected) trained on the synthetic "
         "benchmark; `examples/models/baseline_pn2_synth.pt` is its baseline twin (same backbone "
-        f"and recipe, the benchmark's head, cell `baseline/seed0` of `studies/cpu-small.yaml`); "
+        f"and recipe, the benchmark's head, {ctx['base_source']}); "
         f"the prototypical one is {ctx['proto_source']}; "
         "[examples/README.md](examples/README.md) has the commands, the per-class table, the "
         "audit and the times, [docs/study-cpu-small.md](docs/study-cpu-small.md) the study. On "
@@ -341,7 +354,8 @@ def _readme_section(ctx: dict[str, Any]) -> None:
         f"{_pct(p['mIoU_19'])} / {_pct(p['mAP_19'])} / {_pct(p['mAUC_19'])}) against the "
         f"baseline's {_pct(base['mIoU'])} / {_pct(base['mAP'])} / {_pct(base['mAUC'])} "
         f"({_pct(base['mIoU_19'])} / {_pct(base['mAP_19'])} / {_pct(base['mAUC_19'])}). Over "
-        f"seeds {', '.join(map(str, seeds))}: prototypical mIoU / mAP / mAUC "
+        f"the study's seeds {', '.join(map(str, seeds))} (its cells: 8 epochs on 400 training "
+        "shapes): prototypical mIoU / mAP / mAUC "
         f"{_pm(agg['proto']['mIoU'])} / {_pm(agg['proto']['mAP'])} / "
         f"{_pm(agg['proto']['mAUC'])}, baseline "
         f"{_pm((agg.get('baseline') or {}).get('mIoU', {}))} / "
@@ -383,13 +397,21 @@ def main() -> int:
         help="ship this run's best.pt instead of the study's proto/seed0 (an `xpoint train` "
         "run of the same recipe with other settings, e.g. another push refit)",
     )
+    ap.add_argument(
+        "--base-run",
+        type=Path,
+        default=None,
+        help="ship this run's best.pt as the baseline twin instead of the study's baseline/seed0 "
+        "(the --proto-run's twin: the same command with --baseline)",
+    )
     args = ap.parse_args()
     spec = load_study(STUDY_FILE)
     cells = args.study / "cells"
     proto_cell, base_cell = cells / "proto" / "seed0", cells / "baseline" / "seed0"
     proto_run = args.proto_run if args.proto_run is not None else proto_cell / "run"
     _ship(proto_run, SHIPPED, spec, None if args.proto_run else "proto", 0)
-    _ship(base_cell / "run", BASELINE, spec, "baseline", 0)
+    base_run = args.base_run if args.base_run is not None else base_cell / "run"
+    _ship(base_run, BASELINE, spec, None if args.base_run else "baseline", 0)
     val = args.data / "val.h5"
     if args.evaluate:  # measure again; by default the study's own evaluation of the cells
         shipped, baseline = _evaluate(SHIPPED, val), _evaluate(BASELINE, val)
@@ -399,7 +421,11 @@ def main() -> int:
             if args.proto_run is None
             else _evaluate(SHIPPED, val)
         )
-        baseline = _from_cell(base_cell, BASELINE, val, baseline=True)
+        baseline = (
+            _from_cell(base_cell, BASELINE, val, baseline=True)
+            if args.base_run is None
+            else _evaluate(BASELINE, val)
+        )
     BASELINE_JSON.write_text(json.dumps(baseline, indent=2) + "\n")
     unprojected = (
         json.loads((proto_cell / "unprojected.json").read_text())
@@ -418,6 +444,9 @@ def main() -> int:
     if args.proto_run is not None:
         log = [json.loads(x) for x in (proto_run / "metrics.jsonl").read_text().splitlines()]
         times[f"{args.proto_run} (sum of epochs)"] = round(sum(r["seconds"] for r in log), 1)
+    if args.base_run is not None:
+        log = [json.loads(x) for x in (args.base_run / "metrics.jsonl").read_text().splitlines()]
+        times[f"{args.base_run} (sum of epochs)"] = round(sum(r["seconds"] for r in log), 1)
     for cell in sorted(cells.glob("*/seed*")):
         summary = cell / "train.json"
         if summary.is_file():
@@ -430,10 +459,18 @@ def main() -> int:
         "health": _last_health(proto_run),
         "proto_source": "cell `proto/seed0` of `studies/cpu-small.yaml`"
         if args.proto_run is None
-        else f"`{args.proto_run}` (an `xpoint train` run outside the study; its command is "
+        else f"`{args.proto_run}` (an `xpoint train` run outside the study, "
+        f"{load_checkpoint(SHIPPED)['config']['train']['epochs']} epochs on "
+        f"{_train_shapes(load_checkpoint(SHIPPED)['config'])} training shapes; its command is "
         "in examples/README.md)",
         "recipe": _recipe_words(load_checkpoint(SHIPPED)["config"]),
         "proto_run": str(args.proto_run) if args.proto_run is not None else None,
+        "base_run": str(args.base_run) if args.base_run is not None else None,
+        "base_command": load_checkpoint(BASELINE)["provenance"]["command"],
+        "base_source": "cell `baseline/seed0` of `studies/cpu-small.yaml`"
+        if args.base_run is None
+        else f"`{args.base_run}` (the same command with `--baseline`)",
+        "train_shapes": _train_shapes(load_checkpoint(SHIPPED)["config"]),
         "self_check": check["recorded"],
         "table": format_table(baseline, shipped),
         "command": load_checkpoint(SHIPPED)["provenance"]["command"],
