@@ -51,8 +51,19 @@ def anchor_duplicate_clusters(
         anchors: (P, D) unit anchors.
         prototype_class: (P,) int64 (shared prototypes, -1, compare with each other).
     """
-    p = anchors.shape[0]
-    parent = list(range(p))
+    cos = (anchors @ anchors.T).cpu()
+    cls = prototype_class.cpu()
+    close = (cos > threshold) & (cls.unsqueeze(0) == cls.unsqueeze(1))
+    pairs = [(i, j) for i, j in torch.nonzero(torch.triu(close, 1)).tolist()]
+    for group in same_source or []:
+        pairs.extend((group[0], k) for k in group[1:])
+    return connected_components(anchors.shape[0], pairs)
+
+
+def connected_components(n: int, pairs: list[tuple[int, int]]) -> list[list[int]]:
+    """The connected components with at least two members of the graph on 0..n-1 with edges
+    `pairs` (union-find), each sorted, ordered by their smallest member."""
+    parent = list(range(n))
 
     def find(i: int) -> int:
         while parent[i] != i:
@@ -60,16 +71,10 @@ def anchor_duplicate_clusters(
             i = parent[i]
         return i
 
-    cos = (anchors @ anchors.T).cpu()
-    cls = prototype_class.cpu()
-    close = (cos > threshold) & (cls.unsqueeze(0) == cls.unsqueeze(1))
-    pairs = [(i, j) for i, j in torch.nonzero(torch.triu(close, 1)).tolist()]
-    for group in same_source or []:
-        pairs.extend((group[0], k) for k in group[1:])
     for i, j in pairs:
         parent[find(i)] = find(j)
     groups: dict[int, list[int]] = {}
-    for i in range(p):
+    for i in range(n):
         groups.setdefault(find(i), []).append(i)
     return sorted((g for g in groups.values() if len(g) > 1), key=lambda g: g[0])
 

@@ -159,6 +159,22 @@ def _membership(class_target: Tensor, num_classes: int) -> Tensor:
     return F.one_hot(class_target.long(), num_classes).bool()
 
 
+def _checked(
+    activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int
+) -> tuple[Tensor, Tensor]:
+    """The prototype losses' inputs checked: (prototype_class, (B, N, K) bool membership), both on
+    the activations' device."""
+    if activations.ndim != 3:
+        raise ValueError(f"activations have shape {tuple(activations.shape)}, expected (B, N, P)")
+    member = _membership(class_target, num_classes).to(activations.device)
+    if member.shape[:2] != activations.shape[:2]:
+        raise ValueError(
+            f"activations {tuple(activations.shape)} and class target "
+            f"{tuple(class_target.shape)} disagree on (B, N)"
+        )
+    return prototype_class.to(activations.device), member
+
+
 def _group_max(activations: Tensor, prototype_class: Tensor, num_classes: int) -> Tensor:
     """(B, N, K + 1): per point, the max activation over the prototypes of each class.
 
@@ -179,15 +195,7 @@ def _prototype_terms(
     m[i, a] = max over points n of class a, max over prototypes j of class a (own) or not of class a
     (not own), of phi[i, n, j]; then the mean over those classes per shape, then over shapes.
     """
-    if activations.ndim != 3:
-        raise ValueError(f"activations have shape {tuple(activations.shape)}, expected (B, N, P)")
-    prototype_class = prototype_class.to(activations.device)
-    member = _membership(class_target, num_classes).to(activations.device)
-    if member.shape[:2] != activations.shape[:2]:
-        raise ValueError(
-            f"activations {tuple(activations.shape)} and class target "
-            f"{tuple(class_target.shape)} disagree on (B, N)"
-        )
+    prototype_class, member = _checked(activations, class_target, prototype_class, num_classes)
     groups = _group_max(activations, prototype_class, num_classes)  # (B, N, K + 1)
     if own:
         per_point = groups[..., :num_classes]
@@ -252,15 +260,7 @@ def per_prototype_cluster_loss(
     Returns:
         A scalar, <= 0.
     """
-    if activations.ndim != 3:
-        raise ValueError(f"activations have shape {tuple(activations.shape)}, expected (B, N, P)")
-    prototype_class = prototype_class.to(activations.device)
-    member = _membership(class_target, num_classes).to(activations.device)  # (B, N, K)
-    if member.shape[:2] != activations.shape[:2]:
-        raise ValueError(
-            f"activations {tuple(activations.shape)} and class target "
-            f"{tuple(class_target.shape)} disagree on (B, N)"
-        )
+    prototype_class, member = _checked(activations, class_target, prototype_class, num_classes)
     owned = (prototype_class >= 0) & (prototype_class < num_classes)
     if not bool(owned.any()):
         return activations.sum() * 0.0
@@ -292,15 +292,7 @@ def per_point_cluster_loss(
     Returns:
         A scalar, <= 0.
     """
-    if activations.ndim != 3:
-        raise ValueError(f"activations have shape {tuple(activations.shape)}, expected (B, N, P)")
-    prototype_class = prototype_class.to(activations.device)
-    member = _membership(class_target, num_classes).to(activations.device)  # (B, N, K)
-    if member.shape[:2] != activations.shape[:2]:
-        raise ValueError(
-            f"activations {tuple(activations.shape)} and class target "
-            f"{tuple(class_target.shape)} disagree on (B, N)"
-        )
+    prototype_class, member = _checked(activations, class_target, prototype_class, num_classes)
     has_prototypes = torch.zeros(num_classes, dtype=torch.bool, device=activations.device)
     has_prototypes[prototype_class[(prototype_class >= 0) & (prototype_class < num_classes)]] = True
     groups = _group_max(activations, prototype_class, num_classes)[..., :num_classes]

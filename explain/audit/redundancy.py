@@ -109,24 +109,15 @@ def duplicate_clusters(
         duplicate_of (P,) int64 (the lowest index of the component, -1 for that one and for
         singletons) and the components with at least two members, each sorted.
     """
-    parent = list(range(num_prototypes))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
+    from xpoint.health import connected_components
 
     for i, j in pairs:
         if not (0 <= i < num_prototypes and 0 <= j < num_prototypes):
             raise ValueError(f"duplicate pair ({i}, {j}) out of range for P={num_prototypes}")
-        ri, rj = find(i), find(j)
-        if ri != rj:
-            parent[max(ri, rj)] = min(ri, rj)
-    roots = np.array([find(x) for x in range(num_prototypes)], dtype=np.int64)
-    clusters = [sorted(np.nonzero(roots == r)[0].tolist()) for r in np.unique(roots)]
-    clusters = [c for c in clusters if len(c) > 1]
-    duplicate_of = np.where(roots == np.arange(num_prototypes), -1, roots)
+    clusters = connected_components(num_prototypes, list(pairs))
+    duplicate_of = np.full(num_prototypes, -1, dtype=np.int64)
+    for cluster in clusters:  # every member but the lowest points at the lowest
+        duplicate_of[cluster[1:]] = cluster[0]
     return duplicate_of, clusters
 
 

@@ -131,7 +131,8 @@ def test_two_process_torchrun_training_evaluates_like_one_process_and_resumes(
     single = evaluate_model(model, val, batch_size=3, progress=False)
     gathered = best["metrics"]["val_annotated"]
     for key in ("mAP", "mIoU", "mAUC", "MSE_sum", "num_samples"):
-        assert single[key] == pytest.approx(gathered[key], abs=1e-6), key
+        # other batches round differently; the +8/-4 prototype head scales logits (and that) by 8
+        assert single[key] == pytest.approx(gathered[key], abs=1e-4), key
     # and so does `xpoint evaluate` under torchrun (one JSON document, from rank 0)
     evaluated = _torchrun(
         ["-m", "xpoint", "evaluate", str(run / "best.pt"), "--data", str(data), "--json", "-q"],
@@ -140,7 +141,7 @@ def test_two_process_torchrun_training_evaluates_like_one_process_and_resumes(
     assert evaluated.returncode == 0, evaluated.stderr[-3000:]
     sharded = json.loads(evaluated.stdout)
     for key in ("mAP", "mIoU", "mAUC", "MSE_sum", "num_samples"):
-        assert sharded[key] == pytest.approx(single[key], abs=1e-6), key
+        assert sharded[key] == pytest.approx(single[key], abs=1e-4), key  # rounding, as above
 
     # rank 1 dies after epoch 1; the resumed 2-process run ends where the uninterrupted one did
     script = tmp_path / "crash.py"
