@@ -97,14 +97,19 @@ from xpoint.explain.explanation import explain_shape
 from xpoint.reports.report import build_report
 
 gate = Path(sys.argv[5]) if len(sys.argv) > 5 else None
+out = Path(sys.argv[3])
 calls = [0]
 
 def slow(*args, **kwargs):
-    # the first shape goes through; the next ones wait for the gate (if one is given), so the
-    # run is still going when the test interrupts it, however slowly the renderer starts
+    # with a gate: wait for it. Without: shape 3 on waits until the renderer has finished a
+    # shape, so the run is still going when the test interrupts it however slowly a fresh venv's
+    # renderer starts (imports, font cache)
     calls[0] += 1
     time.sleep(0.15)
-    while gate is not None and calls[0] > 1 and not gate.exists():
+    while gate is not None and not gate.exists():
+        time.sleep(0.01)
+    deadline = time.monotonic() + 60
+    while calls[0] > 2 and not list(out.glob("shapes/*/done.json")) and time.monotonic() < deadline:
         time.sleep(0.01)
     return explain_shape(*args, **kwargs)
 
@@ -116,15 +121,17 @@ build_report(sys.argv[1], sys.argv[2], sys.argv[3], workers=int(sys.argv[4]), pn
 def _start_and_signal(tiny: Path, out: Path, sig: int, workers: int) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-c", _SLOW_RUN, str(tiny / "tiny.pt"), str(tiny / "val.h5"), str(out)]
-    gate = out.parent / f"{out.name}.never-opened"  # never created: shape 2 waits to be signalled
-    proc = subprocess.Popen(
-        [*cmd, str(workers), str(gate)], env=env, stderr=subprocess.PIPE, text=True
-    )
+    proc = subprocess.Popen([*cmd, str(workers)], env=env, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while _complete(out) < 1 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     proc.send_signal(sig)
-    proc.stderr_text = proc.communicate(timeout=60)[1]
+    try:
+        proc.stderr_text = proc.communicate(timeout=60)[1]
+    except subprocess.TimeoutExpired:  # fail the test, not the next one (an unclosed pipe)
+        proc.kill()
+        proc.communicate()
+        raise
     return proc
 
 
