@@ -91,7 +91,10 @@ def test_interrupted_before_any_shape_is_still_a_report(tiny, tmp_path):
 
 
 _SLOW_RUN = """
-import sys, time
+import signal, sys, time
+# a shell that starts a job in the background makes it ignore SIGINT, and children inherit
+# that; the test sends SIGINT as a terminal's Ctrl-C would, so take the default handler back
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from pathlib import Path
 from xpoint.explain.explanation import explain_shape
 from xpoint.reports.report import build_report
