@@ -451,6 +451,7 @@ def main() -> int:
         summary = cell / "train.json"
         if summary.is_file():
             times[f"{cell.parent.name}/{cell.name}"] = json.loads(summary.read_text())["seconds"]
+    shipped_ckpt = load_checkpoint(SHIPPED)
     ctx = {
         "shipped": shipped,
         "baseline": baseline,
@@ -460,21 +461,21 @@ def main() -> int:
         "proto_source": "cell `proto/seed0` of `studies/cpu-small.yaml`"
         if args.proto_run is None
         else f"`{args.proto_run}` (an `xpoint train` run outside the study, "
-        f"{load_checkpoint(SHIPPED)['config']['train']['epochs']} epochs on "
-        f"{_train_shapes(load_checkpoint(SHIPPED)['config'])} training shapes; its command is "
+        f"{shipped_ckpt['config']['train']['epochs']} epochs on "
+        f"{_train_shapes(shipped_ckpt['config'])} training shapes; its command is "
         "in examples/README.md)",
-        "recipe": _recipe_words(load_checkpoint(SHIPPED)["config"]),
+        "recipe": _recipe_words(shipped_ckpt["config"]),
         "proto_run": str(args.proto_run) if args.proto_run is not None else None,
         "base_run": str(args.base_run) if args.base_run is not None else None,
         "base_command": load_checkpoint(BASELINE)["provenance"]["command"],
         "base_source": "cell `baseline/seed0` of `studies/cpu-small.yaml`"
         if args.base_run is None
         else f"`{args.base_run}` (the same command with `--baseline`)",
-        "train_shapes": _train_shapes(load_checkpoint(SHIPPED)["config"]),
+        "train_shapes": _train_shapes(shipped_ckpt["config"]),
         "self_check": check["recorded"],
         "table": format_table(baseline, shipped),
-        "command": load_checkpoint(SHIPPED)["provenance"]["command"],
-        "epochs": load_checkpoint(SHIPPED)["config"]["train"]["epochs"],
+        "command": shipped_ckpt["provenance"]["command"],
+        "epochs": shipped_ckpt["config"]["train"]["epochs"],
         "audit": _audit_with_flat(args.audit),
         "audit_command": "xpoint audit examples/models/xpointnet_pn2_synth.pt --data "
         "data/synth/val.h5 --limit 100 --out runs/audit-shipped",

@@ -175,6 +175,13 @@ def _checked(
     return prototype_class.to(activations.device), member
 
 
+def _owns_prototypes(prototype_class: Tensor, num_classes: int) -> Tensor:
+    """(K,) bool: which of the K classes own at least one (class-specific) prototype."""
+    owns = torch.zeros(num_classes, dtype=torch.bool, device=prototype_class.device)
+    owns[prototype_class[(prototype_class >= 0) & (prototype_class < num_classes)]] = True
+    return owns
+
+
 def _group_max(activations: Tensor, prototype_class: Tensor, num_classes: int) -> Tensor:
     """(B, N, K + 1): per point, the max activation over the prototypes of each class.
 
@@ -207,8 +214,7 @@ def _prototype_terms(
         per_point = torch.where(first_is_own, top.values[..., 1:2], top.values[..., :1])
     masked = torch.where(member, per_point, torch.full_like(per_point, -torch.inf))
     per_class = masked.amax(dim=1)  # (B, K)
-    has_prototypes = torch.zeros(num_classes, dtype=torch.bool, device=activations.device)
-    has_prototypes[prototype_class[(prototype_class >= 0) & (prototype_class < num_classes)]] = True
+    has_prototypes = _owns_prototypes(prototype_class, num_classes)
     valid = member.any(dim=1) & has_prototypes & torch.isfinite(per_class)
     values = torch.where(valid, per_class, torch.zeros_like(per_class))
     count = valid.sum(dim=1)
@@ -293,8 +299,7 @@ def per_point_cluster_loss(
         A scalar, <= 0.
     """
     prototype_class, member = _checked(activations, class_target, prototype_class, num_classes)
-    has_prototypes = torch.zeros(num_classes, dtype=torch.bool, device=activations.device)
-    has_prototypes[prototype_class[(prototype_class >= 0) & (prototype_class < num_classes)]] = True
+    has_prototypes = _owns_prototypes(prototype_class, num_classes)
     groups = _group_max(activations, prototype_class, num_classes)[..., :num_classes]
     valid = member & has_prototypes  # (B, N, K)
     values = torch.where(valid, groups, torch.zeros_like(groups)).sum(dim=(1, 2))

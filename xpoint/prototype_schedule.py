@@ -5,7 +5,8 @@
 - **anchor initialisation** (`train.init_anchors: data`, fresh runs only): before epoch 1 every
   anchor is put on a training point of its class (`init_anchors_from_data`).
 - **warm-up** (`train.warmup_epochs`): backbone and prototypes train, the head stays at its
-  initialisation (+1 own class, -0.5 others), so prototypes first learn to fire on their class.
+  initialisation (+s own class, -s/2 others, s = `model.head_init`), so prototypes first learn
+  to fire on their class.
 - **joint**: every parameter trains on the full loss.
 - **push** (after each epoch in `train.push_epochs`, and after the last one when
   `train.push_at_end`): every prototype is projected onto its max-cosine training point of its
@@ -234,8 +235,12 @@ def last_layer(
     head, protos = model.head, model.prototypes
     set_head_trainable(model, True)
     params = list(head.parameters())
-    if cfg.train.last_layer_sigma:
+    train_sigma = bool(cfg.train.last_layer_sigma)
+    if train_sigma:
         params.append(protos.sigma_param)
+    else:  # the densities do not change in this phase: compute them once
+        with torch.no_grad():
+            cached = torch.exp(protos.log_density(cosines))
     optimiser = torch.optim.Adam(params, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
     history = []
@@ -244,7 +249,7 @@ def last_layer(
         sums = {"loss": 0.0, "task": 0.0, "l1": 0.0}
         for start in range(0, len(order), cfg.train.batch_size):
             idx = order[start : start + cfg.train.batch_size].to(cosines.device)
-            a = torch.exp(protos.log_density(cosines[idx]))
+            a = torch.exp(protos.log_density(cosines[idx])) if train_sigma else cached[idx]
             logits = head(a)
             out = ModelOutput(logits, a, a)
             task = total_loss(out, labels[idx], cast(Any, _HeadOnly(model)), weights)["loss"]
@@ -258,6 +263,8 @@ def last_layer(
             sums["task"] += float(task.detach()) * b
             sums["l1"] += float(l1.detach()) * b
         history.append({k: round(v / len(order), 6) for k, v in sums.items()})
+    for p in protos.parameters():  # mu's gradient when sigma trained: not this phase's to keep
+        p.grad = None
     model.eval()
     return history
 

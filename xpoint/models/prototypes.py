@@ -160,9 +160,10 @@ class HyperPGPrototypes(nn.Module):
         self.dim = int(dim)
         self.sigma_min = float(sigma_min)
         self.truncated = bool(truncated)
+        self.learn_mu = bool(learn_mu)
         self.register_buffer("prototype_class", prototype_class.clone())
         self.anchor_param = nn.Parameter(torch.empty(num_prototypes, dim))
-        self.mu_param = nn.Parameter(torch.empty(num_prototypes), requires_grad=bool(learn_mu))
+        self.mu_param = nn.Parameter(torch.empty(num_prototypes), requires_grad=self.learn_mu)
         self.sigma_param = nn.Parameter(torch.empty(num_prototypes))
         self.reset_parameters()
 
@@ -172,7 +173,7 @@ class HyperPGPrototypes(nn.Module):
         with torch.no_grad():
             nn.init.kaiming_normal_(self.anchor_param)
             mu = torch.rand(self.num_prototypes).clamp(max=1.0 - _MU_EPS)
-            if not self.mu_param.requires_grad:
+            if not self.learn_mu:
                 mu = torch.full_like(mu, 1.0 - _MU_EPS)
             self.mu_param.copy_(torch.atanh(mu))
             sigma = torch.full((self.num_prototypes,), 0.5)
