@@ -141,10 +141,11 @@ def flat_prototypes(protos: Any) -> np.ndarray:
     return protos.sigma.detach().cpu().double().numpy() >= FLAT_SIGMA
 
 
-def _knn_indices(xyz: Tensor, k: int) -> Tensor:
-    """(B, N, k) indices of each point's k nearest points (itself included), xyz (B, N, 3)."""
+def _knn_indices(xyz: Tensor, k: int, dist: Tensor | None = None) -> Tensor:
+    """(B, N, k) indices of each point's k nearest points (itself included), xyz (B, N, 3);
+    `dist`: `torch.cdist(xyz, xyz)` when the caller has it already (the same result)."""
     k = min(k, xyz.shape[1])
-    return torch.cdist(xyz, xyz).topk(k, dim=-1, largest=False).indices
+    return (torch.cdist(xyz, xyz) if dist is None else dist).topk(k, dim=-1, largest=False).indices
 
 
 def _gather(values: Tensor, idx: Tensor) -> Tensor:
@@ -153,31 +154,88 @@ def _gather(values: Tensor, idx: Tensor) -> Tensor:
     return values[b, idx]
 
 
-def surface_statistic(xyz: Tensor) -> Tensor:
+@dataclass
+class Neighbours:
+    """The input-space neighbourhoods both spatial statistics use, computed once per batch.
+
+    xyz: (B, N, 3) float64; surface: (B, N, SURFACE_K) and smooth: (B, N, SMOOTH_K) indices of
+    each point's nearest points (itself included), exactly as `_knn_indices` gives them.
+    """
+
+    xyz: Tensor
+    surface: Tensor
+    smooth: Tensor
+
+    @classmethod
+    def of(cls, xyz: Tensor) -> Neighbours:
+        """The neighbourhoods of points xyz (B, N, 3): one distance matrix, two top-k."""
+        xyz = xyz.double()
+        dist = torch.cdist(xyz, xyz)
+        return cls(xyz, _knn_indices(xyz, SURFACE_K, dist), _knn_indices(xyz, SMOOTH_K, dist))
+
+
+def surface_statistic(xyz: Tensor, neighbours: Neighbours | None = None) -> Tensor:
     """(B, N) the surface test's statistic for points xyz (B, N, 3): the median over the
-    `SMOOTH_K` nearest points of the local surface variation over `SURFACE_K` neighbours."""
-    xyz = xyz.double()
-    nb = _gather(xyz, _knn_indices(xyz, SURFACE_K))  # (B, N, k, 3)
+    `SMOOTH_K` nearest points of the local surface variation over `SURFACE_K` neighbours.
+    `neighbours`: `Neighbours.of(xyz)` when the caller has it (the same result)."""
+    nbrs = Neighbours.of(xyz) if neighbours is None else neighbours
+    nb = _gather(nbrs.xyz, nbrs.surface)  # (B, N, k, 3)
     nb = nb - nb.mean(dim=2, keepdim=True)
     cov = nb.transpose(-1, -2) @ nb / nb.shape[2]
     ev = torch.linalg.eigvalsh(cov)  # ascending
     variation = ev[..., 0] / ev.sum(-1).clamp_min(1e-18)
-    return _gather(variation, _knn_indices(xyz, SMOOTH_K)).median(dim=-1).values
+    return _gather(variation, nbrs.smooth).median(dim=-1).values
 
 
-def feature_statistic(xyz: Tensor, features: Tensor, bank: Tensor) -> Tensor:
+_ROWS = 128
+"""Feature rows per distance block in `kth_bank_distance` (a (128, K) block stays in cache)."""
+_GROUP = 128
+"""Bank columns per group of the exact two-stage selection in `kth_bank_distance`."""
+
+
+def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
+    """(R,) each feature row's (R, D) Euclidean distance to its k-th nearest bank row (K, D):
+    exactly `torch.cdist(features, bank).topk(k, largest=False).values[:, -1]`, faster.
+
+    The distances are the same numbers `torch.cdist` computes (its matrix-product form
+    `[-2x, |x|^2, 1] @ [y, 1, |y|^2]^T`, then clamp at 0 and square root, both monotone, so
+    they are taken after the selection), in blocks of `_ROWS` rows. The k-th smallest of a row
+    lies in one of the k column groups of `_GROUP` with the smallest minima: every element
+    outside them is at least the k-th smallest of those minima. Falls back to `torch.cdist`
+    where that form is not the one it uses (both sides at most 25 rows) or for NaN inputs.
+    """
+    if (features.shape[0] <= 25 and bank.shape[0] <= 25) or not (
+        bool(torch.isfinite(features).all()) and bool(torch.isfinite(bank).all())
+    ):
+        return torch.cdist(features, bank).topk(k, largest=False).values[:, -1]
+    norm = bank.pow(2).sum(-1, keepdim=True)
+    right = torch.cat([bank, torch.ones_like(norm), norm], -1).mT
+    n = bank.shape[0]
+    groups = n // _GROUP if n % _GROUP == 0 and n >= 2 * k * _GROUP else 0
+    out = []
+    for rows in features.split(_ROWS):
+        rn = rows.pow(2).sum(-1, keepdim=True)
+        d = torch.cat([rows.mul(-2), rn, torch.ones_like(rn)], -1).matmul(right)  # (r, K)
+        if groups:
+            blocks = d.view(d.shape[0], groups, _GROUP)
+            pick = blocks.amin(-1).topk(k, largest=False).indices  # (r, k) groups
+            d = blocks.gather(1, pick.unsqueeze(-1).expand(-1, -1, _GROUP)).flatten(1)
+        out.append(d.topk(k, largest=False).values[:, -1])
+    return torch.cat(out).clamp_min_(0.0).sqrt_()
+
+
+def feature_statistic(
+    xyz: Tensor, features: Tensor, bank: Tensor, neighbours: Neighbours | None = None
+) -> Tensor:
     """(B, N) the feature test's statistic: distance of each point feature (B, N, D) to its
-    `FEATURE_K`-th nearest bank feature (K, D), averaged over the `SMOOTH_K` nearest points."""
+    `FEATURE_K`-th nearest bank feature (K, D), averaged over the `SMOOTH_K` nearest points.
+    `neighbours`: `Neighbours.of(xyz)` when the caller has it (the same result)."""
     flat = features.reshape(-1, features.shape[-1]).float()
     bank = bank.to(flat.device, torch.float32)
     k = min(FEATURE_K, bank.shape[0])
-    dist = torch.cat(
-        [
-            torch.cdist(chunk, bank).topk(k, largest=False).values[:, -1]
-            for chunk in flat.split(4096)
-        ]
-    ).view(features.shape[:-1])
-    return _gather(dist.double(), _knn_indices(xyz.double(), SMOOTH_K)).mean(dim=-1)
+    dist = kth_bank_distance(flat, bank, k).view(features.shape[:-1])
+    nbrs = Neighbours.of(xyz) if neighbours is None else neighbours
+    return _gather(dist.double(), nbrs.smooth).mean(dim=-1)
 
 
 def best_log_similarity(protos: Any, log_density: Tensor, flat: np.ndarray) -> Tensor:
@@ -257,8 +315,10 @@ def compute_scores(
     logq = best_log_similarity(model.prototypes, out.log_density, flat).cpu().numpy()
     if calibration is None:
         return FamiliarityScores(None, None, logq)
-    surface = surface_statistic(xyz.cpu()).numpy()
-    feature = feature_statistic(xyz.cpu(), out.features.cpu(), calibration.bank).numpy()
+    neighbours = Neighbours.of(xyz.cpu())
+    surface = surface_statistic(xyz.cpu(), neighbours).numpy()
+    feature = feature_statistic(xyz.cpu(), out.features.cpu(), calibration.bank, neighbours)
+    feature = feature.numpy()
     return FamiliarityScores(surface, feature, logq)
 
 
@@ -417,11 +477,13 @@ def calibration_for(model: Any, ckpt: Mapping[str, Any]) -> FamiliarityCalibrati
     return cal
 
 
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2
+"""2: the bank is stored as float32, so a cached calibration gives exactly the results of a
+fresh one (version 1 stored `to_record`'s float16 bank: runs after the first differed)."""
 
 
 def _disk_cache_path(ckpt: Mapping[str, Any]) -> Any:
-    """`<cache>/familiarity-v1-<sha256 of the checkpoint>.pt`, or None without a file."""
+    """`<cache>/familiarity-v2-<sha256 of the checkpoint>.pt`, or None without a file."""
     from pathlib import Path
 
     from xpoint.runtime import file_sha256
@@ -450,7 +512,7 @@ def _write_disk_cache(path: Any, cal: FamiliarityCalibration) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        torch.save(cal.to_record(), tmp)
+        torch.save({**cal.to_record(), "bank": cal.bank.float()}, tmp)
         os.replace(tmp, path)
     except OSError:  # read-only home: compute again next time
         return
@@ -462,11 +524,13 @@ __all__ = [
     "FLAT_SIGMA",
     "FamiliarityCalibration",
     "FamiliarityScores",
+    "Neighbours",
     "best_log_similarity",
     "calibrate",
     "calibration_for",
     "compute_scores",
     "feature_statistic",
+    "kth_bank_distance",
     "familiar_points",
     "flat_prototypes",
     "recorded_training_shapes",

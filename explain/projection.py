@@ -5,8 +5,11 @@
     write_checkpoint_dict("projected.pt", ckpt)
 
 What happens, in streaming passes over the projection set (batched, `model.eval()`, no gradients;
-each pass keeps O(P K) numbers plus O(P K N) for the kept heatmaps, never the per-point features
-of the set):
+each pass keeps O(P K) numbers plus O(P K N) for the kept heatmaps). Only the first pass reads
+the set and runs the backbone: the backbone does not change, so the later passes run the
+prototype layer and head on the features the first one kept (`xpoint.models.kept_features`,
+the same numbers), as long as the set's features and labels fit `max_kept_bytes` (1 GiB);
+a larger set is read and run through the model in every pass:
 
 1. **Candidates.** For prototype j of class c the candidate points are those whose ground truth
    carries c: multi-class, the point's multi-class target (`multiclass_targets`, No Label included)
@@ -78,6 +81,7 @@ from torch import Tensor
 from xpoint.errors import UsageError, check_at_least, check_in_range
 from xpoint.explain.familiarity import add_to_histogram, empty_histogram, histogram_record
 from xpoint.metrics import HEADLINE, pick
+from xpoint.models.kept_features import DEFAULT_MAX_BYTES, KeptFeatures
 from xpoint.models.push import (
     _batches,
     _loader,
@@ -437,6 +441,7 @@ def project_prototypes(
     val_dataset: Any = None,
     seed: int = 0,
     progress: bool = True,
+    max_kept_bytes: int = DEFAULT_MAX_BYTES,
 ) -> ProjectionResult:
     """Project every prototype onto training points (see the module docstring for the method).
 
@@ -462,6 +467,10 @@ def project_prototypes(
             are computed and recorded (the cost of projection).
         seed: seeds the fine-tuning's shuffling.
         progress: show progress bars (on a terminal).
+        max_kept_bytes: the projection set's features and labels are kept while they fit, so
+            the passes after the first replay the prototype layer on them instead of reading
+            the set and running the backbone again (`xpoint.models.kept_features`; the same
+            results); 0 runs the model in every pass.
 
     Returns:
         A `ProjectionResult`. Its `record` (the checkpoint's `"projection"`) holds:
@@ -493,7 +502,8 @@ def project_prototypes(
     val.measure("before", "validation before projection: %s")
 
     passes: list[str] = []
-    near, before = _pass_before(model, dataset, top_k, not push, batch_size, device, progress)
+    data = KeptFeatures(dataset, max_kept_bytes)  # one pass through the model (module docs)
+    near, before = _pass_before(model, data, top_k, not push, batch_size, device, progress)
     passes.append("before")
     state_bytes = near.nbytes() + before.nbytes()
     sources = _push(protos, near, before, push)
@@ -502,7 +512,7 @@ def project_prototypes(
     if push:
         fits, after, held = _refit_and_retrieve(
             model,
-            dataset,
+            data,
             refit,
             top_k,
             old_anchors,
@@ -517,7 +527,7 @@ def project_prototypes(
         familiarity = after.familiarity
         val.measure("after", "validation after projection:  %s")
     else:  # nothing moved: pass 1 already holds the cases
-        familiarity = _pass_familiarity(model, dataset, batch_size, device, progress)
+        familiarity = _pass_familiarity(model, data, batch_size, device, progress)
         passes.append("familiarity")
 
     head_losses: list[float] = []

@@ -12,7 +12,8 @@ else of an explanation (preprocessing, the assembly) is per shape either way; th
 this module only.
 
 The checkpoint's SHA-256 is computed once per report and written into every explanation's
-`model` record (instead of once per shape by the explain library).
+`model` record (instead of once per shape by the explain library); the familiarity calibration
+is looked up once, in the disk cache of `xpoint.explain.familiarity`.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class ReportExplainer:
 
         self.model = model
         self.ckpt = {k: v for k, v in ckpt.items() if k != "path"}  # no per-shape hashing
+        self._calibrate = ckpt if explain is None else None  # once, with the path (see explain)
         self.path, self.sha256 = path, sha256
         self.single = explain or explanation.explain_shape
         self.batched = None if explain is not None else getattr(explanation, "explain_shapes", None)
@@ -86,6 +88,7 @@ class ReportExplainer:
         self, sources: Sequence[Any], shapes: Sequence[Any]
     ) -> list[tuple[Any, Any, float]]:
         """(source, Explanation or the exception raised, seconds) per shape, in order."""
+        self._warm_calibration()
         if self.batched is not None and len(shapes) > 1:
             t0 = time.perf_counter()
             try:
@@ -102,6 +105,17 @@ class ReportExplainer:
                 dt = (time.perf_counter() - t0) / len(shapes)
                 return [(s, self._stamp(e), dt) for s, e in zip(sources, expls)]
         return [self._one(src, shape) for src, shape in zip(sources, shapes)]
+
+    def _warm_calibration(self) -> None:
+        """The model's familiarity calibration, once per model and process, looked up with the
+        checkpoint's path (the disk cache is named by the file's hash; the shapes' `ckpt` has
+        no path), so a report does not calibrate again in every run."""
+        if self._calibrate is None:
+            return
+        from xpoint.explain.familiarity import calibration_for
+
+        ckpt, self._calibrate = self._calibrate, None
+        calibration_for(self.model, ckpt)
 
     def _one(self, src: Any, shape: Any) -> tuple[Any, Any, float]:
         t0 = time.perf_counter()

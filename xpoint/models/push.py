@@ -19,7 +19,7 @@ Memory is O(P D) plus the refit statistics (O(P * MATCH_BINS)), whatever the num
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -67,7 +67,27 @@ def _loader(dataset: Any, batch_size: int, shuffle: bool = False, seed: int = 0)
 def _batches(
     model: Any, dataset: Any, batch_size: int, device: Any, desc: str, progress: bool
 ) -> Iterable[tuple[Tensor, Tensor, Any]]:
-    """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order."""
+    """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order.
+
+    A `dataset` with `feature_batches` (`xpoint.models.kept_features.KeptFeatures`) yields the
+    same batches itself: the model's once, then the prototype layer on the features it kept."""
+    replay = getattr(dataset, "feature_batches", None)
+    if replay is not None:
+        yield from replay(model, batch_size, device, desc, progress, forward=_model_batches)
+        return
+    yield from _model_batches(model, dataset, batch_size, device, desc, progress)
+
+
+def _model_batches(
+    model: Any,
+    dataset: Any,
+    batch_size: int,
+    device: Any,
+    desc: str,
+    progress: bool,
+    keep: Callable[[Tensor, Tensor, Tensor], None] | None = None,
+) -> Iterable[tuple[Tensor, Tensor, Any]]:
+    """`_batches` through the model; `keep(index, labels, features)` sees every batch first."""
     from xpoint.progress import progress as progress_bar
 
     dtype = next(model.parameters()).dtype
@@ -83,11 +103,18 @@ def _batches(
         start += xyz.shape[0]
         with torch.inference_mode():
             out = model(xyz)
-        here = _stats_device(xyz.device)
-        if here != xyz.device:  # float64 bookkeeping needs a device that has it
-            out = type(out)(*(t.to(here) if t is not None else None for t in out))
-            index, labels = index.to(here), labels.to(here)
-        yield index, labels, out
+        if keep is not None:
+            keep(index, labels, out.features)
+        yield stats_side(index, labels, out, xyz.device)
+
+
+def stats_side(index: Tensor, labels: Tensor, out: Any, device: Any) -> tuple[Tensor, Tensor, Any]:
+    """(index, labels, out) on the device of the float64 bookkeeping (`_stats_device`)."""
+    here = _stats_device(device)
+    if here != torch.device(device):  # float64 bookkeeping needs a device that has it
+        out = type(out)(*(t.to(here) if t is not None else None for t in out))
+        index, labels = index.to(here), labels.to(here)
+    return index, labels, out
 
 
 def _stats_device(device: Any) -> torch.device:

@@ -152,6 +152,13 @@ class XPointNet(nn.Module):
         with fp32_region(xyz.device):
             if self.add_on is not None:
                 features = self.add_on(features)
+            return self.from_features(features)
+
+    def from_features(self, features: Tensor) -> ModelOutput:
+        """The model after its backbone and add-on layer: `ModelOutput.features` (B, N, D) of a
+        forward pass -> the same `ModelOutput` with the model's current prototypes and head
+        (the same operations as `forward`, so the same numbers for unchanged weights)."""
+        with fp32_region(features.device):
             if self.prototypes is None:
                 return ModelOutput(self.head(features), features)
             cosine, log_density, activations = self.prototypes(features)

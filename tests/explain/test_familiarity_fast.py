@@ -1,0 +1,72 @@
+"""The fast familiarity statistics against the plain implementations they replaced (oracles)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from xpoint.explain import familiarity as F
+
+
+def _knn_reference(xyz: torch.Tensor, k: int) -> torch.Tensor:
+    k = min(k, xyz.shape[1])
+    return torch.cdist(xyz, xyz).topk(k, dim=-1, largest=False).indices
+
+
+def surface_reference(xyz: torch.Tensor) -> torch.Tensor:
+    """surface_statistic before the shared neighbourhoods."""
+    xyz = xyz.double()
+    nb = F._gather(xyz, _knn_reference(xyz, F.SURFACE_K))
+    nb = nb - nb.mean(dim=2, keepdim=True)
+    cov = nb.transpose(-1, -2) @ nb / nb.shape[2]
+    ev = torch.linalg.eigvalsh(cov)
+    variation = ev[..., 0] / ev.sum(-1).clamp_min(1e-18)
+    return F._gather(variation, _knn_reference(xyz, F.SMOOTH_K)).median(dim=-1).values
+
+
+def feature_reference(xyz: torch.Tensor, features: torch.Tensor, bank: torch.Tensor):
+    """feature_statistic before `kth_bank_distance`: cdist and top-k in blocks of 4096."""
+    flat = features.reshape(-1, features.shape[-1]).float()
+    bank = bank.to(flat.device, torch.float32)
+    k = min(F.FEATURE_K, bank.shape[0])
+    dist = torch.cat(
+        [torch.cdist(c, bank).topk(k, largest=False).values[:, -1] for c in flat.split(4096)]
+    ).view(features.shape[:-1])
+    return F._gather(dist.double(), _knn_reference(xyz.double(), F.SMOOTH_K)).mean(dim=-1)
+
+
+@pytest.mark.parametrize(
+    "rows,bank_rows,dim",
+    [(700, 16384 // 8, 64), (300, 1000, 32), (20, 20, 8), (40, 20, 8), (129, 256 * 3, 16)],
+)
+def test_kth_bank_distance_is_cdist_topk_bit_for_bit(rows: int, bank_rows: int, dim: int) -> None:
+    g = torch.Generator().manual_seed(rows + bank_rows)
+    feats = torch.randn(rows, dim, generator=g)
+    bank = torch.randn(bank_rows, dim, generator=g)
+    bank[1::7] = bank[::7][: len(bank[1::7])]  # duplicated bank rows: ties
+    feats[:5] = bank[:5]  # distance 0 to several rows
+    for k in (1, 5):
+        want = torch.cdist(feats, bank).topk(k, largest=False).values[:, -1]
+        assert torch.equal(F.kth_bank_distance(feats, bank, k), want)
+
+
+def test_kth_bank_distance_with_nan_falls_back() -> None:
+    feats = torch.randn(64, 8)
+    feats[3, 2] = float("nan")
+    bank = torch.randn(512, 8)
+    want = torch.cdist(feats, bank).topk(5, largest=False).values[:, -1]
+    torch.testing.assert_close(F.kth_bank_distance(feats, bank, 5), want, equal_nan=True)
+
+
+def test_statistics_equal_the_plain_implementations() -> None:
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.randn(3, 256, 3, generator=g)
+    xyz[1, 128:] = xyz[1, :128]  # duplicated points (a resampled shape): distance ties
+    features = torch.randn(3, 256, 24, generator=g)
+    bank = torch.randn(2048, 24, generator=g)
+    nbrs = F.Neighbours.of(xyz)
+    assert torch.equal(F.surface_statistic(xyz), surface_reference(xyz))
+    assert torch.equal(F.surface_statistic(xyz, nbrs), surface_reference(xyz))
+    want = feature_reference(xyz, features, bank)
+    assert torch.equal(F.feature_statistic(xyz, features, bank), want)
+    assert torch.equal(F.feature_statistic(xyz, features, bank, nbrs), want)

@@ -1,0 +1,98 @@
+"""`project_prototypes` with kept features (one pass through the backbone) gives exactly the
+results of running the model in every pass, for every refit and without the push."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from xpoint.data.h5 import ShapeDataset
+from xpoint.explain.projection import project_prototypes
+from xpoint.models import build_model
+from xpoint.models.kept_features import KeptFeatures
+from xpoint.models.push import _batches
+from xpoint.testing import tiny_config, toy_split
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return toy_split(tmp_path_factory.mktemp("kept") / "train.h5", shapes=10, seed=1)
+
+
+def _model(task: str = "multiclass", dtype: torch.dtype = torch.float32) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return build_model(tiny_config(task).model).to(dtype).eval()
+
+
+def _same(a: Any, b: Any, where: str = "") -> None:
+    """Exactly equal (tensors bit for bit), apart from the record's creation time."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), where
+        for key in a:
+            if key != "created":
+                _same(a[key], b[key], f"{where}/{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and torch.equal(a, b), where
+    else:
+        assert a == b or (a != a and b != b), f"{where}: {a!r} != {b!r}"  # NaN == NaN
+
+
+@pytest.mark.parametrize(
+    "task,options",
+    [
+        ("multiclass", {}),
+        ("multiclass", {"refit": "match"}),
+        ("multilabel", {"refit": "owned"}),
+        ("multiclass", {"refit": "keep"}),
+        ("multiclass", {"push": False}),
+    ],
+)
+def test_kept_features_give_the_same_projection(split: Path, task: str, options: dict) -> None:
+    results = []
+    for max_kept in (0, 1 << 30):
+        model = _model(task)
+        calls: list[int] = []
+        model.backbone.register_forward_hook(lambda *_, seen=calls: seen.append(1))
+        result = project_prototypes(
+            model, ShapeDataset(split), top_k=3, batch_size=4, progress=False,
+            max_kept_bytes=max_kept, **options,
+        )  # fmt: skip
+        results.append((result, len(calls)))
+    (plain, plain_calls), (kept, kept_calls) = results
+    _same(kept.record, plain.record)
+    _same(kept.state_dict, plain.state_dict)
+    for name in ("top_shape", "top_point", "top_activation"):
+        assert torch.equal(getattr(kept, name), getattr(plain, name))
+    assert kept.passes == plain.passes
+    batches = 3  # 10 shapes in batches of 4
+    assert plain_calls == batches * len(plain.passes)
+    assert kept_calls == batches  # the backbone ran in the first pass only
+
+
+def test_replay_equals_the_model_and_a_set_too_large_is_not_kept(split: Path) -> None:
+    model = _model(dtype=torch.float64)
+    kept = KeptFeatures(ShapeDataset(split))
+    first = list(_batches(model, kept, 4, "cpu", "first", False))
+    with torch.no_grad():
+        model.prototypes.sigma.mul_(0.5)  # the prototypes change between passes, not the backbone
+    second = list(_batches(model, kept, 4, "cpu", "second", False))
+    plain = list(_batches(model, ShapeDataset(split), 4, "cpu", "plain", False))
+    assert (kept.forward_passes, kept.replays) == (1, 1)
+    assert len(first) == len(second) == len(plain)
+    for (i, labels, out), (pi, plabels, pout) in zip(second, plain):
+        assert torch.equal(i, pi) and torch.equal(labels, plabels)
+        for t, pt in zip(out, pout):
+            assert torch.equal(t, pt)
+    other_batch = list(_batches(model, kept, 3, "cpu", "other", False))
+    assert kept.forward_passes == 2 and len(other_batch) == 4
+    small = KeptFeatures(ShapeDataset(split), max_bytes=1000)
+    for _ in range(2):
+        list(_batches(model, small, 4, "cpu", "small", False))
+    assert (small.forward_passes, small.replays, small.kept) == (2, 0, None)

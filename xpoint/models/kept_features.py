@@ -1,0 +1,111 @@
+"""A projection set whose forward passes run once: the later passes replay kept features.
+
+    kept = KeptFeatures(dataset, max_bytes=1 << 30)
+    for index, labels, out in _batches(model, kept, ...):  # the model; features kept
+        ...
+    push / refit the prototypes
+    for index, labels, out in _batches(model, kept, ...):  # model.from_features(kept)
+        ...
+
+The passes of a projection (`xpoint.explain.projection`: before, refit, after) change only the
+prototype layer (anchors, mu, sigma); the backbone and add-on layer stay as they are. So every
+pass after the first gets the same features for the same batches, and its outputs are the
+prototype layer and head on them: `XPointNet.from_features`, the operations of `forward` after
+the add-on layer, on the same tensors, so the same numbers as a forward pass (tested). The
+labels come with them, so the set is read once too.
+
+The features and labels are kept while all of them fit `max_bytes` (B N (D + 18) numbers per
+batch, on the model's device); a larger set is read and run through the model in every pass,
+as before. A replay with another batch size, or of a first pass that did not finish, also runs
+the model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+import torch
+from torch import Tensor
+
+DEFAULT_MAX_BYTES = 1 << 30
+"""Features and labels kept by default (1 GiB: 1,000 shapes of 2,048 points at D = 128 do not
+fit and run the model in every pass; at the 512 points of the cpu presets they take 170 MB)."""
+
+
+class KeptFeatures:
+    """A map-style dataset (the wrapped one's items) whose passes replay kept features."""
+
+    def __init__(self, dataset: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+        self.dataset = dataset
+        self.max_bytes = int(max_bytes)
+        self.batch_size: int | None = None
+        self.kept: list[tuple[Tensor, Tensor, Tensor]] | None = None
+        self.forward_passes = 0
+        self.replays = 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> Any:
+        return self.dataset[i]
+
+    @property
+    def path(self) -> Any:
+        """The wrapped dataset's `path` (None when it has none)."""
+        return getattr(self.dataset, "path", None)
+
+    def feature_batches(
+        self,
+        model: Any,
+        batch_size: int,
+        device: Any,
+        desc: str,
+        progress: bool,
+        *,
+        forward: Callable[..., Iterable[tuple[Tensor, Tensor, Any]]],
+    ) -> Iterator[tuple[Tensor, Tensor, Any]]:
+        """The batches of `forward` (`xpoint.models.push._model_batches`) over the dataset:
+        through the model the first time, replayed from the kept features afterwards."""
+        if self.kept is not None and self.batch_size == batch_size:
+            yield from self._replay(model, desc, progress)
+            return
+        record: list[tuple[Tensor, Tensor, Tensor]] | None = (
+            [] if self.max_bytes > 0 and hasattr(model, "from_features") else None
+        )
+        size = 0
+
+        def keep(index: Tensor, labels: Tensor, features: Tensor) -> None:
+            nonlocal record, size
+            if record is None:
+                return
+            size += sum(t.numel() * t.element_size() for t in (index, labels, features))
+            if size <= self.max_bytes:
+                record.append((index, labels, features))
+            else:  # too large: drop what was kept, every pass runs the model
+                record = None
+
+        self.forward_passes += 1
+        yield from forward(model, self.dataset, batch_size, device, desc, progress, keep=keep)
+        if record is not None:  # the pass ran to its end and everything fitted
+            self.kept, self.batch_size = record, batch_size
+
+    def _replay(
+        self, model: Any, desc: str, progress: bool
+    ) -> Iterator[tuple[Tensor, Tensor, Any]]:
+        from xpoint.models.push import stats_side
+        from xpoint.progress import progress as progress_bar
+
+        assert self.kept is not None
+        self.replays += 1
+        kept = self.kept
+        iterable = (
+            progress_bar(kept, desc=desc, total=len(kept), unit="batch") if progress else kept
+        )
+        for index, labels, features in iterable:
+            with torch.inference_mode():
+                out = model.from_features(features)
+            yield stats_side(index, labels, out, features.device)
+
+
+__all__ = ["DEFAULT_MAX_BYTES", "KeptFeatures"]
