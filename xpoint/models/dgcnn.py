@@ -103,8 +103,9 @@ class _TransformNet(nn.Module):
         self.fc2 = PointwiseLayer(c[3], c[4], "leaky_relu")
         self.transform = nn.Linear(c[4], 9)
         nn.init.zeros_(self.transform.weight)
-        with torch.no_grad():
-            self.transform.bias.copy_(torch.eye(3).flatten())
+        if not self.transform.bias.is_meta:  # the meta device (the checkpoint loader's sizing)
+            with torch.no_grad():  # has no values; a copy there imports torch's compiler (~1.5 s)
+                self.transform.bias.copy_(torch.eye(3).flatten())
 
     def forward(self, xyz: Tensor, idx: Tensor) -> Tensor:
         """xyz (B, N, 3), idx (B, N, k) -> (B, 3, 3)."""

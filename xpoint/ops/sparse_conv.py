@@ -44,10 +44,14 @@ _GATHER_ELEMENTS = 1 << 24
 """Gathered elements per chunk of `submanifold_conv3d` (64 MiB in fp32)."""
 
 
-def kernel_offsets(kernel_size: int = 3, device: torch.device | str | None = None) -> Tensor:
-    """The (K, 3) int64 offsets of a cubic kernel, x slowest, z fastest (K = kernel_size**3)."""
+def _check_kernel_size(kernel_size: int) -> None:
     if kernel_size < 1 or kernel_size % 2 == 0:
         raise ValueError(f"kernel_size must be a positive odd number, got {kernel_size}")
+
+
+def kernel_offsets(kernel_size: int = 3, device: torch.device | str | None = None) -> Tensor:
+    """The (K, 3) int64 offsets of a cubic kernel, x slowest, z fastest (K = kernel_size**3)."""
+    _check_kernel_size(kernel_size)
     r = kernel_size // 2
     axis = torch.arange(-r, r + 1, device=device)
     grid = torch.meshgrid(axis, axis, axis, indexing="ij")
@@ -158,13 +162,16 @@ class SubMConv3d(nn.Module):
         self, in_channels: int, out_channels: int, kernel_size: int = 3, bias: bool = True
     ) -> None:
         super().__init__()
-        kernel_offsets(kernel_size)  # validates
+        _check_kernel_size(kernel_size)  # (no tensors: under the meta device they would import
+        # torch's compiler, ~1.5 s of the checkpoint loader's sizing)
         self.in_channels, self.out_channels = int(in_channels), int(out_channels)
         self.kernel_size = int(kernel_size)
         volume = self.kernel_size**3
         self.weight = nn.Parameter(torch.empty(volume, self.in_channels, self.out_channels))
         self.bias = nn.Parameter(torch.empty(self.out_channels)) if bias else None
         bound = 1.0 / math.sqrt(volume * self.in_channels)
+        if self.weight.is_meta:  # sized on the meta device (the checkpoint loader): no values,
+            return  # and uniform_ there would import torch's compiler (~1.5 s)
         nn.init.uniform_(self.weight, -bound, bound)
         if self.bias is not None:
             nn.init.uniform_(self.bias, -bound, bound)
