@@ -8,6 +8,7 @@ Whole process (median and min of `--repeat` runs, wall clock): the interpreter's
 
     python -m xpoint explain MODEL SHAPE --json -q             # no files written
     python -m xpoint explain MODEL SHAPE --out DIR -q          # explanation.json, .png, .html
+    python -m xpoint explain MODEL S1 ... SN --out DIR -q --overwrite   # N shapes, one process
 
 on a 2048-point synthetic mug (.npy), with torch's default threads and/or `OMP_NUM_THREADS=T`.
 In one process, through the library (the same calls `xpoint explain` makes per shape): load the
@@ -15,9 +16,11 @@ model once, then for each of 20 synthetic shapes (`generate_shape`, 2048 points,
 categories) `load_shape`, `explain_shape` and `write_explanation_files` (JSON, PNG, HTML); the
 first shape pays the lazy imports (matplotlib, jinja2), the table gives it apart and the median
 of the other 19 ("per shape beyond start-up"). Apart, `render_explanation_png` of the mug
-(median of 5 after a warm-up; its panels counted). With `--old ROOT` every measurement also
-runs with the code of ROOT (an older checkout), alternating with this one, in the same sitting;
-the explanation.json files of the two are compared (timings and the creation time removed).
+(median of 5 after a warm-up; its panels counted). The N-shape command gives the cost per
+shape beyond start-up as (its median - the one-shape median) / (N - 1). With `--old ROOT`
+every measurement also runs with the code of ROOT (an older checkout), alternating with this
+one, in the same sitting; the explanation.json files of the two are compared (timings and the
+creation time removed).
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ from typing import Any
 
 import numpy as np
 from _fixtures import ROOT, checkouts, load_average, run_in, thread_env
+
+MANY = "xpoint explain MODEL S1 ... SN --out DIR -q"
 
 CATEGORIES = ("Mug", "Bottle", "Knife", "Chair", "Bowl", "Scissors", "Door", "Hat", "Bag", "Vase")
 
@@ -141,6 +146,24 @@ def main(argv: list[str] | None = None) -> int:
                     wall, proc = run_in(root, cmd, env)
                     whole.setdefault(key, []).append(wall)
                     cpu.setdefault(key, []).append(proc.cpu_s)
+            for _ in range(args.repeat):
+                for name, root in roots:
+                    out = folder / f"many-{name}-{threads}"
+                    cmd = ["-m", "xpoint", "explain", model, *map(str, shapes), "--out", str(out)]
+                    cmd += ["-q", "--overwrite"]
+                    key = f"{MANY} | {name} | {threads}"
+                    wall, proc = run_in(root, cmd, env)
+                    whole.setdefault(key, []).append(wall)
+                    cpu.setdefault(key, []).append(proc.cpu_s)
+            if args.old is not None:
+                a, b = (folder / f"many-{n}-{threads}" for n in ("new", "old"))
+                same[f"{threads} (xpoint explain of {len(shapes)} shapes)"] = all(
+                    _explanations_equal(
+                        a / f"{p.stem}.explanation" / "explanation.json",
+                        b / f"{p.stem}.explanation" / "explanation.json",
+                    )
+                    for p in shapes
+                )
             for name, root in roots:
                 out = folder / f"inproc-{name}-{threads}"
                 cmd = ["-c", _IN_PROCESS, model, str(out), *map(str, shapes)]
@@ -181,6 +204,22 @@ def _print_tables(report: dict[str, Any], shapes: int) -> None:
             f"| `{label}` | {name} | {threads} | {statistics.median(values):.2f} "
             f"| {min(values):.2f} | {cpu:.2f} |"
         )
+    print()
+    print(
+        f"`{MANY}` (N = {shapes}) per shape beyond start-up: (median of N shapes - median of one "
+        "shape with `--out`) / (N - 1)"
+    )
+    print("| code | threads | wall s | CPU s |")
+    print("|---|---|---:|---:|")
+    for key, values in report["whole_process_s"].items():
+        label, name, threads = key.split(" | ")
+        if label != MANY:
+            continue
+        one = f"xpoint explain MODEL SHAPE --out DIR -q | {name} | {threads}"
+        med = statistics.median
+        wall = (med(values) - med(report["whole_process_s"][one])) / max(1, shapes - 1)
+        cpu = med(report["whole_process_cpu_s"][key]) - med(report["whole_process_cpu_s"][one])
+        print(f"| {name} | {threads} | {wall:.3f} | {cpu / max(1, shapes - 1):.3f} |")
     print()
     print(
         f"| {shapes} shapes in one process | code | threads | start-up + model s | first shape s "

@@ -6,10 +6,11 @@ checkout and an older one.
 
 Per checkout and round, in fresh processes, interleaved (new, old, new, old, ...):
 
-* **one forward pass**: a process that loads the model and the projection set as `xpoint
-  project` does (`ShapeDataset` at the model's point count) and runs every batch of
-  `--batch-size` shapes through the model once (`torch.inference_mode`), timed in the process
-  (wall and CPU seconds of the loop: reading, resampling and the forward passes);
+* **one forward pass**: a process tuned as `xpoint project` is (`xpoint.tuning.apply`) loads
+  the model and the projection set as `xpoint project` does (`ShapeDataset` at the model's
+  point count) and runs every batch of `--batch-size` shapes through the model once
+  (`torch.inference_mode`), timed in the process (wall and CPU seconds of the loop: reading,
+  resampling and the forward passes);
 * **project (in process)**: the same process then runs `xpoint.explain.projection.
   project_prototypes` on a fresh copy of the model (timed the same way);
 * **xpoint project**: the exact command `python -m xpoint project MODEL --data TRAIN.h5 --out
@@ -35,6 +36,8 @@ from _fixtures import ROOT, checkouts, load_average, run_in, thread_env
 
 _INNER = r"""
 import copy, json, sys, time
+from xpoint import tuning
+tuning.apply("project")  # what `xpoint project` runs with (allocator, wait policy, threads)
 import torch
 from xpoint.checkpoint import load_model
 from xpoint.data.h5 import ShapeDataset

@@ -272,6 +272,59 @@ def _prepare(shape: Any, name: str | None, index: int | None, opt: ExplainOption
     )  # fmt: skip
 
 
+@dataclass
+class PreparedShape:
+    """A shape loaded, cleaned and resampled for a model (`prepare_shapes`): what
+    `explain_shapes` does before its forward pass, done apart (ahead, in another thread) and
+    handed to it in place of the shape. It is used as it is only with the same preparation
+    settings (`key`); otherwise `explain_shapes` prepares its shape again."""
+
+    prepared: _Prepared
+    key: tuple[Any, ...]
+    source: tuple[Any, str | None, int | None]  # (shape, name, index) as given
+
+
+def _preparation_key(opt: ExplainOptions, n: int) -> tuple[Any, ...]:
+    """The settings a preparation depends on (the orientation is applied later)."""
+    return (n, opt.remove_outliers, opt.remove_plane, opt.largest_cluster, opt.sample_points,
+            opt.seed)  # fmt: skip
+
+
+def _prepared(shape: Any, name: str | None, index: int | None, opt: ExplainOptions, n: int):
+    """`_prepare`, or a `PreparedShape`'s preparation when its settings are these."""
+    if isinstance(shape, PreparedShape):
+        if shape.key == _preparation_key(opt, n):
+            return dataclasses.replace(shape.prepared, timing=dict(shape.prepared.timing))
+        given, given_name, given_index = shape.source
+        shape, name = given, name or given_name
+        index = index if index is not None else given_index
+    return _prepare(shape, name, index, opt, n)
+
+
+def prepare_shapes(
+    ckpt: Mapping[str, Any],
+    shapes: Sequence[Any],
+    *,
+    names: Sequence[str | None] | None = None,
+    indices: Sequence[int | None] | None = None,
+    **options: Any,
+) -> list[PreparedShape]:
+    """Load, clean and resample shapes for the checkpoint's model, as `explain_shapes` does
+    first; pass the results to `explain_shapes` (with the same options) in place of the shapes.
+    Needs no model. Arguments as `explain_shapes`'s; options other than the preparation's
+    (`up`, `top_k`, ...) are checked and otherwise not used here."""
+    opt = ExplainOptions(**options)
+    opt.check()
+    n = _num_points(ckpt)
+    names = list(names) if names is not None else [None] * len(shapes)
+    indices = list(indices) if indices is not None else [None] * len(shapes)
+    key = _preparation_key(opt, n)
+    return [
+        PreparedShape(_prepare(s, nm, ix, opt, n), key, (s, nm, ix))
+        for s, nm, ix in zip(shapes, names, indices)
+    ]
+
+
 def _map_all_points(prep: Any, points: np.ndarray) -> Any:
     """Re-map every finite original point (also those the clean-up dropped) to its nearest
     sampled point, so that the whole file gets a result."""
@@ -727,8 +780,8 @@ def explain_shapes(
         model: an `XPointNet` with prototypes (put in eval mode here; not moved).
         ckpt: its checkpoint dict (`load_model`'s second value): config (`data.num_points`),
             `path` and, when projected, `projection`.
-        shapes: each a path (`load_shape` reads it; `.h5` as `file.h5#I`), an (M, 3) array or
-            a `LoadedShape`.
+        shapes: each a path (`load_shape` reads it; `.h5` as `file.h5#I`), an (M, 3) array,
+            a `LoadedShape` or a `PreparedShape` (`prepare_shapes`, same options).
         names: the object's name per shape in the sentences (default: the file stem; an `.h5`
             shape's category in lower case; "shape" for an array).
         indices: the shape of an `.h5` file, per shape.
@@ -757,7 +810,7 @@ def explain_shapes(
     n = _num_points(ckpt)
     names = list(names) if names is not None else [None] * len(shapes)
     indices = list(indices) if indices is not None else [None] * len(shapes)
-    prepared = [_prepare(s, nm, ix, opt, n) for s, nm, ix in zip(shapes, names, indices)]
+    prepared = [_prepared(s, nm, ix, opt, n) for s, nm, ix in zip(shapes, names, indices)]
     candidates = list(CANDIDATE_UPS) if opt.up == "auto" else [opt.up]
     preps = [[_oriented(p.prep, u) for u in candidates] for p in prepared]
     xyz = np.stack([q.points for row in preps for q in row]) if preps else np.zeros((0, n, 3))
@@ -894,9 +947,11 @@ def summary_text(expl: Explanation) -> str:
 __all__ = [
     "DEFAULT_FAMILIARITY_THRESHOLD",
     "ExplainOptions",
+    "PreparedShape",
     "affordance_verb",
     "explain_shape",
     "explain_shapes",
     "orientation_score",
+    "prepare_shapes",
     "summary_text",
 ]

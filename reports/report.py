@@ -23,9 +23,9 @@ again. A shape that fails for any reason, reading, explaining or rendering, is l
 reason, and the report goes on. Nothing is written through a symbolic link or outside `out`.
 
 **Parallel.** The model runs in this process with one torch thread, a batch of shapes at a time
-(`report_explain`); pages and PNGs are rendered by `workers` spawned processes with at most
-`2 * workers` shapes in flight, so the model and the rendering overlap. `workers=0` renders in
-this process.
+(`report_explain`), while a thread reads and prepares the next batch; pages and PNGs are
+rendered by `workers` spawned processes with at most `2 * workers` shapes in flight, so the
+model and the rendering overlap. `workers=0` renders in this process.
 
 **Metrics** (labelled data): each shape's per-sample benchmark metrics are stored in its
 `done.json` and combined for the index as `xpoint.metrics.affordancenet_metrics` would
@@ -266,17 +266,15 @@ class _Run:
                 yield src.key
             else:
                 todo.append(src)
-        for start in range(0, len(todo), self.batch_size):
-            batch = todo[start : start + self.batch_size]
-            for src, expl, seconds in self._explain(batch):
-                if isinstance(expl, BaseException):
-                    self._fail(src, "explaining", expl)
-                    yield src.key
-                    continue
-                self.explain_s += seconds
-                self._submit(pool, src, expl, seconds)
-                while len(self.pending) >= pool.capacity + self.batch_size:
-                    yield from self._collect(cf.FIRST_COMPLETED)
+        for src, expl, seconds in self._explained(todo):
+            if isinstance(expl, BaseException):
+                self._fail(src, "explaining", expl)
+                yield src.key
+                continue
+            self.explain_s += seconds
+            self._submit(pool, src, expl, seconds)
+            while len(self.pending) >= pool.capacity + self.batch_size:
+                yield from self._collect(cf.FIRST_COMPLETED)
         while self.pending:
             yield from self._collect(cf.ALL_COMPLETED)
 
@@ -293,15 +291,39 @@ class _Run:
             self.skipped += 1
         return done
 
-    def _explain(self, batch: list[ShapeSource]) -> list[tuple[ShapeSource, Any, float]]:
-        loaded, readable, results = [], [], []
+    def _explained(self, todo: list[ShapeSource]) -> Iterator[tuple[ShapeSource, Any, float]]:
+        """(source, Explanation or exception, seconds) per shape, a batch at a time; the next
+        batch is read and prepared (`ReportExplainer.prepare`) in a thread meanwhile, while this
+        one runs through the model."""
+        batches = [todo[i : i + self.batch_size] for i in range(0, len(todo), self.batch_size)]
+        with cf.ThreadPoolExecutor(1, thread_name_prefix="xpoint-read") as ahead:
+            coming = [ahead.submit(self._read, b) for b in batches[:1]]
+            for i, batch in enumerate(batches):
+                ready = coming.pop().result()
+                coming += [ahead.submit(self._read, b) for b in batches[i + 1 : i + 2]]
+                yield from self._explain(batch, ready)
+
+    def _read(self, batch: list[ShapeSource]) -> list[tuple[ShapeSource, Any]]:
+        """Each shape read and prepared for the model, or the exception that stopped it."""
+        out: list[tuple[ShapeSource, Any]] = []
         for src in batch:
             try:
-                loaded.append(load_source(src))
-                readable.append(src)
+                shape = load_source(src)
             except Exception as exc:
-                results.append((src, _Stage("reading", exc), 0.0))
-        results += self.explainer.explain(readable, loaded)
+                out.append((src, _Stage("reading", exc)))
+                continue
+            try:
+                out.append((src, self.explainer.prepare(src, shape)))
+            except Exception as exc:  # as explaining it would have failed
+                out.append((src, exc))
+        return out
+
+    def _explain(
+        self, batch: list[ShapeSource], ready: list[tuple[ShapeSource, Any]]
+    ) -> list[tuple[ShapeSource, Any, float]]:
+        results = [(src, got, 0.0) for src, got in ready if isinstance(got, BaseException)]
+        good = [(src, got) for src, got in ready if not isinstance(got, BaseException)]
+        results += self.explainer.explain([s for s, _ in good], [g for _, g in good])
         order = {s.key: i for i, s in enumerate(batch)}
         return sorted(results, key=lambda r: order[r[0].key])
 

@@ -11,6 +11,10 @@ model and machine the batched *forward* alone is worth little (measured with the
 else of an explanation (preprocessing, the assembly) is per shape either way; the switch is
 this module only.
 
+`prepare` does the part of an explanation that needs no model (cleaning, resampling, the scene
+checks) for one shape, so that the report can prepare the next batch in a thread while this one
+runs through the model.
+
 The checkpoint's SHA-256 is computed once per report and written into every explanation's
 `model` record (instead of once per shape by the explain library); the familiarity calibration
 is looked up once, in the disk cache of `xpoint.explain.familiarity`.
@@ -78,6 +82,9 @@ class ReportExplainer:
         self.path, self.sha256 = path, sha256
         self.single = explain or explanation.explain_shape
         self.batched = None if explain is not None else getattr(explanation, "explain_shapes", None)
+        self.preparer = (
+            None if explain is not None else getattr(explanation, "prepare_shapes", None)
+        )
         self.kwargs: dict[str, Any] = {"top_k": top_k, "device": device, "seed": seed}
         if up is not None:
             if not _accepts(self.single, "up"):
@@ -105,6 +112,15 @@ class ReportExplainer:
                 dt = (time.perf_counter() - t0) / len(shapes)
                 return [(s, self._stamp(e), dt) for s, e in zip(sources, expls)]
         return [self._one(src, shape) for src, shape in zip(sources, shapes)]
+
+    def prepare(self, src: Any, shape: Any) -> Any:
+        """The loaded shape prepared for the model (`prepare_shapes`: cleaned, resampled), to
+        hand to `explain` in its place; the shape as it is with a custom explain function.
+        Needs no model, so it can run ahead in another thread; raises what preparing raises."""
+        if self.preparer is None:
+            return shape
+        options = {k: v for k, v in self.kwargs.items() if k != "device"}
+        return self.preparer(self.ckpt, [shape], indices=[src.index], **options)[0]
 
     def _warm_calibration(self) -> None:
         """The model's familiarity calibration, once per model and process, looked up with the

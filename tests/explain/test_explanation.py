@@ -366,3 +366,27 @@ def test_the_shipped_model_grasps_a_synthetic_mug_by_its_handle() -> None:
     assert handle[grasp["prototypes"][0]["peak_point"]]
     assert grasp["sentence"].startswith("This mug can grasp like these training objects: ")
     assert grasp["prototypes"][0]["training_examples"], "the shipped model is projected"
+
+
+def _without_times(doc: object) -> object:
+    if isinstance(doc, dict):
+        return {k: _without_times(v) for k, v in doc.items() if k not in ("timing_s", "created")}
+    if isinstance(doc, list):
+        return [_without_times(v) for v in doc]
+    return doc
+
+
+def test_prepared_shapes_explain_as_the_shapes_do(models: dict[str, Path]) -> None:
+    from xpoint.explain.explanation import explain_shapes, prepare_shapes
+
+    model, ckpt = load_model(models["projected"])
+    shapes = [_cloud(300, seed=3), _cloud(90, seed=4), f"{models['split']}#2"]
+    opts = {"top_k": 2, "seed": 5, "up": "auto"}
+    want = [e.to_json() for e in explain_shapes(model, ckpt, shapes, **opts)]
+    prepared = prepare_shapes(ckpt, shapes, **opts)
+    got = [e.to_json() for e in explain_shapes(model, ckpt, prepared, **opts)]
+    assert json.dumps(_without_times(got)) == json.dumps(_without_times(want))
+    # prepared with other settings: prepared again, as the shapes would be
+    other = prepare_shapes(ckpt, shapes, seed=6)
+    again = [e.to_json() for e in explain_shapes(model, ckpt, other, **opts)]
+    assert json.dumps(_without_times(again)) == json.dumps(_without_times(want))

@@ -17,7 +17,10 @@ bounding-box diagonal, so they work in metres and millimetres alike.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -62,6 +65,22 @@ def _cloud(points: np.ndarray):
     return cloud
 
 
+@contextlib.contextmanager
+def _one_open3d_thread(o3d: Any) -> Iterator[None]:
+    """open3d's parallel loops on one thread (when this open3d can say so), restored after."""
+    get = getattr(o3d.utility, "get_max_threads", None)
+    put = getattr(o3d.utility, "set_max_threads", None)
+    if get is None or put is None:
+        yield
+        return
+    before = get()
+    put(1)
+    try:
+        yield
+    finally:
+        put(before)
+
+
 def plane_inliers(points: np.ndarray, seed: int = 0) -> np.ndarray:
     """(M,) bool: inliers of the dominant plane (RANSAC, 3 points, 1000 iterations)."""
     import open3d as o3d
@@ -70,7 +89,8 @@ def plane_inliers(points: np.ndarray, seed: int = 0) -> np.ndarray:
         return np.zeros(len(points), dtype=bool)
     o3d.utility.random.seed(int(seed))
     tol = PLANE_TOLERANCE * _diagonal(points)
-    _, idx = _cloud(points).segment_plane(tol, 3, 1000)
+    with _one_open3d_thread(o3d):  # RANSAC's iterations share one random generator: on several
+        _, idx = _cloud(points).segment_plane(tol, 3, 1000)  # threads the plane varies by run
     mask = np.zeros(len(points), dtype=bool)
     mask[np.asarray(idx, dtype=np.int64)] = True
     return mask

@@ -165,3 +165,16 @@ def test_preprocess_map_back_equals_the_kdtree_map() -> None:
     finite = np.isfinite(x).all(axis=1)
     nn = spatial.cKDTree(x[prep.indices]).query(x[finite], k=1)[1]
     np.testing.assert_array_equal(prep.nearest_sample[finite], nn)
+
+
+def test_scene_checks_give_the_same_plane_every_run() -> None:
+    """open3d's RANSAC runs on one thread: on several its iterations share one random generator
+    and the dominant plane (and the warning's share) changed from run to run (on these shapes
+    4 and 2 different inlier counts in 8 runs before)."""
+    from xpoint.data.scans import plane_inliers
+    from xpoint.data.synth import generate_shape
+
+    for category in ("Knife", "Scissors"):
+        points = np.asarray(generate_shape(category, 2, num_points=2048).points, dtype=np.float64)
+        masks = [plane_inliers(points, seed=0) for _ in range(8)]
+        assert all(np.array_equal(masks[0], m) for m in masks[1:]), category
