@@ -10,11 +10,13 @@ An older checkout to compare with, e.g. the commit before the job speed-ups:
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -90,6 +92,33 @@ def run_in(
 def thread_env(threads: str) -> dict[str, str]:
     """'default' -> {} (torch's own choice); a number -> OMP_NUM_THREADS."""
     return {} if threads == "default" else {"OMP_NUM_THREADS": str(int(threads))}
+
+
+def explanation_docs_equal(a: Any, b: Any) -> tuple[bool, bool]:
+    """Two explanation.json documents: (identical apart from timings and creation times, and
+    identical apart from those and the scene-check warnings). The older code's open3d RANSAC ran
+    on several threads and found a slightly different dominant plane from run to run (so its
+    "a single plane holds N%" warning varied between two runs of the same code); the second
+    answer compares everything else."""
+
+    def strip(obj: Any, warnings: bool) -> Any:
+        if isinstance(obj, dict):
+            out = {}
+            for k, v in obj.items():
+                if k in ("timing_s", "created") or (not warnings and k == "warnings"):
+                    continue
+                if not warnings and k == "summary" and isinstance(v, str):
+                    v = "\n".join(x for x in v.splitlines() if not x.startswith("Warning: "))
+                out[k] = strip(v, warnings)
+            return out
+        if isinstance(obj, list):
+            return [strip(v, warnings) for v in obj]
+        return obj
+
+    return (
+        json.dumps(strip(a, True)) == json.dumps(strip(b, True)),
+        json.dumps(strip(a, False)) == json.dumps(strip(b, False)),
+    )
 
 
 def load_average() -> float:

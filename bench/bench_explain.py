@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _fixtures import ROOT, checkouts, load_average, run_in, thread_env
+from _fixtures import ROOT, checkouts, explanation_docs_equal, load_average, run_in, thread_env
 
 MANY = "xpoint explain MODEL S1 ... SN --out DIR -q"
 
@@ -87,16 +87,15 @@ def _shapes(folder: Path, count: int) -> list[Path]:
     return paths
 
 
-def _explanations_equal(a: Path, b: Path) -> bool:
-    def strip(obj: Any) -> Any:
-        if isinstance(obj, dict):
-            return {k: strip(v) for k, v in obj.items() if k not in ("timing_s", "created")}
-        if isinstance(obj, list):
-            return [strip(v) for v in obj]
-        return obj
+def _explanations_equal(a: Path, b: Path) -> tuple[bool, bool]:
+    """(identical, identical apart from the scene warnings): `explanation_docs_equal`."""
+    docs = [json.loads(p.read_text(encoding="utf-8")) for p in (a, b)]
+    return explanation_docs_equal(*docs)
 
-    docs = [strip(json.loads(p.read_text(encoding="utf-8"))) for p in (a, b)]
-    return json.dumps(docs[0]) == json.dumps(docs[1])
+
+def _both(pairs: list[tuple[bool, bool]]) -> str:
+    strict, loose = all(p[0] for p in pairs), all(p[1] for p in pairs)
+    return f"{strict} (apart from the scene warnings: {loose})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,13 +156,14 @@ def main(argv: list[str] | None = None) -> int:
                     cpu.setdefault(key, []).append(proc.cpu_s)
             if args.old is not None:
                 a, b = (folder / f"many-{n}-{threads}" for n in ("new", "old"))
-                same[f"{threads} (xpoint explain of {len(shapes)} shapes)"] = all(
+                pairs = [
                     _explanations_equal(
                         a / f"{p.stem}.explanation" / "explanation.json",
                         b / f"{p.stem}.explanation" / "explanation.json",
                     )
                     for p in shapes
-                )
+                ]
+                same[f"{threads} (xpoint explain of {len(shapes)} shapes)"] = _both(pairs)
             for name, root in roots:
                 out = folder / f"inproc-{name}-{threads}"
                 cmd = ["-c", _IN_PROCESS, model, str(out), *map(str, shapes)]
@@ -171,11 +171,13 @@ def main(argv: list[str] | None = None) -> int:
                 inproc[f"{name} | {threads}"] = json.loads(proc.stdout.strip().splitlines()[-1])
             if args.old is not None:
                 a, b = (folder / f"inproc-{n}-{threads}" for n in ("new", "old"))
-                same[threads] = all(
-                    _explanations_equal(
-                        a / f"s{i}" / "explanation.json", b / f"s{i}" / "explanation.json"
-                    )
-                    for i in range(len(shapes))
+                same[threads] = _both(
+                    [
+                        _explanations_equal(
+                            a / f"s{i}" / "explanation.json", b / f"s{i}" / "explanation.json"
+                        )
+                        for i in range(len(shapes))
+                    ]
                 )
     report = {
         "model": model,

@@ -37,7 +37,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _fixtures import ROOT, checkouts, load_average, projected_model, run_in, thread_env
+from _fixtures import (
+    ROOT,
+    checkouts,
+    explanation_docs_equal,
+    load_average,
+    projected_model,
+    run_in,
+    thread_env,
+)
 
 _FIGURE = r"""
 import json, sys, time
@@ -64,21 +72,16 @@ print(json.dumps({"points": len(expl.points), "affordance_rows": len(expl.data["
 
 
 def _compare(new: Path, old: Path) -> dict[str, Any]:
-    """explanation.json identical (minus times) and PNG pixel differences, over all shapes."""
+    """explanation.json identical (minus times; and minus the scene warnings, see
+    `explanation_docs_equal`) and PNG pixel differences, over all shapes."""
     import matplotlib.image as mpimg
 
-    def strip(obj: Any) -> Any:
-        if isinstance(obj, dict):
-            return {k: strip(v) for k, v in obj.items() if k not in ("timing_s", "created")}
-        if isinstance(obj, list):
-            return [strip(v) for v in obj]
-        return obj
-
-    same, diffs, bad, pngs = True, [], [], 0
+    same, same_but_warnings, diffs, bad, pngs = True, True, [], [], 0
     for path in sorted((new / "shapes").glob("*/explanation.json")):
         other = old / path.relative_to(new)
-        docs = [strip(json.loads(p.read_text(encoding="utf-8"))) for p in (path, other)]
-        same = same and json.dumps(docs[0]) == json.dumps(docs[1])
+        docs = [json.loads(p.read_text(encoding="utf-8")) for p in (path, other)]
+        strict, loose = explanation_docs_equal(*docs)
+        same, same_but_warnings = same and strict, same_but_warnings and loose
     for path in sorted((new / "shapes").glob("*/*.png")):
         if not (old / path.relative_to(new)).is_file():
             continue  # a picture the old code does not make (the report's thumbnail.png)
@@ -90,6 +93,7 @@ def _compare(new: Path, old: Path) -> dict[str, Any]:
         pngs += 1
     return {
         "explanation_json_identical": same,
+        "explanation_json_identical_apart_from_scene_warnings": same_but_warnings,
         "pngs": pngs,
         "png_mean_abs_diff_max": max(diffs) if diffs else None,
         "png_share_over_48_max": max(bad) if bad else None,
