@@ -95,18 +95,18 @@ def thread_env(threads: str) -> dict[str, str]:
 
 
 def explanation_docs_equal(a: Any, b: Any) -> tuple[bool, bool]:
-    """Two explanation.json documents: (identical apart from timings and creation times, and
-    identical apart from those and the scene-check warnings). The older code's open3d RANSAC ran
-    on several threads and found a slightly different dominant plane from run to run (so its
-    "a single plane holds N%" warning varied between two runs of the same code); the second
-    answer compares everything else."""
+    """Two explanation.json documents: (identical apart from timings, creation times and the
+    command line, and identical apart from those and the scene-check warnings). The older
+    code's open3d RANSAC ran on several threads and found a slightly different dominant plane
+    from run to run (so its "a single plane holds N%" warning varied between two runs of the
+    same code); the second answer compares everything else."""
 
     def strip(obj: Any, warnings: bool) -> Any:
         if isinstance(obj, dict):
             out = {}
             for k, v in obj.items():
-                if k in ("timing_s", "created") or (not warnings and k == "warnings"):
-                    continue
+                if k in ("timing_s", "created", "command") or (not warnings and k == "warnings"):
+                    continue  # "command": provenance's command line names the output folder
                 if not warnings and k == "summary" and isinstance(v, str):
                     v = "\n".join(x for x in v.splitlines() if not x.startswith("Warning: "))
                 out[k] = strip(v, warnings)

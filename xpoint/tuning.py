@@ -1,4 +1,5 @@
-"""Process-wide speed settings: the glibc allocator, the OpenMP wait policy and the thread count.
+"""Process-wide speed settings: the glibc allocator, the OpenMP wait policy, NumPy's BLAS threads
+and torch's thread count.
 
 The CLI calls `apply` once, before any command imports torch, so every command runs in the
 configuration `bench/` measures (`bench/bench_models.py`, `bench/bench_train.py`):
@@ -13,6 +14,12 @@ configuration `bench/` measures (`bench/bench_models.py`, `bench/bench_train.py`
   the default policy idle OpenMP threads spin between parallel regions; when other processes
   hold the cores, every region then waits for a descheduled spinner. It is read when OpenMP
   starts (on ``import torch``), so it only takes effect when `apply` runs first.
+* **NumPy's and SciPy's BLAS** (OpenBLAS): one thread (``OPENBLAS_NUM_THREADS=1``) unless
+  the environment sets it. Their BLAS calls in xpoint are tiny (the L-BFGS-B of the refits, 3x3
+  covariances): with two threads every call woke and waited for the second, and the 57 refit
+  fits of a projection took 1.9-3.0 CPU s instead of 0.1 (`bench/README.md`). torch's own
+  threads are the next setting. Read when the library loads, so it takes effect only when
+  `apply` runs before NumPy is imported.
 * **Threads**: ``--threads N`` when given, else ``OMP_NUM_THREADS`` when set, else the
   per-command default in `DEFAULT_THREADS` (what the benchmark found fastest on a 2-core
   machine: one shape at a time does not pay for waking a second thread).
@@ -106,6 +113,8 @@ def apply(command: str | None, threads: int | None = None) -> Settings:
     policy = None
     if "torch" not in sys.modules and not os.environ.get("OMP_WAIT_POLICY"):
         policy = os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    if "numpy" not in sys.modules and not os.environ.get("OPENBLAS_NUM_THREADS"):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
     return Settings(threads, policy, tune_glibc_allocator())
 
 

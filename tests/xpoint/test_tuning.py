@@ -68,3 +68,18 @@ def test_every_command_takes_threads(capsys):
         assert "--threads N" in capsys.readouterr().out, command
     assert main(["info", "--threads", "0", "x.pt"]) == 2
     assert "--threads: must be at least 1" in capsys.readouterr().err
+
+
+def test_numpy_blas_gets_one_thread_unless_the_environment_says_otherwise():
+    code = (
+        "import os; from xpoint.tuning import apply; apply('project'); import numpy; "
+        "print(os.environ.get('OPENBLAS_NUM_THREADS', '-'))"
+    )
+    clean = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    run = {"capture_output": True, "text": True, "check": True}
+    out = subprocess.run(
+        [sys.executable, "-c", code], env={**clean, "PYTHONPATH": str(ROOT)}, **run
+    )
+    assert out.stdout.split() == ["1"]
+    env = {**clean, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "3"}
+    assert subprocess.run([sys.executable, "-c", code], env=env, **run).stdout.split() == ["3"]
