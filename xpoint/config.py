@@ -147,6 +147,10 @@ class LossConfig:
     best point of its class (`xpoint.losses.per_prototype_cluster_loss`); `per_point`:
     ProtoPNet's form, every point towards its best own prototype
     (`xpoint.losses.per_point_cluster_loss`)."""
+    separation_form: Literal["paper", "per_point"] = "paper"
+    """`paper`: the paper's separation loss (max over a class's points and the other classes'
+    prototypes); `per_point`: every point away from its most active other-class prototype
+    (`xpoint.losses.per_point_separation_loss`)."""
     diversity: float = 0.0
     """Weight of `xpoint.losses.diversity_loss` between same-class anchors (0: off)."""
     last_layer_l1: float = 1e-4
@@ -191,6 +195,12 @@ class TrainConfig:
     `last_layer_sigma`) on CE + Dice + L1 `loss.last_layer_l1` on off-class weights; backbone
     and anchors frozen, so the model stays projected."""
     last_layer_lr: float = 1e-2
+    """Adam learning rate of the last-layer phase."""
+    push_select: Literal["nearest", "distinct"] = "nearest"
+    """Which training points a push puts the anchors on: `nearest`, each anchor's max-cosine
+    candidate; `distinct`, for each class distinct points (cosine <= 0.95 to each other) at the
+    centres of a k-means of the class's training features started from its anchors
+    (`xpoint.models.class_kmeans`), so no two prototypes of a class share a source or an anchor."""
     init_anchors: Literal["random", "data"] = "data"
     """Prototype models: `random` keeps the layer's initialisation (Kaiming-normal anchors);
     `data` puts every anchor on a training point of its class before the first epoch
@@ -199,7 +209,6 @@ class TrainConfig:
     """Train each prototype's sigma with the head in the last-layer phase (anchors stay on their
     training points, so the model stays projected). Off: in the cpu-small study the head-only
     last layer scored higher on the selection holdout (docs/study-cpu-small.md, ablations)."""
-    """Adam learning rate of the last-layer phase."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

@@ -326,6 +326,38 @@ def separation_loss(
     return _prototype_terms(activations, class_target, prototype_class, num_classes, own=False)
 
 
+def per_point_separation_loss(
+    activations: Tensor, class_target: Tensor, prototype_class: Tensor, num_classes: int
+) -> Tensor:
+    """The per-point form of the separation loss: every point is pushed away from its most
+    active prototype of another class.
+
+    L = 1/|I| sum_i 1/|Z_i| sum_{n in Z_i} max_{p not in P_{a(n)}} phi(z_{i,n}, p)
+
+    with Z_i as in `per_point_cluster_loss` (the counterpart of that loss, as `separation_loss`
+    is of `cluster_loss`). The paper's form pushes one point per class and shape; this pushes all,
+    so a prototype's neighbourhood in feature space holds points of its own class (its purity).
+    Arguments as `cluster_loss`; 0 when no point has a class with prototypes.
+
+    Returns:
+        A scalar, >= 0.
+    """
+    prototype_class, member = _checked(activations, class_target, prototype_class, num_classes)
+    has_prototypes = _owns_prototypes(prototype_class, num_classes)
+    groups = _group_max(activations, prototype_class, num_classes)  # (B, N, K + 1)
+    top = groups.topk(2, dim=-1)
+    classes = torch.arange(num_classes, device=activations.device)
+    first_is_own = top.indices[..., :1] == classes  # (B, N, K)
+    other = torch.where(first_is_own, top.values[..., 1:2], top.values[..., :1])
+    valid = member & has_prototypes & torch.isfinite(other)
+    values = torch.where(valid, other, torch.zeros_like(other)).sum(dim=(1, 2))
+    count = valid.sum(dim=(1, 2))
+    shapes = count > 0
+    if not bool(shapes.any()):
+        return activations.sum() * 0.0
+    return (values[shapes] / count[shapes]).mean()
+
+
 def diversity_loss(anchors: Tensor, prototype_class: Tensor, margin: float = 0.0) -> Tensor:
     """Mean over same-class pairs (j != k) of relu(cos(alpha_j, alpha_k) - margin)^2.
 
@@ -365,6 +397,9 @@ CLUSTER_FORMS = {
     "per_point": per_point_cluster_loss,
 }
 """`loss.cluster_form` -> the cluster loss it names."""
+
+SEPARATION_FORMS = {"paper": separation_loss, "per_point": per_point_separation_loss}
+"""`loss.separation_form` -> the separation loss it names."""
 
 
 def resolve_dice_form(form: str, task: str) -> str:
@@ -425,7 +460,8 @@ def total_loss(
             args = (output.activations, class_target, prototypes.prototype_class, model.num_classes)
             cluster = CLUSTER_FORMS[getattr(weights, "cluster_form", "paper")]
             terms["cluster"] = cluster(*args)
-            terms["separation"] = separation_loss(*args)
+            separation = SEPARATION_FORMS[getattr(weights, "separation_form", "paper")]
+            terms["separation"] = separation(*args)
             total = (
                 total
                 + weights.cluster * terms["cluster"]

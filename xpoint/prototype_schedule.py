@@ -191,7 +191,12 @@ def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) ->
         else []
     )
     sources = push_prototypes(
-        model, dataset, refit=cfg.train.push_refit, batch_size=bs, device=device
+        model,
+        dataset,
+        refit=cfg.train.push_refit,
+        select=cfg.train.push_select,
+        batch_size=bs,
+        device=device,
     )
     has = sources["has_candidates"]
     return {

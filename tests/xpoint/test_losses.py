@@ -17,6 +17,7 @@ from xpoint.losses import (
     multiclass_ce_dice,
     off_class_l1,
     per_point_cluster_loss,
+    per_point_separation_loss,
     per_prototype_cluster_loss,
     resolve_dice_form,
     separation_loss,
@@ -323,6 +324,40 @@ def test_per_point_cluster_matches_loops(seed: int) -> None:
     multi = torch.rand(3, 12, classes, generator=gen) < 0.35
     value = per_point_cluster_loss(phi, multi, owners, classes).item()
     assert value == pytest.approx(_loop_per_point(phi, multi, owners), rel=1e-12)
+
+
+def _loop_per_point_separation(
+    phi: torch.Tensor, member: torch.Tensor, owners: torch.Tensor
+) -> float:
+    """The per-point separation loss with explicit loops: shapes, points, classes, prototypes."""
+    per_shape = []
+    for i in range(phi.shape[0]):
+        values = []
+        for n in range(phi.shape[1]):
+            for a in range(member.shape[-1]):
+                owns = any(int(o) == a for o in owners)
+                others = [j for j in range(phi.shape[2]) if owners[j] != a]
+                if member[i, n, a] and owns and others:
+                    values.append(max(float(phi[i, n, j]) for j in others))
+        if values:
+            per_shape.append(sum(values) / len(values))
+    return sum(per_shape) / len(per_shape) if per_shape else 0.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_per_point_separation_matches_loops(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    classes = 5
+    owners = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3, -1])  # class 4 owns none
+    phi = torch.rand(3, 12, 9, generator=gen, dtype=torch.float64) * 4
+    target = torch.randint(0, classes, (3, 12), generator=gen)
+    target[2] = 4
+    member = torch.nn.functional.one_hot(target, classes).bool()
+    value = per_point_separation_loss(phi, target, owners, classes).item()
+    assert value == pytest.approx(_loop_per_point_separation(phi, member, owners), rel=1e-12)
+    multi = torch.rand(3, 12, classes, generator=gen) < 0.35
+    value = per_point_separation_loss(phi, multi, owners, classes).item()
+    assert value == pytest.approx(_loop_per_point_separation(phi, multi, owners), rel=1e-12)
 
 
 def test_prototype_losses_zero_in_shared_mode() -> None:

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from xpoint.models.class_kmeans import FeatureBank, distinct_anchors
 from xpoint.models.refit import RefitStatistics
 from xpoint.models.topk import RunningTopK
 
@@ -162,6 +163,49 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
     )
 
 
+def _pass_bank(
+    model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
+) -> FeatureBank:
+    """Pass 1 of the distinct push: a bounded bank of each class's candidate features."""
+    protos = model.prototypes
+    bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
+    first = [int((protos.prototype_class == c).nonzero()[0]) for c in bank.classes]
+    for index, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: class features", progress
+    ):
+        mask = candidate_mask(labels, protos.prototype_class, model.task)
+        bank.add(index, out.features, mask[..., first])
+    return bank
+
+
+def _push_distinct(model: Any, bank: FeatureBank) -> _Sources:
+    """Move each class's anchors onto distinct training points at its k-means centres
+    (`xpoint.models.class_kmeans.distinct_anchors`)."""
+    protos = model.prototypes
+    old = protos.anchors.detach().float()
+    p = protos.num_prototypes
+    shape = torch.full((p,), -1, dtype=torch.long)
+    point = torch.full((p,), -1, dtype=torch.long)
+    cosine = torch.full((p,), math.nan, dtype=torch.float64)
+    for c in bank.classes:
+        members = (protos.prototype_class == c).nonzero().flatten().cpu()
+        class_bank = bank.of_class(c)
+        if class_bank is None:
+            continue
+        rows = distinct_anchors(class_bank, old[members.to(old.device)])
+        for j, r in zip(members.tolist(), rows.tolist(), strict=True):
+            vector = class_bank.features[r]
+            cosine[j] = float(vector.to(old) @ old[j])
+            protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
+            shape[j], point[j] = int(class_bank.shape[r]), int(class_bank.point[r])
+    has = shape >= 0
+    with torch.no_grad():
+        c = cosine.to(protos.mu.device, protos.mu.dtype).nan_to_num(1.0).clamp(-1.0, 1.0)
+        activation = torch.exp(protos.log_density(c)).double().cpu()
+    activation[~has] = math.nan
+    return _Sources(shape, point, cosine, activation, has)
+
+
 def _pass_refit(
     model: Any,
     dataset: Any,
@@ -259,11 +303,12 @@ def push_prototypes(
     dataset: Any,
     *,
     refit: str = "cap",
+    select: str = "nearest",
     batch_size: int = 16,
     device: Any = "cpu",
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Push every prototype with candidates onto its max-cosine candidate and refit (mu, sigma).
+    """Push every prototype with candidates onto a training point and refit (mu, sigma).
 
     The model is changed in place and left in eval mode.
 
@@ -272,6 +317,9 @@ def push_prototypes(
         dataset: the projection set (map-style, sample dicts with `points` (N, 3) and `labels`
             (N, 18)), read in order.
         refit: "cap", "match", "owned", "class" or "keep" (`xpoint.models.refit.REFITS`).
+        select: "nearest" (each anchor onto its max-cosine candidate) or "distinct" (a class's
+            anchors onto distinct points at the centres of a k-means of its features,
+            `xpoint.models.class_kmeans`).
 
     Returns:
         `{"shape": (P,) int64, "point": (P,) int64, "has_candidates": (P,) bool,
@@ -281,8 +329,13 @@ def push_prototypes(
     device = torch.device(device) if not isinstance(device, torch.device) else device
     model.eval()
     start, old_anchors = _start_state(protos)
-    near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
-    sources = _push(protos, near, best, True)
+    if select == "distinct":
+        sources = _push_distinct(model, _pass_bank(model, dataset, batch_size, device, progress))
+    elif select == "nearest":
+        near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
+        sources = _push(protos, near, best, True)
+    else:
+        raise ValueError(f"push_prototypes: select must be 'nearest' or 'distinct', not {select!r}")
     _refit_unless_keep(
         model, dataset, refit, old_anchors, start, sources, batch_size, device, progress
     )

@@ -1,0 +1,132 @@
+"""The distinct push: class-wise spherical k-means and distinct anchor points."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from xpoint.data.transforms import multiclass_targets
+from xpoint.models.class_kmeans import (
+    DISTINCT_COSINE,
+    ClassBank,
+    FeatureBank,
+    distinct_anchors,
+    spherical_kmeans,
+)
+from xpoint.models.push import push_prototypes
+from xpoint.models.xpointnet import build_model
+from xpoint.testing import tiny_config
+
+
+def _clusters(per: int = 50, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Three tight clusters around orthogonal directions in 8 dimensions: (150, 8), (150,)."""
+    gen = torch.Generator().manual_seed(seed)
+    centres = torch.eye(8)[:3]
+    label = torch.arange(3).repeat_interleave(per)
+    x = centres[label] + 0.1 * torch.randn(3 * per, 8, generator=gen)
+    return torch.nn.functional.normalize(x, dim=-1), label
+
+
+def _bank(x: torch.Tensor) -> ClassBank:
+    n = len(x)
+    return ClassBank(x, torch.arange(n) // 10, torch.arange(n) % 10)
+
+
+def test_spherical_kmeans_finds_the_clusters_from_a_poor_start() -> None:
+    x, label = _clusters()
+    start = torch.nn.functional.normalize(x[:3] + 1e-3 * torch.randn(3, 8), dim=-1)  # all in 0
+    centres = spherical_kmeans(x, start)
+    assign = (x @ centres.T).argmax(1)
+    # each found cluster is one true cluster
+    groups = {tuple(sorted(set(label[assign == k].tolist()))) for k in range(3)}
+    assert groups == {(0,), (1,), (2,)}
+
+
+def test_distinct_anchors_keeps_each_prototype_near_its_own_region() -> None:
+    x, label = _clusters()
+    anchors = torch.eye(8)[[2, 0, 1]]  # prototype 0 sits on cluster 2, 1 on 0, 2 on 1
+    rows = distinct_anchors(_bank(x), anchors)
+    assert label[rows].tolist() == [2, 0, 1]
+
+
+def test_duplicate_anchors_are_spread_over_the_class() -> None:
+    x, label = _clusters()
+    duplicate = torch.eye(8)[[0, 0, 0]]
+    rows = distinct_anchors(_bank(x), duplicate)
+    assert sorted(label[rows].tolist()) == [0, 1, 2]
+    chosen = x[rows]
+    cos = chosen @ chosen.T
+    assert float(cos[torch.triu_indices(3, 3, 1).unbind()].max()) <= DISTINCT_COSINE
+
+
+def test_a_tight_class_still_gets_distinct_points() -> None:
+    gen = torch.Generator().manual_seed(1)
+    x = torch.nn.functional.normalize(
+        torch.eye(8)[0] + 0.01 * torch.randn(40, 8, generator=gen), dim=-1
+    )  # every pair within cosine 0.95: duplicates cannot be avoided, repeats can
+    rows = distinct_anchors(_bank(x), torch.eye(8)[[0, 0, 0]])
+    assert len(set(rows.tolist())) == 3
+
+
+def test_feature_bank_is_bounded_and_seeded() -> None:
+    gen = torch.Generator().manual_seed(0)
+    feats = torch.randn(4, 30, 5, generator=gen)
+    cand = torch.zeros(4, 30, 2, dtype=torch.bool)
+    cand[..., 0] = True
+    cand[:, :3, 1] = True  # class 7: 3 points per shape
+    classes = torch.tensor([3, 3, 7])
+
+    def filled() -> FeatureBank:
+        bank = FeatureBank.for_prototypes(classes, shapes=4, cap=20)
+        bank.add(torch.arange(4), feats, cand)
+        return bank
+
+    bank = filled()
+    assert bank.per_shape == 5
+    a = bank.of_class(3)
+    assert a is not None and len(a.features) == 20
+    assert torch.allclose(a.features.norm(dim=-1), torch.ones(20))
+    b = bank.of_class(7)
+    assert b is not None and len(b.features) == 12 and set(b.point.tolist()) == {0, 1, 2}
+    again = filled().of_class(3)
+    assert again is not None and torch.equal(again.point, a.point)
+    # each kept row is the feature of the (shape, point) it names
+    expect = torch.nn.functional.normalize(feats[a.shape, a.point], dim=-1)
+    assert torch.allclose(a.features, expect)
+
+
+def _dataset(shapes: int = 6, points: int = 64) -> list[dict[str, torch.Tensor]]:
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(shapes):
+        xyz = rng.normal(size=(points, 3)).astype(np.float32)
+        labels = np.zeros((points, 18), np.float32)
+        region = (xyz[:, 0] > 0).astype(int) + 2 * (xyz[:, 1] > 0)
+        for r, a in enumerate([0, 1, 7]):
+            labels[region == r, a] = 1.0
+        out.append({"points": torch.from_numpy(xyz), "labels": torch.from_numpy(labels)})
+    return out
+
+
+def test_distinct_push_puts_every_anchor_on_its_own_training_point_of_its_class() -> None:
+    torch.manual_seed(0)
+    model = build_model(tiny_config().model)
+    protos = model.prototypes
+    assert protos is not None
+    data = _dataset()
+    with torch.no_grad():  # start every class's anchors as duplicates
+        for c in protos.prototype_class.unique().tolist():
+            members = (protos.prototype_class == c).nonzero().flatten().tolist()
+            for j in members[1:]:
+                protos.set_anchor(j, protos.anchors[members[0]].clone())
+    sources = push_prototypes(model, data, refit="keep", select="distinct", batch_size=4)
+    assert sources["duplicates"] == []
+    model.eval()
+    with torch.no_grad():
+        feats = torch.cat([model(d["points"][None]).features for d in data])
+    target = multiclass_targets(torch.stack([d["labels"] for d in data]))
+    for j in torch.nonzero(sources["has_candidates"]).flatten().tolist():
+        s, n = int(sources["shape"][j]), int(sources["point"][j])
+        assert int(target[s, n]) == int(protos.prototype_class[j])
+        unit = torch.nn.functional.normalize(feats[s, n], dim=0)
+        assert float(unit @ protos.anchors[j].detach()) > 1 - 1e-5
