@@ -71,6 +71,9 @@ class ModelConfig:
     """Multiclass only: give No Label its own P_a prototypes (P = 19 P_a) instead of none."""
     sigma_min: float = 0.05
     """Floor on each prototype's sigma (the density peak grows like 1/sigma)."""
+    sigma_init: float = 0.5
+    """Every prototype's starting sigma (HyperPG's code: 0.5; with mu = 1 a density then
+    falls to 60 % of its peak at cosine 0.5, so smaller values start more local prototypes)."""
     add_on: bool = True
     """Prototype models: a linear layer (D -> D, ProtoPNet's add-on layer) between the backbone
     and the prototypes, so the latent space the anchors live in is not confined to the cone of
@@ -201,6 +204,12 @@ class TrainConfig:
     candidate; `distinct`, for each class distinct points (cosine <= 0.95 to each other) at the
     centres of a k-means of the class's training features started from its anchors
     (`xpoint.models.class_kmeans`), so no two prototypes of a class share a source or an anchor."""
+    init_add_on: Literal["keep", "standardise"] = "keep"
+    """Prototype models with `train.init_anchors: data` and an add-on layer without BatchNorm:
+    `standardise` rescales and shifts the add-on's linear map once, before the anchors are
+    chosen, so that it sees per-channel standardised backbone features (their statistics over
+    the first training shapes): the add-on's outputs, and so the anchors started on them, are
+    then spread over the sphere instead of nearly parallel. Trained freely afterwards."""
     init_anchors: Literal["random", "data"] = "data"
     """Prototype models: `random` keeps the layer's initialisation (Kaiming-normal anchors);
     `data` puts every anchor on a training point of its class before the first epoch

@@ -109,23 +109,36 @@ INIT_SHAPES = 64
 
 
 @torch.no_grad()
-def _start_add_on_statistics(model: Any, subset: Any, batch_size: int, device: Any) -> None:
+def _start_add_on_statistics(
+    model: Any, subset: Any, batch_size: int, device: Any, standardise: bool = False
+) -> None:
     """Give the add-on layer's BatchNorm (when it has one) the per-channel mean and variance of
     the backbone's features over `subset`, so that the anchors chosen next are chosen among
     centred features (untrained ReLU features are nearly parallel: anchors picked among them
-    start as near-duplicates, cosine > 0.95)."""
+    start as near-duplicates, cosine > 0.95). Without a BatchNorm and with `standardise`
+    (`train.init_add_on: standardise`), the linear map itself is rescaled and shifted once so
+    that it sees standardised features: x -> W (x - mean) / std + b."""
     from torch.utils.data import DataLoader
 
-    norm = getattr(getattr(model, "add_on", None), "norm", None)
-    if norm is None or norm.running_mean is None or norm.running_var is None:
+    add_on = getattr(model, "add_on", None)
+    norm = getattr(add_on, "norm", None)
+    has_norm = norm is not None and norm.running_mean is not None and norm.running_var is not None
+    if add_on is None or not (has_norm or standardise):
         return
     feats = [
         model.backbone(batch["points"].to(device)).float().flatten(0, 1)
         for batch in DataLoader(subset, batch_size=batch_size, shuffle=False)
     ]
     z = torch.cat(feats)
-    norm.running_mean.copy_(z.mean(0))
-    norm.running_var.copy_(z.var(0))
+    if has_norm:
+        norm.running_mean.copy_(z.mean(0))
+        norm.running_var.copy_(z.var(0))
+        return
+    # no BatchNorm: fold the standardisation into the linear map once (data-dependent init)
+    mean, std = z.mean(0), z.std(0).clamp(min=1e-6)
+    weight = add_on.weight / std.to(add_on.weight)
+    add_on.bias.sub_(weight @ mean.to(weight))
+    add_on.weight.copy_(weight)
 
 
 @torch.no_grad()
@@ -150,7 +163,8 @@ def init_anchors_from_data(model: Any, dataset: Any, cfg: Any, *, device: Any) -
     protos = model.prototypes
     model.eval()
     subset = Subset(dataset, range(min(INIT_SHAPES, len(dataset))))
-    _start_add_on_statistics(model, subset, cfg.train.eval_batch_size, device)
+    standardise = getattr(cfg.train, "init_add_on", "keep") == "standardise"
+    _start_add_on_statistics(model, subset, cfg.train.eval_batch_size, device, standardise)
     feats, targets = [], []
     for batch in DataLoader(subset, batch_size=cfg.train.eval_batch_size, shuffle=False):
         out = model(batch["points"].to(device))

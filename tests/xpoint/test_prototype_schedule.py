@@ -93,3 +93,32 @@ def test_init_anchors_starts_a_centred_add_on_on_the_features_statistics() -> No
     torch.testing.assert_close(norm.running_var, z.var(0))
     anchors = model.prototypes.anchors.detach()  # type: ignore[union-attr]
     assert float((anchors @ anchors.T).median()) < 0.9  # centred: not all nearly parallel
+
+
+def test_init_add_on_standardise_folds_the_features_statistics_into_the_linear_map() -> None:
+    cfg = tiny_config(train={"init_add_on": "standardise"})
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    add_on = model.add_on
+    assert add_on is not None and add_on.norm is None
+    weight, bias = add_on.weight.detach().clone(), add_on.bias.detach().clone()
+    data = _dataset()
+    model.eval()
+    with torch.no_grad():
+        z = torch.cat([model.backbone(d["points"][None])[0] for d in data])
+    init_anchors_from_data(model, data, cfg, device=torch.device("cpu"))
+    with torch.no_grad():
+        expect = ((z - z.mean(0)) / z.std(0)) @ weight.T + bias
+        torch.testing.assert_close(add_on(z[None])[0], expect, rtol=1e-4, atol=1e-4)
+    anchors = model.prototypes.anchors.detach()  # type: ignore[union-attr]
+    assert float((anchors @ anchors.T).median()) < 0.9  # not all nearly parallel
+
+
+def test_init_add_on_keep_leaves_the_add_on_alone() -> None:
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    assert model.add_on is not None
+    before = [p.detach().clone() for p in model.add_on.parameters()]
+    init_anchors_from_data(model, _dataset(), cfg, device=torch.device("cpu"))
+    assert all(torch.equal(a, b) for a, b in zip(before, model.add_on.parameters(), strict=True))

@@ -140,8 +140,14 @@ class HyperPGPrototypes(nn.Module):
         sigma_min: float = 0.05,
         truncated: bool = True,
         learn_mu: bool = True,
+        sigma_init: float = 0.5,
     ) -> None:
         super().__init__()
+        if not sigma_init > sigma_min:
+            raise ValueError(
+                f"HyperPGPrototypes: sigma_init ({sigma_init}) must exceed sigma_min ({sigma_min})"
+            )
+        self.sigma_init = float(sigma_init)
         prototype_class = torch.as_tensor(prototype_class, dtype=torch.long)
         if num_prototypes < 1 or dim < 1:
             raise ValueError(
@@ -169,14 +175,14 @@ class HyperPGPrototypes(nn.Module):
 
     def reset_parameters(self) -> None:
         """HyperPG code's init: anchors Kaiming-normal, mu ~ U[0, 1) (1 when mu is not learnt),
-        sigma = 0.5."""
+        sigma = `sigma_init` (0.5)."""
         with torch.no_grad():
             nn.init.kaiming_normal_(self.anchor_param)
             mu = torch.rand(self.num_prototypes).clamp(max=1.0 - _MU_EPS)
             if not self.learn_mu:
                 mu = torch.full_like(mu, 1.0 - _MU_EPS)
             self.mu_param.copy_(torch.atanh(mu))
-            sigma = torch.full((self.num_prototypes,), 0.5)
+            sigma = torch.full((self.num_prototypes,), self.sigma_init)
             self.sigma_param.copy_(self._sigma_to_param(sigma))
 
     # -- parametrisation -------------------------------------------------------------------------

@@ -125,6 +125,7 @@ class XPointNet(nn.Module):
                 sigma_min=cfg.sigma_min,
                 truncated=cfg.truncated,
                 learn_mu=cfg.learn_mu,
+                sigma_init=cfg.sigma_init,
             )
             self.head = PrototypeHead(
                 len(owners), self.num_classes, owners, init_scale=cfg.head_init

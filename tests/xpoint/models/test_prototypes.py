@@ -221,3 +221,10 @@ def test_invalid_construction() -> None:
         HyperPGPrototypes(2, 4, torch.tensor([0, -2]))
     with pytest.raises(ValueError):
         _layer()(torch.randn(1, 2, 5))
+
+
+def test_sigma_starts_at_sigma_init_and_must_exceed_sigma_min() -> None:
+    layer = HyperPGPrototypes(6, 4, torch.zeros(6, dtype=torch.long), sigma_init=0.25)
+    torch.testing.assert_close(layer.sigma.detach(), torch.full((6,), 0.25))
+    with pytest.raises(ValueError, match="sigma_init"):
+        HyperPGPrototypes(6, 4, torch.zeros(6, dtype=torch.long), sigma_min=0.3, sigma_init=0.2)
