@@ -2,18 +2,20 @@
 
     bank = FeatureBank.for_prototypes(prototype_class, shapes=len(dataset))
     bank.add(shape_index, features, candidates)              # per batch, in dataset order
-    choice = distinct_anchors(bank.of_class(c), anchors_of_c)  # per class
+    moved, rows = distinct_anchors(bank.of_class(c), pushed_anchors_of_c)  # per class
 
 The nearest-point push moves each anchor onto the training point closest to it. Anchors that are
 near each other before the push (a class's anchors start close when the add-on layer's outputs
 are nearly parallel) land on the same point, or on points within cosine 0.95: duplicates, whose
-extra prototypes are dead. Here a class's anchors are instead moved to the centres of a k-means
-clustering of the class's training features (k = the class's prototypes, started from the
-current anchors, so prototype j keeps "its" region), and each anchor is then set on the training
-point nearest to its centre whose cosine to the class's already chosen anchors is at most
-`DISTINCT_COSINE` (when the class has such points). So the anchors are still real training
-points (the model stays projected), they split the class's features between them (none is left
-without points of its own) and no two are duplicates unless the class's features leave no room.
+extra prototypes are redundant and dead. Here, after the nearest-point push, a prototype whose
+new anchor is within cosine `DISTINCT_COSINE` of an earlier kept one of its class is moved
+instead: a k-means clustering of the class's training features runs with the kept anchors as
+fixed centres and one free centre per moved prototype (started on the points farthest from the
+others), and each moved anchor is set on the training point nearest to its centre whose cosine
+to the class's other anchors is at most `DISTINCT_COSINE` (when the class has such points).
+Prototypes that were not duplicates keep their nearest point, so the push changes them exactly
+as before; the anchors stay real training points (the model stays projected), and the moved
+ones cover parts of the class's features the kept ones leave.
 
 The bank keeps at most `cap` points per class, spread over the shapes (the first
 `ceil(cap / shapes)` candidates of each shape in a seeded random order), so memory is
@@ -88,25 +90,32 @@ class FeatureBank:
         return ClassBank(*(torch.cat([p[i] for p in parts]) for i in range(3)))
 
 
-def spherical_kmeans(x: Tensor, init: Tensor, iterations: int = KMEANS_ITERATIONS) -> Tensor:
+def spherical_kmeans(
+    x: Tensor, init: Tensor, iterations: int = KMEANS_ITERATIONS, fixed: Tensor | None = None
+) -> Tensor:
     """Lloyd's algorithm on the unit sphere (assignment by cosine, centre = normalised mean).
 
-    A centre left without points is moved onto the point farthest (lowest max cosine) from all
-    centres. Deterministic.
+    A free centre left without points is moved onto the point farthest (lowest max cosine) from
+    all centres. Deterministic.
 
     Args:
         x: (M, D) unit vectors.
         init: (K, D) unit start centres.
+        fixed: (K,) bool, centres that stay where they start (they still take points).
 
     Returns:
         (K, D) unit centres.
     """
     centres = init.clone()
+    free = torch.ones(len(init), dtype=torch.bool) if fixed is None else ~fixed.cpu()
+    if not bool(free.any()):
+        return centres
     for _ in range(iterations):
         assign = (x @ centres.T).argmax(1)
         new = torch.zeros_like(centres).index_add_(0, assign, x)
         counts = torch.bincount(assign, minlength=centres.shape[0])
-        for k in torch.nonzero(counts == 0).flatten().tolist():
+        new = torch.where(free.unsqueeze(1).to(x.device), new, centres)
+        for k in torch.nonzero((counts == 0) & free.to(counts.device)).flatten().tolist():
             new[k] = x[(x @ torch.nn.functional.normalize(new, dim=-1).T).amax(1).argmin()]
         new = torch.nn.functional.normalize(new, dim=-1)
         if torch.equal(new, centres):
@@ -115,46 +124,69 @@ def spherical_kmeans(x: Tensor, init: Tensor, iterations: int = KMEANS_ITERATION
     return centres
 
 
-def _start(x: Tensor, anchors: Tensor) -> Tensor:
-    """The k-means start: the anchors, except that one within `DISTINCT_COSINE` of an earlier
-    one is replaced by the bank point farthest from the kept starts."""
-    starts: list[Tensor] = []
-    for a in anchors:
-        if starts and float((torch.stack(starts) @ a).max()) > DISTINCT_COSINE:
-            a = x[(x @ torch.stack(starts).T).amax(1).argmin()]
-        starts.append(a)
-    return torch.stack(starts)
+def duplicates_of_earlier(vectors: Tensor) -> Tensor:
+    """(K,) bool: vector k is within `DISTINCT_COSINE` of a kept earlier one (greedy in order;
+    a vector that is not a duplicate is kept).
+
+    Args:
+        vectors: (K, D) unit vectors.
+    """
+    dup = torch.zeros(len(vectors), dtype=torch.bool)
+    kept: list[int] = []
+    for k in range(len(vectors)):
+        if kept and float((vectors[kept] @ vectors[k]).max()) > DISTINCT_COSINE:
+            dup[k] = True
+        else:
+            kept.append(k)
+    return dup
 
 
-def distinct_anchors(bank: ClassBank, anchors: Tensor) -> Tensor:
-    """Bank rows for one class's anchors: k-means centres started from `anchors`, each set on
-    its nearest bank point that keeps cosine <= `DISTINCT_COSINE` to the rows already chosen
+def _farthest_starts(x: Tensor, anchors: Tensor, replace: Tensor) -> Tensor:
+    """The anchors, with those marked in `replace` moved one by one onto the bank point
+    farthest from the others so far (lowest max cosine)."""
+    starts = anchors.clone()
+    for k in torch.nonzero(replace).flatten().tolist():
+        others = torch.cat([starts[:k], starts[k + 1 :]]) if len(starts) > 1 else starts[:0]
+        if len(others):
+            starts[k] = x[(x @ others.T).amax(1).argmin()]
+    return starts
+
+
+def distinct_anchors(bank: ClassBank, anchors: Tensor) -> tuple[Tensor, Tensor]:
+    """Where one class's duplicate prototypes go (module docstring).
+
+    Prototypes whose `anchors` (their nearest-point choices) are not within `DISTINCT_COSINE`
+    of an earlier kept one keep them. The others start on the bank points farthest from the
+    rest, k-means runs with the kept anchors fixed, and each of them is set on its centre's
+    nearest bank point that keeps cosine <= `DISTINCT_COSINE` to every anchor chosen so far
     (the most distinct point when none does).
 
     Args:
         bank: the class's `ClassBank` (M points).
-        anchors: (K, D) the class's unit anchors, in prototype order.
+        anchors: (K, D) the class's unit anchors after a nearest-point push, in prototype order.
 
     Returns:
-        (K,) int64 distinct rows of the bank, in prototype order (K <= M), else the best rows
-        with repeats.
+        moved (K,) bool (the prototypes re-placed) and rows (K,) int64 of the bank for them
+        (-1 for the kept ones).
     """
     x = bank.features
-    centres = spherical_kmeans(x, _start(x, anchors.to(x)))
-    chosen: list[int] = []
-    for centre in centres:
-        score = x @ centre
-        if chosen:
-            closest = (x @ x[chosen].T).amax(1)
-            allowed = closest <= DISTINCT_COSINE
-            if not bool(allowed.any()):
-                allowed = closest < 1.0 - 1e-6
-            if bool(allowed.any()):
-                score = score.masked_fill(~allowed, -math.inf)
-            else:
-                score = -closest
-        chosen.append(int(score.argmax()))
-    return torch.tensor(chosen, dtype=torch.long)
+    anchors = anchors.to(x)
+    moved = duplicates_of_earlier(anchors)
+    rows = torch.full((len(anchors),), -1, dtype=torch.long)
+    if not bool(moved.any()):
+        return moved, rows
+    centres = spherical_kmeans(x, _farthest_starts(x, anchors, moved), fixed=~moved)
+    chosen = [anchors[k] for k in range(len(anchors)) if not bool(moved[k])]
+    for k in torch.nonzero(moved).flatten().tolist():
+        score = x @ centres[k]
+        closest = (x @ torch.stack(chosen).T).amax(1)
+        allowed = closest <= DISTINCT_COSINE
+        if not bool(allowed.any()):
+            allowed = closest < 1.0 - 1e-6
+        score = score.masked_fill(~allowed, -math.inf) if bool(allowed.any()) else -closest
+        rows[k] = int(score.argmax())
+        chosen.append(x[rows[k]])
+    return moved, rows
 
 
 __all__ = [
@@ -163,5 +195,6 @@ __all__ = [
     "ClassBank",
     "FeatureBank",
     "distinct_anchors",
+    "duplicates_of_earlier",
     "spherical_kmeans",
 ]

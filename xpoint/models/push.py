@@ -165,45 +165,56 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
 
 def _pass_bank(
     model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
-) -> FeatureBank:
-    """Pass 1 of the distinct push: a bounded bank of each class's candidate features."""
+) -> tuple[RunningTopK, RunningTopK, FeatureBank]:
+    """Pass 1 of the distinct push: `_pass_before`'s max-cosine candidates (k = 1) and, in the
+    same pass, a bounded bank of each class's candidate features."""
     protos = model.prototypes
+    p, here = protos.num_prototypes, _stats_device(device)
+    near = RunningTopK(p, 1, vector_dim=protos.dim, extras=("activation",), device=here)
+    best = RunningTopK(p, 1, device=here)
     bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
     first = [int((protos.prototype_class == c).nonzero()[0]) for c in bank.classes]
     for index, labels, out in _batches(
-        model, dataset, batch_size, device, "projection: class features", progress
+        model, dataset, batch_size, device, "projection: before", progress
     ):
         mask = candidate_mask(labels, protos.prototype_class, model.task)
+        near.update(
+            out.cosine.masked_fill(~mask, -math.inf),
+            index,
+            vectors=out.features,
+            extras={"activation": out.activations},
+        )
+        best.update(out.log_density.masked_fill(~mask, -math.inf), index)
         bank.add(index, out.features, mask[..., first])
-    return bank
+    return near, best, bank
 
 
-def _push_distinct(model: Any, bank: FeatureBank) -> _Sources:
-    """Move each class's anchors onto distinct training points at its k-means centres
+def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank) -> _Sources:
+    """The nearest-point push, then a class's duplicates moved onto distinct training points
     (`xpoint.models.class_kmeans.distinct_anchors`)."""
     protos = model.prototypes
-    old = protos.anchors.detach().float()
-    p = protos.num_prototypes
-    shape = torch.full((p,), -1, dtype=torch.long)
-    point = torch.full((p,), -1, dtype=torch.long)
-    cosine = torch.full((p,), math.nan, dtype=torch.float64)
+    old = protos.anchors.detach().float().clone()
+    sources = _push(protos, near, best, True)
+    pushed = protos.anchors.detach().float()
     for c in bank.classes:
         members = (protos.prototype_class == c).nonzero().flatten().cpu()
         class_bank = bank.of_class(c)
         if class_bank is None:
             continue
-        rows = distinct_anchors(class_bank, old[members.to(old.device)])
-        for j, r in zip(members.tolist(), rows.tolist(), strict=True):
+        moved, rows = distinct_anchors(class_bank, pushed[members.to(pushed.device)])
+        for k in torch.nonzero(moved).flatten().tolist():
+            j, r = int(members[k]), int(rows[k])
             vector = class_bank.features[r]
-            cosine[j] = float(vector.to(old) @ old[j])
             protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
-            shape[j], point[j] = int(class_bank.shape[r]), int(class_bank.point[r])
-    has = shape >= 0
-    with torch.no_grad():
-        c = cosine.to(protos.mu.device, protos.mu.dtype).nan_to_num(1.0).clamp(-1.0, 1.0)
-        activation = torch.exp(protos.log_density(c)).double().cpu()
-    activation[~has] = math.nan
-    return _Sources(shape, point, cosine, activation, has)
+            sources.shape[j] = int(class_bank.shape[r])
+            sources.point[j] = int(class_bank.point[r])
+            cosine = float(vector.to(old) @ old[j])
+            sources.cosine_before[j] = cosine
+            with torch.no_grad():
+                c_j = torch.tensor(cosine, dtype=protos.mu.dtype, device=protos.mu.device)
+                log_p = protos.log_density(c_j.clamp(-1.0, 1.0).expand(protos.num_prototypes))
+            sources.activation_before[j] = float(log_p[j].exp())
+    return sources
 
 
 def _pass_refit(
@@ -317,9 +328,9 @@ def push_prototypes(
         dataset: the projection set (map-style, sample dicts with `points` (N, 3) and `labels`
             (N, 18)), read in order.
         refit: "cap", "match", "owned", "class" or "keep" (`xpoint.models.refit.REFITS`).
-        select: "nearest" (each anchor onto its max-cosine candidate) or "distinct" (a class's
-            anchors onto distinct points at the centres of a k-means of its features,
-            `xpoint.models.class_kmeans`).
+        select: "nearest" (each anchor onto its max-cosine candidate) or "distinct" (the same,
+            then a class's duplicates moved onto distinct points that cover the class's
+            features, `xpoint.models.class_kmeans`).
 
     Returns:
         `{"shape": (P,) int64, "point": (P,) int64, "has_candidates": (P,) bool,
@@ -330,7 +341,7 @@ def push_prototypes(
     model.eval()
     start, old_anchors = _start_state(protos)
     if select == "distinct":
-        sources = _push_distinct(model, _pass_bank(model, dataset, batch_size, device, progress))
+        sources = _push_distinct(model, *_pass_bank(model, dataset, batch_size, device, progress))
     elif select == "nearest":
         near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
         sources = _push(protos, near, best, True)

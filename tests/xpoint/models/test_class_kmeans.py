@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
@@ -42,19 +44,26 @@ def test_spherical_kmeans_finds_the_clusters_from_a_poor_start() -> None:
     assert groups == {(0,), (1,), (2,)}
 
 
-def test_distinct_anchors_keeps_each_prototype_near_its_own_region() -> None:
-    x, label = _clusters()
-    anchors = torch.eye(8)[[2, 0, 1]]  # prototype 0 sits on cluster 2, 1 on 0, 2 on 1
-    rows = distinct_anchors(_bank(x), anchors)
-    assert label[rows].tolist() == [2, 0, 1]
+def test_spherical_kmeans_keeps_fixed_centres() -> None:
+    x, _ = _clusters()
+    start = torch.eye(8)[[0, 5, 6]]
+    centres = spherical_kmeans(x, start, fixed=torch.tensor([True, False, False]))
+    assert torch.equal(centres[0], start[0])
+    assert not torch.equal(centres[1], start[1])
 
 
-def test_duplicate_anchors_are_spread_over_the_class() -> None:
+def test_distinct_anchors_leaves_distinct_anchors_alone() -> None:
+    x, _ = _clusters()
+    moved, rows = distinct_anchors(_bank(x), torch.eye(8)[[2, 0, 1]])
+    assert not bool(moved.any()) and rows.tolist() == [-1, -1, -1]
+
+
+def test_duplicate_anchors_are_moved_onto_the_regions_the_kept_one_leaves() -> None:
     x, label = _clusters()
-    duplicate = torch.eye(8)[[0, 0, 0]]
-    rows = distinct_anchors(_bank(x), duplicate)
-    assert sorted(label[rows].tolist()) == [0, 1, 2]
-    chosen = x[rows]
+    moved, rows = distinct_anchors(_bank(x), torch.eye(8)[[0, 0, 0]])
+    assert moved.tolist() == [False, True, True]  # the first one is kept
+    assert sorted(label[rows[1:]].tolist()) == [1, 2]
+    chosen = torch.cat([torch.eye(8)[:1], x[rows[1:]]])
     cos = chosen @ chosen.T
     assert float(cos[torch.triu_indices(3, 3, 1).unbind()].max()) <= DISTINCT_COSINE
 
@@ -64,8 +73,10 @@ def test_a_tight_class_still_gets_distinct_points() -> None:
     x = torch.nn.functional.normalize(
         torch.eye(8)[0] + 0.01 * torch.randn(40, 8, generator=gen), dim=-1
     )  # every pair within cosine 0.95: duplicates cannot be avoided, repeats can
-    rows = distinct_anchors(_bank(x), torch.eye(8)[[0, 0, 0]])
-    assert len(set(rows.tolist())) == 3
+    anchors = x[[0, 0, 0]]
+    moved, rows = distinct_anchors(_bank(x), anchors)
+    assert moved.tolist() == [False, True, True]
+    assert len({0, *rows[1:].tolist()}) == 3
 
 
 def test_feature_bank_is_bounded_and_seeded() -> None:
@@ -119,8 +130,22 @@ def test_distinct_push_puts_every_anchor_on_its_own_training_point_of_its_class(
             members = (protos.prototype_class == c).nonzero().flatten().tolist()
             for j in members[1:]:
                 protos.set_anchor(j, protos.anchors[members[0]].clone())
+    nearest = copy.deepcopy(model)
+    plain = push_prototypes(nearest, data, refit="keep", select="nearest", batch_size=4)
+    assert plain["duplicates"]  # the duplicates land on one point with the nearest push
     sources = push_prototypes(model, data, refit="keep", select="distinct", batch_size=4)
     assert sources["duplicates"] == []
+    anchors = protos.anchors.detach()
+    for c in protos.prototype_class.unique().tolist():
+        members = (protos.prototype_class == c).nonzero().flatten()
+        if bool(sources["has_candidates"][members[0]]):
+            # the first of each class is kept where the nearest push put it
+            j = int(members[0])
+            assert int(sources["shape"][j]) == int(plain["shape"][j])
+            assert torch.allclose(anchors[j], nearest.prototypes.anchors.detach()[j])
+            cos = anchors[members] @ anchors[members].T
+            off = cos[torch.triu_indices(len(members), len(members), 1).unbind()]
+            assert float(off.max()) < 1 - 1e-5
     model.eval()
     with torch.no_grad():
         feats = torch.cat([model(d["points"][None]).features for d in data])
