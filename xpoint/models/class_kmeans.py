@@ -11,8 +11,9 @@ extra prototypes are redundant and dead. Here, after the nearest-point push, a p
 new anchor is within cosine `DISTINCT_COSINE` of an earlier kept one of its class is moved
 instead: a k-means clustering of the class's training features runs with the kept anchors as
 fixed centres and one free centre per moved prototype (started on the points farthest from the
-others), and each moved anchor is set on the training point nearest to its centre whose cosine
-to the class's other anchors is at most `DISTINCT_COSINE` (when the class has such points).
+others), and each moved anchor is set on the training point of its cluster where the model
+is surest of the class (the highest probability of the class before the push) among those whose
+cosine to the class's other anchors is at most `DISTINCT_COSINE`.
 Prototypes that were not duplicates keep their nearest point, so the push changes them exactly
 as before; the anchors stay real training points (the model stays projected), and the moved
 ones cover parts of the class's features the kept ones leave.
@@ -39,11 +40,13 @@ KMEANS_ITERATIONS = 25
 
 @dataclass
 class ClassBank:
-    """The bank points of one class: unit features (M, D), shape and point index (M,) each."""
+    """The bank points of one class: unit features (M, D), shape and point index (M,) each,
+    and the model's probability of the class at each point (M,) (None when not recorded)."""
 
     features: Tensor
     shape: Tensor
     point: Tensor
+    confidence: Tensor | None = None
 
 
 @dataclass
@@ -53,7 +56,7 @@ class FeatureBank:
     classes: list[int]
     per_shape: int
     seed: int = 0
-    _parts: dict[int, list[tuple[Tensor, Tensor, Tensor]]] = field(default_factory=dict)
+    _parts: dict[int, list[tuple[Tensor, ...]]] = field(default_factory=dict)
 
     @classmethod
     def for_prototypes(
@@ -62,13 +65,20 @@ class FeatureBank:
         classes = sorted({int(c) for c in prototype_class.tolist()})
         return cls(classes, max(1, math.ceil(cap / max(1, shapes))), seed)
 
-    def add(self, shape_index: Tensor, features: Tensor, candidates: Tensor) -> None:
+    def add(
+        self,
+        shape_index: Tensor,
+        features: Tensor,
+        candidates: Tensor,
+        confidence: Tensor | None = None,
+    ) -> None:
         """Add one batch.
 
         Args:
             shape_index: (B,) dataset index of each shape.
             features: (B, N, D) point features (normalised here).
             candidates: (B, N, K) bool, point n of shape b is a candidate of class `classes[k]`.
+            confidence: (B, N, K) the model's probability of class `classes[k]` at each point.
         """
         unit = torch.nn.functional.normalize(features.float(), dim=-1)
         for b in range(unit.shape[0]):
@@ -79,7 +89,9 @@ class FeatureBank:
             for k, c in enumerate(self.classes):
                 take = order[candidates[b, order, k]][: self.per_shape]
                 if take.numel():
-                    entry = (unit[b, take], torch.full_like(take, s), take)
+                    entry: tuple[Tensor, ...] = (unit[b, take], torch.full_like(take, s), take)
+                    if confidence is not None:
+                        entry = (*entry, confidence[b, take, k].float())
                     self._parts.setdefault(c, []).append(entry)
 
     def of_class(self, c: int) -> ClassBank | None:
@@ -87,7 +99,7 @@ class FeatureBank:
         parts = self._parts.get(c)
         if not parts:
             return None
-        return ClassBank(*(torch.cat([p[i] for p in parts]) for i in range(3)))
+        return ClassBank(*(torch.cat([p[i] for p in parts]) for i in range(len(parts[0]))))
 
 
 def spherical_kmeans(
@@ -157,9 +169,10 @@ def distinct_anchors(bank: ClassBank, anchors: Tensor) -> tuple[Tensor, Tensor]:
 
     Prototypes whose `anchors` (their nearest-point choices) are not within `DISTINCT_COSINE`
     of an earlier kept one keep them. The others start on the bank points farthest from the
-    rest, k-means runs with the kept anchors fixed, and each of them is set on its centre's
-    nearest bank point that keeps cosine <= `DISTINCT_COSINE` to every anchor chosen so far
-    (the most distinct point when none does).
+    rest, k-means runs with the kept anchors fixed, and each of them is set on a bank point of
+    its cluster that keeps cosine <= `DISTINCT_COSINE` to every anchor chosen so far: the one
+    where the model is surest of the class (`bank.confidence`), else the one nearest the centre
+    (the most distinct point of the bank when no point keeps that cosine).
 
     Args:
         bank: the class's `ClassBank` (M points).
@@ -176,15 +189,23 @@ def distinct_anchors(bank: ClassBank, anchors: Tensor) -> tuple[Tensor, Tensor]:
     if not bool(moved.any()):
         return moved, rows
     centres = spherical_kmeans(x, _farthest_starts(x, anchors, moved), fixed=~moved)
+    assign = (x @ centres.T).argmax(1)
     chosen = [anchors[k] for k in range(len(anchors)) if not bool(moved[k])]
     for k in torch.nonzero(moved).flatten().tolist():
-        score = x @ centres[k]
         closest = (x @ torch.stack(chosen).T).amax(1)
         allowed = closest <= DISTINCT_COSINE
         if not bool(allowed.any()):
             allowed = closest < 1.0 - 1e-6
-        score = score.masked_fill(~allowed, -math.inf) if bool(allowed.any()) else -closest
-        rows[k] = int(score.argmax())
+        if not bool(allowed.any()):
+            rows[k] = int((-closest).argmax())
+        else:
+            own = allowed & (assign == k)
+            if bool(own.any()) and bank.confidence is not None:
+                # within its cluster: where the model is surest of the class (ties: nearest)
+                score = bank.confidence + 1e-6 * (x @ centres[k])
+                rows[k] = int(score.masked_fill(~own, -math.inf).argmax())
+            else:
+                rows[k] = int((x @ centres[k]).masked_fill(~allowed, -math.inf).argmax())
         chosen.append(x[rows[k]])
     return moved, rows
 

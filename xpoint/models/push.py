@@ -185,7 +185,12 @@ def _pass_bank(
             extras={"activation": out.activations},
         )
         best.update(out.log_density.masked_fill(~mask, -math.inf), index)
-        bank.add(index, out.features, mask[..., first])
+        probs = model.affordance_probabilities(out.logits)
+        if probs.shape[-1] < out.logits.shape[-1]:  # multi-class: No Label's column too
+            probs = out.logits.softmax(-1)
+        classes = torch.tensor(bank.classes, device=probs.device)
+        confidence = probs[..., classes.clamp(min=0)] * (classes >= 0)  # shared: no class
+        bank.add(index, out.features, mask[..., first], confidence)
     return near, best, bank
 
 

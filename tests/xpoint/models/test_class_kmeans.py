@@ -155,3 +155,14 @@ def test_distinct_push_puts_every_anchor_on_its_own_training_point_of_its_class(
         assert int(target[s, n]) == int(protos.prototype_class[j])
         unit = torch.nn.functional.normalize(feats[s, n], dim=0)
         assert float(unit @ protos.anchors[j].detach()) > 1 - 1e-5
+
+
+def test_a_moved_anchor_goes_where_the_model_is_surest_of_the_class_in_its_cluster() -> None:
+    x, label = _clusters()
+    confidence = torch.rand(len(x), generator=torch.Generator().manual_seed(3))
+    bank = ClassBank(x, torch.arange(len(x)) // 10, torch.arange(len(x)) % 10, confidence)
+    moved, rows = distinct_anchors(bank, torch.eye(8)[[0, 0, 0]])
+    assert moved.tolist() == [False, True, True]
+    for r in rows[1:].tolist():
+        same = label == label[r]
+        assert float(confidence[r]) == float(confidence[same].max())
