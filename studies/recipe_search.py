@@ -39,11 +39,19 @@ def _recipe() -> dict[str, Any]:
 
 
 def _row(run: Path, recipe: dict[str, Any], note: str) -> list[str]:
-    from xpoint.checkpoint import V1_CONFIG_DEFAULTS, load_checkpoint
+    from xpoint.checkpoint import V1_CONFIG_DEFAULTS, V2_CONFIG_DEFAULTS, load_checkpoint
     from xpoint.config import load_yaml
 
-    # keys added after a run was made: the value it ran with is the version-1 one
-    cfg = {**_flat(V1_CONFIG_DEFAULTS), "model.add_on_centre": False}
+    # keys added after a run was made: the value it ran with (the version-1 one, the version-2
+    # one, or for keys added with the old behaviour as default, that default)
+    cfg = {
+        **_flat(V1_CONFIG_DEFAULTS),
+        **_flat(V2_CONFIG_DEFAULTS),
+        "model.add_on_centre": False,
+        "model.sigma_init": 0.5,
+        "loss.separation_form": "paper",
+        "train.init_add_on": "keep",
+    }
     cfg.update(_flat(load_yaml(run / "config.yaml")))
     diff = [
         f"{k}={cfg[k]}"

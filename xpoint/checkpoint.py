@@ -37,7 +37,7 @@ from xpoint.errors import CheckpointError, UsageError
 from xpoint.metrics import nested_metrics, pick
 
 FORMAT = "xpoint.checkpoint"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 RESUME_KEYS: tuple[str, ...] = ("optimizer", "scheduler", "epoch", "rng")
 """Entries that only `xpoint train --resume` needs; dropped by `load_checkpoint` by default."""
@@ -62,13 +62,17 @@ V1_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {
 """The config keys version 2 added, at the values that reproduce a version-1 model and run."""
 
 
-def _v1_to_v2(ckpt: dict[str, Any]) -> dict[str, Any]:
-    """Version 2 added prototype-recipe keys (model.add_on, ...) whose new defaults differ from
-    what version-1 files were made with: write those files' values in explicitly."""
+V2_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {"train": {"push_select": "nearest"}}
+"""The config keys version 3 changed the default of, at the values version-2 files were made with
+(version 3: the distinct push, `train.push_select: distinct`)."""
+
+
+def _fill_config(ckpt: dict[str, Any], defaults: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """`ckpt` with every missing `defaults[section][key]` written into its config."""
     config = ckpt.get("config")
     if isinstance(config, dict):
         config = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
-        for section, values in V1_CONFIG_DEFAULTS.items():
+        for section, values in defaults.items():
             if isinstance(config.get(section), dict):
                 for key, value in values.items():
                     config[section].setdefault(key, value)
@@ -76,7 +80,22 @@ def _v1_to_v2(ckpt: dict[str, Any]) -> dict[str, Any]:
     return ckpt
 
 
-_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _v1_to_v2}
+def _v1_to_v2(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """Version 2 added prototype-recipe keys (model.add_on, ...) whose new defaults differ from
+    what version-1 files were made with: write those files' values in explicitly."""
+    return _fill_config(ckpt, V1_CONFIG_DEFAULTS)
+
+
+def _v2_to_v3(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """Version 3 made the distinct push the default: version-2 files were pushed with the
+    nearest-point push, so that is written in."""
+    return _fill_config(ckpt, V2_CONFIG_DEFAULTS)
+
+
+_MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {
+    1: _v1_to_v2,
+    2: _v2_to_v3,
+}
 """`_MIGRATIONS[v]` turns a version-`v` checkpoint dict into a version-`v + 1` one; the loader
 applies every step from the file's version up to `FORMAT_VERSION` (a missing step is an error).
 """

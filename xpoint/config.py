@@ -199,11 +199,14 @@ class TrainConfig:
     and anchors frozen, so the model stays projected."""
     last_layer_lr: float = 1e-2
     """Adam learning rate of the last-layer phase."""
-    push_select: Literal["nearest", "distinct"] = "nearest"
+    push_select: Literal["nearest", "distinct"] = "distinct"
     """Which training points a push puts the anchors on: `nearest`, each anchor's max-cosine
-    candidate; `distinct`, for each class distinct points (cosine <= 0.95 to each other) at the
-    centres of a k-means of the class's training features started from its anchors
-    (`xpoint.models.class_kmeans`), so no two prototypes of a class share a source or an anchor."""
+    candidate (checkpoint format <= 2); `distinct` (the default since format 3), the same, then
+    a class's duplicates (anchors within cosine 0.95 of a kept one, or on its point) are moved
+    onto distinct training points of the class that its other anchors leave uncovered
+    (`xpoint.models.class_kmeans`). On the cpu-small selection holdouts (3 seeds) it halves the
+    dead prototypes and removes nearly all duplicates at the same selection score
+    (docs/recipe-search.md)."""
     init_add_on: Literal["keep", "standardise"] = "keep"
     """Prototype models with `train.init_anchors: data` and an add-on layer without BatchNorm:
     `standardise` rescales and shifts the add-on's linear map once, before the anchors are

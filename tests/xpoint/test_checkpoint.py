@@ -180,24 +180,46 @@ def test_older_formats_are_migrated_step_by_step(
 
 
 def test_a_version_1_checkpoint_keeps_the_recipe_it_was_made_with(tmp_path: Path) -> None:
-    from xpoint.checkpoint import V1_CONFIG_DEFAULTS, checkpoint_config, load_model
+    from xpoint.checkpoint import (
+        V1_CONFIG_DEFAULTS,
+        V2_CONFIG_DEFAULTS,
+        checkpoint_config,
+        load_model,
+    )
 
     path = make_tiny_checkpoint(tmp_path / "m.pt")
     raw = torch.load(path, weights_only=True)
     raw["format_version"] = 1
-    for section, values in V1_CONFIG_DEFAULTS.items():  # what a version-1 file lacks
+    lacks = [*V1_CONFIG_DEFAULTS.items(), *V2_CONFIG_DEFAULTS.items()]
+    for section, values in lacks:  # what a version-1 file lacks
         for key in values:
             raw["config"][section].pop(key)
     raw["state_dict"] = {k: v for k, v in raw["state_dict"].items() if not k.startswith("add_on")}
     torch.save(raw, path)
     loaded = load_checkpoint(path)
-    assert loaded["format_version"] == FORMAT_VERSION == 2
+    assert loaded["format_version"] == FORMAT_VERSION == 3
     cfg = checkpoint_config(loaded)
+    assert cfg.train.push_select == "nearest"
     assert cfg.model.add_on is False and cfg.model.learn_mu is True
     assert cfg.model.head_init == 1.0 and cfg.loss.cluster_form == "paper"
     assert cfg.train.init_anchors == "random" and cfg.train.last_layer_sigma is False
     model, _ = load_model(path)  # strict: the v1 weights fit the v1 layout
     assert model.add_on is None
+
+
+def test_a_version_2_checkpoint_keeps_the_nearest_point_push(tmp_path: Path) -> None:
+    from xpoint.checkpoint import checkpoint_config
+
+    path = make_tiny_checkpoint(tmp_path / "m.pt")
+    raw = torch.load(path, weights_only=True)
+    raw["format_version"] = 2
+    raw["config"]["train"].pop("push_select")
+    torch.save(raw, path)
+    loaded = load_checkpoint(path)
+    assert loaded["format_version"] == 3
+    assert checkpoint_config(loaded).train.push_select == "nearest"
+    fresh = load_checkpoint(make_tiny_checkpoint(tmp_path / "new.pt"))
+    assert checkpoint_config(fresh).train.push_select == "distinct"
 
 
 def test_a_malicious_pickle_is_refused_and_never_runs(
