@@ -5,10 +5,11 @@
 A `RUN::NOTE` argument adds a note on code that changed between runs (the config cannot show it).
 
 Every run is `xpoint train --preset cpu-small` on the first 400 synthetic training shapes for 8
-epochs, seed 0 (its exact command is read from its best.pt). The recipe (xpoint's defaults since
-checkpoint format 2) was chosen by these numbers, which are on each run's selection holdout
-(40 of those 400 shapes, carved from the training split): none of them is on val. A run is
-described by how its config differs from the recipe's.
+epochs, seed 0 unless the seed column says otherwise (its exact command is read from its
+best.pt). The recipe (xpoint's defaults: checkpoint format 2, and the distinct push since
+format 3) was chosen by these numbers, which are on each run's selection holdout (40 of those
+400 shapes, carved from the training split; the holdout depends on the seed): none of them is
+on val. A run is described by how its config differs from the recipe's.
 """
 
 from __future__ import annotations
@@ -67,13 +68,16 @@ def _row(run: Path, recipe: dict[str, Any], note: str) -> list[str]:
         return " / ".join(f"{100 * s[k]:.1f}" for k in ("mIoU", "mAP", "mAUC")) if s else "-"
 
     score = (after["mIoU"] + after["mAP"]) / 2 if after else float("nan")
+    label = run.name if run.name != "run" else f"{run.parent.parent.name}/{run.parent.name}"
     return [
-        run.name,
+        label,
         ", ".join(diff) or "(the recipe)",
         m(before),
         m(after),
         f"{100 * score:.1f}",
         f"{health.get('dead', '-')} / {health.get('duplicate_clusters', '-')}",
+        f"{health['purity']:.2f}" if health.get("purity") is not None else "-",
+        str(cfg.get("seed", "-")),
         note,
         f"`{command}`",
     ]
@@ -83,7 +87,7 @@ def main(argv: list[str]) -> int:
     runs = [Path(a.split("::", 1)[0]) for a in argv]
     notes = [a.split("::", 1)[1] if "::" in a else "" for a in argv]
     recipe = _recipe()
-    print("# How the prototype recipe was chosen (selection holdouts, seed 0)\n")
+    print("# How the prototype recipe was chosen (selection holdouts)\n")
     print(__doc__.split("\n\n", 1)[1].strip() + "\n")
     print(
         "Made with `python studies/recipe_search.py "
@@ -91,7 +95,8 @@ def main(argv: list[str]) -> int:
         + "`.\n\nColumns: holdout mIoU / mAP / mAUC (%) of the model before the final push and "
         "of best.pt (pushed, after the last-layer phase); the selection score (mean of best.pt's "
         "mIoU and mAP, what `xpoint train` selects by); dead prototypes / duplicate clusters of "
-        "best.pt on the holdout (`xpoint.health`).\n"
+        "best.pt on the holdout and its purity estimate (`xpoint.health`); the seed; a note on "
+        "code that changed between runs.\n"
     )
     header = [
         "run",
@@ -100,6 +105,9 @@ def main(argv: list[str]) -> int:
         "best.pt",
         "score",
         "dead / dup",
+        "purity",
+        "seed",
+        "note",
         "command",
     ]
     print("| " + " | ".join(header) + " |")
