@@ -332,6 +332,7 @@ class _Forward:
     familiar: np.ndarray  # (N,) bool
     fails: dict[str, np.ndarray]  # test -> (N,) bool
     fam_record: dict[str, Any]
+    feature_stat: np.ndarray | None = None  # (N,) the feature test's statistic (calibrated only)
 
 
 def _forward_batch(
@@ -371,6 +372,7 @@ def _forward_batch(
                     familiar=familiar[b],
                     fails={k: v[b] for k, v in fails.items()},
                     fam_record=record,
+                    feature_stat=None if scores.feature is None else scores.feature[b],
                 )
             )
     return results

@@ -122,7 +122,8 @@ def _start_add_on_statistics(
 
     add_on = getattr(model, "add_on", None)
     norm = getattr(add_on, "norm", None)
-    has_norm = norm is not None and norm.running_mean is not None and norm.running_var is not None
+    stats = (norm.running_mean, norm.running_var) if norm is not None else (None, None)
+    has_norm = stats[0] is not None and stats[1] is not None
     if add_on is None or not (has_norm or standardise):
         return
     feats = [
@@ -130,9 +131,10 @@ def _start_add_on_statistics(
         for batch in DataLoader(subset, batch_size=batch_size, shuffle=False)
     ]
     z = torch.cat(feats)
-    if has_norm:
-        norm.running_mean.copy_(z.mean(0))
-        norm.running_var.copy_(z.var(0))
+    running_mean, running_var = stats
+    if running_mean is not None and running_var is not None:
+        running_mean.copy_(z.mean(0))
+        running_var.copy_(z.var(0))
         return
     # no BatchNorm: fold the standardisation into the linear map once (data-dependent init)
     mean, std = z.mean(0), z.std(0).clamp(min=1e-6)

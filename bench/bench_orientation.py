@@ -1,0 +1,108 @@
+"""Which score finds a shape's up axis (`--up auto`)? Measured on training-split shapes the model
+never trained on: the selection holdout its checkpoint records (not val, not real objects).
+
+    OMP_NUM_THREADS=1 python bench/bench_orientation.py [--model M] [--data data/synth] \
+        [--shapes 40] [--seed 0]
+
+Every holdout shape is turned so that each of the six axes in turn is its up direction, after a
+random yaw and a tilt of up to 10 degrees (as `bench/bench_realworld.py` turns real objects);
+`--up auto`'s six candidates are run on each, and each score below picks one. The table gives
+how often each score picks the true up axis. Scores (higher = chosen):
+
+- `current`: `explain.explanation.orientation_score` (familiar share + 0.01 x mean best log
+  similarity).
+- `feature`: minus the mean of the familiarity feature test's statistic (the distance of a
+  point's feature to training features, pooled over its neighbours): the orientation whose
+  features look most like training features.
+- `confidence`: the mean over points of the largest class probability.
+- `similarity`: the mean best log similarity to a non-flat prototype (clipped at -10).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+
+def _scores(fw: object) -> dict[str, float]:
+    from xpoint.explain.explanation import orientation_score
+
+    logits = np.asarray(fw.logits)  # type: ignore[attr-defined]
+    z = logits - logits.max(1, keepdims=True)
+    p = np.exp(z) / np.exp(z).sum(1, keepdims=True)
+    logq = np.clip(np.nan_to_num(fw.logq, neginf=-10.0), -10.0, 0.0)  # type: ignore[attr-defined]
+    feature = fw.feature_stat  # type: ignore[attr-defined]
+    return {
+        "current": orientation_score(fw),  # type: ignore[arg-type]
+        "feature": float(-np.mean(feature)) if feature is not None else float("nan"),
+        "confidence": float(p.max(1).mean()),
+        "similarity": float(logq.mean()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    from bench_realworld import tilt_yaw
+
+    from xpoint.checkpoint import load_model
+    from xpoint.data.h5 import ShapeDataset
+    from xpoint.data.orient import CANDIDATE_UPS, rotation_to_y_up
+    from xpoint.explain.explanation import (
+        ExplainOptions,
+        _forward_batch,
+        _num_points,
+        _oriented,
+        _prepare,
+    )
+    from xpoint.explain.familiarity import calibration_for
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", default=str(ROOT / "examples/models/xpointnet_pn2_synth.pt"))
+    ap.add_argument("--data", default=str(ROOT / "data/synth"))
+    ap.add_argument("--shapes", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    t0 = time.perf_counter()
+    model, ckpt = load_model(args.model)
+    selection = ckpt["provenance"]["data"]["selection"]
+    indices = sorted(selection["indices"])
+    pick = np.linspace(0, len(indices) - 1, min(args.shapes, len(indices))).round().astype(int)
+    indices = [indices[i] for i in pick]
+    data = ShapeDataset(Path(args.data) / "train.h5")
+    rng = np.random.default_rng(args.seed)
+    opt = ExplainOptions(up="auto")
+    n = _num_points(ckpt)
+    calibration = calibration_for(model, ckpt)
+    hits: dict[str, int] = {}
+    total = 0
+    for idx in indices:
+        y_up = np.asarray(data[idx]["points"], dtype=np.float64)
+        for true_up in CANDIDATE_UPS:
+            pts = y_up @ tilt_yaw(rng).T @ rotation_to_y_up(true_up)  # file frame, up = true_up
+            prep = _prepare(pts.astype(np.float32), "shape", None, opt, n).prep
+            xyz = np.stack([_oriented(prep, u).points for u in CANDIDATE_UPS])
+            fws = _forward_batch(model, ckpt, xyz, "cpu", calibration, None)
+            per = [_scores(fw) for fw in fws]
+            for name in per[0]:
+                chosen = CANDIDATE_UPS[int(np.argmax([s[name] for s in per]))]
+                hits[name] = hits.get(name, 0) + int(chosen == true_up)
+            total += 1
+    print(f"command: OMP_NUM_THREADS=1 python bench/bench_orientation.py --shapes {args.shapes}")
+    print(f"model: {args.model}")
+    print(f"{len(indices)} selection-holdout shapes x 6 up axes (random yaw, tilt <= 10 deg)\n")
+    print(f"{'score':<12}  {'right up axis':>14}")
+    for name, h in hits.items():
+        print(f"{name:<12}  {h:>5} / {total:<4} {100 * h / total:5.1f} %")
+    print(f"\ntotal {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
