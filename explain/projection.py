@@ -156,10 +156,10 @@ def _patch(
 def _metrics(
     model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
 ) -> dict[str, Any]:
-    from xpoint.evaluate import evaluate_model
+    from xpoint.distributed import evaluate_distributed
 
     was_training = model.training
-    metrics = evaluate_model(
+    metrics = evaluate_distributed(  # `evaluate_model`, or each rank a shard under torchrun
         model, dataset, batch_size=batch_size, device=device, progress=progress
     )
     model.train(was_training)
@@ -277,6 +277,7 @@ def _pass_after(
         empty_histogram(here),
     )
     source_shape = sources.shape.to(here)
+    seen = torch.zeros(p, dtype=torch.bool)  # the sources whose shape this process streamed
     for index, labels, out in _batches(
         model, dataset, batch_size, device, "projection: after", progress
     ):
@@ -287,7 +288,21 @@ def _pass_after(
         for b, j in torch.nonzero(hit).tolist():
             after.source_heat[j] = out.activations[b, :, j].float()
             after.source_activation[j] = float(out.activations[b, sources.point[j], j])
+            seen[j] = True
+    _merge_after(after, seen)
     return after
+
+
+def _merge_after(after: _After, seen: Tensor) -> None:
+    """Under torchrun: pass 3's findings over every rank's shard, on every rank (exact: the
+    top-k merged as one pass keeps it, the histogram counts summed, each source's heatmap and
+    activation from the rank that streamed its shape). A no-op in one process."""
+    from xpoint.distributed import pick_owned_rows, sum_over_ranks_
+
+    after.top.all_gather_merge()
+    sum_over_ranks_(after.familiarity)
+    pick_owned_rows(after.source_heat, seen)
+    pick_owned_rows(after.source_activation, seen)
 
 
 def _pass_familiarity(
@@ -299,6 +314,9 @@ def _pass_familiarity(
         model, dataset, batch_size, device, "projection: familiarity", progress
     ):
         add_to_histogram(hist, model.prototypes, out.log_density)
+    from xpoint.distributed import sum_over_ranks_
+
+    sum_over_ranks_(hist)  # under torchrun: the counts of every rank's shard
     return hist
 
 
@@ -532,6 +550,9 @@ def project_prototypes(
             seed,
             progress,
         )
+        from xpoint.distributed import broadcast_module
+
+        broadcast_module(model)  # under torchrun every rank trained the same head: rank 0's
         val.measure("finetuned", "validation after head fine-tuning: %s")
 
     records = _prototype_records(

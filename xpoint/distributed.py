@@ -21,10 +21,14 @@ What a distributed `xpoint train` does (`xpoint.train.train` calls these hooks):
 * **Files**: only rank 0 writes (config, metrics log, checkpoints, the self-check) and logs; a
   barrier after each epoch's writes keeps the ranks together, so a run killed at any time
   resumes from the last epoch every rank finished.
-* **Prototype push**: every rank pushes and trains the last layer on the same (unsharded)
-  training shapes with the unwrapped model, then `broadcast_module` copies rank 0's result to
-  all ranks. The prototype health check (dead / duplicate prototypes) also runs unsharded on
-  every rank.
+* **Prototype push** (`xpoint.models.push`, also `xpoint project` under torchrun): each rank
+  streams only its shard of the projection set (`shard`: shape ``i`` on rank ``i % world``);
+  after each pass the per-prototype running top-k's are merged exactly
+  (`xpoint.models.topk.RunningTopK.all_gather_merge`: the same entries and tie-breaking as
+  one pass over all shapes) and the refit statistics and histograms are summed
+  (`sum_over_ranks_`), so every rank pushes and refits the same prototypes. The last-layer
+  phase and the prototype health check (dead / duplicate prototypes) run unsharded on every
+  rank; `broadcast_module` then copies rank 0's model to all ranks.
 * **Resume**: every rank loads ``last.pt``; each rank's RNG states are gathered into it
   (``extra["rank_rng"]``) and restored per rank, so a resumed run continues exactly.
 """
@@ -58,7 +62,10 @@ __all__ = [
     "evaluate_distributed",
     "init_distributed",
     "launched_by_torchrun",
+    "pick_owned_rows",
+    "shard",
     "shutdown",
+    "sum_over_ranks_",
     "train_loader",
     "wrap_model",
 ]
@@ -281,6 +288,47 @@ def train_loader(dataset: Any, cfg: Any, generator: Any, device: torch.device) -
 
 def _shard(size: int, ctx: DistContext) -> list[int]:
     return list(range(ctx.rank, size, ctx.world_size))
+
+
+def shard(size: int) -> list[int]:
+    """This rank's shapes of a dataset of `size`: ``rank, rank + W, ...`` (all when single)."""
+    return _shard(int(size), context())
+
+
+def sum_over_ranks_(*tensors: torch.Tensor) -> None:
+    """Replace each tensor, in place, by its sum over the ranks (a no-op when single).
+
+    The ranks' tensors are gathered and added in rank order on every rank, so every rank gets
+    bit-identical sums whatever the backend's reduction order (integer counts sum exactly;
+    float sums differ from one process's running sum only by the order of additions)."""
+    ctx = context()
+    if not ctx.enabled or ctx.world_size == 1:
+        return
+    gathered = all_gather_objects([t.detach().cpu() for t in tensors])
+    with torch.no_grad():
+        for i, tensor in enumerate(tensors):
+            total = gathered[0][i].clone()
+            for part in gathered[1:]:
+                total += part[i]
+            tensor.copy_(total.to(tensor.device))
+
+
+def pick_owned_rows(values: torch.Tensor, owned: torch.Tensor) -> None:
+    """Row j of `values` from the rank that computed it, in place, on every rank.
+
+    Args:
+        values: (P, ...) rows, meaningful on this rank where `owned` is True.
+        owned: (P,) bool; at most one rank owns a row (rows nobody owns keep rank 0's value).
+    """
+    ctx = context()
+    if not ctx.enabled or ctx.world_size == 1:
+        return
+    parts = all_gather_objects((values.detach().cpu(), owned.detach().cpu().bool()))
+    out = parts[0][0].clone()
+    for rows, mask in reversed(parts):
+        out[mask] = rows[mask]
+    with torch.no_grad():
+        values.copy_(out.to(values.device))
 
 
 def evaluate_distributed(

@@ -146,10 +146,10 @@ def test_state_is_bounded_by_prototypes_and_k_not_by_the_set(tmp_path: Path) -> 
     b = project_prototypes(tiny_model(), large, top_k=K, batch_size=4, progress=False)
     assert a.state_bytes == b.state_bytes > 0
     p = tiny_model().prototypes.num_prototypes
-    # at most: K heatmaps of N float32 per prototype, the refit's histogram (2 MATCH_BINS + 1
-    # float64 per prototype), O(P (K + D)) bookkeeping and the fixed familiarity histogram;
-    # never S * N * D features
-    assert b.state_bytes <= max(p * K * N * 4 + p * 1024 + 6000 * 8, p * (2 * MATCH_BINS + 1) * 8)
+    # at most: K heatmaps of N float32 per prototype, the refit's histogram (counts and the
+    # two-part sums: 3 MATCH_BINS + 2 float64 per prototype), O(P (K + D)) bookkeeping and the
+    # fixed familiarity histogram; never S * N * D features
+    assert b.state_bytes <= max(p * K * N * 4 + p * 1024 + 6000 * 8, p * (3 * MATCH_BINS + 2) * 8)
     for rec in b.record["prototypes"]:
         assert len(rec["examples"]) <= K
         for ex in rec["examples"]:

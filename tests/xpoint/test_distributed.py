@@ -182,3 +182,125 @@ def test_two_process_training_with_a_warm_up_and_a_mid_run_push(tmp_path: Path) 
     assert [r["phase"] for r in records] == ["warmup", "joint"]
     assert "push" in records[0] and "push" in records[1]
     assert load_checkpoint(run / "last.pt", allow_resume_state=True)["epoch"] == 2
+
+
+# --- distributed projection ---------------------------------------------------------------------
+
+
+def _python(args: list[str], tmp: Path) -> subprocess.CompletedProcess:
+    """One plain process, with the environment `_torchrun` gives its ranks."""
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    for key in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(key, None)
+    return subprocess.run(
+        [sys.executable, *args], cwd=tmp, env=env, capture_output=True, text=True, timeout=300
+    )
+
+
+def _differences(a: object, b: object, path: str = "") -> list[tuple[str, object]]:
+    """Where two nested records differ: exact for everything but floats, which are listed with
+    their absolute difference (tensors too)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return [(path, sorted(set(a) ^ set(b)))]
+        return [d for k in a for d in _differences(a[k], b[k], f"{path}.{k}")]
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return [(path, "length")]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{path}[{i}]")]
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        if a.dtype != b.dtype or a.shape != b.shape:
+            return [(path, "dtype/shape")]
+        return [] if torch.equal(a, b) else [(path, (a.double() - b.double()).abs().max().item())]
+    if isinstance(a, float) and isinstance(b, float):
+        return [] if a == b or (a != a and b != b) else [(path, abs(a - b))]
+    return [] if a == b else [(path, (a, b))]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "options",
+    [
+        ["--refit", "cap", "--val", "val.h5", "--finetune-epochs", "1"],
+        ["--refit", "owned"],
+        ["--no-push"],
+    ],
+    ids=["cap-val-finetune", "owned", "no-push"],
+)
+def test_two_process_projection_equals_one_process(tmp_path: Path, options: list[str]) -> None:
+    """`torchrun -m xpoint project` (each rank streams a shard; top-k merged, statistics
+    summed) writes the checkpoint one process writes: the same weights bit for bit (anchors,
+    mu, sigma, head), the same sources, cases, heatmaps, patches, fit records, familiarity and
+    metrics; only the record's creation time differs."""
+    from xpoint.checkpoint import load_checkpoint
+    from xpoint.testing import make_tiny_checkpoint, toy_split
+
+    toy_split(tmp_path / "train.h5", shapes=9, seed=0)  # odd: the ranks' shards differ in size
+    toy_split(tmp_path / "val.h5", shapes=3, seed=9)
+    make_tiny_checkpoint(tmp_path / "tiny.pt")
+    # batch 1: each shape goes through the model alone on both sides, as in no other batching
+    common = ["tiny.pt", "--data", "train.h5", "--top-k", "3", "--batch-size", "1", "-q"]
+    common += ["--device", "cpu", *options]
+    one = _python(["-m", "xpoint", "project", *common, "--out", "one.pt"], tmp_path)
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = _torchrun(["-m", "xpoint", "project", *common, "--out", "two.pt"], tmp_path)
+    assert two.returncode == 0, two.stderr[-3000:]
+    # rank 0 alone prints (and writes): the same summary
+    assert two.stdout.replace("two.pt", "one.pt") == one.stdout
+    a, b = load_checkpoint(tmp_path / "one.pt"), load_checkpoint(tmp_path / "two.pt")
+    assert _differences(a["state_dict"], b["state_dict"]) == []
+    a["projection"].pop("created"), b["projection"].pop("created")
+    assert _differences(a["projection"], b["projection"]) == []
+    assert _differences(a["metrics"], b["metrics"]) == []
+    assert sum(r["source"] is not None for r in a["projection"]["prototypes"]) >= 4
+
+
+_PUSH = """
+import sys, torch
+from xpoint import distributed as dist, prototype_schedule as schedule
+from xpoint.checkpoint import load_model, checkpoint_config
+from xpoint.config import replace
+from xpoint.data.h5 import ShapeDataset
+
+ctx, device = dist.init_distributed("cpu")
+model, ckpt = load_model(sys.argv[1])
+cfg = checkpoint_config(ckpt)
+# one shape per forward pass: the shards' batches then hold what one process's hold
+train = replace(cfg.train, push_refit=sys.argv[3], reseed_dead=True, eval_batch_size=1)
+cfg = replace(cfg, train=train)
+data = ShapeDataset(sys.argv[2])
+# what `xpoint.train` does at a push epoch (`_push_phase`): push, last layer, rank 0 broadcast
+info = schedule.push(model, data, cfg, device=device, dead=[1, 3])
+info["last_layer"] = schedule.last_layer(model, data, cfg, device=device, epoch=1)
+dist.broadcast_module(model)
+if ctx.is_main:
+    torch.save({"state": model.state_dict(), "info": info}, sys.argv[4])
+dist.shutdown()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("refit", ["cap", "match"])
+def test_two_process_push_of_training_equals_one_process(tmp_path: Path, refit: str) -> None:
+    """The prototype schedule's push (re-seeding two dead prototypes, the sharded push, the
+    last-layer phase) under a 2-process torchrun leaves the model one process leaves, bit for
+    bit, and reports the same sources. The match refit (mu free) is ill-conditioned near
+    mu = 1: with plain float sums merged in another order its mu moved by 3e-5; the refit's
+    `ExactSum`s make it exact."""
+    from xpoint.testing import make_tiny_checkpoint, toy_split
+
+    toy_split(tmp_path / "train.h5", shapes=7, seed=0)
+    make_tiny_checkpoint(tmp_path / "tiny.pt")
+    script = tmp_path / "push.py"
+    script.write_text(textwrap.dedent(_PUSH))
+    args = [str(script), "tiny.pt", "train.h5", refit]
+    one = _python([*args, "one.pt"], tmp_path)
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = _torchrun([*args, "two.pt"], tmp_path)
+    assert two.returncode == 0, two.stderr[-3000:]
+    a, b = (torch.load(tmp_path / f, weights_only=False) for f in ("one.pt", "two.pt"))
+    assert _differences(a["state"], b["state"]) == []
+    assert a["info"] == b["info"] and a["info"]["reseeded"]  # the dead were re-seeded
+    before = torch.load(tmp_path / "tiny.pt", weights_only=False)["state_dict"]
+    moved = [k for k in a["state"] if not torch.equal(a["state"][k], before[k])]
+    assert any("anchor" in k for k in moved), moved  # the push moved anchors

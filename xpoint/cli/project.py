@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import Any
 
 from xpoint.cli.arguments import add_batch_size, add_command, add_model_and_data, add_overwrite
 from xpoint.precision import add_precision_argument
@@ -86,20 +87,35 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def run(args: argparse.Namespace) -> int:
     """Project (`xpoint.api.project`, which validates the arguments and records the
-    provenance), save, print the summary."""
-    from xpoint.api import project
+    provenance), save, print the summary.
+
+    Under `torchrun --nproc_per_node=N -m xpoint project ...` each rank streams its shard of
+    the projection set and the passes merge exactly (`xpoint.distributed`); rank 0 alone
+    writes `--out` and prints."""
+    from xpoint.distributed import context, init_distributed, shutdown
     from xpoint.errors import UsageError
-    from xpoint.explain.projection import summary_lines
-    from xpoint.runtime import seed_everything
 
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise UsageError(f"{out}: exists; pass --overwrite to replace it")
     if out.is_dir():
         raise UsageError(f"{out}: is a folder; --out names the checkpoint file to write")
+    _, device = init_distributed(args.device)
+    try:
+        projected = _project(args, device)
+        main = context().is_main
+    finally:
+        shutdown()
+    return _save_and_print(projected, out) if main else 0
+
+
+def _project(args: argparse.Namespace, device: Any) -> Any:
+    from xpoint.api import project
+    from xpoint.runtime import seed_everything
+
     seed_everything(args.seed)
     log.info("projecting the prototypes of %s onto %s", args.model, args.data)
-    projected = project(
+    return project(
         args.model,
         args.data,
         val=args.val,
@@ -109,11 +125,16 @@ def run(args: argparse.Namespace) -> int:
         finetune_epochs=args.finetune_epochs,
         finetune_lr=args.finetune_lr,
         batch_size=args.batch_size,
-        device=args.device,
+        device=device,
         seed=args.seed,
         progress=not args.quiet,
         precision=args.precision,
     )
+
+
+def _save_and_print(projected: Any, out: Path) -> int:
+    from xpoint.explain.projection import summary_lines
+
     projected.save(out)
     for line in summary_lines(projected.data["projection"]):
         print(line)

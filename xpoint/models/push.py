@@ -67,11 +67,19 @@ def _loader(dataset: Any, batch_size: int, shuffle: bool = False, seed: int = 0)
 def _batches(
     model: Any, dataset: Any, batch_size: int, device: Any, desc: str, progress: bool
 ) -> Iterable[tuple[Tensor, Tensor, Any]]:
-    """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order."""
+    """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order.
+
+    Under torchrun only this rank's shard (`xpoint.distributed.shard`); the callers merge what
+    they kept over the ranks."""
+    from torch.utils.data import Subset
+
+    from xpoint.distributed import context, shard
     from xpoint.progress import progress as progress_bar
 
     dtype = next(model.parameters()).dtype
-    loader = _loader(dataset, batch_size)
+    mine = torch.tensor(shard(len(dataset)), dtype=torch.long)
+    loader = _loader(Subset(dataset, mine.tolist()), batch_size)
+    progress = progress and context().is_main
     iterable = (
         progress_bar(loader, desc=desc, total=len(loader), unit="batch") if progress else loader
     )
@@ -79,7 +87,7 @@ def _batches(
     for batch in iterable:
         xyz = batch["points"].to(device=device, dtype=dtype)
         labels = batch["labels"].to(device=device, dtype=dtype)
-        index = torch.arange(start, start + xyz.shape[0], device=device)
+        index = mine[start : start + xyz.shape[0]].to(device)
         start += xyz.shape[0]
         with torch.inference_mode():
             out = model(xyz)
@@ -136,6 +144,8 @@ def _pass_before(
             index,
             maps=out.activations if keep_maps else None,
         )
+    near.all_gather_merge()  # under torchrun: every rank's shard, merged exactly
+    best.all_gather_merge()
     return near, best
 
 
@@ -193,6 +203,7 @@ def _pass_refit(
         with torch.no_grad():
             old_log = log_density((unit @ anchors.T).clamp(-1.0, 1.0), mu, sigma)
         stats.update(mask, old_log, out.cosine)
+    stats.all_reduce()  # under torchrun: the statistics of every rank's shard
     fits = {}
     for j in torch.nonzero(has_candidates).flatten().tolist():
         mu_j, sigma_j, fits[j] = stats.fit(

@@ -217,6 +217,39 @@ def fit_activation_match(
     return float(best_theta[0]), float(best_theta[1]), rmse(best_value), rmse(start_value)
 
 
+class ExactSum:
+    """A running float64 sum kept as hi + lo (Knuth's TwoSum at every addition), so that the
+    final `value` is the correctly rounded sum of the addends in practice, whatever the order
+    they came in (one process's batches, or every rank's shard merged with `merge`): the
+    reason a distributed refit reproduces a single-process one bit for bit.
+
+    Args:
+        shape: of the summed tensor.
+    """
+
+    def __init__(self, shape: tuple[int, ...], device: Any = "cpu") -> None:
+        self.hi = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.lo = torch.zeros(shape, dtype=torch.float64, device=device)
+
+    def add_(self, x: Tensor) -> None:
+        """Add `x` (float64, the summed shape)."""
+        total = self.hi + x
+        back = total - self.hi
+        self.lo += (self.hi - (total - back)) + (x - back)  # the rounding error of hi + x
+        self.hi = total
+
+    def merge(self, other: ExactSum) -> None:
+        """Add another running sum (another rank's)."""
+        self.add_(other.hi.to(self.hi.device))
+        self.lo += other.lo.to(self.lo.device)
+
+    def value(self) -> Tensor:
+        return self.hi + self.lo
+
+    def nbytes(self) -> int:
+        return 2 * self.hi.numel() * self.hi.element_size()
+
+
 class RefitStatistics:
     """What a refit needs from the projection set, accumulated batch by batch.
 
@@ -240,22 +273,54 @@ class RefitStatistics:
         self.mode = mode
         p = int(num_prototypes)
         self.num_prototypes = p
+        self._sums: dict[str, ExactSum] = {}
         if mode in ("cap", "match"):
             self.counts = torch.zeros(p * MATCH_BINS, dtype=torch.float64, device=device)
-            self.sums = torch.zeros(p * MATCH_BINS, dtype=torch.float64, device=device)
-            self.sum_sq = torch.zeros(p, dtype=torch.float64, device=device)
+            self._sums["sums"] = ExactSum((p * MATCH_BINS,), device)
+            self._sums["sum_sq"] = ExactSum((p,), device)
             self._offsets = torch.arange(p, device=device) * MATCH_BINS
         else:
-            self.moments = torch.zeros((p, 3), dtype=torch.float64, device=device)
+            self._sums["moments"] = ExactSum((p, 3), device)
+
+    @property
+    def sums(self) -> Tensor:
+        """cap/match: (P * MATCH_BINS,) per bin the sum of the old activations."""
+        return self._sums["sums"].value()
+
+    @property
+    def sum_sq(self) -> Tensor:
+        """cap/match: (P,) the sum of the squared old activations."""
+        return self._sums["sum_sq"].value()
+
+    @property
+    def moments(self) -> Tensor:
+        """owned/class: (P, 3) count, sum and sum of squares of the new cosines."""
+        return self._sums["moments"].value()
 
     def nbytes(self) -> int:
         """Bytes held (independent of the number of points seen)."""
-        held = (
-            [self.counts, self.sums, self.sum_sq]
-            if self.mode in ("cap", "match")
-            else [self.moments]
-        )
-        return sum(t.numel() * t.element_size() for t in held)
+        counts = self.counts.numel() * 8 if self.mode in ("cap", "match") else 0
+        return counts + sum(t.nbytes() for t in self._sums.values())
+
+    def all_reduce(self) -> None:
+        """Every rank's statistics (of its shard) summed, on every rank (a no-op when single):
+        the counts exactly, the float sums as `ExactSum`s, so they equal one process's."""
+        from xpoint.distributed import all_gather_objects, context, sum_over_ranks_
+
+        ctx = context()
+        if not ctx.enabled or ctx.world_size == 1:
+            return
+        if self.mode in ("cap", "match"):
+            sum_over_ranks_(self.counts)
+        mine = {k: (v.hi.cpu(), v.lo.cpu()) for k, v in self._sums.items()}
+        parts = all_gather_objects(mine)
+        for key, total in self._sums.items():
+            device = total.hi.device
+            total.hi, total.lo = (t.clone().to(device) for t in parts[0][key])
+            for part in parts[1:]:
+                other = ExactSum(tuple(total.hi.shape), device)
+                other.hi, other.lo = part[key]
+                total.merge(other)
 
     @torch.no_grad()
     def update(self, mask: Tensor, old_log_density: Tensor, new_cosine: Tensor) -> None:
@@ -273,8 +338,9 @@ class RefitStatistics:
             flat = (bins + self._offsets.to(bins.device)).flatten()
             old = old_log_density.double().exp()
             self.counts += torch.bincount(flat, minlength=p * MATCH_BINS).double()
-            self.sums += torch.bincount(flat, weights=old.flatten(), minlength=p * MATCH_BINS)
-            self.sum_sq += (old * old).sum((0, 1))
+            sums = torch.bincount(flat, weights=old.flatten(), minlength=p * MATCH_BINS)
+            self._sums["sums"].add_(sums)
+            self._sums["sum_sq"].add_((old * old).sum((0, 1)))
             return
         if self.mode == "owned":
             owner = old_log_density.masked_fill(~mask, -math.inf).argmax(-1)  # (B, N)
@@ -283,9 +349,8 @@ class RefitStatistics:
             weight = own.double()
         else:
             weight = mask.double()
-        self.moments[:, 0] += weight.sum((0, 1))
-        self.moments[:, 1] += (weight * s).sum((0, 1))
-        self.moments[:, 2] += (weight * s * s).sum((0, 1))
+        moments = [weight.sum((0, 1)), (weight * s).sum((0, 1)), (weight * s * s).sum((0, 1))]
+        self._sums["moments"].add_(torch.stack(moments, dim=1))
 
     def fit(
         self, j: int, start: tuple[float, float], sigma_min: float, truncated: bool = True
@@ -334,6 +399,7 @@ __all__ = [
     "MATCH_BINS",
     "REFITS",
     "SIGMA_MAX",
+    "ExactSum",
     "Refit",
     "RefitStatistics",
     "activation_density",
