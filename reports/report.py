@@ -25,7 +25,8 @@ reason, and the report goes on. Nothing is written through a symbolic link or ou
 **Parallel.** The model runs in this process with one torch thread, a batch of shapes at a time
 (`report_explain`); pages and PNGs are rendered by `workers` spawned processes with at most
 `2 * workers` shapes in flight, so the model and the rendering overlap. `workers=0` renders in
-this process.
+this process. Under `torchrun --nproc_per_node=N -m xpoint report ...` each rank explains and
+renders a shard of the shapes and rank 0 writes the index (`report_ranks`).
 
 **Metrics** (labelled data): each shape's per-sample benchmark metrics are stored in its
 `done.json` and combined for the index as `xpoint.metrics.affordancenet_metrics` would
@@ -46,6 +47,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from xpoint.errors import UsageError, XPointError
+from xpoint.reports import report_ranks as ranks
 from xpoint.reports.gallery import prototype_gallery, render_gallery
 from xpoint.reports.report_explain import BATCH_SIZE, ReportExplainer, torch_threads
 from xpoint.reports.report_folder import ReportFolder
@@ -369,6 +371,7 @@ def _report_info(
             "failed": run.failed,
             "seconds": time.perf_counter() - extra["t_start"],
             "explain_seconds": run.explain_s,
+            "world_size": ranks.world_size(),  # processes of a torchrun (`report_ranks`)
         },
         "metrics": metrics,
         "skipped": scan.skipped,
@@ -435,30 +438,42 @@ def build_report(
             m.model, m.ckpt, path=m.path, sha256=m.sha256, top_k=top_k, device=device,
             seed=seed, up=up, explain=explain,
         )  # fmt: skip
-        with ReportFolder.open(out, command=command) as folder, _disk_full_is_one_line(folder):
-            _write_assets(folder)
+        # under torchrun rank 0 holds the folder, each rank reports its shard (`report_ranks`)
+        with ranks.open_folder(out, command) as folder, _disk_full_is_one_line(folder):
+            if ranks.is_main():
+                _write_assets(folder)
             run = _Run(
                 folder, m, explainer, png=png, top_k=top_k, overwrite=overwrite,
                 batch_size=batch_size,
             )  # fmt: skip
+            mine = ranks.my_shapes(scan.shapes, batch_size)
             with torch_threads(1):
-                for _ in progress(
-                    run.steps(scan.shapes, pool), "report", len(scan.shapes), "shape"
-                ):
+                for _ in progress(run.steps(mine, pool), "report", len(mine), "shape"):
                     pass
+            ranks.gather_run(run, [s.key for s in scan.shapes])
+            if not ranks.is_main():
+                return _summary(out, out, scan, run, None, t_start)
             gallery = prototype_gallery(m.model, m.ckpt)
             run.failed += render_gallery(folder, gallery, png, m.sha256, pool)
             info = _report_info(run, scan, data, settings, command=command, t_start=t_start)
             index = write_pages(folder, info, gallery, png)
+    return _summary(out, index, scan, run, info["metrics"], t_start)
+
+
+def _summary(
+    out: Any, index: Any, scan: ShapeScan, run: _Run, metrics: Any, t_start: float
+) -> ReportSummary:
+    """The `ReportSummary` of a run (on a rank other than 0 of a torchrun: its own shard's
+    counts and no metrics; rank 0 writes the report)."""
     return ReportSummary(
         out=Path(out),
-        index=index,
+        index=Path(index),
         total=len(scan.shapes),
         rendered=run.rendered,
         skipped=run.skipped,
         failed=run.failed,
         seconds=time.perf_counter() - t_start,
         explain_seconds=run.explain_s,
-        metrics=info["metrics"],
+        metrics=metrics,
         passed_over=scan.skipped,
     )

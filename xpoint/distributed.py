@@ -14,15 +14,16 @@ What a distributed `xpoint train` does (`xpoint.train.train` calls these hooks):
 * **Data**: `ShardSampler` gives every rank a disjoint shard of each epoch's permutation; the
   permutation depends only on (seed, epoch), the shard only on (rank, world size). The global
   batch is ``train.batch_size``; each rank takes ``batch_size // world_size`` shapes per step.
-* **Validation**: `evaluate_distributed` predicts a strided shard per rank (shape ``i`` on rank
-  ``i % world``), gathers the per-point scores on every rank in dataset order and computes the
+* **Validation**: `evaluate_distributed` predicts a shard per rank (`shard`: batch ``b`` of
+  the single-process reading on rank ``b % world``), gathers the per-point scores on every rank in dataset order and computes the
   metrics once over all shapes: the same numbers as a single-process evaluation (eval-mode
   inference does not depend on the batch).
 * **Files**: only rank 0 writes (config, metrics log, checkpoints, the self-check) and logs; a
   barrier after each epoch's writes keeps the ranks together, so a run killed at any time
   resumes from the last epoch every rank finished.
 * **Prototype push** (`xpoint.models.push`, also `xpoint project` under torchrun): each rank
-  streams only its shard of the projection set (`shard`: shape ``i`` on rank ``i % world``);
+  streams only its shard of the projection set (`shard`: whole batches, batch ``b`` on rank
+  ``b % world``);
   after each pass the per-prototype running top-k's are merged exactly
   (`xpoint.models.topk.RunningTopK.all_gather_merge`: the same entries and tie-breaking as
   one pass over all shapes) and the refit statistics and histograms are summed
@@ -286,13 +287,22 @@ def train_loader(dataset: Any, cfg: Any, generator: Any, device: torch.device) -
     return loader, sampler
 
 
-def _shard(size: int, ctx: DistContext) -> list[int]:
-    return list(range(ctx.rank, size, ctx.world_size))
+def _shard(size: int, ctx: DistContext, batch_size: int = 1) -> list[int]:
+    """Rank r's indices: the batches ``r, r + W, ...`` of `batch_size` consecutive indices."""
+    chunks = range(0, int(size), max(1, int(batch_size)))
+    mine = chunks[ctx.rank :: ctx.world_size]
+    return [i for start in mine for i in range(start, min(start + batch_size, size))]
 
 
-def shard(size: int) -> list[int]:
-    """This rank's shapes of a dataset of `size`: ``rank, rank + W, ...`` (all when single)."""
-    return _shard(int(size), context())
+def shard(size: int, batch_size: int = 1) -> list[int]:
+    """This rank's indices of a dataset of `size` (all of them when single).
+
+    The dataset is cut into batches of `batch_size` consecutive indices, as one process reads
+    it, and batch ``b`` goes to rank ``b % W``; so every batch a rank runs is a batch one
+    process runs, and a model whose float rounding depends on the batch's other members
+    still gives each shape bit-identical outputs. With `batch_size` 1: shape ``i`` on rank
+    ``i % W``."""
+    return _shard(int(size), context(), batch_size)
 
 
 def sum_over_ranks_(*tensors: torch.Tensor) -> None:
@@ -342,8 +352,9 @@ def evaluate_distributed(
 ) -> dict[str, Any]:
     """`xpoint.evaluate.evaluate_model` with the shapes sharded over the ranks.
 
-    Rank r predicts shapes ``r, r + W, ...``; the predictions are gathered on every rank and put
-    back in dataset order, then the metrics are computed once over all shapes (every rank gets
+    Rank r predicts the batches ``r, r + W, ...`` of `batch_size` consecutive shapes (`shard`:
+    the batches one process predicts, so each shape's scores are bit-identical to its); the
+    predictions are gathered on every rank and put back in dataset order, then the metrics are computed once over all shapes (every rank gets
     the same dict). An `xpoint.evaluate.AnnotatedPoints` dataset works the same way (each
     shape's scores are carried to its annotated points before gathering). Single-process:
     exactly `evaluate_model`.
@@ -363,7 +374,7 @@ def evaluate_distributed(
             thresholds=thresholds,
             progress=progress,
         )
-    indices = _shard(len(dataset), ctx)
+    indices = _shard(len(dataset), ctx, batch_size)  # whole batches of one process's reading
     part = None
     if indices:
         scores, targets, extra = predict(

@@ -18,6 +18,7 @@ The YAML (every key but `variants` optional):
       proto: {}
       baseline: {set: {model.prototypes: false}}
       proto-pa1: {set: {model.prototypes_per_class: 1}, seeds: [0]}
+      ptv3-proto: {preset: ptv3-cpu-small}   # a variant's own preset replaces the study's
     tables:                          # which variants each table compares (optional)
       headline: [baseline, proto]    # the per-class Table 2 layout, mean +- std over seeds
       pa: [proto-pa1, proto]         # the P_a ablation
@@ -58,6 +59,9 @@ class Variant:
     name: str
     overrides: dict[str, Any]
     seeds: tuple[int, ...]
+    preset: str | None = None
+    """The variant's own preset (in place of the study's), e.g. `ptv3-cpu-small` in a
+    backbone table."""
 
 
 @dataclass(frozen=True)
@@ -134,11 +138,12 @@ def load_study(path: str | os.PathLike[str]) -> StudySpec:
     variants = []
     for name, body in variants_raw.items():
         body = body or {}
-        if not isinstance(body, Mapping) or set(body) - {"set", "seeds"}:
-            raise UsageError(f"{path}: variant {name!r} takes only `set` and `seeds`")
+        if not isinstance(body, Mapping) or set(body) - {"set", "seeds", "preset"}:
+            raise UsageError(f"{path}: variant {name!r} takes only `set`, `seeds` and `preset`")
         v_seeds = tuple(int(s) for s in body.get("seeds", seeds))
+        preset = None if body.get("preset") is None else str(body["preset"])
         variants.append(
-            Variant(str(name), _dotted(body.get("set"), f"{path}: {name}.set"), v_seeds)
+            Variant(str(name), _dotted(body.get("set"), f"{path}: {name}.set"), v_seeds, preset)
         )
     names = {v.name for v in variants}
     tables = {str(k): [str(x) for x in v] for k, v in (raw.get("tables") or {}).items()}
@@ -166,11 +171,12 @@ def load_study(path: str | os.PathLike[str]) -> StudySpec:
 
 
 def cell_config(spec: StudySpec, variant: Variant, seed: int) -> Any:
-    """The resolved config of one cell: preset < study `set` < variant `set` < seed."""
+    """The resolved config of one cell: preset (the variant's, else the study's) < study `set` <
+    variant `set` < seed."""
     from xpoint.config import resolve_config
 
     overrides = [f"{k}={json.dumps(v)}" for k, v in {**spec.overrides, **variant.overrides}.items()]
-    return resolve_config(spec.preset, None, [*overrides, f"seed={seed}"])
+    return resolve_config(variant.preset or spec.preset, None, [*overrides, f"seed={seed}"])
 
 
 def train_command(spec: StudySpec, variant: Variant, seed: int, run_dir: Path) -> str:
@@ -179,8 +185,8 @@ def train_command(spec: StudySpec, variant: Variant, seed: int, run_dir: Path) -
     import shlex
 
     parts = ["xpoint", "train", "--data", str(spec.data), "--out", str(run_dir)]
-    if spec.preset:
-        parts += ["--preset", spec.preset]
+    if variant.preset or spec.preset:
+        parts += ["--preset", str(variant.preset or spec.preset)]
     for key, value in {**spec.overrides, **variant.overrides}.items():
         parts += ["--set", f"{key}={json.dumps(value)}"]
     parts += ["--seed", str(seed)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -33,6 +34,20 @@ def test_shards_depend_only_on_seed_epoch_rank_world() -> None:
         assert sorted({i for p in parts for i in p}) == list(range(11))
     with pytest.raises(ValueError, match="world"):
         ShardSampler(4, seed=0, rank=2, world_size=2)
+
+
+def test_evaluation_shards_are_whole_batches_of_one_process() -> None:
+    from xpoint.distributed import _shard
+
+    def ranks(size: int, world: int, batch: int) -> list[list[int]]:
+        return [_shard(size, DistContext(r, world, r, "gloo"), batch) for r in range(world)]
+
+    assert ranks(9, 2, 2) == [[0, 1, 4, 5, 8], [2, 3, 6, 7]]
+    assert ranks(5, 2, 1) == [[0, 2, 4], [1, 3]]  # batch 1: shape i on rank i % W
+    assert ranks(3, 4, 2) == [[0, 1], [2], [], []]  # ranks without shapes
+    for size, world, batch in ((17, 3, 4), (8, 2, 8), (1, 2, 3)):
+        parts = ranks(size, world, batch)
+        assert sorted(i for p in parts for i in p) == list(range(size))
 
 
 def test_unshuffled_shards_are_strided() -> None:
@@ -238,8 +253,9 @@ def test_two_process_projection_equals_one_process(tmp_path: Path, options: list
     toy_split(tmp_path / "train.h5", shapes=9, seed=0)  # odd: the ranks' shards differ in size
     toy_split(tmp_path / "val.h5", shapes=3, seed=9)
     make_tiny_checkpoint(tmp_path / "tiny.pt")
-    # batch 1: each shape goes through the model alone on both sides, as in no other batching
-    common = ["tiny.pt", "--data", "train.h5", "--top-k", "3", "--batch-size", "1", "-q"]
+    # batches of 2: rank 0 runs batches {0, 1}, {4, 5}, {8}, rank 1 {2, 3}, {6, 7}: each a
+    # batch one process runs (`shard`), so even batch-dependent rounding could not differ
+    common = ["tiny.pt", "--data", "train.h5", "--top-k", "3", "--batch-size", "2", "-q"]
     common += ["--device", "cpu", *options]
     one = _python(["-m", "xpoint", "project", *common, "--out", "one.pt"], tmp_path)
     assert one.returncode == 0, one.stderr[-3000:]
@@ -265,8 +281,7 @@ from xpoint.data.h5 import ShapeDataset
 ctx, device = dist.init_distributed("cpu")
 model, ckpt = load_model(sys.argv[1])
 cfg = checkpoint_config(ckpt)
-# one shape per forward pass: the shards' batches then hold what one process's hold
-train = replace(cfg.train, push_refit=sys.argv[3], reseed_dead=True, eval_batch_size=1)
+train = replace(cfg.train, push_refit=sys.argv[3], reseed_dead=True, eval_batch_size=2)
 cfg = replace(cfg, train=train)
 data = ShapeDataset(sys.argv[2])
 # what `xpoint.train` does at a push epoch (`_push_phase`): push, last layer, rank 0 broadcast
@@ -304,3 +319,66 @@ def test_two_process_push_of_training_equals_one_process(tmp_path: Path, refit: 
     before = torch.load(tmp_path / "tiny.pt", weights_only=False)["state_dict"]
     moved = [k for k in a["state"] if not torch.equal(a["state"][k], before[k])]
     assert any("anchor" in k for k in moved), moved  # the push moved anchors
+
+
+# --- report and audit under torchrun -----------------------------------------------------------
+
+
+_TIMED = re.compile(
+    r'((?:"|&#34;)(?:render_s|explain_s|load_shape|preprocess|forward|explain|seconds'
+    r'|explain_seconds)(?:"|&#34;): )[-0-9.e]+'
+)
+_WHEN = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d[-+:0-9Z]*")
+
+
+def _tree(root: Path) -> dict[str, str]:
+    """Every file of a report, with what differs between any two runs blanked: timings,
+    creation times, this run's seconds in the index."""
+    out = {}
+    for path in sorted(root.rglob("*")):
+        if path.is_file() and path.name != ".xpoint-report.lock":
+            text = _WHEN.sub("WHEN", _TIMED.sub(r"\1T", path.read_text(errors="replace")))
+            out[str(path.relative_to(root))] = re.sub(r"failed, [0-9.]+ s<", "failed, T s<", text)
+    return out
+
+
+@pytest.mark.slow
+def test_two_process_report_equals_one_process(tmp_path: Path) -> None:
+    """`torchrun -m xpoint report`: rank 0 holds the folder and writes the index, each rank
+    explains and renders its batches of shapes (18 shapes: batch 0-15 on rank 0, 16-17 on
+    rank 1). Every file (each shape's page, explanation and done.json, the gallery, the
+    manifest, index.html, report.json) equals one process's but for what differs between any
+    two runs (timings, creation times) and report.json's `run.world_size`."""
+    from xpoint.testing import make_tiny_checkpoint, toy_split
+
+    toy_split(tmp_path / "val.h5", shapes=18, seed=9)
+    make_tiny_checkpoint(tmp_path / "tiny.pt")
+    for where in ("one", "two"):  # the same files (their hashes are in the report)
+        (tmp_path / where).mkdir()
+        for name in ("val.h5", "tiny.pt"):
+            (tmp_path / where / name).write_bytes((tmp_path / name).read_bytes())
+    common = ["-m", "xpoint", "report", "tiny.pt", "--data", "val.h5", "--workers", "0"]
+    common += ["--no-png", "-q", "--out", "out"]
+    one = _python(common, tmp_path / "one")
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = _torchrun(common, tmp_path / "two")
+    assert two.returncode == 0, two.stderr[-3000:]
+    a, b = json.loads(one.stdout), json.loads(two.stdout)  # rank 0 alone prints
+    for summary in (a, b):
+        assert summary["shapes"] == summary["rendered"] == 18 and summary["failed"] == []
+        summary.pop("seconds"), summary.pop("explain_seconds")
+    assert a == b
+    files_a, files_b = _tree(tmp_path / "one" / "out"), _tree(tmp_path / "two" / "out")
+    assert sorted(files_a) == sorted(files_b) and len(files_a) > 18 * 3
+    files_a.pop("report.json"), files_b.pop("report.json")
+    assert [k for k in files_a if files_a[k] != files_b[k]] == []
+    ra, rb = (
+        json.loads((tmp_path / w / "out" / "report.json").read_text()) for w in ("one", "two")
+    )
+    assert (ra["run"].pop("world_size"), rb["run"].pop("world_size")) == (1, 2)
+    for record in (ra, rb):
+        record["run"].pop("seconds"), record["run"].pop("explain_seconds")
+        record["provenance"].pop("created")
+        for row in record["shapes"]:
+            row.pop("render_s"), row.pop("explain_s")
+    assert ra == rb

@@ -96,24 +96,37 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
-    """Build the report; print its summary as JSON on stdout."""
+    """Build the report; print its summary as JSON on stdout.
+
+    Under `torchrun --nproc_per_node=N -m xpoint report ...` each rank explains and renders
+    its shard of the shapes; rank 0 writes the index and prints (`xpoint.reports.report_ranks`).
+    """
+    from xpoint.distributed import context, init_distributed, launched_by_torchrun, shutdown
     from xpoint.reports.report import build_report
 
-    summary = build_report(
-        args.model,
-        args.data,
-        args.out,
-        limit=args.limit,
-        recursive=args.recursive,
-        workers=args.workers,
-        overwrite=args.overwrite,
-        png=args.png,
-        top_k=args.top_k,
-        device=args.device,
-        seed=args.seed,
-        up=args.up,
-        command=" ".join(["xpoint", *sys.argv[1:]]),
-    )
+    _, device = init_distributed(args.device)  # this rank's device under torchrun
+    device = device if launched_by_torchrun() and device.type != "cpu" else args.device
+    try:
+        summary = build_report(
+            args.model,
+            args.data,
+            args.out,
+            limit=args.limit,
+            recursive=args.recursive,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            png=args.png,
+            top_k=args.top_k,
+            device=device,
+            seed=args.seed,
+            up=args.up,
+            command=" ".join(["xpoint", *sys.argv[1:]]),
+        )
+        main = context().is_main
+    finally:
+        shutdown()
+    if not main:
+        return 0
     json.dump(summary.to_json(), sys.stdout, indent=2)
     print()
     log.info(

@@ -77,7 +77,7 @@ def _batches(
     from xpoint.progress import progress as progress_bar
 
     dtype = next(model.parameters()).dtype
-    mine = torch.tensor(shard(len(dataset)), dtype=torch.long)
+    mine = torch.tensor(shard(len(dataset), batch_size), dtype=torch.long)
     loader = _loader(Subset(dataset, mine.tolist()), batch_size)
     progress = progress and context().is_main
     iterable = (
