@@ -15,9 +15,9 @@ What a distributed `xpoint train` does (`xpoint.train.train` calls these hooks):
   permutation depends only on (seed, epoch), the shard only on (rank, world size). The global
   batch is ``train.batch_size``; each rank takes ``batch_size // world_size`` shapes per step.
 * **Validation**: `evaluate_distributed` predicts a shard per rank (`shard`: batch ``b`` of
-  the single-process reading on rank ``b % world``), gathers the per-point scores on every rank in dataset order and computes the
-  metrics once over all shapes: the same numbers as a single-process evaluation (eval-mode
-  inference does not depend on the batch).
+  the single-process reading on rank ``b % world``), gathers the per-point scores on every
+  rank in dataset order and computes the metrics once over all shapes: the same numbers as a
+  single-process evaluation with the same batch size.
 * **Files**: only rank 0 writes (config, metrics log, checkpoints, the self-check) and logs; a
   barrier after each epoch's writes keeps the ranks together, so a run killed at any time
   resumes from the last epoch every rank finished.
@@ -354,9 +354,10 @@ def evaluate_distributed(
 
     Rank r predicts the batches ``r, r + W, ...`` of `batch_size` consecutive shapes (`shard`:
     the batches one process predicts, so each shape's scores are bit-identical to its); the
-    predictions are gathered on every rank and put back in dataset order, then the metrics are computed once over all shapes (every rank gets
-    the same dict). An `xpoint.evaluate.AnnotatedPoints` dataset works the same way (each
-    shape's scores are carried to its annotated points before gathering). Single-process:
+    predictions are gathered on every rank and put back in dataset order, then the metrics are
+    computed once over all shapes (every rank gets the same dict). An
+    `xpoint.evaluate.AnnotatedPoints` dataset works the same way (each shape's scores are
+    carried to its annotated points before gathering). Single-process:
     exactly `evaluate_model`.
     """
     from torch.utils.data import Subset

@@ -112,7 +112,7 @@ def _dotted(mapping: Mapping[str, Any] | None, where: str) -> dict[str, Any]:
 
 def load_study(path: str | os.PathLike[str]) -> StudySpec:
     """Read and check a study YAML (module docstring)."""
-    from xpoint.config import load_yaml
+    from xpoint.config import PRESETS, load_yaml
 
     path = Path(path)
     raw = load_yaml(path)
@@ -142,6 +142,11 @@ def load_study(path: str | os.PathLike[str]) -> StudySpec:
             raise UsageError(f"{path}: variant {name!r} takes only `set`, `seeds` and `preset`")
         v_seeds = tuple(int(s) for s in body.get("seeds", seeds))
         preset = None if body.get("preset") is None else str(body["preset"])
+        if preset is not None and preset not in PRESETS:
+            raise UsageError(
+                f"{path}: variant {name!r}: unknown preset {preset!r}; choose from "
+                f"{', '.join(PRESETS)}"
+            )
         variants.append(
             Variant(str(name), _dotted(body.get("set"), f"{path}: {name}.set"), v_seeds, preset)
         )

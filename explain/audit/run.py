@@ -12,7 +12,7 @@ perturbations (one extra forward each), and the deletion / insertion curves of t
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from xpoint.errors import DataError, UsageError
-from xpoint.explain.audit import _model
+from xpoint.explain.audit import _model, ranks
 from xpoint.explain.audit.faithfulness import (
     DELETION_FRACTIONS,
     INSERTION_FRACTIONS,
@@ -174,10 +174,13 @@ def _jsonable(obj: Any) -> Any:
     return to_json(obj)
 
 
-def _batches(dataset: Any, batch_size: int, limit: int | None) -> Iterator[dict[str, Any]]:
-    """Stacked batches of sample dicts: points (B, N, 3), labels (B, N, 18), part_id (B, N)."""
+def _batches(
+    dataset: Any, batch_size: int, limit: int | None, starts: Sequence[int] | None = None
+) -> Iterator[dict[str, Any]]:
+    """Stacked batches of sample dicts: points (B, N, 3), labels (B, N, 18), part_id (B, N);
+    the batches beginning at `starts` (default: all of them, in order)."""
     total = len(dataset) if limit is None else min(len(dataset), int(limit))
-    for start in range(0, total, batch_size):
+    for start in range(0, total, batch_size) if starts is None else starts:
         samples = [dataset[i] for i in range(start, min(start + batch_size, total))]
         for pos, s in enumerate(samples):
             if s.get("labels") is None:
@@ -600,14 +603,17 @@ def _audit(
     total = len(dataset) if opts.limit is None else min(len(dataset), int(opts.limit))
     if total == 0:
         raise DataError("the audit data holds no shapes")
-    run = _StreamingPass(ctx, opts)
-    for batch in progress(
-        _batches(dataset, opts.batch_size, opts.limit),
-        desc="audit",
-        total=math.ceil(total / opts.batch_size),
-        unit="batch",
-    ):
-        run.add(batch)
+    if ranks.sharded():  # under torchrun: this rank's batches, the passes merged exactly
+        run = _sharded_pass(ctx, opts, dataset, total)
+    else:
+        run = _StreamingPass(ctx, opts)
+        for batch in progress(
+            _batches(dataset, opts.batch_size, opts.limit),
+            desc="audit",
+            total=math.ceil(total / opts.batch_size),
+            unit="batch",
+        ):
+            run.add(batch)
     labels_all = torch.cat(run.cached_labels)
     base_metrics = affordancenet_metrics(torch.cat(run.cached_probs).numpy(), labels_all.numpy())
     supp = None
@@ -624,6 +630,20 @@ def _audit(
     columns = _prototype_columns(ctx, opts, run, ckpt, supp)
     summary = _summary(ctx, opts, run, columns, base_metrics, supp)
     return columns.table, summary
+
+
+def _sharded_pass(ctx: _Context, opts: AuditOptions, dataset: Any, total: int) -> _StreamingPass:
+    """The streaming pass under torchrun: batch b on rank b % W (`xpoint.distributed.shard`),
+    each rank's batches measured, every rank's merged in batch order (`ranks.stream`)."""
+    from xpoint.distributed import context, shard
+    from xpoint.progress import progress
+
+    starts = shard(math.ceil(total / opts.batch_size))  # this rank's batches
+    starts = [b * opts.batch_size for b in starts]
+    batches = zip(starts, _batches(dataset, opts.batch_size, opts.limit, starts))
+    if context().is_main:
+        batches = progress(batches, desc="audit", total=len(starts), unit="batch")
+    return ranks.stream(lambda: _StreamingPass(ctx, opts), batches)
 
 
 @dataclass

@@ -382,3 +382,48 @@ def test_two_process_report_equals_one_process(tmp_path: Path) -> None:
         for row in record["shapes"]:
             row.pop("render_s"), row.pop("explain_s")
     assert ra == rb
+
+
+_COUNTING_AUDIT = """
+import json, os, sys
+from xpoint.cli import main
+from xpoint.explain.audit import run as audit_run
+
+seen = []
+add = audit_run._StreamingPass.add
+audit_run._StreamingPass.add = lambda self, batch: (seen.append(batch["index"]), add(self, batch))
+code = main(sys.argv[1:])
+with open(f"batches-{os.environ.get('RANK', 'single')}.json", "w") as f:
+    json.dump(seen, f)
+sys.exit(code)
+"""
+
+
+@pytest.mark.slow
+def test_two_process_audit_equals_one_process(tmp_path: Path) -> None:
+    """`torchrun -m xpoint audit` (stability, faithfulness on the first 16 shapes, suppression
+    all on): rank 0 measures batches 0, 2, 4 and rank 1 batches 1, 3 of 18 shapes; the merged
+    pass gives the audit one process gives: audit.csv byte for byte, audit.json and audit.html
+    but for their creation time."""
+    from xpoint.testing import make_tiny_checkpoint, toy_split
+
+    toy_split(tmp_path / "val.h5", shapes=18, seed=9)
+    make_tiny_checkpoint(tmp_path / "tiny.pt")
+    script = tmp_path / "audit.py"
+    script.write_text(textwrap.dedent(_COUNTING_AUDIT))
+    common = [str(script), "audit", "tiny.pt", "--data", "val.h5", "--batch-size", "4", "-q"]
+    one = _python([*common, "--out", "one"], tmp_path)
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = _torchrun([*common, "--out", "two"], tmp_path)
+    assert two.returncode == 0, two.stderr[-3000:]
+    assert two.stdout.replace("two/", "one/") == one.stdout  # rank 0 alone prints
+    batches = {r: json.loads((tmp_path / f"batches-{r}.json").read_text()) for r in "01"}
+    assert [b[0] for b in batches["0"]] == [0, 8, 16] and [b[0] for b in batches["1"]] == [4, 12]
+    assert (tmp_path / "one" / "audit.csv").read_bytes() == (
+        tmp_path / "two/audit.csv"
+    ).read_bytes()
+    html = [_WHEN.sub("WHEN", (tmp_path / w / "audit.html").read_text()) for w in ("one", "two")]
+    assert html[0] == html[1]
+    a, b = (json.loads((tmp_path / w / "audit.json").read_text()) for w in ("one", "two"))
+    a["provenance"].pop("created"), b["provenance"].pop("created")
+    assert a == b and a["data"]["shapes"] == 18 and a["faithfulness"]["overall"]["pairs"] > 0

@@ -60,7 +60,7 @@ def test_bad_study_files_are_refused(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="unknown variant"):
         load_study(bad)
     bad.write_text("variants: {a: {sett: {}}}\n")
-    with pytest.raises(UsageError, match="only `set` and `seeds`"):
+    with pytest.raises(UsageError, match="only `set`, `seeds` and `preset`"):
         load_study(bad)
 
 
@@ -126,3 +126,24 @@ def test_the_shipped_studies_resolve(name: str) -> None:
         assert cfg.seed == seed
     assert {"proto", "baseline"} <= {v.name for v in spec.variants}
     assert len(spec.seeds) >= 3
+
+
+def test_a_variant_may_bring_its_own_preset(tmp_path: Path) -> None:
+    from xpoint.study import cell_config, train_command
+
+    spec_file = tmp_path / "b.yaml"
+    spec_file.write_text(
+        "preset: cpu-small\nset: {train.epochs: 2}\nvariants:\n  pn2: {}\n"
+        "  ptv3: {preset: ptv3-cpu-small, set: {model.prototypes: false}}\n"
+        "tables: {backbones: [pn2, ptv3]}\n"
+    )
+    spec = load_study(spec_file)
+    pn2, ptv3 = spec.variants
+    assert cell_config(spec, pn2, 0).model.backbone == "pointnet2_ssg"
+    cfg = cell_config(spec, ptv3, 0)
+    assert (cfg.model.backbone, cfg.model.prototypes, cfg.train.epochs) == ("ptv3", False, 2)
+    assert cfg.model.ptv3.enc_channels == [16, 32, 64, 128]  # the ptv3-cpu-small layout
+    assert "--preset ptv3-cpu-small" in train_command(spec, ptv3, 0, tmp_path / "run")
+    spec_file.write_text("variants: {a: {preset: nope}}\n")
+    with pytest.raises(UsageError, match="nope"):
+        load_study(spec_file)

@@ -208,10 +208,27 @@ def _say_what(args: argparse.Namespace, model_path: Path, data: Path, shapes: in
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run `xpoint audit`; returns the exit code."""
+    """Run `xpoint audit`; returns the exit code.
+
+    Under `torchrun --nproc_per_node=N -m xpoint audit ...` each rank measures its batches of
+    the shapes and the streaming passes merge exactly (`xpoint.explain.audit.ranks`); rank 0
+    alone writes the files and prints."""
+    from xpoint.distributed import init_distributed, launched_by_torchrun, shutdown
+
+    _, device = init_distributed(args.device)
+    if launched_by_torchrun() and device.type != "cpu":
+        args.device = str(device)  # this rank's GPU
+    try:
+        return _run(args)
+    finally:
+        shutdown()
+
+
+def _run(args: argparse.Namespace) -> int:
     from xpoint.api import audit
     from xpoint.cli import EXIT_AUDIT_FAILED, EXIT_OK
     from xpoint.data.h5 import ShapeDataset
+    from xpoint.distributed import context
     from xpoint.errors import DataError
     from xpoint.explain.audit import AuditThresholds
     from xpoint.io import atomic_dir, check_output_dir
@@ -251,6 +268,8 @@ def run(args: argparse.Namespace) -> int:
         thresholds=thresholds,
         faithfulness_shapes=args.faithfulness_shapes,
     )
+    if not context().is_main:
+        return EXIT_OK
     log.info("audit: computed in %.1f s; writing %s", time.perf_counter() - t0, out_dir)
     with atomic_dir(out_dir, overwrite=args.overwrite) as tmp:
         write_audit_files(result, tmp, title=f"Prototype audit of {model_path.name}")
