@@ -16,8 +16,8 @@ Without a process group (or with one rank) nothing here changes anything.
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Iterator, Sequence
-from pathlib import Path
 from typing import Any
 
 from xpoint.errors import UsageError
@@ -51,7 +51,7 @@ def my_shapes(shapes: Sequence[Any], batch_size: int) -> list[Any]:
 
 
 @contextlib.contextmanager
-def open_folder(out: str | Path, command: str) -> Iterator[ReportFolder]:
+def open_folder(out: str | os.PathLike[str], command: str) -> Iterator[ReportFolder]:
     """`ReportFolder.open(out)` on rank 0; on the other ranks, once rank 0 holds the folder,
     an unlocked `ReportFolder(out)` (and rank 0's refusal, one line, when it could not open
     it). Closed (rank 0: the manifest compacted, the lock released) on leaving."""

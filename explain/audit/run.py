@@ -12,7 +12,7 @@ perturbations (one extra forward each), and the deletion / insertion curves of t
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -640,6 +640,7 @@ def _sharded_pass(ctx: _Context, opts: AuditOptions, dataset: Any, total: int) -
 
     starts = shard(math.ceil(total / opts.batch_size))  # this rank's batches
     starts = [b * opts.batch_size for b in starts]
+    batches: Iterable[tuple[int, dict[str, Any]]]
     batches = zip(starts, _batches(dataset, opts.batch_size, opts.limit, starts))
     if context().is_main:
         batches = progress(batches, desc="audit", total=len(starts), unit="batch")
