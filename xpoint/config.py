@@ -71,6 +71,9 @@ class ModelConfig:
     """Multiclass only: give No Label its own P_a prototypes (P = 19 P_a) instead of none."""
     sigma_min: float = 0.05
     """Floor on each prototype's sigma (the density peak grows like 1/sigma)."""
+    sigma_init: float = 0.5
+    """Every prototype's starting sigma (HyperPG's code: 0.5; with mu = 1 a density then
+    falls to 60 % of its peak at cosine 0.5, so smaller values start more local prototypes)."""
     add_on: bool = True
     """Prototype models: a linear layer (D -> D, ProtoPNet's add-on layer) between the backbone
     and the prototypes, so the latent space the anchors live in is not confined to the cone of
@@ -147,6 +150,10 @@ class LossConfig:
     best point of its class (`xpoint.losses.per_prototype_cluster_loss`); `per_point`:
     ProtoPNet's form, every point towards its best own prototype
     (`xpoint.losses.per_point_cluster_loss`)."""
+    separation_form: Literal["paper", "per_point"] = "paper"
+    """`paper`: the paper's separation loss (max over a class's points and the other classes'
+    prototypes); `per_point`: every point away from its most active other-class prototype
+    (`xpoint.losses.per_point_separation_loss`)."""
     diversity: float = 0.0
     """Weight of `xpoint.losses.diversity_loss` between same-class anchors (0: off)."""
     last_layer_l1: float = 1e-4
@@ -191,6 +198,18 @@ class TrainConfig:
     `last_layer_sigma`) on CE + Dice + L1 `loss.last_layer_l1` on off-class weights; backbone
     and anchors frozen, so the model stays projected."""
     last_layer_lr: float = 1e-2
+    """Adam learning rate of the last-layer phase."""
+    push_select: Literal["nearest", "distinct"] = "nearest"
+    """Which training points a push puts the anchors on: `nearest`, each anchor's max-cosine
+    candidate; `distinct`, for each class distinct points (cosine <= 0.95 to each other) at the
+    centres of a k-means of the class's training features started from its anchors
+    (`xpoint.models.class_kmeans`), so no two prototypes of a class share a source or an anchor."""
+    init_add_on: Literal["keep", "standardise"] = "keep"
+    """Prototype models with `train.init_anchors: data` and an add-on layer without BatchNorm:
+    `standardise` rescales and shifts the add-on's linear map once, before the anchors are
+    chosen, so that it sees per-channel standardised backbone features (their statistics over
+    the first training shapes): the add-on's outputs, and so the anchors started on them, are
+    then spread over the sphere instead of nearly parallel. Trained freely afterwards."""
     init_anchors: Literal["random", "data"] = "data"
     """Prototype models: `random` keeps the layer's initialisation (Kaiming-normal anchors);
     `data` puts every anchor on a training point of its class before the first epoch
@@ -199,7 +218,6 @@ class TrainConfig:
     """Train each prototype's sigma with the head in the last-layer phase (anchors stay on their
     training points, so the model stays projected). Off: in the cpu-small study the head-only
     last layer scored higher on the selection holdout (docs/study-cpu-small.md, ablations)."""
-    """Adam learning rate of the last-layer phase."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

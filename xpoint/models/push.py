@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from xpoint.models.class_kmeans import FeatureBank, distinct_anchors
 from xpoint.models.refit import RefitStatistics
 from xpoint.models.topk import RunningTopK
 
@@ -172,6 +173,65 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
     )
 
 
+def _pass_bank(
+    model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
+) -> tuple[RunningTopK, RunningTopK, FeatureBank]:
+    """Pass 1 of the distinct push: `_pass_before`'s max-cosine candidates (k = 1) and, in the
+    same pass, a bounded bank of each class's candidate features."""
+    protos = model.prototypes
+    p, here = protos.num_prototypes, _stats_device(device)
+    near = RunningTopK(p, 1, vector_dim=protos.dim, extras=("activation",), device=here)
+    best = RunningTopK(p, 1, device=here)
+    bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
+    first = [int((protos.prototype_class == c).nonzero()[0]) for c in bank.classes]
+    for index, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: before", progress
+    ):
+        mask = candidate_mask(labels, protos.prototype_class, model.task)
+        near.update(
+            out.cosine.masked_fill(~mask, -math.inf),
+            index,
+            vectors=out.features,
+            extras={"activation": out.activations},
+        )
+        best.update(out.log_density.masked_fill(~mask, -math.inf), index)
+        probs = model.affordance_probabilities(out.logits)
+        if probs.shape[-1] < out.logits.shape[-1]:  # multi-class: No Label's column too
+            probs = out.logits.softmax(-1)
+        classes = torch.tensor(bank.classes, device=probs.device)
+        confidence = probs[..., classes.clamp(min=0)] * (classes >= 0)  # shared: no class
+        bank.add(index, out.features, mask[..., first], confidence)
+    return near, best, bank
+
+
+def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank) -> _Sources:
+    """The nearest-point push, then a class's duplicates moved onto distinct training points
+    (`xpoint.models.class_kmeans.distinct_anchors`)."""
+    protos = model.prototypes
+    old = protos.anchors.detach().float().clone()
+    sources = _push(protos, near, best, True)
+    pushed = protos.anchors.detach().float()
+    for c in bank.classes:
+        members = (protos.prototype_class == c).nonzero().flatten().cpu()
+        class_bank = bank.of_class(c)
+        if class_bank is None:
+            continue
+        moved, rows = distinct_anchors(class_bank, pushed[members.to(pushed.device)])
+        for k in torch.nonzero(moved).flatten().tolist():
+            j, r = int(members[k]), int(rows[k])
+            vector = class_bank.features[r]
+            protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
+            sources.shape[j] = int(class_bank.shape[r])
+            sources.point[j] = int(class_bank.point[r])
+            cosine = float(vector.to(old) @ old[j])
+            sources.cosine_before[j] = cosine
+            with torch.no_grad():
+                c_j = torch.tensor(cosine, dtype=protos.mu.dtype, device=protos.mu.device)
+                log_p = protos.log_density(c_j.clamp(-1.0, 1.0).expand(protos.num_prototypes))
+            sources.activation_before[j] = float(log_p[j].exp())
+    return sources
+
+
 def _pass_refit(
     model: Any,
     dataset: Any,
@@ -270,11 +330,12 @@ def push_prototypes(
     dataset: Any,
     *,
     refit: str = "cap",
+    select: str = "nearest",
     batch_size: int = 16,
     device: Any = "cpu",
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Push every prototype with candidates onto its max-cosine candidate and refit (mu, sigma).
+    """Push every prototype with candidates onto a training point and refit (mu, sigma).
 
     The model is changed in place and left in eval mode.
 
@@ -283,6 +344,9 @@ def push_prototypes(
         dataset: the projection set (map-style, sample dicts with `points` (N, 3) and `labels`
             (N, 18)), read in order.
         refit: "cap", "match", "owned", "class" or "keep" (`xpoint.models.refit.REFITS`).
+        select: "nearest" (each anchor onto its max-cosine candidate) or "distinct" (the same,
+            then a class's duplicates moved onto distinct points that cover the class's
+            features, `xpoint.models.class_kmeans`).
 
     Returns:
         `{"shape": (P,) int64, "point": (P,) int64, "has_candidates": (P,) bool,
@@ -292,8 +356,13 @@ def push_prototypes(
     device = torch.device(device) if not isinstance(device, torch.device) else device
     model.eval()
     start, old_anchors = _start_state(protos)
-    near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
-    sources = _push(protos, near, best, True)
+    if select == "distinct":
+        sources = _push_distinct(model, *_pass_bank(model, dataset, batch_size, device, progress))
+    elif select == "nearest":
+        near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
+        sources = _push(protos, near, best, True)
+    else:
+        raise ValueError(f"push_prototypes: select must be 'nearest' or 'distinct', not {select!r}")
     _refit_unless_keep(
         model, dataset, refit, old_anchors, start, sources, batch_size, device, progress
     )
