@@ -281,7 +281,9 @@ from xpoint.data.h5 import ShapeDataset
 ctx, device = dist.init_distributed("cpu")
 model, ckpt = load_model(sys.argv[1])
 cfg = checkpoint_config(ckpt)
-train = replace(cfg.train, push_refit=sys.argv[3], reseed_dead=True, eval_batch_size=2)
+refit, select = sys.argv[3].split("/")
+train = replace(cfg.train, push_refit=refit, push_select=select, eval_batch_size=2)
+train = replace(train, reseed_dead=True)
 cfg = replace(cfg, train=train)
 data = ShapeDataset(sys.argv[2])
 # what `xpoint.train` does at a push epoch (`_push_phase`): push, last layer, rank 0 broadcast
@@ -295,7 +297,7 @@ dist.shutdown()
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("refit", ["cap", "match"])
+@pytest.mark.parametrize("refit", ["cap/nearest", "match/nearest", "cap/distinct"])
 def test_two_process_push_of_training_equals_one_process(tmp_path: Path, refit: str) -> None:
     """The prototype schedule's push (re-seeding two dead prototypes, the sharded push, the
     last-layer phase) under a 2-process torchrun leaves the model one process leaves, bit for

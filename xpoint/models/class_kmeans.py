@@ -94,6 +94,27 @@ class FeatureBank:
                         entry = (*entry, confidence[b, take, k].float())
                     self._parts.setdefault(c, []).append(entry)
 
+    def all_gather_merge(self) -> None:
+        """Under torchrun: every rank's entries (each from its shard of the shapes) on every
+        rank, in shape order, as one pass over all the shapes adds them (a no-op in one
+        process; `xpoint.distributed`)."""
+        from xpoint.distributed import all_gather_objects, context
+
+        ctx = context()
+        if not ctx.enabled or ctx.world_size == 1:
+            return
+        entries = [e for parts in self._parts.values() for e in parts]
+        device = entries[0][0].device if entries else torch.device("cpu")
+        mine = {c: [tuple(t.cpu() for t in e) for e in parts] for c, parts in self._parts.items()}
+        merged: dict[int, list[tuple[Tensor, ...]]] = {}
+        for part in all_gather_objects(mine):
+            for c, rows in part.items():
+                merged.setdefault(c, []).extend(rows)
+        self._parts = {
+            c: [tuple(t.to(device) for t in e) for e in sorted(rows, key=lambda e: int(e[1][0]))]
+            for c, rows in merged.items()
+        }
+
     def of_class(self, c: int) -> ClassBank | None:
         """The bank of class `c`, or None when it has no points."""
         parts = self._parts.get(c)

@@ -201,6 +201,8 @@ def _pass_bank(
         classes = torch.tensor(bank.classes, device=probs.device)
         confidence = probs[..., classes.clamp(min=0)] * (classes >= 0)  # shared: no class
         bank.add(index, out.features, mask[..., first], confidence)
+    for kept in (near, best, bank):  # under torchrun: every rank's shard, merged exactly
+        kept.all_gather_merge()
     return near, best, bank
 
 
