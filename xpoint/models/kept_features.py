@@ -93,12 +93,14 @@ class KeptFeatures:
     def _replay(
         self, model: Any, desc: str, progress: bool
     ) -> Iterator[tuple[Tensor, Tensor, Any]]:
+        from xpoint.distributed import context
         from xpoint.models.push import stats_side
         from xpoint.progress import progress as progress_bar
 
         assert self.kept is not None
         self.replays += 1
         kept = self.kept
+        progress = progress and context().is_main  # as `_model_batches`: rank 0's bar only
         iterable = (
             progress_bar(kept, desc=desc, total=len(kept), unit="batch") if progress else kept
         )

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from xpoint.models.class_kmeans import FeatureBank, distinct_anchors
 from xpoint.models.refit import RefitStatistics
 from xpoint.models.topk import RunningTopK
 
@@ -69,8 +70,10 @@ def _batches(
 ) -> Iterable[tuple[Tensor, Tensor, Any]]:
     """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order.
 
-    A `dataset` with `feature_batches` (`xpoint.models.kept_features.KeptFeatures`) yields the
-    same batches itself: the model's once, then the prototype layer on the features it kept."""
+    Under torchrun only this rank's shard (`xpoint.distributed.shard`); the callers merge what
+    they kept over the ranks. A `dataset` with `feature_batches`
+    (`xpoint.models.kept_features.KeptFeatures`) yields the same batches itself: the model's
+    once, then the prototype layer on the features it kept."""
     replay = getattr(dataset, "feature_batches", None)
     if replay is not None:
         yield from replay(model, batch_size, device, desc, progress, forward=_model_batches)
@@ -87,11 +90,17 @@ def _model_batches(
     progress: bool,
     keep: Callable[[Tensor, Tensor, Tensor], None] | None = None,
 ) -> Iterable[tuple[Tensor, Tensor, Any]]:
-    """`_batches` through the model; `keep(index, labels, features)` sees every batch first."""
+    """`_batches` through the model (this rank's shard); `keep(index, labels, features)` sees
+    every batch first."""
+    from torch.utils.data import Subset
+
+    from xpoint.distributed import context, shard
     from xpoint.progress import progress as progress_bar
 
     dtype = next(model.parameters()).dtype
-    loader = _loader(dataset, batch_size)
+    mine = torch.tensor(shard(len(dataset), batch_size), dtype=torch.long)
+    loader = _loader(Subset(dataset, mine.tolist()), batch_size)
+    progress = progress and context().is_main
     iterable = (
         progress_bar(loader, desc=desc, total=len(loader), unit="batch") if progress else loader
     )
@@ -99,7 +108,7 @@ def _model_batches(
     for batch in iterable:
         xyz = batch["points"].to(device=device, dtype=dtype)
         labels = batch["labels"].to(device=device, dtype=dtype)
-        index = torch.arange(start, start + xyz.shape[0], device=device)
+        index = mine[start : start + xyz.shape[0]].to(device)
         start += xyz.shape[0]
         with torch.inference_mode():
             out = model(xyz)
@@ -163,6 +172,8 @@ def _pass_before(
             index,
             maps=out.activations if keep_maps else None,
         )
+    near.all_gather_merge()  # under torchrun: every rank's shard, merged exactly
+    best.all_gather_merge()
     return near, best
 
 
@@ -187,6 +198,67 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
         near.extras["activation"][:, 0].clone(),
         has,
     )
+
+
+def _pass_bank(
+    model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
+) -> tuple[RunningTopK, RunningTopK, FeatureBank]:
+    """Pass 1 of the distinct push: `_pass_before`'s max-cosine candidates (k = 1) and, in the
+    same pass, a bounded bank of each class's candidate features."""
+    protos = model.prototypes
+    p, here = protos.num_prototypes, _stats_device(device)
+    near = RunningTopK(p, 1, vector_dim=protos.dim, extras=("activation",), device=here)
+    best = RunningTopK(p, 1, device=here)
+    bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
+    first = [int((protos.prototype_class == c).nonzero()[0]) for c in bank.classes]
+    for index, labels, out in _batches(
+        model, dataset, batch_size, device, "projection: before", progress
+    ):
+        mask = candidate_mask(labels, protos.prototype_class, model.task)
+        near.update(
+            out.cosine.masked_fill(~mask, -math.inf),
+            index,
+            vectors=out.features,
+            extras={"activation": out.activations},
+        )
+        best.update(out.log_density.masked_fill(~mask, -math.inf), index)
+        probs = model.affordance_probabilities(out.logits)
+        if probs.shape[-1] < out.logits.shape[-1]:  # multi-class: No Label's column too
+            probs = out.logits.softmax(-1)
+        classes = torch.tensor(bank.classes, device=probs.device)
+        confidence = probs[..., classes.clamp(min=0)] * (classes >= 0)  # shared: no class
+        bank.add(index, out.features, mask[..., first], confidence)
+    for kept in (near, best, bank):  # under torchrun: every rank's shard, merged exactly
+        kept.all_gather_merge()
+    return near, best, bank
+
+
+def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank) -> _Sources:
+    """The nearest-point push, then a class's duplicates moved onto distinct training points
+    (`xpoint.models.class_kmeans.distinct_anchors`)."""
+    protos = model.prototypes
+    old = protos.anchors.detach().float().clone()
+    sources = _push(protos, near, best, True)
+    pushed = protos.anchors.detach().float()
+    for c in bank.classes:
+        members = (protos.prototype_class == c).nonzero().flatten().cpu()
+        class_bank = bank.of_class(c)
+        if class_bank is None:
+            continue
+        moved, rows = distinct_anchors(class_bank, pushed[members.to(pushed.device)])
+        for k in torch.nonzero(moved).flatten().tolist():
+            j, r = int(members[k]), int(rows[k])
+            vector = class_bank.features[r]
+            protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
+            sources.shape[j] = int(class_bank.shape[r])
+            sources.point[j] = int(class_bank.point[r])
+            cosine = float(vector.to(old) @ old[j])
+            sources.cosine_before[j] = cosine
+            with torch.no_grad():
+                c_j = torch.tensor(cosine, dtype=protos.mu.dtype, device=protos.mu.device)
+                log_p = protos.log_density(c_j.clamp(-1.0, 1.0).expand(protos.num_prototypes))
+            sources.activation_before[j] = float(log_p[j].exp())
+    return sources
 
 
 def _pass_refit(
@@ -220,6 +292,7 @@ def _pass_refit(
         with torch.no_grad():
             old_log = log_density((unit @ anchors.T).clamp(-1.0, 1.0), mu, sigma)
         stats.update(mask, old_log, out.cosine)
+    stats.all_reduce()  # under torchrun: the statistics of every rank's shard
     fits = {}
     for j in torch.nonzero(has_candidates).flatten().tolist():
         mu_j, sigma_j, fits[j] = stats.fit(
@@ -286,11 +359,12 @@ def push_prototypes(
     dataset: Any,
     *,
     refit: str = "cap",
+    select: str = "nearest",
     batch_size: int = 16,
     device: Any = "cpu",
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Push every prototype with candidates onto its max-cosine candidate and refit (mu, sigma).
+    """Push every prototype with candidates onto a training point and refit (mu, sigma).
 
     The model is changed in place and left in eval mode.
 
@@ -299,6 +373,9 @@ def push_prototypes(
         dataset: the projection set (map-style, sample dicts with `points` (N, 3) and `labels`
             (N, 18)), read in order.
         refit: "cap", "match", "owned", "class" or "keep" (`xpoint.models.refit.REFITS`).
+        select: "nearest" (each anchor onto its max-cosine candidate) or "distinct" (the same,
+            then a class's duplicates moved onto distinct points that cover the class's
+            features, `xpoint.models.class_kmeans`).
 
     Returns:
         `{"shape": (P,) int64, "point": (P,) int64, "has_candidates": (P,) bool,
@@ -308,8 +385,13 @@ def push_prototypes(
     device = torch.device(device) if not isinstance(device, torch.device) else device
     model.eval()
     start, old_anchors = _start_state(protos)
-    near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
-    sources = _push(protos, near, best, True)
+    if select == "distinct":
+        sources = _push_distinct(model, *_pass_bank(model, dataset, batch_size, device, progress))
+    elif select == "nearest":
+        near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
+        sources = _push(protos, near, best, True)
+    else:
+        raise ValueError(f"push_prototypes: select must be 'nearest' or 'distinct', not {select!r}")
     _refit_unless_keep(
         model, dataset, refit, old_anchors, start, sources, batch_size, device, progress
     )
