@@ -145,11 +145,18 @@ def _recipe_words(cfg: dict[str, Any]) -> str:
         f"{cluster} and the separation loss",
     ]
     sigma = " and each prototype's sigma" if train["last_layer_sigma"] else ""
+    push = "every anchor onto its max-cosine training point of its class"
+    if train.get("push_select", "nearest") == "distinct":
+        push += (
+            ", except that a prototype landing on or within cosine 0.95 of another prototype's "
+            "point of its class goes onto a distinct point of the class the others leave "
+            "uncovered (`train.push_select: distinct`)"
+        )
     return (
         "Prototypes: "
         + ", ".join(x for x in parts if x)
-        + "; after the last epoch a push (every anchor onto its max-cosine training point of its "
-        f"class, `{train['push_refit']}` refit) and {train['last_layer_epochs']} epochs of the "
+        + f"; after the last epoch a push ({push}, `{train['push_refit']}` refit) and "
+        f"{train['last_layer_epochs']} epochs of the "
         f"head{sigma} alone (lr {train['last_layer_lr']:g}, L1 on off-class weights)."
     )
 

@@ -346,12 +346,6 @@ def test_a_synthetic_mug_is_grasped_by_its_handle(tmp_path: Path, one_thread: No
     assert all(ex["category"] == "Mug" for ex in top["training_examples"])
 
 
-@pytest.mark.xfail(
-    reason="issue 8 re-ship: the shipped model (wave-2 recipe) predicts grasp on this mug's "
-    "handle but not cleanly enough: 85 % of its grasp points lie on the handle (>= 90 % asked), "
-    "74 % of the handle is covered; the first wave's model passed",
-    strict=False,
-)
 def test_the_shipped_model_grasps_a_synthetic_mug_by_its_handle() -> None:
     from xpoint.data.synth import generate_shape
 
