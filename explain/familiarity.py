@@ -16,11 +16,13 @@ A point is *familiar* when three tests pass, each calibrated on training shapes 
    cosine, so it "fits" every point and is no evidence of familiarity).
 
 The calibration (`FamiliarityCalibration`: the feature bank and the three thresholds) is computed
-from the training shapes a projected checkpoint records (its prototypes' top-k training cases,
-`ckpt["projection"]["prototypes"][j]["examples"]`: synthetic training data only), or from any
-set of training shapes with `calibrate`; `xpoint project` may store it as
-`ckpt["projection"]["familiarity_calibration"]` (`FamiliarityCalibration.to_record`). It is
-computed once per model and process and cached.
+by the projection (`xpoint project`, and the record of a model pushed in training) on 64
+training shapes spread evenly over the projection set (`calibrate_on_dataset`) and stored as
+`ckpt["projection"]["familiarity_calibration"]` (`FamiliarityCalibration.to_record`). For an
+older projected checkpoint without one it is computed from the training shapes the checkpoint
+records (its prototypes' top-k training cases, `ckpt["projection"]["prototypes"][j]["examples"]`,
+the shapes most like the prototypes: thresholds set there are tighter), once per model and
+process, and cached.
 
 For a model that was never projected the old rule remains: a point is familiar when its best
 normalised similarity over non-flat prototypes reaches `DEFAULT_FAMILIARITY_THRESHOLD` (0.05);
@@ -299,6 +301,28 @@ def calibrate(
     )
     cal.points = int(surface.size)
     return cal
+
+
+def calibrate_on_dataset(
+    model: Any, dataset: Any, shapes: int = MAX_CALIBRATION_SHAPES, batch_size: int = 16
+) -> FamiliarityCalibration | None:
+    """`calibrate` on `shapes` training shapes spread evenly over `dataset` (the projection set:
+    sample dicts whose `points` are model inputs), alternately to the bank and to the held-out
+    half; None with fewer than 2 shapes.
+
+    The prototypes' own top-k training cases (`recorded_training_shapes`, the fallback) are the
+    shapes most like the prototypes, so thresholds set on them are too tight for the rest of the
+    training distribution; an even spread over the projection set is not chosen by the model.
+    """
+    n = len(dataset)
+    if n < 2:
+        return None
+    pick = np.unique(np.linspace(0, n - 1, min(shapes, n)).round().astype(int))
+    order = list(pick[0::2]) + list(pick[1::2])
+    coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in order])
+    return calibrate(
+        model, coords, f"{len(order)} shapes spread over the projection set", batch_size
+    )
 
 
 def recorded_training_shapes(ckpt: Mapping[str, Any]) -> tuple[np.ndarray, list[str]]:

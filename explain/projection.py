@@ -76,7 +76,12 @@ import torch
 from torch import Tensor
 
 from xpoint.errors import UsageError, check_at_least, check_in_range
-from xpoint.explain.familiarity import add_to_histogram, empty_histogram, histogram_record
+from xpoint.explain.familiarity import (
+    add_to_histogram,
+    calibrate_on_dataset,
+    empty_histogram,
+    histogram_record,
+)
 from xpoint.metrics import HEADLINE, pick
 from xpoint.models.push import (
     _batches,
@@ -494,7 +499,8 @@ def project_prototypes(
         cosines fitted), `examples` — the top-k after projection, each `shape_index`, `shape_id`,
         `category`, `point_index`, `activation`, `coords` float16 (N, 3), `heatmap` float16 (N,),
         `patch` int32; then `duplicates` (groups of prototypes sharing a source point),
-        `unprojected` (prototypes without candidates), `familiarity` (`quantiles` of the best
+        `unprojected` (prototypes without candidates), `familiarity_calibration` (the familiarity
+        tests' bank and thresholds, `calibrate_on_dataset`), `familiarity` (`quantiles` of the best
         normalised similarity per point over the set, `threshold`, `quantile`), `metrics`
         (`before`, `after`, `finetuned` when computed) and `head_losses`.
     """
@@ -571,6 +577,9 @@ def project_prototypes(
     )
     record = _record(model, dataset, settings, records, sources, familiarity, val.metrics)
     record["head_losses"] = head_losses
+    calibration = calibrate_on_dataset(model, dataset, batch_size=batch_size)
+    if calibration is not None:
+        record["familiarity_calibration"] = calibration.to_record()
     top = after.top if after is not None else before
     return _result(model, record, top, state_bytes, passes)
 

@@ -4,6 +4,7 @@ many shapes per process, help texts. Fast: the tiny untrained checkpoint, small 
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -142,6 +143,38 @@ def test_calibrate_sets_thresholds_from_held_out_training_shapes(loaded) -> None
         out_n = model(noise)
     f_noise, _, _ = fam.familiar_points(fam.compute_scores(model, noise, out_n, cal), cal, ckpt)
     assert f_noise.mean() < familiar.mean()
+
+
+def test_calibrate_on_dataset_spreads_over_the_set_and_is_what_a_projection_stores(
+    loaded,
+) -> None:
+    from xpoint.data.preprocess import preprocess
+    from xpoint.explain.projection import project_prototypes
+
+    model, ckpt = loaded
+    model = copy.deepcopy(model)  # projected below: the fixture's model is shared
+    rng = np.random.default_rng(0)
+    data = [
+        {
+            "points": torch.as_tensor(preprocess(_mug(seed=s), num_points=128).points),
+            "labels": torch.as_tensor((rng.random((128, 18)) > 0.9).astype(np.float32)),
+            "shape_id": f"s{s}",
+            "category": "Mug",
+        }
+        for s in range(10)
+    ]
+    cal = fam.calibrate_on_dataset(model, data, shapes=6)
+    assert cal is not None and cal.shapes == 3 and cal.source.startswith("6 shapes spread")
+    # the same shapes (evenly spread: 0, 2, 4, 5, 7, 9; alternately bank and held out)
+    picked = [0, 4, 7, 2, 5, 9]
+    same = fam.calibrate(model, np.stack([data[i]["points"].numpy() for i in picked]), "x")
+    assert same.feature_threshold == cal.feature_threshold
+    assert fam.calibrate_on_dataset(model, data[:1]) is None
+    result = project_prototypes(model, data, batch_size=4, progress=False, refit="keep")
+    stored = result.record["familiarity_calibration"]
+    ckpt2 = {**ckpt, "projection": result.record}
+    got = fam.calibration_for(model, ckpt2)
+    assert got is not None and got.feature_threshold == stored["feature_threshold"]
 
 
 def test_hedged_sentences_and_banner_when_mostly_unfamiliar(loaded, tmp_path: Path) -> None:
