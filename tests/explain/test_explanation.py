@@ -210,7 +210,8 @@ def test_familiarity(models: dict[str, Path]) -> None:
     model, ckpt = load_model(models["projected"])
     points = _cloud(120)
     cal = F.calibration_for(model, ckpt)
-    assert cal is not None and cal.source.startswith("training shapes recorded")
+    # stored by the projection: training shapes spread over the projection set
+    assert cal is not None and cal.source.endswith("shapes spread over the projection set")
     expl = explain_shape(model, ckpt, points, min_fraction=0.0)
     fam = expl.data["familiarity"]
     assert fam["threshold"] == pytest.approx(cal.similarity_threshold)

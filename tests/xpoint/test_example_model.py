@@ -29,7 +29,8 @@ def test_the_shipped_model_reproduces_its_recorded_self_check() -> None:
 
 def test_the_shipped_model_is_the_documented_one() -> None:
     info = checkpoint_info(MODEL)
-    assert info["size_bytes"] < 5_000_000
+    # the stored familiarity calibration's float16 feature bank (16384 x 64) is 2 MB of it
+    assert info["size_bytes"] < 6_000_000
     assert info["backbone"].startswith("pointnet2") and not info["baseline"]
     assert info["task"] == "multiclass" and info["prototypes"] > 0
     assert not info["resume_state"]
@@ -67,7 +68,10 @@ def test_the_baseline_twin_ships_as_a_checkpoint() -> None:
     shipped = load_checkpoint(MODEL)["config"]
     twin = load_checkpoint(BASELINE_MODEL)["config"]
     assert twin["model"]["backbone"] == shipped["model"]["backbone"]
-    # the same recipe; the push refit only applies to prototypes
-    same = {k: v for k, v in twin["train"].items() if k != "push_refit"}
-    assert same == {k: v for k, v in shipped["train"].items() if k != "push_refit"}
+    # the same recipe; the push's refit and point choice and the add-on's start only apply to
+    # prototypes (the twin was trained before the distinct push became the default, and before
+    # train.init_add_on existed: its file says "nearest" and lacks the key)
+    only_prototypes = {"push_refit", "push_select", "init_add_on"}
+    same = {k: v for k, v in twin["train"].items() if k not in only_prototypes}
+    assert same == {k: v for k, v in shipped["train"].items() if k not in only_prototypes}
     assert twin["seed"] == shipped["seed"] and twin["data"] == shipped["data"]
