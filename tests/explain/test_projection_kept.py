@@ -71,9 +71,9 @@ def test_kept_features_give_the_same_projection(split: Path, task: str, options:
     for name in ("top_shape", "top_point", "top_activation"):
         assert torch.equal(getattr(kept, name), getattr(plain, name))
     assert kept.passes == plain.passes
-    batches = 3  # 10 shapes in batches of 4
-    assert plain_calls == batches * len(plain.passes)
-    assert kept_calls == batches  # the backbone ran in the first pass only
+    batches = 3  # 10 shapes in batches of 4 (the familiarity calibration's own forward
+    # passes, on a spread of the set, come on top in both runs)
+    assert plain_calls - kept_calls == batches * (len(plain.passes) - 1)  # first pass only
 
 
 def test_replay_equals_the_model_and_a_set_too_large_is_not_kept(split: Path) -> None:
