@@ -319,8 +319,7 @@ def compute_scores(
         return FamiliarityScores(None, None, logq)
     neighbours = Neighbours.of(xyz.cpu())
     surface = surface_statistic(xyz.cpu(), neighbours).numpy()
-    feature = feature_statistic(xyz.cpu(), out.features.cpu(), calibration.bank, neighbours)
-    feature = feature.numpy()
+    feature = feature_statistic(xyz.cpu(), out.features.cpu(), calibration.bank, neighbours).numpy()
     return FamiliarityScores(surface, feature, logq)
 
 
