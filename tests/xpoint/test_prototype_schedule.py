@@ -2,28 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from xpoint.config import replace
 from xpoint.data.transforms import multiclass_targets
 from xpoint.models.xpointnet import build_model
 from xpoint.prototype_schedule import init_anchors_from_data, last_layer
-from xpoint.testing import tiny_config
-
-
-def _dataset(shapes: int = 6, points: int = 64, seed: int = 0) -> list[dict[str, torch.Tensor]]:
-    """Random clouds; the (x, y) quadrant picks grasp, contain, wrap grasp or none."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(shapes):
-        xyz = rng.normal(size=(points, 3)).astype(np.float32)
-        labels = np.zeros((points, 18), np.float32)
-        region = (xyz[:, 0] > 0).astype(int) + 2 * (xyz[:, 1] > 0)
-        for r, a in enumerate([0, 1, 7]):
-            labels[region == r, a] = 1.0
-        out.append({"points": torch.from_numpy(xyz), "labels": torch.from_numpy(labels)})
-    return out
+from xpoint.testing import tiny_config, toy_samples
 
 
 def _model(**train: object):
@@ -34,7 +19,7 @@ def _model(**train: object):
 
 def test_init_anchors_puts_every_anchor_on_a_point_of_its_class() -> None:
     model, cfg = _model()
-    data = _dataset()
+    data = toy_samples()
     info = init_anchors_from_data(model, data, cfg, device=torch.device("cpu"))
     protos = model.prototypes
     assert protos is not None
@@ -57,7 +42,7 @@ def test_init_anchors_puts_every_anchor_on_a_point_of_its_class() -> None:
 
 
 def test_last_layer_trains_sigma_only_when_asked_and_keeps_the_anchors() -> None:
-    data = _dataset()
+    data = toy_samples()
     for with_sigma in (False, True):
         model, cfg = _model(last_layer_sigma=with_sigma)
         protos = model.prototypes
@@ -75,7 +60,7 @@ def test_last_layer_off_is_a_no_op() -> None:
     model, cfg = _model()
     cfg = replace(cfg, train=replace(cfg.train, last_layer_epochs=0))
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    assert last_layer(model, _dataset(), cfg, device=torch.device("cpu"), epoch=1) == []
+    assert last_layer(model, toy_samples(), cfg, device=torch.device("cpu"), epoch=1) == []
     after = model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
 
@@ -84,7 +69,7 @@ def test_init_anchors_starts_a_centred_add_on_on_the_features_statistics() -> No
     cfg = tiny_config(model={"add_on_centre": True})
     torch.manual_seed(0)
     model = build_model(cfg.model)
-    data = _dataset()
+    data = toy_samples()
     init_anchors_from_data(model, data, cfg, device=torch.device("cpu"))
     norm = model.add_on.norm  # type: ignore[union-attr]
     with torch.no_grad():
@@ -102,7 +87,7 @@ def test_init_add_on_standardise_folds_the_features_statistics_into_the_linear_m
     add_on = model.add_on
     assert add_on is not None and add_on.norm is None
     weight, bias = add_on.weight.detach().clone(), add_on.bias.detach().clone()
-    data = _dataset()
+    data = toy_samples()
     model.eval()
     with torch.no_grad():
         z = torch.cat([model.backbone(d["points"][None])[0] for d in data])
@@ -120,5 +105,5 @@ def test_init_add_on_keep_leaves_the_add_on_alone() -> None:
     model = build_model(cfg.model)
     assert model.add_on is not None
     before = [p.detach().clone() for p in model.add_on.parameters()]
-    init_anchors_from_data(model, _dataset(), cfg, device=torch.device("cpu"))
+    init_anchors_from_data(model, toy_samples(), cfg, device=torch.device("cpu"))
     assert all(torch.equal(a, b) for a, b in zip(before, model.add_on.parameters(), strict=True))

@@ -98,6 +98,34 @@ def make_synthetic_split(
     return out
 
 
+def _toy_arrays(
+    shapes: int, seed: int, num_points: int, soft_lift: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """`toy_split`'s clouds (S, N, 3) and soft labels (S, N, 18) (see there)."""
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(shapes, num_points, 3)).astype(np.float32)
+    labels = np.zeros((shapes, num_points, 18), np.float32)
+    region = (pts[..., 0] > 0).astype(int) + 2 * (pts[..., 1] > 0)
+    for r, a in enumerate([0, 1, 7]):
+        labels[..., a][region == r] = 1.0
+    if soft_lift:
+        labels[..., 2] = 0.4 * (pts[..., 2] > 0)
+    return pts, labels
+
+
+def toy_samples(shapes: int = 6, num_points: int = 64, seed: int = 0) -> list[dict[str, Any]]:
+    """`toy_split`'s clouds (without the soft lift) as in-memory samples: a list of
+    `{"points": (N, 3), "labels": (N, 18)}` float32 tensors, for code that takes a map-style
+    dataset."""
+    import torch
+
+    pts, labels = _toy_arrays(shapes, seed, num_points, soft_lift=False)
+    return [
+        {"points": torch.from_numpy(p), "labels": torch.from_numpy(y)}
+        for p, y in zip(pts, labels, strict=True)
+    ]
+
+
 def toy_split(
     path: str | os.PathLike[str],
     shapes: int,
@@ -119,14 +147,7 @@ def toy_split(
     """
     from xpoint.data.h5 import write_dataset
 
-    rng = np.random.default_rng(seed)
-    pts = rng.normal(size=(shapes, num_points, 3)).astype(np.float32)
-    labels = np.zeros((shapes, num_points, 18), np.float32)
-    region = (pts[..., 0] > 0).astype(int) + 2 * (pts[..., 1] > 0)
-    for r, a in enumerate([0, 1, 7]):
-        labels[..., a][region == r] = 1.0
-    if soft_lift:
-        labels[..., 2] = 0.4 * (pts[..., 2] > 0)
+    pts, labels = _toy_arrays(shapes, seed, num_points, soft_lift)
     ids = [f"toy{seed}_{i:03d}" for i in range(shapes)]
     cats = [categories[i % len(categories)] for i in range(shapes)]
     return write_dataset(path, pts, labels, ids, cats, overwrite=True)
@@ -163,5 +184,6 @@ __all__ = [
     "make_synthetic_split",
     "make_tiny_checkpoint",
     "tiny_config",
+    "toy_samples",
     "toy_split",
 ]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 
 from xpoint.data.transforms import multiclass_targets
@@ -17,7 +16,7 @@ from xpoint.models.class_kmeans import (
 )
 from xpoint.models.push import push_prototypes
 from xpoint.models.xpointnet import build_model
-from xpoint.testing import tiny_config
+from xpoint.testing import tiny_config, toy_samples
 
 
 def _clusters(per: int = 50, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -106,25 +105,12 @@ def test_feature_bank_is_bounded_and_seeded() -> None:
     assert torch.allclose(a.features, expect)
 
 
-def _dataset(shapes: int = 6, points: int = 64) -> list[dict[str, torch.Tensor]]:
-    rng = np.random.default_rng(0)
-    out = []
-    for _ in range(shapes):
-        xyz = rng.normal(size=(points, 3)).astype(np.float32)
-        labels = np.zeros((points, 18), np.float32)
-        region = (xyz[:, 0] > 0).astype(int) + 2 * (xyz[:, 1] > 0)
-        for r, a in enumerate([0, 1, 7]):
-            labels[region == r, a] = 1.0
-        out.append({"points": torch.from_numpy(xyz), "labels": torch.from_numpy(labels)})
-    return out
-
-
 def test_distinct_push_puts_every_anchor_on_its_own_training_point_of_its_class() -> None:
     torch.manual_seed(0)
     model = build_model(tiny_config().model)
     protos = model.prototypes
     assert protos is not None
-    data = _dataset()
+    data = toy_samples()
     with torch.no_grad():  # start every class's anchors as duplicates
         for c in protos.prototype_class.unique().tolist():
             members = (protos.prototype_class == c).nonzero().flatten().tolist()
