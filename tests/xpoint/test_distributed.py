@@ -290,12 +290,9 @@ data = ShapeDataset(sys.argv[2])
 info = schedule.push(model, data, cfg, device=device, dead=[1, 3])
 info["last_layer"] = schedule.last_layer(model, data, cfg, device=device, epoch=1)
 dist.broadcast_module(model)
-# leave the group before rank 0 writes, as the CLIs do: a rank that tears its gloo connections
-# down while another is still busy can abort that one ("terminate called without an active
-# exception", seen once in a clean-clone CI run)
-dist.shutdown()
 if ctx.is_main:
     torch.save({"state": model.state_dict(), "info": info}, sys.argv[4])
+dist.shutdown()
 """
 
 

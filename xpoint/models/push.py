@@ -148,10 +148,18 @@ class _Sources:
 
 
 def _pass_before(
-    model: Any, dataset: Any, k: int, keep_maps: bool, batch_size: int, device: Any, progress: bool
+    model: Any,
+    dataset: Any,
+    k: int,
+    keep_maps: bool,
+    batch_size: int,
+    device: Any,
+    progress: bool,
+    bank: FeatureBank | None = None,
 ) -> tuple[RunningTopK, RunningTopK]:
     """Pass 1: per prototype the max-cosine candidate (with its feature and activation) and the
-    top-k candidates by activation, with the model as it is."""
+    top-k candidates by activation, with the model as it is; with `bank`, each class's candidate
+    features are also added to it (the distinct push)."""
     protos = model.prototypes
     p, n = protos.num_prototypes, _num_points(dataset)
     here = _stats_device(device)
@@ -172,9 +180,23 @@ def _pass_before(
             index,
             maps=out.activations if keep_maps else None,
         )
-    near.all_gather_merge()  # under torchrun: every rank's shard, merged exactly
-    best.all_gather_merge()
+        if bank is not None:
+            _add_to_bank(bank, model, index, out, mask)
+    kept: list[Any] = [near, best] if bank is None else [near, best, bank]
+    for part in kept:  # under torchrun: every rank's shard, merged exactly
+        part.all_gather_merge()
     return near, best
+
+
+def _add_to_bank(bank: FeatureBank, model: Any, index: Tensor, out: Any, mask: Tensor) -> None:
+    """One batch's candidate features of each class, with the model's probability of the class
+    at each point (multi-class: the 19-way softmax; multi-label: the sigmoids)."""
+    cls = model.prototypes.prototype_class
+    first = [int((cls == c).nonzero()[0]) for c in bank.classes]
+    probs = out.logits.softmax(-1) if model.task == "multiclass" else torch.sigmoid(out.logits)
+    classes = torch.tensor(bank.classes, device=probs.device)
+    confidence = probs[..., classes.clamp(min=0)] * (classes >= 0)  # shared: no class
+    bank.add(index, out.features, mask[..., first], confidence)
 
 
 def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sources:
@@ -200,39 +222,6 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
     )
 
 
-def _pass_bank(
-    model: Any, dataset: Any, batch_size: int, device: Any, progress: bool
-) -> tuple[RunningTopK, RunningTopK, FeatureBank]:
-    """Pass 1 of the distinct push: `_pass_before`'s max-cosine candidates (k = 1) and, in the
-    same pass, a bounded bank of each class's candidate features."""
-    protos = model.prototypes
-    p, here = protos.num_prototypes, _stats_device(device)
-    near = RunningTopK(p, 1, vector_dim=protos.dim, extras=("activation",), device=here)
-    best = RunningTopK(p, 1, device=here)
-    bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
-    first = [int((protos.prototype_class == c).nonzero()[0]) for c in bank.classes]
-    for index, labels, out in _batches(
-        model, dataset, batch_size, device, "projection: before", progress
-    ):
-        mask = candidate_mask(labels, protos.prototype_class, model.task)
-        near.update(
-            out.cosine.masked_fill(~mask, -math.inf),
-            index,
-            vectors=out.features,
-            extras={"activation": out.activations},
-        )
-        best.update(out.log_density.masked_fill(~mask, -math.inf), index)
-        probs = model.affordance_probabilities(out.logits)
-        if probs.shape[-1] < out.logits.shape[-1]:  # multi-class: No Label's column too
-            probs = out.logits.softmax(-1)
-        classes = torch.tensor(bank.classes, device=probs.device)
-        confidence = probs[..., classes.clamp(min=0)] * (classes >= 0)  # shared: no class
-        bank.add(index, out.features, mask[..., first], confidence)
-    for kept in (near, best, bank):  # under torchrun: every rank's shard, merged exactly
-        kept.all_gather_merge()
-    return near, best, bank
-
-
 def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank) -> _Sources:
     """The nearest-point push, then a class's duplicates moved onto distinct training points
     (`xpoint.models.class_kmeans.distinct_anchors`)."""
@@ -240,6 +229,7 @@ def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: Featu
     old = protos.anchors.detach().float().clone()
     sources = _push(protos, near, best, True)
     pushed = protos.anchors.detach().float()
+    moved_any = torch.zeros(protos.num_prototypes, dtype=torch.bool)
     for c in bank.classes:
         members = (protos.prototype_class == c).nonzero().flatten().cpu()
         class_bank = bank.of_class(c)
@@ -252,12 +242,13 @@ def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: Featu
             protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
             sources.shape[j] = int(class_bank.shape[r])
             sources.point[j] = int(class_bank.point[r])
-            cosine = float(vector.to(old) @ old[j])
-            sources.cosine_before[j] = cosine
-            with torch.no_grad():
-                c_j = torch.tensor(cosine, dtype=protos.mu.dtype, device=protos.mu.device)
-                log_p = protos.log_density(c_j.clamp(-1.0, 1.0).expand(protos.num_prototypes))
-            sources.activation_before[j] = float(log_p[j].exp())
+            sources.cosine_before[j] = float(vector.to(old) @ old[j])
+            moved_any[j] = True
+    if bool(moved_any.any()):  # the old prototype's activation at its new source point
+        with torch.no_grad():
+            cos = sources.cosine_before.to(protos.mu.device, protos.mu.dtype)
+            act = protos.log_density(cos.nan_to_num(1.0).clamp(-1.0, 1.0)).exp()
+        sources.activation_before[moved_any] = act.to(sources.activation_before)[moved_any]
     return sources
 
 
@@ -386,7 +377,9 @@ def push_prototypes(
     model.eval()
     start, old_anchors = _start_state(protos)
     if select == "distinct":
-        sources = _push_distinct(model, *_pass_bank(model, dataset, batch_size, device, progress))
+        bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
+        near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress, bank)
+        sources = _push_distinct(model, near, best, bank)
     elif select == "nearest":
         near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
         sources = _push(protos, near, best, True)
