@@ -1,7 +1,7 @@
 description: >
   The prototypical model (the recipe of xpoint's defaults: a linear add-on layer, anchors started
   on training points, mu fixed at 1, ProtoPNet's per-point cluster loss, head initialised at
-  +8/-4, the distinct push, a head-only last layer after the final push) against its baseline twin on the
+  +8/-4, the pure push, a head-only last layer after the final push) against its baseline twin on the
   synthetic benchmark, 3 seeds, sized for this project's 2-core machine: the cpu-small preset on
   the first 400 training shapes (360 train + 40 selection holdout) for 8 epochs, val = all 200
   val shapes over their 2048 annotated points. Run with
@@ -9,7 +9,7 @@ description: >
   best.pt of every run is picked on the selection holdout (10 % of the training shapes); every
   number in the tables is on val. The single-seed ablations each turn one part of the recipe
   back to what it was before (the paper's cluster loss, the +1/-0.5 head, a learnt mu with the
-  class refit, random anchors, no add-on layer, the nearest-point push, over 3 seeds) or add
+  class refit, random anchors, no add-on layer, the nearest-point push and the distinct push, each over 3 seeds) or add
   one (a BatchNorm in the add-on layer, a standardised start of the add-on, the per-point
   separation loss, sigma learnt in the last layer, sigma started at 0.25) or change P_a / the
   Dice form; they run after the headline cells.
@@ -27,6 +27,7 @@ variants:
   proto: {}
   baseline: {set: {model.prototypes: false}}
   proto-nearest-push: {set: {train.push_select: nearest}}
+  proto-distinct-push: {set: {train.push_select: distinct}}
   proto-paper-cluster: {set: {loss.cluster_form: paper}, seeds: [0]}
   proto-head1: {set: {model.head_init: 1.0}, seeds: [0]}
   proto-learnt-mu: {set: {model.learn_mu: true, train.push_refit: class}, seeds: [0]}
@@ -43,4 +44,4 @@ variants:
 tables:
   headline: [baseline, proto]
   pa: [proto-pa1, proto, proto-pa5]
-  ablations: [proto, proto-nearest-push, proto-paper-cluster, proto-head1, proto-learnt-mu, proto-random-anchors, proto-no-add-on, proto-centred-add-on, proto-standardised-add-on, proto-per-point-separation, proto-sigma-init-0.25, proto-last-layer-sigma, proto-benchmark-dice]
+  ablations: [proto, proto-distinct-push, proto-nearest-push, proto-paper-cluster, proto-head1, proto-learnt-mu, proto-random-anchors, proto-no-add-on, proto-centred-add-on, proto-standardised-add-on, proto-per-point-separation, proto-sigma-init-0.25, proto-last-layer-sigma, proto-benchmark-dice]

@@ -37,7 +37,7 @@ from xpoint.errors import CheckpointError, UsageError
 from xpoint.metrics import nested_metrics, pick
 
 FORMAT = "xpoint.checkpoint"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 
 RESUME_KEYS: tuple[str, ...] = ("optimizer", "scheduler", "epoch", "rng")
 """Entries that only `xpoint train --resume` needs; dropped by `load_checkpoint` by default."""
@@ -66,6 +66,10 @@ V2_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {"train": {"push_select": "neare
 """The config keys version 3 changed the default of, at the values version-2 files were made with
 (version 3: the distinct push, `train.push_select: distinct`)."""
 
+V3_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {"train": {"push_select": "distinct"}}
+"""The same for version 4 (the pure push, `train.push_select: pure`): a version-3 file without
+the key was pushed with the distinct push."""
+
 
 def _fill_config(ckpt: dict[str, Any], defaults: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """`ckpt` with every missing `defaults[section][key]` written into its config."""
@@ -92,9 +96,16 @@ def _v2_to_v3(ckpt: dict[str, Any]) -> dict[str, Any]:
     return _fill_config(ckpt, V2_CONFIG_DEFAULTS)
 
 
+def _v3_to_v4(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """Version 4 made the pure push the default: version-3 files were made with the distinct
+    push, so that is written in where the key is missing."""
+    return _fill_config(ckpt, V3_CONFIG_DEFAULTS)
+
+
 _MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {
     1: _v1_to_v2,
     2: _v2_to_v3,
+    3: _v3_to_v4,
 }
 """`_MIGRATIONS[v]` turns a version-`v` checkpoint dict into a version-`v + 1` one; the loader
 applies every step from the file's version up to `FORMAT_VERSION` (a missing step is an error).

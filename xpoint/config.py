@@ -199,13 +199,16 @@ class TrainConfig:
     and anchors frozen, so the model stays projected."""
     last_layer_lr: float = 1e-2
     """Adam learning rate of the last-layer phase."""
-    push_select: Literal["nearest", "distinct"] = "distinct"
+    push_select: Literal["nearest", "distinct", "pure"] = "pure"
     """Which training points a push puts the anchors on: `nearest`, each anchor's max-cosine
-    candidate (checkpoint format <= 2); `distinct` (the default since format 3), the same, then
+    candidate (checkpoint format <= 2); `distinct` (the default of format 3), the same, then
     a class's duplicates (anchors within cosine 0.95 of a kept one, or on its point) are moved
     onto distinct training points of the class that its other anchors leave uncovered
-    (`xpoint.models.class_kmeans`). On the cpu-small selection holdouts (3 seeds) it halves the
-    dead prototypes and removes nearly all duplicates at the same selection score
+    (`xpoint.models.class_kmeans`); `pure` (the default since xpoint 0.2), every class's
+    anchors onto distinct training points of the class whose nearest points in other training
+    shapes most often carry the class: the audit's purity, scored on a sample of whole training
+    shapes (`xpoint.models.pure_anchors`). On a cpu-small run (seed 0), purity on 400 training
+    shapes it never saw: nearest 0.52, distinct 0.56, pure 0.64 at the same selection score
     (docs/recipe-search.md)."""
     init_add_on: Literal["keep", "standardise"] = "keep"
     """Prototype models with `train.init_anchors: data` and an add-on layer without BatchNorm:

@@ -197,7 +197,7 @@ def test_a_version_1_checkpoint_keeps_the_recipe_it_was_made_with(tmp_path: Path
     raw["state_dict"] = {k: v for k, v in raw["state_dict"].items() if not k.startswith("add_on")}
     torch.save(raw, path)
     loaded = load_checkpoint(path)
-    assert loaded["format_version"] == FORMAT_VERSION == 3
+    assert loaded["format_version"] == FORMAT_VERSION == 4
     cfg = checkpoint_config(loaded)
     assert cfg.train.push_select == "nearest"
     assert cfg.model.add_on is False and cfg.model.learn_mu is True
@@ -216,10 +216,23 @@ def test_a_version_2_checkpoint_keeps_the_nearest_point_push(tmp_path: Path) -> 
     raw["config"]["train"].pop("push_select")
     torch.save(raw, path)
     loaded = load_checkpoint(path)
-    assert loaded["format_version"] == 3
+    assert loaded["format_version"] == 4
     assert checkpoint_config(loaded).train.push_select == "nearest"
     fresh = load_checkpoint(make_tiny_checkpoint(tmp_path / "new.pt"))
-    assert checkpoint_config(fresh).train.push_select == "distinct"
+    assert checkpoint_config(fresh).train.push_select == "pure"
+
+
+def test_a_version_3_checkpoint_keeps_the_distinct_push(tmp_path: Path) -> None:
+    from xpoint.checkpoint import checkpoint_config
+
+    path = make_tiny_checkpoint(tmp_path / "m.pt")
+    raw = torch.load(path, weights_only=True)
+    raw["format_version"] = 3
+    raw["config"]["train"].pop("push_select")
+    torch.save(raw, path)
+    loaded = load_checkpoint(path)
+    assert loaded["format_version"] == 4
+    assert checkpoint_config(loaded).train.push_select == "distinct"
 
 
 def test_a_malicious_pickle_is_refused_and_never_runs(

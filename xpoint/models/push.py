@@ -26,7 +26,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from xpoint.models.class_kmeans import FeatureBank, distinct_anchors
+from xpoint.models.class_kmeans import ClassBank, FeatureBank, distinct_anchors
+from xpoint.models.pure_anchors import PuritySample, pure_anchors
 from xpoint.models.refit import RefitStatistics
 from xpoint.models.topk import RunningTopK
 
@@ -156,10 +157,12 @@ def _pass_before(
     device: Any,
     progress: bool,
     bank: FeatureBank | None = None,
+    sample: PuritySample | None = None,
 ) -> tuple[RunningTopK, RunningTopK]:
     """Pass 1: per prototype the max-cosine candidate (with its feature and activation) and the
     top-k candidates by activation, with the model as it is; with `bank`, each class's candidate
-    features are also added to it (the distinct push)."""
+    features are also added to it (the distinct and pure pushes), with `sample` whole shapes
+    (the pure push)."""
     protos = model.prototypes
     p, n = protos.num_prototypes, _num_points(dataset)
     here = _stats_device(device)
@@ -182,7 +185,9 @@ def _pass_before(
         )
         if bank is not None:
             _add_to_bank(bank, model, index, out, mask)
-    kept: list[Any] = [near, best] if bank is None else [near, best, bank]
+        if sample is not None:
+            sample.add(index, out.features, labels, model.task)
+    kept: list[Any] = [p for p in (near, best, bank, sample) if p is not None]
     for part in kept:  # under torchrun: every rank's shard, merged exactly
         part.all_gather_merge()
     return near, best
@@ -222,6 +227,24 @@ def _push(protos: Any, near: RunningTopK, best: RunningTopK, push: bool) -> _Sou
     )
 
 
+def _move(protos: Any, sources: _Sources, old: Tensor, j: int, bank: ClassBank, r: int) -> None:
+    """Set prototype j's anchor on row r of a class bank and name that point its source."""
+    vector = bank.features[r]
+    protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
+    sources.shape[j] = int(bank.shape[r])
+    sources.point[j] = int(bank.point[r])
+    sources.cosine_before[j] = float(vector.to(old) @ old[j])
+
+
+def _moved_activations(protos: Any, sources: _Sources, moved: Tensor) -> None:
+    """The old prototype's activation at each moved prototype's new source point."""
+    if bool(moved.any()):
+        with torch.no_grad():
+            cos = sources.cosine_before.to(protos.mu.device, protos.mu.dtype)
+            act = protos.log_density(cos.nan_to_num(1.0).clamp(-1.0, 1.0)).exp()
+        sources.activation_before[moved] = act.to(sources.activation_before)[moved]
+
+
 def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank) -> _Sources:
     """The nearest-point push, then a class's duplicates moved onto distinct training points
     (`xpoint.models.class_kmeans.distinct_anchors`)."""
@@ -237,18 +260,36 @@ def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: Featu
             continue
         moved, rows = distinct_anchors(class_bank, pushed[members.to(pushed.device)])
         for k in torch.nonzero(moved).flatten().tolist():
-            j, r = int(members[k]), int(rows[k])
-            vector = class_bank.features[r]
-            protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
-            sources.shape[j] = int(class_bank.shape[r])
-            sources.point[j] = int(class_bank.point[r])
-            sources.cosine_before[j] = float(vector.to(old) @ old[j])
-            moved_any[j] = True
-    if bool(moved_any.any()):  # the old prototype's activation at its new source point
-        with torch.no_grad():
-            cos = sources.cosine_before.to(protos.mu.device, protos.mu.dtype)
-            act = protos.log_density(cos.nan_to_num(1.0).clamp(-1.0, 1.0)).exp()
-        sources.activation_before[moved_any] = act.to(sources.activation_before)[moved_any]
+            _move(protos, sources, old, int(members[k]), class_bank, int(rows[k]))
+            moved_any[int(members[k])] = True
+    _moved_activations(protos, sources, moved_any)
+    return sources
+
+
+def _push_pure(
+    model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank, sample: PuritySample
+) -> _Sources:
+    """The nearest-point push, then every class's anchors moved onto its purest distinct
+    training points (`xpoint.models.pure_anchors`); shared prototypes and classes without bank
+    points or sample points keep their nearest point."""
+    protos = model.prototypes
+    old = protos.anchors.detach().float().clone()
+    sources = _push(protos, near, best, True)
+    kept = sample.tensors()
+    moved_any = torch.zeros(protos.num_prototypes, dtype=torch.bool)
+    if kept is None:
+        return sources
+    features, regions, shape = kept
+    for c in bank.classes:
+        members = (protos.prototype_class == c).nonzero().flatten().cpu()
+        class_bank = bank.of_class(c)
+        if c < 0 or class_bank is None or not bool(regions[..., c].any()):
+            continue
+        rows, _ = pure_anchors(class_bank, features, regions[..., c], shape, len(members))
+        for k, r in enumerate(rows.tolist()):
+            _move(protos, sources, old, int(members[k]), class_bank, r)
+            moved_any[int(members[k])] = True
+    _moved_activations(protos, sources, moved_any)
     return sources
 
 
@@ -366,7 +407,8 @@ def push_prototypes(
         refit: "cap", "match", "owned", "class" or "keep" (`xpoint.models.refit.REFITS`).
         select: "nearest" (each anchor onto its max-cosine candidate) or "distinct" (the same,
             then a class's duplicates moved onto distinct points that cover the class's
-            features, `xpoint.models.class_kmeans`).
+            features, `xpoint.models.class_kmeans`) or "pure" (every class's anchors onto its
+            training points whose neighbourhoods are most its own, `xpoint.models.pure_anchors`).
 
     Returns:
         `{"shape": (P,) int64, "point": (P,) int64, "has_candidates": (P,) bool,
@@ -380,11 +422,20 @@ def push_prototypes(
         bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
         near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress, bank)
         sources = _push_distinct(model, near, best, bank)
+    elif select == "pure":
+        bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
+        sample = PuritySample.for_dataset(len(dataset), _num_points(dataset))
+        near, best = _pass_before(
+            model, dataset, 1, False, batch_size, device, progress, bank, sample
+        )
+        sources = _push_pure(model, near, best, bank, sample)
     elif select == "nearest":
         near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
         sources = _push(protos, near, best, True)
     else:
-        raise ValueError(f"push_prototypes: select must be 'nearest' or 'distinct', not {select!r}")
+        raise ValueError(
+            f"push_prototypes: select must be 'nearest', 'distinct' or 'pure', not {select!r}"
+        )
     _refit_unless_keep(
         model, dataset, refit, old_anchors, start, sources, batch_size, device, progress
     )
