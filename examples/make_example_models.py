@@ -1,7 +1,7 @@
 """Ship the example models from a finished cpu-small study and write examples/README.md from it.
 
     python examples/make_example_models.py --study runs/study-cpu-small [--data data/synth] \
-        [--audit docs/audit-shipped.json]
+        [--audit docs/audit-shipped.json docs/audit-shipped-200.json]
 
 Copies cell `proto/seed0`'s best.pt to `examples/models/xpointnet_pn2_synth.pt` and its baseline
 twin `baseline/seed0` to `examples/models/baseline_pn2_synth.pt`, writes the baseline's
@@ -166,23 +166,51 @@ def _row(name: str, m: dict[str, Any]) -> str:
     return f"| {name} | " + " | ".join(_pct(m.get(k)) for k in keys) + " |"
 
 
-def _audit_lines(audit: dict[str, Any] | None) -> list[str]:
-    if not audit:
-        return ["(no audit file given)"]
+def _audit_row(audit: dict[str, Any]) -> str:
     c, m = audit["counts"], audit["means"]
     faith = (audit.get("faithfulness") or {}).get("overall", {})
     defined = c.get("consistency_defined") or 0
     share = f"{c['consistent'] / defined:.2f}" if defined else "-"
-    return [
-        "| shapes | mean purity | dead | duplicate clusters (redundant) | flat (σ ≥ 1) "
-        "| consistent | deletion area | insertion area |",
-        "|---|---|---|---|---|---|---|---|",
+    return (
         f"| {audit['data']['shapes']} | {m['purity']:.3f} | {c['dead']} | "
         f"{c['duplicate_clusters']} ({c['redundant']}) | {c.get('flat', '-')} | "
         f"{c['consistent']}/{defined} ({share}) | "
         f"{_num((faith.get('deletion') or {}).get('area'))} | "
-        f"{_num((faith.get('insertion') or {}).get('area'))} |",
+        f"{_num((faith.get('insertion') or {}).get('area'))} |"
+    )
+
+
+def _audit_lines(audits: list[dict[str, Any]]) -> list[str]:
+    if not audits:
+        return ["(no audit file given)"]
+    return [
+        "| shapes | mean purity | dead | duplicate clusters (redundant) | flat (σ ≥ 1) "
+        "| consistent | deletion area | insertion area |",
+        "|---|---|---|---|---|---|---|---|",
+        *(_audit_row(a) for a in audits),
     ]
+
+
+def _rare_classes(val: Path, shapes: int, top_k: int = 10) -> int:
+    """How many of the 19 classes occur in fewer than `top_k` of the first `shapes` val shapes
+    (any of the file's points), which caps their prototypes' purity below 1."""
+    import h5py
+
+    from xpoint.data.transforms import multiclass_targets
+
+    with h5py.File(val, "r") as f:
+        target = multiclass_targets(f["labels"][:shapes])
+    present = [(target == c).any(1).sum() for c in range(19)]
+    return sum(int(n) < top_k for n in present)
+
+
+def _audit_command(audit: dict[str, Any]) -> str:
+    n = audit["data"]["shapes"]
+    out = "runs/audit-shipped" if n == 100 else f"runs/audit-shipped-{n}"
+    return (
+        "xpoint audit examples/models/xpointnet_pn2_synth.pt --data data/synth/val.h5 "
+        f"--limit {n} --out {out}"
+    )
 
 
 def render(ctx: dict[str, Any]) -> str:
@@ -295,9 +323,17 @@ def render(ctx: dict[str, Any]) -> str:
         f"{health.get('duplicate_clusters', '-')} duplicate clusters, {health.get('flat', '-')} "
         f"flat, purity estimate {health.get('purity') or 0:.2f}.",
         "",
-        f"`{ctx['audit_command']}`:",
+        *(f"`{_audit_command(a)}`" for a in ctx["audits"]),
         "",
-        *_audit_lines(ctx["audit"]),
+        *_audit_lines(ctx["audits"]),
+        "",
+        "Purity averages, per prototype, its top 10 audited shapes (`--top-k`): a class present "
+        "in fewer than 10 of the audited shapes caps its prototypes' purity at that count / 10: "
+        + "; ".join(
+            f"{ctx['rare'][n]} of the 19 classes are in fewer than 10 of the first {n} val shapes"
+            for n in sorted(ctx["rare"])
+        )
+        + ".",
         "",
         "## The self-check (why the recorded numbers are the model's own)",
         "",
@@ -345,7 +381,7 @@ def _readme_section(ctx: dict[str, Any]) -> None:
     a, b = text.index(begin) + len(begin), text.index(end)
     p, base = ctx["shipped"], ctx["baseline"]
     agg = ctx["study"]["variants"]
-    audit = ctx["audit"]
+    audits = ctx["audits"]
     seeds = agg.get("proto", {}).get("seeds", [])
     body = [
         "",
@@ -369,7 +405,7 @@ def _readme_section(ctx: dict[str, Any]) -> None:
         f"{_pm((agg.get('baseline') or {}).get('mAP', {}))} / "
         f"{_pm((agg.get('baseline') or {}).get('mAUC', {}))} (study cells). {_verdict(agg)}",
     ]
-    if audit:
+    for audit in audits:
         c = audit["counts"]
         body.append(
             f"`xpoint audit` on {audit['data']['shapes']} val shapes: mean purity "
@@ -391,7 +427,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--study", required=True, type=Path, help="the finished study folder")
     ap.add_argument("--data", default=ROOT / "data" / "synth", type=Path)
-    ap.add_argument("--audit", default=ROOT / "docs" / "audit-shipped.json", type=Path)
+    ap.add_argument(
+        "--audit",
+        nargs="+",
+        default=[ROOT / "docs" / "audit-shipped.json", ROOT / "docs" / "audit-shipped-200.json"],
+        type=Path,
+        help="audit.json files of the shipped model (`xpoint audit --limit N`), one row each",
+    )
     ap.add_argument(
         "--evaluate",
         action="store_true",
@@ -483,9 +525,8 @@ def main() -> int:
         "table": format_table(baseline, shipped),
         "command": shipped_ckpt["provenance"]["command"],
         "epochs": shipped_ckpt["config"]["train"]["epochs"],
-        "audit": _audit_with_flat(args.audit),
-        "audit_command": "xpoint audit examples/models/xpointnet_pn2_synth.pt --data "
-        "data/synth/val.h5 --limit 100 --out runs/audit-shipped",
+        "audits": [a for a in map(_audit_with_flat, args.audit) if a is not None],
+        "rare": {n: _rare_classes(val, n) for n in (100, 200)},
         "sizes": {"shipped": SHIPPED.stat().st_size, "baseline": BASELINE.stat().st_size},
         "times": times,
     }

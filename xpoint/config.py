@@ -207,9 +207,10 @@ class TrainConfig:
     (`xpoint.models.class_kmeans`); `pure` (the default since xpoint 0.2), every class's
     anchors onto distinct training points of the class whose nearest points in other training
     shapes most often carry the class: the audit's purity, scored on a sample of whole training
-    shapes (`xpoint.models.pure_anchors`). On a cpu-small run (seed 0), purity on 400 training
-    shapes it never saw: nearest 0.52, distinct 0.56, pure 0.64 at the same selection score
-    (docs/recipe-search.md)."""
+    shapes (`xpoint.models.pure_anchors`). On a cpu-small run (seed 0; the same unprojected model
+    pushed three ways), on 400 training shapes it never saw: purity 0.60 / 0.56 / 0.64, dead
+    prototypes 22 / 2 / 2, duplicate clusters 19 / 1 / 2 for nearest / distinct / pure
+    (docs/push-variants-cpu-small.md)."""
     init_add_on: Literal["keep", "standardise"] = "keep"
     """Prototype models with `train.init_anchors: data` and an add-on layer without BatchNorm:
     `standardise` rescales and shifts the add-on's linear map once, before the anchors are

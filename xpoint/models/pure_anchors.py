@@ -14,8 +14,8 @@ nearest-point push picks the class point nearest the trained anchor, whatever it
 neighbourhood; here each candidate of the class bank (`xpoint.models.class_kmeans.ClassBank`) is
 scored by exactly that purity on a sample of whole training shapes (leaving the candidate's own
 shape out, which would otherwise count its own neighbourhood), and the class's anchors are the
-highest-scoring candidates that keep cosine <= `DISTINCT_COSINE` to each other (ties: where the
-model is surest of the class, then bank order).
+highest-scoring candidates that keep cosine <= `DISTINCT_COSINE` to each other and to the
+anchors other classes hold (ties: where the model is surest of the class, then bank order).
 
 Scoring is O(M S N D) for M candidates over S sample shapes of N points: the sample keeps at
 most `SAMPLE_POINTS` points in all (spread over the set), the candidates at most
@@ -42,6 +42,8 @@ MAX_CANDIDATES = 1024
 """Candidates scored per class: the bank's most confident points."""
 CHUNK = 128
 """Candidates scored at once (memory S N CHUNK floats)."""
+OBJECTIVE = "purity"
+"""What ranks the candidates: `purity`, or `purity+consistency` (their sum)."""
 
 
 @dataclass
@@ -103,7 +105,7 @@ class PuritySample:
         return tuple(torch.cat([p[i] for p in self._parts]) for i in range(3))  # type: ignore
 
 
-def candidate_purity(
+def candidate_scores(
     candidates: Tensor,
     own_shape: Tensor,
     features: Tensor,
@@ -111,8 +113,8 @@ def candidate_purity(
     shape: Tensor,
     top_shapes: int = PURITY_SHAPES,
     support_fraction: float = SUPPORT_FRACTION,
-) -> Tensor:
-    """Purity of each candidate anchor on the sample, its own shape left out.
+) -> tuple[Tensor, Tensor]:
+    """Purity and consistency of each candidate anchor on the sample, its own shape left out.
 
     Args:
         candidates: (M, D) unit anchors.
@@ -122,13 +124,18 @@ def candidate_purity(
         shape: (S,) dataset index of each sample shape.
 
     Returns:
-        (M,) float64: for each candidate, the mean over its `top_shapes` sample shapes with the
-        highest peak cosine of the share of its `ceil(support_fraction * N)` highest-cosine points
-        that lie in `region` (NaN without any other shape).
+        purity (M,) float64: for each candidate, the mean over its `top_shapes` sample shapes
+        with the highest peak cosine of the share of its k = `ceil(support_fraction * N)`
+        highest-cosine points that lie in `region`; consistency (M,) float64: the share of
+        the sample shapes with at least ceil(k / 2) region points in which at least half of
+        those k points lie in `region` (`xpoint.explain.audit.stability`). NaN where no other
+        shape (no eligible one) is in the sample.
     """
     s, n, _ = features.shape
     k = max(1, math.ceil(support_fraction * n))
-    out = torch.empty(len(candidates), dtype=torch.float64)
+    purity_out = torch.empty(len(candidates), dtype=torch.float64)
+    consistency_out = torch.empty(len(candidates), dtype=torch.float64)
+    eligible = region.sum(1) >= math.ceil(k / 2)  # (S,)
     for lo in range(0, len(candidates), CHUNK):
         cand = candidates[lo : lo + CHUNK].to(features)
         cos = torch.einsum("snd,md->smn", features, cand)  # (S, m, N)
@@ -143,10 +150,23 @@ def candidate_purity(
         ok = torch.isfinite(best.values)
         vals = purity.gather(0, best.indices).masked_fill(~ok, 0.0)
         count = ok.sum(0)
-        out[lo : lo + len(cand)] = torch.where(
+        purity_out[lo : lo + len(cand)] = torch.where(
             count > 0, vals.sum(0) / count.clamp(min=1), torch.nan
         ).cpu()
-    return out
+        counted = eligible.view(-1, 1) & ~same  # (S, m)
+        hits = ((purity >= 0.5) & counted).sum(0).double()
+        total = counted.sum(0)
+        consistency_out[lo : lo + len(cand)] = torch.where(
+            total > 0, hits / total.clamp(min=1), torch.nan
+        ).cpu()
+    return purity_out, consistency_out
+
+
+def candidate_purity(
+    candidates: Tensor, own_shape: Tensor, features: Tensor, region: Tensor, shape: Tensor
+) -> Tensor:
+    """(M,) the purity half of `candidate_scores`."""
+    return candidate_scores(candidates, own_shape, features, region, shape)[0]
 
 
 def _candidates(bank: ClassBank, limit: int) -> Tensor:
@@ -165,6 +185,7 @@ def pure_anchors(
     shape: Tensor,
     count: int,
     max_candidates: int = MAX_CANDIDATES,
+    taken: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Rows of `bank` for a class's `count` anchors (module docstring).
 
@@ -172,14 +193,19 @@ def pure_anchors(
         bank: the class's bank (M points).
         features, region, shape: the purity sample, `region` the class's (S, N) bool.
         count: anchors wanted.
+        taken: (T, D) unit anchors other classes already hold: the chosen ones keep cosine
+            <= `DISTINCT_COSINE` to these too (no duplicates across classes) where enough
+            candidates can; distinctness within the class comes first.
 
     Returns:
-        rows (count,) int64 of the bank, and their purity scores (count,) float64. Fewer
-        distinct candidates than `count`: the least similar of the rest fill up.
+        rows (count,) int64 of the bank, and their scores (count,) float64. Fewer distinct
+        candidates than `count` (the most confident points of a class can lie close together):
+        the points of the whole bank least similar to those chosen fill up.
     """
     rows = _candidates(bank, max_candidates)
     x = bank.features[rows]
-    score = candidate_purity(x, bank.shape[rows], features, region, shape)
+    purity, consistency = candidate_scores(x, bank.shape[rows], features, region, shape)
+    score = purity if OBJECTIVE == "purity" else purity + consistency.nan_to_num(0.0)
     conf = (
         bank.confidence[rows].double().cpu()
         if bank.confidence is not None
@@ -187,19 +213,32 @@ def pure_anchors(
     )
     by_conf = torch.sort(-conf, stable=True).indices  # ties of purity: the surest first
     order = by_conf[torch.sort(-score.nan_to_num(-1.0)[by_conf], stable=True).indices]
+    others = x[:0] if taken is None else taken.to(x)
+    near_others = (x @ others.T).amax(1) if len(others) else torch.full((len(x),), -math.inf)
     chosen: list[int] = []
-    for r in order.tolist():
-        if len(chosen) == count:
-            break
-        if chosen and float((x[chosen] @ x[r]).max()) > DISTINCT_COSINE:
-            continue
-        chosen.append(r)
-    while len(chosen) < count:  # a tight class: the least similar of the rest
-        closest = (x @ x[chosen].T).amax(1)
-        closest[chosen] = math.inf
-        chosen.append(int(closest.argmin()))
-    picked = torch.tensor(chosen, dtype=torch.long)
-    return rows[picked], score[picked]
+    for across in (True, False):  # away from other classes' anchors where possible, then not
+        for r in order.tolist():
+            if len(chosen) == count:
+                break
+            if r in chosen or (across and float(near_others[r]) > DISTINCT_COSINE):
+                continue
+            if chosen and float((x[chosen] @ x[r]).max()) > DISTINCT_COSINE:
+                continue
+            chosen.append(r)
+    picked = rows[torch.tensor(chosen, dtype=torch.long)]
+    scores = score[torch.tensor(chosen, dtype=torch.long)]
+    everything = bank.features
+    while len(picked) < count:  # the point of the whole bank least similar to the chosen
+        closest = (everything @ everything[picked].T).amax(1)
+        closest[picked] = math.inf
+        r = int(closest.argmin())
+        p, c = candidate_scores(
+            everything[r : r + 1], bank.shape[r : r + 1], features, region, shape
+        )
+        extra = p if OBJECTIVE == "purity" else p + c.nan_to_num(0.0)
+        picked = torch.cat([picked, torch.tensor([r])])
+        scores = torch.cat([scores, extra])
+    return picked, scores
 
 
 __all__ = [

@@ -270,8 +270,9 @@ def _push_pure(
     model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank, sample: PuritySample
 ) -> _Sources:
     """The nearest-point push, then every class's anchors moved onto its purest distinct
-    training points (`xpoint.models.pure_anchors`); shared prototypes and classes without bank
-    points or sample points keep their nearest point."""
+    training points (`xpoint.models.pure_anchors`), class by class, each distinct from the
+    anchors placed before it; shared prototypes and classes without bank points or sample points
+    keep their nearest point."""
     protos = model.prototypes
     old = protos.anchors.detach().float().clone()
     sources = _push(protos, near, best, True)
@@ -280,15 +281,25 @@ def _push_pure(
     if kept is None:
         return sources
     features, regions, shape = kept
-    for c in bank.classes:
-        members = (protos.prototype_class == c).nonzero().flatten().cpu()
+    cls = protos.prototype_class.cpu()
+    moving = [
+        c
+        for c in bank.classes
+        if c >= 0 and bank.of_class(c) is not None and bool(regions[..., c].any())
+    ]
+    fixed = ~torch.isin(cls, torch.tensor(moving, dtype=cls.dtype))
+    held = protos.anchors.detach().float()[fixed.to(protos.anchors.device)]
+    for c in moving:
+        members = (cls == c).nonzero().flatten()
         class_bank = bank.of_class(c)
-        if c < 0 or class_bank is None or not bool(regions[..., c].any()):
-            continue
-        rows, _ = pure_anchors(class_bank, features, regions[..., c], shape, len(members))
+        assert class_bank is not None
+        rows, _ = pure_anchors(
+            class_bank, features, regions[..., c], shape, len(members), taken=held
+        )
         for k, r in enumerate(rows.tolist()):
             _move(protos, sources, old, int(members[k]), class_bank, r)
             moved_any[int(members[k])] = True
+        held = torch.cat([held, class_bank.features[rows].to(held)])
     _moved_activations(protos, sources, moved_any)
     return sources
 

@@ -87,6 +87,15 @@ def test_pure_anchors_prefer_the_pure_region_and_stay_distinct() -> None:
     assert float(cos[torch.triu_indices(3, 3, 1).unbind()].max()) <= DISTINCT_COSINE
 
 
+def test_pure_anchors_keep_away_from_anchors_other_classes_hold() -> None:
+    feats, region, shape, kind = _two_regions()
+    rows_s, rows_n = torch.nonzero(region, as_tuple=True)
+    bank = ClassBank(feats[rows_s, rows_n], rows_s, rows_n)
+    rows, _ = pure_anchors(bank, feats, region, shape, 2, taken=torch.eye(8)[:1])
+    kinds = {int(kind[bank.shape[r], bank.point[r]]) for r in rows.tolist()}
+    assert kinds == {1, 2}  # the pure cluster around e0 is another class's
+
+
 def test_a_tight_class_still_gets_as_many_anchors_as_prototypes() -> None:
     feats = _unit(torch.ones(5, 10, 4) + 1e-4 * torch.randn(5, 10, 4))
     region = torch.ones(5, 10, dtype=torch.bool)

@@ -1,0 +1,118 @@
+"""Push variants of one trained run, side by side, judged on training shapes it never saw.
+
+    python studies/push_variants.py RUN [--select nearest,distinct,pure] [--unseen 400:800]
+
+RUN is an `xpoint train` folder of a prototype model with `unprojected.pt` (the model before
+its final push). For each push variant the unprojected model is pushed onto the run's own push
+set (its training shapes without the selection holdout, rebuilt from its config exactly as
+`xpoint train` does), the last-layer phase runs with the run's settings, and the prototype
+health (`xpoint.health`: purity, dead, duplicates, flat) is measured on `--unseen`, a range of
+shapes of the run's training file outside its `data.max_train_shapes`: training data the run
+never trained on, selected on, or pushed onto. Nothing here reads val, so a variant may be
+chosen by these numbers. The table is markdown, with the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import Subset
+
+from xpoint import prototype_schedule as schedule
+from xpoint.models import pure_anchors
+from xpoint.checkpoint import checkpoint_config, load_checkpoint, load_model
+from xpoint.config import replace
+from xpoint.data.h5 import ShapeDataset
+from xpoint.health import prototype_health
+from xpoint.train import _carve_selection, _resolve_data
+
+
+def _push_set(cfg, data: Path):
+    splits = _carve_selection(_resolve_data(data, cfg), cfg)
+    base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
+    idx = splits.train_indices
+    return base if idx is None else Subset(base, idx), splits.train_file
+
+
+@torch.no_grad()
+def consistency(model, dataset, batch_size: int = 32) -> tuple[float, int, int]:
+    """The audit's consistency (`xpoint.explain.audit.stability`) on `dataset`: (mean
+    consistency, consistent prototypes, prototypes with eligible shapes)."""
+    from torch.utils.data import DataLoader
+
+    from xpoint.data.transforms import multiclass_targets
+
+    cls = model.prototypes.prototype_class.clamp(min=0)
+    hits = counts = None
+    model.eval()
+    for batch in DataLoader(dataset, batch_size=batch_size):
+        act = model(batch["points"]).activations  # (B, N, P)
+        target = multiclass_targets(batch["labels"])  # (B, N)
+        k = max(1, round(0.05 * act.shape[1]))
+        top = act.topk(k, dim=1).indices  # (B, k, P)
+        own = target.unsqueeze(-1).expand(-1, -1, len(cls)).gather(1, top) == cls
+        region = (target.unsqueeze(-1) == cls).sum(1)  # (B, P)
+        eligible = region >= (k + 1) // 2
+        ok = (own.double().mean(1) >= 0.5) & eligible
+        hits = ok.sum(0) if hits is None else hits + ok.sum(0)
+        counts = eligible.sum(0) if counts is None else counts + eligible.sum(0)
+    valid = counts > 0
+    score = hits[valid].double() / counts[valid]
+    return float(score.mean()), int((score >= 0.8).sum()), int(valid.sum())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--data", type=Path, default=Path("data/synth"))
+    ap.add_argument(
+        "--select",
+        default="nearest,distinct,pure",
+        help="push variants; `pure:OBJECTIVE` sets xpoint.models.pure_anchors.OBJECTIVE",
+    )
+    ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    source = args.run / "unprojected.pt"
+    cfg = checkpoint_config(load_checkpoint(source))
+    push_set, train_file = _push_set(cfg, args.data)
+    lo, hi = (int(v) for v in args.unseen.split(":"))
+    if cfg.data.max_train_shapes is None or lo < cfg.data.max_train_shapes:
+        raise SystemExit(f"--unseen {args.unseen}: the run trained on these shapes")
+    unseen = Subset(ShapeDataset(train_file, num_points=cfg.data.num_points), range(lo, hi))
+    base, _ = load_model(source)
+    print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
+    print(f"{args.run}: pushed onto {len(push_set)} shapes; health on shapes {lo}-{hi - 1}\n")
+    print(
+        "| push | push s | purity | consistency | consistent | dead | duplicate clusters | flat |"
+    )
+    print("|---|---:|---:|---:|---|---|---|---|")
+    for variant in args.select.split(","):
+        select, _, objective = variant.partition(":")
+        pure_anchors.OBJECTIVE = objective or "purity"
+        model = copy.deepcopy(base)
+        run_cfg = replace(cfg, train=replace(cfg.train, push_select=select))
+        tic = time.perf_counter()
+        info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])
+        seconds = time.perf_counter() - tic
+        schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs)
+        h = prototype_health(model, unseen, batch_size=32, sources=info["duplicate_sources"])
+        mean, good, counted = consistency(model, unseen)
+        print(
+            f"| {variant} | {seconds:.1f} | {h['purity']:.3f} | {mean:.3f} | {good}/{counted} | "
+            f"{h['dead']} | "
+            f"{h['duplicates']} | {h['flat']} |",
+            flush=True,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
