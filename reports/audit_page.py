@@ -95,7 +95,8 @@ DEFINITIONS: tuple[tuple[str, str], ...] = (
     ),
     (
         "dead / wins",
-        "wins = points where j has the largest activation of all prototypes; dead = never wins.",
+        "wins = points where j has the largest activation of all prototypes; dead = wins fewer "
+        "than 1 % of its own class's points.",
     ),
     (
         "duplicates",

@@ -100,7 +100,7 @@ QUALITIES: tuple[Quality, ...] = (
     Quality("means.specificity", "Class specificity of the head weights",
             _FRACTION_GUIDE.format(good=0.8, fair=0.5) + ": a prototype should vote for "
             "one affordance", _fraction(0.8, 0.5)),
-    Quality("counts.dead", "Dead prototypes (never the most active anywhere)",
+    Quality("counts.dead", "Dead prototypes (most active at < 1 % of their class's points)",
             "0 is ideal; poor above a tenth of the prototypes", _few, share=True),
     Quality("counts.redundant", "Redundant duplicates (prototypes that repeat another)",
             "0 is ideal; poor above a tenth of the prototypes", _few, share=True),

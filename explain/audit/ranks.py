@@ -38,6 +38,8 @@ def _state(run: Any, start: int) -> dict[str, Any]:
         "start": start,
         "tracker": (run.tracker.scores, run.tracker.indices, run.tracker.payload),
         "wins": run.wins,
+        "own_wins": run.own_wins,
+        "region_points": run.region_points,
         "indicators": run.indicators,
         "eligibles": run.eligibles,
         "stab": (run.stab._jaccard, run.stab._same, run.stab._count),
@@ -80,6 +82,10 @@ def fold(run: Any, part: dict[str, Any]) -> None:
     """Add one batch's pass (`_state`) to `run`, as `_StreamingPass.add` of that batch would."""
     merge_top_k(run.tracker, *part["tracker"])
     run.wins += part["wins"]
+    run.own_wins += part["own_wins"]
+    if part["region_points"] is not None:
+        points = part["region_points"]
+        run.region_points = points if run.region_points is None else run.region_points + points
     run.indicators += part["indicators"]
     run.eligibles += part["eligibles"]
     for store, values in zip((run.stab._jaccard, run.stab._same, run.stab._count), part["stab"]):

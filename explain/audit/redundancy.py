@@ -12,7 +12,13 @@
   prototypes without duplicates); **redundant** prototypes = sum over components of (size - 1),
   the number that could be removed.
 - **Wins**: at every point of the audit data, the prototype with the largest activation (argmax
-  over P, ties to the lower index) wins; a prototype that never wins is **dead**.
+  over P, ties to the lower index) wins. **Own-class wins** of prototype j: the points it wins that
+  lie in its class's region G_c(j); its **win share** = own-class wins / the number of audited
+  points in G_c(j). A prototype is **dead** when its win share is below `DEAD_SHARE` (1 %, the
+  definition of `xpoint.health`): a share, not a count, so auditing more shapes does not make
+  prototypes alive or dead beyond sampling noise (with P_a = 3 a fair share is 33 %). A prototype
+  whose class has no point in the data is not called dead (its share is NaN). Before schema
+  version 2 of `audit.json`, dead meant "wins no point at all", which more shapes always lower.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ from torch import Tensor
 DUPLICATE_COSINE = 0.95
 DUPLICATE_MU = 0.05
 DUPLICATE_LOG_SIGMA = 0.1
+DEAD_SHARE = 0.01
+"""A prototype winning fewer than this share of its class's points is dead (`xpoint.health`)."""
 
 
 def anchor_duplicate_pairs(
@@ -119,6 +127,33 @@ def duplicate_clusters(
     for cluster in clusters:  # every member but the lowest points at the lowest
         duplicate_of[cluster[1:]] = cluster[0]
     return duplicate_of, clusters
+
+
+def own_class_wins(activations: Tensor, masks: Tensor, classes: Tensor) -> tuple[Tensor, Tensor]:
+    """Own-class wins of every prototype and the size of every class region.
+
+    Args:
+        activations: (B, N, P).
+        masks: (B, N, C) bool, G_a(x) for every class a.
+        classes: (P,) int64, c(j).
+
+    Returns:
+        (P,) int64 own-class wins and (C,) int64 region points, on the CPU.
+    """
+    p = activations.shape[-1]
+    winners = activations.argmax(dim=-1)  # (B, N)
+    cls = classes.to(winners.device)[winners]  # (B, N): the class of each point's winner
+    own = torch.gather(masks, -1, cls.unsqueeze(-1)).squeeze(-1)
+    wins = torch.bincount(winners[own], minlength=p).cpu()
+    return wins, masks.sum(dim=(0, 1)).to(torch.int64).cpu()
+
+
+def dead_prototypes(own_wins: np.ndarray, region_points: np.ndarray, classes: np.ndarray):
+    """(win share (P,) float64, NaN where the class has no point; dead (P,) bool)."""
+    points = np.asarray(region_points, dtype=np.float64)[np.asarray(classes)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = np.where(points > 0, np.asarray(own_wins, dtype=np.float64) / points, np.nan)
+    return share, np.nan_to_num(share, nan=1.0) < DEAD_SHARE
 
 
 def win_counts(activations: Tensor) -> Tensor:

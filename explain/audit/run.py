@@ -37,7 +37,9 @@ from xpoint.explain.audit.redundancy import (
     DUPLICATE_LOG_SIGMA,
     DUPLICATE_MU,
     anchor_duplicate_pairs,
+    dead_prototypes,
     duplicate_clusters,
+    own_class_wins,
     source_duplicate_pairs,
     win_counts,
 )
@@ -62,7 +64,9 @@ from xpoint.explain.audit.support import (
 from xpoint.records import AuditSummary
 
 SCHEMA = "xpoint.audit"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: `dead` is a win share below 1 % of the class's points (`redundancy.DEAD_SHARE`), not
+"never wins"; `win_share` and `own_wins` columns added."""
 CAP_MU = 0.9
 """Prototypes with mu >= 0.9 are caps (a density peaked at the anchor); below, rings."""
 PART_RELATED = 0.5
@@ -156,6 +160,8 @@ TABLE_COLUMNS: tuple[str, ...] = (
     "kind",
     "dead",
     "wins",
+    "own_wins",
+    "win_share",
     "duplicate_of",
     "suppression_drop_mIoU",
     "suppression_drop_mAP",
@@ -472,6 +478,8 @@ class _StreamingPass:
         p = ctx.p
         self.tracker = TopKShapes(p, opts.top_k)
         self.wins = torch.zeros(p, dtype=torch.int64)
+        self.own_wins = torch.zeros(p, dtype=torch.int64)
+        self.region_points: torch.Tensor | None = None
         self.indicators: list[np.ndarray] = []
         self.eligibles: list[np.ndarray] = []
         self.stab = StabilityAccumulator(p)
@@ -558,6 +566,9 @@ class _StreamingPass:
             },
         )
         self.wins += win_counts(act)
+        own, points = own_class_wins(act, masks, ctx.classes_t)
+        self.own_wins += own
+        self.region_points = points if self.region_points is None else self.region_points + points
         return indicator, elig
 
     def _faithfulness(
@@ -657,6 +668,7 @@ class _Columns:
     consistent: np.ndarray
     effective_mean: np.ndarray
     wins: np.ndarray
+    dead: np.ndarray
     kind: np.ndarray
     support_size: int
     source_pairs: list[tuple[int, int]]
@@ -688,6 +700,8 @@ def _prototype_columns(
     consistency, consistent = consistency_scores(np.concatenate(run.indicators), eligibles)
     source_pairs, anchor_pairs, duplicate_of, clusters = _duplicates(ctx, opts, ckpt)
     wins = run.wins.numpy()
+    points = run.region_points.numpy() if run.region_points is not None else np.zeros(1)
+    share, dead = dead_prototypes(run.own_wins.numpy(), points, classes)
     kind_col = np.where(arrays["mu"] >= opts.cap_mu, "cap", "ring")
     spec = ctx.spec
     table: dict[str, list[Any]] = {
@@ -711,8 +725,10 @@ def _prototype_columns(
         "mu": arrays["mu"].tolist(),
         "sigma": arrays["sigma"].tolist(),
         "kind": kind_col.tolist(),
-        "dead": (wins == 0).tolist(),
+        "dead": dead.tolist(),
         "wins": wins.astype(int).tolist(),
+        "own_wins": run.own_wins.numpy().astype(int).tolist(),
+        "win_share": share.tolist(),
         "duplicate_of": duplicate_of.astype(int).tolist(),
         "top_activation": [
             float(tracker.scores[j, 0]) if valid[j, 0] else math.nan for j in range(p)
@@ -730,6 +746,7 @@ def _prototype_columns(
         consistent=consistent,
         effective_mean=effective_mean,
         wins=wins,
+        dead=dead,
         kind=kind_col,
         support_size=k_final,
         source_pairs=source_pairs,
@@ -801,7 +818,7 @@ def _counts(ctx: _Context, opts: AuditOptions, cols: _Columns) -> dict[str, int]
     pur, classes = cols.purity, ctx.classes
     return {
         "prototypes": ctx.p,
-        "dead": int((cols.wins == 0).sum()),
+        "dead": int(cols.dead.sum()),
         "consistent": int(cols.consistent.sum()),
         "consistency_defined": int(np.isfinite(cols.consistency).sum()),
         "part_related": int(np.nansum(pur["purity"] > PART_RELATED)),
@@ -869,7 +886,7 @@ def _summary(
             "prototypes": int(rows.sum()),
             "purity": _nanmean(pur["purity"][rows]),
             "consistency": _nanmean(cols.consistency[rows]),
-            "dead": int((cols.wins[rows] == 0).sum()),
+            "dead": int(cols.dead[rows].sum()),
         }
     return {
         "schema": SCHEMA,

@@ -36,6 +36,7 @@ from xpoint.explain.audit import (
     suppression_drops,
     win_counts,
 )
+from xpoint.explain.audit.redundancy import dead_prototypes, own_class_wins
 from xpoint.explain.audit.stability import eligible, jitter, resample, rotation
 
 # --- support sets ------------------------------------------------------------------------------
@@ -460,3 +461,28 @@ def test_support_indices_equal_the_stable_sort(k: int) -> None:
     assert torch.equal(support_indices(act[0], k), ref[0])  # unbatched (N, P)
     ref64 = support_indices(act.to(torch.float64), k)  # float64: torch's sort itself
     assert torch.equal(ref64, ref)
+
+
+def test_own_class_wins_count_only_wins_on_the_winners_class() -> None:
+    gen = torch.Generator().manual_seed(0)
+    act = torch.rand(3, 40, 5, generator=gen)
+    masks = torch.nn.functional.one_hot(torch.randint(0, 4, (3, 40), generator=gen), 4).bool()
+    classes = torch.tensor([0, 0, 1, 2, 3])
+    wins, points = own_class_wins(act, masks, classes)
+    slow = [0] * 5
+    for b in range(3):
+        for n in range(40):
+            j = int(act[b, n].argmax())
+            slow[j] += int(masks[b, n, int(classes[j])])
+    assert wins.tolist() == slow
+    assert points.tolist() == masks.sum((0, 1)).tolist()
+
+
+def test_dead_is_a_share_of_the_class_so_more_shapes_do_not_revive_it() -> None:
+    classes = np.array([0, 0, 1])
+    # prototype 1 wins 5 of its class's 1000 points (0.5 %): dead at any audit size
+    share, dead = dead_prototypes(np.array([995, 5, 0]), np.array([1000, 0]), classes)
+    assert dead.tolist() == [False, True, False]  # class 1 absent: not called dead
+    assert math.isnan(share[2]) and share[1] == 0.005
+    share10, dead10 = dead_prototypes(np.array([9950, 50, 0]), np.array([10000, 0]), classes)
+    assert dead10.tolist() == dead.tolist() and np.allclose(share10[:2], share[:2])

@@ -45,7 +45,8 @@ class LineModel(nn.Module):
     0 grasp:    exp(5 x)                     -> support at the largest x (all grasp)
     1 grasp:    3 exp(-1000 x^2)             -> support around x = 0 (half grasp)
     2 no_label: exp(-5 x)                    -> support at the smallest x (all No Label)
-    3 contain:  1e-4, a copy of 0's anchor   -> dead, duplicate of 0, never on contain
+    3 contain:  1e-4, a copy of 0's anchor   -> never wins, duplicate of 0; no contain in the
+                                                 data, so not called dead (win share NaN)
     4 grasp:    exp(-1e6 (x - 1)^2)          -> fires on the single point x = 1 (the paper's
                                                  "cut" case), zero elsewhere
     """
@@ -141,12 +142,13 @@ def test_consistency_dead_duplicates_and_kinds(line_audit) -> None:
     assert t.loc[0, "consistency"] == 1.0 and t.loc[0, "consistent"]
     assert t.loc[1, "consistency"] == 1.0  # half in counts: the indicator needs >= 1/2
     assert math.isnan(t.loc[3, "consistency"])  # no shape has contain
-    assert t["dead"].tolist() == [False, False, False, True, True]
-    assert t.loc[3, "wins"] == 0 and t["wins"].sum() == 6 * 200
+    assert t["dead"].tolist() == [False, False, False, False, True]
+    assert t.loc[3, "wins"] == 0 and math.isnan(t.loc[3, "win_share"])
+    assert t.loc[4, "win_share"] < 0.01 and t["wins"].sum() == 6 * 200
     assert t["duplicate_of"].tolist() == [-1, -1, -1, 0, -1]
     assert t["kind"].tolist() == ["cap", "ring", "cap", "cap", "cap"]
     s = line_audit.summary
-    assert s["counts"]["dead"] == 2 and s["counts"]["redundant"] == 1
+    assert s["counts"]["dead"] == 1 and s["counts"]["redundant"] == 1
     assert s["duplicates"]["clusters"] == [[0, 3]]
 
 
@@ -291,10 +293,15 @@ def test_dead_prototype_on_the_real_model() -> None:
     protos = model.prototypes
     # a prototype whose density sits at cosine -1 (mu = -1) with a tiny sigma never wins
     protos.set_mu_sigma(4, -1.0, protos.sigma_min + 1e-3)
+    with torch.no_grad():  # assigned to grasp, the class the line shapes have
+        model.head.weight[:, 4] = 0.0
+        model.head.weight[0, 4] = 1.0
     res = audit_model(
         model, line_shapes(3, n=128), stability=False, faithfulness=False, suppression=False
     )
+    assert res.table.loc[4, "affordance"] == "grasp"
     assert res.table.loc[4, "dead"] and res.table.loc[4, "wins"] == 0
+    assert res.table.loc[4, "win_share"] == 0.0
     assert res.table["wins"].sum() == 3 * 128
     assert res.table["shared"].all()  # multilabel: shared prototypes, class = weight argmax
 
