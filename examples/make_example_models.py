@@ -146,7 +146,13 @@ def _recipe_words(cfg: dict[str, Any]) -> str:
     ]
     sigma = " and each prototype's sigma" if train["last_layer_sigma"] else ""
     push = "every anchor onto its max-cosine training point of its class"
-    if train.get("push_select", "nearest") == "distinct":
+    if train.get("push_select", "nearest") == "pure":
+        push = (
+            "each class's anchors onto distinct training points of the class whose nearest "
+            "points in other training shapes most often carry the class, the audit's purity "
+            "scored on a sample of whole training shapes (`train.push_select: pure`)"
+        )
+    elif train.get("push_select", "nearest") == "distinct":
         push += (
             ", except that a prototype landing on or within cosine 0.95 of another prototype's "
             "point of its class goes onto a distinct point of the class the others leave "
@@ -269,7 +275,9 @@ def render(ctx: dict[str, Any]) -> str:
         ctx["base_command"],
         "```",
         "",
-        "(recorded in the checkpoints' provenance). The recipe: PointNet++ SSG at width 0.5, "
+        "(recorded in the checkpoints' provenance, with the thread count they ran at: "
+        f"{ctx['threads']}; at another count floating-point sums run in another order and the "
+        "weights differ in their last bits). The recipe: PointNet++ SSG at width 0.5, "
         "D = 64, 512 points, AdamW lr 2e-3 with "
         "cosine decay, batch 16, jitter 0.01, shuffle and up-axis rotation, the stable Dice; "
         f"{ctx['epochs']} epochs on {ctx['train_shapes']} training shapes, of which 10 % per "
@@ -524,6 +532,11 @@ def main() -> int:
         "self_check": check["recorded"],
         "table": format_table(baseline, shipped),
         "command": shipped_ckpt["provenance"]["command"],
+        "threads": ", ".join(
+            f"{name} {load_checkpoint(path)['provenance'].get('torch_threads', '?')}"
+            for name, path in (("shipped", SHIPPED), ("baseline", BASELINE))
+        ),
+        "study_dir": str(args.study),
         "epochs": shipped_ckpt["config"]["train"]["epochs"],
         "audits": [a for a in map(_audit_with_flat, args.audit) if a is not None],
         "rare": {n: _rare_classes(val, n) for n in (100, 200)},
