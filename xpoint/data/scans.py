@@ -1,8 +1,8 @@
 """Scans and scenes: cut the object out of a real capture, and say when the input is no object.
 
 A model trained on whole, clean objects sees a table-top scan as one object that includes the
-table. Three optional steps (open3d; each returns a keep-mask over the points, so every original
-point still gets a result, the dropped ones by their nearest kept point):
+table. Three optional steps (each returns a keep-mask over the points, so every original point
+still gets a result, the dropped ones by their nearest kept point):
 
 - `remove_plane`: RANSAC fit of the dominant plane (table, floor) and removal of its inliers;
 - `largest_cluster`: DBSCAN, keep the cluster with the most points;
@@ -13,14 +13,15 @@ point still gets a result, the dropped ones by their nearest kept point):
 
 Distances are relative to the cloud's size: `eps` and the plane tolerance are fractions of the
 bounding-box diagonal, so they work in metres and millimetres alike.
+
+RANSAC and DBSCAN give open3d's results (`segment_plane` after `random.seed(seed)` on one
+thread, `cluster_dbscan`) without importing open3d (0.5 s of every explanation's start-up):
+`xpoint.data.ransac` and `xpoint.data.dbscan` reproduce them in NumPy, tested against open3d.
 """
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -32,6 +33,10 @@ CLUSTER_EPS = 0.03
 """DBSCAN neighbourhood radius, as a fraction of the bounding-box diagonal."""
 CLUSTER_MIN_POINTS = 10
 """DBSCAN core-point count."""
+MAX_CANDIDATE_PAIRS = 8_000_000
+"""Above this many candidate pairs (a dense cloud; the pairs within eps are kept, 24 bytes
+each, and sorted) DBSCAN runs in open3d (imported then: 0.5 s) rather than on the NumPy grid;
+the same labels either way."""
 MAX_CHECK_POINTS = 20000
 """The checks run on at most this many points (an even subsample)."""
 SCENE_CLUSTER_SHARE = 0.1
@@ -56,54 +61,50 @@ def _diagonal(points: np.ndarray) -> float:
     return float(np.linalg.norm(span)) or 1.0
 
 
-def _cloud(points: np.ndarray):
-    import open3d as o3d
-
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
-    return cloud
-
-
-@contextlib.contextmanager
-def _one_open3d_thread(o3d: Any) -> Iterator[None]:
-    """open3d's parallel loops on one thread (when this open3d can say so), restored after."""
-    get = getattr(o3d.utility, "get_max_threads", None)
-    put = getattr(o3d.utility, "set_max_threads", None)
-    if get is None or put is None:
-        yield
-        return
-    before = get()
-    put(1)
-    try:
-        yield
-    finally:
-        put(before)
-
-
 def plane_inliers(points: np.ndarray, seed: int = 0) -> np.ndarray:
-    """(M,) bool: inliers of the dominant plane (RANSAC, 3 points, 1000 iterations)."""
-    import open3d as o3d
+    """(M,) bool: inliers of the dominant plane (RANSAC, 3 points, 1000 iterations; open3d's
+    `segment_plane` after `open3d.utility.random.seed(seed)`, one thread)."""
+    from xpoint.data.ransac import plane_inliers_ransac
 
     if len(points) < 3:
         return np.zeros(len(points), dtype=bool)
-    o3d.utility.random.seed(int(seed))
     tol = PLANE_TOLERANCE * _diagonal(points)
-    with _one_open3d_thread(o3d):  # RANSAC's iterations share one random generator: on several
-        _, idx = _cloud(points).segment_plane(tol, 3, 1000)  # threads the plane varies by run
-    mask = np.zeros(len(points), dtype=bool)
-    mask[np.asarray(idx, dtype=np.int64)] = True
-    return mask
+    return plane_inliers_ransac(points, tol, 1000, seed)
 
 
 def cluster_labels(points: np.ndarray) -> np.ndarray:
     """(M,) int DBSCAN labels (-1 = noise); eps is `CLUSTER_EPS` of the bounding-box diagonal,
-    or 3x the median nearest-neighbour spacing when the cloud is sparser than that."""
+    or 3x the median nearest-neighbour spacing when the cloud is sparser than that (the labels
+    of open3d's `cluster_dbscan`)."""
+    from xpoint.data.dbscan import dbscan_labels
+    from xpoint.data.radius_search import candidate_count, nearest_other_distances, radius_pairs
+
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < CLUSTER_MIN_POINTS:
+        return np.full(len(pts), -1, dtype=np.int64)
+    base = CLUSTER_EPS * _diagonal(pts)
+    if candidate_count(pts, base) > MAX_CANDIDATE_PAIRS:
+        return _open3d_cluster_labels(pts, base)
+    pairs = radius_pairs(pts, base)
+    spacing = float(np.median(nearest_other_distances(pts, pairs)))
+    eps = max(base, 3.0 * spacing)
+    if eps != base:
+        if candidate_count(pts, eps) > MAX_CANDIDATE_PAIRS:
+            return _open3d_cluster_labels(pts, base)
+        pairs = radius_pairs(pts, eps)
+    return dbscan_labels(pts, eps, CLUSTER_MIN_POINTS, pairs)
+
+
+def _open3d_cluster_labels(pts: np.ndarray, base: float) -> np.ndarray:
+    """`cluster_labels` for dense clouds: SciPy's spacing, open3d's DBSCAN."""
+    import open3d as o3d
     from scipy.spatial import cKDTree
 
-    spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
-    eps = max(CLUSTER_EPS * _diagonal(points), 3.0 * spacing)
-    return np.asarray(_cloud(points).cluster_dbscan(eps, CLUSTER_MIN_POINTS), dtype=np.int64)
+    spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
+    eps = max(base, 3.0 * spacing)
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    return np.asarray(cloud.cluster_dbscan(eps, CLUSTER_MIN_POINTS), dtype=np.int64)
 
 
 def _subsample(m: int) -> np.ndarray:
