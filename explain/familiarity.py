@@ -39,7 +39,7 @@ import logging
 import math
 import os
 import weakref
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -324,31 +324,46 @@ def compute_scores(
 
 
 def calibrate(
-    model: Any, shapes: np.ndarray, source: str, batch_size: int = 16
+    model: Any,
+    shapes: np.ndarray,
+    source: str,
+    batch_size: int = 16,
+    features: Callable[[Sequence[int]], Tensor | None] | None = None,
+    indices: Sequence[int] | None = None,
 ) -> FamiliarityCalibration:
     """Calibrate the three tests on training shapes (S, N, 3), unit-sphere normalised model
     inputs: the first half builds the feature bank, the second half sets the thresholds at the
-    `CALIBRATION_QUANTILE` of its points. Needs S >= 2."""
+    `CALIBRATION_QUANTILE` of its points. Needs S >= 2.
+
+    `features(chunk_indices)`, with the shapes' dataset `indices`: the backbone features of a
+    chunk of them as a forward pass of that chunk gives them, or None (then the chunk runs
+    through the model); `KeptFeatures.features_of` when a projection's first pass kept them.
+    """
     if shapes.ndim != 3 or shapes.shape[0] < 2:
         raise ValueError(f"calibrate needs at least 2 shapes (S, N, 3), got {shapes.shape}")
     dtype = next(model.parameters()).dtype
     device = next(model.parameters()).device
     model.eval()
+    where = np.arange(len(shapes)) if indices is None else np.asarray(indices)
 
-    def forward(group: np.ndarray):
-        for chunk in np.array_split(group, max(1, -(-len(group) // batch_size))):
+    def forward(group: slice):
+        chunks = max(1, -(-len(shapes[group]) // batch_size))
+        for chunk, ids in zip(
+            np.array_split(shapes[group], chunks), np.array_split(where[group], chunks)
+        ):
             xyz = torch.as_tensor(chunk, dtype=dtype, device=device)
+            kept = features(ids.tolist()) if features is not None and indices is not None else None
             with torch.inference_mode():
-                yield xyz.cpu(), model(xyz)
+                yield xyz.cpu(), model(xyz) if kept is None else model.from_features(kept)
 
     split = len(shapes) // 2
-    bank = torch.cat([o.features.cpu().float() for _, o in forward(shapes[:split])])
+    bank = torch.cat([o.features.cpu().float() for _, o in forward(slice(0, split))])
     bank = bank.reshape(-1, bank.shape[-1])
     if bank.shape[0] > MAX_BANK:
         bank = bank[torch.linspace(0, bank.shape[0] - 1, MAX_BANK).long()]
-    held_out = shapes[split:]
-    cal = FamiliarityCalibration(bank, math.inf, math.inf, 0.0, len(held_out), 0, source)
-    held = [compute_scores(model, x, o, cal) for x, o in forward(held_out)]
+    held_out = len(shapes) - split
+    cal = FamiliarityCalibration(bank, math.inf, math.inf, 0.0, held_out, 0, source)
+    held = [compute_scores(model, x, o, cal) for x, o in forward(slice(split, None))]
     surface = np.concatenate([h.surface for h in held]).ravel()
     feature = np.concatenate([h.feature for h in held]).ravel()
     logq = np.concatenate([h.log_similarity for h in held]).ravel()
@@ -367,7 +382,9 @@ def calibrate_on_dataset(
 ) -> FamiliarityCalibration | None:
     """`calibrate` on `shapes` training shapes spread evenly over `dataset` (the projection set:
     sample dicts whose `points` are model inputs), alternately to the bank and to the held-out
-    half; None with fewer than 2 shapes.
+    half; None with fewer than 2 shapes. A `dataset` with `features_of` (a projection's
+    `KeptFeatures`) gives the features of the chunks it kept as a forward pass would (the same
+    calibration, without running the backbone on those shapes again).
 
     The prototypes' own top-k training cases (`recorded_training_shapes`, the fallback) are the
     shapes most like the prototypes, so thresholds set on them are too tight for the rest of the
@@ -380,7 +397,12 @@ def calibrate_on_dataset(
     order = list(pick[0::2]) + list(pick[1::2])
     coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in order])
     return calibrate(
-        model, coords, f"{len(order)} shapes spread over the projection set", batch_size
+        model,
+        coords,
+        f"{len(order)} shapes spread over the projection set",
+        batch_size,
+        features=getattr(dataset, "features_of", None),
+        indices=[int(i) for i in order],
     )
 
 

@@ -587,7 +587,7 @@ def project_prototypes(
     )
     record = _record(model, dataset, settings, records, sources, familiarity, val.metrics)
     record["head_losses"] = head_losses
-    calibration = calibrate_on_dataset(model, dataset, batch_size=batch_size)
+    calibration = calibrate_on_dataset(model, data, batch_size=batch_size)  # kept features
     if calibration is not None:
         record["familiarity_calibration"] = calibration.to_record()
     top = after.top if after is not None else before

@@ -96,3 +96,52 @@ def test_replay_equals_the_model_and_a_set_too_large_is_not_kept(split: Path) ->
     for _ in range(2):
         list(_batches(model, small, 4, "cpu", "small", False))
     assert (small.forward_passes, small.replays, small.kept) == (2, 0, None)
+
+
+def test_the_calibration_takes_the_kept_features_of_same_size_batches(tmp_path: Path) -> None:
+    """16 shapes in batches of 4: the calibration's chunks (4 shapes each) all come from kept
+    batches of 4, so the backbone runs in the first pass only, and the record (calibration
+    included) is the one of running the model for every chunk."""
+    data = toy_split(tmp_path / "sixteen.h5", shapes=16, seed=2)
+    results = []
+    for max_kept in (0, 1 << 30):
+        model = _model()
+        calls: list[int] = []
+        model.backbone.register_forward_hook(lambda *_, seen=calls: seen.append(1))
+        result = project_prototypes(
+            model, ShapeDataset(data), top_k=3, batch_size=4, progress=False,
+            max_kept_bytes=max_kept,
+        )  # fmt: skip
+        results.append((result, len(calls)))
+    (plain, plain_calls), (kept, kept_calls) = results
+    _same(kept.record, plain.record)
+    assert kept.record["familiarity_calibration"]["shapes"] == 8
+    assert kept_calls == 4  # the first pass; plain: 3 passes + 4 calibration chunks
+    assert plain_calls == 4 * len(plain.passes) + 4
+
+
+def test_features_of_only_from_batches_of_the_asked_size(split: Path) -> None:
+    model = _model()
+    kept = KeptFeatures(ShapeDataset(split))
+    assert kept.features_of([0, 1]) is None  # nothing kept yet
+    first = list(_batches(model, kept, 4, "cpu", "first", False))  # batches 4, 4, 2
+    got = kept.features_of([5, 1, 2, 7])
+    assert got is not None
+    assert torch.equal(got[0], first[1][2].features[1]) and torch.equal(
+        got[1], first[0][2].features[1]
+    )
+    assert kept.features_of([8, 9]) is not None  # the last batch had 2 shapes
+    assert kept.features_of([0, 9]) is None and kept.features_of([0, 1, 2]) is None
+
+
+@pytest.mark.parametrize("backbone", ["pointnet2_ssg", "pointnet2_msg", "dgcnn", "ptv3"])
+def test_a_shape_gets_the_same_features_in_any_batch_of_the_same_size(backbone: str) -> None:
+    """What `KeptFeatures.features_of` relies on: the same bits for a shape whatever the other
+    shapes of a batch of that size, and wherever it sits in it (not so across batch sizes)."""
+    torch.manual_seed(0)
+    model = build_model(tiny_config(model={"backbone": backbone}).model).eval()
+    x = torch.rand(12, 128, 3) * 2 - 1
+    with torch.inference_mode():
+        a = model(x[:6]).features
+        b = model(torch.cat([x[8:12], x[2:4]])).features
+    assert torch.equal(a[2:4], b[4:6])

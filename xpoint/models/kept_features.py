@@ -18,11 +18,17 @@ The features and labels are kept while all of them fit `max_bytes` (B N (D + 18)
 batch, on the model's device); a larger set is read and run through the model in every pass,
 as before. A replay with another batch size, or of a first pass that did not finish, also runs
 the model.
+
+`features_of(indices)` hands out the kept features of a few shapes (the familiarity
+calibration's, `xpoint.explain.familiarity.calibrate_on_dataset`) when they are what a forward
+pass of exactly those shapes as one batch gives: every backbone's per-shape outputs are the
+same bits whatever the other shapes of a batch of the same size (tested for each backbone),
+not across batch sizes, so only shapes whose kept batch had as many shapes as asked qualify.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 import torch
@@ -43,6 +49,7 @@ class KeptFeatures:
         self.kept: list[tuple[Tensor, Tensor, Tensor]] | None = None
         self.forward_passes = 0
         self.replays = 0
+        self._where: dict[int, tuple[int, int]] | None = None
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -88,7 +95,27 @@ class KeptFeatures:
         self.forward_passes += 1
         yield from forward(model, self.dataset, batch_size, device, desc, progress, keep=keep)
         if record is not None:  # the pass ran to its end and everything fitted
-            self.kept, self.batch_size = record, batch_size
+            self.kept, self.batch_size, self._where = record, batch_size, None
+
+    def features_of(self, indices: Sequence[int]) -> Tensor | None:
+        """(len(indices), N, D) the kept features of these dataset indices, in that order, when
+        each of them was kept from a batch of exactly len(indices) shapes (so the features are
+        those of a forward pass of these shapes as one batch); otherwise None."""
+        if self.kept is None:
+            return None
+        if self._where is None:
+            self._where = {
+                int(i): (b, r)
+                for b, (index, _, _) in enumerate(self.kept)
+                for r, i in enumerate(index.tolist())
+            }
+        rows = []
+        for i in indices:
+            at = self._where.get(int(i))
+            if at is None or self.kept[at[0]][2].shape[0] != len(indices):
+                return None
+            rows.append(self.kept[at[0]][2][at[1]])
+        return torch.stack(rows) if rows else None
 
     def _replay(
         self, model: Any, desc: str, progress: bool
