@@ -288,7 +288,7 @@ def _pass_after(
     source_shape = sources.shape.to(here)
     seen = torch.zeros(p, dtype=torch.bool)  # the sources whose shape this process streamed
     for index, labels, out in _batches(
-        model, dataset, batch_size, device, "projection: after", progress
+        model, dataset, batch_size, device, "projection: after", progress, outputs="prototypes"
     ):
         mask = candidate_mask(labels, protos.prototype_class, model.task)
         after.top.update(out.log_density.masked_fill(~mask, -math.inf), index, maps=out.activations)

@@ -145,3 +145,33 @@ def test_a_shape_gets_the_same_features_in_any_batch_of_the_same_size(backbone: 
         a = model(x[:6]).features
         b = model(torch.cat([x[8:12], x[2:4]])).features
     assert torch.equal(a[2:4], b[4:6])
+
+
+def test_partial_replays_equal_the_model_and_cosines_follow_the_anchors(split: Path) -> None:
+    """A "cosine" replay gives the model's cosines; a later "prototypes" replay reuses them
+    while the anchors stay (mu, sigma may change), and computes them again once they move."""
+    model = _model()
+    kept = KeptFeatures(ShapeDataset(split))
+    list(_batches(model, kept, 4, "cpu", "first", False))
+    cos = list(_batches(model, kept, 4, "cpu", "refit", False, outputs="cosine"))
+    assert kept._cosine is not None and all(o.log_density is None for _, _, o in cos)
+    with torch.no_grad():
+        model.prototypes.sigma_param.add_(0.3)  # a refit: the anchors stay
+    after = list(_batches(model, kept, 4, "cpu", "after", False, outputs="prototypes"))
+    plain = list(_batches(model, ShapeDataset(split), 4, "cpu", "plain", False))
+    for (_, _, c), (_, _, o), (_, _, p) in zip(cos, after, plain):
+        assert o.cosine is c.cosine  # reused, not computed again
+        assert o.logits is None
+        for name in ("cosine", "log_density", "activations", "features"):
+            assert torch.equal(getattr(o, name), getattr(p, name)), name
+    with torch.no_grad():
+        model.prototypes.set_anchor(0, torch.ones(model.prototypes.dim))
+    moved = list(_batches(model, kept, 4, "cpu", "moved", False, outputs="prototypes"))
+    plain = list(_batches(model, ShapeDataset(split), 4, "cpu", "plain", False))
+    for (_, _, o), (_, _, p), (_, _, c) in zip(moved, plain, cos):
+        assert torch.equal(o.cosine, p.cosine) and not torch.equal(o.cosine, c.cosine)
+    tight = KeptFeatures(ShapeDataset(split), max_bytes=1 << 30)
+    list(_batches(model, tight, 4, "cpu", "first", False))
+    tight.max_bytes = sum(t.numel() * t.element_size() for b in tight.kept for t in b)
+    list(_batches(model, tight, 4, "cpu", "refit", False, outputs="cosine"))
+    assert tight._cosine is None  # the cosines would not fit beside the features

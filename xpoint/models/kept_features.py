@@ -50,6 +50,8 @@ class KeptFeatures:
         self.forward_passes = 0
         self.replays = 0
         self._where: dict[int, tuple[int, int]] | None = None
+        self._cosine: list[Tensor] | None = None
+        self._cosine_anchors: Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -71,11 +73,22 @@ class KeptFeatures:
         progress: bool,
         *,
         forward: Callable[..., Iterable[tuple[Tensor, Tensor, Any]]],
+        outputs: str = "model",
     ) -> Iterator[tuple[Tensor, Tensor, Any]]:
         """The batches of `forward` (`xpoint.models.push._model_batches`) over the dataset:
-        through the model the first time, replayed from the kept features afterwards."""
+        through the model the first time, replayed from the kept features afterwards.
+
+        outputs: what a replay computes (the model computes everything): "model" (the whole
+            `ModelOutput`), "cosine" (only the cosines to the anchors, the refit's; kept for a
+            later "prototypes" replay while they fit), "prototypes" (cosine, log density,
+            activations, no logits: the cases after projection; from the kept cosines when
+            the anchors have not moved since)."""
+        if outputs not in ("model", "cosine", "prototypes"):
+            raise ValueError(
+                f"feature_batches: outputs must be model, cosine or prototypes: {outputs}"
+            )
         if self.kept is not None and self.batch_size == batch_size:
-            yield from self._replay(model, desc, progress)
+            yield from self._replay(model, desc, progress, outputs)
             return
         record: list[tuple[Tensor, Tensor, Tensor]] | None = (
             [] if self.max_bytes > 0 and hasattr(model, "from_features") else None
@@ -118,7 +131,7 @@ class KeptFeatures:
         return torch.stack(rows) if rows else None
 
     def _replay(
-        self, model: Any, desc: str, progress: bool
+        self, model: Any, desc: str, progress: bool, outputs: str = "model"
     ) -> Iterator[tuple[Tensor, Tensor, Any]]:
         from xpoint.distributed import context
         from xpoint.models.push import stats_side
@@ -131,10 +144,60 @@ class KeptFeatures:
         iterable = (
             progress_bar(kept, desc=desc, total=len(kept), unit="batch") if progress else kept
         )
-        for index, labels, features in iterable:
+        protos = getattr(model, "prototypes", None)
+        if protos is None:
+            outputs = "model"
+        cosines = self._kept_cosines(protos) if outputs == "prototypes" else None
+        record = self._cosine_record(protos) if outputs == "cosine" else None
+        for b, (index, labels, features) in enumerate(iterable):
             with torch.inference_mode():
-                out = model.from_features(features)
+                if outputs == "model":
+                    out = model.from_features(features)
+                else:
+                    out = _prototype_outputs(
+                        model, features, None if cosines is None else cosines[b], outputs
+                    )
+            if record is not None:
+                record.append(out.cosine)
             yield stats_side(index, labels, out, features.device)
+        if record is not None and self._fits(record):
+            self._cosine = record
+
+    def _cosine_record(self, protos: Any) -> list[Tensor]:
+        """A fresh list for this replay's cosines, tied to the anchors they were computed with."""
+        self._cosine = None
+        self._cosine_anchors = protos.anchors.detach().clone()
+        return []
+
+    def _kept_cosines(self, protos: Any) -> list[Tensor] | None:
+        """The cosines of the last "cosine" replay, if the anchors are still the same."""
+        if self._cosine is None or self._cosine_anchors is None:
+            return None
+        if not torch.equal(self._cosine_anchors, protos.anchors.detach()):
+            return None
+        return self._cosine
+
+    def _fits(self, cosines: list[Tensor]) -> bool:
+        """Whether the kept features, labels and these cosines fit `max_bytes` together."""
+        assert self.kept is not None
+        held = sum(t.numel() * t.element_size() for batch in self.kept for t in batch)
+        return held + sum(t.numel() * t.element_size() for t in cosines) <= self.max_bytes
+
+
+def _prototype_outputs(model: Any, features: Tensor, cosine: Tensor | None, outputs: str) -> Any:
+    """A `ModelOutput` with the prototype layer's parts that a pass needs (the same operations
+    as `XPointNet.from_features`, in the same precision region); logits None."""
+    from xpoint.models.xpointnet import ModelOutput
+    from xpoint.precision import fp32_region
+
+    protos = model.prototypes
+    with fp32_region(features.device):
+        if cosine is None:
+            cosine = protos.cosine(features)
+        if outputs == "cosine":
+            return ModelOutput(None, features, None, cosine, None)  # type: ignore[arg-type]
+        log_density = protos.log_density(cosine)
+        return ModelOutput(None, features, torch.exp(log_density), cosine, log_density)  # type: ignore[arg-type]
 
 
 __all__ = ["DEFAULT_MAX_BYTES", "KeptFeatures"]

@@ -66,17 +66,27 @@ def _loader(dataset: Any, batch_size: int, shuffle: bool = False, seed: int = 0)
 
 
 def _batches(
-    model: Any, dataset: Any, batch_size: int, device: Any, desc: str, progress: bool
+    model: Any,
+    dataset: Any,
+    batch_size: int,
+    device: Any,
+    desc: str,
+    progress: bool,
+    outputs: str = "model",
 ) -> Iterable[tuple[Tensor, Tensor, Any]]:
     """Yield (shape_index (B,), labels (B, N, 18), ModelOutput) over `dataset`, in order.
 
     Under torchrun only this rank's shard (`xpoint.distributed.shard`); the callers merge what
     they kept over the ranks. A `dataset` with `feature_batches`
     (`xpoint.models.kept_features.KeptFeatures`) yields the same batches itself: the model's
-    once, then the prototype layer on the features it kept."""
+    once, then the prototype layer on the features it kept; a replay gives only the
+    `outputs` a pass asks for (`KeptFeatures.feature_batches`; the others are None), the model
+    always all of them."""
     replay = getattr(dataset, "feature_batches", None)
     if replay is not None:
-        yield from replay(model, batch_size, device, desc, progress, forward=_model_batches)
+        yield from replay(
+            model, batch_size, device, desc, progress, forward=_model_batches, outputs=outputs
+        )
         return
     yield from _model_batches(model, dataset, batch_size, device, desc, progress)
 
@@ -274,7 +284,7 @@ def _pass_refit(
     mu, sigma = start[0].to(here), start[1].to(here)
     log_density = truncated_normal_log_pdf if protos.truncated else untruncated_log_kernel
     for _, labels, out in _batches(
-        model, dataset, batch_size, device, "projection: refit", progress
+        model, dataset, batch_size, device, "projection: refit", progress, outputs="cosine"
     ):
         mask = candidate_mask(labels, protos.prototype_class, model.task)
         # the model already has the new anchors: the old prototypes' view of these points is

@@ -10,6 +10,16 @@ import torch
 from torch import Tensor
 
 
+def _pick_rows(kept: Tensor, new: Tensor, order: Tensor) -> Tensor:
+    """(P, K, N) rows `order` (P, K) of cat([kept, new], 1) without building that cat: slots
+    below K come from `kept` (P, K, N), the others from `new` (P, B, N)."""
+    k, n = kept.shape[1], kept.shape[-1]
+    from_kept = (order < k).unsqueeze(-1)
+    old = kept.gather(1, order.clamp(max=k - 1).unsqueeze(-1).expand(-1, -1, n))
+    fresh = new.gather(1, (order - k).clamp(min=0).unsqueeze(-1).expand(-1, -1, n))
+    return torch.where(from_kept, old, fresh)
+
+
 class RunningTopK:
     """Per prototype, the K best (shape, point) entries from distinct shapes, merged per batch.
 
@@ -89,10 +99,12 @@ class RunningTopK:
             vectors: (B, N, D) per-point vectors kept at the kept point (features).
             extras: name -> (B, N, P) values kept at the kept point.
         """
-        scores = scores.double()
+        # the reduction in the scores' own dtype, then float64: the conversion is exact and
+        # monotone, so the same maxima and the same (first) maximal points as in float64
         scores = scores.masked_fill(torch.isnan(scores), -math.inf)
         b, _, p = scores.shape
         best, arg = scores.max(dim=1)  # (B, P): first maximal point of each shape
+        best = best.double()
         valid = best > -math.inf
         cand_value = best.T  # (P, B)
         cand_shape = torch.where(
@@ -110,9 +122,8 @@ class RunningTopK:
         if self.maps is not None:
             if maps is None:
                 raise ValueError("RunningTopK.update: this top-k keeps maps; pass maps")
-            cand_maps = maps.permute(2, 0, 1).to(self.maps.dtype)  # (P, B, N)
-            all_maps = torch.cat([self.maps, cand_maps], dim=1)
-            self.maps = all_maps.gather(1, order.unsqueeze(-1).expand(-1, -1, all_maps.shape[-1]))
+            cand_maps = maps.permute(2, 0, 1).to(self.maps.dtype)  # (P, B, N), a view
+            self.maps = _pick_rows(self.maps, cand_maps, order)
         if self.vectors is not None:
             if vectors is None:
                 raise ValueError("RunningTopK.update: this top-k keeps vectors; pass vectors")

@@ -76,3 +76,50 @@ def test_all_gather_merge_is_a_no_op_in_one_process() -> None:
     top.all_gather_merge()
     for key, value in _fields(top).items():
         assert torch.equal(torch.nan_to_num(value), torch.nan_to_num(before[key])), key
+
+
+def _reference_update(top: RunningTopK, scores, index, maps, vectors, extras) -> None:
+    """`RunningTopK.update` as it was: everything in float64, the maps through one cat."""
+    scores = scores.double()
+    scores = scores.masked_fill(torch.isnan(scores), -math.inf)
+    b, _, p = scores.shape
+    best, arg = scores.max(dim=1)
+    valid = best > -math.inf
+    cand_shape = torch.where(valid.T, index.view(1, b).expand(p, b), torch.full_like(arg.T, -1))
+    cand_point = torch.where(valid.T, arg.T, torch.full_like(arg.T, -1))
+    all_value = torch.cat([top.value, best.T], dim=1)
+    order = torch.sort(all_value, dim=1, descending=True, stable=True).indices[:, : top.k]
+    top.value = all_value.gather(1, order)
+    top.shape = torch.cat([top.shape, cand_shape], 1).gather(1, order)
+    top.point = torch.cat([top.point, cand_point], 1).gather(1, order)
+    safe = arg.clamp(min=0)
+    all_maps = torch.cat([top.maps, maps.permute(2, 0, 1).to(top.maps.dtype)], dim=1)
+    top.maps = all_maps.gather(1, order.unsqueeze(-1).expand(-1, -1, all_maps.shape[-1]))
+    picked = vectors.gather(1, safe.unsqueeze(-1).expand(-1, -1, vectors.shape[-1]))
+    all_vec = torch.cat([top.vectors, picked.permute(1, 0, 2).to(top.vectors.dtype)], dim=1)
+    top.vectors = all_vec.gather(1, order.unsqueeze(-1).expand(-1, -1, all_vec.shape[-1]))
+    for name in top.extras:
+        got = extras[name].gather(1, safe.unsqueeze(1)).squeeze(1)
+        top.extras[name] = torch.cat([top.extras[name], got.T.double()], 1).gather(1, order)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
+def test_update_equals_the_float64_reference(dtype: torch.dtype) -> None:
+    """Reducing in the scores' dtype (NaN, -inf and ties included) and picking the maps without
+    the cat keep exactly what the float64 code kept."""
+    scores, maps, vectors = _data(3)
+    scores = (scores + torch.rand(scores.shape, dtype=torch.float64) * 1e-3 * (scores > 1)).to(
+        dtype
+    )
+    scores[0, 3, 2] = math.nan
+    new = RunningTopK(P, K, map_points=N, vector_dim=D, extras=("act",))
+    ref = RunningTopK(P, K, map_points=N, vector_dim=D, extras=("act",))
+    for start in range(0, S, 4):
+        rows = slice(start, start + 4)
+        index = torch.arange(S)[rows]
+        extras = {"act": maps[rows] * 2}
+        new.update(scores[rows], index, maps=maps[rows], vectors=vectors[rows], extras=extras)
+        _reference_update(ref, scores[rows], index, maps[rows], vectors[rows], extras)
+    for name in ("value", "shape", "point", "maps", "vectors"):
+        assert torch.equal(getattr(new, name), getattr(ref, name)), name
+    assert torch.equal(new.extras["act"].nan_to_num(-7), ref.extras["act"].nan_to_num(-7))
