@@ -275,14 +275,11 @@ def _pass_refit(
 ) -> tuple[dict[int, dict[str, Any]], int]:
     """Pass 2: refit (mu, sigma) of every pushed prototype; returns the fit records and the
     bytes the statistics held."""
-    from xpoint.models.prototypes import truncated_normal_log_pdf, untruncated_log_kernel
-
     protos = model.prototypes
     here = _stats_device(device)
     stats = RefitStatistics(refit, protos.num_prototypes, device=here)
     anchors = old_anchors.to(here).double()
     mu, sigma = start[0].to(here), start[1].to(here)
-    log_density = truncated_normal_log_pdf if protos.truncated else untruncated_log_kernel
     for _, labels, out in _batches(
         model, dataset, batch_size, device, "projection: refit", progress, outputs="cosine"
     ):
@@ -291,7 +288,7 @@ def _pass_refit(
         # recomputed from the features with the old anchors and (mu, sigma)
         unit = torch.nn.functional.normalize(out.features.double(), dim=-1)
         with torch.no_grad():
-            old_log = log_density((unit @ anchors.T).clamp(-1.0, 1.0), mu, sigma)
+            old_log = old_log_density(unit, anchors, mu, sigma, protos.truncated)
         stats.update(mask, old_log, out.cosine)
     stats.all_reduce()  # under torchrun: the statistics of every rank's shard
     fits = {}
@@ -304,6 +301,35 @@ def _pass_refit(
         )
         protos.set_mu_sigma(j, mu_j, sigma_j)
     return fits, stats.nbytes()
+
+
+def old_log_density(
+    unit: Tensor, anchors: Tensor, mu: Tensor, sigma: Tensor, truncated: bool = True
+) -> Tensor:
+    """(B, N, P) float64 log activations of prototypes (anchors (P, D), mu, sigma (P,)) at unit
+    features (B, N, D): `truncated_normal_log_pdf((unit @ anchors.T).clamp(-1, 1), mu, sigma)`
+    (or the untruncated kernel), the same bits with fewer temporaries: the cosines are clamped
+    into the support, so that function's -inf outside it changes nothing (NaN cosines, which
+    it maps to -inf, go through it)."""
+    from xpoint.models.prototypes import (
+        _HALF_LOG_2PI,
+        truncated_normal_log_normaliser,
+        truncated_normal_log_pdf,
+        untruncated_log_kernel,
+    )
+
+    s = unit @ anchors.T
+    s.clamp_(-1.0, 1.0)
+    if not truncated:
+        return untruncated_log_kernel(s, mu, sigma)
+    if bool(torch.isnan(s).any()):
+        return truncated_normal_log_pdf(s, mu, sigma)
+    z = s.sub_(mu).div_(sigma)  # (s - mu) / sigma
+    out = z * -0.5
+    out.mul_(z)
+    out.sub_(torch.log(sigma))
+    out.sub_(_HALF_LOG_2PI)
+    return out.sub_(truncated_normal_log_normaliser(mu, sigma))
 
 
 def _start_state(protos: Any) -> tuple[tuple[Tensor, Tensor], Tensor]:
@@ -407,4 +433,4 @@ def push_prototypes(
     }
 
 
-__all__ = ["candidate_mask", "duplicate_sources", "push_prototypes"]
+__all__ = ["candidate_mask", "duplicate_sources", "old_log_density", "push_prototypes"]

@@ -332,16 +332,17 @@ class RefitStatistics:
             new_cosine: (B, N, P) cosines to the pushed anchors.
         """
         p = self.num_prototypes
-        s = new_cosine.double().clamp(-1.0, 1.0)
-        if self.mode in ("cap", "match"):
-            bins = ((s + 1.0) * (MATCH_BINS / 2)).long().clamp(0, MATCH_BINS - 1)
-            flat = (bins + self._offsets.to(bins.device)).flatten()
+        if self.mode in ("cap", "match"):  # ((s + 1) * MATCH_BINS / 2) of the clamped s, in place
+            scaled = new_cosine.to(torch.float64, copy=True).clamp_(-1.0, 1.0)
+            bins = scaled.add_(1.0).mul_(MATCH_BINS / 2).long().clamp_(0, MATCH_BINS - 1)
+            flat = bins.add_(self._offsets.to(bins.device)).flatten()
             old = old_log_density.double().exp()
             self.counts += torch.bincount(flat, minlength=p * MATCH_BINS).double()
             sums = torch.bincount(flat, weights=old.flatten(), minlength=p * MATCH_BINS)
             self._sums["sums"].add_(sums)
             self._sums["sum_sq"].add_((old * old).sum((0, 1)))
             return
+        s = new_cosine.double().clamp(-1.0, 1.0)
         if self.mode == "owned":
             owner = old_log_density.masked_fill(~mask, -math.inf).argmax(-1)  # (B, N)
             valid = mask.any(-1)
