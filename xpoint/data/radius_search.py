@@ -33,6 +33,11 @@ def _squared(x: np.ndarray, y: np.ndarray, z: np.ndarray, i: np.ndarray, j: np.n
     return (dx * dx + dy * dy) + dz * dz
 
 
+_TABLE_CELLS = 1 << 22
+"""Grids of at most this many cells find a cell's points through a dense table, larger ones
+by binary search over the occupied cells (the same runs either way)."""
+
+
 def _cell_runs(
     points: np.ndarray, width: float
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
@@ -43,10 +48,21 @@ def _cell_runs(
     key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
     order = np.argsort(key, kind="stable")
     cell_keys, start, count = np.unique(key[order], return_index=True, return_counts=True)
+    table = int(np.prod(dims)) <= _TABLE_CELLS
+    if table:  # every query key lies in [0, prod(dims)): the cells are 1..max+1 per axis
+        first_of = np.zeros(int(np.prod(dims)), dtype=np.int64)
+        size_of = np.zeros(int(np.prod(dims)), dtype=np.int64)
+        first_of[cell_keys], size_of[cell_keys] = start, count
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             for dz in (-1, 0, 1):
                 query = key + (dx * dims[1] + dy) * dims[2] + dz
+                if table:
+                    sizes = size_of[query]
+                    hit = np.flatnonzero(sizes)
+                    if hit.size:
+                        yield hit, first_of[query[hit]], sizes[hit], order
+                    continue
                 pos = np.minimum(np.searchsorted(cell_keys, query), len(cell_keys) - 1)
                 hit = np.flatnonzero(cell_keys[pos] == query)
                 if hit.size:

@@ -18,7 +18,8 @@ open3d's RANSAC, which this reproduces step by step:
 - the result: the points within tol of the best plane.
 
 Iterations are evaluated in blocks (all points against a block of planes at once) and the
-loop's rules applied to the block's results in order.
+loop's rules applied to the block's results in order; a plane's error sum is only formed when
+its inlier count could make it the best.
 """
 
 from __future__ import annotations
@@ -91,9 +92,22 @@ def _planes(pts: np.ndarray, triples: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def _distances(pts: np.ndarray, planes: np.ndarray) -> np.ndarray:
-    """(K, M) |plane . (p, 1)| in Eigen's order for a 4-vector dot product."""
+    """(K, M) |plane . (p, 1)| in Eigen's order for a 4-vector dot product,
+    `(a x + c z) + (b y + d)`, with two temporaries."""
     a, b, c, d = (planes[:, k : k + 1] for k in range(4))
-    return np.abs((a * pts[:, 0] + c * pts[:, 2]) + (b * pts[:, 1] + d))
+    x, y, z = (np.ascontiguousarray(pts[:, k]) for k in range(3))
+    out = np.multiply(a, x)
+    tmp = np.multiply(c, z)
+    out += tmp
+    np.multiply(b, y, out=tmp)
+    tmp += d
+    out += tmp
+    return np.abs(out, out=out)
+
+
+def _inlier_error(dist: np.ndarray, inside: np.ndarray) -> float:
+    """open3d's `error`: the inliers' distances summed one by one in index order."""
+    return float(np.add.accumulate(dist[inside])[-1]) if inside.any() else 0.0
 
 
 def _break_after(fitness: float, iterations: int) -> int:
@@ -126,14 +140,16 @@ def plane_inliers_ransac(
         dist = _distances(pts, planes)
         inside = dist < tolerance
         counts = inside.sum(axis=1)
-        errors = np.cumsum(np.where(inside, dist, 0.0), axis=1)[:, -1]  # in index order
         for k in range(len(triples)):
             if stop is not None and evaluated > stop:
                 break
             if not valid[k]:
                 continue
             count = int(counts[k])
-            rmse = float(errors[k]) / math.sqrt(count) if count else 0.0
+            if count < best_count or count == 0:  # cannot be better: no need for its error
+                evaluated += 1
+                continue
+            rmse = _inlier_error(dist[k], inside[k]) / math.sqrt(count)
             if count > best_count or (count == best_count and rmse < best_rmse):
                 best_count, best_rmse, best = count, rmse, planes[k]
                 stop = _break_after(count / m, iterations)

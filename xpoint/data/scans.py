@@ -83,13 +83,14 @@ def cluster_labels(points: np.ndarray) -> np.ndarray:
     if len(pts) < CLUSTER_MIN_POINTS:
         return np.full(len(pts), -1, dtype=np.int64)
     base = CLUSTER_EPS * _diagonal(pts)
-    if candidate_count(pts, base) > MAX_CANDIDATE_PAIRS:
+    small = len(pts) ** 2 <= MAX_CANDIDATE_PAIRS  # a point meets each other point at most once
+    if not small and candidate_count(pts, base) > MAX_CANDIDATE_PAIRS:
         return _open3d_cluster_labels(pts, base)
     pairs = radius_pairs(pts, base)
     spacing = float(np.median(nearest_other_distances(pts, pairs)))
     eps = max(base, 3.0 * spacing)
     if eps != base:
-        if candidate_count(pts, eps) > MAX_CANDIDATE_PAIRS:
+        if not small and candidate_count(pts, eps) > MAX_CANDIDATE_PAIRS:
             return _open3d_cluster_labels(pts, base)
         pairs = radius_pairs(pts, eps)
     return dbscan_labels(pts, eps, CLUSTER_MIN_POINTS, pairs)

@@ -164,3 +164,13 @@ def test_dense_clouds_cluster_in_open3d_with_the_same_labels(monkeypatch) -> Non
     numpy_labels = scans.cluster_labels(points)
     monkeypatch.setattr(scans, "MAX_CANDIDATE_PAIRS", 1000)
     np.testing.assert_array_equal(scans.cluster_labels(points), numpy_labels)
+
+
+def test_radius_pairs_by_table_and_by_search_are_the_same(monkeypatch) -> None:
+    from xpoint.data import radius_search
+
+    points = _clouds()[1]
+    by_table = radius_pairs(points, 0.05)
+    monkeypatch.setattr(radius_search, "_TABLE_CELLS", 0)
+    by_search = radius_pairs(points, 0.05)
+    assert all(np.array_equal(a, b) for a, b in zip(by_table, by_search))
