@@ -156,12 +156,12 @@ def _scan_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--remove-plane",
         action="store_true",
-        help="remove the dominant plane (a table or floor; RANSAC, open3d)",
+        help="remove the dominant plane (a table or floor; RANSAC, open3d's result)",
     )
     g.add_argument(
         "--largest-cluster",
         action="store_true",
-        help="keep only the largest cluster of points (DBSCAN, open3d): the object in a scene",
+        help="keep only the largest cluster of points (DBSCAN as open3d's): the object in a scene",
     )
 
 

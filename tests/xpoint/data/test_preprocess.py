@@ -168,9 +168,9 @@ def test_preprocess_map_back_equals_the_kdtree_map() -> None:
 
 
 def test_scene_checks_give_the_same_plane_every_run() -> None:
-    """open3d's RANSAC runs on one thread: on several its iterations share one random generator
-    and the dominant plane (and the warning's share) changed from run to run (on these shapes
-    4 and 2 different inlier counts in 8 runs before)."""
+    """The RANSAC plane is the same every run: open3d's on several threads, whose iterations
+    share one random generator, changed from run to run (on these shapes 4 and 2 different
+    inlier counts in 8 runs); it ran on one thread, and now runs in NumPy (`xpoint.data.ransac`)."""
     from xpoint.data.scans import plane_inliers
     from xpoint.data.synth import generate_shape
 
