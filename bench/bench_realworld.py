@@ -112,6 +112,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the numbers here")
     ap.add_argument("--parts", default="asbc", help="which tables: any of a, s, b, c")
+    ap.add_argument(
+        "--up-model",
+        default=None,
+        help="(b): the up-axis model --up auto asks (default: the shipped one; 'none': the "
+        "model's own familiarity score, as before the classifier)",
+    )
     args = ap.parse_args()
     import torch
 
@@ -131,7 +137,7 @@ def main() -> int:
     if "s" in args.parts:
         results["scans"] = part_s(model, ckpt, objs)
     if "b" in args.parts:
-        results["auto"] = part_b(model, ckpt, objs, rng)
+        results["auto"] = part_b(model, ckpt, objs, rng, args.up_model)
     if "c" in args.parts:
         results["ood"] = part_c(model, ckpt, objs, np.random.default_rng(args.seed + 1), args)
     print(f"\ntotal {time.perf_counter() - t_start:.1f} s")
@@ -181,8 +187,8 @@ def part_s(model, ckpt, objs: list[dict]) -> dict:
     return out
 
 
-def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
-    """(b) re-oriented, up='auto'."""
+def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator, up_model=None) -> dict:
+    """(b) re-oriented, up='auto' (`up_model`: see --up-model)."""
     from xpoint.data.orient import CANDIDATE_UPS, rotation_to_y_up
     from xpoint.explain.explanation import explain_shapes
 
@@ -192,7 +198,7 @@ def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
             pts = o["y_up"] @ tilt_yaw(rng).T @ rotation_to_y_up(u)  # file frame with up = u
             inputs.append(pts)
             meta.append((o, u))
-    ex = explain_shapes(model, ckpt, inputs, up="auto")
+    ex = explain_shapes(model, ckpt, inputs, up="auto", up_model=up_model)
     per_obj: dict[str, list[float]] = {}
     found = 0
     uncertain = 0
@@ -202,14 +208,17 @@ def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
         uncertain += e.orientation.uncertain
     rows = [[k, f"{np.mean(v):.3f}", f"{min(v):.3f}"] for k, v in per_obj.items()]
     allf = [f for v in per_obj.values() for f in v]
+    method = ex[0].orientation.method if ex else None
+    used = f"{method}: {ex[0].orientation.up_model}" if method == "classifier" else method
     print("\n(b) the same objects, each up direction x random yaw x tilt <= 10 deg, up='auto'")
+    print(f"    orientation chosen by: {used}")
     print(table(rows, ["object", "mean consistent", "worst"]))
     print(
         f"mean category-consistent fraction: {np.mean(allf):.3f} over {len(allf)} inputs; "
         f"auto found the up axis in {found} of {len(allf)} ({uncertain} flagged uncertain)"
     )
     return {"mean": float(np.mean(allf)), "found_up": found, "inputs": len(allf),
-            "uncertain": uncertain}  # fmt: skip
+            "uncertain": uncertain, "method": method}  # fmt: skip
 
 
 def part_c(model, ckpt, objs: list[dict], rng: np.random.Generator, args) -> dict:

@@ -12,10 +12,12 @@ the value of its nearest model input point), so the arrays of an `Explanation` h
 per point of the file. The records and the JSON schema are defined in `xpoint.explain.types`.
 
 **Orientation.** Models expect +y up (`xpoint.data.orient`). `up="z"` etc. turns that axis of the
-file to +y first; `up="auto"` runs all six candidates in the same forward pass and keeps the one
-with the most model evidence: score = familiar share of the points + 0.01 x the mean best log
-similarity of a non-flat prototype (the second term breaks ties between fully familiar
-candidates). Chosen on synthetic validation shapes (see `bench/bench_realworld.py`).
+file to +y first; `up="auto"` asks the up-axis classifier (`xpoint.orientation`; `up_model`: the
+shipped `examples/models/up_axis_synth.pt` by default, or a file) which of the six candidates is
+up, and runs only that one through the model. With `up_model="none"` (or no classifier file) it
+runs all six candidates in the same forward pass and keeps the one with the most model evidence:
+score = familiar share of the points + 0.01 x the mean best log similarity of a non-flat
+prototype (`bench/bench_orientation.py` shows that this rarely finds the axis).
 
 **Predicted affordances.** Multi-class: the points whose argmax class is the affordance;
 multi-label: the points whose probability of it is >= 0.5. An affordance is explained when it
@@ -195,10 +197,13 @@ class ExplainOptions:
     sample_points: int = 10000
     seed: int = 0
     command: str | None = None
+    up_model: Any = None
 
     def check(self) -> None:
         """ValueError (UsageError) naming the parameter for an invalid setting."""
         check_up_or_raise(self.up)
+        if self.up_model is not None and self.up != "auto":
+            raise UsageError("up_model is used only with up='auto'", parameter="up_model")
         check_at_least("top_k", self.top_k, 1)
         check_in_range("min_fraction", self.min_fraction, 0.0, 1.0, high_open=True)
         check_in_range("familiarity", self.familiarity, 0.0, 1.0)
@@ -622,17 +627,46 @@ def _sentence(obj: str, entry: AffordanceEvidence, projected: bool, unfamiliar: 
 
 
 def _orientation_for(
-    requested: str, candidates: Sequence[str], fws: Sequence[_Forward]
+    requested: str, candidates: Sequence[str], fws: Sequence[_Forward], choice: Any = None
 ) -> tuple[int, OrientationRecord]:
-    """The chosen candidate's position and the orientation record."""
+    """The chosen candidate's position and the orientation record (`choice`: the up-axis
+    classifier's `UpChoice`, whose up is the only candidate)."""
     if requested != "auto":
         return 0, OrientationRecord(requested=requested, up=requested)
+    if choice is not None:
+        return 0, OrientationRecord(
+            requested="auto",
+            up=choice.up,
+            scores=dict(choice.probabilities),
+            margin=choice.margin,
+            uncertain=choice.uncertain,
+            method="classifier",
+            probabilities=dict(choice.probabilities),
+            up_model=str(choice.model),
+        )
     scores = {u: round(orientation_score(fw), 6) for u, fw in zip(candidates, fws)}
     best, margin, uncertain = choose_up(scores)
     rec = OrientationRecord(
-        requested="auto", up=best, scores=scores, margin=round(margin, 6), uncertain=uncertain
+        requested="auto",
+        up=best,
+        scores=scores,
+        margin=round(margin, 6),
+        uncertain=uncertain,
+        method="familiarity",
     )
     return list(candidates).index(best), rec
+
+
+def _up_choices(opt: ExplainOptions, prepared: Sequence[Any]) -> list[Any]:
+    """Per shape, the up-axis classifier's `UpChoice` (`up="auto"` with a classifier) or None."""
+    if opt.up != "auto":
+        return [None] * len(prepared)
+    from xpoint.orientation.classify import resolve_up_classifier
+
+    clf = resolve_up_classifier(opt.up_model)
+    if clf is None:
+        return [None] * len(prepared)
+    return [clf.choose(p.prep.points, seed=opt.seed) for p in prepared]
 
 
 def _assemble(
@@ -795,7 +829,9 @@ def explain_shapes(
             default "y"), `top_k` (3), `min_fraction` (0.02), `familiarity` (override of the
             prototype test's threshold, in [0, 1]), `remove_outliers`, `remove_plane`,
             `largest_cluster` (False), `sample_points` (points sampled from a mesh, 10000),
-            `seed` (0), `command` (recorded in provenance).
+            `seed` (0), `command` (recorded in provenance), `up_model` (with `up="auto"`: an
+            up-axis model file or `UpClassifier`; None: the shipped one; "none": the model's
+            own familiarity score instead).
 
     Returns:
         One `Explanation` per shape, in order.
@@ -813,8 +849,12 @@ def explain_shapes(
     names = list(names) if names is not None else [None] * len(shapes)
     indices = list(indices) if indices is not None else [None] * len(shapes)
     prepared = [_prepared(s, nm, ix, opt, n) for s, nm, ix in zip(shapes, names, indices)]
-    candidates = list(CANDIDATE_UPS) if opt.up == "auto" else [opt.up]
-    preps = [[_oriented(p.prep, u) for u in candidates] for p in prepared]
+    choices = _up_choices(opt, prepared)
+    cands = [
+        [c.up] if c is not None else list(CANDIDATE_UPS) if opt.up == "auto" else [opt.up]
+        for c in choices
+    ]
+    preps = [[_oriented(p.prep, u) for u in cs] for p, cs in zip(prepared, cands)]
     xyz = np.stack([q.points for row in preps for q in row]) if preps else np.zeros((0, n, 3))
     t0 = time.perf_counter()
     with placed(model, device) as dev:  # eval mode on dev; given back where and as it was
@@ -822,16 +862,17 @@ def explain_shapes(
         fws = _forward_batch(model, ckpt, xyz, dev, calibration, opt.familiarity, batch_size)
     forward_s = (time.perf_counter() - t0) / max(1, len(prepared))
     head, model_rec = _head(model), _model_record(model, ckpt)
-    out = []
-    k = len(candidates)
+    out, lo = [], 0
     for i, p in enumerate(prepared):
-        pos, orientation = _orientation_for(opt.up, candidates, fws[i * k : (i + 1) * k])
+        k = len(cands[i])
+        pos, orientation = _orientation_for(opt.up, cands[i], fws[lo : lo + k], choices[i])
         p.timing["forward"] = forward_s
         out.append(
             _assemble(
-                model, ckpt, head, p, preps[i][pos], fws[i * k + pos], orientation, opt, model_rec
+                model, ckpt, head, p, preps[i][pos], fws[lo + pos], orientation, opt, model_rec
             )
         )
+        lo += k
     return out
 
 
@@ -867,6 +908,11 @@ def _orientation_line(o: OrientationRecord | None) -> str | None:
     ranked = sorted(o.scores.items(), key=lambda kv: -kv[1])
     alts = ", ".join(f"{u} {s:.2f}" for u, s in ranked[:3])
     verdict = "uncertain: check it, or pass --up" if o.uncertain else "clear"
+    if o.method == "classifier":
+        return (
+            f"Orientation: chose {o.up} as up (--up auto, up-axis classifier; probabilities "
+            f"{alts}; {verdict})."
+        )
     return (
         f"Orientation: chose {o.up} as up (--up auto; scores {alts}; margin "
         f"{o.margin:.3f}, {verdict})."

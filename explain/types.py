@@ -363,12 +363,20 @@ class OrientationRecord(_Record):
     up: str
     """The file axis used as up."""
     scores: dict[str, float] = field(default_factory=dict)
-    """With "auto": each candidate's score (familiar share of the points plus 0.01 x the mean
-    best log similarity, higher = more model evidence)."""
+    """With "auto": each candidate's score, higher = chosen: with `method` "classifier" the
+    up-axis classifier's probability; with "familiarity" the familiar share of the points plus
+    0.01 x the mean best log similarity."""
     margin: float | None = None
     """With "auto": the best score minus the runner-up's."""
     uncertain: bool = False
-    """With "auto": margin below 0.02; the orientation is a guess."""
+    """With "auto": the orientation is a guess (classifier: best probability below the model
+    file's `uncertain_below`; familiarity: margin below 0.02)."""
+    method: str | None = None
+    """With "auto": "classifier" (the up-axis model) or "familiarity" (the model's own score)."""
+    probabilities: dict[str, float] = field(default_factory=dict)
+    """With the classifier: each candidate's probability of being up (sums to 1)."""
+    up_model: str | None = None
+    """With the classifier: the up-axis model file."""
 
 
 @dataclass

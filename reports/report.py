@@ -416,6 +416,7 @@ def build_report(
     device: Any = "cpu",
     seed: int = 0,
     up: str | None = None,
+    up_model: str | None = None,
     batch_size: int = BATCH_SIZE,
     explain: Callable[..., Explanation] | None = None,
     command: str | None = None,
@@ -435,6 +436,8 @@ def build_report(
         device: where the model runs.
         seed: seeds resampling of shapes with fewer points than the model.
         up: the up axis of the shapes, passed to the explanation (None: its default).
+        up_model: with `up="auto"`, the up-axis model file (None: the shipped one; "none": the
+            model's own familiarity score).
         batch_size: shapes explained together (a run cut off loses at most one batch).
         explain: the explanation function (default `xpoint.explain.explanation.explain_shape`).
         command: the command line, for the provenance (default: this function's call).
@@ -447,19 +450,25 @@ def build_report(
 
     t_start = time.perf_counter()
     _check_settings(workers, top_k, batch_size)
+    if up_model is not None:
+        from xpoint.orientation.classify import check_up_setting
+
+        check_up_setting(up, up_model)
     scan = scan_shapes(data, limit, recursive)
     command = command or f"xpoint.reports.build_report(data={str(data)!r}, out={str(out)!r})"
     settings = {
         "top_k": top_k, "png": png, "workers": workers, "device": str(device), "seed": seed,
         "limit": limit, "recursive": recursive, "up": up, "batch_size": batch_size,
     }  # fmt: skip
+    if up_model is not None:
+        settings["up_model"] = up_model
     busy = _work_left(model, Path(out), scan.shapes, top_k=top_k, png=png, overwrite=overwrite)
     with RenderPool(workers if busy else 0, warm=(warm_up, png)) as pool:  # start while loading
         device = resolve_device(str(device)) if isinstance(device, str) else device
         m = _load(model, device)
         explainer = ReportExplainer(
             m.model, m.ckpt, path=m.path, sha256=m.sha256, top_k=top_k, device=device,
-            seed=seed, up=up, explain=explain,
+            seed=seed, up=up, up_model=up_model, explain=explain,
         )  # fmt: skip
         # under torchrun rank 0 holds the folder, each rank reports its shard (`report_ranks`)
         with ranks.open_folder(out, command) as folder, _disk_full_is_one_line(folder):

@@ -72,6 +72,7 @@ class ReportExplainer:
         device: Any,
         seed: int,
         up: str | None = None,
+        up_model: str | None = None,
         explain: Callable[..., Any] | None = None,
     ):
         from xpoint.explain import explanation
@@ -90,6 +91,10 @@ class ReportExplainer:
             if not _accepts(self.single, "up"):
                 raise UsageError("up: this version of xpoint.explain has no orientation option")
             self.kwargs["up"] = up
+        if up_model is not None:
+            if not _accepts(self.single, "up_model"):
+                raise UsageError("up_model: this version of xpoint.explain has no up-axis model")
+            self.kwargs["up_model"] = up_model
 
     def explain(
         self, sources: Sequence[Any], shapes: Sequence[Any]

@@ -155,6 +155,9 @@ class Explainer:
         top_k: prototypes reported per affordance.
         min_fraction: an affordance must cover more than this fraction of the points.
         familiarity: the familiarity threshold (default: the projection's recorded quantile).
+        up_model: what `explain(up="auto")` asks for the up axis: an up-axis model file (read
+            and checked now), None (the shipped `examples/models/up_axis_synth.pt`) or "none"
+            (the model's own familiarity score).
 
     Attributes:
         checkpoint: the `Checkpoint`.
@@ -169,7 +172,12 @@ class Explainer:
         top_k: int = 3,
         min_fraction: float = 0.02,
         familiarity: float | None = None,
+        up_model: str | os.PathLike[str] | None = None,
     ) -> None:
+        from xpoint.orientation.classify import check_up_setting
+
+        check_up_setting("auto", up_model)  # a bad file fails here, in one line
+        self.up_model = up_model
         self.checkpoint = Checkpoint.of(ckpt)
         self.device = resolve_device(device)
         self.options: dict[str, Any] = {
@@ -195,9 +203,9 @@ class Explainer:
 
         Args:
             shape: a path (`.ply`, `.obj`, `val.h5#3`, ...), a `LoadedShape` or an (M, 3) array.
-            up: the shape's up axis (`y`, `-y`, `z`, `-z`, `x`, `-x` or `auto`) when this
-                xpoint's explanations support orientation; None keeps the default (y up, the
-                benchmark's convention).
+            up: the shape's up axis (`y`, `-y`, `z`, `-z`, `x`, `-x` or `auto`: the up-axis
+                classifier, see `up_model`) when this xpoint's explanations support
+                orientation; None keeps the default (y up, the benchmark's convention).
             name: the object's name in the sentence (default: from the file name).
             index: the shape of an `.h5` file.
             remove_outliers: drop statistical outliers before resampling (scans).
@@ -213,6 +221,8 @@ class Explainer:
                     "up: this xpoint's explanations do not support orientation", parameter="up"
                 )
             options["up"] = up
+            if up == "auto" and self.up_model is not None:
+                options["up_model"] = self.up_model
         return explain_shape(
             self._model,
             self.checkpoint.as_dict(),

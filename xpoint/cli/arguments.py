@@ -72,4 +72,34 @@ def add_overwrite(p: argparse.ArgumentParser | argparse._ArgumentGroup, help: st
     p.add_argument("--overwrite", action="store_true", help=help)
 
 
-__all__ = ["add_batch_size", "add_command", "add_model", "add_model_and_data", "add_overwrite"]
+def add_up_model(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """`--up-model PATH`: the up-axis classifier `--up auto` asks (`xpoint.orientation`)."""
+    p.add_argument(
+        "--up-model",
+        default=None,
+        metavar="PATH",
+        help="with --up auto: the up-axis model file (default: the shipped "
+        "examples/models/up_axis_synth.pt); 'none': choose by the model's own familiarity "
+        "instead (rarely right, the behaviour before the classifier)",
+    )
+
+
+def check_up_model(up: str | None, up_model: str | None) -> None:
+    """`--up-model` only with `--up auto`, and its file read now (before any work), so a bad one
+    is one line naming it (`xpoint.orientation.classify.check_up_setting`)."""
+    if up_model is None:
+        return
+    from xpoint.orientation.classify import check_up_setting
+
+    check_up_setting(up, up_model)
+
+
+__all__ = [
+    "add_batch_size",
+    "add_command",
+    "add_model",
+    "add_model_and_data",
+    "add_overwrite",
+    "add_up_model",
+    "check_up_model",
+]

@@ -25,7 +25,14 @@ import shlex
 import sys
 from pathlib import Path
 
-from xpoint.cli.arguments import add_batch_size, add_command, add_model, add_overwrite
+from xpoint.cli.arguments import (
+    add_batch_size,
+    add_command,
+    add_model,
+    add_overwrite,
+    add_up_model,
+    check_up_model,
+)
 from xpoint.precision import add_precision_argument, set_precision
 
 log = logging.getLogger("xpoint")
@@ -100,9 +107,11 @@ def _model_options(p: argparse.ArgumentParser) -> None:
         "--up",
         choices=UP_CHOICES,
         default="y",
-        help="the file's up axis; it is turned to +y, the model's convention. auto: try all "
-        "six and keep the one the model finds most familiar",
+        help="the file's up axis; it is turned to +y, the model's convention. auto: the "
+        "up-axis classifier (--up-model) picks one of the six and the summary says how sure "
+        "it is (default: y)",
     )
+    add_up_model(g)
     g.add_argument(
         "--top-k",
         type=int,
@@ -205,12 +214,15 @@ def _check_args(args: argparse.Namespace) -> None:
     from xpoint.explain.explanation import ExplainOptions
 
     ExplainOptions(
+        up=args.up,
+        up_model=args.up_model,
         top_k=args.top_k,
         min_fraction=args.min_fraction,
         familiarity=args.familiarity,
         sample_points=args.sample_points,
     ).check()
     check_at_least("batch_size", args.batch_size, 1)
+    check_up_model(args.up, args.up_model)
 
 
 def _targets(args: argparse.Namespace, shapes: list[str]) -> list[Path]:
@@ -266,6 +278,7 @@ def run(args: argparse.Namespace) -> int:
         device=device,
         batch_size=args.batch_size,
         up=args.up,
+        up_model=args.up_model,
         top_k=args.top_k,
         min_fraction=args.min_fraction,
         familiarity=args.familiarity,

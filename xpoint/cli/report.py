@@ -15,7 +15,13 @@ import json
 import logging
 import sys
 
-from xpoint.cli.arguments import add_command, add_model_and_data, add_overwrite
+from xpoint.cli.arguments import (
+    add_command,
+    add_model_and_data,
+    add_overwrite,
+    add_up_model,
+    check_up_model,
+)
 
 log = logging.getLogger("xpoint")
 
@@ -90,8 +96,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
         default=None,
         choices=["y", "-y", "z", "-z", "x", "-x", "auto"],
         help="the shapes' up axis, passed to the explanation (default: the explanation's own, "
-        "y; auto: the orientation with the most model evidence, recorded per shape)",
+        "y; auto: the up-axis classifier picks it, recorded per shape)",
     )
+    add_up_model(p)
     p.set_defaults(func=run)
 
 
@@ -104,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     from xpoint.distributed import context, init_distributed, launched_by_torchrun, shutdown
     from xpoint.reports.report import build_report
 
+    check_up_model(args.up, args.up_model)
     _, device = init_distributed(args.device)  # this rank's device under torchrun
     device = device if launched_by_torchrun() and device.type != "cpu" else args.device
     try:
@@ -120,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
             device=device,
             seed=args.seed,
             up=args.up,
+            up_model=args.up_model,
             command=" ".join(["xpoint", *sys.argv[1:]]),
         )
         main = context().is_main
