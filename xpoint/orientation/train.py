@@ -49,14 +49,14 @@ class UpTrainConfig:
         aug: the training perturbations.
     """
 
-    epochs: int = 30
-    n_points: int = 512
+    epochs: int = 40
+    n_points: int = 384
     batch_size: int = 16
     lr: float = 2e-3
     weight_decay: float = 1e-4
     holdout_every: int = 10
-    widths: tuple[int, ...] = (32, 64, 128)
-    hidden: int = 64
+    widths: tuple[int, ...] = (64, 128, 256)
+    hidden: int = 128
     min_accuracy: float = 0.95
     seed: int = 0
     aug: Augmentation = field(default_factory=Augmentation)
