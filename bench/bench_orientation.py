@@ -54,8 +54,8 @@ def _scores(fw: object) -> dict[str, float]:
     }
 
 
-def _shapes(args: argparse.Namespace, ckpt: dict) -> tuple[list[np.ndarray], str]:
-    """The y-up shapes to turn, and what they are."""
+def _shapes(args: argparse.Namespace, ckpt: dict) -> tuple[list[np.ndarray], list[str], str]:
+    """The y-up shapes to turn, their categories, and what they are."""
     from xpoint.data.h5 import read_split
 
     if args.split == "val":
@@ -65,12 +65,13 @@ def _shapes(args: argparse.Namespace, ckpt: dict) -> tuple[list[np.ndarray], str
         with h5py.File(path) as f:
             total = len(f["coords"])
         pick = np.linspace(0, total - 1, min(args.shapes, total)).round().astype(int)
-        return list(read_split(path, pick)["coords"]), f"{len(pick)} val shapes ({path})"
+        split = read_split(path, pick)
+        return list(split["coords"]), split["category"], f"{len(pick)} val shapes ({path})"
     indices = sorted(ckpt["provenance"]["data"]["selection"]["indices"])
     pick = np.linspace(0, len(indices) - 1, min(args.shapes, len(indices))).round().astype(int)
     chosen = [indices[i] for i in pick]
-    coords = read_split(Path(args.data) / "train.h5", chosen)["coords"]
-    return list(coords), f"{len(chosen)} selection-holdout shapes"
+    split = read_split(Path(args.data) / "train.h5", chosen)
+    return list(split["coords"]), split["category"], f"{len(chosen)} selection-holdout shapes"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     model, ckpt = load_model(args.model)
-    shapes, what = _shapes(args, ckpt)
+    shapes, categories, what = _shapes(args, ckpt)
+    per_category: dict[str, list[int]] = {}
     clf = load_up_classifier(args.up_model)
     rng = np.random.default_rng(args.seed)
     opt = ExplainOptions(up="auto")
@@ -109,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     hits: dict[str, int] = {}
     total = 0
     classifier = "classifier" + (" (trained on most of these shapes)" * (args.split != "val"))
-    for y_up in shapes:
+    for y_up, category in zip(shapes, categories):
         y_up = np.asarray(y_up, dtype=np.float64)
         for true_up in CANDIDATE_UPS:
             pts = y_up @ tilt_yaw(rng).T @ rotation_to_y_up(true_up)  # file frame, up = true_up
@@ -123,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
             for name, values in per.items():
                 chosen = CANDIDATE_UPS[int(np.argmax(values))]
                 hits[name] = hits.get(name, 0) + int(chosen == true_up)
+                if name == classifier:
+                    per_category.setdefault(category, []).append(int(chosen == true_up))
             total += 1
     print(f"command: OMP_NUM_THREADS=1 python {' '.join(map(shlex.quote, sys.argv))}")
     print(f"model: {args.model}\nup-axis model: {clf.path}")
@@ -130,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'score':<12}  {'right up axis':>14}")
     for name, h in hits.items():
         print(f"{name:<12}  {h:>5} / {total:<4} {100 * h / total:5.1f} %")
+    print(f"\n{classifier} by category (right of inputs):")
+    print("  ".join(f"{c} {sum(v)}/{len(v)}" for c, v in sorted(per_category.items())))
     print(f"\ntotal {time.perf_counter() - t0:.1f} s")
     return 0
 

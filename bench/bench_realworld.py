@@ -4,8 +4,9 @@
     OMP_NUM_THREADS=2 python bench/bench_realworld.py [--model M] [--val data/synth/val.h5]
 
 The real objects in /work/shared/realworld are EVALUATION ONLY: nothing here tunes on them
-(every threshold comes from the checkpoint's training shapes; the orientation score and the
-familiarity tests were designed on synthetic data). Prints three tables:
+(every threshold comes from the checkpoint's training shapes; the up-axis classifier, the
+orientation score and the familiarity tests were designed on synthetic data). Prints three
+tables:
 
 (a) real objects turned to y-up with MANIFEST.json's `to_y_up`: the *category-consistent
     fraction* per object = of the points predicted as some affordance (No Label excluded),
@@ -13,7 +14,8 @@ familiarity tests were designed on synthetic data). Prints three tables:
 (a') the two noisy scans with each clean-up option.
 (b) the same objects re-oriented (each of the six up directions, a random yaw, a random tilt of
     up to 10 degrees) and explained with `up="auto"`: the same fraction, and how often auto
-    found the up direction.
+    found the up direction (`--up-model`: the up-axis classifier's file, default the shipped
+    one; `none`: the model's own familiarity score).
 (c) OOD: the shape-level unfamiliar fraction of out-of-distribution inputs (synthetic noise,
     blobs, spheres, planes, clusters; the files in realworld/ood: noise, blob, bunny, human,
     scene) against in-distribution ones (synthetic val shapes; the real objects, y-up, with and
