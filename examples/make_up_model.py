@@ -1,13 +1,14 @@
 """Train the up-axis classifier that `--up auto` uses, on the synthetic training split.
 
     xpoint data synth --out data/synth --train 800 --val 200 --seed 0      # once
-    nice -n 15 env OMP_NUM_THREADS=1 python examples/make_up_model.py       # ~10 min on 1 core
+    nice -n 15 env OMP_NUM_THREADS=1 python examples/make_up_model.py       # 883 s, see below
 
 writes examples/models/up_axis_synth.pt (`xpoint.orientation.model_file`). Every 10th training
 shape is held out to choose the epoch and the uncertainty threshold; the validation split and
 real objects are not read. Seeded: the same data, options and torch version give the same file
 (up to its `created` time). Prints the per-epoch losses and accuracies, then the held-out
-accuracy, the threshold and the time taken.
+accuracy, the threshold and the time taken: the shipped file took 883 s with 1 torch thread,
+niced on a 2-core machine shared with other training jobs (bench/README.md, "Orientation").
 """
 
 from __future__ import annotations
