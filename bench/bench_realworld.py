@@ -4,8 +4,9 @@
     OMP_NUM_THREADS=2 python bench/bench_realworld.py [--model M] [--val data/synth/val.h5]
 
 The real objects in /work/shared/realworld are EVALUATION ONLY: nothing here tunes on them
-(every threshold comes from the checkpoint's training shapes; the orientation score and the
-familiarity tests were designed on synthetic data). Prints three tables:
+(every threshold comes from the checkpoint's training shapes; the up-axis classifier, the
+orientation score and the familiarity tests were designed on synthetic data). Prints three
+tables:
 
 (a) real objects turned to y-up with MANIFEST.json's `to_y_up`: the *category-consistent
     fraction* per object = of the points predicted as some affordance (No Label excluded),
@@ -13,7 +14,8 @@ familiarity tests were designed on synthetic data). Prints three tables:
 (a') the two noisy scans with each clean-up option.
 (b) the same objects re-oriented (each of the six up directions, a random yaw, a random tilt of
     up to 10 degrees) and explained with `up="auto"`: the same fraction, and how often auto
-    found the up direction.
+    found the up direction (`--up-model`: the up-axis classifier's file, default the shipped
+    one; `none`: the model's own familiarity score).
 (c) OOD: the shape-level unfamiliar fraction of out-of-distribution inputs (synthetic noise,
     blobs, spheres, planes, clusters; the files in realworld/ood: noise, blob, bunny, human,
     scene) against in-distribution ones (synthetic val shapes; the real objects, y-up, with and
@@ -112,6 +114,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the numbers here")
     ap.add_argument("--parts", default="asbc", help="which tables: any of a, s, b, c")
+    ap.add_argument(
+        "--up-model",
+        default=None,
+        help="(b): the up-axis model --up auto asks (default: the shipped one; 'none': the "
+        "model's own familiarity score, as before the classifier)",
+    )
     args = ap.parse_args()
     import torch
 
@@ -131,7 +139,7 @@ def main() -> int:
     if "s" in args.parts:
         results["scans"] = part_s(model, ckpt, objs)
     if "b" in args.parts:
-        results["auto"] = part_b(model, ckpt, objs, rng)
+        results["auto"] = part_b(model, ckpt, objs, rng, args.up_model)
     if "c" in args.parts:
         results["ood"] = part_c(model, ckpt, objs, np.random.default_rng(args.seed + 1), args)
     print(f"\ntotal {time.perf_counter() - t_start:.1f} s")
@@ -181,8 +189,8 @@ def part_s(model, ckpt, objs: list[dict]) -> dict:
     return out
 
 
-def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
-    """(b) re-oriented, up='auto'."""
+def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator, up_model=None) -> dict:
+    """(b) re-oriented, up='auto' (`up_model`: see --up-model)."""
     from xpoint.data.orient import CANDIDATE_UPS, rotation_to_y_up
     from xpoint.explain.explanation import explain_shapes
 
@@ -192,7 +200,7 @@ def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
             pts = o["y_up"] @ tilt_yaw(rng).T @ rotation_to_y_up(u)  # file frame with up = u
             inputs.append(pts)
             meta.append((o, u))
-    ex = explain_shapes(model, ckpt, inputs, up="auto")
+    ex = explain_shapes(model, ckpt, inputs, up="auto", up_model=up_model)
     per_obj: dict[str, list[float]] = {}
     found = 0
     uncertain = 0
@@ -202,14 +210,17 @@ def part_b(model, ckpt, objs: list[dict], rng: np.random.Generator) -> dict:
         uncertain += e.orientation.uncertain
     rows = [[k, f"{np.mean(v):.3f}", f"{min(v):.3f}"] for k, v in per_obj.items()]
     allf = [f for v in per_obj.values() for f in v]
+    method = ex[0].orientation.method if ex else None
+    used = f"{method}: {ex[0].orientation.up_model}" if method == "classifier" else method
     print("\n(b) the same objects, each up direction x random yaw x tilt <= 10 deg, up='auto'")
+    print(f"    orientation chosen by: {used}")
     print(table(rows, ["object", "mean consistent", "worst"]))
     print(
         f"mean category-consistent fraction: {np.mean(allf):.3f} over {len(allf)} inputs; "
         f"auto found the up axis in {found} of {len(allf)} ({uncertain} flagged uncertain)"
     )
     return {"mean": float(np.mean(allf)), "found_up": found, "inputs": len(allf),
-            "uncertain": uncertain}  # fmt: skip
+            "uncertain": uncertain, "method": method}  # fmt: skip
 
 
 def part_c(model, ckpt, objs: list[dict], rng: np.random.Generator, args) -> dict:
