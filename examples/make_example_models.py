@@ -246,6 +246,9 @@ def render(ctx: dict[str, Any]) -> str:
         "| `shapes/` | six demo shapes in six formats (`make_shapes.py` makes them); `demo.sh` "
         "explains each with the shipped model |",
         "| `make_example_models.py` | ships the two models from a study and writes this file |",
+        "| `models/up_axis_synth.pt` | the up-axis classifier `--up auto` uses "
+        "(`xpoint.orientation`), trained on the synthetic training split by "
+        "`make_up_model.py` (its docstring has the command, the held-out accuracy and the time) |",
         "",
         "## Reproduce the example models",
         "",

@@ -25,11 +25,11 @@ import torch
 from torch.utils.data import Subset
 
 from xpoint import prototype_schedule as schedule
-from xpoint.models import pure_anchors
 from xpoint.checkpoint import checkpoint_config, load_checkpoint, load_model
 from xpoint.config import replace
 from xpoint.data.h5 import ShapeDataset
 from xpoint.health import prototype_health
+from xpoint.models import pure_anchors
 from xpoint.train import _carve_selection, _resolve_data
 
 
