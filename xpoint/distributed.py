@@ -142,22 +142,50 @@ def init_distributed(device_spec: str = "auto") -> tuple[DistContext, torch.devi
     return ctx, device
 
 
+SHUTDOWN_WAIT_S = 120.0
+"""How long a rank leaving a run that worked waits for the others to reach `shutdown`."""
+
+
+def _wait_for_every_rank(dist: Any) -> None:
+    """Return once every rank has finished its last collective (or after `SHUTDOWN_WAIT_S`).
+
+    A gloo barrier is not enough: a rank can return from it and tear its connections down while
+    another still completes its side of the same barrier, and that one aborts at exit
+    ("terminate called without an active exception"). So after the barrier each rank counts
+    itself in the rendezvous store (plain request / reply over TCP, no gloo work in flight) and
+    leaves only when every rank has: by then no rank has a collective running."""
+    import time
+
+    dist.barrier()
+    try:
+        store = dist.distributed_c10d._get_default_store()
+    except (AttributeError, RuntimeError, ValueError):
+        return
+    world = dist.get_world_size()
+    key = "xpoint/shutdown"
+    deadline = time.monotonic() + SHUTDOWN_WAIT_S
+    count = store.add(key, 1)
+    while count < world and time.monotonic() < deadline:
+        time.sleep(0.01)
+        count = store.add(key, 0)
+
+
 def shutdown() -> None:
     """Leave the process group (a no-op when single-process).
 
-    On the way out of a run that worked, the ranks first wait for each other (a barrier): a
-    rank that tears its gloo connections down while another still has work in flight from the
-    last collective made that one abort at exit ("terminate called without an active
-    exception"; a 2-process push script did so in 5 of 28 runs, and in 0 of 20 with the
-    barrier). When an exception is on its way out (`shutdown` is called from `finally`), there
-    is no barrier: the other ranks may never reach one, and this rank leaving is what lets
-    torchrun stop them."""
+    On the way out of a run that worked, the ranks first wait for each other
+    (`_wait_for_every_rank`): a rank that tears its gloo connections down while another still
+    has work in flight from the last collective made that one abort at exit ("terminate called
+    without an active exception"; a 2-process push script did so in 5 of 28 runs without any
+    wait, and in 1 of 12 on a loaded machine with a barrier alone). When an exception is on its
+    way out (`shutdown` is called from `finally`), there is no wait: the other ranks may never
+    reach one, and this rank leaving is what lets torchrun stop them."""
     import sys
 
     dist = torch.distributed
     if dist.is_available() and dist.is_initialized():
         if sys.exc_info()[0] is None:
-            dist.barrier()
+            _wait_for_every_rank(dist)
         dist.destroy_process_group()
 
 
