@@ -25,7 +25,8 @@ _BRUTE_BLOCK = 1 << 20
 
 def squared_distances(points: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """(K,) float64 squared distances of the pairs (i[k], j[k]), summed x, y, z in that order."""
-    return _squared(*(np.ascontiguousarray(points[:, k]) for k in range(3)), i, j)
+    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
+    return _squared(x, y, z, i, j)
 
 
 def _squared(x: np.ndarray, y: np.ndarray, z: np.ndarray, i: np.ndarray, j: np.ndarray):
@@ -104,7 +105,7 @@ def radius_pairs(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndar
     cols = [np.ascontiguousarray(pts[:, k]) for k in range(3)]
     out_i, out_j, out_d2 = [], [], []
     for i, j in _cell_pairs(pts, float(radius) * _CELL_MARGIN):
-        d2 = _squared(*cols, i, j)
+        d2 = _squared(cols[0], cols[1], cols[2], i, j)
         near = d2 < limit
         out_i.append(i[near])
         out_j.append(j[near])

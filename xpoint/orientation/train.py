@@ -165,6 +165,8 @@ def train_up_model(
     from xpoint.orientation.net import UpScorer
     from xpoint.runtime import file_sha256
 
+    if cfg.epochs < 1:
+        raise ValueError(f"train_up_model: epochs must be >= 1, got {cfg.epochs}")
     t0 = time.perf_counter()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -178,7 +180,8 @@ def train_up_model(
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s, steps) / steps))
     )
-    history, best = [], (-1.0, 0, None)
+    history: list[dict[str, Any]] = []
+    best: tuple[float, int, dict[str, Any] | None] = (-1.0, 0, None)
     for epoch in range(1, cfg.epochs + 1):
         loss, acc = _epoch(net, opt, sched, coords, rng.permutation(train_idx), rng, cfg)
         held_acc = float((probabilities(net, held_views).argmax(1) == held_labels).mean())
@@ -187,6 +190,7 @@ def train_up_model(
         log(f"epoch {epoch:3d}  loss {loss:.4f}  train {acc:.3f}  holdout {held_acc:.3f}")
         if held_acc > best[0]:
             best = (held_acc, epoch, copy.deepcopy(net.state_dict()))
+    assert best[2] is not None  # an epoch ran (checked above) and its accuracy is >= 0
     net.load_state_dict(best[2])
     clf = UpClassifier(net.eval(), cfg.n_points, 0.0, Path("."))
     probs = np.stack([clf.probabilities(p) for p in held_points])  # as at use (`classify`)
