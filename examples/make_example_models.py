@@ -202,11 +202,12 @@ def _rare_classes(val: Path, shapes: int, top_k: int = 10) -> int:
     (any of the file's points), which caps their prototypes' purity below 1."""
     import h5py
 
+    from xpoint.affordances import NUM_AFFORDANCES
     from xpoint.data.transforms import multiclass_targets
 
     with h5py.File(val, "r") as f:
         target = multiclass_targets(f["labels"][:shapes])
-    present = [(target == c).any(1).sum() for c in range(19)]
+    present = [(target == c).any(1).sum() for c in range(NUM_AFFORDANCES + 1)]
     return sum(int(n) < top_k for n in present)
 
 
@@ -512,6 +513,7 @@ def main() -> int:
         if summary.is_file():
             times[f"{cell.parent.name}/{cell.name}"] = json.loads(summary.read_text())["seconds"]
     shipped_ckpt = load_checkpoint(SHIPPED)
+    audits = [a for a in map(_audit_with_flat, args.audit) if a is not None]
     ctx = {
         "shipped": shipped,
         "baseline": baseline,
@@ -541,8 +543,8 @@ def main() -> int:
         ),
         "study_dir": str(args.study),
         "epochs": shipped_ckpt["config"]["train"]["epochs"],
-        "audits": [a for a in map(_audit_with_flat, args.audit) if a is not None],
-        "rare": {n: _rare_classes(val, n) for n in (100, 200)},
+        "audits": audits,
+        "rare": {n: _rare_classes(val, n) for n in sorted({a["data"]["shapes"] for a in audits})},
         "sizes": {"shipped": SHIPPED.stat().st_size, "baseline": BASELINE.stat().st_size},
         "times": times,
     }

@@ -30,41 +30,29 @@ from xpoint.config import replace
 from xpoint.data.h5 import ShapeDataset
 from xpoint.health import prototype_health
 from xpoint.models import pure_anchors
-from xpoint.train import _carve_selection, _resolve_data
+from xpoint.train import _carve_selection, _resolve_data, push_set
 
 
 def _push_set(cfg, data: Path):
+    """The run's push set, as `xpoint train` builds it, and its training file."""
     splits = _carve_selection(_resolve_data(data, cfg), cfg)
-    base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
-    idx = splits.train_indices
-    return base if idx is None else Subset(base, idx), splits.train_file
+    return push_set(splits, cfg), splits.train_file
 
 
-@torch.no_grad()
-def consistency(model, dataset, batch_size: int = 32) -> tuple[float, int, int]:
-    """The audit's consistency (`xpoint.explain.audit.stability`) on `dataset`: (mean
-    consistency, consistent prototypes, prototypes with eligible shapes)."""
-    from torch.utils.data import DataLoader
+def consistency(model, dataset) -> tuple[float, int, int]:
+    """The audit's consistency on `dataset` (`xpoint.explain.audit`, its other measures off):
+    (mean consistency, consistent prototypes, prototypes with eligible shapes)."""
+    from xpoint.explain.audit import audit_model
 
-    from xpoint.data.transforms import multiclass_targets
-
-    cls = model.prototypes.prototype_class.clamp(min=0)
-    hits = counts = None
-    model.eval()
-    for batch in DataLoader(dataset, batch_size=batch_size):
-        act = model(batch["points"]).activations  # (B, N, P)
-        target = multiclass_targets(batch["labels"])  # (B, N)
-        k = max(1, round(0.05 * act.shape[1]))
-        top = act.topk(k, dim=1).indices  # (B, k, P)
-        own = target.unsqueeze(-1).expand(-1, -1, len(cls)).gather(1, top) == cls
-        region = (target.unsqueeze(-1) == cls).sum(1)  # (B, P)
-        eligible = region >= (k + 1) // 2
-        ok = (own.double().mean(1) >= 0.5) & eligible
-        hits = ok.sum(0) if hits is None else hits + ok.sum(0)
-        counts = eligible.sum(0) if counts is None else counts + eligible.sum(0)
-    valid = counts > 0
-    score = hits[valid].double() / counts[valid]
-    return float(score.mean()), int((score >= 0.8).sum()), int(valid.sum())
+    res = audit_model(
+        model, dataset, batch_size=32, stability=False, faithfulness=False, suppression=False
+    )
+    counts = res.summary["counts"]
+    return (
+        float(res.summary["means"]["consistency"]),
+        counts["consistent"],
+        counts["consistency_defined"],
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

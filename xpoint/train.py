@@ -624,16 +624,19 @@ def projection_set(cfg: Any, data: str | os.PathLike[str]) -> Any:
     return base if splits.train_indices is None else Subset(cast(Any, base), splits.train_indices)
 
 
-def _push_dataset(run: _Run) -> Any:
+def push_set(splits: _Splits, cfg: Any) -> Any:
     """The training shapes without augmentation (what a push and the last layer see)."""
     from torch.utils.data import Subset
 
     from xpoint.data.h5 import ShapeDataset
 
-    cfg = run.cfg
-    base = ShapeDataset(run.splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
-    idx = run.splits.train_indices
+    base = ShapeDataset(splits.train_file, num_points=cfg.data.num_points, seed=cfg.seed)
+    idx = splits.train_indices
     return base if idx is None else Subset(cast(Any, base), idx)
+
+
+def _push_dataset(run: _Run) -> Any:
+    return push_set(run.splits, run.cfg)
 
 
 def _run_precision(precision: str | None, resume_ckpt: Mapping[str, Any] | None) -> str:

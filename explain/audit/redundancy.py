@@ -30,11 +30,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from xpoint.health import DEAD_SHARE
+
 DUPLICATE_COSINE = 0.95
 DUPLICATE_MU = 0.05
 DUPLICATE_LOG_SIGMA = 0.1
-DEAD_SHARE = 0.01
-"""A prototype winning fewer than this share of its class's points is dead (`xpoint.health`)."""
 
 
 def anchor_duplicate_pairs(

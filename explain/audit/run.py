@@ -65,7 +65,7 @@ from xpoint.records import AuditSummary
 
 SCHEMA = "xpoint.audit"
 SCHEMA_VERSION = 2
-"""2: `dead` is a win share below 1 % of the class's points (`redundancy.DEAD_SHARE`), not
+"""2: `dead` is a win share below 1 % of the class's points (`xpoint.health.DEAD_SHARE`), not
 "never wins"; `win_share` and `own_wins` columns added."""
 CAP_MU = 0.9
 """Prototypes with mu >= 0.9 are caps (a density peaked at the anchor); below, rings."""

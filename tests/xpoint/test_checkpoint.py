@@ -207,32 +207,22 @@ def test_a_version_1_checkpoint_keeps_the_recipe_it_was_made_with(tmp_path: Path
     assert model.add_on is None
 
 
-def test_a_version_2_checkpoint_keeps_the_nearest_point_push(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("version", "push"), [(2, "nearest"), (3, "distinct")])
+def test_an_older_checkpoint_keeps_the_push_it_was_made_with(
+    tmp_path: Path, version: int, push: str
+) -> None:
     from xpoint.checkpoint import checkpoint_config
 
     path = make_tiny_checkpoint(tmp_path / "m.pt")
     raw = torch.load(path, weights_only=True)
-    raw["format_version"] = 2
+    raw["format_version"] = version
     raw["config"]["train"].pop("push_select")
     torch.save(raw, path)
     loaded = load_checkpoint(path)
     assert loaded["format_version"] == 4
-    assert checkpoint_config(loaded).train.push_select == "nearest"
+    assert checkpoint_config(loaded).train.push_select == push
     fresh = load_checkpoint(make_tiny_checkpoint(tmp_path / "new.pt"))
     assert checkpoint_config(fresh).train.push_select == "pure"
-
-
-def test_a_version_3_checkpoint_keeps_the_distinct_push(tmp_path: Path) -> None:
-    from xpoint.checkpoint import checkpoint_config
-
-    path = make_tiny_checkpoint(tmp_path / "m.pt")
-    raw = torch.load(path, weights_only=True)
-    raw["format_version"] = 3
-    raw["config"]["train"].pop("push_select")
-    torch.save(raw, path)
-    loaded = load_checkpoint(path)
-    assert loaded["format_version"] == 4
-    assert checkpoint_config(loaded).train.push_select == "distinct"
 
 
 def test_a_malicious_pickle_is_refused_and_never_runs(

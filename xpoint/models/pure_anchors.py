@@ -1,9 +1,11 @@
 """Pure anchors for a push: each class's anchors on the training points whose neighbourhoods
 are most its own.
 
-    sample = PuritySample.for_dataset(len(dataset), num_points=N, dim=D)
+    sample = PuritySample.for_dataset(len(dataset), num_points=N)
     sample.add(shape_index, features, labels, task)          # per batch, in dataset order
-    rows = pure_anchors(bank.of_class(c), sample, c, count)  # per class
+    features, regions, shape = sample.tensors()
+    rows, scores = pure_anchors(bank.of_class(c), features, regions[..., c], shape, count,
+                                taken=anchors_of_other_classes)   # per class
 
 A prototype explains by its support: in each shape, the points it activates most. With mu = 1
 (the push's `keep` refit and the cap refit) the activation rises with the cosine to the anchor,
@@ -30,12 +32,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from xpoint.health import PURITY_SHAPES, SUPPORT_FRACTION
 from xpoint.models.class_kmeans import DISTINCT_COSINE, ClassBank
 
-PURITY_SHAPES = 10
-"""Shapes per candidate whose purity is averaged (`xpoint.health.PURITY_SHAPES`)."""
-SUPPORT_FRACTION = 0.05
-"""Support size as a share of a shape's points (`xpoint.health.SUPPORT_FRACTION`)."""
 SAMPLE_POINTS = 1 << 17
 """Points of whole training shapes kept for scoring (256 shapes of 512 points, 64 of 2048)."""
 MAX_CANDIDATES = 1024
@@ -162,11 +161,9 @@ def candidate_scores(
     return purity_out, consistency_out
 
 
-def candidate_purity(
-    candidates: Tensor, own_shape: Tensor, features: Tensor, region: Tensor, shape: Tensor
-) -> Tensor:
-    """(M,) the purity half of `candidate_scores`."""
-    return candidate_scores(candidates, own_shape, features, region, shape)[0]
+def _rank_score(purity: Tensor, consistency: Tensor) -> Tensor:
+    """What orders the candidates (`OBJECTIVE`)."""
+    return purity if OBJECTIVE == "purity" else purity + consistency.nan_to_num(0.0)
 
 
 def _candidates(bank: ClassBank, limit: int) -> Tensor:
@@ -204,8 +201,7 @@ def pure_anchors(
     """
     rows = _candidates(bank, max_candidates)
     x = bank.features[rows]
-    purity, consistency = candidate_scores(x, bank.shape[rows], features, region, shape)
-    score = purity if OBJECTIVE == "purity" else purity + consistency.nan_to_num(0.0)
+    score = _rank_score(*candidate_scores(x, bank.shape[rows], features, region, shape))
     conf = (
         bank.confidence[rows].double().cpu()
         if bank.confidence is not None
@@ -232,10 +228,9 @@ def pure_anchors(
         closest = (everything @ everything[picked].T).amax(1)
         closest[picked] = math.inf
         r = int(closest.argmin())
-        p, c = candidate_scores(
-            everything[r : r + 1], bank.shape[r : r + 1], features, region, shape
+        extra = _rank_score(
+            *candidate_scores(everything[r : r + 1], bank.shape[r : r + 1], features, region, shape)
         )
-        extra = p if OBJECTIVE == "purity" else p + c.nan_to_num(0.0)
         picked = torch.cat([picked, torch.tensor([r])])
         scores = torch.cat([scores, extra])
     return picked, scores
@@ -246,6 +241,6 @@ __all__ = [
     "PURITY_SHAPES",
     "PuritySample",
     "SAMPLE_POINTS",
-    "candidate_purity",
+    "candidate_scores",
     "pure_anchors",
 ]

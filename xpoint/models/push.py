@@ -292,17 +292,12 @@ def _push_pure(
         return sources
     features, regions, shape = kept
     cls = protos.prototype_class.cpu()
-    moving = [
-        c
-        for c in bank.classes
-        if c >= 0 and bank.of_class(c) is not None and bool(regions[..., c].any())
-    ]
-    fixed = ~torch.isin(cls, torch.tensor(moving, dtype=cls.dtype))
+    banks = {c: bank.of_class(c) for c in bank.classes if c >= 0 and bool(regions[..., c].any())}
+    moving = {c: b for c, b in banks.items() if b is not None}
+    fixed = ~torch.isin(cls, torch.tensor(list(moving), dtype=cls.dtype))
     held = protos.anchors.detach().float()[fixed.to(protos.anchors.device)]
-    for c in moving:
+    for c, class_bank in moving.items():
         members = (cls == c).nonzero().flatten()
-        class_bank = bank.of_class(c)
-        assert class_bank is not None
         rows, _ = pure_anchors(
             class_bank, features, regions[..., c], shape, len(members), taken=held
         )

@@ -179,8 +179,29 @@ def make_tiny_checkpoint(
     return save_checkpoint(path, model, cfg, provenance={"seed": seed, "trained": False})
 
 
+def assert_anchors_on_sources(model: Any, samples: Sequence[dict[str, Any]], sources: dict) -> None:
+    """Check a push: every prototype with candidates has its anchor on the unit feature of the
+    (shape, point) `push_prototypes` names as its source, a point of the prototype's class
+    (multi-class target). `samples` are what was pushed onto, in order."""
+    import torch
+
+    from xpoint.data.transforms import multiclass_targets
+
+    model.eval()
+    with torch.no_grad():
+        feats = torch.cat([model(d["points"][None]).features for d in samples])
+    target = multiclass_targets(torch.stack([d["labels"] for d in samples]))
+    protos = model.prototypes
+    for j in torch.nonzero(sources["has_candidates"]).flatten().tolist():
+        s, n = int(sources["shape"][j]), int(sources["point"][j])
+        assert int(target[s, n]) == int(protos.prototype_class[j]), (j, s, n)
+        unit = torch.nn.functional.normalize(feats[s, n], dim=0)
+        assert float(unit @ protos.anchors[j].detach()) > 1 - 1e-5, j
+
+
 __all__ = [
     "TINY_OVERRIDES",
+    "assert_anchors_on_sources",
     "make_synthetic_split",
     "make_tiny_checkpoint",
     "tiny_config",

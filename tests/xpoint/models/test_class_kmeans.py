@@ -6,7 +6,6 @@ import copy
 
 import torch
 
-from xpoint.data.transforms import multiclass_targets
 from xpoint.models.class_kmeans import (
     DISTINCT_COSINE,
     ClassBank,
@@ -16,7 +15,7 @@ from xpoint.models.class_kmeans import (
 )
 from xpoint.models.push import push_prototypes
 from xpoint.models.xpointnet import build_model
-from xpoint.testing import tiny_config, toy_samples
+from xpoint.testing import assert_anchors_on_sources, tiny_config, toy_samples
 
 
 def _clusters(per: int = 50, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -132,15 +131,7 @@ def test_distinct_push_puts_every_anchor_on_its_own_training_point_of_its_class(
             cos = anchors[members] @ anchors[members].T
             off = cos[torch.triu_indices(len(members), len(members), 1).unbind()]
             assert float(off.max()) < 1 - 1e-5
-    model.eval()
-    with torch.no_grad():
-        feats = torch.cat([model(d["points"][None]).features for d in data])
-    target = multiclass_targets(torch.stack([d["labels"] for d in data]))
-    for j in torch.nonzero(sources["has_candidates"]).flatten().tolist():
-        s, n = int(sources["shape"][j]), int(sources["point"][j])
-        assert int(target[s, n]) == int(protos.prototype_class[j])
-        unit = torch.nn.functional.normalize(feats[s, n], dim=0)
-        assert float(unit @ protos.anchors[j].detach()) > 1 - 1e-5
+    assert_anchors_on_sources(model, data, sources)
 
 
 def test_a_moved_anchor_goes_where_the_model_is_surest_of_the_class_in_its_cluster() -> None:

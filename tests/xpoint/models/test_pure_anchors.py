@@ -7,39 +7,42 @@ import math
 import numpy as np
 import torch
 
-from xpoint.data.transforms import multiclass_targets
 from xpoint.health import prototype_health
 from xpoint.models.class_kmeans import DISTINCT_COSINE, ClassBank
-from xpoint.models.pure_anchors import PuritySample, candidate_purity, pure_anchors
+from xpoint.models.pure_anchors import PuritySample, candidate_scores, pure_anchors
 from xpoint.models.push import push_prototypes
 from xpoint.models.xpointnet import build_model
-from xpoint.testing import tiny_config, toy_samples
+from xpoint.testing import assert_anchors_on_sources, tiny_config, toy_samples
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.normalize(x, dim=-1)
 
 
-def _slow_purity(cand, own, feats, region, shape, top=10, frac=0.05) -> list[float]:
-    """The definition, one candidate and one shape at a time (NumPy, stable sorts)."""
+def _slow_scores(cand, own, feats, region, shape, top=10, frac=0.05):
+    """The definitions, one candidate and one shape at a time (NumPy, stable sorts): purity
+    over the top shapes, and consistency over the shapes with >= ceil(k / 2) region points."""
     f, reg = feats.double().numpy(), region.numpy()
     s, n, _ = f.shape
     k = max(1, math.ceil(frac * n))
-    out = []
+    purity, consistency = [], []
     for a, o in zip(cand.double().numpy(), own.tolist(), strict=True):
-        rows = []
+        rows, hits = [], []
         for i in range(s):
             if int(shape[i]) == o:
                 continue
             cos = f[i] @ a
             support = np.argsort(-cos, kind="stable")[:k]
             rows.append((cos.max(), reg[i][support].mean()))
+            if reg[i].sum() >= math.ceil(k / 2):
+                hits.append(reg[i][support].mean() >= 0.5)
         rows.sort(key=lambda r: -r[0])
-        out.append(float(np.mean([p for _, p in rows[:top]])) if rows else math.nan)
-    return out
+        purity.append(float(np.mean([p for _, p in rows[:top]])) if rows else math.nan)
+        consistency.append(float(np.mean(hits)) if hits else math.nan)
+    return purity, consistency
 
 
-def test_candidate_purity_matches_the_definition() -> None:
+def test_candidate_scores_match_the_definitions() -> None:
     gen = torch.Generator().manual_seed(0)
     feats = _unit(torch.randn(23, 40, 6, generator=gen, dtype=torch.float64))
     region = torch.rand(23, 40, generator=gen) < 0.3
@@ -47,16 +50,19 @@ def test_candidate_purity_matches_the_definition() -> None:
     cand = _unit(torch.randn(300, 6, generator=gen, dtype=torch.float64))  # > one chunk
     own = torch.randint(0, 23, (300,), generator=gen) * 2
     own[:5] = -1
-    fast = candidate_purity(cand, own, feats, region, shape)
-    slow = _slow_purity(cand, own, feats, region, shape)
+    fast, fast_consistency = candidate_scores(cand, own, feats, region, shape)
+    slow, slow_consistency = _slow_scores(cand, own, feats, region, shape)
     assert np.allclose(fast.numpy(), slow, atol=1e-12)
+    assert np.allclose(fast_consistency.numpy(), slow_consistency, atol=1e-12, equal_nan=True)
 
 
 def test_a_candidates_own_shape_does_not_count() -> None:
     # one shape only, the candidate's own: no other shape says anything
     feats = _unit(torch.randn(1, 20, 4))
     everywhere = torch.ones(1, 20, dtype=torch.bool)
-    score = candidate_purity(feats[0, :1], torch.tensor([7]), feats, everywhere, torch.tensor([7]))
+    score, _ = candidate_scores(
+        feats[0, :1], torch.tensor([7]), feats, everywhere, torch.tensor([7])
+    )
     assert math.isnan(float(score[0]))
 
 
@@ -128,15 +134,6 @@ def test_pure_push_puts_anchors_on_class_points_and_does_not_lower_purity() -> N
         torch.manual_seed(0)
         model = build_model(tiny_config().model)
         sources = push_prototypes(model, data, refit="keep", select=select, batch_size=4)
-        protos = model.prototypes
-        model.eval()
-        with torch.no_grad():
-            feats = torch.cat([model(d["points"][None]).features for d in data])
-        target = multiclass_targets(torch.stack([d["labels"] for d in data]))
-        for j in torch.nonzero(sources["has_candidates"]).flatten().tolist():
-            s, n = int(sources["shape"][j]), int(sources["point"][j])
-            assert int(target[s, n]) == int(protos.prototype_class[j])
-            unit = _unit(feats[s, n])
-            assert float(unit @ protos.anchors[j].detach()) > 1 - 1e-5
+        assert_anchors_on_sources(model, data, sources)
         scores[select] = prototype_health(model, data)["purity"]
     assert scores["pure"] >= scores["nearest"] - 1e-9
