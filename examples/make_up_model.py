@@ -30,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(HERE / "models" / "up_axis_synth.pt"))
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--edge-k", type=int, default=d.edge_k, help="EdgeConv neighbours (0: none)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (results depend on it)")
     args = p.parse_args(argv)
     if args.epochs < 1:
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     from xpoint.orientation.train import train_up_model
 
     torch.set_num_threads(args.threads)
-    cfg = UpTrainConfig(epochs=args.epochs, seed=args.seed)
+    cfg = UpTrainConfig(epochs=args.epochs, seed=args.seed, edge_k=args.edge_k)
     try:
         net, record = train_up_model(args.data, cfg)
         record["command"] = " ".join(

@@ -1,10 +1,11 @@
 """The up-axis model file: one `.pt`, a plain dict of primitives and tensors, never executed.
 
     {
-      "format": "xpoint.up_model", "format_version": 1,
+      "format": "xpoint.up_model", "format_version": 2,
       "versions": {...}, "created": "...",
       "candidate_ups": ["y", "-y", "z", "-z", "x", "-x"],   # the order of the probabilities
-      "config": {"widths": [32, 64, 128], "hidden": 64, "n_points": 512},
+      "config": {"widths": [32, 64, 128], "hidden": 64, "n_points": 512,
+                 "edge_k": 16, "edge_width": 32},       # edge_*: format 2 (format 1: no EdgeConv)
       "uncertain_below": 0.8,     # best probability below this: the choice is "uncertain"
       "state_dict": {name: tensor},
       "training": {...},          # train_up_model's record: data sha256, history, seconds
@@ -26,7 +27,7 @@ from xpoint.data.orient import CANDIDATE_UPS
 from xpoint.errors import CheckpointError
 
 FORMAT = "xpoint.up_model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 def build_up_model_dict(net: Any, training: Mapping[str, Any]) -> dict[str, Any]:
@@ -41,7 +42,13 @@ def build_up_model_dict(net: Any, training: Mapping[str, Any]) -> dict[str, Any]
         "versions": _plain(versions()),
         "created": now_iso(),
         "candidate_ups": list(CANDIDATE_UPS),
-        "config": {"widths": list(net.widths), "hidden": net.hidden, "n_points": cfg["n_points"]},
+        "config": {
+            "widths": list(net.widths),
+            "hidden": net.hidden,
+            "n_points": cfg["n_points"],
+            "edge_k": net.edge_k,
+            "edge_width": net.edge_width,
+        },
         "uncertain_below": float(training["uncertain_below"]),
         "state_dict": {
             k: v.detach().cpu().contiguous().clone() for k, v in net.state_dict().items()
@@ -69,7 +76,7 @@ def _fail(path: Path, problem: str) -> CheckpointError:
 
 
 def _check_config(path: Path, cfg: Any) -> dict[str, Any]:
-    from xpoint.orientation.net import MAX_WIDTH
+    from xpoint.orientation.net import MAX_EDGE_K, MAX_WIDTH
 
     if not isinstance(cfg, Mapping):
         raise _fail(path, "config is not a mapping")
@@ -81,7 +88,18 @@ def _check_config(path: Path, cfg: Any) -> dict[str, Any]:
         raise _fail(path, f"layer widths must be integers in [1, {MAX_WIDTH}]")
     if not ok_int(n, 16, 100_000):
         raise _fail(path, "config.n_points must be an integer in [16, 100000]")
-    return {"widths": widths, "hidden": hidden, "n_points": n}
+    edge_k, edge_width = cfg.get("edge_k", 0), cfg.get("edge_width", 0)  # format 1: absent
+    if not ok_int(edge_k, 0, MAX_EDGE_K):
+        raise _fail(path, f"config.edge_k must be an integer in [0, {MAX_EDGE_K}]")
+    if not ok_int(edge_width, 0, MAX_WIDTH) or (edge_k > 0 and edge_width < 1):
+        raise _fail(path, f"config.edge_width must be an integer in [1, {MAX_WIDTH}]")
+    return {
+        "widths": widths,
+        "hidden": hidden,
+        "n_points": n,
+        "edge_k": edge_k,
+        "edge_width": edge_width,
+    }
 
 
 def read_up_model(path: str | os.PathLike[str]) -> tuple[Any, dict[str, Any]]:
@@ -121,7 +139,7 @@ def read_up_model(path: str | os.PathLike[str]) -> tuple[Any, dict[str, Any]]:
         raise _fail(path, "state_dict must map names to tensors")
     if not all(bool(torch.isfinite(v).all()) for v in state.values()):
         raise _fail(path, "the weights hold NaN or Inf")
-    net = UpScorer(cfg["widths"], cfg["hidden"])
+    net = UpScorer(cfg["widths"], cfg["hidden"], cfg["edge_k"], cfg["edge_width"] or 1)
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as exc:

@@ -42,6 +42,7 @@ class UpTrainConfig:
         weight_decay: AdamW weight decay.
         holdout_every: every k-th training shape is held out to choose the epoch and threshold.
         widths, hidden: the network's size (`UpScorer`).
+        edge_k, edge_width: its EdgeConv layer (`UpScorer`; edge_k 0: none).
         min_accuracy: the uncertainty threshold is the smallest best-probability above which
             the held-out choices are right at least this often.
         seed: seeds the split of nothing (it is fixed), the initial weights and every
@@ -57,6 +58,8 @@ class UpTrainConfig:
     holdout_every: int = 10
     widths: tuple[int, ...] = (64, 128, 256)
     hidden: int = 128
+    edge_k: int = 0
+    edge_width: int = 32
     min_accuracy: float = 0.95
     seed: int = 0
     aug: Augmentation = field(default_factory=Augmentation)
@@ -174,7 +177,7 @@ def train_up_model(
     train_idx, held_idx = holdout_split(len(coords), cfg.holdout_every)
     held_points, held_labels = evaluation_inputs(coords[held_idx], cfg.seed + 1)
     held_views = evaluation_views(held_points, cfg.n_points, cfg.seed + 2)
-    net = UpScorer(cfg.widths, cfg.hidden)
+    net = UpScorer(cfg.widths, cfg.hidden, cfg.edge_k, cfg.edge_width)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = cfg.epochs * -(-len(train_idx) // cfg.batch_size)
     sched = torch.optim.lr_scheduler.LambdaLR(

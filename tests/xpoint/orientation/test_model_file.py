@@ -23,12 +23,44 @@ def _tiny(path: Path, seed: int = 0) -> tuple[UpScorer, Path]:
 def test_round_trip_gives_the_same_scores_and_loads_weights_only(tmp_path: Path) -> None:
     net, path = _tiny(tmp_path / "up.pt")
     data = torch.load(path, map_location="cpu", weights_only=True)
-    assert data["format"] == "xpoint.up_model" and data["format_version"] == 1
+    assert data["format"] == "xpoint.up_model" and data["format_version"] == 2
     loaded, meta = read_up_model(path)
     x = torch.randn(2, 6, 64, 3)
     assert torch.equal(loaded(x), net.eval()(x))
-    assert meta["config"] == {"widths": [8, 16], "hidden": 8, "n_points": 64}
+    assert meta["config"] == {
+        "widths": [8, 16],
+        "hidden": 8,
+        "n_points": 64,
+        "edge_k": 0,
+        "edge_width": 0,
+    }
     assert meta["uncertain_below"] == 0.5 and "state_dict" not in meta
+
+
+def test_edge_conv_model_round_trips(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    net = UpScorer((8, 16), 8, edge_k=6, edge_width=4)
+    path = save_up_model(
+        tmp_path / "up.pt", net, {"config": {"n_points": 64}, "uncertain_below": 0.5}
+    )
+    loaded, meta = read_up_model(path)
+    assert (loaded.edge_k, loaded.edge_width) == (6, 4)
+    assert meta["config"]["edge_k"] == 6 and meta["config"]["edge_width"] == 4
+    x = torch.randn(2, 6, 64, 3)
+    assert torch.equal(loaded(x), net.eval()(x))
+
+
+def test_format_1_file_without_edge_fields_loads_as_a_plain_pointnet(tmp_path: Path) -> None:
+    net, path = _tiny(tmp_path / "up.pt")
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    data["format_version"] = 1
+    for key in ("edge_k", "edge_width"):
+        del data["config"][key]
+    torch.save(data, path)
+    loaded, _ = read_up_model(path)
+    assert loaded.edge_k == 0
+    x = torch.randn(2, 6, 64, 3)
+    assert torch.equal(loaded(x), net.eval()(x))
 
 
 def test_scorer_is_batch_independent_and_scores_each_view() -> None:
@@ -57,6 +89,23 @@ def _rewrite(path: Path, **changes) -> Path:
         ({"config": {"widths": [8, 16], "hidden": 8, "n_points": 3}}, "n_points"),
         ({"config": {"widths": [8, 32], "hidden": 8, "n_points": 64}}, "do not fit its config"),
         ({"uncertain_below": 2.0}, "uncertain_below must be"),
+        ({"config": {"widths": [8, 16], "hidden": 8, "n_points": 64, "edge_k": 999}}, "edge_k"),
+        (
+            {"config": {"widths": [8, 16], "hidden": 8, "n_points": 64, "edge_k": 4}},
+            "edge_width",
+        ),
+        (
+            {
+                "config": {
+                    "widths": [8, 16],
+                    "hidden": 8,
+                    "n_points": 64,
+                    "edge_k": 4,
+                    "edge_width": 4,
+                }
+            },
+            "do not fit its config",
+        ),
         ({"state_dict": {"a": 1}}, "state_dict must map names to tensors"),
     ],
 )
