@@ -203,7 +203,9 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
     `[-2x, |x|^2, 1] @ [y, 1, |y|^2]^T`, then clamp at 0 and square root, both monotone, so
     they are taken after the selection), in blocks of `_ROWS` rows. The k-th smallest of a row
     lies in one of the k column groups of `_GROUP` with the smallest minima: every element
-    outside them is at least the k-th smallest of those minima. Falls back to `torch.cdist`
+    outside them is at least the k-th smallest of those minima. A lone last row joins the block
+    before it (BLAS computes a one-row product with gemv, whose rounding differs from the gemm
+    `torch.cdist` uses for the whole matrix). Falls back to `torch.cdist`
     where that form is not the one it uses (both sides at most 25 rows) or for NaN inputs.
     """
     if (features.shape[0] <= 25 and bank.shape[0] <= 25) or not (
@@ -215,7 +217,10 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
     n = bank.shape[0]
     groups = n // _GROUP if n % _GROUP == 0 and n >= 2 * k * _GROUP else 0
     out = []
-    for rows in features.split(_ROWS):
+    blocks = list(features.split(_ROWS))
+    if len(blocks) > 1 and blocks[-1].shape[0] == 1:  # a 1-row product is a BLAS gemv, which
+        blocks[-2:] = [features[-1 - blocks[-2].shape[0] :]]  # rounds otherwise than a gemm
+    for rows in blocks:
         rn = rows.pow(2).sum(-1, keepdim=True)
         d = torch.cat([rows.mul(-2), rn, torch.ones_like(rn)], -1).matmul(right)  # (r, K)
         if groups:

@@ -326,21 +326,24 @@ def test_corrupted_prototype_loses_purity_on_a_trained_tiny_model(tmp_path: Path
     dataset = ShapeDataset(data / "train.h5", num_points=128)
     kw = {"top_k": 5, "stability": False, "faithfulness": False, "suppression": False}
     before = audit_model(model, dataset, **kw).table
-    # the prototype to corrupt: the purest affordance prototype; the target: a point of another
-    # affordance (not No Label) in one of the training shapes
+    # the prototype to corrupt: the purest affordance prototype; the target: the point of another
+    # affordance (not No Label) in the training shapes least like its anchor (the first such
+    # point found could sit beside its own affordance, where the numerics of a CPU decide)
     candidates = before[before["affordance"] != "no_label"].sort_values("purity", ascending=False)
     j = int(candidates.iloc[0]["prototype"])
     own = int(candidates.iloc[0]["class"])
-    target = None
+    anchor = torch.nn.functional.normalize(model.prototypes.anchors[j].detach(), dim=0)
+    target, best = None, float("inf")
     for i in range(len(dataset)):
         sample = dataset[i]
         lab = sample["labels"].numpy()
         others = np.nonzero((lab.max(1) >= 0.5) & (lab.argmax(1) != own))[0]
         if others.size:
             with torch.no_grad():
-                feats = model(sample["points"][None]).features[0]
-            target = feats[int(others[0])]
-            break
+                feats = model(sample["points"][None]).features[0][torch.as_tensor(others)]
+            cos = torch.nn.functional.normalize(feats, dim=1) @ anchor
+            if float(cos.min()) < best:
+                best, target = float(cos.min()), feats[int(cos.argmin())]
     assert target is not None
     model.prototypes.set_anchor(j, target)
     model.prototypes.set_mu_sigma(j, 0.99, model.prototypes.sigma_min + 0.02)

@@ -138,8 +138,11 @@ def test_metrics_match_the_benchmark_function(built, setup):
         targets.append(expl.labels)
     ref = affordancenet_metrics(np.stack(scores), np.stack(targets))
     for key in ("mAP", "mAUC", "mIoU", "MSE_mean"):
-        # a batched forward pass may round differently from one shape at a time
-        assert info["metrics"][key] == pytest.approx(ref[key], rel=1e-5, abs=1e-7)
+        # a batched forward pass may round differently from one shape at a time, and on a
+        # split of a few 128-point shapes one point whose probability crosses an aIoU threshold
+        # or swaps rank with a tie moves a metric by ~1e-4 (seen on an AVX-512 CPU without
+        # AMX); an aggregation error would move it by far more
+        assert info["metrics"][key] == pytest.approx(ref[key], rel=1e-3, abs=1e-5)
     assert info["metrics"]["skipped_classes"] == ref["skipped_classes"]
 
 
