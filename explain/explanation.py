@@ -35,8 +35,9 @@ contributions; `other_contribution` the sum over prototypes not in `prototypes`.
 cases' categories; the shares (per affordance, and over the shape weighted by points) say which
 training objects the evidence comes from.
 
-**Familiarity** (`xpoint.explain.familiarity`): three calibrated tests per point; when more than
-half of the points are unfamiliar the sentences are hedged.
+**Familiarity** (`xpoint.explain.familiarity`): three calibrated tests per point and one per shape
+(`xpoint.explain.shape_familiarity`: a shape unlike every training shape has all its points
+unfamiliar); when more than half of the points are unfamiliar the sentences are hedged.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ from xpoint.explain.familiarity import (
     familiar_points,
     flat_prototypes,
 )
+from xpoint.explain.shape_familiarity import capture_global
 from xpoint.explain.types import (
     AffordanceEvidence,
     CategoryGuess,
@@ -391,6 +393,7 @@ class _Forward:
     fails: dict[str, np.ndarray]  # test -> (N,) bool
     fam_record: dict[str, Any]
     feature_stat: np.ndarray | None = None  # (N,) the feature test's statistic (calibrated only)
+    shape: dict[str, Any] | None = None  # the shape test's record (with a shape calibration)
 
 
 def _forward_batch(
@@ -410,10 +413,11 @@ def _forward_batch(
     for start in range(0, len(xyz), batch_size):
         x = torch.as_tensor(xyz[start : start + batch_size], dtype=dtype, device=device)
         with torch.inference_mode():
-            out = model(x)
+            with capture_global(model) as captured:
+                out = model(x)
             probs = model.affordance_probabilities(out.logits).float().cpu().numpy()
             predicted = model.predict_classes(out.logits).cpu().numpy()
-            scores = compute_scores(model, x, out, calibration)
+            scores = compute_scores(model, x, out, calibration, captured.get("global"))
             sim = model.prototypes.normalised_similarity(out.log_density).double().cpu().numpy()
         familiar, fails, record = familiar_points(scores, calibration, ckpt, familiarity)
         logits = out.logits.detach().cpu().double().numpy()
@@ -431,6 +435,7 @@ def _forward_batch(
                     fails={k: v[b] for k, v in fails.items()},
                     fam_record=record,
                     feature_stat=None if scores.feature is None else scores.feature[b],
+                    shape=None if scores.shape is None else scores.shape[b],
                 )
             )
     return results
@@ -720,6 +725,7 @@ def _assemble(
             k: int(v[near[finite]].sum()) if n_finite else 0 for k, v in fw.fails.items()
         },
         mostly_unfamiliar=unf_frac > MOSTLY_UNFAMILIAR,
+        shape=fw.shape,
         **fw.fam_record,
     )
     counts = np.bincount(predicted[finite], minlength=len(CLASS_NAMES))
@@ -935,6 +941,7 @@ def _familiarity_line(fam: FamiliarityRecord) -> str:
         "surface": "not a surface (noise or a volume)",
         "feature": "unlike any training point",
         "prototype": "no non-flat prototype fits",
+        "shape": "the shape as a whole is unlike every training shape",
     }
     parts = [f"{why.get(k, k)} {v}" for k, v in failed.items() if v]
     detail = f" ({'; '.join(parts)} points)" if parts else ""
@@ -943,9 +950,16 @@ def _familiarity_line(fam: FamiliarityRecord) -> str:
         if fam.mostly_unfamiliar
         else ""
     )
+    shape = fam.shape or {}
+    whole = (
+        f" The shape as a whole is unlike every training shape (shape statistic "
+        f"{shape['statistic']:.2f} >= threshold {shape['threshold']:.2f})."
+        if shape.get("failed")
+        else ""
+    )
     return (
         f"Familiarity: {lead}{percent(fam.unfamiliar_fraction)} of the points are unfamiliar, "
-        f"i.e. the model has seen nothing like them in training{detail}."
+        f"i.e. the model has seen nothing like them in training{detail}.{whole}"
     )
 
 

@@ -24,6 +24,19 @@ records (its prototypes' top-k training cases, `ckpt["projection"]["prototypes"]
 the shapes most like the prototypes: thresholds set there are tighter), once per model and
 process, and cached.
 
+4. **shape** (`xpoint.explain.shape_familiarity`): the shape *as a whole* is near some training
+   shape (its pooled backbone features against a bank of training shapes, each also turned about
+   +y). A shape every patch of which looks familiar (a sphere, a bunny) passes the three point
+   tests; this one sees it. Failing it makes every point unfamiliar; close below its threshold a
+   growing share of the points (the largest feature statistics first).
+
+Calibration record version 2 (`CALIBRATION_VERSION`) adds the shape test's bank and threshold
+(`FamiliarityCalibration.shape`, `ShapeCalibration.to_record`, on up to 1024 projection-set
+shapes). A stored version-1 calibration has none: the shape test is then calibrated lazily on
+the training shapes the checkpoint records (all of its prototypes' distinct cases; once per
+model and process, cached on disk like the fallback below). `studies/recalibrate_familiarity.py`
+adds it to a checkpoint without changing anything else.
+
 For a model that was never projected the old rule remains: a point is familiar when its best
 normalised similarity over non-flat prototypes reaches `DEFAULT_FAMILIARITY_THRESHOLD` (0.05);
 the surface and feature tests need training shapes and are skipped.
@@ -48,6 +61,18 @@ import torch
 from torch import Tensor
 
 from xpoint.errors import UsageError
+from xpoint.explain.shape_familiarity import (
+    MAX_SHAPE_BANK,
+    RAMP_START,
+    SHAPE_MEASURE,
+    SHAPE_QUANTILE,
+    ShapeCalibration,
+    calibrate_shapes,
+    calibrate_shapes_on_dataset,
+    descriptors,
+    shape_records,
+    unfamiliar_by_share,
+)
 
 DEFAULT_FAMILIARITY_THRESHOLD = 0.05
 FAMILIARITY_QUANTILE = 0.01
@@ -66,6 +91,9 @@ MAX_CALIBRATION_SHAPES = 64
 """Training shapes used to calibrate (half build the feature bank, half set the thresholds)."""
 MAX_BANK = 16384
 """Training point features kept in the bank."""
+CALIBRATION_VERSION = 2
+"""Version of the familiarity calibration record: 2 adds `shape` (the shape test); 1 (no
+`version` key) has the three point tests only."""
 _LOGQ_LOW = -60.0
 _LOGQ_BINS = 6000
 
@@ -254,11 +282,16 @@ def best_log_similarity(protos: Any, log_density: Tensor, flat: np.ndarray) -> T
 
 @dataclass
 class FamiliarityScores:
-    """The three statistics for B shapes of N model points (float64 NumPy arrays (B, N))."""
+    """The three point statistics for B shapes of N model points (float64 NumPy arrays (B, N))
+    and, with a shape calibration, the shape test's statistic and share (B,) and its per-shape
+    JSON records."""
 
     surface: np.ndarray | None
     feature: np.ndarray | None
     log_similarity: np.ndarray
+    shape_statistic: np.ndarray | None = None
+    shape_share: np.ndarray | None = None
+    shape: list[dict[str, Any]] | None = None
 
 
 @dataclass
@@ -280,10 +313,13 @@ class FamiliarityCalibration:
     points: int
     source: str
     quantile: float = CALIBRATION_QUANTILE
+    shape: ShapeCalibration | None = None
+    """The shape test's bank and threshold (None: no shape test)."""
 
     def to_record(self) -> dict[str, Any]:
-        """A checkpoint-friendly dict (bank as float16)."""
-        return {
+        """A checkpoint-friendly dict (banks as float16), `version` `CALIBRATION_VERSION`."""
+        rec: dict[str, Any] = {
+            "version": CALIBRATION_VERSION,
             "bank": self.bank.half(),
             "surface_threshold": self.surface_threshold,
             "feature_threshold": self.feature_threshold,
@@ -293,10 +329,14 @@ class FamiliarityCalibration:
             "source": self.source,
             "quantile": self.quantile,
         }
+        if self.shape is not None:
+            rec["shape"] = self.shape.to_record()
+        return rec
 
     @classmethod
     def from_record(cls, rec: Mapping[str, Any]) -> FamiliarityCalibration:
-        """The inverse of `to_record`."""
+        """The inverse of `to_record` (a version-1 record has no shape test)."""
+        shape = rec.get("shape")
         return cls(
             bank=torch.as_tensor(rec["bank"]).float(),
             surface_threshold=float(rec["surface_threshold"]),
@@ -306,13 +346,20 @@ class FamiliarityCalibration:
             points=int(rec["points"]),
             source=str(rec["source"]),
             quantile=float(rec.get("quantile", CALIBRATION_QUANTILE)),
+            shape=ShapeCalibration.from_record(shape) if shape else None,
         )
 
 
 def compute_scores(
-    model: Any, xyz: Tensor, out: Any, calibration: FamiliarityCalibration | None
+    model: Any,
+    xyz: Tensor,
+    out: Any,
+    calibration: FamiliarityCalibration | None,
+    global_features: Tensor | None = None,
 ) -> FamiliarityScores:
-    """The statistics of B shapes from the model input xyz (B, N, 3) and its `ModelOutput`."""
+    """The statistics of B shapes from the model input xyz (B, N, 3) and its `ModelOutput`;
+    `global_features` (B, G): the backbone's global feature of that forward pass
+    (`shape_familiarity.capture_global`), for the shape test's `global` block."""
     flat = flat_prototypes(model.prototypes)
     logq = best_log_similarity(model.prototypes, out.log_density, flat).cpu().numpy()
     if calibration is None:
@@ -320,7 +367,16 @@ def compute_scores(
     neighbours = Neighbours.of(xyz.cpu())
     surface = surface_statistic(xyz.cpu(), neighbours).numpy()
     feature = feature_statistic(xyz.cpu(), out.features.cpu(), calibration.bank, neighbours).numpy()
-    return FamiliarityScores(surface, feature, logq)
+    scores = FamiliarityScores(surface, feature, logq)
+    shape = calibration.shape
+    if shape is not None:
+        desc = descriptors(out.features, global_features)
+        blocks = shape.usable(desc)
+        if blocks:
+            scores.shape_statistic = shape.statistic(desc)
+            scores.shape_share = shape.share(scores.shape_statistic)
+            scores.shape = shape_records(shape, scores.shape_statistic, scores.shape_share, blocks)
+    return scores
 
 
 def calibrate(
@@ -378,7 +434,11 @@ def calibrate(
 
 
 def calibrate_on_dataset(
-    model: Any, dataset: Any, shapes: int = MAX_CALIBRATION_SHAPES, batch_size: int = 16
+    model: Any,
+    dataset: Any,
+    shapes: int = MAX_CALIBRATION_SHAPES,
+    batch_size: int = 16,
+    shape_bank: int = MAX_SHAPE_BANK,
 ) -> FamiliarityCalibration | None:
     """`calibrate` on `shapes` training shapes spread evenly over `dataset` (the projection set:
     sample dicts whose `points` are model inputs), alternately to the bank and to the held-out
@@ -389,6 +449,10 @@ def calibrate_on_dataset(
     The prototypes' own top-k training cases (`recorded_training_shapes`, the fallback) are the
     shapes most like the prototypes, so thresholds set on them are too tight for the rest of the
     training distribution; an even spread over the projection set is not chosen by the model.
+
+    The shape test (`shape_familiarity.calibrate_shapes_on_dataset`) is calibrated on up to
+    `shape_bank` shapes spread over `dataset` (0: no shape test); it runs the backbone on them
+    and on their turned copies (it needs the global feature, which kept features do not hold).
     """
     n = len(dataset)
     if n < 2:
@@ -396,7 +460,7 @@ def calibrate_on_dataset(
     pick = np.unique(np.linspace(0, n - 1, min(shapes, n)).round().astype(int))
     order = list(pick[0::2]) + list(pick[1::2])
     coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in order])
-    return calibrate(
+    cal = calibrate(
         model,
         coords,
         f"{len(order)} shapes spread over the projection set",
@@ -404,11 +468,16 @@ def calibrate_on_dataset(
         features=getattr(dataset, "features_of", None),
         indices=[int(i) for i in order],
     )
+    if shape_bank > 0:
+        cal.shape = calibrate_shapes_on_dataset(model, dataset, batch_size, shape_bank)
+    return cal
 
 
-def recorded_training_shapes(ckpt: Mapping[str, Any]) -> tuple[np.ndarray, list[str]]:
+def recorded_training_shapes(
+    ckpt: Mapping[str, Any], limit: int = MAX_CALIBRATION_SHAPES
+) -> tuple[np.ndarray, list[str]]:
     """The distinct training shapes a projected checkpoint records (its prototypes' sources and
-    top-k cases), at most `MAX_CALIBRATION_SHAPES`, evenly spread over the sorted shape ids.
+    top-k cases), at most `limit`, evenly spread over the sorted shape ids.
 
     Returns:
         coords (S, N, 3) float32 (S may be 0) and their shape ids.
@@ -426,8 +495,8 @@ def recorded_training_shapes(ckpt: Mapping[str, Any]) -> tuple[np.ndarray, list[
     if len(sizes) > 1:  # keep the most common point count
         common = max(sizes, key=lambda s: sum(found[i].shape == s for i in ids))
         ids = [i for i in ids if found[i].shape == common]
-    if len(ids) > MAX_CALIBRATION_SHAPES:
-        pick = np.linspace(0, len(ids) - 1, MAX_CALIBRATION_SHAPES).round().astype(int)
+    if len(ids) > limit:
+        pick = np.linspace(0, len(ids) - 1, limit).round().astype(int)
         ids = [ids[i] for i in pick]
     if not ids:
         return np.zeros((0, 0, 3), dtype=np.float32), []
@@ -444,6 +513,12 @@ MEASURE = (
     "prototype explains it (best normalised similarity exp(log p - log p_max) over prototypes "
     "with sigma < 0.9 >= similarity threshold); thresholds: the 0.5 % tail of held-out "
     "training points"
+)
+MEASURE_SHAPE = (
+    MEASURE
+    + "; and (4) the "
+    + SHAPE_MEASURE.format(q=SHAPE_QUANTILE, r=RAMP_START)
+    + " (see `shape`)"
 )
 MEASURE_UNCALIBRATED = (
     "a point is familiar when a non-flat prototype explains it: best normalised similarity "
@@ -463,8 +538,10 @@ def familiar_points(
         familiarity: overrides the prototype test's similarity threshold.
 
     Returns:
-        familiar (B, N) bool; the failures per test name ("surface", "feature", "prototype"),
-        (B, N) bool each; and the record: thresholds, their source, the measure.
+        familiar (B, N) bool; the failures per test name ("surface", "feature", "prototype",
+        and "shape" with a shape calibration: the points the shape test makes unfamiliar),
+        (B, N) bool each; and the record: thresholds, their source, the measure (the per-shape
+        `shape` records are `scores.shape`).
     """
     if familiarity is not None or calibration is None:
         threshold, source = familiarity_threshold(ckpt, familiarity)
@@ -490,6 +567,19 @@ def familiar_points(
             "quantile": calibration.quantile,
             "bank_points": int(calibration.bank.shape[0]),
         }
+        shape = calibration.shape
+        if shape is not None and scores.shape_share is not None:
+            fails["shape"] = unfamiliar_by_share(scores.shape_share, scores.feature)
+            record["measure"] = MEASURE_SHAPE
+            record["shape_threshold"] = shape.threshold
+            record["calibration"]["shape"] = {
+                "source": shape.source,
+                "shapes": shape.shapes,
+                "bank_shapes": int(shape.groups.numel()),
+                "quantile": shape.quantile,
+                "ramp_start": shape.ramp_start,
+                "blocks": shape.blocks,
+            }
     familiar = ~np.logical_or.reduce(list(fails.values()))
     return familiar, fails, record
 
@@ -499,11 +589,16 @@ _CACHE: weakref.WeakKeyDictionary[Any, FamiliarityCalibration | None] = weakref.
 
 def calibration_for(model: Any, ckpt: Mapping[str, Any]) -> FamiliarityCalibration | None:
     """The model's familiarity calibration: stored in the checkpoint, else computed from its
-    recorded training shapes (once per model object and process), else None (unprojected)."""
+    recorded training shapes (once per model object and process), else None (unprojected).
+    A stored version-1 calibration (no shape test) gets its shape test from the recorded
+    training shapes the same way (`lazy_shape_calibration`)."""
     projection = ckpt.get("projection") or {}
     stored = projection.get("familiarity_calibration")
     if stored:
-        return FamiliarityCalibration.from_record(stored)
+        recorded = FamiliarityCalibration.from_record(stored)
+        if recorded.shape is None:
+            recorded.shape = lazy_shape_calibration(model, ckpt)
+        return recorded
     if model in _CACHE:
         return _CACHE[model]
     cache = _disk_cache_path(ckpt)
@@ -517,18 +612,50 @@ def calibration_for(model: Any, ckpt: Mapping[str, Any]) -> FamiliarityCalibrati
                 cache.parent if cache is not None else "memory",
             )
             cal = calibrate(model, shapes, "training shapes recorded by the projection")
+            cal.shape = lazy_shape_calibration(model, ckpt)
             _write_disk_cache(cache, cal)
     _CACHE[model] = cal
     return cal
 
 
-_CACHE_VERSION = 2
+_SHAPE_CACHE: weakref.WeakKeyDictionary[Any, ShapeCalibration | None] = weakref.WeakKeyDictionary()
+
+
+def lazy_shape_calibration(model: Any, ckpt: Mapping[str, Any]) -> ShapeCalibration | None:
+    """The shape test calibrated on every distinct training shape the checkpoint records (up to
+    `MAX_SHAPE_BANK`), once per model object and process and cached on disk
+    (`<cache>/familiarity-shape-v1-<sha256>.pt`); None with fewer than 2 such shapes."""
+    if model in _SHAPE_CACHE:
+        return _SHAPE_CACHE[model]
+    path = _disk_cache_path(ckpt, "familiarity-shape-v1")
+    shape: ShapeCalibration | None = None
+    if path is not None and path.is_file():
+        try:
+            shape = ShapeCalibration.from_record(torch.load(path, weights_only=True))
+        except Exception:  # a stale or broken cache is recomputed
+            shape = None
+    if shape is None:
+        shapes, _ = recorded_training_shapes(ckpt, MAX_SHAPE_BANK)
+        if shapes.shape[0] >= 2:
+            logging.getLogger("xpoint").info(
+                "calibrating the shape test on %d recorded training shapes (once per model)",
+                shapes.shape[0],
+            )
+            shape = calibrate_shapes(model, shapes, "training shapes recorded by the projection")
+            _save(path, shape.to_record(exact=True))
+    _SHAPE_CACHE[model] = shape
+    return shape
+
+
+_CACHE_VERSION = 3
 """2: the bank is stored as float32, so a cached calibration gives exactly the results of a
-fresh one (version 1 stored `to_record`'s float16 bank: runs after the first differed)."""
+fresh one (version 1 stored `to_record`'s float16 bank: runs after the first differed).
+3: with the shape test."""
 
 
-def _disk_cache_path(ckpt: Mapping[str, Any]) -> Any:
-    """`<cache>/familiarity-v2-<sha256 of the checkpoint>.pt`, or None without a file."""
+def _disk_cache_path(ckpt: Mapping[str, Any], stem: str | None = None) -> Any:
+    """`<cache>/<stem>-<sha256 of the checkpoint>.pt` (stem `familiarity-v3` by default), or
+    None without a file."""
     from pathlib import Path
 
     from xpoint.runtime import file_sha256
@@ -539,7 +666,8 @@ def _disk_cache_path(ckpt: Mapping[str, Any]) -> Any:
     root = os.environ.get("XPOINT_CACHE") or os.path.join(
         os.path.expanduser("~"), ".cache", "xpoint"
     )
-    return Path(root) / f"familiarity-v{_CACHE_VERSION}-{file_sha256(path)}.pt"
+    stem = stem or f"familiarity-v{_CACHE_VERSION}"
+    return Path(root) / f"{stem}-{file_sha256(path)}.pt"
 
 
 def _read_disk_cache(path: Any) -> FamiliarityCalibration | None:
@@ -552,12 +680,20 @@ def _read_disk_cache(path: Any) -> FamiliarityCalibration | None:
 
 
 def _write_disk_cache(path: Any, cal: FamiliarityCalibration) -> None:
+    rec = {**cal.to_record(), "bank": cal.bank.float()}
+    if cal.shape is not None:
+        rec["shape"] = cal.shape.to_record(exact=True)
+    _save(path, rec)
+
+
+def _save(path: Any, rec: Mapping[str, Any]) -> None:
+    """Write a cache file atomically (nothing without a path or on a read-only home)."""
     if path is None:
         return
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        torch.save({**cal.to_record(), "bank": cal.bank.float()}, tmp)
+        torch.save(dict(rec), tmp)
         os.replace(tmp, path)
     except OSError:  # read-only home: compute again next time
         return
@@ -565,6 +701,8 @@ def _write_disk_cache(path: Any, cal: FamiliarityCalibration) -> None:
 
 __all__ = [
     "CALIBRATION_QUANTILE",
+    "CALIBRATION_VERSION",
+    "lazy_shape_calibration",
     "DEFAULT_FAMILIARITY_THRESHOLD",
     "FLAT_SIGMA",
     "FamiliarityCalibration",

@@ -344,6 +344,13 @@ class FamiliarityRecord(_Record):
     """Original points failing each test (`surface`, `feature`, `prototype`)."""
     mostly_unfamiliar: bool = False
     """More than half of the points are unfamiliar: the sentences are hedged."""
+    shape_threshold: float | None = None
+    """The shape test's threshold on its statistic (null without a shape calibration)."""
+    shape: dict[str, Any] | None = None
+    """The shape test for this shape (`xpoint.explain.shape_familiarity`): `statistic`,
+    `threshold`, `ramp_start`, `share` (of the points it makes unfamiliar), `failed`
+    (statistic >= threshold: every point unfamiliar), `blocks`; null without a shape
+    calibration."""
 
     _DEFAULTS = {
         "threshold": 0.0,

@@ -203,8 +203,9 @@ def test_unprojected_model_says_it_has_no_training_objects(models: dict[str, Pat
 
 
 def test_familiarity(models: dict[str, Path]) -> None:
-    """Three calibrated tests (surface, feature, non-flat prototype), checked against a
-    reference computed here from the calibration and one plain forward pass."""
+    """Three calibrated point tests (surface, feature, non-flat prototype) and the shape test,
+    checked against a reference computed here from the calibration and one plain forward
+    pass."""
     from xpoint.explain import familiarity as F
 
     model, ckpt = load_model(models["projected"])
@@ -224,10 +225,19 @@ def test_familiarity(models: dict[str, Path]) -> None:
     logq = F.best_log_similarity(
         model.prototypes, out.log_density, F.flat_prototypes(model.prototypes)
     )
+    assert cal.shape is not None  # the projection calibrated the shape test too
+    from xpoint.explain import shape_familiarity as S
+
+    stat = cal.shape.statistic(S.descriptors(out.features))
+    marked = S.unfamiliar_by_share(cal.shape.share(stat), feature[None])[0]
+    assert fam["shape"]["statistic"] == pytest.approx(float(stat[0]))
+    assert fam["shape"]["threshold"] == pytest.approx(cal.shape.threshold)
+    assert fam["failed_points"]["shape"] == int(marked[prep.nearest_sample].sum())
     ok = (
         (surface <= cal.surface_threshold)
         & (feature <= cal.feature_threshold)
         & (logq[0].numpy() >= np.log(cal.similarity_threshold))
+        & ~marked
     )
     np.testing.assert_array_equal(expl.familiar, ok[prep.nearest_sample])
     assert fam["unfamiliar_points"] == int((~expl.familiar).sum())

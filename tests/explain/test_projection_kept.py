@@ -99,9 +99,9 @@ def test_replay_equals_the_model_and_a_set_too_large_is_not_kept(split: Path) ->
 
 
 def test_the_calibration_takes_the_kept_features_of_same_size_batches(tmp_path: Path) -> None:
-    """16 shapes in batches of 4: the calibration's chunks (4 shapes each) all come from kept
-    batches of 4, so the backbone runs in the first pass only, and the record (calibration
-    included) is the one of running the model for every chunk."""
+    """16 shapes in batches of 4: the point calibration's chunks (4 shapes each) all come from
+    kept batches of 4, so the backbone runs in the first pass only (and for the shape test),
+    and the record (calibration included) is the one of running the model for every chunk."""
     data = toy_split(tmp_path / "sixteen.h5", shapes=16, seed=2)
     results = []
     for max_kept in (0, 1 << 30):
@@ -116,8 +116,12 @@ def test_the_calibration_takes_the_kept_features_of_same_size_batches(tmp_path: 
     (plain, plain_calls), (kept, kept_calls) = results
     _same(kept.record, plain.record)
     assert kept.record["familiarity_calibration"]["shapes"] == 8
-    assert kept_calls == 4  # the first pass; plain: 3 passes + 4 calibration chunks
-    assert plain_calls == 4 * len(plain.passes) + 4
+    # the shape test runs the backbone on the 16 shapes and their 16 turned copies (8 chunks
+    # of 4: it needs the global feature, which kept features do not hold)
+    shape_calls = 2 * 16 // 4
+    assert kept.record["familiarity_calibration"]["shape"]["shapes"] == 16
+    assert kept_calls == 4 + shape_calls  # the first pass; plain: 3 passes + 4 point chunks
+    assert plain_calls == 4 * len(plain.passes) + 4 + shape_calls
 
 
 def test_features_of_only_from_batches_of_the_asked_size(split: Path) -> None:

@@ -1,0 +1,350 @@
+"""Shape-level familiarity: is the shape *as a whole* like some training shape?
+
+The per-point tests of `xpoint.explain.familiarity` cannot see a shape whose every patch looks
+like a patch of some training object (a sphere, a bunny, a human): each point passes. This test
+compares the whole shape with the training shapes:
+
+* **descriptor** (`descriptors`): blocks pooled over the shape's model points, each
+  standardised by the bank's per-dimension mean and standard deviation:
+  `feature max` = the max over points of the backbone point features (B, D), and, for a
+  PointNet++ backbone, `global` = the output of its global abstraction `backbone.sa3` (B, G),
+  captured during the forward pass (`capture_global`).
+* **statistic** (`shape_statistic`): per block, the Euclidean distance of the standardised
+  block to its `SHAPE_K`-th nearest bank shape divided by the block's `scale` (the 99 % quantile
+  of that distance over held-out bank shapes), then the mean over blocks.
+* **bank and threshold** (`calibrate_shapes`): the bank is up to `MAX_SHAPE_BANK` training
+  shapes of the projection set, each as it is and turned by `YAW_COPIES` random yaws about +y
+  (training augments by yaw, and real objects come at any yaw). Each bank shape is held out in
+  turn (with its own copies) to give the held-out statistics; `threshold` is their
+  1 - `SHAPE_QUANTILE` quantile.
+* **decision** (`shape_share`): at or above the threshold the shape fails and every point counts
+  unfamiliar; from `RAMP_START` x threshold up to it, a linearly growing share of the points
+  does (those whose per-point feature statistic is largest: the least familiar first), so the
+  unfamiliar fraction grows with the distance from the training shapes instead of jumping.
+
+`SHAPE_QUANTILE`, `RAMP_START`, the blocks and `SHAPE_K` were chosen on the development set of
+`studies/ood_devset.py` (held-out training shapes, perturbed copies, fresh synthetic shapes
+against procedural non-objects); nothing was tuned on real objects.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+SHAPE_QUANTILE = 0.005
+"""The share of held-out training shapes the shape test is calibrated to fail."""
+RAMP_START = 0.8
+"""From this multiple of the threshold up to it, a growing share of the points is unfamiliar."""
+SHAPE_K = 1
+"""The statistic's distance is to the SHAPE_K-th nearest bank shape."""
+MAX_SHAPE_BANK = 1024
+"""Training shapes in the bank (each with `YAW_COPIES` turned copies)."""
+YAW_COPIES = 1
+"""Copies of every bank shape turned by a random yaw about +y."""
+BLOCK_SCALE_QUANTILE = 0.99
+"""A block's distances are divided by this quantile of its held-out distances."""
+GLOBAL_MODULE = "sa3"
+"""The backbone child whose output is the `global` block (PointNet++'s global abstraction)."""
+SHAPE_MEASURE = (
+    "shape test: the mean over descriptor blocks (max over points of the backbone features; the "
+    "backbone's global feature where it has one), each standardised, of the distance to the "
+    "nearest training shape (as it is or turned about +y) divided by the block's held-out 99 % "
+    "distance; at or above the threshold (the {q:g} tail of held-out training shapes) every "
+    "point is unfamiliar, from {r:g} x the threshold a growing share is (least familiar first)"
+)
+
+
+@contextlib.contextmanager
+def capture_global(model: Any) -> Iterator[dict[str, Tensor]]:
+    """While active, every forward pass of `model` leaves its backbone's global feature in the
+    yielded dict under "global" ((B, G) float), when the backbone has a `GLOBAL_MODULE` child;
+    else the dict stays empty."""
+    found: dict[str, Tensor] = {}
+    module = getattr(getattr(model, "backbone", None), GLOBAL_MODULE, None)
+    if not isinstance(module, torch.nn.Module):
+        yield found
+        return
+
+    def hook(_mod: Any, _inputs: Any, output: Any) -> None:
+        out = output[0] if isinstance(output, (tuple, list)) else output
+        found["global"] = out.detach().reshape(out.shape[0], -1)
+
+    handle = module.register_forward_hook(hook)
+    try:
+        yield found
+    finally:
+        handle.remove()
+
+
+def descriptors(features: Tensor, global_features: Tensor | None = None) -> dict[str, Tensor]:
+    """The raw descriptor blocks of B shapes: features (B, N, D) -> {"feature max": (B, D),
+    "global": (B, G) when given}, float32 on the CPU."""
+    out = {"feature max": features.detach().float().amax(dim=1).cpu()}
+    if global_features is not None:
+        out["global"] = global_features.detach().float().reshape(features.shape[0], -1).cpu()
+    return out
+
+
+def _kth_distance(query: Tensor, bank: Tensor, k: int, exclude: Tensor | None = None) -> Tensor:
+    """(Q,) distance of each query row (Q, d) to its k-th nearest bank row (S, d), float64;
+    `exclude` (Q, S) bool masks bank rows out (a held-out shape's own copies)."""
+    d = torch.cdist(query.double(), bank.double())
+    if exclude is not None:
+        d = d.masked_fill(exclude, math.inf)
+    k = min(k, bank.shape[0])
+    return d.topk(k, dim=-1, largest=False).values[:, -1]
+
+
+@dataclass
+class ShapeCalibration:
+    """The bank and threshold of the shape test (module docstring).
+
+    bank: block -> (S, d) float32 raw descriptors of the bank shapes; mean, std: block -> (d,)
+    their standardisation; scale: block -> its held-out distance quantile; groups: (S,) int64
+    the training shape each bank row came from (copies share it); threshold: the statistic at
+    which a shape fails; shapes: distinct training shapes; source: where they came from.
+    """
+
+    bank: dict[str, Tensor]
+    mean: dict[str, Tensor]
+    std: dict[str, Tensor]
+    scale: dict[str, float]
+    groups: Tensor
+    threshold: float
+    shapes: int
+    source: str
+    quantile: float = SHAPE_QUANTILE
+    ramp_start: float = RAMP_START
+    k: int = SHAPE_K
+    held_out: list[float] = field(default_factory=list)
+    """Held-out statistics' 0.5, 0.9, 0.99 quantiles (for the record)."""
+
+    @property
+    def blocks(self) -> list[str]:
+        return sorted(self.bank)
+
+    def to_record(self, exact: bool = False) -> dict[str, Any]:
+        """A checkpoint-friendly dict: the bank standardised, as float16 (`exact`: raw float32,
+        for caches that must give exactly a fresh calibration's results)."""
+        bank = {
+            b: self.bank[b].float() if exact else self._standard(b, self.bank[b]).half()
+            for b in self.blocks
+        }
+        return {
+            "blocks": self.blocks,
+            "bank": bank,
+            "bank_standardised": not exact,
+            "mean": {b: self.mean[b].float() for b in self.blocks},
+            "std": {b: self.std[b].float() for b in self.blocks},
+            "scale": {b: float(self.scale[b]) for b in self.blocks},
+            "groups": self.groups.to(torch.int32),
+            "threshold": float(self.threshold),
+            "shapes": int(self.shapes),
+            "source": self.source,
+            "quantile": float(self.quantile),
+            "ramp_start": float(self.ramp_start),
+            "k": int(self.k),
+            "held_out": [float(v) for v in self.held_out],
+        }
+
+    @classmethod
+    def from_record(cls, rec: Mapping[str, Any]) -> ShapeCalibration:
+        """The inverse of `to_record`."""
+        blocks = list(rec["blocks"])
+        mean = {b: torch.as_tensor(rec["mean"][b]).float() for b in blocks}
+        std = {b: torch.as_tensor(rec["std"][b]).float() for b in blocks}
+        bank = {b: torch.as_tensor(rec["bank"][b]).float() for b in blocks}
+        if rec.get("bank_standardised", False):
+            bank = {b: bank[b] * std[b] + mean[b] for b in blocks}
+        return cls(
+            bank=bank,
+            mean=mean,
+            std=std,
+            scale={b: float(rec["scale"][b]) for b in blocks},
+            groups=torch.as_tensor(rec["groups"]).long(),
+            threshold=float(rec["threshold"]),
+            shapes=int(rec["shapes"]),
+            source=str(rec["source"]),
+            quantile=float(rec.get("quantile", SHAPE_QUANTILE)),
+            ramp_start=float(rec.get("ramp_start", RAMP_START)),
+            k=int(rec.get("k", SHAPE_K)),
+            held_out=[float(v) for v in rec.get("held_out", [])],
+        )
+
+    def usable(self, desc: Mapping[str, Tensor]) -> list[str]:
+        """The calibrated blocks `desc` has (a global feature missing: the others)."""
+        return [b for b in self.blocks if b in desc and desc[b].shape[1] == self.bank[b].shape[1]]
+
+    def _standard(self, block: str, x: Tensor) -> Tensor:
+        return (x.float() - self.mean[block]) / self.std[block]
+
+    def statistic(self, desc: Mapping[str, Tensor]) -> np.ndarray:
+        """(B,) the shape statistic of B shapes' raw descriptor blocks (`descriptors`)."""
+        blocks = self.usable(desc)
+        if not blocks:
+            raise ValueError(f"no calibrated descriptor block among {sorted(desc)}")
+        parts = [
+            _kth_distance(self._standard(b, desc[b]), self._standard(b, self.bank[b]), self.k)
+            / self.scale[b]
+            for b in blocks
+        ]
+        return torch.stack(parts).mean(0).numpy()
+
+    def share(self, statistic: np.ndarray) -> np.ndarray:
+        """(B,) the share of each shape's points the shape test makes unfamiliar, in [0, 1]."""
+        start = self.ramp_start * self.threshold
+        ramp = (np.asarray(statistic, np.float64) - start) / max(self.threshold - start, 1e-12)
+        return np.where(statistic >= self.threshold, 1.0, np.clip(ramp, 0.0, 1.0))
+
+
+def _yaw(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _unit_sphere(points: np.ndarray) -> np.ndarray:
+    centred = points - points.mean(axis=0)
+    return centred / max(float(np.linalg.norm(centred, axis=1).max()), 1e-12)
+
+
+def bank_inputs(shapes: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The bank's model inputs from training shapes (S, N, 3): each as it is, then
+    `YAW_COPIES` copies turned by a random yaw (unit-sphere normalised again).
+
+    Returns:
+        inputs (S * (1 + YAW_COPIES), N, 3) float32 and groups (S * (1 + YAW_COPIES),) int64.
+    """
+    rng = np.random.default_rng(seed)
+    out, groups = [np.asarray(shapes, np.float32)], [np.arange(len(shapes))]
+    for _ in range(YAW_COPIES):
+        turned = [_unit_sphere(s @ _yaw(rng.uniform(0, 2 * math.pi)).T) for s in shapes]
+        out.append(np.asarray(turned, np.float32).reshape(shapes.shape))
+        groups.append(np.arange(len(shapes)))
+    return np.concatenate(out), np.concatenate(groups)
+
+
+def shape_descriptors(model: Any, inputs: np.ndarray, batch_size: int = 16) -> dict[str, Tensor]:
+    """The raw descriptor blocks of model inputs (S, N, 3), one forward pass per chunk."""
+    dtype = next(model.parameters()).dtype
+    device = next(model.parameters()).device
+    parts: dict[str, list[Tensor]] = {}
+    for start in range(0, len(inputs), batch_size):
+        x = torch.as_tensor(inputs[start : start + batch_size], dtype=dtype, device=device)
+        with torch.inference_mode(), capture_global(model) as cap:
+            out = model(x)
+        for b, v in descriptors(out.features, cap.get("global")).items():
+            parts.setdefault(b, []).append(v)
+    return {b: torch.cat(v) for b, v in parts.items()}
+
+
+def calibrate_shapes(
+    model: Any,
+    shapes: np.ndarray,
+    source: str,
+    batch_size: int = 16,
+    seed: int = 0,
+    describe: Callable[[Any, np.ndarray], dict[str, Tensor]] | None = None,
+) -> ShapeCalibration:
+    """Calibrate the shape test on training shapes (S, N, 3), unit-sphere normalised model
+    inputs, S >= 2 (module docstring). `describe(model, inputs)`: `shape_descriptors` unless
+    given (tests)."""
+    if shapes.ndim != 3 or shapes.shape[0] < 2:
+        raise ValueError(f"calibrate_shapes needs at least 2 shapes (S, N, 3), got {shapes.shape}")
+    model.eval()
+    inputs, groups_np = bank_inputs(shapes, seed)
+    desc = (describe or (lambda m, x: shape_descriptors(m, x, batch_size)))(model, inputs)
+    groups = torch.as_tensor(groups_np)
+    same = groups[:, None] == groups[None, :]
+    mean = {b: v.mean(0) for b, v in desc.items()}
+    std = {b: v.std(0).clamp_min(1e-6) for b, v in desc.items()}
+    held: dict[str, Tensor] = {}
+    for b, v in desc.items():
+        z = (v - mean[b]) / std[b]
+        held[b] = _kth_distance(z, z, SHAPE_K, exclude=same)
+    scale = {b: max(float(torch.quantile(h, BLOCK_SCALE_QUANTILE)), 1e-12) for b, h in held.items()}
+    stat = torch.stack([held[b] / scale[b] for b in sorted(desc)]).mean(0).numpy()
+    return ShapeCalibration(
+        bank={b: v.float() for b, v in desc.items()},
+        mean=mean,
+        std=std,
+        scale=scale,
+        groups=groups,
+        threshold=float(np.quantile(stat, 1.0 - SHAPE_QUANTILE)),
+        shapes=int(shapes.shape[0]),
+        source=source,
+        held_out=[float(v) for v in np.quantile(stat, [0.5, 0.9, 0.99])],
+    )
+
+
+def spread(n: int, count: int = MAX_SHAPE_BANK) -> np.ndarray:
+    """At most `count` indices spread evenly over range(n)."""
+    return np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int))
+
+
+def calibrate_shapes_on_dataset(
+    model: Any, dataset: Any, batch_size: int = 16, count: int = MAX_SHAPE_BANK
+) -> ShapeCalibration | None:
+    """`calibrate_shapes` on up to `count` shapes spread evenly over `dataset` (the projection
+    set: sample dicts whose `points` are model inputs); None with fewer than 2."""
+    n = len(dataset)
+    if n < 2:
+        return None
+    pick = spread(n, count)
+    coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in pick])
+    return calibrate_shapes(
+        model, coords, f"{len(pick)} shapes spread over the projection set", batch_size
+    )
+
+
+def unfamiliar_by_share(share: np.ndarray, order_key: np.ndarray) -> np.ndarray:
+    """(B, N) bool: per shape, the ceil(share x N) points with the largest `order_key` (B, N)
+    (ties by index); all points at share 1, none at 0."""
+    b, n = order_key.shape
+    count = np.ceil(np.clip(share, 0.0, 1.0) * n - 1e-9).astype(int)
+    ranks = np.argsort(np.argsort(-np.nan_to_num(order_key, nan=np.inf), axis=1, kind="stable"))
+    return ranks < count[:, None]
+
+
+def shape_records(
+    cal: ShapeCalibration, statistic: np.ndarray, share: np.ndarray, blocks: Sequence[str]
+) -> list[dict[str, Any]]:
+    """Per shape, the JSON `familiarity.shape` record."""
+    return [
+        {
+            "statistic": float(s),
+            "threshold": float(cal.threshold),
+            "ramp_start": float(cal.ramp_start * cal.threshold),
+            "share": float(u),
+            "failed": bool(s >= cal.threshold),
+            "blocks": list(blocks),
+        }
+        for s, u in zip(statistic, share)
+    ]
+
+
+__all__ = [
+    "MAX_SHAPE_BANK",
+    "RAMP_START",
+    "SHAPE_K",
+    "SHAPE_MEASURE",
+    "SHAPE_QUANTILE",
+    "ShapeCalibration",
+    "YAW_COPIES",
+    "bank_inputs",
+    "calibrate_shapes",
+    "calibrate_shapes_on_dataset",
+    "capture_global",
+    "descriptors",
+    "shape_descriptors",
+    "shape_records",
+    "spread",
+    "unfamiliar_by_share",
+]
