@@ -16,7 +16,8 @@ tables:
     up to 10 degrees) and explained with `up="auto"`: the same fraction, and how often auto
     found the up direction (`--up-model`: the up-axis classifier's file, default the shipped
     one; `none`: the model's own familiarity score).
-(c) OOD: the shape-level unfamiliar fraction of out-of-distribution inputs (synthetic noise,
+(c) OOD: the shape-level unfamiliar fraction (the points' tests and the shape test together,
+    `xpoint.explain.familiarity`) of out-of-distribution inputs (synthetic noise,
     blobs, spheres, planes, clusters; the files in realworld/ood: noise, blob, bunny, human,
     scene) against in-distribution ones (synthetic val shapes; the real objects, y-up, with and
     without the two noisy scans): AUROC (OOD = positive), means.
@@ -245,18 +246,23 @@ def part_c(model, ckpt, objs: list[dict], rng: np.random.Generator, args) -> dic
         "realworld/ood": real_ood,
     }
     unf: dict[str, list[tuple[str, float]]] = {}
+    shape_failed: dict[str, list[bool]] = {}
     for g, items in groups.items():
         ex = explain_shapes(model, ckpt, [p for _, p in items])
         unf[g] = [(n, e.familiarity.unfamiliar_fraction) for (n, _), e in zip(items, ex)]
+        shape_failed[g] = [bool((e.familiarity.shape or {}).get("failed")) for e in ex]
     rows = []
     for g, vals in unf.items():
         kinds: dict[str, list[float]] = {}
-        for n, v in vals:
-            kinds.setdefault(n if g != "synthetic val" else "val", []).append(v)
+        failed: dict[str, int] = {}
+        for (n, v), f in zip(vals, shape_failed[g]):
+            key = n if g != "synthetic val" else "val"
+            kinds.setdefault(key, []).append(v)
+            failed[key] = failed.get(key, 0) + f
         for k, v in kinds.items():
-            rows.append([g, k, len(v), f"{np.mean(v):.3f}"])
-    print("\n(c) shape-level unfamiliar fraction (up='y')")
-    print(table(rows, ["group", "input", "n", "mean unfamiliar"]))
+            rows.append([g, k, len(v), f"{np.mean(v):.3f}", failed[k]])
+    print("\n(c) shape-level unfamiliar fraction (up='y'; 'shape test': inputs failing it)")
+    print(table(rows, ["group", "input", "n", "mean unfamiliar", "shape test"]))
     idv = [v for g in ("synthetic val", "real objects, y-up") for _, v in unf[g]]
     idv_clean = [v for _, v in unf["synthetic val"]] + [
         v for n, v in unf["real objects, y-up"] if n not in SCANS
@@ -273,6 +279,7 @@ def part_c(model, ckpt, objs: list[dict], rng: np.random.Generator, args) -> dic
         "id_mean_clean": float(np.mean(idv_clean)),
         "id_mean_with_scans": float(np.mean(idv)),
         "per_input": {g: v for g, v in unf.items()},
+        "shape_failed": shape_failed,
     }
 
 

@@ -27,10 +27,20 @@ def test_the_shipped_model_reproduces_its_recorded_self_check() -> None:
     assert result["recorded"]["mAP"] > 0.3  # a trained model, not an initialisation
 
 
+def ckpt_shape_record() -> dict:
+    """The shipped model's shape-test calibration (calibration record version 2)."""
+    cal = load_checkpoint(MODEL)["projection"]["familiarity_calibration"]
+    assert cal["version"] == 2
+    return cal["shape"]
+
+
 def test_the_shipped_model_is_the_documented_one() -> None:
     info = checkpoint_info(MODEL)
-    # the stored familiarity calibration's float16 feature bank (16384 x 64) is 2 MB of it
-    assert info["size_bytes"] < 6_000_000
+    # the stored familiarity calibration's float16 feature bank (16384 x 64) is 2 MB of it, the
+    # shape test's float16 bank (1426 x 576, studies/recalibrate_familiarity.py) 1.6 MB
+    assert info["size_bytes"] < 7_500_000
+    shape = ckpt_shape_record()
+    assert shape["shapes"] == 713 and shape["blocks"] == ["feature max", "global"]
     assert info["backbone"].startswith("pointnet2") and not info["baseline"]
     assert info["task"] == "multiclass" and info["prototypes"] > 0
     assert not info["resume_state"]
