@@ -941,7 +941,7 @@ def _familiarity_line(fam: FamiliarityRecord) -> str:
         "surface": "not a surface (noise or a volume)",
         "feature": "unlike any training point",
         "prototype": "no non-flat prototype fits",
-        "shape": "the shape as a whole is unlike every training shape",
+        "shape": "made unfamiliar by the shape test",
     }
     parts = [f"{why.get(k, k)} {v}" for k, v in failed.items() if v]
     detail = f" ({'; '.join(parts)} points)" if parts else ""
