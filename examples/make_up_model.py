@@ -1,14 +1,16 @@
 """Train the up-axis classifier that `--up auto` uses, on the synthetic training split.
 
     xpoint data synth --out data/synth --train 800 --val 200 --seed 0      # once
-    nice -n 15 env OMP_NUM_THREADS=1 python examples/make_up_model.py       # 883 s, see below
+    OMP_NUM_THREADS=1 python examples/make_up_model.py       # 2314 s, see below
 
 writes examples/models/up_axis_synth.pt (`xpoint.orientation.model_file`). Every 10th training
 shape is held out to choose the epoch and the uncertainty threshold; the validation split and
 real objects are not read. Seeded: the same data, options and torch version give the same file
 (up to its `created` time). Prints the per-epoch losses and accuracies, then the held-out
-accuracy, the threshold and the time taken: the shipped file took 883 s with 1 torch thread,
-niced on a 2-core machine shared with other training jobs (bench/README.md, "Orientation").
+accuracy, the threshold and the time taken: the shipped file (the EdgeConv classifier,
+`--edge-k 16`, the default) took 2314 s with 1 torch thread on a 2-core machine shared with
+other jobs; epoch 31 of 40, held-out accuracy 0.821 with one draw and 0.896 as used (8 draws),
+uncertain below a best probability of 0.423 (bench/README.md, "Orientation").
 """
 
 from __future__ import annotations

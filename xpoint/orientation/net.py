@@ -51,6 +51,9 @@ def neighbour_max(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     goes to one of the tied neighbours)."""
     b, v, n, e = values.shape
     k = idx.shape[-1]
+    if not (torch.is_grad_enabled() and values.requires_grad):  # inference: one gather
+        flat = idx.reshape(b, 1, n * k, 1).expand(b, v, n * k, e)
+        return values.gather(2, flat).view(b, v, n, k, e).amax(dim=3)
     with torch.no_grad():
         flat = idx.reshape(b, 1, n * k, 1).expand(b, v, n * k, e)
         which = values.gather(2, flat).view(b, v, n, k, e).argmax(dim=3)  # (B, V, N, E) in [0, k)

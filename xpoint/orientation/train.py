@@ -58,7 +58,7 @@ class UpTrainConfig:
     holdout_every: int = 10
     widths: tuple[int, ...] = (64, 128, 256)
     hidden: int = 128
-    edge_k: int = 0
+    edge_k: int = 16
     edge_width: int = 32
     min_accuracy: float = 0.95
     seed: int = 0

@@ -72,3 +72,12 @@ def test_edge_scorer_is_batch_independent_and_ignores_point_order() -> None:
     assert torch.allclose(net(x[1:2]), out[1:2], atol=1e-6)
     perm = torch.randperm(50)
     assert torch.allclose(net(x[:, :, perm]), out, atol=1e-5)
+
+
+def test_neighbour_max_without_autograd_is_the_same() -> None:
+    torch.manual_seed(4)
+    values = torch.randn(2, 6, 30, 5, requires_grad=True)
+    idx = neighbour_indices(torch.randn(2, 30, 3), 4)
+    with torch.no_grad():
+        fast = neighbour_max(values, idx)
+    assert torch.equal(fast, neighbour_max(values, idx).detach())
