@@ -245,10 +245,10 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
     n = bank.shape[0]
     groups = n // _GROUP if n % _GROUP == 0 and n >= 2 * k * _GROUP else 0
     out = []
-    blocks = list(features.split(_ROWS))
-    if len(blocks) > 1 and blocks[-1].shape[0] == 1:  # a 1-row product is a BLAS gemv, which
-        blocks[-2:] = [features[-1 - blocks[-2].shape[0] :]]  # rounds otherwise than a gemm
-    for rows in blocks:
+    row_blocks = list(features.split(_ROWS))
+    if len(row_blocks) > 1 and row_blocks[-1].shape[0] == 1:  # a 1-row product is a BLAS gemv,
+        row_blocks[-2:] = [features[-1 - row_blocks[-2].shape[0] :]]  # rounding unlike a gemm
+    for rows in row_blocks:
         rn = rows.pow(2).sum(-1, keepdim=True)
         d = torch.cat([rows.mul(-2), rn, torch.ones_like(rn)], -1).matmul(right)  # (r, K)
         if groups:
