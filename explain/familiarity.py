@@ -456,8 +456,9 @@ def calibrate_on_dataset(
     training distribution; an even spread over the projection set is not chosen by the model.
 
     The shape test (`shape_familiarity.calibrate_shapes_on_dataset`) is calibrated on up to
-    `shape_bank` shapes spread over `dataset` (0: no shape test); it runs the backbone on them
-    and on their turned copies (it needs the global feature, which kept features do not hold).
+    `shape_bank` shapes spread over `dataset` (0: no shape test); it runs the backbone on the
+    turned copies of some of them (`TURNED_SHAPES`) and, unless the dataset kept their
+    descriptors (`KeptFeatures.descriptors_of`, a projection's first pass), on the shapes too.
     """
     n = len(dataset)
     if n < 2:

@@ -9,7 +9,9 @@ each pass keeps O(P K) numbers plus O(P K N) for the kept heatmaps). Only the fi
 the set and runs the backbone: the backbone does not change, so the later passes run the
 prototype layer and head on the features the first one kept (`xpoint.models.kept_features`,
 the same numbers), as long as the set's features and labels fit `max_kept_bytes` (1 GiB);
-a larger set is read and run through the model in every pass:
+a larger set is read and run through the model in every pass. The first pass also keeps the
+shape test's per-shape descriptors (`shape_familiarity.watch_descriptors`, S x (D + G) numbers
+whatever the set's size), so its calibration runs the model only on turned copies:
 
 1. **Candidates.** For prototype j of class c the candidate points are those whose ground truth
    carries c: multi-class, the point's multi-class target (`multiclass_targets`, No Label included)
@@ -85,6 +87,7 @@ from xpoint.explain.familiarity import (
     empty_histogram,
     histogram_record,
 )
+from xpoint.explain.shape_familiarity import watch_descriptors
 from xpoint.metrics import HEADLINE, pick
 from xpoint.models.kept_features import DEFAULT_MAX_BYTES, KeptFeatures
 from xpoint.models.push import (
@@ -526,7 +529,8 @@ def project_prototypes(
     val.measure("before", "validation before projection: %s")
 
     passes: list[str] = []
-    data = KeptFeatures(dataset, max_kept_bytes)  # one pass through the model (module docs)
+    # one pass through the model (module docs), which also keeps the shape test's descriptors
+    data = KeptFeatures(dataset, max_kept_bytes, watch=watch_descriptors)
     near, before = _pass_before(model, data, top_k, not push, batch_size, device, progress)
     passes.append("before")
     state_bytes = near.nbytes() + before.nbytes()
@@ -588,6 +592,7 @@ def project_prototypes(
     record = _record(model, dataset, settings, records, sources, familiarity, val.metrics)
     record["head_losses"] = head_losses
     calibration = calibrate_on_dataset(model, data, batch_size=batch_size)  # kept features
+    # and descriptors
     if calibration is not None:
         record["familiarity_calibration"] = calibration.to_record()
     top = after.top if after is not None else before

@@ -48,7 +48,9 @@ SHAPE_K = 1
 MAX_SHAPE_BANK = 1024
 """Training shapes in the bank (each with `YAW_COPIES` turned copies)."""
 YAW_COPIES = 1
-"""Copies of every bank shape turned by a random yaw about +y."""
+"""Copies of every turned bank shape turned by a random yaw about +y."""
+TURNED_SHAPES: int | None = None
+"""Bank shapes (spread over the bank) that get the `YAW_COPIES` turned copies (None: all)."""
 BLOCK_SCALE_QUANTILE = 0.99
 """A block's distances are divided by this quantile of its held-out distances."""
 GLOBAL_MODULE = "sa3"
@@ -82,6 +84,15 @@ def capture_global(model: Any) -> Iterator[dict[str, Tensor]]:
         yield found
     finally:
         handle.remove()
+
+
+@contextlib.contextmanager
+def watch_descriptors(model: Any) -> Iterator[Callable[[Tensor], dict[str, Tensor]]]:
+    """While active, a function of the features (B, N, D) of `model`'s last forward pass ->
+    that batch's raw descriptor blocks (`descriptors`, with the global feature the pass left):
+    `KeptFeatures(..., watch=watch_descriptors)` keeps them in a projection's first pass."""
+    with capture_global(model) as cap:
+        yield lambda features: descriptors(features, cap.get("global"))
 
 
 def descriptors(features: Tensor, global_features: Tensor | None = None) -> dict[str, Tensor]:
@@ -126,6 +137,9 @@ class ShapeCalibration:
     k: int = SHAPE_K
     held_out: list[float] = field(default_factory=list)
     """Held-out statistics' 0.5, 0.9, 0.99 quantiles (for the record)."""
+    turned: int | None = None
+    """Bank shapes with turned copies (None: not known; the bank rows beyond `shapes` are the
+    copies, `groups` says whose)."""
 
     @property
     def blocks(self) -> list[str]:
@@ -153,6 +167,7 @@ class ShapeCalibration:
             "ramp_start": float(self.ramp_start),
             "k": int(self.k),
             "held_out": [float(v) for v in self.held_out],
+            **({} if self.turned is None else {"turned": int(self.turned)}),
         }
 
     @classmethod
@@ -177,6 +192,7 @@ class ShapeCalibration:
             ramp_start=float(rec.get("ramp_start", RAMP_START)),
             k=int(rec.get("k", SHAPE_K)),
             held_out=[float(v) for v in rec.get("held_out", [])],
+            turned=None if rec.get("turned") is None else int(rec["turned"]),
         )
 
     def usable(self, desc: Mapping[str, Tensor]) -> list[str]:
@@ -215,19 +231,31 @@ def _unit_sphere(points: np.ndarray) -> np.ndarray:
     return centred / max(float(np.linalg.norm(centred, axis=1).max()), 1e-12)
 
 
-def bank_inputs(shapes: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def turned_rows(shapes: int, turned: int | None = None) -> np.ndarray:
+    """The indices of the bank shapes (of `shapes`) that get turned copies: at most `turned`
+    (None: all) spread evenly over them (`spread`)."""
+    return np.arange(shapes) if turned is None else spread(shapes, max(int(turned), 0))
+
+
+def bank_inputs(
+    shapes: np.ndarray, seed: int = 0, turned: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The bank's model inputs from training shapes (S, N, 3): each as it is, then
-    `YAW_COPIES` copies turned by a random yaw (unit-sphere normalised again).
+    `YAW_COPIES` copies of the `turned_rows(S, turned)` shapes (T of them; all by default)
+    turned by a random yaw (unit-sphere normalised again). A shape's yaws are the same
+    whatever `turned` (every shape's angles are drawn, in order).
 
     Returns:
-        inputs (S * (1 + YAW_COPIES), N, 3) float32 and groups (S * (1 + YAW_COPIES),) int64.
+        inputs (S + T * YAW_COPIES, N, 3) float32 and groups (S + T * YAW_COPIES,) int64.
     """
     rng = np.random.default_rng(seed)
+    rows = turned_rows(len(shapes), turned)
     out, groups = [np.asarray(shapes, np.float32)], [np.arange(len(shapes))]
     for _ in range(YAW_COPIES):
-        turned = [_unit_sphere(s @ _yaw(rng.uniform(0, 2 * math.pi)).T) for s in shapes]
-        out.append(np.asarray(turned, np.float32).reshape(shapes.shape))
-        groups.append(np.arange(len(shapes)))
+        angles = [rng.uniform(0, 2 * math.pi) for _ in range(len(shapes))]
+        turned_copies = [_unit_sphere(shapes[i] @ _yaw(angles[i]).T) for i in rows]
+        out.append(np.asarray(turned_copies, np.float32).reshape((len(rows), *shapes.shape[1:])))
+        groups.append(rows)
     return np.concatenate(out), np.concatenate(groups)
 
 
@@ -252,15 +280,32 @@ def calibrate_shapes(
     batch_size: int = 16,
     seed: int = 0,
     describe: Callable[[Any, np.ndarray], dict[str, Tensor]] | None = None,
+    turned: int | None = None,
+    kept: Mapping[str, Tensor] | None = None,
 ) -> ShapeCalibration:
     """Calibrate the shape test on training shapes (S, N, 3), unit-sphere normalised model
     inputs, S >= 2 (module docstring). `describe(model, inputs)`: `shape_descriptors` unless
-    given (tests)."""
+    given (tests). `turned`: how many of the shapes get turned copies (`bank_inputs`; None:
+    all). `kept`: the raw descriptor blocks (S, d) of the shapes as they are, from a forward
+    pass that already ran on them (a projection's first pass, `KeptFeatures.descriptors_of`):
+    then only the turned copies run through the model."""
     if shapes.ndim != 3 or shapes.shape[0] < 2:
         raise ValueError(f"calibrate_shapes needs at least 2 shapes (S, N, 3), got {shapes.shape}")
     model.eval()
-    inputs, groups_np = bank_inputs(shapes, seed)
-    desc = (describe or (lambda m, x: shape_descriptors(m, x, batch_size)))(model, inputs)
+    inputs, groups_np = bank_inputs(shapes, seed, turned)
+    run = describe or (lambda m, x: shape_descriptors(m, x, batch_size))
+    if kept is None:
+        desc = run(model, inputs)
+    else:
+        if any(v.shape[0] != len(shapes) for v in kept.values()):
+            raise ValueError("calibrate_shapes: kept descriptors must have one row per shape")
+        copies = run(model, inputs[len(shapes) :]) if len(inputs) > len(shapes) else None
+        if copies is not None and set(copies) != set(kept):  # other blocks: run them all
+            kept = run(model, inputs[: len(shapes)])
+        desc = {
+            b: v.float().cpu() if copies is None else torch.cat([v.float().cpu(), copies[b]])
+            for b, v in kept.items()
+        }
     groups = torch.as_tensor(groups_np)
     same = groups[:, None] == groups[None, :]
     mean = {b: v.mean(0) for b, v in desc.items()}
@@ -281,6 +326,7 @@ def calibrate_shapes(
         shapes=int(shapes.shape[0]),
         source=source,
         held_out=[float(v) for v in np.quantile(stat, [0.5, 0.9, 0.99])],
+        turned=int((len(groups_np) - len(shapes)) // max(YAW_COPIES, 1)),
     )
 
 
@@ -290,17 +336,32 @@ def spread(n: int, count: int = MAX_SHAPE_BANK) -> np.ndarray:
 
 
 def calibrate_shapes_on_dataset(
-    model: Any, dataset: Any, batch_size: int = 16, count: int = MAX_SHAPE_BANK
+    model: Any,
+    dataset: Any,
+    batch_size: int = 16,
+    count: int = MAX_SHAPE_BANK,
+    turned: int | None = TURNED_SHAPES,
 ) -> ShapeCalibration | None:
     """`calibrate_shapes` on up to `count` shapes spread evenly over `dataset` (the projection
-    set: sample dicts whose `points` are model inputs); None with fewer than 2."""
+    set: sample dicts whose `points` are model inputs), `turned` of them with turned copies;
+    None with fewer than 2. A `dataset` with `descriptors_of` (a projection's `KeptFeatures`,
+    its first pass run under `watch_descriptors`) gives the descriptors of the shapes as they
+    are, so only the turned copies run through the model (the same calibration up to the float
+    rounding of other batch compositions)."""
     n = len(dataset)
     if n < 2:
         return None
     pick = spread(n, count)
     coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in pick])
+    of = getattr(dataset, "descriptors_of", None)
+    kept = of([int(i) for i in pick]) if of is not None else None
     return calibrate_shapes(
-        model, coords, f"{len(pick)} shapes spread over the projection set", batch_size
+        model,
+        coords,
+        f"{len(pick)} shapes spread over the projection set",
+        batch_size,
+        turned=turned,
+        kept=kept,
     )
 
 
@@ -337,6 +398,7 @@ __all__ = [
     "SHAPE_MEASURE",
     "SHAPE_QUANTILE",
     "ShapeCalibration",
+    "TURNED_SHAPES",
     "YAW_COPIES",
     "bank_inputs",
     "calibrate_shapes",
@@ -346,5 +408,7 @@ __all__ = [
     "shape_descriptors",
     "shape_records",
     "spread",
+    "turned_rows",
     "unfamiliar_by_share",
+    "watch_descriptors",
 ]

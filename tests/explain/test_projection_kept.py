@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from xpoint.data.h5 import ShapeDataset
+from xpoint.explain import shape_familiarity as S
 from xpoint.explain.projection import project_prototypes
 from xpoint.models import build_model
 from xpoint.models.kept_features import KeptFeatures
@@ -116,10 +117,12 @@ def test_the_calibration_takes_the_kept_features_of_same_size_batches(tmp_path: 
     (plain, plain_calls), (kept, kept_calls) = results
     _same(kept.record, plain.record)
     assert kept.record["familiarity_calibration"]["shapes"] == 8
-    # the shape test runs the backbone on the 16 shapes and their 16 turned copies (8 chunks
-    # of 4: it needs the global feature, which kept features do not hold)
-    shape_calls = 2 * 16 // 4
+    # the shape test runs the backbone on the turned copies only (chunks of 4): the first pass
+    # kept the shapes' descriptors (whatever max_kept_bytes)
+    turned = len(S.turned_rows(16, S.TURNED_SHAPES)) * S.YAW_COPIES
+    shape_calls = -(-turned // 4)
     assert kept.record["familiarity_calibration"]["shape"]["shapes"] == 16
+    assert kept.record["familiarity_calibration"]["shape"]["turned"] == turned // S.YAW_COPIES
     assert kept_calls == 4 + shape_calls  # the first pass; plain: 3 passes + 4 point chunks
     assert plain_calls == 4 * len(plain.passes) + 4 + shape_calls
 
@@ -179,3 +182,41 @@ def test_partial_replays_equal_the_model_and_cosines_follow_the_anchors(split: P
     tight.max_bytes = sum(t.numel() * t.element_size() for b in tight.kept for t in b)
     list(_batches(model, tight, 4, "cpu", "refit", False, outputs="cosine"))
     assert tight._cosine is None  # the cosines would not fit beside the features
+
+
+def test_the_first_pass_keeps_the_shape_descriptors_and_the_shape_test_takes_them(
+    split: Path,
+) -> None:
+    """`watch_descriptors` in the first pass: each shape's descriptors as a forward pass of its
+    batch gives them (kept whatever max_bytes, not captured again); the shape test calibrated on
+    them runs the model on the turned copies only and equals the calibration that runs it on
+    everything up to the float rounding of other batch compositions."""
+    torch.manual_seed(0)
+    model = build_model(tiny_config(model={"backbone": "pointnet2_ssg"}).model).eval()
+    points = torch.stack([ShapeDataset(split)[i]["points"] for i in range(10)]).float()
+    assert KeptFeatures(ShapeDataset(split)).descriptors_of([0]) is None  # no watch
+    kept = KeptFeatures(ShapeDataset(split), max_bytes=0, watch=S.watch_descriptors)
+    assert kept.descriptors_of([0]) is None  # nothing yet
+    for _ in range(2):  # not kept: the model runs in both passes, the descriptors come once
+        list(_batches(model, kept, 4, "cpu", "pass", False))
+    assert kept.kept is None and kept.forward_passes == 2
+    assert not model.backbone.sa3._forward_hooks  # the watch is gone
+    got = kept.descriptors_of([5, 1])
+    assert got is not None and sorted(got) == ["feature max", "global"]
+    for row, (lo, at) in enumerate([(4, 1), (0, 1)]):  # in the batches 0-3 and 4-7
+        want = S.shape_descriptors(model, points[lo : lo + 4].numpy(), batch_size=4)
+        for b in got:
+            assert torch.equal(got[b][row], want[b][at]), b
+    assert kept.descriptors_of([0, 10]) is None and kept.descriptors_of([]) is None
+
+    calls: list[int] = []
+    model.backbone.register_forward_hook(lambda *_, seen=calls: seen.append(1))
+    cal = S.calibrate_shapes_on_dataset(model, kept, batch_size=4)
+    turned = len(S.turned_rows(10, S.TURNED_SHAPES)) * S.YAW_COPIES
+    assert cal is not None and len(calls) == -(-turned // 4)
+    plain = S.calibrate_shapes_on_dataset(model, ShapeDataset(split), batch_size=4)
+    assert plain is not None and len(calls) == -(-turned // 4) + -(-(10 + turned) // 4)
+    assert cal.blocks == plain.blocks and torch.equal(cal.groups, plain.groups)
+    for b in cal.blocks:
+        torch.testing.assert_close(cal.bank[b], plain.bank[b], rtol=1e-4, atol=1e-5)
+    assert cal.threshold == pytest.approx(plain.threshold, rel=1e-4)

@@ -94,6 +94,62 @@ def test_calibration_matches_a_slow_oracle_and_its_quantile(pn2) -> None:
     assert np.allclose(cal.statistic({b: v[:3] for b, v in desc.items()}), 0.0, atol=1e-3)
 
 
+def test_bank_inputs_turn_a_spread_subset_with_the_same_yaws() -> None:
+    shapes = _shapes(10)
+    full, full_groups = S.bank_inputs(shapes)
+    part, groups = S.bank_inputs(shapes, turned=4)
+    rows = S.turned_rows(10, 4)
+    assert rows.tolist() == [0, 3, 6, 9] and S.turned_rows(10).tolist() == list(range(10))
+    assert groups.tolist() == list(range(10)) + rows.tolist() * S.YAW_COPIES
+    np.testing.assert_array_equal(part[:10], full[:10])
+    for c in range(S.YAW_COPIES):  # a shape's turned copies do not depend on `turned`
+        np.testing.assert_array_equal(
+            part[10 + 4 * c : 14 + 4 * c], full[10 * (c + 1) : 10 * (c + 2)][rows]
+        )
+    assert full_groups.tolist() == list(range(10)) * (1 + S.YAW_COPIES)
+    none, none_groups = S.bank_inputs(shapes, turned=0)
+    assert none.shape == (10, 128, 3) and none_groups.tolist() == list(range(10))
+
+
+def _counting(calls: list[int]):
+    def describe(model, inputs: np.ndarray) -> dict[str, torch.Tensor]:
+        calls.append(len(inputs))
+        return S.shape_descriptors(model, inputs, batch_size=5)
+
+    return describe
+
+
+def test_kept_descriptors_give_the_calibration_of_running_the_model(pn2) -> None:
+    """Descriptors of the shapes as they are from another forward pass (other batches: the same
+    up to float rounding): only the turned copies run, and the calibration is the same up to
+    that rounding; kept blocks that are not the model's make it run everything."""
+    model, _ = pn2
+    shapes = _shapes(12)
+    plain = S.calibrate_shapes(model, shapes, "x", batch_size=5, turned=6)
+    assert plain.turned == 6 and plain.groups.numel() == 12 + 6 * S.YAW_COPIES
+    kept = S.shape_descriptors(model, shapes, batch_size=3)
+    calls: list[int] = []
+    cal = S.calibrate_shapes(
+        model, shapes, "x", batch_size=5, turned=6, kept=kept, describe=_counting(calls)
+    )
+    assert calls == [6 * S.YAW_COPIES]  # only the turned copies ran through the model
+    assert cal.turned == 6 and torch.equal(cal.groups, plain.groups)
+    assert cal.blocks == plain.blocks == ["feature max", "global"]
+    for b in cal.blocks:
+        torch.testing.assert_close(cal.bank[b], plain.bank[b], rtol=1e-4, atol=1e-5)
+        assert cal.scale[b] == pytest.approx(plain.scale[b], rel=1e-4)
+    assert cal.threshold == pytest.approx(plain.threshold, rel=1e-4)
+    np.testing.assert_allclose(cal.held_out, plain.held_out, rtol=1e-4)
+    calls.clear()
+    other = S.calibrate_shapes(
+        model, shapes, "x", turned=6, kept={"feature max": kept["feature max"]},
+        describe=_counting(calls),
+    )  # fmt: skip
+    assert calls == [6 * S.YAW_COPIES, 12] and other.blocks == ["feature max", "global"]
+    with pytest.raises(ValueError, match="one row per shape"):
+        S.calibrate_shapes(model, shapes, "x", kept={b: v[:5] for b, v in kept.items()})
+
+
 def test_share_ramps_from_ramp_start_to_the_threshold() -> None:
     cal = S.ShapeCalibration({}, {}, {}, {}, torch.zeros(0), threshold=2.0, shapes=0, source="")
     stat = np.array([0.0, 1.6, 1.8, 1.99, 2.0, 9.0])
@@ -113,6 +169,9 @@ def test_record_round_trip_loads_weights_only(pn2, tmp_path: Path) -> None:
     torch.save(cal.to_record(), tmp_path / "r.pt")
     back = S.ShapeCalibration.from_record(torch.load(tmp_path / "r.pt", weights_only=True))
     assert back.blocks == cal.blocks and back.threshold == cal.threshold
+    assert back.turned == cal.turned == 4
+    old = {k: v for k, v in cal.to_record().items() if k != "turned"}  # recorded before it
+    assert S.ShapeCalibration.from_record(old).turned is None
     desc = S.shape_descriptors(model, _shapes(2, seed=5))
     np.testing.assert_allclose(back.statistic(desc), cal.statistic(desc), rtol=2e-3, atol=1e-3)
     exact = S.ShapeCalibration.from_record(cal.to_record(exact=True))

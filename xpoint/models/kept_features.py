@@ -24,11 +24,21 @@ calibration's, `xpoint.explain.familiarity.calibrate_on_dataset`) when they are 
 pass of exactly those shapes as one batch gives: every backbone's per-shape outputs are the
 same bits whatever the other shapes of a batch of the same size (tested for each backbone),
 not across batch sizes, so only shapes whose kept batch had as many shapes as asked qualify.
+
+`descriptors_of(indices)` hands out small per-shape summaries of the first pass through the
+model (the shape test's descriptors, `xpoint.explain.shape_familiarity.watch_descriptors`,
+S x (D + G) numbers, kept whatever `max_bytes`): `watch(model)` is a context manager, active
+while the model runs, that gives a function of a batch's features (B, N, D) -> {name: (B, d)},
+read right after the model's forward pass on that batch (so a forward hook it installs has seen
+that batch). They are those of the batch compositions of the first pass, so they may differ from
+a forward pass of other batches by float rounding.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator, Sequence
+import contextlib
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import AbstractContextManager
 from typing import Any
 
 import torch
@@ -38,13 +48,23 @@ DEFAULT_MAX_BYTES = 1 << 30
 """Features and labels kept by default (1 GiB: 1,000 shapes of 2,048 points at D = 128 do not
 fit and run the model in every pass; at the 512 points of the cpu presets they take 170 MB)."""
 
+Summarise = Callable[[Tensor], Mapping[str, Tensor]]
+"""A batch's features (B, N, D) -> {name: (B, d)} per-shape summaries (`KeptFeatures.watch`)."""
+
 
 class KeptFeatures:
     """A map-style dataset (the wrapped one's items) whose passes replay kept features."""
 
-    def __init__(self, dataset: Any, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+    def __init__(
+        self,
+        dataset: Any,
+        max_bytes: int = DEFAULT_MAX_BYTES,
+        watch: Callable[[Any], AbstractContextManager[Summarise]] | None = None,
+    ) -> None:
         self.dataset = dataset
         self.max_bytes = int(max_bytes)
+        self.watch = watch
+        self._summaries: dict[int, Mapping[str, Tensor]] | None = None
         self.batch_size: int | None = None
         self.kept: list[tuple[Tensor, Tensor, Tensor]] | None = None
         self.forward_passes = 0
@@ -94,9 +114,16 @@ class KeptFeatures:
             [] if self.max_bytes > 0 and hasattr(model, "from_features") else None
         )
         size = 0
+        summaries: dict[int, Mapping[str, Tensor]] | None = (
+            {} if self.watch is not None and self._summaries is None else None
+        )
 
         def keep(index: Tensor, labels: Tensor, features: Tensor) -> None:
             nonlocal record, size
+            if summaries is not None and summarise is not None:
+                rows = summarise(features)
+                for r, i in enumerate(index.tolist()):
+                    summaries[int(i)] = {k: v[r] for k, v in rows.items()}
             if record is None:
                 return
             size += sum(t.numel() * t.element_size() for t in (index, labels, features))
@@ -106,9 +133,29 @@ class KeptFeatures:
                 record = None
 
         self.forward_passes += 1
-        yield from forward(model, self.dataset, batch_size, device, desc, progress, keep=keep)
+        with contextlib.ExitStack() as stack:  # the watch is active while the model runs
+            summarise: Summarise | None = (
+                stack.enter_context(self.watch(model))
+                if summaries is not None and self.watch is not None
+                else None
+            )
+            yield from forward(model, self.dataset, batch_size, device, desc, progress, keep=keep)
+        if summaries is not None:  # the pass ran to its end
+            self._summaries = summaries
         if record is not None:  # the pass ran to its end and everything fitted
             self.kept, self.batch_size, self._where = record, batch_size, None
+
+    def descriptors_of(self, indices: Sequence[int]) -> dict[str, Tensor] | None:
+        """{name: (len(indices), d)} the summaries `watch` gave of these dataset indices in the
+        first finished pass through the model, in that order; None without a `watch`, before
+        such a pass, or when one of them was not in it (another rank's shard)."""
+        if self._summaries is None or not indices:
+            return None
+        rows = [self._summaries.get(int(i)) for i in indices]
+        if any(r is None for r in rows):
+            return None
+        names = list(rows[0])  # type: ignore[arg-type]
+        return {k: torch.stack([r[k] for r in rows]) for k in names}  # type: ignore[index]
 
     def features_of(self, indices: Sequence[int]) -> Tensor | None:
         """(len(indices), N, D) the kept features of these dataset indices, in that order, when
