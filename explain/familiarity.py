@@ -25,7 +25,7 @@ the shapes most like the prototypes: thresholds set there are tighter), once per
 process, and cached.
 
 4. **shape** (`xpoint.explain.shape_familiarity`): the shape *as a whole* is near some training
-   shape (its pooled backbone features against a bank of training shapes, each also turned about
+   shape (its pooled backbone features against a bank of training shapes, many also turned about
    +y). A shape every patch of which looks familiar (a sphere, a bunny) passes the three point
    tests; this one sees it. Failing it makes every point unfamiliar; close below its threshold a
    growing share of the points (the largest feature statistics first).

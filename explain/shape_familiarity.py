@@ -13,18 +13,20 @@ compares the whole shape with the training shapes:
   block to its `SHAPE_K`-th nearest bank shape divided by the block's `scale` (the 99 % quantile
   of that distance over held-out bank shapes), then the mean over blocks.
 * **bank and threshold** (`calibrate_shapes`): the bank is up to `MAX_SHAPE_BANK` training
-  shapes of the projection set, each as it is and turned by `YAW_COPIES` random yaws about +y
-  (training augments by yaw, and real objects come at any yaw). Each bank shape is held out in
-  turn (with its own copies) to give the held-out statistics; `threshold` is their
-  1 - `SHAPE_QUANTILE` quantile.
+  shapes of the projection set, each as it is, and `TURNED_SHAPES` of them (spread over the
+  bank) also turned by `YAW_COPIES` random yaws about +y (training augments by yaw, and real
+  objects come at any yaw). Each bank shape is held out in turn (with its own copies) to give
+  the held-out statistics; `threshold` is their 1 - `SHAPE_QUANTILE` quantile. In a projection
+  the shapes as they are cost nothing: their descriptors come from its first pass
+  (`watch_descriptors`, `KeptFeatures.descriptors_of`); only the turned copies run the model.
 * **decision** (`shape_share`): at or above the threshold the shape fails and every point counts
   unfamiliar; from `RAMP_START` x threshold up to it, a linearly growing share of the points
   does (those whose per-point feature statistic is largest: the least familiar first), so the
   unfamiliar fraction grows with the distance from the training shapes instead of jumping.
 
-`SHAPE_QUANTILE`, `RAMP_START`, the blocks and `SHAPE_K` were chosen on the development set of
-`studies/ood_devset.py` (held-out training shapes, perturbed copies, fresh synthetic shapes
-against procedural non-objects); nothing was tuned on real objects.
+`SHAPE_QUANTILE`, `RAMP_START`, the blocks, `SHAPE_K` and `TURNED_SHAPES` were chosen on the
+development set of `studies/ood_devset.py` (held-out training shapes, perturbed copies, fresh
+synthetic shapes against procedural non-objects); nothing was tuned on real objects.
 """
 
 from __future__ import annotations
@@ -49,8 +51,11 @@ MAX_SHAPE_BANK = 1024
 """Training shapes in the bank (each with `YAW_COPIES` turned copies)."""
 YAW_COPIES = 1
 """Copies of every turned bank shape turned by a random yaw about +y."""
-TURNED_SHAPES: int | None = None
-"""Bank shapes (spread over the bank) that get the `YAW_COPIES` turned copies (None: all)."""
+TURNED_SHAPES: int | None = 512
+"""Bank shapes (spread over the bank) that get the `YAW_COPIES` turned copies (None: all).
+On the development set (713 projection-set shapes, two yaw seeds) 512 and 384 kept the AUROC
+and the ID mean within 0.005 of turning all, 256 and fewer raised the ID mean by 0.01 and more;
+512 is half of a full 1024-shape bank, near the 54 % (384 of 713) that still held."""
 BLOCK_SCALE_QUANTILE = 0.99
 """A block's distances are divided by this quantile of its held-out distances."""
 GLOBAL_MODULE = "sa3"
@@ -280,15 +285,15 @@ def calibrate_shapes(
     batch_size: int = 16,
     seed: int = 0,
     describe: Callable[[Any, np.ndarray], dict[str, Tensor]] | None = None,
-    turned: int | None = None,
+    turned: int | None = TURNED_SHAPES,
     kept: Mapping[str, Tensor] | None = None,
 ) -> ShapeCalibration:
     """Calibrate the shape test on training shapes (S, N, 3), unit-sphere normalised model
     inputs, S >= 2 (module docstring). `describe(model, inputs)`: `shape_descriptors` unless
-    given (tests). `turned`: how many of the shapes get turned copies (`bank_inputs`; None:
-    all). `kept`: the raw descriptor blocks (S, d) of the shapes as they are, from a forward
-    pass that already ran on them (a projection's first pass, `KeptFeatures.descriptors_of`):
-    then only the turned copies run through the model."""
+    given (tests). `turned`: how many of the shapes get turned copies (`bank_inputs`;
+    `TURNED_SHAPES` by default, None: all). `kept`: the raw descriptor blocks (S, d) of the
+    shapes as they are, from a forward pass that already ran on them (a projection's first
+    pass, `KeptFeatures.descriptors_of`): then only the turned copies run through the model."""
     if shapes.ndim != 3 or shapes.shape[0] < 2:
         raise ValueError(f"calibrate_shapes needs at least 2 shapes (S, N, 3), got {shapes.shape}")
     model.eval()

@@ -111,6 +111,24 @@ def test_bank_inputs_turn_a_spread_subset_with_the_same_yaws() -> None:
     assert none.shape == (10, 128, 3) and none_groups.tolist() == list(range(10))
 
 
+def test_by_default_only_turned_shapes_of_a_large_bank_get_copies(pn2) -> None:
+    model, _ = pn2
+    n = S.TURNED_SHAPES + 88 if S.TURNED_SHAPES is not None else 600
+    rng = np.random.default_rng(0)
+    shapes = rng.normal(size=(n, 8, 3)).astype(np.float32)
+    calls: list[int] = []
+
+    def stub(_model, inputs: np.ndarray) -> dict[str, torch.Tensor]:
+        calls.append(len(inputs))
+        return {"feature max": torch.as_tensor(inputs.reshape(len(inputs), -1)[:, :6])}
+
+    cal = S.calibrate_shapes(model, shapes, "x", describe=stub)
+    rows = S.turned_rows(n, S.TURNED_SHAPES)
+    assert cal.turned == len(rows) and calls == [n + len(rows) * S.YAW_COPIES]
+    assert cal.groups.tolist() == list(range(n)) + rows.tolist() * S.YAW_COPIES
+    assert cal.to_record()["turned"] == len(rows)
+
+
 def _counting(calls: list[int]):
     def describe(model, inputs: np.ndarray) -> dict[str, torch.Tensor]:
         calls.append(len(inputs))
