@@ -529,8 +529,7 @@ def project_prototypes(
     val.measure("before", "validation before projection: %s")
 
     passes: list[str] = []
-    # one pass through the model (module docs), which also keeps the shape test's descriptors
-    data = KeptFeatures(dataset, max_kept_bytes, watch=watch_descriptors)
+    data = KeptFeatures(dataset, max_kept_bytes, watch=watch_descriptors)  # one pass: module docs
     near, before = _pass_before(model, data, top_k, not push, batch_size, device, progress)
     passes.append("before")
     state_bytes = near.nbytes() + before.nbytes()
@@ -591,8 +590,7 @@ def project_prototypes(
     )
     record = _record(model, dataset, settings, records, sources, familiarity, val.metrics)
     record["head_losses"] = head_losses
-    calibration = calibrate_on_dataset(model, data, batch_size=batch_size)  # kept features
-    # and descriptors
+    calibration = calibrate_on_dataset(model, data, batch_size=batch_size)  # kept features too
     if calibration is not None:
         record["familiarity_calibration"] = calibration.to_record()
     top = after.top if after is not None else before

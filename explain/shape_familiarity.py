@@ -299,18 +299,19 @@ def calibrate_shapes(
     model.eval()
     inputs, groups_np = bank_inputs(shapes, seed, turned)
     run = describe or (lambda m, x: shape_descriptors(m, x, batch_size))
-    if kept is None:
-        desc = run(model, inputs)
-    else:
-        if any(v.shape[0] != len(shapes) for v in kept.values()):
-            raise ValueError("calibrate_shapes: kept descriptors must have one row per shape")
-        copies = run(model, inputs[len(shapes) :]) if len(inputs) > len(shapes) else None
-        if copies is not None and set(copies) != set(kept):  # other blocks: run them all
-            kept = run(model, inputs[: len(shapes)])
-        desc = {
-            b: v.float().cpu() if copies is None else torch.cat([v.float().cpu(), copies[b]])
-            for b, v in kept.items()
-        }
+    s = len(shapes)
+    if kept is not None and any(v.shape[0] != s for v in kept.values()):
+        raise ValueError("calibrate_shapes: kept descriptors must have one row per shape")
+    # the shapes and the copies run as two sequences of chunks: a projection's first pass in
+    # batches of `batch_size` gives the shapes' descriptors bit for bit (the same batches)
+    plain = kept if kept is not None else run(model, inputs[:s])
+    copies = run(model, inputs[s:]) if len(inputs) > s else None
+    if copies is not None and set(copies) != set(plain):  # kept with other blocks: run them
+        plain = run(model, inputs[:s])
+    desc = {
+        b: v.float().cpu() if copies is None else torch.cat([v.float().cpu(), copies[b]])
+        for b, v in plain.items()
+    }
     groups = torch.as_tensor(groups_np)
     same = groups[:, None] == groups[None, :]
     mean = {b: v.mean(0) for b, v in desc.items()}
@@ -351,8 +352,9 @@ def calibrate_shapes_on_dataset(
     set: sample dicts whose `points` are model inputs), `turned` of them with turned copies;
     None with fewer than 2. A `dataset` with `descriptors_of` (a projection's `KeptFeatures`,
     its first pass run under `watch_descriptors`) gives the descriptors of the shapes as they
-    are, so only the turned copies run through the model (the same calibration up to the float
-    rounding of other batch compositions)."""
+    are, so only the turned copies run through the model: the same calibration, bit for bit
+    when the first pass ran the same batches (`count` >= len(dataset), the same `batch_size`,
+    one process), else up to the float rounding of other batch compositions."""
     n = len(dataset)
     if n < 2:
         return None

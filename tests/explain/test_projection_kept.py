@@ -189,8 +189,8 @@ def test_the_first_pass_keeps_the_shape_descriptors_and_the_shape_test_takes_the
 ) -> None:
     """`watch_descriptors` in the first pass: each shape's descriptors as a forward pass of its
     batch gives them (kept whatever max_bytes, not captured again); the shape test calibrated on
-    them runs the model on the turned copies only and equals the calibration that runs it on
-    everything up to the float rounding of other batch compositions."""
+    them runs the model on the turned copies only and equals, bit for bit (the same batches),
+    the calibration that runs it on everything (as under torchrun, where no rank holds all)."""
     torch.manual_seed(0)
     model = build_model(tiny_config(model={"backbone": "pointnet2_ssg"}).model).eval()
     points = torch.stack([ShapeDataset(split)[i]["points"] for i in range(10)]).float()
@@ -215,8 +215,8 @@ def test_the_first_pass_keeps_the_shape_descriptors_and_the_shape_test_takes_the
     turned = len(S.turned_rows(10, S.TURNED_SHAPES)) * S.YAW_COPIES
     assert cal is not None and len(calls) == -(-turned // 4)
     plain = S.calibrate_shapes_on_dataset(model, ShapeDataset(split), batch_size=4)
-    assert plain is not None and len(calls) == -(-turned // 4) + -(-(10 + turned) // 4)
+    assert plain is not None and len(calls) == 2 * -(-turned // 4) + -(-10 // 4)
     assert cal.blocks == plain.blocks and torch.equal(cal.groups, plain.groups)
     for b in cal.blocks:
-        torch.testing.assert_close(cal.bank[b], plain.bank[b], rtol=1e-4, atol=1e-5)
-    assert cal.threshold == pytest.approx(plain.threshold, rel=1e-4)
+        assert torch.equal(cal.bank[b], plain.bank[b]) and cal.scale[b] == plain.scale[b]
+    assert cal.threshold == plain.threshold and cal.held_out == plain.held_out

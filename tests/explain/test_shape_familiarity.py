@@ -124,7 +124,7 @@ def test_by_default_only_turned_shapes_of_a_large_bank_get_copies(pn2) -> None:
 
     cal = S.calibrate_shapes(model, shapes, "x", describe=stub)
     rows = S.turned_rows(n, S.TURNED_SHAPES)
-    assert cal.turned == len(rows) and calls == [n + len(rows) * S.YAW_COPIES]
+    assert cal.turned == len(rows) and calls == [n, len(rows) * S.YAW_COPIES]
     assert cal.groups.tolist() == list(range(n)) + rows.tolist() * S.YAW_COPIES
     assert cal.to_record()["turned"] == len(rows)
 
