@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -85,17 +86,22 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     except ValueError as exc:
         return {"error": str(exc)}
     times: list[float] = []
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu0 = usage.ru_utime + usage.ru_stime
     start = time.perf_counter()
     while time.perf_counter() - start < job["seconds"] or len(times) < job["min_iters"]:
         t = time.perf_counter()
         step()
         times.append(time.perf_counter() - t)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = usage.ru_utime + usage.ru_stime - cpu0
     times.sort()
     out: dict[str, Any] = {
         "best_s": times[0],
         "median_s": times[len(times) // 2],
         "iterations": len(times),
         "threads": torch.get_num_threads(),
+        "cpu_s_per_iter": cpu_s / len(times),
     }
     if job.get("flops"):
         model.eval()
@@ -135,10 +141,14 @@ def sdpa_rows(patches: int = 60, length: int = 128, repeats: int = 5) -> list[li
     return rows
 
 
-def _spawn(job: dict[str, Any], omp_wait_policy: str) -> dict[str, Any]:
+def _spawn(job: dict[str, Any], omp_wait_policy: str, tree: str | None = None) -> dict[str, Any]:
+    """Run `job` in a fresh process with this file's worker, importing xpoint from the checkout
+    at `tree` when given (``PYTHONPATH=tree``: the same harness timing that tree's code)."""
     env = dict(os.environ)
     if omp_wait_policy != "default":
         env["OMP_WAIT_POLICY"] = omp_wait_policy.upper()
+    if tree is not None:
+        env["PYTHONPATH"] = os.path.abspath(tree)
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", json.dumps(job)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if proc.returncode != 0:
@@ -173,6 +183,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--omp-wait-policy", choices=("default", "passive", "active"), default="passive")
     p.add_argument("--markdown", action="store_true")
     p.add_argument(
+        "--baseline-tree",
+        help="also run every job with the checkout at this path (e.g. a `git worktree` of the "
+        "commit before a change), interleaved with this tree's: before/after in one sitting",
+    )
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="repeat each row's jobs this many times, interleaved, and keep the best (a shared "
+        "machine's load moves single runs)",
+    )
+    p.add_argument(
         "--sdpa", action="store_true", help="only time scaled_dot_product_attention fp32 vs bf16"
     )
     args = p.parse_args(argv)
@@ -190,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     precisions = [s for s in args.precisions.split(",") if s]
     runs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs.split(",") if r]
+    if args.baseline_tree:
+        return _compare_trees(args, precisions, runs)
     print(
         f"# {time.strftime('%Y-%m-%d %H:%M:%S')}  load average {os.getloadavg()[0]:.2f}  "
         f"N={args.points}  command: {' '.join([sys.argv[0], *(argv or sys.argv[1:])])}"
@@ -237,6 +261,78 @@ def main(argv: list[str] | None = None) -> int:
         args.markdown,
     )
     print(f"# finished {time.strftime('%H:%M:%S')}  load average {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+def _compare_trees(
+    args: argparse.Namespace, precisions: list[str], runs: list[tuple[str, int]]
+) -> int:
+    """Before (``--baseline-tree``) against after (this tree), every precision, `args.rounds`
+    interleaved rounds per row (before fp32, before bf16, after fp32, after bf16, ...); each
+    cell is the best iteration over the rounds, CPU s = getrusage user + system per iteration
+    of the round with that best."""
+    trees: list[tuple[str, str | None]] = [("before", args.baseline_tree), ("after", None)]
+    print(
+        f"# {time.strftime('%Y-%m-%d %H:%M:%S')}  load average "
+        f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}  N={args.points}  command: "
+        f"{' '.join([sys.argv[0], *sys.argv[1:]])}"
+    )
+    header = ["backbone", "mode", "B"]
+    for name, _ in trees:
+        for prec in precisions:
+            header += [f"{name} {prec} shapes/s", f"{name} {prec} CPU s"]
+        header += [f"{name} {prec}/{precisions[0]}" for prec in precisions[1:]]
+    header += [f"after/before {prec}" for prec in precisions]
+    rows, loads = [], []
+    for backbone in [s for s in args.backbones.split(",") if s]:
+        for mode, batch in runs:
+            best: dict[tuple[str, str], dict[str, Any]] = {}
+            for _ in range(max(1, args.rounds)):
+                for name, tree in trees:
+                    for prec in precisions:
+                        job = {
+                            "backbone": backbone,
+                            "precision": prec,
+                            "mode": mode,
+                            "batch": batch,
+                            "points": args.points,
+                            "seconds": args.seconds,
+                            "min_iters": args.min_iters,
+                            "threads": args.threads,
+                            "flops": False,
+                        }
+                        r = _spawn(job, args.omp_wait_policy, tree)
+                        loads.append(os.getloadavg()[0])
+                        if "error" in r:
+                            print(f"# {name} {backbone} {prec} {mode}: {r['error']}", file=sys.stderr)
+                            continue
+                        key = (name, prec)
+                        if key not in best or r["best_s"] < best[key]["best_s"]:
+                            best[key] = r
+            row = [backbone, mode, str(batch)]
+            rate: dict[tuple[str, str], float | None] = {}
+            for name, _ in trees:
+                for prec in precisions:
+                    r = best.get((name, prec))
+                    rate[name, prec] = batch / r["best_s"] if r else None
+                    cpu = r.get("cpu_s_per_iter") if r else None
+                    row += [
+                        f"{rate[name, prec]:.2f}" if r else "n/a",
+                        f"{cpu:.2f}" if cpu is not None else "n/a",
+                    ]
+                for prec in precisions[1:]:
+                    a, b = rate[name, prec], rate[name, precisions[0]]
+                    row.append(f"{a / b:.2f}x" if a and b else "n/a")
+            for prec in precisions:
+                a, b = rate["after", prec], rate["before", prec]
+                row.append(f"{a / b:.2f}x" if a and b else "n/a")
+            rows.append(row)
+            print("# " + "  ".join(row), file=sys.stderr, flush=True)
+    _table(rows, header, args.markdown)
+    print(
+        f"# finished {time.strftime('%H:%M:%S')}  load average during the jobs "
+        f"{min(loads):.2f}-{max(loads):.2f}, now {os.getloadavg()[0]:.2f}"
+    )
     return 0
 
 

@@ -187,7 +187,13 @@ class _MaxOverNeighbours(torch.autograd.Function):
         (idx,) = ctx.saved_tensors
         batch, s, k, c = ctx.input_shape
         grad_input = torch.zeros(batch, s * k, c, dtype=grad.dtype, device=grad.device)
-        grad_input.scatter_(1, idx.squeeze(-1).permute(0, 2, 1), grad)
+        target, source = grad_input, grad
+        if grad.element_size() == 2 and grad.device.type == "cpu":
+            # bf16/fp16: scatter the bits as int16. The CPU scatter_ of a reduced float type
+            # round-trips self through fp32 (two full-size copies, 3-5x the int16 scatter's
+            # time); this only moves values, so the result is bit-identical.
+            target, source = grad_input.view(torch.int16), source.view(torch.int16)
+        target.scatter_(1, idx.squeeze(-1).permute(0, 2, 1), source)
         return grad_input.view(batch, s, k, c)
 
 

@@ -55,6 +55,7 @@ __all__ = [
     "SparsePoints",
     "grid_sample",
     "patch_padding",
+    "reduced_precision_attention",
 ]
 
 
@@ -228,18 +229,38 @@ class SerializedAttention(nn.Module):
 
     def _attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
         """SDPA over (patches, H, k, C/H). When gradients flow on a CPU in reduced precision it
-        runs in fp32: there PyTorch's bf16 attention backward is 6-15x slower than fp32's
-        (bench/README.md, "Mixed precision"); the bf16 forward is faster and is kept for
-        inference."""
+        runs as `reduced_precision_attention` (two bf16/fp16 batched matmuls and a softmax):
+        there PyTorch's bf16 SDPA backward is 6-15x slower than fp32's, and the explicit
+        products are 1.7-1.9x faster than fp32 SDPA forward + backward at 128-voxel patches
+        (bench/README.md, "Mixed precision"). Inference keeps the fused bf16 SDPA."""
         drop = self.attn_drop if self.training else 0.0
         reduced = q.dtype in (torch.bfloat16, torch.float16)
         if q.device.type == "cpu" and reduced and torch.is_grad_enabled() and q.requires_grad:
-            with torch.autocast("cpu", enabled=False):
-                out = F.scaled_dot_product_attention(
-                    q.float(), k.float(), v.float(), dropout_p=drop
-                )
-            return out.to(q.dtype)
+            return reduced_precision_attention(q, k, v, drop)
         return F.scaled_dot_product_attention(q, k, v, dropout_p=drop)
+
+
+def reduced_precision_attention(q: Tensor, k: Tensor, v: Tensor, dropout_p: float = 0.0) -> Tensor:
+    """``softmax(q k^T / sqrt(d)) v`` as explicit products, in the inputs' dtype.
+
+    The two products are batched matmuls in q's dtype (bf16 GEMMs, forward and backward); the
+    softmax reads the bf16 scores and computes in fp32 internally (PyTorch's reduced-precision
+    softmax), then rounds the weights to bf16. Autocast is off inside, so the dtypes are these
+    whatever the caller's context. The same function as `F.scaled_dot_product_attention`
+    (tests compare it in float64), with dropout on the weights when `dropout_p` > 0.
+
+    Args:
+        q, k, v: (..., L, d) of one dtype.
+
+    Returns:
+        (..., L, d) in that dtype.
+    """
+    with torch.autocast(q.device.type, enabled=False):
+        scores = torch.matmul(q * (q.shape[-1] ** -0.5), k.transpose(-2, -1))  # (..., L, L)
+        weights = torch.softmax(scores, dim=-1)
+        if dropout_p > 0.0:
+            weights = F.dropout(weights, dropout_p)
+        return torch.matmul(weights, v)
 
 
 # --- blocks -------------------------------------------------------------------------------------

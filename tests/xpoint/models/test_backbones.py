@@ -196,6 +196,24 @@ def test_max_pool_matches_amax_with_a_sparse_exact_gradient() -> None:
     assert torch.autograd.gradcheck(lambda t: max_pool(t, 1), (flat,))
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_max_pool_reduced_precision_gradient_is_exact(dtype: torch.dtype) -> None:
+    """The 2-byte backward (an int16 scatter of the bits) routes each gradient to its argmax
+    unchanged: the same values as amax's backward on the same tensor, with a non-contiguous
+    incoming gradient too."""
+    g = torch.Generator().manual_seed(3)
+    # distinct values along K (amax splits the gradient between ties, the argmax does not)
+    x = torch.rand(2, 6, 9, 5, generator=g).argsort(dim=2).to(dtype).requires_grad_(True)
+    ref = x.detach().clone().requires_grad_(True)
+    grad = torch.randn(2, 5, 6, generator=g).to(dtype).transpose(1, 2)  # (2, 6, 5), strided
+    out = max_pool(x, 2)
+    torch.testing.assert_close(out, ref.amax(dim=2), rtol=0, atol=0)
+    out.backward(grad)
+    ref.amax(dim=2).backward(grad)
+    assert x.grad is not None and x.grad.dtype == dtype
+    torch.testing.assert_close(x.grad, ref.grad, rtol=0, atol=0)
+
+
 def test_scale_channels() -> None:
     assert scale_channels(196, 1.0) == 196
     assert scale_channels(196, 0.5) == 96

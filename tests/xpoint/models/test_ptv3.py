@@ -13,6 +13,7 @@ from xpoint.models.ptv3 import (
     SerializedPooling,
     grid_sample,
     patch_padding,
+    reduced_precision_attention,
 )
 from xpoint.ops.serialization import ORDERS
 
@@ -117,6 +118,60 @@ def test_attention_matches_a_per_patch_loop() -> None:
                 expected[voxel] = res[row]
         start += n
     torch.testing.assert_close(out, attn.proj(expected))
+
+
+def test_reduced_precision_attention_is_sdpa() -> None:
+    """The explicit-products attention against SDPA in float64 (the same function), and in bf16
+    within bf16's rounding of its forward and its gradients."""
+    g = torch.Generator().manual_seed(4)
+    q, k, v = (torch.randn(5, 2, 16, 8, generator=g, dtype=torch.float64) for _ in range(3))
+    leaves = [t.clone().requires_grad_(True) for t in (q, k, v)]
+    ref_leaves = [t.clone().requires_grad_(True) for t in (q, k, v)]
+    out = reduced_precision_attention(*leaves)
+    ref = torch.nn.functional.scaled_dot_product_attention(*ref_leaves)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    grad = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+    out.backward(grad)
+    ref.backward(grad)
+    for a, b in zip(leaves, ref_leaves):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-10, atol=1e-10)
+    low = [t.to(torch.bfloat16).requires_grad_(True) for t in (q, k, v)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out16 = reduced_precision_attention(*low)
+    assert out16.dtype == torch.bfloat16
+    out16.backward(grad.to(torch.bfloat16))
+    err = float((out16.detach().double() - ref.detach()).abs().max())
+    assert err < 0.03 * float(ref.detach().abs().max())
+    for a, b in zip(low, ref_leaves):
+        assert a.grad is not None and a.grad.dtype == torch.bfloat16
+        err = float((a.grad.double() - b.grad).abs().max())
+        assert err < 0.05 * float(b.grad.abs().max())
+
+
+def test_attention_trains_with_explicit_products_under_bf16(monkeypatch) -> None:
+    """Under bf16 autocast with gradients, attention runs `reduced_precision_attention`; without
+    gradients (and in fp32) the fused SDPA as before."""
+    import xpoint.models.ptv3 as ptv3_module
+
+    calls: list[torch.dtype] = []
+
+    def spy(q, k, v, dropout_p=0.0):
+        calls.append(q.dtype)
+        return reduced_precision_attention(q, k, v, dropout_p)
+
+    monkeypatch.setattr(ptv3_module, "reduced_precision_attention", spy)
+    model = _model().train()
+    xyz = _shapes(3, 2, 120)
+    model(xyz)
+    assert calls == []  # fp32: SDPA
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(xyz)
+        with torch.no_grad():
+            model(xyz)
+    n = len(calls)
+    assert n > 0 and set(calls) == {torch.bfloat16}
+    out.float().square().mean().backward()
+    assert len(calls) == n
 
 
 def test_forward_shape_gradients_reach_every_parameter() -> None:
