@@ -304,7 +304,9 @@ def _compare_trees(
                         r = _spawn(job, args.omp_wait_policy, tree)
                         loads.append(os.getloadavg()[0])
                         if "error" in r:
-                            print(f"# {name} {backbone} {prec} {mode}: {r['error']}", file=sys.stderr)
+                            print(
+                                f"# {name} {backbone} {prec} {mode}: {r['error']}", file=sys.stderr
+                            )
                             continue
                         key = (name, prec)
                         if key not in best or r["best_s"] < best[key]["best_s"]:

@@ -111,3 +111,41 @@ def test_train_in_bf16_records_it_and_resume_keeps_it(tmp_path) -> None:
     assert summary["epochs_done"] == 2
     prov = load_checkpoint(tmp_path / "run" / "last.pt")["provenance"]
     assert prov["precision"] == "bf16"
+
+
+@pytest.mark.parametrize("backbone", ["pointnet2_msg", "dgcnn"])
+def test_bf16_fused_pooling_gradients_match_the_unfused_bf16_layers(backbone, monkeypatch) -> None:
+    """A bf16 training step with the fused BatchNorm + max pool gives the gradients of the same
+    step through BatchNorm then `max_pool` (the path before the fusion) to within bf16 rounding:
+    per parameter tensor, cosine > 0.999. (Against fp32 a bf16 step of this tiny model differs
+    far more, before and after the fusion alike: bf16 itself.)"""
+    import xpoint.models.pointnet2 as pointnet2
+
+    def unfused(bn, x):
+        return pointnet2.max_pool(bn(x.reshape(-1, x.shape[-1])).view(x.shape), 2)
+
+    fused_layer, calls = pointnet2.batch_norm_max_pool, []
+
+    def spy(bn, x):
+        calls.append(x.dtype)
+        return fused_layer(bn, x)
+
+    grads = []
+    for fused in (True, False):
+        monkeypatch.setattr(pointnet2, "batch_norm_max_pool", spy if fused else unfused)
+        torch.manual_seed(0)
+        cfg = tiny_config(model={"backbone": backbone, "width": 0.25, "knn": 8})
+        model = set_precision(build_model(cfg.model), "bf16").train()
+        out = model(_xyz(128))
+        (out.features.square().mean() + out.logits.logsumexp(-1).mean()).backward()
+        grads.append(
+            {n: p.grad.double() for n, p in model.named_parameters() if p.grad is not None}
+        )
+    assert calls and set(calls) == {torch.bfloat16}  # the fused layer ran, in bf16
+    assert grads[0].keys() == grads[1].keys()
+    for name, g in grads[1].items():
+        if float(g.norm()) > 0:
+            cos = torch.nn.functional.cosine_similarity(
+                grads[0][name].flatten(), g.flatten(), dim=0
+            )
+            assert float(cos) > 0.999, name

@@ -48,7 +48,6 @@ from xpoint.config import ModelConfig
 from xpoint.models.pointnet2 import (
     Layers,
     PointwiseLayer,
-    pool_then_activate,
     run_layers,
     scale_channels,
 )
@@ -87,7 +86,7 @@ class EdgeConv(nn.Module):
         per_centre = F.linear(x, w_centre, bias)  # (W_2 - W_1) x_i (+ b)
         pre = gather(per_neighbour, idx).add_(per_centre.unsqueeze(2))  # (B, N, k, C1)
         if len(self.layers) == 1:
-            return pool_then_activate(first, first.finish(pre, False), 2)
+            return first.pool(pre, 2)
         return run_layers(self.layers[1:], first.finish(pre), 2)
 
 

@@ -60,6 +60,7 @@ __all__ = [
     "PointNet2",
     "PointwiseLayer",
     "SetAbstraction",
+    "batch_norm_max_pool",
     "max_pool",
     "pool_then_activate",
     "run_layers",
@@ -140,6 +141,29 @@ class PointwiseLayer(nn.Module):
             return (self.activate_(rows) if activate else rows).view(pre.shape)
         return self.activate_(pre) if activate else pre
 
+    def pool(self, pre: Tensor, dim: int) -> Tensor:
+        """``act(max_dim finish(pre, False))``: the rest of the layer, max-pooled over `dim`
+        (x (B, S, K, C) with dim 2, or (B, N, C) with dim 1), the activation after the pool.
+
+        In training with a bf16/fp16 `pre` that needs gradients, BatchNorm and the max run as
+        one autograd function (`batch_norm_max_pool`) whose backward never builds the dense
+        gradient of the BatchNorm output; otherwise (fp32, eval) exactly `pool_then_activate`.
+        """
+        k = pre.shape[dim] if pre.dim() in (3, 4) else 0
+        if (
+            self.training
+            and pre.element_size() == 2
+            and pre.is_floating_point()
+            and torch.is_grad_enabled()
+            and pre.requires_grad
+            and k > 1
+            and (pre.dim(), dim) in ((4, 2), (3, 1))
+        ):
+            x = pre.unsqueeze(1) if pre.dim() == 3 else pre
+            pooled = batch_norm_max_pool(self.bn, x)
+            return self.activate_(pooled.squeeze(1) if pre.dim() == 3 else pooled)
+        return pool_then_activate(self, self.finish(pre, False), dim)
+
     def activate_(self, x: Tensor) -> Tensor:
         """The activation, in place."""
         if self.activation == "relu":
@@ -187,13 +211,8 @@ class _MaxOverNeighbours(torch.autograd.Function):
         (idx,) = ctx.saved_tensors
         batch, s, k, c = ctx.input_shape
         grad_input = torch.zeros(batch, s * k, c, dtype=grad.dtype, device=grad.device)
-        target, source = grad_input, grad
-        if grad.element_size() == 2 and grad.device.type == "cpu":
-            # bf16/fp16: scatter the bits as int16. The CPU scatter_ of a reduced float type
-            # round-trips self through fp32 (two full-size copies, 3-5x the int16 scatter's
-            # time); this only moves values, so the result is bit-identical.
-            target, source = grad_input.view(torch.int16), source.view(torch.int16)
-        target.scatter_(1, idx.squeeze(-1).permute(0, 2, 1), source)
+        # bit moves only (int16 for bf16/fp16, 3-4x faster there): the same values
+        _scatter_rows_(grad_input, idx.squeeze(-1).permute(0, 2, 1), grad)
         return grad_input.view(batch, s, k, c)
 
 
@@ -218,6 +237,104 @@ def max_pool(x: Tensor, dim: int) -> Tensor:
     if torch.is_grad_enabled() and x.requires_grad:
         return _MaxOverNeighbours.apply(x)
     return F.max_pool2d(x.permute(0, 3, 1, 2), (1, x.shape[2])).squeeze(-1).permute(0, 2, 1)
+
+
+def _scatter_rows_(target: Tensor, idx: Tensor, source: Tensor) -> Tensor:
+    """``target.scatter_(1, idx, source)``; 2-byte floats on a CPU scatter their bits as int16
+    (the CPU scatter_ of bf16/fp16 round-trips target through fp32: two full-size copies)."""
+    if target.element_size() == 2 and target.device.type == "cpu":
+        target.view(torch.int16).scatter_(1, idx, source.view(torch.int16))
+    else:
+        target.scatter_(1, idx, source)
+    return target
+
+
+class _BatchNormMaxPool(torch.autograd.Function):
+    """``max_K bn(z)`` over K of a channels-last (B, S, K, C) z, BatchNorm in training mode.
+
+    Forward: `torch.native_batch_norm` (batch statistics, running statistics updated), then
+    `max_pool2d` as in `_MaxOverNeighbours`. Backward without the dense (B, S, K, C) gradient of
+    the BatchNorm output, which is zero except at the argmax: with ``g`` the gradient of the
+    pooled output, ``a = w / sigma``, ``M = B S K`` rows, ``m1 = sum(g) / M`` and
+    ``m2 = sum(g * xhat[argmax]) / M`` (per channel),
+
+        dz = a * (g_scattered - m1 - xhat * m2),
+
+    that is one affine pass over z (an eval-mode `torch.batch_norm` call: fp32 arithmetic, one
+    rounding to z's dtype) plus the argmax entries, computed in fp32 and written over it. It
+    replaces a zero fill, a scatter and the BatchNorm backward (several passes) for the layers
+    that end in a max pool. Any dtype works (tests check it against the unfused layers in
+    float64); `PointwiseLayer.pool` uses it for bf16/fp16.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx,
+        z: Tensor,
+        weight: Tensor | None,
+        bias: Tensor | None,
+        running_mean: Tensor | None,
+        running_var: Tensor | None,
+        momentum: float,
+        eps: float,
+    ) -> Tensor:
+        batch, s, k, c = z.shape
+        rows = z.view(-1, c)
+        y, mean, invstd = torch.native_batch_norm(
+            rows, weight, bias, running_mean, running_var, True, momentum, eps
+        )
+        values, idx = F.max_pool2d(
+            y.view(batch, s, k, c).permute(0, 3, 1, 2), (1, k), return_indices=True
+        )
+        ctx.save_for_backward(z, weight, mean, invstd, idx)
+        return values.squeeze(-1).permute(0, 2, 1).clone()  # (B, S, C)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        z, weight, mean, invstd, idx = ctx.saved_tensors
+        batch, s, k, c = z.shape
+        rows = batch * s * k
+        flat = idx.squeeze(-1).permute(0, 2, 1)  # (B, S, C): s * K + argmax
+        work = torch.promote_types(z.dtype, torch.float32)  # fp32 for bf16/fp16 (and fp32)
+        g = grad.to(work)
+        xhat = (z.view(batch, s * k, c).gather(1, flat).to(work) - mean) * invstd  # (B, S, C)
+        sum_g = g.sum((0, 1))
+        sum_gx = (g * xhat).sum((0, 1))
+        a = invstd if weight is None else weight.to(work) * invstd
+        m1, m2 = sum_g / rows, sum_gx / rows
+        ones = torch.ones_like(mean)
+        # dense part -a * (m1 + (z - mean) * invstd * m2): eval-mode BN with variance 1, eps 0
+        dz = torch.batch_norm(
+            z.view(-1, c), -a * m2 * invstd, -a * m1, mean, ones, False, 0.0, 0.0, False
+        ).view(batch, s * k, c)
+        at_max = (a * (g - m1 - xhat * m2)).to(dz.dtype)
+        _scatter_rows_(dz, flat, at_max)
+        grad_weight = sum_gx.to(weight.dtype) if weight is not None else None
+        grad_bias = sum_g.to(weight.dtype) if weight is not None else None
+        if not ctx.needs_input_grad[1]:
+            grad_weight = None
+        if not ctx.needs_input_grad[2]:
+            grad_bias = None
+        return dz.view(batch, s, k, c), grad_weight, grad_bias, None, None, None, None
+
+
+def batch_norm_max_pool(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
+    """``max_pool(bn(x.view(-1, C)).view(x.shape), 2)`` for x (B, S, K, C), `bn` in training
+    mode, with the sparse-aware backward of `_BatchNormMaxPool`; updates `bn`'s running
+    statistics exactly as ``bn(...)`` does. Returns (B, S, C)."""
+    if not bn.training:
+        raise ValueError("batch_norm_max_pool: the BatchNorm must be in training mode")
+    momentum = 0.0 if bn.momentum is None else bn.momentum
+    if bn.track_running_stats and bn.num_batches_tracked is not None:
+        bn.num_batches_tracked.add_(1)
+        if bn.momentum is None:  # cumulative moving average, as nn.BatchNorm does
+            momentum = 1.0 / float(bn.num_batches_tracked)
+    weight, bias = (bn.weight, bn.bias) if bn.affine else (None, None)
+    out = _BatchNormMaxPool.apply(
+        x.contiguous(), weight, bias, bn.running_mean, bn.running_var, momentum, bn.eps
+    )
+    return cast(Tensor, out)
 
 
 M = TypeVar("M", bound=nn.Module)
@@ -253,7 +370,10 @@ def run_layers(
     """Apply `layers` to h (..., C_in), then max-pool over `pool_dim` (activation last)."""
     for layer in layers[:-1]:
         h = layer(h)
-    return pool_then_activate(layers[-1], layers[-1](h, activate=False), pool_dim)
+    last = layers[-1]
+    if last.training:
+        return last.pool(last.linear(h), pool_dim)
+    return pool_then_activate(last, last(h, activate=False), pool_dim)
 
 
 def _mlp(
@@ -339,7 +459,7 @@ class SetAbstraction(nn.Module):
             per_centre = F.linear(new_xyz, -weight[:, self.in_channels :])  # -W_xyz c
             pre = gather(per_point, idx).add_(per_centre.unsqueeze(2))  # (B, S, K, C1)
             if len(branch) == 1:
-                pooled.append(pool_then_activate(first, first.finish(pre, False), 2))
+                pooled.append(first.pool(pre, 2))
             else:
                 pooled.append(run_layers(branch[1:], first.finish(pre), 2))
         return new_xyz, torch.cat(pooled, dim=-1) if len(pooled) > 1 else pooled[0]

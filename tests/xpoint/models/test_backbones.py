@@ -3,6 +3,8 @@ shapes, gradients, eval-mode determinism and batch independence, device-agnostic
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -16,7 +18,10 @@ from xpoint.models.pointnet2 import (
     PointNet2,
     PointwiseLayer,
     SetAbstraction,
+    _BatchNormMaxPool,
+    batch_norm_max_pool,
     max_pool,
+    pool_then_activate,
     scale_channels,
 )
 from xpoint.models.registry import BACKBONES, available_backbones, create_backbone
@@ -212,6 +217,81 @@ def test_max_pool_reduced_precision_gradient_is_exact(dtype: torch.dtype) -> Non
     ref.amax(dim=2).backward(grad)
     assert x.grad is not None and x.grad.dtype == dtype
     torch.testing.assert_close(x.grad, ref.grad, rtol=0, atol=0)
+
+
+def _unfused_bn_pool(bn: torch.nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+    return max_pool(bn(x.reshape(-1, x.shape[-1])).view(x.shape), 2)
+
+
+@pytest.mark.parametrize("momentum", [0.1, None])
+def test_batch_norm_max_pool_matches_the_unfused_layers_in_float64(momentum) -> None:
+    """The fused BatchNorm + max's output, every gradient (input, weight, bias) and the running
+    statistics equal BatchNorm then `max_pool` (float64 oracle)."""
+    g = torch.Generator().manual_seed(5)
+    x = (torch.randn(3, 4, 6, 5, generator=g, dtype=torch.float64) * 2 + 1).requires_grad_(True)
+    ref_x = x.detach().clone().requires_grad_(True)
+    bn = torch.nn.BatchNorm1d(5, momentum=momentum).double().train()
+    with torch.no_grad():
+        bn.weight.copy_(torch.randn(5, generator=g, dtype=torch.float64))  # negative scales too
+        bn.bias.copy_(torch.randn(5, generator=g, dtype=torch.float64))
+    ref_bn = copy.deepcopy(bn)
+    grad = torch.randn(3, 4, 5, generator=g, dtype=torch.float64)
+    for _ in range(2):  # twice: the running statistics and the counter advance alike
+        out = batch_norm_max_pool(bn, x)
+        ref = _unfused_bn_pool(ref_bn, ref_x)
+        torch.testing.assert_close(out, ref, rtol=0, atol=1e-14)
+        out.backward(grad)
+        ref.backward(grad)
+    torch.testing.assert_close(x.grad, ref_x.grad, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(bn.weight.grad, ref_bn.weight.grad, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(bn.bias.grad, ref_bn.bias.grad, rtol=1e-10, atol=1e-12)
+    for name in ("running_mean", "running_var", "num_batches_tracked"):
+        torch.testing.assert_close(getattr(bn, name), getattr(ref_bn, name), rtol=0, atol=1e-15)
+    assert torch.autograd.gradcheck(
+        lambda t, w, b: _BatchNormMaxPool.apply(t, w, b, None, None, 0.0, 1e-5),
+        (x, bn.weight, bn.bias),
+    )
+
+
+def test_batch_norm_max_pool_in_bf16_stays_close_to_the_unfused_layers() -> None:
+    """In bf16 (where `PointwiseLayer.pool` uses it) the fused layer pools the same bf16
+    BatchNorm output, so the same argmax as BatchNorm then `max_pool` in bf16; its gradients
+    are within bf16 rounding of theirs (its arithmetic is fp32 inside, rounded once)."""
+    g = torch.Generator().manual_seed(6)
+    x16 = (torch.randn(4, 16, 32, 24, generator=g) * 3 + 2).to(torch.bfloat16)
+    grad16 = torch.randn(4, 16, 24, generator=g).to(torch.bfloat16)
+    bn = torch.nn.BatchNorm1d(24).train()
+    with torch.no_grad():
+        bn.weight.copy_(torch.rand(24, generator=g) * 4 - 2)
+    grads, outs = [], []
+    for fused in (True, False):
+        layer_bn = copy.deepcopy(bn)
+        x = x16.clone().requires_grad_(True)
+        out = batch_norm_max_pool(layer_bn, x) if fused else _unfused_bn_pool(layer_bn, x)
+        assert out.dtype == torch.bfloat16
+        out.backward(grad16)
+        assert x.grad is not None and x.grad.dtype == torch.bfloat16
+        outs.append(out.detach())
+        grads.append((x.grad.double(), layer_bn.weight.grad.double(), layer_bn.bias.grad.double()))
+    assert torch.equal(outs[0], outs[1])
+    for a, b in zip(*grads):
+        assert float((a - b).abs().max()) < 0.01 * float(b.abs().max())
+
+
+def test_pointwise_pool_is_unchanged_in_fp32_and_eval() -> None:
+    """fp32 training and eval take the unfused path, bit for bit."""
+    torch.manual_seed(0)
+    layer = PointwiseLayer(6, 8)
+    x = torch.randn(2, 5, 7, 6)
+    for train in (True, False):
+        layer.train(train)
+        a = copy.deepcopy(layer)
+        b = copy.deepcopy(layer)
+        out = a.pool(a.linear(x) if train else F.linear(x, *a.affine()), 2)
+        ref = pool_then_activate(
+            b, b.finish(b.linear(x) if train else F.linear(x, *b.affine()), False), 2
+        )
+        assert torch.equal(out, ref)
 
 
 def test_scale_channels() -> None:
