@@ -130,19 +130,98 @@ def submanifold_conv3d(
             f"weight: expected ({k}, {features.shape[1]}, C_out), got {tuple(weight.shape)}"
         )
     c_in, c_out = weight.shape[1], weight.shape[2]
-    padded = torch.cat([features, features.new_zeros(1, c_in)])  # row V is the zero site
     index = torch.where(neighbours < 0, v, neighbours).t()  # (V, K)
-    flat_weight = weight.reshape(k * c_in, c_out)
+    dtype = _gemm_dtype(features)
+    needs_grad = features.requires_grad or weight.requires_grad
+    if dtype in (torch.bfloat16, torch.float16) and torch.is_grad_enabled() and needs_grad:
+        out = _ReducedSubmanifoldConv.apply(features, index, weight, dtype)
+    else:
+        padded = torch.cat([features, features.new_zeros(1, c_in)])  # row V is the zero site
+        flat_weight = weight.reshape(k * c_in, c_out)
+        chunk = max(1, _GATHER_ELEMENTS // max(1, k * c_in))
+        outs = []
+        for start in range(0, v, chunk):
+            rows = index[start : start + chunk]
+            cols = padded.index_select(0, rows.reshape(-1)).reshape(rows.shape[0], k * c_in)
+            outs.append(cols @ flat_weight)
+        out = torch.cat(outs) if outs else features.new_zeros(0, c_out)
+    if bias is not None:
+        out = out + bias.to(out.dtype)
+    return out
+
+
+def _gemm_dtype(features: Tensor) -> torch.dtype:
+    """The dtype ``features @ weight`` computes in: autocast's when it is on for the device."""
+    kind = features.device.type
+    if kind in ("cpu", "cuda") and torch.is_autocast_enabled(kind):
+        return torch.get_autocast_dtype(kind)
+    return features.dtype
+
+
+def _gathered_products(features: Tensor, index: Tensor, flat_weight: Tensor) -> Tensor:
+    """``sum_k W[k]^T features[index[:, k]]`` for every row of index (V, K) (value V: the zero
+    site) with flat_weight (K * C_in, C_out): the im2col GEMM in chunks of rows."""
+    v, k = index.shape
+    c_in = features.shape[1]
+    padded = torch.cat([features, features.new_zeros(1, c_in)])
     chunk = max(1, _GATHER_ELEMENTS // max(1, k * c_in))
     outs = []
     for start in range(0, v, chunk):
         rows = index[start : start + chunk]
         cols = padded.index_select(0, rows.reshape(-1)).reshape(rows.shape[0], k * c_in)
         outs.append(cols @ flat_weight)
-    out = torch.cat(outs) if outs else features.new_zeros(0, c_out)
-    if bias is not None:
-        out = out + bias.to(out.dtype)
-    return out
+    return torch.cat(outs) if outs else features.new_zeros(0, flat_weight.shape[1])
+
+
+class _ReducedSubmanifoldConv(torch.autograd.Function):
+    """The submanifold convolution without its bias, in `dtype` (bf16/fp16), whose backward
+    needs no scatter.
+
+    The neighbour relation of a submanifold grid is symmetric: u is v's neighbour at offset o
+    exactly when v is u's at -o, and offset K-1-j is minus offset j. So the input gradient is
+    itself a submanifold convolution of the output gradient through the *same* table, with the
+    flipped, transposed weight ``W'[j] = W[K-1-j]^T``: gathers and GEMMs. Autograd's backward
+    of the gather is an `index_add_`, which on a CPU round-trips bf16 through fp32 (2-3x slower
+    than the GEMMs it follows). The weight gradient re-gathers the im2col rows chunk by chunk
+    (nothing of size (V, K * C_in) is kept for the backward) and sums the chunks in fp32.
+    Works in any dtype; tests check it against the plain path in float64.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx, features: Tensor, index: Tensor, weight: Tensor, dtype: torch.dtype
+    ) -> Tensor:
+        k, c_in, c_out = weight.shape
+        with torch.autocast(features.device.type, enabled=False):
+            feats = features.to(dtype)
+            out = _gathered_products(feats, index, weight.to(dtype).reshape(k * c_in, c_out))
+        ctx.save_for_backward(feats, index, weight)
+        ctx.input_dtype = features.dtype
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        feats, index, weight = ctx.saved_tensors
+        k, c_in, c_out = weight.shape
+        grad = grad.to(feats.dtype)
+        grad_features = grad_weight = None
+        with torch.autocast(feats.device.type, enabled=False):
+            if ctx.needs_input_grad[0]:
+                mirrored = weight.to(feats.dtype).flip(0).transpose(1, 2)  # (K, C_out, C_in)
+                grad_features = _gathered_products(
+                    grad, index, mirrored.reshape(k * c_out, c_in)
+                ).to(ctx.input_dtype)
+            if ctx.needs_input_grad[2]:
+                padded = torch.cat([feats, feats.new_zeros(1, c_in)])
+                chunk = max(1, _GATHER_ELEMENTS // max(1, k * c_in))
+                acc = torch.promote_types(weight.dtype, torch.float32)
+                total = torch.zeros(k * c_in, c_out, dtype=acc, device=weight.device)
+                for start in range(0, index.shape[0], chunk):
+                    rows = index[start : start + chunk]
+                    cols = padded.index_select(0, rows.reshape(-1)).reshape(-1, k * c_in)
+                    total += (cols.t() @ grad[start : start + chunk]).to(acc)
+                grad_weight = total.view(k, c_in, c_out).to(weight.dtype)
+        return grad_features, None, grad_weight, None
 
 
 class SubMConv3d(nn.Module):

@@ -10,6 +10,7 @@ import torch
 from xpoint.ops.reference import submanifold_conv3d_ref
 from xpoint.ops.sparse_conv import (
     SubMConv3d,
+    _ReducedSubmanifoldConv,
     build_neighbours,
     kernel_offsets,
     submanifold_conv3d,
@@ -108,6 +109,76 @@ def test_gradcheck_small_grid() -> None:
     feats = torch.randn(len(coords), 2, generator=g, dtype=torch.float64, requires_grad=True)
     weight = torch.randn(27, 2, 3, generator=g, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda f, w: submanifold_conv3d(f, table, w), (feats, weight))
+
+
+@pytest.mark.parametrize("kernel_size", [1, 3, 5])
+def test_scatter_free_backward_matches_the_dense_oracle_in_float64(
+    kernel_size: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The reduced-precision path's backward (the input gradient as a convolution of the output
+    gradient with the flipped, transposed weight through the same table), run in float64: the
+    oracle's output and gradients, also with one site per chunk."""
+    coords = _sparse_grid(11, batch=2, extent=6, density=0.35)
+    g = torch.Generator().manual_seed(12)
+    k = kernel_size**3
+    feats = torch.randn(len(coords), 3, generator=g, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(k, 3, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    upstream = torch.randn(len(coords), 4, generator=g, dtype=torch.float64)
+    table = build_neighbours(coords, kernel_size)
+    index = torch.where(table < 0, len(coords), table).t()
+    slow = submanifold_conv3d_ref(coords, feats, weight, None)
+    grads_slow = torch.autograd.grad((slow * upstream).sum(), (feats, weight))
+    for elements in (None, 1):
+        if elements is not None:
+            monkeypatch.setattr("xpoint.ops.sparse_conv._GATHER_ELEMENTS", elements)
+        fast = _ReducedSubmanifoldConv.apply(feats, index, weight, torch.float64)
+        grads_fast = torch.autograd.grad((fast * upstream).sum(), (feats, weight))
+        torch.testing.assert_close(fast, slow, atol=1e-10, rtol=0)
+        for a, b in zip(grads_fast, grads_slow):
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+    assert torch.autograd.gradcheck(
+        lambda f, w: _ReducedSubmanifoldConv.apply(f, index, w, torch.float64), (feats, weight)
+    )
+
+
+def test_bf16_autocast_training_path_stays_close(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Under bf16 autocast with gradients the layer takes the scatter-free path: bf16 output and
+    input gradient, fp32 weight gradient, all within bf16 rounding of the fp32 layer's; without
+    gradients, or in fp32, the plain path (unchanged)."""
+    import xpoint.ops.sparse_conv as sparse_conv
+
+    calls = []
+    original = sparse_conv._ReducedSubmanifoldConv.apply
+    monkeypatch.setattr(
+        sparse_conv._ReducedSubmanifoldConv,
+        "apply",
+        lambda *a: calls.append(a[3]) or original(*a),
+    )
+    coords = _sparse_grid(13, batch=2, extent=8, density=0.3)
+    table = build_neighbours(coords)
+    torch.manual_seed(0)
+    layer = SubMConv3d(8, 16)
+    g = torch.Generator().manual_seed(14)
+    x = torch.randn(len(coords), 8, generator=g)
+    upstream = torch.randn(len(coords), 16, generator=g)
+    ref_x = x.clone().requires_grad_(True)
+    ref = layer(ref_x, table)
+    (ref * upstream).sum().backward()
+    ref_w = layer.weight.grad.clone()
+    layer.weight.grad = None
+    assert calls == []
+    low_x = x.clone().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layer(low_x, table)
+        with torch.no_grad():
+            layer(x, table)
+    assert calls == [torch.bfloat16] and out.dtype == torch.bfloat16
+    (out.float() * upstream).sum().backward()
+    assert low_x.grad is not None and layer.weight.grad is not None
+    assert layer.weight.grad.dtype == torch.float32
+    for a, b in ((out.detach().float(), ref.detach()), (low_x.grad, ref_x.grad)):
+        assert float((a - b).abs().max()) < 0.02 * float(b.abs().max())
+    assert float((layer.weight.grad - ref_w).abs().max()) < 0.02 * float(ref_w.abs().max())
 
 
 def test_isolated_site_sees_only_itself_and_chunks_agree(monkeypatch: pytest.MonkeyPatch) -> None:
