@@ -16,10 +16,18 @@ iterations. ``ptv3`` is PointTransformerV3 at the size Pointcept defines (the ``
 The forward FLOPs per shape (``torch.utils.flop_counter.FlopCounterMode``, fp32, eval mode)
 are printed once per backbone.
 
+``--rounds N`` repeats every row's jobs N times, interleaved, and keeps each cell's best (the
+machine is shared); ``--baseline-tree DIR`` also times the checkout at DIR (``PYTHONPATH=DIR``,
+this file's worker), interleaved with this tree: before/after in one sitting. These tables add
+the CPU seconds (getrusage user + system) per iteration.
+
 Examples::
 
     .venv/bin/python bench/bench_precision.py --markdown
     .venv/bin/python bench/bench_precision.py --backbones ptv3-cpu-small --seconds 3
+    git worktree add --detach /tmp/before main
+    PYTHONPATH=$PWD .venv/bin/python bench/bench_precision.py --runs train:8 --rounds 3 \
+        --baseline-tree /tmp/before --markdown
 """
 
 from __future__ import annotations
@@ -212,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     precisions = [s for s in args.precisions.split(",") if s]
     runs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs.split(",") if r]
-    if args.baseline_tree:
+    if args.baseline_tree or args.rounds > 1:
         return _compare_trees(args, precisions, runs)
     print(
         f"# {time.strftime('%Y-%m-%d %H:%M:%S')}  load average {os.getloadavg()[0]:.2f}  "
@@ -270,8 +278,10 @@ def _compare_trees(
     """Before (``--baseline-tree``) against after (this tree), every precision, `args.rounds`
     interleaved rounds per row (before fp32, before bf16, after fp32, after bf16, ...); each
     cell is the best iteration over the rounds, CPU s = getrusage user + system per iteration
-    of the round with that best."""
-    trees: list[tuple[str, str | None]] = [("before", args.baseline_tree), ("after", None)]
+    of the round with that best. Without a baseline tree: this tree's precisions only."""
+    trees: list[tuple[str, str | None]] = (
+        [("before", args.baseline_tree), ("after", None)] if args.baseline_tree else [("", None)]
+    )
     print(
         f"# {time.strftime('%Y-%m-%d %H:%M:%S')}  load average "
         f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}  N={args.points}  command: "
@@ -280,9 +290,10 @@ def _compare_trees(
     header = ["backbone", "mode", "B"]
     for name, _ in trees:
         for prec in precisions:
-            header += [f"{name} {prec} shapes/s", f"{name} {prec} CPU s"]
-        header += [f"{name} {prec}/{precisions[0]}" for prec in precisions[1:]]
-    header += [f"after/before {prec}" for prec in precisions]
+            header += [f"{name} {prec} shapes/s".strip(), f"{name} {prec} CPU s".strip()]
+        header += [f"{name} {prec}/{precisions[0]}".strip() for prec in precisions[1:]]
+    if args.baseline_tree:
+        header += [f"after/before {prec}" for prec in precisions]
     rows, loads = [], []
     for backbone in [s for s in args.backbones.split(",") if s]:
         for mode, batch in runs:
@@ -325,7 +336,7 @@ def _compare_trees(
                 for prec in precisions[1:]:
                     a, b = rate[name, prec], rate[name, precisions[0]]
                     row.append(f"{a / b:.2f}x" if a and b else "n/a")
-            for prec in precisions:
+            for prec in precisions if args.baseline_tree else []:
                 a, b = rate["after", prec], rate["before", prec]
                 row.append(f"{a / b:.2f}x" if a and b else "n/a")
             rows.append(row)
