@@ -11,6 +11,12 @@ fp16 training needs loss scaling: `grad_scaler("fp16", device)` returns an enabl
 `torch.amp.GradScaler` (disabled, a no-op pass-through, for fp32 and bf16), used by
 `optimizer_step`.
 
+Under bf16/fp16 *training* some backbone ops take reduced-precision paths of their own (fp32 and
+inference are unchanged): BatchNorm + max over neighbours as one autograd function
+(`xpoint.models.pointnet2.batch_norm_max_pool`), int16 gradient scatters, ptv3's attention as
+explicit bf16 products (`xpoint.models.ptv3.reduced_precision_attention`) and a scatter-free
+sparse-convolution backward (`xpoint.ops.sparse_conv`). Neighbour searches stay fp32.
+
 The default is fp32 (see bench/README.md, "Mixed precision", for the measured speed and metric
 differences of bf16 on a CPU).
 """
