@@ -235,17 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, (mode, batch) in enumerate(runs):
             row, rates = [backbone, mode, str(batch)], []
             for prec in precisions:
-                job = {
-                    "backbone": backbone,
-                    "precision": prec,
-                    "mode": mode,
-                    "batch": batch,
-                    "points": args.points,
-                    "seconds": args.seconds,
-                    "min_iters": args.min_iters,
-                    "threads": args.threads,
-                    "flops": i == 0 and prec == precisions[0],
-                }
+                job = _job(args, backbone, prec, mode, batch, i == 0 and prec == precisions[0])
                 r = _spawn(job, args.omp_wait_policy)
                 if "error" in r:
                     row += ["n/a", "n/a"]
@@ -270,6 +260,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"# finished {time.strftime('%H:%M:%S')}  load average {os.getloadavg()[0]:.2f}")
     return 0
+
+
+def _job(
+    args: argparse.Namespace, backbone: str, prec: str, mode: str, batch: int, flops: bool
+) -> dict[str, Any]:
+    """One measurement's description, as `_spawn` passes it to the child process."""
+    return {
+        "backbone": backbone,
+        "precision": prec,
+        "mode": mode,
+        "batch": batch,
+        "points": args.points,
+        "seconds": args.seconds,
+        "min_iters": args.min_iters,
+        "threads": args.threads,
+        "flops": flops,
+    }
 
 
 def _compare_trees(
@@ -301,17 +308,7 @@ def _compare_trees(
             for _ in range(max(1, args.rounds)):
                 for name, tree in trees:
                     for prec in precisions:
-                        job = {
-                            "backbone": backbone,
-                            "precision": prec,
-                            "mode": mode,
-                            "batch": batch,
-                            "points": args.points,
-                            "seconds": args.seconds,
-                            "min_iters": args.min_iters,
-                            "threads": args.threads,
-                            "flops": False,
-                        }
+                        job = _job(args, backbone, prec, mode, batch, flops=False)
                         r = _spawn(job, args.omp_wait_policy, tree)
                         loads.append(os.getloadavg()[0])
                         if "error" in r:

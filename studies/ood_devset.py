@@ -37,6 +37,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.bench_realworld import auroc, synthetic_ood, table  # noqa: E402  (reads no data)
+
 N_RAW = 2048
 """Points of every generated input (what the bench generates too)."""
 STRESS = ("one side thinned",)
@@ -79,19 +81,6 @@ def _displaced_sphere(radius: Callable[[np.ndarray], np.ndarray], n: int, rng) -
 
 
 # -------------------------------------------------------------------------- OOD generators
-
-
-def bench_kinds(rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
-    """One of each kind `bench/bench_realworld.py` generates (its exact recipes)."""
-    out = [("noise", rng.uniform(-1, 1, (N_RAW, 3)))]
-    out.append(("blob", rng.normal(size=(N_RAW, 3)) * rng.uniform(0.5, 1.5, 3)))
-    out.append(("sphere", _unit(rng.normal(size=(N_RAW, 3)))))
-    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    out.append(("plane", np.c_[rng.uniform(-1, 1, (N_RAW, 2)), rng.normal(0, 0.005, N_RAW)] @ q.T))
-    k = int(rng.integers(3, 8))
-    centres = rng.uniform(-1, 1, (k, 3))
-    out.append(("clusters", centres[rng.integers(0, k, N_RAW)] + rng.normal(0, 0.05, (N_RAW, 3))))
-    return out
 
 
 def torus(rng: np.random.Generator) -> np.ndarray:
@@ -250,7 +239,7 @@ SHAPE_KINDS: dict[str, Callable[[np.random.Generator], np.ndarray]] = {
 def ood_inputs(seed: int, per_kind: int) -> list[tuple[str, np.ndarray]]:
     """(kind, (2048, 3) points) for `per_kind` inputs of every OOD kind (module docstring)."""
     rng = np.random.default_rng([seed, 1])
-    out = [item for _ in range(per_kind) for item in bench_kinds(rng)]
+    out = synthetic_ood(rng, per_kind)  # the bench's five kinds, its exact recipes
     for name, make in SHAPE_KINDS.items():
         out += [(name, make(rng)) for _ in range(per_kind)]
     return out
@@ -327,19 +316,6 @@ def id_inputs(data: Path, ckpt: dict, seed: int, fresh: int) -> list[tuple[str, 
 
 
 # ---------------------------------------------------------------------------- evaluation
-
-
-def auroc(neg: np.ndarray, pos: np.ndarray) -> float:
-    """P(score of a positive > a negative), ties counted half (Mann-Whitney)."""
-    neg, pos = np.asarray(neg, float), np.asarray(pos, float)
-    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
-    return float(greater / (len(neg) * len(pos)))
-
-
-def table(rows: list[list[str]], header: list[str]) -> str:
-    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
-    line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))  # noqa: E731
-    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
 def measure(model, ckpt, items: list[tuple[str, np.ndarray]]) -> list[dict]:

@@ -136,15 +136,7 @@ def submanifold_conv3d(
     if dtype in (torch.bfloat16, torch.float16) and torch.is_grad_enabled() and needs_grad:
         out = _ReducedSubmanifoldConv.apply(features, index, weight, dtype)
     else:
-        padded = torch.cat([features, features.new_zeros(1, c_in)])  # row V is the zero site
-        flat_weight = weight.reshape(k * c_in, c_out)
-        chunk = max(1, _GATHER_ELEMENTS // max(1, k * c_in))
-        outs = []
-        for start in range(0, v, chunk):
-            rows = index[start : start + chunk]
-            cols = padded.index_select(0, rows.reshape(-1)).reshape(rows.shape[0], k * c_in)
-            outs.append(cols @ flat_weight)
-        out = torch.cat(outs) if outs else features.new_zeros(0, c_out)
+        out = _gathered_products(features, index, weight.reshape(k * c_in, c_out))
     if bias is not None:
         out = out + bias.to(out.dtype)
     return out

@@ -139,7 +139,7 @@ def read_up_model(path: str | os.PathLike[str]) -> tuple[Any, dict[str, Any]]:
         raise _fail(path, "state_dict must map names to tensors")
     if not all(bool(torch.isfinite(v).all()) for v in state.values()):
         raise _fail(path, "the weights hold NaN or Inf")
-    net = UpScorer(cfg["widths"], cfg["hidden"], cfg["edge_k"], cfg["edge_width"] or 1)
+    net = UpScorer(cfg["widths"], cfg["hidden"], cfg["edge_k"], cfg["edge_width"])
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as exc:
