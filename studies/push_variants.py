@@ -6,7 +6,8 @@ RUN is an `xpoint train` folder of a prototype model with `unprojected.pt` (the 
 its final push). For each push variant the unprojected model is pushed onto the run's own push
 set (its training shapes without the selection holdout, rebuilt from its config exactly as
 `xpoint train` does), the last-layer phase runs with the run's settings, and the prototype
-health (`xpoint.health`: purity, dead, duplicates, flat) is measured on `--unseen`, a range of
+health (`xpoint.health`: purity, dead, duplicates, flat) and the benchmark's metrics (over the
+model's input points) are measured on `--unseen`, a range of
 shapes of the run's training file outside its `data.max_train_shapes`: training data the run
 never trained on, selected on, or pushed onto. Nothing here reads val, so a variant may be
 chosen by these numbers. The table is markdown, with the command.
@@ -28,6 +29,7 @@ from xpoint import prototype_schedule as schedule
 from xpoint.checkpoint import checkpoint_config, load_checkpoint, load_model
 from xpoint.config import replace
 from xpoint.data.h5 import ShapeDataset
+from xpoint.evaluate import evaluate_model
 from xpoint.health import prototype_health
 from xpoint.models import pure_anchors
 from xpoint.train import _carve_selection, _resolve_data, push_set
@@ -62,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--select",
         default="nearest,distinct,pure",
-        help="push variants; `pure:OBJECTIVE` sets xpoint.models.pure_anchors.OBJECTIVE",
+        help="push variants; `pure:OBJECTIVE` sets xpoint.models.pure_anchors.OBJECTIVE, "
+        "`+add_on` / `+sigma` turn on train.last_layer_add_on / last_layer_sigma",
     )
     ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
     ap.add_argument("--threads", type=int, default=2)
@@ -79,22 +82,30 @@ def main(argv: list[str] | None = None) -> int:
     print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
     print(f"{args.run}: pushed onto {len(push_set)} shapes; health on shapes {lo}-{hi - 1}\n")
     print(
-        "| push | push s | purity | consistency | consistent | dead | duplicate clusters | flat |"
+        "| push | push s | mIoU | mAP | mAUC | purity | consistency | consistent | dead | "
+        "duplicate clusters | flat |"
     )
-    print("|---|---:|---:|---:|---|---|---|---|")
+    print("|---|---:|---:|---:|---:|---:|---:|---|---|---|---|")
     for variant in args.select.split(","):
-        select, _, objective = variant.partition(":")
+        select, *extras = variant.split("+")
+        select, _, objective = select.partition(":")
         pure_anchors.OBJECTIVE = objective or "purity"
         model = copy.deepcopy(base)
-        run_cfg = replace(cfg, train=replace(cfg.train, push_select=select))
+        train = replace(cfg.train, push_select=select)
+        for extra in extras:  # last-layer options: `+add_on`, `+sigma`
+            train = replace(train, **{f"last_layer_{extra}": True})
+        run_cfg = replace(cfg, train=train)
         tic = time.perf_counter()
         info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])
         seconds = time.perf_counter() - tic
         schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs)
         h = prototype_health(model, unseen, batch_size=32, sources=info["duplicate_sources"])
         mean, good, counted = consistency(model, unseen)
+        m = evaluate_model(model, unseen, batch_size=32, progress=False)
+        scores = " | ".join(f"{100 * m[k]:.1f}" for k in ("mIoU", "mAP", "mAUC"))
         print(
-            f"| {variant} | {seconds:.1f} | {h['purity']:.3f} | {mean:.3f} | {good}/{counted} | "
+            f"| {variant} | {seconds:.1f} | {scores} | {h['purity']:.3f} | {mean:.3f} | "
+            f"{good}/{counted} | "
             f"{h['dead']} | "
             f"{h['duplicates']} | {h['flat']} |",
             flush=True,

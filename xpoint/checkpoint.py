@@ -37,7 +37,7 @@ from xpoint.errors import CheckpointError, UsageError
 from xpoint.metrics import nested_metrics, pick
 
 FORMAT = "xpoint.checkpoint"
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 
 RESUME_KEYS: tuple[str, ...] = ("optimizer", "scheduler", "epoch", "rng")
 """Entries that only `xpoint train --resume` needs; dropped by `load_checkpoint` by default."""
@@ -71,6 +71,11 @@ V3_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {"train": {"push_select": "disti
 the key was pushed with the distinct push."""
 
 
+V4_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {"train": {"push_select": "pure"}}
+"""The same for version 5 (the alive push, `train.push_select: alive`): a version-4 file without
+the key was pushed with the pure push."""
+
+
 def _fill_config(ckpt: dict[str, Any], defaults: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """`ckpt` with every missing `defaults[section][key]` written into its config."""
     config = ckpt.get("config")
@@ -102,10 +107,17 @@ def _v3_to_v4(ckpt: dict[str, Any]) -> dict[str, Any]:
     return _fill_config(ckpt, V3_CONFIG_DEFAULTS)
 
 
+def _v4_to_v5(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """Version 5 made the alive push the default: version-4 files were made with the pure push,
+    so that is written in where the key is missing."""
+    return _fill_config(ckpt, V4_CONFIG_DEFAULTS)
+
+
 _MIGRATIONS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {
     1: _v1_to_v2,
     2: _v2_to_v3,
     3: _v3_to_v4,
+    4: _v4_to_v5,
 }
 """`_MIGRATIONS[v]` turns a version-`v` checkpoint dict into a version-`v + 1` one; the loader
 applies every step from the file's version up to `FORMAT_VERSION` (a missing step is an error).

@@ -199,18 +199,21 @@ class TrainConfig:
     and anchors frozen, so the model stays projected."""
     last_layer_lr: float = 1e-2
     """Adam learning rate of the last-layer phase."""
-    push_select: Literal["nearest", "distinct", "pure"] = "pure"
+    push_select: Literal["nearest", "distinct", "pure", "alive"] = "alive"
     """Which training points a push puts the anchors on: `nearest`, each anchor's max-cosine
     candidate (checkpoint format <= 2); `distinct` (the default of format 3), the same, then
     a class's duplicates (anchors within cosine 0.95 of a kept one, or on its point) are moved
     onto distinct training points of the class that its other anchors leave uncovered
-    (`xpoint.models.class_kmeans`); `pure` (the default since xpoint 0.2), every class's
-    anchors onto distinct training points of the class whose nearest points in other training
-    shapes most often carry the class: the audit's purity, scored on a sample of whole training
-    shapes (`xpoint.models.pure_anchors`). On a cpu-small run (seed 0; the same unprojected model
-    pushed three ways), on 400 training shapes it never saw: purity 0.60 / 0.56 / 0.64, dead
-    prototypes 22 / 2 / 2, duplicate clusters 19 / 1 / 2 for nearest / distinct / pure
-    (docs/push-variants-cpu-small.md)."""
+    (`xpoint.models.class_kmeans`); `pure` (the default of format 4), every class's anchors
+    onto distinct training points of the class whose nearest points in other training shapes
+    most often carry the class: the audit's purity, scored on a sample of whole training shapes
+    (`xpoint.models.pure_anchors`); `alive` (the default since format 5), the pure push, then
+    every prototype that would be dead on that sample (the most active of all prototypes on
+    under 1 % of its class's points) moved onto a distinct point of its class that it wins
+    (`xpoint.models.alive_anchors`). On three cpu-small runs (seeds 0-2; each unprojected model
+    pushed every way), on 400 training shapes they never saw, alive against pure: dead
+    prototypes 2 / 3 / 1 against 8 / 5 / 5, mAP +1.8 / +0.9 / +0.6, purity -0.003 / -0.004 /
+    -0.014 (docs/push-variants-cpu-small.md)."""
     init_add_on: Literal["keep", "standardise"] = "keep"
     """Prototype models with `train.init_anchors: data` and an add-on layer without BatchNorm:
     `standardise` rescales and shifts the add-on's linear map once, before the anchors are
@@ -225,6 +228,12 @@ class TrainConfig:
     """Train each prototype's sigma with the head in the last-layer phase (anchors stay on their
     training points, so the model stays projected). Off: in the cpu-small study the head-only
     last layer scored higher on the selection holdout (docs/study-cpu-small.md, ablations)."""
+    last_layer_add_on: bool = False
+    """Train the add-on layer in the last-layer phase too, with every pushed anchor tied to its
+    source training point: the anchor is the add-on's output at that point's (frozen) backbone
+    feature, recomputed at every step, so the model stays exactly projected while the latent
+    space adapts to the anchors the push chose (`xpoint.prototype_schedule.last_layer`). Keeps
+    the backbone features of the push set in memory (shapes x points x D floats)."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

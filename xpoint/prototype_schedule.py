@@ -17,7 +17,10 @@
   `loss.last_layer_l1` times the L1 of the weights from a prototype to classes other than its
   own (`xpoint.losses.off_class_l1`), on cosines computed once with the frozen model (no
   augmentation: backbone and anchors do not change in this phase, so every anchor stays on its
-  training point and the model stays projected).
+  training point and the model stays projected). With `train.last_layer_add_on` the add-on
+  layer trains too, on backbone features computed once; every anchor is then *tied* to its
+  source point (the add-on's output at that point's backbone feature, recomputed each step and
+  written back at the end), so the model still explains with exactly its training points.
 
 Everything is seeded by (seed, epoch), so a resumed run repeats it exactly.
 """
@@ -28,6 +31,7 @@ import math
 from typing import Any, cast
 
 import torch
+from torch import Tensor
 
 from xpoint.models.push import candidate_mask, push_prototypes
 
@@ -223,6 +227,58 @@ def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) ->
 
 
 @torch.no_grad()
+def _cached_backbone(model: Any, dataset: Any, batch_size: int, device: Any) -> tuple:
+    """(backbone features (S, N, D), labels (S, N, 18)) of the frozen model over `dataset`."""
+    from torch.utils.data import DataLoader
+
+    model.eval()
+    feats, labels = [], []
+    for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0):
+        feats.append(model.backbone_features(batch["points"].to(device)))
+        labels.append(batch["labels"].to(device))
+    return torch.cat(feats), torch.cat(labels)
+
+
+@torch.no_grad()
+def tied_sources(model: Any, features: Tensor) -> tuple[Tensor, Tensor]:
+    """Each prototype's source among the cached backbone features: (P, D) the backbone feature
+    of the point whose add-on output is most similar to the anchor, and (P,) bool, whether that
+    similarity is 1 up to float rounding (the anchor was pushed onto a point of this set)."""
+    protos = model.prototypes
+    flat = features.reshape(-1, features.shape[-1])
+    anchors = protos.anchors.detach().float()
+    best = torch.full((len(anchors),), -2.0, device=flat.device)
+    where = torch.zeros(len(anchors), dtype=torch.long, device=flat.device)
+    for lo in range(0, len(flat), 1 << 16):
+        z = torch.nn.functional.normalize(model.add_on(flat[lo : lo + (1 << 16)]), dim=-1)
+        value, idx = (z @ anchors.T).max(0)
+        better = value > best
+        best = torch.where(better, value, best)
+        where = torch.where(better, idx + lo, where)
+    return flat[where], best >= 1.0 - TIE_TOLERANCE
+
+
+TIE_TOLERANCE = 1e-4
+"""How far below 1 a pushed anchor's cosine to its source point's feature may fall (float32
+rounding of a batched pass) and still count as on it."""
+
+
+TIE_MARGIN = 0.85
+TIE_SPREAD = 100.0
+"""With tied anchors the add-on could fold a class's anchors onto one direction (duplicates,
+`xpoint.health`: cosine > 0.95); the phase adds `TIE_SPREAD` times the sum over same-class
+pairs of relu(cosine - `TIE_MARGIN`)^2 (`xpoint.losses.diversity_loss` times the pair count;
+zero while a class's anchors keep cosine <= 0.85 to each other)."""
+
+
+def _tied_anchors(model: Any, sources: Tensor, tied: Tensor) -> Tensor:
+    """(P, D) unit anchors: the add-on's outputs at the tied sources, the others as they are."""
+    fixed = model.prototypes.anchors.detach().float()
+    moving = torch.nn.functional.normalize(model.add_on(sources), dim=-1)
+    return torch.where(tied.unsqueeze(1), moving, fixed)
+
+
+@torch.no_grad()
 def _cached_cosines(model: Any, dataset: Any, batch_size: int, device: Any) -> tuple:
     """(cosines (S, N, P), labels (S, N, 18)) of the frozen model over `dataset`."""
     from torch.utils.data import DataLoader
@@ -245,37 +301,60 @@ def last_layer(
         Per epoch the mean `loss`, `task` (CE + Dice) and `l1` over the shapes.
     """
     from xpoint.config import replace
-    from xpoint.losses import off_class_l1, total_loss
+    from xpoint.losses import diversity_loss, off_class_l1, total_loss
     from xpoint.models.xpointnet import ModelOutput
 
     epochs = int(cfg.train.last_layer_epochs)
     if epochs <= 0:
         return []
-    cosines, labels = _cached_cosines(model, dataset, cfg.train.eval_batch_size, device)
-    weights = replace(cfg.loss, cluster=0.0, separation=0.0, diversity=0.0)
     head, protos = model.head, model.prototypes
+    tie = bool(getattr(cfg.train, "last_layer_add_on", False)) and model.add_on is not None
+    if tie:
+        cached_in, labels = _cached_backbone(model, dataset, cfg.train.eval_batch_size, device)
+        sources, tied = tied_sources(model, cached_in)
+        owners = protos.prototype_class
+        pairs = int(((owners.unsqueeze(0) == owners.unsqueeze(1)) & (owners >= 0)).sum()) - int(
+            (owners >= 0).sum()
+        )  # same-class ordered pairs: the spread term is their sum, not their mean
+    else:
+        cached_in, labels = _cached_cosines(model, dataset, cfg.train.eval_batch_size, device)
+    weights = replace(cfg.loss, cluster=0.0, separation=0.0, diversity=0.0)
     set_head_trainable(model, True)
     params = list(head.parameters())
     train_sigma = bool(cfg.train.last_layer_sigma)
     if train_sigma:
         params.append(protos.sigma_param)
-    else:  # the densities do not change in this phase: compute them once
+    if tie:
+        params.extend(model.add_on.parameters())
+    elif not train_sigma:  # the densities do not change in this phase: compute them once
         with torch.no_grad():
-            cached = torch.exp(protos.log_density(cosines))
+            cached = torch.exp(protos.log_density(cached_in))
     optimiser = torch.optim.Adam(params, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
     history = []
     for _ in range(epochs):
-        order = torch.randperm(len(cosines), generator=generator)
+        order = torch.randperm(len(cached_in), generator=generator)
         sums = {"loss": 0.0, "task": 0.0, "l1": 0.0}
         for start in range(0, len(order), cfg.train.batch_size):
-            idx = order[start : start + cfg.train.batch_size].to(cosines.device)
-            a = torch.exp(protos.log_density(cosines[idx])) if train_sigma else cached[idx]
+            idx = order[start : start + cfg.train.batch_size].to(cached_in.device)
+            spread = None
+            if tie:
+                z = torch.nn.functional.normalize(model.add_on(cached_in[idx]), dim=-1)
+                anchors = _tied_anchors(model, sources, tied)
+                cos = (z @ anchors.T).clamp(-1.0, 1.0)
+                a = torch.exp(protos.log_density(cos))
+                spread = diversity_loss(anchors, protos.prototype_class, TIE_MARGIN) * pairs
+            elif train_sigma:
+                a = torch.exp(protos.log_density(cached_in[idx]))
+            else:
+                a = cached[idx]
             logits = head(a)
             out = ModelOutput(logits, a, a)
             task = total_loss(out, labels[idx], cast(Any, _HeadOnly(model)), weights)["loss"]
             l1 = off_class_l1(head.weight, head.prototype_class)
             loss = task + cfg.loss.last_layer_l1 * l1
+            if spread is not None:
+                loss = loss + TIE_SPREAD * spread
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -284,6 +363,13 @@ def last_layer(
             sums["task"] += float(task.detach()) * b
             sums["l1"] += float(l1.detach()) * b
         history.append({k: round(v / len(order), 6) for k, v in sums.items()})
+    if tie:  # every tied anchor onto its source point's feature under the trained add-on
+        with torch.no_grad():
+            anchors = _tied_anchors(model, sources, tied)
+            for j in torch.nonzero(tied).flatten().tolist():
+                protos.set_anchor(j, anchors[j].to(protos.anchor_param.dtype))
+        for p in model.add_on.parameters():
+            p.grad = None
     for p in protos.parameters():  # mu's gradient when sigma trained: not this phase's to keep
         p.grad = None
     model.eval()

@@ -197,7 +197,7 @@ def test_a_version_1_checkpoint_keeps_the_recipe_it_was_made_with(tmp_path: Path
     raw["state_dict"] = {k: v for k, v in raw["state_dict"].items() if not k.startswith("add_on")}
     torch.save(raw, path)
     loaded = load_checkpoint(path)
-    assert loaded["format_version"] == FORMAT_VERSION == 4
+    assert loaded["format_version"] == FORMAT_VERSION == 5
     cfg = checkpoint_config(loaded)
     assert cfg.train.push_select == "nearest"
     assert cfg.model.add_on is False and cfg.model.learn_mu is True
@@ -207,7 +207,7 @@ def test_a_version_1_checkpoint_keeps_the_recipe_it_was_made_with(tmp_path: Path
     assert model.add_on is None
 
 
-@pytest.mark.parametrize(("version", "push"), [(2, "nearest"), (3, "distinct")])
+@pytest.mark.parametrize(("version", "push"), [(2, "nearest"), (3, "distinct"), (4, "pure")])
 def test_an_older_checkpoint_keeps_the_push_it_was_made_with(
     tmp_path: Path, version: int, push: str
 ) -> None:
@@ -219,10 +219,10 @@ def test_an_older_checkpoint_keeps_the_push_it_was_made_with(
     raw["config"]["train"].pop("push_select")
     torch.save(raw, path)
     loaded = load_checkpoint(path)
-    assert loaded["format_version"] == 4
+    assert loaded["format_version"] == 5
     assert checkpoint_config(loaded).train.push_select == push
     fresh = load_checkpoint(make_tiny_checkpoint(tmp_path / "new.pt"))
-    assert checkpoint_config(fresh).train.push_select == "pure"
+    assert checkpoint_config(fresh).train.push_select == "alive"
 
 
 def test_a_malicious_pickle_is_refused_and_never_runs(

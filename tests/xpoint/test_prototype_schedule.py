@@ -56,6 +56,34 @@ def test_last_layer_trains_sigma_only_when_asked_and_keeps_the_anchors() -> None
         assert torch.equal(protos.sigma, sigma) != with_sigma
 
 
+def test_a_tied_add_on_trains_and_every_anchor_stays_on_its_source_point() -> None:
+    from xpoint.health import DUPLICATE_COSINE, anchor_duplicate_clusters
+    from xpoint.models.push import push_prototypes
+    from xpoint.prototype_schedule import TIE_MARGIN
+    from xpoint.testing import assert_anchors_on_sources
+
+    data = toy_samples()
+    model, cfg = _model(last_layer_add_on=True)
+    sources = push_prototypes(model, data, refit="keep", select="alive", batch_size=4)
+    protos = model.prototypes
+    pushed = anchor_duplicate_clusters(protos.anchors.detach(), protos.prototype_class)
+    add_on = model.add_on.weight.detach().clone()
+    history = last_layer(model, data, cfg, device=torch.device("cpu"), epoch=1)
+    assert len(history) == 3 and history[-1]["task"] < history[0]["task"]
+    assert not torch.equal(model.add_on.weight, add_on)  # the latent space moved ...
+    assert_anchors_on_sources(model, data, sources)  # ... and the anchors with their points
+    assert TIE_MARGIN < DUPLICATE_COSINE  # the spread term keeps duplicates from forming
+    after = anchor_duplicate_clusters(protos.anchors.detach(), protos.prototype_class)
+    assert len(after) <= len(pushed), (pushed, after)
+
+
+def test_without_the_tie_the_last_layer_leaves_the_add_on_alone() -> None:
+    model, cfg = _model()
+    add_on = model.add_on.weight.detach().clone()
+    last_layer(model, toy_samples(), cfg, device=torch.device("cpu"), epoch=1)
+    assert torch.equal(model.add_on.weight, add_on)
+
+
 def test_last_layer_off_is_a_no_op() -> None:
     model, cfg = _model()
     cfg = replace(cfg, train=replace(cfg.train, last_layer_epochs=0))

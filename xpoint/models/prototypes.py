@@ -224,13 +224,16 @@ class HyperPGPrototypes(nn.Module):
             )
         return (F.normalize(z, dim=-1) @ self.anchors.T).clamp(-1.0, 1.0)
 
-    def log_density(self, cosine: Tensor) -> Tensor:
-        """log tau(s; mu, sigma) (or the untruncated kernel) for cosine similarities (..., P).
+    def log_density(self, cosine: Tensor, index: int | None = None) -> Tensor:
+        """log tau(s; mu, sigma) (or the untruncated kernel) for cosine similarities (..., P),
+        or, with `index`, prototype `index`'s for cosines of any shape.
 
         The per-prototype terms are computed in the parameters' dtype (float32 also when the
         cosines are half precision under autocast); the result has the promoted dtype.
         """
         mu, sigma = self.mu, self.sigma
+        if index is not None:
+            mu, sigma = mu[index], sigma[index]
         if not self.truncated:
             return untruncated_log_kernel(cosine, mu, sigma)
         # the per-prototype constant once, then a cheap per-point quadratic

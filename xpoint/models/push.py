@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from xpoint.models.alive_anchors import revive_dead
 from xpoint.models.class_kmeans import ClassBank, FeatureBank, distinct_anchors
 from xpoint.models.pure_anchors import PuritySample, pure_anchors
 from xpoint.models.refit import RefitStatistics
@@ -277,12 +278,18 @@ def _push_distinct(model: Any, near: RunningTopK, best: RunningTopK, bank: Featu
 
 
 def _push_pure(
-    model: Any, near: RunningTopK, best: RunningTopK, bank: FeatureBank, sample: PuritySample
+    model: Any,
+    near: RunningTopK,
+    best: RunningTopK,
+    bank: FeatureBank,
+    sample: PuritySample,
+    revive: bool = False,
 ) -> _Sources:
     """The nearest-point push, then every class's anchors moved onto its purest distinct
     training points (`xpoint.models.pure_anchors`), class by class, each distinct from the
     anchors placed before it; shared prototypes and classes without bank points or sample points
-    keep their nearest point."""
+    keep their nearest point. With `revive`, the prototypes that are then dead on the sample
+    are moved onto points they win (`xpoint.models.alive_anchors`)."""
     protos = model.prototypes
     old = protos.anchors.detach().float().clone()
     sources = _push(protos, near, best, True)
@@ -305,6 +312,10 @@ def _push_pure(
             _move(protos, sources, old, int(members[k]), class_bank, r)
             moved_any[int(members[k])] = True
         held = torch.cat([held, class_bank.features[rows].to(held)])
+    if revive:
+        for j, r in revive_dead(protos, moving, features, regions, shape).items():
+            _move(protos, sources, old, j, moving[int(cls[j])], r)
+            moved_any[j] = True
     _moved_activations(protos, sources, moved_any)
     return sources
 
@@ -450,7 +461,9 @@ def push_prototypes(
         select: "nearest" (each anchor onto its max-cosine candidate) or "distinct" (the same,
             then a class's duplicates moved onto distinct points that cover the class's
             features, `xpoint.models.class_kmeans`) or "pure" (every class's anchors onto its
-            training points whose neighbourhoods are most its own, `xpoint.models.pure_anchors`).
+            training points whose neighbourhoods are most its own, `xpoint.models.pure_anchors`)
+            or "alive" (the pure push, then the prototypes dead on its sample moved onto points
+            they win, `xpoint.models.alive_anchors`).
 
     Returns:
         `{"shape": (P,) int64, "point": (P,) int64, "has_candidates": (P,) bool,
@@ -464,19 +477,20 @@ def push_prototypes(
         bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
         near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress, bank)
         sources = _push_distinct(model, near, best, bank)
-    elif select == "pure":
+    elif select in ("pure", "alive"):
         bank = FeatureBank.for_prototypes(protos.prototype_class.cpu(), shapes=len(dataset))
         sample = PuritySample.for_dataset(len(dataset), _num_points(dataset))
         near, best = _pass_before(
             model, dataset, 1, False, batch_size, device, progress, bank, sample
         )
-        sources = _push_pure(model, near, best, bank, sample)
+        sources = _push_pure(model, near, best, bank, sample, revive=select == "alive")
     elif select == "nearest":
         near, best = _pass_before(model, dataset, 1, False, batch_size, device, progress)
         sources = _push(protos, near, best, True)
     else:
         raise ValueError(
-            f"push_prototypes: select must be 'nearest', 'distinct' or 'pure', not {select!r}"
+            "push_prototypes: select must be 'nearest', 'distinct', 'pure' or 'alive', "
+            f"not {select!r}"
         )
     _refit_unless_keep(
         model, dataset, refit, old_anchors, start, sources, batch_size, device, progress

@@ -144,16 +144,22 @@ class XPointNet(nn.Module):
             `ModelOutput` with logits (B, N, C), features (B, N, D) and, for prototype models,
             activations, cosine and log_density (B, N, P).
         """
+        features = self.backbone_features(xyz)
+        with fp32_region(xyz.device):
+            if self.add_on is not None:
+                features = self.add_on(features)
+            return self.from_features(features)
+
+    def backbone_features(self, xyz: Tensor) -> Tensor:
+        """(B, N, 3) points -> (B, N, D) float32 backbone features (before the add-on layer),
+        computed exactly as `forward` computes them."""
         if xyz.ndim != 3 or xyz.shape[-1] != 3:
             raise ValueError(f"XPointNet: points have shape {tuple(xyz.shape)}, expected (B, N, 3)")
         with backbone_autocast(self.precision, xyz.device):
             features = self.backbone(xyz)
         if features.dtype in (torch.float16, torch.bfloat16):
             features = features.float()  # prototypes, densities, head (and so losses) stay fp32
-        with fp32_region(xyz.device):
-            if self.add_on is not None:
-                features = self.add_on(features)
-            return self.from_features(features)
+        return features
 
     def from_features(self, features: Tensor) -> ModelOutput:
         """The model after its backbone and add-on layer: `ModelOutput.features` (B, N, D) of a
