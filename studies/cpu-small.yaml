@@ -1,24 +1,23 @@
 description: >
-  The prototypical model (the recipe of xpoint's defaults: a linear add-on layer, anchors started
-  on training points, mu fixed at 1, ProtoPNet's per-point cluster loss, head initialised at
-  +8/-4, the pure push, a head-only last layer after the final push) against its baseline twin on the
-  synthetic benchmark, 3 seeds, sized for this project's 2-core machine: the cpu-small preset on
-  the first 400 training shapes (360 train + 40 selection holdout) for 8 epochs, val = all 200
-  val shapes over their 2048 annotated points. Run with
+  The prototypical model (xpoint's cpu-small recipe: a linear add-on layer, anchors started on
+  training points, mu fixed at 1, the head initialised at +8/-4, CE + Dice (the paper's cluster
+  and separation terms at weight 0 in this preset), the alive push at the end and a last layer
+  in which the add-on trains with every anchor tied to its source point) against its baseline
+  twin on the synthetic benchmark, 3 seeds, at the budget of the shipped example model: the
+  cpu-small preset (16 epochs) on all 800 training shapes (713 train + 87 selection holdout),
+  val = all 200 val shapes over their 2048 annotated points. Run with
   `OMP_NUM_THREADS=1 xpoint study studies/cpu-small.yaml --out runs/study-cpu-small --jobs 2`.
   best.pt of every run is picked on the selection holdout (10 % of the training shapes); every
-  number in the tables is on val. The single-seed ablations each turn one part of the recipe
-  back to what it was before (the paper's cluster loss, the +1/-0.5 head, a learnt mu with the
-  class refit, random anchors, no add-on layer, the nearest-point push and the distinct push, each over 3 seeds) or add
-  one (a BatchNorm in the add-on layer, a standardised start of the add-on, the per-point
-  separation loss, sigma learnt in the last layer, sigma started at 0.25) or change P_a / the
-  Dice form; they run after the headline cells.
+  number in the tables is on val. Cell proto/seed0 is the shipped example model
+  (examples/make_example_models.py). The ablations turn one part of the recipe back: the
+  paper's cluster and separation terms at weight 1, the head-only last layer (no tied add-on),
+  and the pure push (xpoint 0.3.0's). The recipe was chosen on training shapes the runs never
+  saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own
+  ablations at 8 epochs on 400 shapes, is docs/study-cpu-small-v4.md.
 data: data/synth
 make_data: {train: 800, val: 200, seed: 0}
 preset: cpu-small
 set:
-  data.max_train_shapes: 400
-  train.epochs: 8
   train.val_every: 0          # val is evaluated once, on best.pt (over the annotated points)
 seeds: [0, 1, 2]
 threads: 1
@@ -26,22 +25,9 @@ audit: {shapes: 100, stability: false}
 variants:
   proto: {}
   baseline: {set: {model.prototypes: false}}
-  proto-nearest-push: {set: {train.push_select: nearest}}
-  proto-distinct-push: {set: {train.push_select: distinct}}
-  proto-paper-cluster: {set: {loss.cluster_form: paper}, seeds: [0]}
-  proto-head1: {set: {model.head_init: 1.0}, seeds: [0]}
-  proto-learnt-mu: {set: {model.learn_mu: true, train.push_refit: class}, seeds: [0]}
-  proto-random-anchors: {set: {train.init_anchors: random}, seeds: [0]}
-  proto-no-add-on: {set: {model.add_on: false}, seeds: [0]}
-  proto-last-layer-sigma: {set: {train.last_layer_sigma: true}, seeds: [0]}
-  proto-centred-add-on: {set: {model.add_on_centre: true}, seeds: [0]}
-  proto-pa1: {set: {model.prototypes_per_class: 1}, seeds: [0]}
-  proto-pa5: {set: {model.prototypes_per_class: 5}, seeds: [0]}
-  proto-benchmark-dice: {set: {loss.dice_form: benchmark}, seeds: [0]}
-  proto-per-point-separation: {set: {loss.separation_form: per_point}, seeds: [0]}
-  proto-sigma-init-0.25: {set: {model.sigma_init: 0.25}, seeds: [0]}
-  proto-standardised-add-on: {set: {train.init_add_on: standardise}, seeds: [0]}
+  proto-paper-losses: {set: {loss.cluster: 1.0, loss.separation: 1.0}}
+  proto-no-tie: {set: {train.last_layer_add_on: false}}
+  proto-pure-push: {set: {train.push_select: pure}, seeds: [0]}
 tables:
   headline: [baseline, proto]
-  pa: [proto-pa1, proto, proto-pa5]
-  ablations: [proto, proto-distinct-push, proto-nearest-push, proto-paper-cluster, proto-head1, proto-learnt-mu, proto-random-anchors, proto-no-add-on, proto-centred-add-on, proto-standardised-add-on, proto-per-point-separation, proto-sigma-init-0.25, proto-last-layer-sigma, proto-benchmark-dice]
+  ablations: [proto, proto-paper-losses, proto-no-tie, proto-pure-push]

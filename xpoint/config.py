@@ -254,9 +254,10 @@ class Config:
     seed: int = 0
 
 
-def _cpu_schedule() -> dict[str, Any]:
+def _cpu_schedule(**train: Any) -> dict[str, Any]:
     """The data, schedule and augmentation of the presets that train on a CPU (a fresh dict):
-    512 points, 16 epochs of batch 16 at lr 2e-3 with cosine decay, jitter 0.01."""
+    512 points, 16 epochs of batch 16 at lr 2e-3 with cosine decay, jitter 0.01; `train`
+    adds train settings."""
     return {
         "data": {"num_points": 512},
         "train": {
@@ -265,6 +266,7 @@ def _cpu_schedule() -> dict[str, Any]:
             "lr": 2e-3,
             "eval_batch_size": 32,
             "scheduler": "cosine",
+            **train,
         },
         "augment": {"jitter": 0.01},
     }
@@ -274,12 +276,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The paper's settings (section 4): AdamW 1e-3, wd 1e-8, 25 epochs, batch 96, D 128, P_a 3.
     "paper": {},
     # What trains to a useful model on the synthetic benchmark in minutes on two CPU cores:
-    # PointNet++ SSG at half width, D 64, 512 points, 16 epochs with cosine decay. On the
-    # synthetic benchmark (800 train / 200 val shapes) one epoch takes ~20 s on one core; the
-    # shipped example model (examples/README.md) was trained with it in about 7 minutes.
+    # PointNet++ SSG at half width, D 64, 512 points, 16 epochs with cosine decay. Prototype
+    # models train on CE + Dice (the paper's cluster and separation terms at weight 0) and end
+    # with the alive push and a last layer with the add-on tied to the anchors' points: on
+    # training shapes the runs never saw (seeds 0-2, docs/recipe-search.md) these gave mAP
+    # 63.5 / mAUC 84.8 / purity 0.62 against 58.1 / 80.6 / 0.61 for the paper's terms at weight 1
+    # with a head-only last layer. On the synthetic benchmark (800 train / 200 val shapes) one
+    # epoch takes ~10-20 s on one core.
     "cpu-small": {
         "model": {"backbone": "pointnet2_ssg", "width": 0.5, "feature_dim": 64},
-        **_cpu_schedule(),
+        **_cpu_schedule(last_layer_add_on=True),
+        "loss": {"cluster": 0.0, "separation": 0.0},
     },
     # PointTransformerV3 at the size Pointcept defines it, with the paper's training settings.
     "ptv3": {"model": {"backbone": "ptv3"}},
