@@ -2,16 +2,19 @@ description: >
   The prototypical model (xpoint's cpu-small recipe: a linear add-on layer, anchors started on
   training points, mu fixed at 1, the head initialised at +8/-4, CE + Dice (the paper's cluster
   and separation terms at weight 0 in this preset), the alive push at the end and a last layer
-  in which the add-on trains with every anchor tied to its source point) against its baseline
+  in which the add-on trains with every anchor tied to its source point, with a soft support
+  purity term at weight 1) against its baseline
   twin on the synthetic benchmark, 3 seeds, at the budget of the shipped example model: the
   cpu-small preset (16 epochs) on all 800 training shapes (713 train + 87 selection holdout),
   val = all 200 val shapes over their 2048 annotated points. Run with
   `OMP_NUM_THREADS=1 xpoint study studies/cpu-small.yaml --out runs/study-cpu-small --jobs 2`.
   best.pt of every run is picked on the selection holdout (10 % of the training shapes); every
   number in the tables is on val. Cell proto/seed0 is the shipped example model
-  (examples/make_example_models.py). The ablations turn one part of the recipe back: the
-  paper's cluster and separation terms at weight 1, the head-only last layer (no tied add-on),
-  and the pure push (xpoint 0.3.0's). The recipe was chosen on training shapes the runs never
+  (examples/make_example_models.py). The ablations turn one part of the recipe back: no purity
+  term; then, from that, the paper's cluster and separation terms at weight 1, and the pure
+  push (xpoint 0.3.0's); and the head-only last layer (no tied add-on, so no purity term).
+  The ablation cells without the purity term ran before `train.last_layer_purity` existed
+  (their recorded commands lack `--set train.last_layer_purity=0`, which was then the default). The recipe was chosen on training shapes the runs never
   saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own
   ablations at 8 epochs on 400 shapes, is docs/study-cpu-small-v4.md.
 data: data/synth
@@ -25,9 +28,10 @@ audit: {shapes: 100, stability: false}
 variants:
   proto: {}
   baseline: {set: {model.prototypes: false}}
-  proto-paper-losses: {set: {loss.cluster: 1.0, loss.separation: 1.0}}
+  proto-no-purity: {set: {train.last_layer_purity: 0.0}}
+  proto-paper-losses: {set: {loss.cluster: 1.0, loss.separation: 1.0, train.last_layer_purity: 0.0}}
   proto-no-tie: {set: {train.last_layer_add_on: false}}
-  proto-pure-push: {set: {train.push_select: pure}, seeds: [0]}
+  proto-pure-push: {set: {train.push_select: pure, train.last_layer_purity: 0.0}, seeds: [0]}
 tables:
   headline: [baseline, proto]
-  ablations: [proto, proto-paper-losses, proto-no-tie, proto-pure-push]
+  ablations: [proto, proto-no-purity, proto-paper-losses, proto-no-tie, proto-pure-push]

@@ -92,8 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         pure_anchors.OBJECTIVE = objective or "purity"
         model = copy.deepcopy(base)
         train = replace(cfg.train, push_select=select)
-        for extra in extras:  # last-layer options: `+add_on`, `+sigma`
-            train = replace(train, **{f"last_layer_{extra}": True})
+        for extra in extras:  # last-layer options: `+add_on`, `+sigma`, `+add_on_lr=0.001`
+            key, _, value = extra.partition("=")
+            train = replace(train, **{f"last_layer_{key}": float(value) if value else True})
         run_cfg = replace(cfg, train=train)
         tic = time.perf_counter()
         info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])

@@ -234,6 +234,16 @@ class TrainConfig:
     feature, recomputed at every step, so the model stays exactly projected while the latent
     space adapts to the anchors the push chose (`xpoint.prototype_schedule.last_layer`). Keeps
     the backbone features of the push set in memory (shapes x points x D floats)."""
+    last_layer_add_on_lr: float | None = None
+    """Adam learning rate of the add-on in that phase (None: `last_layer_lr`)."""
+    last_layer_cluster: float = 0.0
+    last_layer_separation: float = 0.0
+    """Weights of the cluster and separation terms (`loss.cluster_form`, `loss.separation_form`)
+    in the last-layer phase when the activations can change there (the tied add-on or
+    `last_layer_sigma`); 0: the phase trains on CE + Dice (+ L1) only."""
+    last_layer_purity: float = 0.0
+    """With the tied add-on: weight of `xpoint.losses.support_purity_loss` (1 - a soft purity
+    of every prototype's most activated points) in the last-layer phase; 0: off."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover
@@ -278,14 +288,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     # What trains to a useful model on the synthetic benchmark in minutes on two CPU cores:
     # PointNet++ SSG at half width, D 64, 512 points, 16 epochs with cosine decay. Prototype
     # models train on CE + Dice (the paper's cluster and separation terms at weight 0) and end
-    # with the alive push and a last layer with the add-on tied to the anchors' points: on
-    # training shapes the runs never saw (seeds 0-2, docs/recipe-search.md) these gave mAP
-    # 63.5 / mAUC 84.8 / purity 0.62 against 58.1 / 80.6 / 0.61 for the paper's terms at weight 1
-    # with a head-only last layer. On the synthetic benchmark (800 train / 200 val shapes) one
-    # epoch takes ~10-20 s on one core.
+    # with the alive push and a last layer with the add-on tied to the anchors' points and the
+    # soft support purity at weight 1: on training shapes three 8-epoch runs never saw (seeds
+    # 0-2, docs/recipe-search.md) mIoU / mAP / mAUC 36.6 / 61.5 / 83.2, purity 0.69, 24 of 54
+    # prototypes consistent, against 27.1 / 58.1 / 80.6, 0.61, 13 for the paper's terms with a
+    # head-only last layer (baseline 25.9 / 62.6 / 83.0). On the synthetic benchmark (800 train
+    # / 200 val shapes) one epoch takes ~10-20 s on one core.
     "cpu-small": {
         "model": {"backbone": "pointnet2_ssg", "width": 0.5, "feature_dim": 64},
-        **_cpu_schedule(last_layer_add_on=True),
+        **_cpu_schedule(last_layer_add_on=True, last_layer_purity=1.0),
         "loss": {"cluster": 0.0, "separation": 0.0},
     },
     # PointTransformerV3 at the size Pointcept defines it, with the paper's training settings.

@@ -391,6 +391,35 @@ def off_class_l1(weight: Tensor, prototype_class: Tensor) -> Tensor:
     return (weight.abs() * off).sum()
 
 
+def support_purity_loss(
+    cosine: Tensor, class_target: Tensor, prototype_class: Tensor, temperature: float = 0.05
+) -> Tensor:
+    """1 - a soft form of the audit's purity, averaged over class-specific prototypes.
+
+    For prototype j in shape b the support is soft: w = softmax over the shape's points of
+    cos / temperature, and its purity the weight w puts on points of j's class; shapes are
+    weighted by softmax over the batch of their peak cosine / temperature (the audit averages
+    the shapes where the prototype peaks highest, `xpoint.explain.audit.purity`).
+
+    Args:
+        cosine: (B, N, P) cosines of points to anchors.
+        class_target: (B, N) int64 multi-class target.
+        prototype_class: (P,) int64 (-1 = shared: left out).
+
+    Returns:
+        A scalar in [0, 1]; 0 when no prototype has a class.
+    """
+    cls = prototype_class.to(cosine.device)
+    own = (class_target.unsqueeze(-1) == cls.view(1, 1, -1)).to(cosine.dtype)  # (B, N, P)
+    keep = cls >= 0
+    if not bool(keep.any()):
+        return cosine.sum() * 0.0
+    scaled = cosine / temperature
+    purity = (torch.softmax(scaled, dim=1) * own).sum(1)  # (B, P)
+    shape_weight = torch.softmax(scaled.amax(1), dim=0)  # (B, P)
+    return 1.0 - (shape_weight * purity).sum(0)[keep].mean()
+
+
 CLUSTER_FORMS = {
     "paper": cluster_loss,
     "per_prototype": per_prototype_cluster_loss,

@@ -301,7 +301,8 @@ def last_layer(
         Per epoch the mean `loss`, `task` (CE + Dice) and `l1` over the shapes.
     """
     from xpoint.config import replace
-    from xpoint.losses import diversity_loss, off_class_l1, total_loss
+    from xpoint.data.transforms import multiclass_targets
+    from xpoint.losses import diversity_loss, off_class_l1, support_purity_loss, total_loss
     from xpoint.models.xpointnet import ModelOutput
 
     epochs = int(cfg.train.last_layer_epochs)
@@ -318,18 +319,30 @@ def last_layer(
         )  # same-class ordered pairs: the spread term is their sum, not their mean
     else:
         cached_in, labels = _cached_cosines(model, dataset, cfg.train.eval_batch_size, device)
-    weights = replace(cfg.loss, cluster=0.0, separation=0.0, diversity=0.0)
+    terms = {
+        "cluster": float(getattr(cfg.train, "last_layer_cluster", 0.0)),
+        "separation": float(getattr(cfg.train, "last_layer_separation", 0.0)),
+    }
+    if not (tie or bool(cfg.train.last_layer_sigma)):  # the activations are constants here
+        terms = {"cluster": 0.0, "separation": 0.0}
+    weights = replace(cfg.loss, diversity=0.0, **terms)
+    scored = model if any(terms.values()) else cast(Any, _HeadOnly(model))
+    purity_weight = float(getattr(cfg.train, "last_layer_purity", 0.0)) if tie else 0.0
     set_head_trainable(model, True)
     params = list(head.parameters())
     train_sigma = bool(cfg.train.last_layer_sigma)
     if train_sigma:
         params.append(protos.sigma_param)
+    groups: list[dict[str, Any]] = [{"params": params}]
     if tie:
-        params.extend(model.add_on.parameters())
+        add_on_lr = getattr(cfg.train, "last_layer_add_on_lr", None)
+        groups.append({"params": list(model.add_on.parameters())})
+        if add_on_lr is not None:
+            groups[-1]["lr"] = float(add_on_lr)
     elif not train_sigma:  # the densities do not change in this phase: compute them once
         with torch.no_grad():
             cached = torch.exp(protos.log_density(cached_in))
-    optimiser = torch.optim.Adam(params, lr=cfg.train.last_layer_lr)
+    optimiser = torch.optim.Adam(groups, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
     history = []
     for _ in range(epochs):
@@ -344,13 +357,18 @@ def last_layer(
                 cos = (z @ anchors.T).clamp(-1.0, 1.0)
                 a = torch.exp(protos.log_density(cos))
                 spread = diversity_loss(anchors, protos.prototype_class, TIE_MARGIN) * pairs
+                if purity_weight:
+                    target = multiclass_targets(labels[idx])
+                    spread = spread + purity_weight * support_purity_loss(
+                        cos, target, protos.prototype_class
+                    )
             elif train_sigma:
                 a = torch.exp(protos.log_density(cached_in[idx]))
             else:
                 a = cached[idx]
             logits = head(a)
             out = ModelOutput(logits, a, a)
-            task = total_loss(out, labels[idx], cast(Any, _HeadOnly(model)), weights)["loss"]
+            task = total_loss(out, labels[idx], scored, weights)["loss"]
             l1 = off_class_l1(head.weight, head.prototype_class)
             loss = task + cfg.loss.last_layer_l1 * l1
             if spread is not None:

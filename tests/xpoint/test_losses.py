@@ -429,3 +429,29 @@ def test_total_loss_multilabel_and_baselines() -> None:
         torch.testing.assert_close(terms["loss"], terms["ce"] + terms["dice"])
     with pytest.raises(ValueError):
         total_loss(out, labels[..., :17], shared, LossConfig())
+
+
+def test_support_purity_loss_matches_a_loop_over_shapes_and_prototypes() -> None:
+    from xpoint.losses import support_purity_loss
+
+    gen = torch.Generator().manual_seed(3)
+    cos = torch.rand(4, 30, 5, generator=gen) * 2 - 1
+    target = torch.randint(0, 3, (4, 30), generator=gen)
+    owners = torch.tensor([0, 1, 2, -1, 0])
+    t = 0.05
+    per_prototype = []
+    for j in range(5):
+        if int(owners[j]) < 0:
+            continue
+        peaks = torch.tensor([float(cos[b, :, j].max()) / t for b in range(4)])
+        shape_w = torch.softmax(peaks, 0)
+        total = 0.0
+        for b in range(4):
+            w = torch.softmax(cos[b, :, j] / t, 0)
+            total += float(shape_w[b]) * float((w * (target[b] == owners[j])).sum())
+        per_prototype.append(total)
+    want = 1.0 - sum(per_prototype) / len(per_prototype)
+    got = float(support_purity_loss(cos, target, owners, temperature=t))
+    assert abs(got - want) < 1e-5
+    pure = torch.where((target == 0).unsqueeze(-1), 1.0, -1.0).expand(-1, -1, 5)
+    assert float(support_purity_loss(pure, target, torch.zeros(5, dtype=torch.long))) < 1e-6

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from xpoint.config import replace
@@ -56,14 +57,15 @@ def test_last_layer_trains_sigma_only_when_asked_and_keeps_the_anchors() -> None
         assert torch.equal(protos.sigma, sigma) != with_sigma
 
 
-def test_a_tied_add_on_trains_and_every_anchor_stays_on_its_source_point() -> None:
+@pytest.mark.parametrize("purity", [0.0, 1.0])
+def test_a_tied_add_on_trains_and_every_anchor_stays_on_its_source_point(purity: float) -> None:
     from xpoint.health import DUPLICATE_COSINE, anchor_duplicate_clusters
     from xpoint.models.push import push_prototypes
     from xpoint.prototype_schedule import TIE_MARGIN
     from xpoint.testing import assert_anchors_on_sources
 
     data = toy_samples()
-    model, cfg = _model(last_layer_add_on=True)
+    model, cfg = _model(last_layer_add_on=True, last_layer_purity=purity)
     sources = push_prototypes(model, data, refit="keep", select="alive", batch_size=4)
     protos = model.prototypes
     pushed = anchor_duplicate_clusters(protos.anchors.detach(), protos.prototype_class)
