@@ -142,16 +142,32 @@ def _recipe_words(cfg: dict[str, Any]) -> str:
         else "",
         "mu fixed at 1 (each density peaks at its anchor)" if not model["learn_mu"] else "",
         f"the head initialised at +{model['head_init']:g} / -{model['head_init'] / 2:g}",
-        f"{cluster} and the separation loss",
+        f"{cluster} and the separation loss"
+        if loss["cluster"] or loss["separation"]
+        else "CE + Dice only (the paper's cluster and separation terms at weight 0)",
     ]
     sigma = " and each prototype's sigma" if train["last_layer_sigma"] else ""
+    if train.get("last_layer_add_on"):
+        sigma += (
+            " and the add-on layer, every anchor tied to its source point (the add-on's output "
+            "there), so the model stays projected"
+        )
+        if train.get("last_layer_purity"):
+            sigma += f", with the soft support purity at weight {train['last_layer_purity']:g}"
     push = "every anchor onto its max-cosine training point of its class"
-    if train.get("push_select", "nearest") == "pure":
+    if train.get("push_select", "nearest") in ("pure", "alive"):
         push = (
             "each class's anchors onto distinct training points of the class whose nearest "
             "points in other training shapes most often carry the class, the audit's purity "
-            "scored on a sample of whole training shapes (`train.push_select: pure`)"
+            "scored on a sample of whole training shapes"
         )
+        if train["push_select"] == "alive":
+            push += (
+                ", then every prototype that would be dead on that sample moved onto a "
+                "distinct point of its class it wins (`train.push_select: alive`)"
+            )
+        else:
+            push += " (`train.push_select: pure`)"
     elif train.get("push_select", "nearest") == "distinct":
         push += (
             ", except that a prototype landing on or within cosine 0.95 of another prototype's "
@@ -163,7 +179,8 @@ def _recipe_words(cfg: dict[str, Any]) -> str:
         + ", ".join(x for x in parts if x)
         + f"; after the last epoch a push ({push}, `{train['push_refit']}` refit) and "
         f"{train['last_layer_epochs']} epochs of the "
-        f"head{sigma} alone (lr {train['last_layer_lr']:g}, L1 on off-class weights)."
+        f"head{sigma} (backbone frozen; lr {train['last_layer_lr']:g}, L1 on off-class "
+        "weights)."
     )
 
 
@@ -329,7 +346,8 @@ def render(ctx: dict[str, Any]) -> str:
         "",
         "## Prototype health and audit of the shipped model",
         "",
-        "At the end of training, on the 40-shape selection holdout (`metrics.jsonl`, "
+        f"At the end of training, on the {ctx['selection_shapes']}-shape selection holdout "
+        "(`metrics.jsonl`, "
         "`xpoint.health`: dead = the most active prototype on < 1 % of its class's points): "
         f"{health.get('dead', '-')} dead of {health.get('prototypes', '-')}, "
         f"{health.get('duplicate_clusters', '-')} duplicate clusters, {health.get('flat', '-')} "
@@ -362,8 +380,7 @@ def render(ctx: dict[str, Any]) -> str:
         "print(v('examples/models/xpointnet_pn2_synth.pt'))\"",
         "```",
         "",
-        "## Time (measured on this project's machine: 2 CPU cores shared with other jobs, load "
-        "~16)",
+        "## Time (measured on this project's machine: 2 CPU cores, two cells at a time)",
         "",
         "| cell | wall time of `xpoint train` (s) |",
         "|---|---|",
@@ -409,8 +426,8 @@ def _readme_section(ctx: dict[str, Any]) -> None:
         f"{_pct(p['mIoU_19'])} / {_pct(p['mAP_19'])} / {_pct(p['mAUC_19'])}) against the "
         f"baseline's {_pct(base['mIoU'])} / {_pct(base['mAP'])} / {_pct(base['mAUC'])} "
         f"({_pct(base['mIoU_19'])} / {_pct(base['mAP_19'])} / {_pct(base['mAUC_19'])}). Over "
-        f"the study's seeds {', '.join(map(str, seeds))} (its cells: 8 epochs on 400 training "
-        "shapes): prototypical mIoU / mAP / mAUC "
+        f"the study's seeds {', '.join(map(str, seeds))} (its cells: {ctx['epochs']} epochs on "
+        f"{ctx['train_shapes']} training shapes): prototypical mIoU / mAP / mAUC "
         f"{_pm(agg['proto']['mIoU'])} / {_pm(agg['proto']['mAP'])} / "
         f"{_pm(agg['proto']['mAUC'])}, baseline "
         f"{_pm((agg.get('baseline') or {}).get('mIoU', {}))} / "
@@ -534,6 +551,7 @@ def main() -> int:
         if args.base_run is None
         else f"`{args.base_run}` (the same command with `--baseline`)",
         "train_shapes": _train_shapes(shipped_ckpt["config"]),
+        "selection_shapes": shipped_ckpt["provenance"]["data"]["selection"]["selection_shapes"],
         "self_check": check["recorded"],
         "table": format_table(baseline, shipped),
         "command": shipped_ckpt["provenance"]["command"],

@@ -243,7 +243,9 @@ class TrainConfig:
     `last_layer_sigma`); 0: the phase trains on CE + Dice (+ L1) only."""
     last_layer_purity: float = 0.0
     """With the tied add-on: weight of `xpoint.losses.support_purity_loss` (1 - a soft purity
-    of every prototype's most activated points) in the last-layer phase; 0: off."""
+    of every prototype's most activated points) inside the tie's penalty, which the phase adds
+    times `xpoint.prototype_schedule.TIE_SPREAD` (100): the loss gains 100 x (spread + this x
+    (1 - soft purity)); 0: off."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

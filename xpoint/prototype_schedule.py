@@ -292,53 +292,106 @@ def _cached_cosines(model: Any, dataset: Any, batch_size: int, device: Any) -> t
     return torch.cat(cosines), torch.cat(labels)
 
 
+class _TiedAddOn:
+    """The tied add-on of the last-layer phase (`train.last_layer_add_on`, module docstring):
+    the push set's backbone features (S, N, D), each prototype's source feature (P, D), and per
+    batch the activations and the penalty that `last_layer` adds times `TIE_SPREAD`: the
+    same-class spread (`TIE_MARGIN`) plus `train.last_layer_purity` times
+    `xpoint.losses.support_purity_loss`."""
+
+    def __init__(self, model: Any, dataset: Any, cfg: Any, device: Any) -> None:
+        self.model = model
+        self.features, self.labels = _cached_backbone(
+            model, dataset, cfg.train.eval_batch_size, device
+        )
+        self.sources, self.tied = tied_sources(model, self.features)
+        owners = model.prototypes.prototype_class
+        self.pairs = int(
+            ((owners.unsqueeze(0) == owners.unsqueeze(1)) & (owners >= 0)).sum()
+        ) - int(
+            (owners >= 0).sum()
+        )  # same-class ordered pairs: the spread term is their sum, not their mean
+        self.purity = float(getattr(cfg.train, "last_layer_purity", 0.0))
+        self.lr = getattr(cfg.train, "last_layer_add_on_lr", None)
+
+    def param_group(self) -> dict[str, Any]:
+        group: dict[str, Any] = {"params": list(self.model.add_on.parameters())}
+        if self.lr is not None:
+            group["lr"] = float(self.lr)
+        return group
+
+    def activations(self, idx: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, N, P) activations of shapes `idx` and the penalty (a scalar)."""
+        from xpoint.data.transforms import multiclass_targets
+        from xpoint.losses import diversity_loss, support_purity_loss
+
+        model, protos = self.model, self.model.prototypes
+        z = torch.nn.functional.normalize(model.add_on(self.features[idx]), dim=-1)
+        anchors = _tied_anchors(model, self.sources, self.tied)
+        cos = (z @ anchors.T).clamp(-1.0, 1.0)
+        spread = diversity_loss(anchors, protos.prototype_class, TIE_MARGIN) * self.pairs
+        if self.purity:
+            target = multiclass_targets(self.labels[idx])
+            spread = spread + self.purity * support_purity_loss(cos, target, protos.prototype_class)
+        return torch.exp(protos.log_density(cos)), spread
+
+    @torch.no_grad()
+    def finish(self) -> None:
+        """Every tied anchor onto its source point's feature under the trained add-on."""
+        protos = self.model.prototypes
+        anchors = _tied_anchors(self.model, self.sources, self.tied)
+        for j in torch.nonzero(self.tied).flatten().tolist():
+            protos.set_anchor(j, anchors[j].to(protos.anchor_param.dtype))
+        for p in self.model.add_on.parameters():
+            p.grad = None
+
+
+def _last_layer_weights(cfg: Any, model: Any, moving: bool) -> tuple[Any, Any]:
+    """The loss weights of the phase and what `total_loss` reads as the model: cluster and
+    separation only where the activations can change (`moving`) and are asked for."""
+    from xpoint.config import replace
+
+    terms = {
+        "cluster": float(getattr(cfg.train, "last_layer_cluster", 0.0)),
+        "separation": float(getattr(cfg.train, "last_layer_separation", 0.0)),
+    }
+    if not moving:  # the activations are constants here
+        terms = {"cluster": 0.0, "separation": 0.0}
+    weights = replace(cfg.loss, diversity=0.0, **terms)
+    return weights, model if any(terms.values()) else cast(Any, _HeadOnly(model))
+
+
 def last_layer(
     model: Any, dataset: Any, cfg: Any, *, device: Any, epoch: int
 ) -> list[dict[str, float]]:
-    """`cfg.train.last_layer_epochs` epochs of the head (and sigma) alone (module docstring).
+    """`cfg.train.last_layer_epochs` epochs of the head (and sigma, and the tied add-on) alone
+    (module docstring).
 
     Returns:
         Per epoch the mean `loss`, `task` (CE + Dice) and `l1` over the shapes.
     """
-    from xpoint.config import replace
-    from xpoint.data.transforms import multiclass_targets
-    from xpoint.losses import diversity_loss, off_class_l1, support_purity_loss, total_loss
+    from xpoint.losses import off_class_l1, total_loss
     from xpoint.models.xpointnet import ModelOutput
 
     epochs = int(cfg.train.last_layer_epochs)
     if epochs <= 0:
         return []
     head, protos = model.head, model.prototypes
-    tie = bool(getattr(cfg.train, "last_layer_add_on", False)) and model.add_on is not None
-    if tie:
-        cached_in, labels = _cached_backbone(model, dataset, cfg.train.eval_batch_size, device)
-        sources, tied = tied_sources(model, cached_in)
-        owners = protos.prototype_class
-        pairs = int(((owners.unsqueeze(0) == owners.unsqueeze(1)) & (owners >= 0)).sum()) - int(
-            (owners >= 0).sum()
-        )  # same-class ordered pairs: the spread term is their sum, not their mean
+    tie = None
+    if bool(getattr(cfg.train, "last_layer_add_on", False)) and model.add_on is not None:
+        tie = _TiedAddOn(model, dataset, cfg, device)
+        cached_in, labels = tie.features, tie.labels
     else:
         cached_in, labels = _cached_cosines(model, dataset, cfg.train.eval_batch_size, device)
-    terms = {
-        "cluster": float(getattr(cfg.train, "last_layer_cluster", 0.0)),
-        "separation": float(getattr(cfg.train, "last_layer_separation", 0.0)),
-    }
-    if not (tie or bool(cfg.train.last_layer_sigma)):  # the activations are constants here
-        terms = {"cluster": 0.0, "separation": 0.0}
-    weights = replace(cfg.loss, diversity=0.0, **terms)
-    scored = model if any(terms.values()) else cast(Any, _HeadOnly(model))
-    purity_weight = float(getattr(cfg.train, "last_layer_purity", 0.0)) if tie else 0.0
+    train_sigma = bool(cfg.train.last_layer_sigma)
+    weights, scored = _last_layer_weights(cfg, model, tie is not None or train_sigma)
     set_head_trainable(model, True)
     params = list(head.parameters())
-    train_sigma = bool(cfg.train.last_layer_sigma)
     if train_sigma:
         params.append(protos.sigma_param)
     groups: list[dict[str, Any]] = [{"params": params}]
-    if tie:
-        add_on_lr = getattr(cfg.train, "last_layer_add_on_lr", None)
-        groups.append({"params": list(model.add_on.parameters())})
-        if add_on_lr is not None:
-            groups[-1]["lr"] = float(add_on_lr)
+    if tie is not None:
+        groups.append(tie.param_group())
     elif not train_sigma:  # the densities do not change in this phase: compute them once
         with torch.no_grad():
             cached = torch.exp(protos.log_density(cached_in))
@@ -351,23 +404,13 @@ def last_layer(
         for start in range(0, len(order), cfg.train.batch_size):
             idx = order[start : start + cfg.train.batch_size].to(cached_in.device)
             spread = None
-            if tie:
-                z = torch.nn.functional.normalize(model.add_on(cached_in[idx]), dim=-1)
-                anchors = _tied_anchors(model, sources, tied)
-                cos = (z @ anchors.T).clamp(-1.0, 1.0)
-                a = torch.exp(protos.log_density(cos))
-                spread = diversity_loss(anchors, protos.prototype_class, TIE_MARGIN) * pairs
-                if purity_weight:
-                    target = multiclass_targets(labels[idx])
-                    spread = spread + purity_weight * support_purity_loss(
-                        cos, target, protos.prototype_class
-                    )
+            if tie is not None:
+                a, spread = tie.activations(idx)
             elif train_sigma:
                 a = torch.exp(protos.log_density(cached_in[idx]))
             else:
                 a = cached[idx]
-            logits = head(a)
-            out = ModelOutput(logits, a, a)
+            out = ModelOutput(head(a), a, a)
             task = total_loss(out, labels[idx], scored, weights)["loss"]
             l1 = off_class_l1(head.weight, head.prototype_class)
             loss = task + cfg.loss.last_layer_l1 * l1
@@ -381,13 +424,8 @@ def last_layer(
             sums["task"] += float(task.detach()) * b
             sums["l1"] += float(l1.detach()) * b
         history.append({k: round(v / len(order), 6) for k, v in sums.items()})
-    if tie:  # every tied anchor onto its source point's feature under the trained add-on
-        with torch.no_grad():
-            anchors = _tied_anchors(model, sources, tied)
-            for j in torch.nonzero(tied).flatten().tolist():
-                protos.set_anchor(j, anchors[j].to(protos.anchor_param.dtype))
-        for p in model.add_on.parameters():
-            p.grad = None
+    if tie is not None:
+        tie.finish()
     for p in protos.parameters():  # mu's gradient when sigma trained: not this phase's to keep
         p.grad = None
     model.eval()
