@@ -156,6 +156,9 @@ class LossConfig:
     (`xpoint.losses.per_point_separation_loss`)."""
     diversity: float = 0.0
     """Weight of `xpoint.losses.diversity_loss` between same-class anchors (0: off)."""
+    purity: float = 0.0
+    """Weight of `xpoint.losses.support_purity_loss` on the model's cosines during training
+    (multi-class, class-specific prototypes; 0: off)."""
     last_layer_l1: float = 1e-4
     """Weight of the L1 on off-class head weights in the last-layer phase (ProtoPNet's 1e-4)."""
 

@@ -503,4 +503,11 @@ def total_loss(
         if getattr(weights, "diversity", 0.0) > 0:
             terms["diversity"] = diversity_loss(prototypes.anchors, prototypes.prototype_class)
             total = total + weights.diversity * terms["diversity"]
+        if getattr(weights, "purity", 0.0) > 0 and output.cosine is not None:
+            if model.task != "multiclass":
+                raise ValueError("total_loss: loss.purity needs the multi-class head")
+            terms["purity"] = support_purity_loss(
+                output.cosine.float(), class_target, prototypes.prototype_class
+            )
+            total = total + weights.purity * terms["purity"]
     return {"loss": total, **terms}

@@ -78,10 +78,16 @@ def test_the_baseline_twin_ships_as_a_checkpoint() -> None:
     shipped = load_checkpoint(MODEL)["config"]
     twin = load_checkpoint(BASELINE_MODEL)["config"]
     assert twin["model"]["backbone"] == shipped["model"]["backbone"]
-    # the same recipe; the push's refit and point choice and the add-on's start only apply to
-    # prototypes (the twin was trained before the distinct push became the default, and before
-    # train.init_add_on existed: its file says "nearest" and lacks the key)
+    # the same recipe; the push's refit and point choice, the add-on's start and the last-layer
+    # phase only apply to prototypes (the twin's file may predate some of those keys)
     only_prototypes = {"push_refit", "push_select", "init_add_on"}
-    same = {k: v for k, v in twin["train"].items() if k not in only_prototypes}
-    assert same == {k: v for k, v in shipped["train"].items() if k not in only_prototypes}
+
+    def shared(train: dict) -> dict:
+        return {
+            k: v
+            for k, v in train.items()
+            if k not in only_prototypes and not k.startswith("last_layer_")
+        }
+
+    assert shared(twin["train"]) == shared(shipped["train"])
     assert twin["seed"] == shipped["seed"] and twin["data"] == shipped["data"]

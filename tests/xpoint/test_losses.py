@@ -410,6 +410,12 @@ def test_total_loss_multiclass_weighted_sum() -> None:
         out, labels, model, LossConfig(ce=2.0, dice=0.5, cluster=0.0, separation=3.0)
     )
     torch.testing.assert_close(weighted["loss"], 2 * ce + 0.5 * dice + 3 * terms["separation"])
+    from xpoint.losses import support_purity_loss
+
+    pure = total_loss(out, labels, model, LossConfig(purity=2.0))
+    want = support_purity_loss(out.cosine, target, owners)
+    torch.testing.assert_close(pure["purity"], want)
+    torch.testing.assert_close(pure["loss"], terms["loss"] + 2 * want)
 
 
 def test_total_loss_multilabel_and_baselines() -> None:
