@@ -216,7 +216,7 @@ class TrainConfig:
     (`xpoint.models.alive_anchors`). On three cpu-small runs (seeds 0-2; each unprojected model
     pushed every way), on 400 training shapes they never saw, alive against pure: dead
     prototypes 2 / 3 / 1 against 8 / 5 / 5, mAP +1.8 / +0.9 / +0.6, purity -0.003 / -0.004 /
-    -0.014 (docs/push-variants-cpu-small.md)."""
+    -0.014 (docs/recipe-search.md, its last section)."""
     init_add_on: Literal["keep", "standardise"] = "keep"
     """Prototype models with `train.init_anchors: data` and an add-on layer without BatchNorm:
     `standardise` rescales and shifts the add-on's linear map once, before the anchors are
