@@ -240,6 +240,8 @@ class TrainConfig:
     last_layer_add_on_lr: float | None = None
     """Adam learning rate of the add-on in that phase (None: `last_layer_lr`)."""
     last_layer_cluster: float = 0.0
+    """Weight of the cluster term (`loss.cluster_form`) in the last-layer phase; see
+    `last_layer_separation`."""
     last_layer_separation: float = 0.0
     """Weights of the cluster and separation terms (`loss.cluster_form`, `loss.separation_form`)
     in the last-layer phase when the activations can change there (the tied add-on or

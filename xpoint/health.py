@@ -79,6 +79,36 @@ def connected_components(n: int, pairs: list[tuple[int, int]]) -> list[list[int]
     return sorted((g for g in groups.values() if len(g) > 1), key=lambda g: g[0])
 
 
+def win_counts(
+    winner: Tensor, target: Tensor, prototype_class: Tensor, num_classes: int
+) -> tuple[Tensor, Tensor]:
+    """What the dead-prototype rule counts, for points with their most active prototype.
+
+    Args:
+        winner: (...) int64 index of each point's most active prototype.
+        target: (...) int64 multi-class target of each point.
+        prototype_class: (P,) int64 (-1 = shared).
+
+    Returns:
+        wins (P,) float64, the points prototype j wins among those of its class, and points
+        (C,) float64, the points of each class.
+    """
+    cls = prototype_class.to(winner.device)
+    own = (cls[winner] == target) & (cls[winner] >= 0)
+    wins = torch.bincount(winner[own], minlength=len(cls)).double().cpu()
+    points = torch.bincount(target.flatten(), minlength=num_classes).double().cpu()
+    return wins, points
+
+
+def win_shares(wins: Tensor, points: Tensor, prototype_class: Tensor) -> Tensor:
+    """(P,) float64 share of its class's points each prototype wins (`win_counts`); NaN for
+    shared prototypes and classes without points. Dead: a share below `DEAD_SHARE`."""
+    cls = prototype_class.cpu()
+    class_points = points[cls.clamp(min=0)]
+    known = (cls >= 0) & (class_points > 0)
+    return torch.where(known, wins / class_points.clamp(min=1), torch.nan)
+
+
 class _Accumulator:
     """Streaming counts for `prototype_health`: O(P C) numbers plus (S, P) for purity."""
 
@@ -94,11 +124,11 @@ class _Accumulator:
         """activations (B, N, P), target (B, N) int64 multi-class targets."""
         act, target = activations.float().cpu(), target.cpu()
         num_classes = len(self.class_points)
-        self.class_points += torch.bincount(target.flatten(), minlength=num_classes).double()
         winner = act.argmax(-1)  # (B, N)
+        wins, points = win_counts(winner, target, self.cls, num_classes)
+        self.wins += wins
+        self.class_points += points
         cls = self.cls.clamp(min=0)
-        own = (self.cls[winner] == target) & (self.cls[winner] >= 0)
-        self.wins += torch.bincount(winner[own], minlength=len(self.cls)).double()
         m = max(1, math.ceil(SUPPORT_FRACTION * act.shape[1]))
         top = act.topk(m, dim=1).indices  # (B, m, P)
         hit = target.unsqueeze(-1).expand(-1, -1, len(self.cls)).gather(1, top) == cls
@@ -107,9 +137,8 @@ class _Accumulator:
 
     def result(self) -> dict[str, Any]:
         with_class = self.cls >= 0
-        points = self.class_points[self.cls.clamp(min=0)]
-        known = with_class & (points > 0)
-        share = torch.where(known, self.wins / points.clamp(min=1), torch.nan)
+        known = with_class & (self.class_points[self.cls.clamp(min=0)] > 0)
+        share = win_shares(self.wins, self.class_points, self.cls)
         dead = [j for j in range(len(self.cls)) if bool(known[j]) and share[j] < DEAD_SHARE]
         purity = torch.cat(self.purity) if self.purity else torch.zeros(0, len(self.cls))
         peak = torch.cat(self.peak) if self.peak else torch.zeros(0, len(self.cls))
@@ -217,4 +246,6 @@ __all__ = [
     "anchor_duplicate_clusters",
     "health_line",
     "prototype_health",
+    "win_counts",
+    "win_shares",
 ]

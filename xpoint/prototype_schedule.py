@@ -239,6 +239,11 @@ def _cached_backbone(model: Any, dataset: Any, batch_size: int, device: Any) -> 
     return torch.cat(feats), torch.cat(labels)
 
 
+TIE_TOLERANCE = 1e-4
+"""How far below 1 a pushed anchor's cosine to its source point's feature may fall (float32
+rounding of a batched pass) and still count as on it."""
+
+
 @torch.no_grad()
 def tied_sources(model: Any, features: Tensor) -> tuple[Tensor, Tensor]:
     """Each prototype's source among the cached backbone features: (P, D) the backbone feature
@@ -256,11 +261,6 @@ def tied_sources(model: Any, features: Tensor) -> tuple[Tensor, Tensor]:
         best = torch.where(better, value, best)
         where = torch.where(better, idx + lo, where)
     return flat[where], best >= 1.0 - TIE_TOLERANCE
-
-
-TIE_TOLERANCE = 1e-4
-"""How far below 1 a pushed anchor's cosine to its source point's feature may fall (float32
-rounding of a batched pass) and still count as on it."""
 
 
 TIE_MARGIN = 0.85
@@ -311,8 +311,8 @@ class _TiedAddOn:
         ) - int(
             (owners >= 0).sum()
         )  # same-class ordered pairs: the spread term is their sum, not their mean
-        self.purity = float(getattr(cfg.train, "last_layer_purity", 0.0))
-        self.lr = getattr(cfg.train, "last_layer_add_on_lr", None)
+        self.purity = float(cfg.train.last_layer_purity)
+        self.lr = cfg.train.last_layer_add_on_lr
 
     def param_group(self) -> dict[str, Any]:
         group: dict[str, Any] = {"params": list(self.model.add_on.parameters())}
@@ -352,8 +352,8 @@ def _last_layer_weights(cfg: Any, model: Any, moving: bool) -> tuple[Any, Any]:
     from xpoint.config import replace
 
     terms = {
-        "cluster": float(getattr(cfg.train, "last_layer_cluster", 0.0)),
-        "separation": float(getattr(cfg.train, "last_layer_separation", 0.0)),
+        "cluster": float(cfg.train.last_layer_cluster),
+        "separation": float(cfg.train.last_layer_separation),
     }
     if not moving:  # the activations are constants here
         terms = {"cluster": 0.0, "separation": 0.0}
@@ -378,7 +378,7 @@ def last_layer(
         return []
     head, protos = model.head, model.prototypes
     tie = None
-    if bool(getattr(cfg.train, "last_layer_add_on", False)) and model.add_on is not None:
+    if cfg.train.last_layer_add_on and model.add_on is not None:
         tie = _TiedAddOn(model, dataset, cfg, device)
         cached_in, labels = tie.features, tie.labels
     else:

@@ -24,12 +24,12 @@ class's M candidates (the push's own scoring, `MAX_CANDIDATES` at most).
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from xpoint import health
 from xpoint.health import DEAD_SHARE
 from xpoint.models.class_kmeans import DISTINCT_COSINE, ClassBank
 from xpoint.models.pure_anchors import MAX_CANDIDATES, _candidates, candidate_scores
@@ -43,25 +43,17 @@ TRIES = 32
 
 def win_shares(log_density: Tensor, target: Tensor, prototype_class: Tensor) -> Tensor:
     """(P,) float64: for each prototype of class c, the share of the points with target c on
-    which it has the highest log density of all P (NaN: no such points, or a shared prototype).
+    which it has the highest log density of all P (NaN: no such points, or a shared prototype;
+    `xpoint.health.win_shares`, the rule `xpoint.health` calls dead below `DEAD_SHARE`).
 
     Args:
         log_density: (M, P) of M points.
         target: (M,) int64 class of each point.
         prototype_class: (P,) int64 (-1 = shared).
     """
-    winner = log_density.argmax(1)
-    cls = prototype_class.to(target.device)
-    out = torch.full((log_density.shape[1],), math.nan, dtype=torch.float64)
-    for j in range(log_density.shape[1]):
-        c = int(cls[j])
-        if c < 0:
-            continue
-        own = target == c
-        n = int(own.sum())
-        if n:
-            out[j] = float((winner[own] == j).sum()) / n
-    return out
+    classes = max(int(target.max()) + 1 if len(target) else 0, int(prototype_class.max()) + 1)
+    wins, points = health.win_counts(log_density.argmax(1), target, prototype_class, classes)
+    return health.win_shares(wins, points, prototype_class)
 
 
 def _dead(shares: Tensor) -> Tensor:
@@ -89,96 +81,93 @@ def revive_dead(
     Returns:
         {prototype: row of its class's bank} for every prototype moved.
     """
-    cls = protos.prototype_class.cpu()
-    flat = features.reshape(-1, features.shape[-1]).float()
-    target = regions.reshape(-1, regions.shape[-1]).float().argmax(-1).cpu()
-    with torch.no_grad():
-        anchors = protos.anchors.detach().float().cpu()
-        table = protos.log_density((flat @ anchors.T).clamp(-1.0, 1.0)).float().cpu()
-    shares = win_shares(table, target, cls)
-    tried: set[int] = set()
-    moved: dict[int, int] = {}
-    while True:
-        dead = [
-            j
-            for j in torch.argsort(shares.nan_to_num(1.0), stable=True).tolist()
-            if bool(_dead(shares)[j]) and j not in tried and int(cls[j]) in banks
-        ]
-        if not dead:
-            return moved
-        j = dead[0]
-        tried.add(j)
-        c = int(cls[j])
-        found = _best_candidate(
-            protos,
-            j,
-            banks[c],
-            flat,
-            target,
-            regions[..., c],
-            shape,
-            table,
-            anchors,
-            cls,
-            shares,
-            max_candidates,
-        )
-        if found is None:
-            continue
-        r, column = found
-        vector = banks[c].features[r]
-        protos.set_anchor(j, vector.to(protos.anchor_param.dtype))
-        anchors[j] = vector.float().cpu()
-        table[:, j] = column
-        shares = win_shares(table, target, cls)
-        moved[j] = r
+    return _Reviver(protos, banks, features, regions, shape, max_candidates).run()
 
 
-def _best_candidate(
-    protos: Any,
-    j: int,
-    bank: ClassBank,
-    flat: Tensor,
-    target: Tensor,
-    region: Tensor,
-    shape: Tensor,
-    table: Tensor,
-    anchors: Tensor,
-    cls: Tensor,
-    shares: Tensor,
-    max_candidates: int,
-) -> tuple[int, Tensor] | None:
-    """(bank row, its (S N,) log-density column) for prototype j, or None."""
-    c = int(cls[j])
-    rows = _candidates(bank, max_candidates)
-    x = bank.features[rows].float().cpu()
-    others = torch.cat([anchors[:j], anchors[j + 1 :]])
-    distinct = (x @ others.T).amax(1) <= DISTINCT_COSINE
-    if not bool(distinct.any()):
-        return None
-    rows, x = rows[distinct], x[distinct]
-    own = target == c
-    rest = torch.cat([table[:, :j], table[:, j + 1 :]], dim=1)
-    rest_best = rest[own].amax(1)  # (n_c,) what the candidate must beat on the class's points
-    with torch.no_grad():
-        ld = protos.log_density((flat[own] @ x.T).clamp(-1.0, 1.0), index=j).float().cpu()
-    share = (ld > rest_best.unsqueeze(1)).double().mean(0)  # (M,) with the others fixed
-    purity, _ = candidate_scores(x, bank.shape[rows], flat.view(*region.shape, -1), region, shape)
-    strong = share >= REVIVE_SHARE
-    key = torch.where(strong, 2.0 + purity.nan_to_num(0.0), share)  # strong ones by purity first
-    order = torch.argsort(-key, stable=True)[:TRIES].tolist()
-    was_dead = _dead(shares)
-    for m in order:
-        if float(share[m]) < DEAD_SHARE:
-            break
+class _Reviver:
+    """The state of one `revive_dead`: the sample's points (S N, D) with their targets, every
+    prototype's log density at them (S N, P), the anchors and the win shares."""
+
+    def __init__(
+        self,
+        protos: Any,
+        banks: dict[int, ClassBank],
+        features: Tensor,
+        regions: Tensor,
+        shape: Tensor,
+        max_candidates: int,
+    ) -> None:
+        self.protos, self.banks, self.max_candidates = protos, banks, max_candidates
+        self.features, self.regions, self.shape = features, regions, shape
+        self.cls = protos.prototype_class.cpu()
+        self.flat = features.reshape(-1, features.shape[-1]).float()
+        self.target = regions.reshape(-1, regions.shape[-1]).float().argmax(-1).cpu()
         with torch.no_grad():
-            column = protos.log_density((flat @ x[m]).clamp(-1.0, 1.0), index=j).float().cpu()
-        trial = table.clone()
-        trial[:, j] = column
-        now_dead = _dead(win_shares(trial, target, cls))
-        if not bool(now_dead[j]) and not bool((now_dead & ~was_dead).any()):
-            return int(rows[m]), column
-    return None
+            self.anchors = protos.anchors.detach().float().cpu()
+            cos = (self.flat @ self.anchors.T).clamp(-1.0, 1.0)
+            self.table = protos.log_density(cos).float().cpu()
+        self.shares = win_shares(self.table, self.target, self.cls)
+
+    def run(self) -> dict[int, int]:
+        tried: set[int] = set()
+        moved: dict[int, int] = {}
+        while True:
+            dead = _dead(self.shares)
+            waiting = [
+                j
+                for j in torch.argsort(self.shares.nan_to_num(1.0), stable=True).tolist()
+                if bool(dead[j]) and j not in tried and int(self.cls[j]) in self.banks
+            ]
+            if not waiting:
+                return moved
+            j = waiting[0]
+            tried.add(j)
+            found = self._best_candidate(j)
+            if found is None:
+                continue
+            r, column = found
+            vector = self.banks[int(self.cls[j])].features[r]
+            self.protos.set_anchor(j, vector.to(self.protos.anchor_param.dtype))
+            self.anchors[j] = vector.float().cpu()
+            self.table[:, j] = column
+            self.shares = win_shares(self.table, self.target, self.cls)
+            moved[j] = r
+
+    def _density(self, j: int, cos: Tensor) -> Tensor:
+        """Prototype j's log density at cosines of any shape."""
+        with torch.no_grad():
+            return self.protos.log_density(cos.clamp(-1.0, 1.0), index=j).float().cpu()
+
+    def _best_candidate(self, j: int) -> tuple[int, Tensor] | None:
+        """(bank row, its (S N,) log-density column) for prototype j, or None."""
+        c = int(self.cls[j])
+        bank, region = self.banks[c], self.regions[..., c]
+        rows = _candidates(bank, self.max_candidates)
+        x = bank.features[rows].float().cpu()
+        others = torch.cat([self.anchors[:j], self.anchors[j + 1 :]])
+        distinct = (x @ others.T).amax(1) <= DISTINCT_COSINE
+        if not bool(distinct.any()):
+            return None
+        rows, x = rows[distinct], x[distinct]
+        own = self.target == c
+        rest = torch.cat([self.table[:, :j], self.table[:, j + 1 :]], dim=1)
+        rest_best = rest[own].amax(1)  # (n_c,) what the candidate must beat on the class
+        ld = self._density(j, self.flat[own] @ x.T)  # (n_c, M)
+        share = (ld > rest_best.unsqueeze(1)).double().mean(0)  # (M,) with the others fixed
+        purity, _ = candidate_scores(x, bank.shape[rows], self.features.float(), region, self.shape)
+        strong = share >= REVIVE_SHARE
+        key = torch.where(strong, 2.0 + purity.nan_to_num(0.0), share)  # strong: by purity
+        was_dead = _dead(self.shares)
+        for m in torch.argsort(-key, stable=True)[:TRIES].tolist():
+            if float(share[m]) < DEAD_SHARE:
+                break
+            column = self._density(j, self.flat @ x[m])
+            trial = self.table.clone()
+            trial[:, j] = column
+            now_dead = _dead(win_shares(trial, self.target, self.cls))
+            if not bool(now_dead[j]) and not bool((now_dead & ~was_dead).any()):
+                return int(rows[m]), column
+        return None
 
 
 __all__ = ["REVIVE_SHARE", "revive_dead", "win_shares"]

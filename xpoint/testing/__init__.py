@@ -179,6 +179,24 @@ def make_tiny_checkpoint(
     return save_checkpoint(path, model, cfg, provenance={"seed": seed, "trained": False})
 
 
+def pushed_toy_health(select: str) -> dict[str, Any]:
+    """A fresh tiny model (seed 0) pushed onto `toy_samples()` with `select` (the `keep`
+    refit), its anchors checked to lie on their sources (`assert_anchors_on_sources`); returns
+    its `xpoint.health.prototype_health` on the same shapes."""
+    import torch
+
+    from xpoint.health import prototype_health
+    from xpoint.models.push import push_prototypes
+    from xpoint.models.xpointnet import build_model
+
+    data = toy_samples()
+    torch.manual_seed(0)
+    model = build_model(tiny_config().model)
+    sources = push_prototypes(model, data, refit="keep", select=select, batch_size=4)
+    assert_anchors_on_sources(model, data, sources)
+    return prototype_health(model, data)
+
+
 def assert_anchors_on_sources(model: Any, samples: Sequence[dict[str, Any]], sources: dict) -> None:
     """Check a push: every prototype with candidates has its anchor on the unit feature of the
     (shape, point) `push_prototypes` names as its source, a point of the prototype's class
@@ -202,6 +220,7 @@ def assert_anchors_on_sources(model: Any, samples: Sequence[dict[str, Any]], sou
 __all__ = [
     "TINY_OVERRIDES",
     "assert_anchors_on_sources",
+    "pushed_toy_health",
     "make_synthetic_split",
     "make_tiny_checkpoint",
     "tiny_config",

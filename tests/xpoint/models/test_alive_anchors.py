@@ -6,13 +6,11 @@ import math
 
 import torch
 
-from xpoint.health import DEAD_SHARE, prototype_health
+from xpoint.health import DEAD_SHARE
 from xpoint.models.alive_anchors import REVIVE_SHARE, revive_dead, win_shares
 from xpoint.models.class_kmeans import DISTINCT_COSINE, ClassBank
 from xpoint.models.prototypes import HyperPGPrototypes
-from xpoint.models.push import push_prototypes
-from xpoint.models.xpointnet import build_model
-from xpoint.testing import assert_anchors_on_sources, tiny_config, toy_samples
+from xpoint.testing import pushed_toy_health
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
@@ -93,12 +91,5 @@ def test_nothing_moves_when_every_prototype_is_alive() -> None:
 
 
 def test_alive_push_keeps_anchors_on_sources_and_leaves_no_more_dead_than_pure() -> None:
-    data = toy_samples()
-    dead = {}
-    for select in ("pure", "alive"):
-        torch.manual_seed(0)
-        model = build_model(tiny_config().model)
-        sources = push_prototypes(model, data, refit="keep", select=select, batch_size=4)
-        assert_anchors_on_sources(model, data, sources)
-        dead[select] = len(prototype_health(model, data)["dead"])
+    dead = {select: len(pushed_toy_health(select)["dead"]) for select in ("pure", "alive")}
     assert dead["alive"] <= dead["pure"]

@@ -7,12 +7,9 @@ import math
 import numpy as np
 import torch
 
-from xpoint.health import prototype_health
 from xpoint.models.class_kmeans import DISTINCT_COSINE, ClassBank
 from xpoint.models.pure_anchors import PuritySample, candidate_scores, pure_anchors
-from xpoint.models.push import push_prototypes
-from xpoint.models.xpointnet import build_model
-from xpoint.testing import assert_anchors_on_sources, tiny_config, toy_samples
+from xpoint.testing import pushed_toy_health
 
 
 def _unit(x: torch.Tensor) -> torch.Tensor:
@@ -127,13 +124,5 @@ def test_the_sample_keeps_spread_shapes_and_their_regions() -> None:
 
 
 def test_pure_push_puts_anchors_on_class_points_and_does_not_lower_purity() -> None:
-    torch.manual_seed(0)
-    data = toy_samples()
-    scores = {}
-    for select in ("nearest", "pure"):
-        torch.manual_seed(0)
-        model = build_model(tiny_config().model)
-        sources = push_prototypes(model, data, refit="keep", select=select, batch_size=4)
-        assert_anchors_on_sources(model, data, sources)
-        scores[select] = prototype_health(model, data)["purity"]
+    scores = {select: pushed_toy_health(select)["purity"] for select in ("nearest", "pure")}
     assert scores["pure"] >= scores["nearest"] - 1e-9
