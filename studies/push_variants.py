@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         "--select",
         default="nearest,distinct,pure",
         help="push variants; `pure:OBJECTIVE` sets xpoint.models.pure_anchors.OBJECTIVE, "
-        "`+add_on` / `+sigma` turn on train.last_layer_add_on / last_layer_sigma",
+        "`+add_on` / `+sigma` turn on train.last_layer_add_on / last_layer_sigma, "
+        "`+KEY=VALUE` sets train.last_layer_KEY (purity, consistency, add_on_lr, epochs, ...)",
     )
     ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
     ap.add_argument("--threads", type=int, default=2)

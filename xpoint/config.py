@@ -251,6 +251,10 @@ class TrainConfig:
     of every prototype's most activated points) inside the tie's penalty, which the phase adds
     times `xpoint.prototype_schedule.TIE_SPREAD` (100): the loss gains 100 x (spread + this x
     (1 - soft purity)); 0: off."""
+    last_layer_consistency: float = 0.0
+    """With the tied add-on: weight of `xpoint.losses.support_consistency_loss` (1 - a soft
+    consistency: every shape in which a prototype's class is present counts alike) inside the
+    tie's penalty, beside `last_layer_purity`; 0: off."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import torch
@@ -418,6 +419,39 @@ def support_purity_loss(
     purity = (torch.softmax(scaled, dim=1) * own).sum(1)  # (B, P)
     shape_weight = torch.softmax(scaled.amax(1), dim=0)  # (B, P)
     return 1.0 - (shape_weight * purity).sum(0)[keep].mean()
+
+
+def support_consistency_loss(
+    cosine: Tensor,
+    class_target: Tensor,
+    prototype_class: Tensor,
+    support_fraction: float = 0.05,
+    temperature: float = 0.05,
+) -> Tensor:
+    """1 - a soft form of the audit's consistency, averaged over (shape, prototype) pairs in
+    which the prototype's class is present.
+
+    The support is soft as in `support_purity_loss` (softmax over the shape's points of
+    cos / temperature), but every eligible shape counts alike, as in the audit's consistency
+    (`xpoint.explain.audit.stability`): a pair counts when the shape has at least
+    ceil(k / 2) points of the class, k = max(1, round(support_fraction x N)).
+
+    Args:
+        cosine: (B, N, P) cosines of points to anchors.
+        class_target: (B, N) int64 multi-class target.
+        prototype_class: (P,) int64 (-1 = shared: left out).
+
+    Returns:
+        A scalar in [0, 1]; 0 when no pair is eligible.
+    """
+    cls = prototype_class.to(cosine.device)
+    own = (class_target.unsqueeze(-1) == cls.view(1, 1, -1)).to(cosine.dtype)  # (B, N, P)
+    k = max(1, round(support_fraction * cosine.shape[1]))
+    eligible = (own.sum(1) >= math.ceil(k / 2)) & (cls >= 0).view(1, -1)  # (B, P)
+    if not bool(eligible.any()):
+        return cosine.sum() * 0.0
+    purity = (torch.softmax(cosine / temperature, dim=1) * own).sum(1)  # (B, P)
+    return 1.0 - purity[eligible].mean()
 
 
 CLUSTER_FORMS = {

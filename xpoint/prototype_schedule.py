@@ -312,6 +312,7 @@ class _TiedAddOn:
             (owners >= 0).sum()
         )  # same-class ordered pairs: the spread term is their sum, not their mean
         self.purity = float(cfg.train.last_layer_purity)
+        self.consistency = float(cfg.train.last_layer_consistency)
         self.lr = cfg.train.last_layer_add_on_lr
 
     def param_group(self) -> dict[str, Any]:
@@ -323,16 +324,24 @@ class _TiedAddOn:
     def activations(self, idx: Tensor) -> tuple[Tensor, Tensor]:
         """(B, N, P) activations of shapes `idx` and the penalty (a scalar)."""
         from xpoint.data.transforms import multiclass_targets
-        from xpoint.losses import diversity_loss, support_purity_loss
+        from xpoint.losses import (
+            diversity_loss,
+            support_consistency_loss,
+            support_purity_loss,
+        )
 
         model, protos = self.model, self.model.prototypes
         z = torch.nn.functional.normalize(model.add_on(self.features[idx]), dim=-1)
         anchors = _tied_anchors(model, self.sources, self.tied)
         cos = (z @ anchors.T).clamp(-1.0, 1.0)
         spread = diversity_loss(anchors, protos.prototype_class, TIE_MARGIN) * self.pairs
-        if self.purity:
+        if self.purity or self.consistency:
             target = multiclass_targets(self.labels[idx])
-            spread = spread + self.purity * support_purity_loss(cos, target, protos.prototype_class)
+            owners = protos.prototype_class
+            if self.purity:
+                spread = spread + self.purity * support_purity_loss(cos, target, owners)
+            if self.consistency:
+                spread = spread + self.consistency * support_consistency_loss(cos, target, owners)
         return torch.exp(protos.log_density(cos)), spread
 
     @torch.no_grad()

@@ -461,3 +461,38 @@ def test_support_purity_loss_matches_a_loop_over_shapes_and_prototypes() -> None
     assert abs(got - want) < 1e-5
     pure = torch.where((target == 0).unsqueeze(-1), 1.0, -1.0).expand(-1, -1, 5)
     assert float(support_purity_loss(pure, target, torch.zeros(5, dtype=torch.long))) < 1e-6
+
+
+def test_support_consistency_loss_against_a_loop() -> None:
+    """Every eligible (shape, prototype) pair counts alike: a loop oracle."""
+    import math
+
+    import torch
+
+    from xpoint.losses import support_consistency_loss
+
+    g = torch.Generator().manual_seed(3)
+    cos = torch.rand(3, 60, 4, generator=g) * 2 - 1
+    target = torch.randint(0, 3, (3, 60), generator=g)
+    target[1] = 0  # class 1 and 2 absent from shape 1
+    owners = torch.tensor([0, 1, 2, -1])
+    k = max(1, round(0.05 * 60))
+    total, count = 0.0, 0
+    for b in range(3):
+        for j, c in enumerate(owners.tolist()):
+            if c < 0 or int((target[b] == c).sum()) < math.ceil(k / 2):
+                continue
+            w = torch.softmax(cos[b, :, j] / 0.05, dim=0)
+            total += float(w[target[b] == c].sum())
+            count += 1
+    assert count < 9  # some pairs are not eligible
+    got = support_consistency_loss(cos, target, owners)
+    assert abs(float(got) - (1.0 - total / count)) < 1e-6
+    # no eligible pair: zero, with a gradient path
+    none = support_consistency_loss(cos, torch.full((3, 60), 5), owners)
+    assert float(none) == 0.0
+    # supports on the own class score better than supports elsewhere
+    on = torch.where(target.unsqueeze(-1) == owners.view(1, 1, -1), 1.0, -1.0)
+    assert float(support_consistency_loss(on, target, owners)) < 1e-6
+    # (shape 1 is all class 0: there prototype 0's support cannot miss)
+    assert float(support_consistency_loss(-on, target, owners)) > 0.8
