@@ -11,7 +11,9 @@ prototype layer and head on the features the first one kept (`xpoint.models.kept
 the same numbers), as long as the set's features and labels fit `max_kept_bytes` (1 GiB);
 a larger set is read and run through the model in every pass. The first pass also keeps the
 shape test's per-shape descriptors (`shape_familiarity.watch_descriptors`, S x (D + G) numbers
-whatever the set's size), so its calibration runs the model only on turned copies:
+whatever the set's size), so its calibration runs the model only on turned copies, and those
+run during the first pass too, in the time it waits for its reader (the set is read ahead on a
+thread, `xpoint.data.prefetch`; `shape_familiarity.TurnedCopies`, the same numbers):
 
 1. **Candidates.** For prototype j of class c the candidate points are those whose ground truth
    carries c: multi-class, the point's multi-class target (`multiclass_targets`, No Label included)
@@ -87,7 +89,7 @@ from xpoint.explain.familiarity import (
     empty_histogram,
     histogram_record,
 )
-from xpoint.explain.shape_familiarity import watch_descriptors
+from xpoint.explain.shape_familiarity import MAX_SHAPE_BANK, TurnedCopies, watch_descriptors
 from xpoint.metrics import HEADLINE, pick
 from xpoint.models.kept_features import DEFAULT_MAX_BYTES, KeptFeatures
 from xpoint.models.push import (
@@ -529,7 +531,7 @@ def project_prototypes(
     val.measure("before", "validation before projection: %s")
 
     passes: list[str] = []
-    data = KeptFeatures(dataset, max_kept_bytes, watch=watch_descriptors)  # one pass: module docs
+    data = _projection_set(dataset, max_kept_bytes, batch_size)  # one pass: module docs
     near, before = _pass_before(model, data, top_k, not push, batch_size, device, progress)
     passes.append("before")
     state_bytes = near.nbytes() + before.nbytes()
@@ -595,6 +597,25 @@ def project_prototypes(
         record["familiarity_calibration"] = calibration.to_record()
     top = after.top if after is not None else before
     return _result(model, record, top, state_bytes, passes)
+
+
+def _projection_set(dataset: Any, max_kept_bytes: int, batch_size: int) -> KeptFeatures:
+    """The projection set, its first pass keeping features and the shape test's descriptors
+    (module docstring) and running the shape test's turned copies while it waits for its
+    reader (`_side`)."""
+    return KeptFeatures(
+        dataset, max_kept_bytes, watch=watch_descriptors, side=_side(dataset, batch_size)
+    )
+
+
+def _side(dataset: Any, batch_size: int) -> TurnedCopies | None:
+    """The shape test's turned copies, run during the first pass while it waits for its reader
+    (module docstring), in one process; None under torchrun (each rank reads a shard)."""
+    from xpoint.distributed import context
+
+    if MAX_SHAPE_BANK <= 0 or len(dataset) < 2 or context().world_size > 1:
+        return None
+    return TurnedCopies(len(dataset), batch_size)
 
 
 class _Validation:

@@ -253,15 +253,94 @@ def bank_inputs(
     Returns:
         inputs (S + T * YAW_COPIES, N, 3) float32 and groups (S + T * YAW_COPIES,) int64.
     """
-    rng = np.random.default_rng(seed)
     rows = turned_rows(len(shapes), turned)
-    out, groups = [np.asarray(shapes, np.float32)], [np.arange(len(shapes))]
-    for _ in range(YAW_COPIES):
-        angles = [rng.uniform(0, 2 * math.pi) for _ in range(len(shapes))]
-        turned_copies = [_unit_sphere(shapes[i] @ _yaw(angles[i]).T) for i in rows]
+    out = [np.asarray(shapes, np.float32)]
+    for angles in _yaw_angles(len(shapes), seed):
+        turned_copies = [_turned_copy(shapes[i], angles[i]) for i in rows]
         out.append(np.asarray(turned_copies, np.float32).reshape((len(rows), *shapes.shape[1:])))
-        groups.append(rows)
-    return np.concatenate(out), np.concatenate(groups)
+    return np.concatenate(out), _groups(len(shapes), rows)
+
+
+def _turned_copy(points: np.ndarray, angle: float) -> np.ndarray:
+    """One bank shape (N, 3) turned by `angle` about +y, unit-sphere normalised again."""
+    return _unit_sphere(points @ _yaw(angle).T)
+
+
+def _yaw_angles(shapes: int, seed: int) -> list[list[float]]:
+    """Per copy (`YAW_COPIES`) the yaw of every bank shape, drawn in order from `seed`."""
+    rng = np.random.default_rng(seed)
+    return [[rng.uniform(0, 2 * math.pi) for _ in range(shapes)] for _ in range(YAW_COPIES)]
+
+
+def _groups(shapes: int, rows: np.ndarray) -> np.ndarray:
+    """The bank row -> training shape map of `bank_inputs`: the shapes, then the copies."""
+    return np.concatenate([np.arange(shapes)] + [rows] * YAW_COPIES)
+
+
+class TurnedCopies:
+    """The shape test's turned copies run through the model during a projection's first pass,
+    in the time that pass waits for its reader (`xpoint.models.push.SideWork`).
+
+    The bank's shapes are the ones `calibrate_shapes_on_dataset` picks (`spread(n, count)`);
+    their model inputs are kept as the pass reads them, and each chunk of `batch_size` copies
+    (the chunks `calibrate_shapes` runs, in its order, with the same yaws) runs once its shapes
+    were read. The descriptors are those `calibrate_shapes` computes itself, bit for bit
+    (tested), so the calibration only skips work done already: reading the bank again and the
+    copies' forward passes."""
+
+    def __init__(
+        self,
+        n: int,
+        batch_size: int = 16,
+        count: int = MAX_SHAPE_BANK,
+        turned: int | None = TURNED_SHAPES,
+        seed: int = 0,
+    ) -> None:
+        self.key = (int(n), int(batch_size), int(count), turned, int(seed))
+        self.pick = spread(n, count)
+        self._where = {int(i): r for r, i in enumerate(self.pick.tolist())}
+        self.rows = turned_rows(len(self.pick), turned)
+        self._angles = _yaw_angles(len(self.pick), seed)
+        order = [(c, int(r)) for c in range(YAW_COPIES) for r in self.rows.tolist()]
+        self._chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+        self._points: dict[int, np.ndarray] = {}
+        self._done: list[dict[str, Tensor]] = []
+
+    def offer(self, index: Tensor, points: Tensor) -> None:
+        """Keep the model inputs (B, N, 3) of the bank shapes among dataset indices (B,)."""
+        for r, i in enumerate(index.tolist()):
+            at = self._where.get(int(i))
+            if at is not None:
+                self._points[at] = points[r].detach().cpu().numpy().astype(np.float32, copy=True)
+
+    def step(self, model: Any) -> bool:
+        """Run the next chunk of copies when its shapes were read; False otherwise."""
+        k = len(self._done)
+        if k >= len(self._chunks) or any(r not in self._points for _, r in self._chunks[k]):
+            return False
+        chunk = self._chunks[k]
+        inputs = np.asarray(
+            [_turned_copy(self._points[r], self._angles[c][r]) for c, r in chunk], np.float32
+        )
+        self._done.append(shape_descriptors(model, inputs, batch_size=len(chunk)))
+        return True
+
+    def complete(self) -> bool:
+        """Whether every bank shape was read (a whole first pass on one process)."""
+        return len(self._points) == len(self.pick)
+
+    def shapes(self) -> np.ndarray:
+        """(S, N, 3) the bank shapes' model inputs, in bank order (after `complete()`)."""
+        return np.stack([self._points[r] for r in range(len(self.pick))])
+
+    def copies(self, model: Any) -> dict[str, Tensor] | None:
+        """{block: (T * YAW_COPIES, d)} the copies' raw descriptors, the chunks not run yet run
+        now; None without copies or before `complete()`."""
+        while self.step(model):
+            pass
+        if not self._chunks or len(self._done) < len(self._chunks):
+            return None
+        return {b: torch.cat([d[b] for d in self._done]) for b in self._done[0]}
 
 
 def shape_descriptors(model: Any, inputs: np.ndarray, batch_size: int = 16) -> dict[str, Tensor]:
@@ -287,25 +366,34 @@ def calibrate_shapes(
     describe: Callable[[Any, np.ndarray], dict[str, Tensor]] | None = None,
     turned: int | None = TURNED_SHAPES,
     kept: Mapping[str, Tensor] | None = None,
+    copies: Mapping[str, Tensor] | None = None,
 ) -> ShapeCalibration:
     """Calibrate the shape test on training shapes (S, N, 3), unit-sphere normalised model
     inputs, S >= 2 (module docstring). `describe(model, inputs)`: `shape_descriptors` unless
     given (tests). `turned`: how many of the shapes get turned copies (`bank_inputs`;
     `TURNED_SHAPES` by default, None: all). `kept`: the raw descriptor blocks (S, d) of the
     shapes as they are, from a forward pass that already ran on them (a projection's first
-    pass, `KeptFeatures.descriptors_of`): then only the turned copies run through the model."""
+    pass, `KeptFeatures.descriptors_of`): then only the turned copies run through the model.
+    `copies`: the turned copies' raw descriptor blocks, run already (`TurnedCopies`, with
+    `kept`): then nothing runs through the model."""
     if shapes.ndim != 3 or shapes.shape[0] < 2:
         raise ValueError(f"calibrate_shapes needs at least 2 shapes (S, N, 3), got {shapes.shape}")
     model.eval()
-    inputs, groups_np = bank_inputs(shapes, seed, turned)
     run = describe or (lambda m, x: shape_descriptors(m, x, batch_size))
     s = len(shapes)
     if kept is not None and any(v.shape[0] != s for v in kept.values()):
         raise ValueError("calibrate_shapes: kept descriptors must have one row per shape")
+    if copies is not None and kept is not None and set(copies) == set(kept):
+        inputs = np.asarray(shapes, np.float32)  # the copies ran already: only the groups
+        groups_np = _groups(s, turned_rows(s, turned))
+    else:
+        inputs, groups_np = bank_inputs(shapes, seed, turned)
+        copies = None
     # the shapes and the copies run as two sequences of chunks: a projection's first pass in
     # batches of `batch_size` gives the shapes' descriptors bit for bit (the same batches)
     plain = kept if kept is not None else run(model, inputs[:s])
-    copies = run(model, inputs[s:]) if len(inputs) > s else None
+    if copies is None and len(inputs) > s:
+        copies = run(model, inputs[s:])
     if copies is not None and set(copies) != set(plain):  # kept with other blocks: run them
         plain = run(model, inputs[:s])
     desc = {
@@ -359,9 +447,20 @@ def calibrate_shapes_on_dataset(
     if n < 2:
         return None
     pick = spread(n, count)
-    coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in pick])
     of = getattr(dataset, "descriptors_of", None)
     kept = of([int(i) for i in pick]) if of is not None else None
+    side = getattr(dataset, "side", None)
+    copies = None
+    if (
+        isinstance(side, TurnedCopies)
+        and side.key == (n, batch_size, count, turned, 0)
+        and side.complete()
+        and kept is not None
+    ):  # the first pass read the bank and ran (most of) the copies
+        coords = side.shapes()
+        copies = side.copies(model)
+    else:
+        coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in pick])
     return calibrate_shapes(
         model,
         coords,
@@ -369,6 +468,7 @@ def calibrate_shapes_on_dataset(
         batch_size,
         turned=turned,
         kept=kept,
+        copies=copies,
     )
 
 
@@ -406,6 +506,7 @@ __all__ = [
     "SHAPE_QUANTILE",
     "ShapeCalibration",
     "TURNED_SHAPES",
+    "TurnedCopies",
     "YAW_COPIES",
     "bank_inputs",
     "calibrate_shapes",

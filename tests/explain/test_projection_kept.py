@@ -220,3 +220,58 @@ def test_the_first_pass_keeps_the_shape_descriptors_and_the_shape_test_takes_the
     for b in cal.blocks:
         assert torch.equal(cal.bank[b], plain.bank[b]) and cal.scale[b] == plain.scale[b]
     assert cal.threshold == plain.threshold and cal.held_out == plain.held_out
+
+
+def test_turned_copies_run_in_the_first_pass_give_the_same_projection(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The shape test's copies run while the first pass waits for its reader
+    (`TurnedCopies`): the same record as running them in the calibration, and the
+    calibration reads no shape again."""
+    import xpoint.explain.projection as projection
+
+    data = toy_split(tmp_path / "twenty.h5", shapes=20, seed=3)
+    results = []
+    for side in (True, False):
+        if not side:
+            monkeypatch.setattr(projection, "_side", lambda *_: None)
+        model = _model()
+        reads: list[int] = []
+        dataset = ShapeDataset(data)
+        real = dataset.__getitem__
+        monkeypatch.setattr(
+            ShapeDataset,
+            "__getitem__",
+            lambda self, i, seen=reads, read=real: (seen.append(i), read(i))[1],
+        )
+        result = project_prototypes(model, dataset, top_k=3, batch_size=4, progress=False)
+        monkeypatch.undo()
+        results.append((result, len(reads)))
+    (fast, fast_reads), (plain, plain_reads) = results
+    _same(fast.record, plain.record)
+    _same(fast.state_dict, plain.state_dict)
+    assert fast.record["familiarity_calibration"]["shape"]["turned"] > 0
+    bank = len(S.spread(20))
+    assert plain_reads - fast_reads == bank  # the shape test's bank is not read again
+
+
+def test_turned_copies_equal_the_calibrations_own_copies() -> None:
+    torch.manual_seed(0)
+    model = _model()
+    shapes = torch.rand(10, 64, 3) * 2 - 1
+    side = S.TurnedCopies(10, batch_size=4, turned=6)
+    assert not side.step(model)  # nothing read yet
+    side.offer(torch.arange(0, 4), shapes[0:4])
+    assert not side.step(model)  # the first chunk (bank rows 0, 2, 4, 5: spread(10, 6)) waits
+    side.offer(torch.arange(4, 8), shapes[4:8])
+    assert side.step(model) and not side.complete()
+    side.offer(torch.arange(8, 10), shapes[8:10])
+    assert side.complete()
+    copies = side.copies(model)
+    inputs, groups = S.bank_inputs(shapes.numpy(), 0, 6)
+    own = S.shape_descriptors(model, inputs[10:], batch_size=4)
+    assert copies is not None and set(copies) == set(own)
+    for block in own:
+        assert torch.equal(copies[block], own[block])
+    assert (side.shapes() == shapes.numpy()).all()
+    assert S.turned_rows(10, 6).tolist() == groups[10:].tolist() == side.rows.tolist()

@@ -32,6 +32,10 @@ while the model runs, that gives a function of a batch's features (B, N, D) -> {
 read right after the model's forward pass on that batch (so a forward hook it installs has seen
 that batch). They are those of the batch compositions of the first pass, so they may differ from
 a forward pass of other batches by float rounding.
+
+`side` (`xpoint.models.push.SideWork`) sees the model inputs of every batch of the first pass
+and runs its own forward passes while that pass waits for its reader (a projection's shape-test
+copies, `xpoint.explain.shape_familiarity.TurnedCopies`).
 """
 
 from __future__ import annotations
@@ -60,8 +64,10 @@ class KeptFeatures:
         dataset: Any,
         max_bytes: int = DEFAULT_MAX_BYTES,
         watch: Callable[[Any], AbstractContextManager[Summarise]] | None = None,
+        side: Any = None,
     ) -> None:
         self.dataset = dataset
+        self.side = side
         self.max_bytes = int(max_bytes)
         self.watch = watch
         self._summaries: dict[int, Mapping[str, Tensor]] | None = None
@@ -139,7 +145,10 @@ class KeptFeatures:
                 if summaries is not None and self.watch is not None
                 else None
             )
-            yield from forward(model, self.dataset, batch_size, device, desc, progress, keep=keep)
+            side = self.side if self.forward_passes == 1 else None  # the first pass only
+            yield from forward(
+                model, self.dataset, batch_size, device, desc, progress, keep=keep, side=side
+            )
         if summaries is not None:  # the pass ran to its end
             self._summaries = summaries
         if record is not None:  # the pass ran to its end and everything fitted

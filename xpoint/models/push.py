@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor
@@ -93,6 +93,18 @@ def _batches(
     yield from _model_batches(model, dataset, batch_size, device, desc, progress)
 
 
+class SideWork(Protocol):
+    """Work that a first pass over a dataset does with the model in the time it waits for the
+    reader (a projection's familiarity calibration: `xpoint.explain.shape_familiarity.
+    TurnedCopies`)."""
+
+    def offer(self, index: Tensor, points: Tensor) -> None:
+        """The dataset indices (B,) and model inputs (B, N, 3) of a batch the pass read."""
+
+    def step(self, model: Any) -> bool:
+        """Run one unit of the work that is ready; False when none is."""
+
+
 def _model_batches(
     model: Any,
     dataset: Any,
@@ -101,11 +113,15 @@ def _model_batches(
     desc: str,
     progress: bool,
     keep: Callable[[Tensor, Tensor, Tensor], None] | None = None,
+    side: SideWork | None = None,
 ) -> Iterable[tuple[Tensor, Tensor, Any]]:
     """`_batches` through the model (this rank's shard); `keep(index, labels, features)` sees
-    every batch first."""
+    every batch first. The batches are read ahead on a thread (`xpoint.data.prefetch`); `side`
+    sees every batch's model inputs and does its work with the model while the reader is
+    behind (`SideWork`)."""
     from torch.utils.data import Subset
 
+    from xpoint.data.prefetch import prefetch
     from xpoint.distributed import context, shard
     from xpoint.progress import progress as progress_bar
 
@@ -113,8 +129,10 @@ def _model_batches(
     mine = torch.tensor(shard(len(dataset), batch_size), dtype=torch.long)
     loader = _loader(Subset(dataset, mine.tolist()), batch_size)
     progress = progress and context().is_main
+    idle = (lambda: side.step(model)) if side is not None else None
+    ahead = prefetch(loader, idle=idle)  # the next batches read while the model runs
     iterable = (
-        progress_bar(loader, desc=desc, total=len(loader), unit="batch") if progress else loader
+        progress_bar(ahead, desc=desc, total=len(loader), unit="batch") if progress else ahead
     )
     start = 0
     for batch in iterable:
@@ -122,6 +140,8 @@ def _model_batches(
         labels = batch["labels"].to(device=device, dtype=dtype)
         index = mine[start : start + xyz.shape[0]].to(device)
         start += xyz.shape[0]
+        if side is not None:
+            side.offer(mine[start - xyz.shape[0] : start], batch["points"])
         with torch.inference_mode():
             out = model(xyz)
         if keep is not None:
