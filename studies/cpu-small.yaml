@@ -13,6 +13,8 @@ description: >
   (examples/make_example_models.py). The ablations turn one part of the recipe back: no purity
   term; then, from that, the paper's cluster and separation terms at weight 1, and the pure
   push (xpoint 0.3.0's); and the head-only last layer (no tied add-on, so no purity term).
+  proto-consistency adds the soft consistency term (xpoint 0.4.1) to the recipe; it was
+  measured on the unseen training shapes first and not adopted there.
   The ablation cells without the purity term ran before `train.last_layer_purity` existed
   (their recorded commands lack `--set train.last_layer_purity=0`, which was then the default). The recipe was chosen on training shapes the runs never
   saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own
@@ -32,6 +34,7 @@ variants:
   proto-paper-losses: {set: {loss.cluster: 1.0, loss.separation: 1.0, train.last_layer_purity: 0.0}}
   proto-no-tie: {set: {train.last_layer_add_on: false}}
   proto-pure-push: {set: {train.push_select: pure, train.last_layer_purity: 0.0}, seeds: [0]}
+  proto-consistency: {set: {train.last_layer_consistency: 1.0}}
 tables:
   headline: [baseline, proto]
-  ablations: [proto, proto-no-purity, proto-paper-losses, proto-no-tie, proto-pure-push]
+  ablations: [proto, proto-no-purity, proto-paper-losses, proto-no-tie, proto-pure-push, proto-consistency]

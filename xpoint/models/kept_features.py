@@ -43,10 +43,13 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from xpoint.models.push import SideWork
 
 DEFAULT_MAX_BYTES = 1 << 30
 """Features and labels kept by default (1 GiB: 1,000 shapes of 2,048 points at D = 128 do not
@@ -64,7 +67,7 @@ class KeptFeatures:
         dataset: Any,
         max_bytes: int = DEFAULT_MAX_BYTES,
         watch: Callable[[Any], AbstractContextManager[Summarise]] | None = None,
-        side: Any = None,
+        side: SideWork | None = None,
     ) -> None:
         self.dataset = dataset
         self.side = side

@@ -138,10 +138,11 @@ def _model_batches(
     for batch in iterable:
         xyz = batch["points"].to(device=device, dtype=dtype)
         labels = batch["labels"].to(device=device, dtype=dtype)
-        index = mine[start : start + xyz.shape[0]].to(device)
+        rows = mine[start : start + xyz.shape[0]]
+        index = rows.to(device)
         start += xyz.shape[0]
         if side is not None:
-            side.offer(mine[start - xyz.shape[0] : start], batch["points"])
+            side.offer(rows, batch["points"])
         with torch.inference_mode():
             out = model(xyz)
         if keep is not None:
