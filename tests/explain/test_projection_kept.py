@@ -144,7 +144,19 @@ def test_features_of_only_from_batches_of_the_asked_size(split: Path) -> None:
 @pytest.mark.parametrize("backbone", ["pointnet2_ssg", "pointnet2_msg", "dgcnn", "ptv3"])
 def test_a_shape_gets_the_same_features_in_any_batch_of_the_same_size(backbone: str) -> None:
     """What `KeptFeatures.features_of` relies on: the same bits for a shape whatever the other
-    shapes of a batch of that size, and wherever it sits in it (not so across batch sizes)."""
+    shapes of a batch of that size, and wherever it sits in it (not so across batch sizes), with
+    one intra-op thread. (With two threads it holds only up to float rounding on this machine:
+    the three point-based backbones differ by 1.5e-8 at most, so the test pins one thread
+    rather than depend on the thread count earlier tests left.)"""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _same_features_in_any_batch(backbone)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _same_features_in_any_batch(backbone: str) -> None:
     torch.manual_seed(0)
     model = build_model(tiny_config(model={"backbone": backbone}).model).eval()
     x = torch.rand(12, 128, 3) * 2 - 1

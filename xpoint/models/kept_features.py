@@ -22,8 +22,9 @@ the model.
 `features_of(indices)` hands out the kept features of a few shapes (the familiarity
 calibration's, `xpoint.explain.familiarity.calibrate_on_dataset`) when they are what a forward
 pass of exactly those shapes as one batch gives: every backbone's per-shape outputs are the
-same bits whatever the other shapes of a batch of the same size (tested for each backbone),
-not across batch sizes, so only shapes whose kept batch had as many shapes as asked qualify.
+same bits whatever the other shapes of a batch of the same size (tested for each backbone, with
+one intra-op thread; with two, up to float rounding: ~1e-8 measured), not across batch sizes,
+so only shapes whose kept batch had as many shapes as asked qualify.
 
 `descriptors_of(indices)` hands out small per-shape summaries of the first pass through the
 model (the shape test's descriptors, `xpoint.explain.shape_familiarity.watch_descriptors`,
