@@ -130,7 +130,7 @@ def versions() -> dict[str, str]:
     return {
         "xpoint": xpoint.__version__,
         "python": platform.python_version(),
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),  # a TorchVersion unpickles only with torch
         "numpy": np.__version__,
     }
 

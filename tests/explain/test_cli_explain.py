@@ -271,14 +271,39 @@ def test_a_failure_while_writing_leaves_no_folder(
 ) -> None:
     import xpoint.reports.explanation_page as page
 
-    def half_written(expl, out_dir):
+    def half_written(expl, out_dir, **_):
         (Path(out_dir) / "explanation.json").write_text("{")
         raise OSError("disk full")
 
     monkeypatch.setattr(page, "write_explanation_files", half_written)
     shape = _cloud(tmp_path / "mug.npy")
-    assert main(["explain", str(model), str(shape), "-q"]) == 1
+    # without PNGs the files are written in this process, where the patch holds
+    assert main(["explain", str(model), str(shape), "-q", "--no-png"]) == 1
     assert "disk full" in capsys.readouterr().err
+    assert _leftovers(tmp_path) == []
+
+
+def half_written_folder(expl, out: Path, options: dict) -> Path:  # noqa: ANN001
+    """A `write_folder` that fails half-way, importable by the rendering process."""
+    from xpoint.io import atomic_dir
+
+    with atomic_dir(out, overwrite=options["overwrite"]) as tmp:
+        (Path(tmp) / "explanation.json").write_text("{")
+        raise OSError("disk full")
+
+
+def test_a_failure_in_the_rendering_process_is_one_line_and_leaves_no_folder(
+    model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With PNGs the files are written by a rendering process: its error comes back as this
+    command's one-line error, exit code 1, and the atomic folder leaves nothing behind."""
+    import xpoint.cli.explain as cli_explain
+
+    monkeypatch.setattr(cli_explain, "write_folder", half_written_folder)
+    shape = _cloud(tmp_path / "mug.npy")
+    assert main(["explain", str(model), str(shape), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "disk full" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert _leftovers(tmp_path) == []
 
 

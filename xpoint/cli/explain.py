@@ -6,7 +6,9 @@ in one process, in batches (one forward pass per batch), so start-up is paid onc
 `data.7.explanation/`), or with one shape to `--out DIR`, with several to `--out DIR/<stem>.
 explanation/`: `explanation.json`, `explanation.png`, `explanation.html`, and with
 `--save-points` `points.npz` + `points.ply`, written into a temporary folder that replaces the
-target only when complete (an existing one needs `--overwrite`). The plain-text summaries go to
+target only when complete (an existing one needs `--overwrite`). With PNGs the files are drawn
+by one rendering process, started before this process loads torch, while the next batch of
+shapes is explained. The plain-text summaries go to
 stdout; with `--json` the JSON document (a list for several shapes) instead, and files are
 written only when `--out` is given.
 
@@ -24,6 +26,7 @@ import logging
 import shlex
 import sys
 from pathlib import Path
+from typing import Any
 
 from xpoint.cli.arguments import (
     add_batch_size,
@@ -253,45 +256,10 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     shapes = expand_shapes(args.shapes)
     write_files = args.out is not None or not args.json
-    outs = _targets(args, shapes) if write_files else [None] * len(shapes)
+    outs: list[Path | None] = [*_targets(args, shapes)] if write_files else [None] * len(shapes)
 
-    from xpoint.checkpoint import load_model
-    from xpoint.data.shapes import load_shape, split_h5_index
-    from xpoint.explain.explanation import explain_shapes
-    from xpoint.runtime import resolve_device
-
-    loaded = [  # bad shapes fail before the model loads
-        load_shape(s, index=args.index, mesh_samples=args.sample_points) for s in shapes
-    ]
-    device = resolve_device(args.device)
-    model, ckpt = load_model(args.model, device)
-    set_precision(model, args.precision)
-    command = "xpoint " + " ".join(
-        shlex.quote(a) for a in (getattr(args, "argv", None) or sys.argv[1:])
-    )
-    expls = explain_shapes(
-        model,
-        ckpt,
-        loaded,
-        names=[args.name] * len(shapes),
-        indices=[args.index if args.index is not None else split_h5_index(s)[1] for s in shapes],
-        device=device,
-        batch_size=args.batch_size,
-        up=args.up,
-        up_model=args.up_model,
-        top_k=args.top_k,
-        min_fraction=args.min_fraction,
-        familiarity=args.familiarity,
-        remove_outliers=args.remove_outliers,
-        remove_plane=args.remove_plane,
-        largest_cluster=args.largest_cluster,
-        sample_points=args.sample_points,
-        seed=args.seed,
-        command=command,
-    )
-    for expl, out in zip(expls, outs):
-        if out is not None:
-            _write(expl, out, args)
+    with _renderer(args, outs) as pool:  # started before torch loads: it imports meanwhile
+        expls = _explain_and_write(args, shapes, outs, pool)
     if args.json:
         from xpoint.io import to_jsonable
 
@@ -308,13 +276,85 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write(expl, out: Path, args: argparse.Namespace) -> None:  # noqa: ANN001
-    from xpoint.explain.points_export import write_points_files
+def _renderer(args: argparse.Namespace, outs: list[Path | None]) -> Any:
+    """Where the files are written: one rendering process beside this one when PNGs are drawn
+    (`xpoint.reports.report_pool.RenderPool`, spawned now, before this process loads torch, so
+    matplotlib imports on the other core meanwhile, and each batch's files are drawn while the
+    next batch is explained), else this process."""
+    from xpoint.reports.report_pool import RenderPool
+    from xpoint.reports.report_render import warm_up
+
+    drawing = not args.no_png and any(out is not None for out in outs)
+    return RenderPool(1 if drawing else 0, warm=(warm_up, True) if drawing else None)
+
+
+def _explain_and_write(
+    args: argparse.Namespace, shapes: list[str], outs: list[Path | None], pool: Any
+) -> list[Any]:
+    """Explain the shapes a batch at a time (`--batch-size` shapes: the batches of one
+    `explain_shapes` call over all of them) and hand each batch's files to `pool`."""
+    from xpoint.checkpoint import load_model
+    from xpoint.data.shapes import load_shape, split_h5_index
+    from xpoint.explain.explanation import explain_shapes
+    from xpoint.runtime import resolve_device
+
+    loaded = [  # bad shapes fail before the model loads
+        load_shape(s, index=args.index, mesh_samples=args.sample_points) for s in shapes
+    ]
+    device = resolve_device(args.device)
+    model, ckpt = load_model(args.model, device)
+    set_precision(model, args.precision)
+    command = "xpoint " + " ".join(
+        shlex.quote(a) for a in (getattr(args, "argv", None) or sys.argv[1:])
+    )
+    indices = [args.index if args.index is not None else split_h5_index(s)[1] for s in shapes]
+    options = {
+        "up": args.up, "up_model": args.up_model, "top_k": args.top_k,
+        "min_fraction": args.min_fraction, "familiarity": args.familiarity,
+        "remove_outliers": args.remove_outliers, "remove_plane": args.remove_plane,
+        "largest_cluster": args.largest_cluster, "sample_points": args.sample_points,
+        "seed": args.seed, "command": command,
+    }  # fmt: skip
+    step = max(1, int(args.batch_size))
+    expls: list[Any] = []
+    writing = []
+    for lo in range(0, len(loaded), step):
+        batch = loaded[lo : lo + step]
+        part = explain_shapes(
+            model,
+            ckpt,
+            batch,
+            names=[args.name] * len(batch),
+            indices=indices[lo : lo + step],
+            device=device,
+            batch_size=args.batch_size,
+            **options,
+        )
+        expls += part
+        for expl, out in zip(part, outs[lo : lo + step]):
+            if out is not None:
+                writing.append((out, pool.submit(write_folder, expl, out, _file_options(args))))
+    for out, done in writing:  # in order: the first failure is the one reported
+        done.result()
+        log.info("wrote %s", out)
+    return expls
+
+
+def _file_options(args: argparse.Namespace) -> dict[str, bool]:
+    return {"overwrite": args.overwrite, "save_points": args.save_points, "png": not args.no_png}
+
+
+def write_folder(expl: Any, out: Path, options: dict[str, bool]) -> Path:
+    """One shape's output folder, written into a temporary folder that replaces `out` only
+    when complete (`xpoint.io.atomic_dir`): explanation.json/.png/.html and, with
+    `save_points`, points.npz/.ply. Runs in the rendering process (picklable arguments)."""
     from xpoint.io import atomic_dir
     from xpoint.reports.explanation_page import write_explanation_files
 
-    with atomic_dir(out, overwrite=args.overwrite) as tmp:
-        if args.save_points:
+    with atomic_dir(out, overwrite=options["overwrite"]) as tmp:
+        if options["save_points"]:
+            from xpoint.explain.points_export import write_points_files
+
             write_points_files(expl, tmp)
-        write_explanation_files(expl, tmp, **({"png": False} if args.no_png else {}))
-    log.info("wrote %s", out)
+        write_explanation_files(expl, tmp, **({} if options["png"] else {"png": False}))
+    return out
