@@ -321,3 +321,35 @@ def test_every_demo_shape_format_explains(
     assert data["input"]["name"] == shape.stem
     assert data["input"]["original_points"] >= 2048
     assert shape.stat().st_size < 200 * 1024
+
+
+def test_several_shapes_in_batches_draw_the_files_this_process_would(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Five shapes, two per batch, drawn by the rendering processes: every folder holds what
+    `write_explanation_files` of the same explanation writes in this process (the same PNG
+    bytes; the same JSON apart from the timings and the creation time)."""
+    from xpoint.checkpoint import load_model
+    from xpoint.explain.explanation import explain_shapes
+    from xpoint.reports.explanation_page import write_explanation_files
+
+    shapes = [_cloud(tmp_path / f"s{i}.npy", seed=i) for i in range(5)]
+    argv = ["explain", str(model), *map(str, shapes), "--out", "out", "--batch-size", "2", "-q"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    net, ckpt = load_model(model)
+    expls = explain_shapes(net, ckpt, [str(s) for s in shapes], batch_size=2)
+
+    def plain(path: Path) -> dict:
+        data = json.loads(path.read_text())
+        data["provenance"].pop("timing_s")
+        data["provenance"].pop("created")
+        data["provenance"].pop("command", None)
+        return data
+
+    for i, expl in enumerate(expls):
+        got = tmp_path / "out" / f"s{i}.explanation"
+        here = write_explanation_files(expl, tmp_path / f"here{i}")
+        assert (got / "explanation.png").read_bytes() == here["png"].read_bytes()
+        assert plain(got / "explanation.json") == plain(here["json"])
+        assert (got / "explanation.html").is_file()

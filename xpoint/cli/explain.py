@@ -276,16 +276,24 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+MAX_RENDERERS = 4
+"""Rendering processes of one `xpoint explain` at most (each holds matplotlib, ~100 MB)."""
+
+
 def _renderer(args: argparse.Namespace, outs: list[Path | None]) -> Any:
-    """Where the files are written: one rendering process beside this one when PNGs are drawn
+    """Where the files are written: rendering processes beside this one when PNGs are drawn
     (`xpoint.reports.report_pool.RenderPool`, spawned now, before this process loads torch, so
-    matplotlib imports on the other core meanwhile, and each batch's files are drawn while the
-    next batch is explained), else this process."""
+    matplotlib imports on the other cores meanwhile, and each batch's files are drawn while the
+    next batch is explained), one per folder up to the CPU count (`MAX_RENDERERS`); else this
+    process."""
+    import os
+
     from xpoint.reports.report_pool import RenderPool
     from xpoint.reports.report_render import warm_up
 
-    drawing = not args.no_png and any(out is not None for out in outs)
-    return RenderPool(1 if drawing else 0, warm=(warm_up, True) if drawing else None)
+    folders = sum(out is not None for out in outs) if not args.no_png else 0
+    workers = min(folders, os.cpu_count() or 1, MAX_RENDERERS)
+    return RenderPool(workers, warm=(warm_up, True) if workers else None)
 
 
 def _explain_and_write(
