@@ -296,7 +296,7 @@ class TurnedCopies:
         turned: int | None = TURNED_SHAPES,
         seed: int = 0,
     ) -> None:
-        self.key = (int(n), int(batch_size), int(count), turned, int(seed))
+        self._key = (int(n), int(batch_size), int(count), turned, int(seed))
         self.pick = spread(n, count)
         self._where = {int(i): r for r, i in enumerate(self.pick.tolist())}
         self.rows = turned_rows(len(self.pick), turned)
@@ -324,6 +324,13 @@ class TurnedCopies:
         )
         self._done.append(shape_descriptors(model, inputs, batch_size=len(chunk)))
         return True
+
+    def matches(
+        self, n: int, batch_size: int, count: int, turned: int | None, seed: int = 0
+    ) -> bool:
+        """Whether these are the copies `calibrate_shapes_on_dataset` would run with these
+        settings (the same bank, chunks and yaws)."""
+        return self._key == (int(n), int(batch_size), int(count), turned, int(seed))
 
     def complete(self) -> bool:
         """Whether every bank shape was read (a whole first pass on one process)."""
@@ -453,7 +460,7 @@ def calibrate_shapes_on_dataset(
     copies = None
     if (
         isinstance(side, TurnedCopies)
-        and side.key == (n, batch_size, count, turned, 0)
+        and side.matches(n, batch_size, count, turned)
         and side.complete()
         and kept is not None
     ):  # the first pass read the bank and ran (most of) the copies

@@ -392,6 +392,19 @@ def off_class_l1(weight: Tensor, prototype_class: Tensor) -> Tensor:
     return (weight.abs() * off).sum()
 
 
+def _soft_support(
+    scaled: Tensor, class_target: Tensor, prototype_class: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """What both support terms share, from scaled = cos / temperature (B, N, P): the
+    prototypes' classes (P,) on its device, the own-class mask (B, N, P) and each prototype's
+    soft purity per shape (B, P), the weight softmax over the shape's points puts on points of
+    its class."""
+    cls = prototype_class.to(scaled.device)
+    own = (class_target.unsqueeze(-1) == cls.view(1, 1, -1)).to(scaled.dtype)
+    purity = (torch.softmax(scaled, dim=1) * own).sum(1)
+    return cls, own, purity
+
+
 def support_purity_loss(
     cosine: Tensor, class_target: Tensor, prototype_class: Tensor, temperature: float = 0.05
 ) -> Tensor:
@@ -410,13 +423,11 @@ def support_purity_loss(
     Returns:
         A scalar in [0, 1]; 0 when no prototype has a class.
     """
-    cls = prototype_class.to(cosine.device)
-    own = (class_target.unsqueeze(-1) == cls.view(1, 1, -1)).to(cosine.dtype)  # (B, N, P)
+    scaled = cosine / temperature
+    cls, _, purity = _soft_support(scaled, class_target, prototype_class)
     keep = cls >= 0
     if not bool(keep.any()):
         return cosine.sum() * 0.0
-    scaled = cosine / temperature
-    purity = (torch.softmax(scaled, dim=1) * own).sum(1)  # (B, P)
     shape_weight = torch.softmax(scaled.amax(1), dim=0)  # (B, P)
     return 1.0 - (shape_weight * purity).sum(0)[keep].mean()
 
@@ -444,13 +455,11 @@ def support_consistency_loss(
     Returns:
         A scalar in [0, 1]; 0 when no pair is eligible.
     """
-    cls = prototype_class.to(cosine.device)
-    own = (class_target.unsqueeze(-1) == cls.view(1, 1, -1)).to(cosine.dtype)  # (B, N, P)
+    cls, own, purity = _soft_support(cosine / temperature, class_target, prototype_class)
     k = max(1, round(support_fraction * cosine.shape[1]))
     eligible = (own.sum(1) >= math.ceil(k / 2)) & (cls >= 0).view(1, -1)  # (B, P)
     if not bool(eligible.any()):
         return cosine.sum() * 0.0
-    purity = (torch.softmax(cosine / temperature, dim=1) * own).sum(1)  # (B, P)
     return 1.0 - purity[eligible].mean()
 
 

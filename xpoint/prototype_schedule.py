@@ -297,7 +297,8 @@ class _TiedAddOn:
     the push set's backbone features (S, N, D), each prototype's source feature (P, D), and per
     batch the activations and the penalty that `last_layer` adds times `TIE_SPREAD`: the
     same-class spread (`TIE_MARGIN`) plus `train.last_layer_purity` times
-    `xpoint.losses.support_purity_loss`."""
+    `xpoint.losses.support_purity_loss` and `train.last_layer_consistency` times
+    `xpoint.losses.support_consistency_loss`."""
 
     def __init__(self, model: Any, dataset: Any, cfg: Any, device: Any) -> None:
         self.model = model

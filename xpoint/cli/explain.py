@@ -285,22 +285,26 @@ def _renderer(args: argparse.Namespace, outs: list[Path | None]) -> Any:
     (`xpoint.reports.report_pool.RenderPool`, spawned now, before this process loads torch, so
     matplotlib imports on the other cores meanwhile, and each batch's files are drawn while the
     next batch is explained), one per folder up to the CPU count (`MAX_RENDERERS`); else this
-    process."""
+    process (None: nothing of the renderers is imported)."""
+    import contextlib
     import os
-
-    from xpoint.reports.report_pool import RenderPool
-    from xpoint.reports.report_render import warm_up
 
     folders = sum(out is not None for out in outs) if not args.no_png else 0
     workers = min(folders, os.cpu_count() or 1, MAX_RENDERERS)
-    return RenderPool(workers, warm=(warm_up, True) if workers else None)
+    if workers == 0:
+        return contextlib.nullcontext(None)
+    from xpoint.reports.report_pool import RenderPool
+    from xpoint.reports.report_render import warm_up
+
+    return RenderPool(workers, warm=(warm_up, True))
 
 
 def _explain_and_write(
     args: argparse.Namespace, shapes: list[str], outs: list[Path | None], pool: Any
 ) -> list[Any]:
     """Explain the shapes a batch at a time (`--batch-size` shapes: the batches of one
-    `explain_shapes` call over all of them) and hand each batch's files to `pool`."""
+    `explain_shapes` call over all of them) and hand each batch's files to `pool` (None:
+    write them here, in order)."""
     from xpoint.checkpoint import load_model
     from xpoint.data.shapes import load_shape, split_h5_index
     from xpoint.explain.explanation import explain_shapes
@@ -340,7 +344,12 @@ def _explain_and_write(
         )
         expls += part
         for expl, out in zip(part, outs[lo : lo + step]):
-            if out is not None:
+            if out is None:
+                continue
+            if pool is None:
+                write_folder(expl, out, _file_options(args))
+                log.info("wrote %s", out)
+            else:
                 writing.append((out, pool.submit(write_folder, expl, out, _file_options(args))))
     for out, done in writing:  # in order: the first failure is the one reported
         done.result()
@@ -364,5 +373,5 @@ def write_folder(expl: Any, out: Path, options: dict[str, bool]) -> Path:
             from xpoint.explain.points_export import write_points_files
 
             write_points_files(expl, tmp)
-        write_explanation_files(expl, tmp, **({} if options["png"] else {"png": False}))
+        write_explanation_files(expl, tmp, png=options["png"])
     return out
