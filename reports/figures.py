@@ -793,6 +793,39 @@ def render_layout(layout: Layout, dpi: float = 100.0, texts: bool = True) -> np.
     return rgba
 
 
+def warm_up_drawing(dpi: float = 100.0) -> None:
+    """Draw a small throwaway figure of every kind of element an explanation has (a bold row
+    title, a captioned heatmap cloud with unfamiliar crosses and a highlighted patch, a message,
+    the legend of all classes) and encode it, so that a rendering process loads its fonts and
+    code paths before its first real figure (0.37 -> 0.24 s for the first explanation's files
+    on this project's machine). Nothing is written and the text cache is left as it was."""
+    rng = np.random.default_rng(0)
+    points = rng.standard_normal((256, 3))
+    layout = Layout(3 * _PANEL, _PANEL + _ROW_TITLE)
+    cells = _row_cells(layout, (0.0, 0.0, 1.0, 1.0), 3, "warm-up 0123456789: can grasp like")
+    _cloud(
+        layout,
+        cells[0],
+        points,
+        "prototype 0 on the input: a=1.23, contribution -4.56",
+        values=rng.random(256),
+        unfamiliar=rng.random(256) < 0.1,
+        highlight=np.arange(8),
+        vmin=0.0,
+    )
+    _message(layout, cells[1], "no training examples\n(the model is not projected)")
+    layout.legends.append((list(range(len(CLASS_NAMES))), cells[2]))
+    saved = OrderedDict(_TEXT_CACHE)
+    try:
+        rgba = render_layout(layout, dpi)
+    finally:
+        _TEXT_CACHE.clear()
+        _TEXT_CACHE.update(saved)
+    from xpoint.reports.raster import encode_png
+
+    encode_png(rgba[..., :3], dpi=dpi, text={"Software": "xpoint (matplotlib text)"})
+
+
 def _write_png(rgba: np.ndarray, path: str | os.PathLike[str], dpi: float) -> None:
     """Write the RGB channels of an opaque RGBA image as a PNG, atomically."""
     from xpoint.io import atomic_path

@@ -238,6 +238,16 @@ def render_shape(job: ShapeJob) -> dict[str, Any]:
     return {"row": row, "metrics": job.metrics}
 
 
+_SHAPE_PAGES = (
+    "_base.html.j2",
+    "_explanation.html.j2",
+    "explanation.html.j2",
+    "report_shape.html.j2",
+)
+"""The templates of a shape's pages (`xpoint explain` and the report's shape pages) and the
+partials they include."""
+
+
 def warm_up(png: bool) -> None:
     """Import what rendering needs (run once per rendering process while the model loads), then
     freeze the imported objects out of the garbage collector's generations: matplotlib's many
@@ -247,12 +257,18 @@ def warm_up(png: bool) -> None:
 
     from xpoint.reports import explanation_page
 
-    explanation_page.environment().get_template("report_shape.html.j2")
+    env = explanation_page.environment()
+    for name in _SHAPE_PAGES:  # compiled now, not at the first shape (0.1 s)
+        env.get_template(name)
     if png:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot  # noqa: F401
+
+        from xpoint.reports.figures import warm_up_drawing
+
+        warm_up_drawing()
     gc.freeze()
 
 

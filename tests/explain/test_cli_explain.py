@@ -353,3 +353,30 @@ def test_several_shapes_in_batches_draw_the_files_this_process_would(
         assert (got / "explanation.png").read_bytes() == here["png"].read_bytes()
         assert plain(got / "explanation.json") == plain(here["json"])
         assert (got / "explanation.html").is_file()
+
+
+def test_the_rendering_process_starts_before_torch_loads(model: Path, tmp_path: Path) -> None:
+    """The flags are checked without torch (`xpoint.explain.options`), so the renderer is
+    spawned while this process still has torch to import: its start-up overlaps torch's."""
+    import subprocess
+    import sys
+
+    shape = _cloud(tmp_path / "mug.npy")
+    code = (
+        "import sys\n"
+        "import xpoint.reports.report_pool as rp\n"
+        "seen = []\n"
+        "start = rp.RenderPool._start\n"
+        "def spy(self):\n"
+        "    seen.append('torch' in sys.modules)\n"
+        "    return start(self)\n"
+        "rp.RenderPool._start = spy\n"
+        "from xpoint.cli import main\n"
+        f"rc = main(['explain', {str(model)!r}, {str(shape)!r}, '--out', 'out', '-q'])\n"
+        "print(rc, seen)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert proc.stdout.strip().splitlines()[-1] == "0 [False]", proc.stderr
+    assert (tmp_path / "out" / "explanation.png").is_file()

@@ -296,3 +296,17 @@ def test_explanation_figure_draws_its_texts_once(tmp_path):
     figures.render_explanation_png(expl, tmp_path / "direct.png")
     diff = np.abs(_pixels(tmp_path / "fig.png") - _pixels(tmp_path / "direct.png"))
     assert diff.max(axis=-1).mean() < 0.5
+
+
+def test_the_drawing_warm_up_changes_no_pixel_and_leaves_the_text_cache(tmp_path):
+    """A rendering process draws a throwaway figure before its first shape: that figure must
+    neither change what is drawn next nor stay in the text cache."""
+    figures._TEXT_CACHE.clear()
+    expl = se.make_explanation(m=512, seed=0)
+    figures.render_explanation_png(expl, tmp_path / "before.png")
+    kept = list(figures._TEXT_CACHE)
+    figures.warm_up_drawing()
+    assert list(figures._TEXT_CACHE) == kept
+    figures._TEXT_CACHE.clear()
+    figures.render_explanation_png(expl, tmp_path / "after.png")
+    assert (tmp_path / "before.png").read_bytes() == (tmp_path / "after.png").read_bytes()

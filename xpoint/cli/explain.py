@@ -214,7 +214,7 @@ def _check_args(args: argparse.Namespace) -> None:
     """The settings checked before any work, by the library's own checks (`ExplainOptions.check`;
     `xpoint.cli` says their errors about the flags: `--top-k must be >= 1, got 0`)."""
     from xpoint.errors import check_at_least
-    from xpoint.explain.explanation import ExplainOptions
+    from xpoint.explain.options import ExplainOptions
 
     ExplainOptions(
         up=args.up,
