@@ -13,7 +13,8 @@ a larger set is read and run through the model in every pass. The first pass als
 shape test's per-shape descriptors (`shape_familiarity.watch_descriptors`, S x (D + G) numbers
 whatever the set's size), so its calibration runs the model only on turned copies, and those
 run during the first pass too, in the time it waits for its reader (the set is read ahead on a
-thread, `xpoint.data.prefetch`; `shape_familiarity.TurnedCopies`, the same numbers):
+thread, `xpoint.data.prefetch`), and those left on a thread beside the refit and the records
+(`shape_familiarity.TurnedCopies`, the same numbers):
 
 1. **Candidates.** For prototype j of class c the candidate points are those whose ground truth
    carries c: multi-class, the point's multi-class target (`multiclass_targets`, No Label included)
@@ -534,6 +535,8 @@ def project_prototypes(
     data = _projection_set(dataset, max_kept_bytes, batch_size)  # one pass: module docs
     near, before = _pass_before(model, data, top_k, not push, batch_size, device, progress)
     passes.append("before")
+    if isinstance(data.side, TurnedCopies):  # the copies left run beside the refit (module docs)
+        data.side.finish_in_background(model)
     state_bytes = near.nbytes() + before.nbytes()
     sources = _push(protos, near, before, push)
     fits: dict[int, dict[str, Any]] = {}

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -71,16 +72,19 @@ SHAPE_MEASURE = (
 
 @contextlib.contextmanager
 def capture_global(model: Any) -> Iterator[dict[str, Tensor]]:
-    """While active, every forward pass of `model` leaves its backbone's global feature in the
-    yielded dict under "global" ((B, G) float), when the backbone has a `GLOBAL_MODULE` child;
-    else the dict stays empty."""
+    """While active, every forward pass of `model` in this thread leaves its backbone's global
+    feature in the yielded dict under "global" ((B, G) float), when the backbone has a
+    `GLOBAL_MODULE` child; else the dict stays empty."""
     found: dict[str, Tensor] = {}
     module = getattr(getattr(model, "backbone", None), GLOBAL_MODULE, None)
     if not isinstance(module, torch.nn.Module):
         yield found
         return
+    owner = threading.get_ident()  # only this thread's passes: another may run the model too
 
     def hook(_mod: Any, _inputs: Any, output: Any) -> None:
+        if threading.get_ident() != owner:
+            return
         out = output[0] if isinstance(output, (tuple, list)) else output
         found["global"] = out.detach().reshape(out.shape[0], -1)
 
@@ -305,6 +309,8 @@ class TurnedCopies:
         self._chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
         self._points: dict[int, np.ndarray] = {}
         self._done: list[dict[str, Tensor]] = []
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
 
     def offer(self, index: Tensor, points: Tensor) -> None:
         """Keep the model inputs (B, N, 3) of the bank shapes among dataset indices (B,)."""
@@ -340,9 +346,34 @@ class TurnedCopies:
         """(S, N, 3) the bank shapes' model inputs, in bank order (after `complete()`)."""
         return np.stack([self._points[r] for r in range(len(self.pick))])
 
+    def finish_in_background(self, model: Any) -> None:
+        """Run the chunks not run yet on a thread, once every bank shape was read, while the
+        caller goes on (a projection's refit and records: mostly Python, so the copies' forward
+        passes, which release the GIL, take the other core). Only the backbone and add-on run
+        (`shape_descriptors`), which a projection does not change; `copies` waits for it."""
+        if self._thread is not None or not self.complete():
+            return
+
+        def finish() -> None:
+            try:
+                while self.step(model):
+                    pass
+            except BaseException as exc:  # raised again in the caller, by `copies`
+                self._error = exc
+
+        self._thread = threading.Thread(target=finish, name="xpoint-turned-copies", daemon=True)
+        self._thread.start()
+
     def copies(self, model: Any) -> dict[str, Tensor] | None:
         """{block: (T * YAW_COPIES, d)} the copies' raw descriptors, the chunks not run yet run
-        now; None without copies or before `complete()`."""
+        now (after the background thread, if one runs them, ends); None without copies or
+        before `complete()`."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
         while self.step(model):
             pass
         if not self._chunks or len(self._done) < len(self._chunks):
@@ -355,11 +386,12 @@ def shape_descriptors(model: Any, inputs: np.ndarray, batch_size: int = 16) -> d
     dtype = next(model.parameters()).dtype
     device = next(model.parameters()).device
     parts: dict[str, list[Tensor]] = {}
+    features = getattr(model, "point_features", None)  # the backbone and add-on, no head
     for start in range(0, len(inputs), batch_size):
         x = torch.as_tensor(inputs[start : start + batch_size], dtype=dtype, device=device)
         with torch.inference_mode(), capture_global(model) as cap:
-            out = model(x)
-        for b, v in descriptors(out.features, cap.get("global")).items():
+            feats = features(x) if features is not None else model(x).features
+        for b, v in descriptors(feats, cap.get("global")).items():
             parts.setdefault(b, []).append(v)
     return {b: torch.cat(v) for b, v in parts.items()}
 

@@ -9,13 +9,14 @@ from typing import Any
 import pytest
 import torch
 
+from xpoint.checkpoint import load_model
 from xpoint.data.h5 import ShapeDataset
 from xpoint.explain import shape_familiarity as S
 from xpoint.explain.projection import project_prototypes
 from xpoint.models import build_model
 from xpoint.models.kept_features import KeptFeatures
 from xpoint.models.push import _batches
-from xpoint.testing import tiny_config, toy_split
+from xpoint.testing import make_tiny_checkpoint, tiny_config, toy_split
 
 
 @pytest.fixture(scope="module")
@@ -287,3 +288,50 @@ def test_turned_copies_equal_the_calibrations_own_copies() -> None:
         assert torch.equal(copies[block], own[block])
     assert (side.shapes() == shapes.numpy()).all()
     assert S.turned_rows(10, 6).tolist() == groups[10:].tolist() == side.rows.tolist()
+
+
+def _read_all(side: S.TurnedCopies, shapes: torch.Tensor) -> None:
+    side.offer(torch.arange(len(shapes)), shapes)
+    assert side.complete()
+
+
+def test_turned_copies_finished_on_a_thread_equal_those_run_here(tmp_path: Path) -> None:
+    """`finish_in_background` runs the chunks left on a thread while the caller runs the model
+    too (a projection's refit): the same descriptors bit for bit, and the caller's own
+    captures of the global feature do not see the thread's passes (nor the thread the
+    caller's)."""
+    model, _ = load_model(
+        make_tiny_checkpoint(tmp_path / "pn2.pt", model={"backbone": "pointnet2_ssg"}), "cpu"
+    )  # a backbone with a global feature (`GLOBAL_MODULE`)
+    shapes = torch.rand(10, 128, 3) * 2 - 1
+    here = S.TurnedCopies(10, batch_size=4, turned=6)
+    _read_all(here, shapes)
+    expected = here.copies(model)
+    there = S.TurnedCopies(10, batch_size=4, turned=6)
+    _read_all(there, shapes)
+    there.finish_in_background(model)
+    with S.capture_global(model) as cap:
+        for _ in range(5):  # the caller's own passes, while the thread runs
+            with torch.inference_mode():
+                model(shapes[:3])
+            assert cap["global"].shape[0] == 3  # this pass's, never a chunk of 4 copies
+    got = there.copies(model)
+    assert expected is not None and got is not None and set(got) == set(expected)
+    for block in expected:
+        assert torch.equal(got[block], expected[block])
+
+
+def test_an_error_on_the_copies_thread_is_raised_by_copies(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    model = _model()
+    side = S.TurnedCopies(10, batch_size=4, turned=6)
+    _read_all(side, torch.rand(10, 64, 3) * 2 - 1)
+
+    def broken(*_args: object, **_kwargs: object) -> None:
+        raise RuntimeError("out of memory on the copies")
+
+    monkeypatch.setattr(S, "shape_descriptors", broken)
+    side.finish_in_background(model)
+    with pytest.raises(RuntimeError, match="out of memory on the copies"):
+        side.copies(model)

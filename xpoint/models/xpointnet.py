@@ -144,11 +144,16 @@ class XPointNet(nn.Module):
             `ModelOutput` with logits (B, N, C), features (B, N, D) and, for prototype models,
             activations, cosine and log_density (B, N, P).
         """
+        return self.from_features(self.point_features(xyz))
+
+    def point_features(self, xyz: Tensor) -> Tensor:
+        """(B, N, 3) points -> (B, N, D) `ModelOutput.features`: the backbone's features after
+        the add-on layer (the prototypes' input), computed exactly as `forward` computes them."""
         features = self.backbone_features(xyz)
+        if self.add_on is None:
+            return features
         with fp32_region(xyz.device):
-            if self.add_on is not None:
-                features = self.add_on(features)
-            return self.from_features(features)
+            return self.add_on(features)
 
     def backbone_features(self, xyz: Tensor) -> Tensor:
         """(B, N, 3) points -> (B, N, D) float32 backbone features (before the add-on layer),
