@@ -537,6 +537,10 @@ def project_prototypes(
     passes.append("before")
     if isinstance(data.side, TurnedCopies):  # the copies left run beside the refit (module docs)
         data.side.finish_in_background(model)
+    if push and refit != "keep":  # the fits' SciPy (0.5 s), imported beside the refit's pass
+        from xpoint.lazy import preload
+
+        preload("scipy.special", "scipy.optimize")
     state_bytes = near.nbytes() + before.nbytes()
     sources = _push(protos, near, before, push)
     fits: dict[int, dict[str, Any]] = {}

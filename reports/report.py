@@ -409,7 +409,7 @@ def build_report(
     *,
     limit: int | None = None,
     recursive: bool = False,
-    workers: int = 1,
+    workers: int | None = None,
     overwrite: bool = False,
     png: bool = True,
     top_k: int = 3,
@@ -429,7 +429,8 @@ def build_report(
         out: the report folder (created; an existing one must be an xpoint report).
         limit: only the first `limit` shapes.
         recursive: a folder's subfolders too.
-        workers: rendering processes (0: render in this process).
+        workers: rendering processes (0: render in this process; None: 2, or the CPU count
+            when smaller, `xpoint.tuning.default_render_workers`, as `xpoint report`).
         overwrite: render shapes already done again.
         png: write PNG figures and thumbnails (pages keep their interactive viewers anyway).
         top_k: prototypes reported per affordance.
@@ -449,6 +450,10 @@ def build_report(
     from xpoint.runtime import resolve_device
 
     t_start = time.perf_counter()
+    if workers is None:
+        from xpoint.tuning import default_render_workers
+
+        workers = default_render_workers()
     _check_settings(workers, top_k, batch_size)
     if up_model is not None:
         from xpoint.orientation.classify import check_up_setting

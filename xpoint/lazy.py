@@ -4,6 +4,7 @@ on first access, so `import xpoint` and `xpoint --help` do not load torch."""
 from __future__ import annotations
 
 import importlib
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -21,4 +22,22 @@ def lazy_attribute(
     return value
 
 
-__all__ = ["lazy_attribute"]
+def preload(*modules: str) -> threading.Thread:
+    """Import `modules` on a daemon thread while the caller goes on (torch work that releases
+    the GIL), so that the caller's own import later finds them loaded (or waits for the one in
+    progress: imports are locked per module). An import that fails here is left to the caller's
+    own import to raise."""
+
+    def load() -> None:
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except Exception:  # the caller's own import reports it
+                return
+
+    thread = threading.Thread(target=load, name="xpoint-preload", daemon=True)
+    thread.start()
+    return thread
+
+
+__all__ = ["lazy_attribute", "preload"]

@@ -36,7 +36,14 @@ import platform
 import sys
 from dataclasses import dataclass
 
-__all__ = ["DEFAULT_THREADS", "Settings", "apply", "default_threads", "tune_glibc_allocator"]
+__all__ = [
+    "DEFAULT_THREADS",
+    "Settings",
+    "apply",
+    "default_render_workers",
+    "default_threads",
+    "tune_glibc_allocator",
+]
 
 #: Threads per command when neither ``--threads`` nor ``OMP_NUM_THREADS`` says otherwise;
 #: None means "torch's choice" (all cores). From bench/README.md: training epochs are faster
@@ -84,6 +91,15 @@ def tune_glibc_allocator() -> bool:
 def default_threads(command: str | None) -> int | None:
     """The benchmark's thread count for `command` (None: torch's default)."""
     return DEFAULT_THREADS.get(command or "", None)
+
+
+def default_render_workers() -> int:
+    """`xpoint report`'s rendering processes when `--workers` is not given: 2, or the CPU count
+    when it is smaller. Drawing a shape's files costs about twice as much CPU as explaining it
+    (bench/bench_report.py: 52 s of 70 CPU s for 200 shapes, 17.5 of them explaining), so two
+    renderers keep up with one model process; on this project's 2-core machine two workers beat
+    one in 7 of the 8 sittings of bench/README.md (with PNGs in all four)."""
+    return max(1, min(2, os.cpu_count() or 1))
 
 
 def _disabled() -> bool:

@@ -83,3 +83,14 @@ def test_numpy_blas_gets_one_thread_unless_the_environment_says_otherwise():
     assert out.stdout.split() == ["1"]
     env = {**clean, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "3"}
     assert subprocess.run([sys.executable, "-c", code], env=env, **run).stdout.split() == ["3"]
+
+
+def test_report_renders_with_two_workers_unless_there_are_fewer_cores(monkeypatch):
+    monkeypatch.setattr(tuning.os, "cpu_count", lambda: 2)
+    assert tuning.default_render_workers() == 2
+    monkeypatch.setattr(tuning.os, "cpu_count", lambda: 16)
+    assert tuning.default_render_workers() == 2
+    monkeypatch.setattr(tuning.os, "cpu_count", lambda: 1)
+    assert tuning.default_render_workers() == 1
+    monkeypatch.setattr(tuning.os, "cpu_count", lambda: None)
+    assert tuning.default_render_workers() == 1

@@ -23,11 +23,13 @@ from xpoint.cli.arguments import (
     check_up_model,
 )
 
+from xpoint.tuning import default_render_workers
+
 log = logging.getLogger("xpoint")
 
-DEFAULT_WORKERS = 1
-"""Rendering processes by default: one beside the model's process, so the model and the
-rendering overlap; on a machine with free cores more are faster (bench/bench_report.py)."""
+DEFAULT_WORKERS = default_render_workers()
+"""Rendering processes by default beside the model's process: 2, or the CPU count when smaller
+(`xpoint.tuning.default_render_workers`, from bench/bench_report.py)."""
 
 
 HELP = "explain a whole split as an offline HTML/PNG report"
