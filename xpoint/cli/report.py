@@ -22,7 +22,6 @@ from xpoint.cli.arguments import (
     add_up_model,
     check_up_model,
 )
-
 from xpoint.tuning import default_render_workers
 
 log = logging.getLogger("xpoint")
