@@ -356,14 +356,16 @@ def test_several_shapes_in_batches_draw_the_files_this_process_would(
 
 
 def test_the_rendering_process_starts_before_torch_loads(model: Path, tmp_path: Path) -> None:
-    """The flags are checked without torch (`xpoint.explain.options`), so the renderer is
-    spawned while this process still has torch to import: its start-up overlaps torch's."""
+    """The flags are checked without torch (`xpoint.explain.options`), so with a core left for
+    this process the renderer is spawned while it still has torch to import: its start-up
+    overlaps torch's. With every core a renderer, torch loads first."""
     import subprocess
     import sys
 
     shape = _cloud(tmp_path / "mug.npy")
     code = (
-        "import sys\n"
+        "import os, sys\n"
+        "os.cpu_count = lambda: 2  # one renderer, one core left for this process\n"
         "import xpoint.reports.report_pool as rp\n"
         "seen = []\n"
         "start = rp.RenderPool._start\n"
@@ -380,3 +382,8 @@ def test_the_rendering_process_starts_before_torch_loads(model: Path, tmp_path: 
     )
     assert proc.stdout.strip().splitlines()[-1] == "0 [False]", proc.stderr
     assert (tmp_path / "out" / "explanation.png").is_file()
+    one_core = code.replace("lambda: 2", "lambda: 1").replace("'out'", "'out1'")
+    proc = subprocess.run(
+        [sys.executable, "-c", one_core], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert proc.stdout.strip().splitlines()[-1] == "0 [True]", proc.stderr

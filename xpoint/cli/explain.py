@@ -7,10 +7,10 @@ in one process, in batches (one forward pass per batch), so start-up is paid onc
 explanation/`: `explanation.json`, `explanation.png`, `explanation.html`, and with
 `--save-points` `points.npz` + `points.ply`, written into a temporary folder that replaces the
 target only when complete (an existing one needs `--overwrite`). With PNGs the files are drawn
-by one rendering process, started before this process loads torch, while the next batch of
-shapes is explained. The plain-text summaries go to
-stdout; with `--json` the JSON document (a list for several shapes) instead, and files are
-written only when `--out` is given.
+by rendering processes (one per folder, up to the CPU count; started before this process loads
+torch when a core is left for it) while the next batch of shapes is explained. The plain-text
+summaries go to stdout; with `--json` the JSON document (a list for several shapes) instead,
+and files are written only when `--out` is given.
 
 Bad input (missing or unreadable files, unsupported formats, empty or non-finite clouds, too few
 points, files that are not xpoint checkpoints or would run code when loaded, bad option values)
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
     write_files = args.out is not None or not args.json
     outs: list[Path | None] = [*_targets(args, shapes)] if write_files else [None] * len(shapes)
 
-    with _renderer(args, outs) as pool:  # started before torch loads: it imports meanwhile
+    with _renderer(args, outs) as pool:  # started before torch loads when a core is free
         expls = _explain_and_write(args, shapes, outs, pool)
     if args.json:
         from xpoint.io import to_jsonable
@@ -282,17 +282,26 @@ MAX_RENDERERS = 4
 
 def _renderer(args: argparse.Namespace, outs: list[Path | None]) -> Any:
     """Where the files are written: rendering processes beside this one when PNGs are drawn
-    (`xpoint.reports.report_pool.RenderPool`, spawned now, before this process loads torch, so
-    matplotlib imports on the other cores meanwhile, and each batch's files are drawn while the
-    next batch is explained), one per folder up to the CPU count (`MAX_RENDERERS`); else this
-    process (None: nothing of the renderers is imported)."""
+    (`xpoint.reports.report_pool.RenderPool`; each batch's files are drawn while the next batch
+    is explained), one per folder up to the CPU count (`MAX_RENDERERS`); else this process
+    (None: nothing of the renderers is imported).
+
+    When a core is left for this process (one shape on two cores) the renderers are spawned
+    now, before this process loads torch, so that they import matplotlib on the other cores
+    meanwhile: one shape's files are ready ~0.7 s sooner (bench/bench_explain.py). When they
+    take every core, torch loads first, uncontended, and they start while the model loads and
+    the first batch is explained, which takes longer than their start-up (20 shapes: 7.1 s
+    against 7.5 s spawned first)."""
     import contextlib
     import os
 
     folders = sum(out is not None for out in outs) if not args.no_png else 0
-    workers = min(folders, os.cpu_count() or 1, MAX_RENDERERS)
+    cores = os.cpu_count() or 1
+    workers = min(folders, cores, MAX_RENDERERS)
     if workers == 0:
         return contextlib.nullcontext(None)
+    if workers >= cores:
+        import torch  # noqa: F401  (see the docstring)
     from xpoint.reports.report_pool import RenderPool
     from xpoint.reports.report_render import warm_up
 
