@@ -1,0 +1,72 @@
+"""`xpoint report --workers 1` against `--workers 2`, interleaved, as whole processes.
+
+    .venv/bin/python bench/bench_report_workers.py                  # 200 synthetic val shapes
+    .venv/bin/python bench/bench_report_workers.py --rounds 3 --no-png
+
+`bench_report.py` runs its configurations one after the other, so on a machine whose speed
+drifts within minutes (this project's does, by up to 1.9x) its 1- and 2-worker rows can be
+minutes apart. Here each round runs the exact command
+
+    python -m xpoint report MODEL --data VAL.h5 --out DIR --limit S --workers K -q [--no-png]
+
+with K = 1, then K = 2, into a fresh folder each time (start-up, model loading and writing
+included), and prints shapes per second per run and the medians. Without `--data`, `xpoint data
+synth --val S` writes the shapes (seed 0, 2048 points).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+from pathlib import Path
+
+from _fixtures import ROOT, load_average, run_in
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--model", type=Path, default=ROOT / "examples/models/xpointnet_pn2_synth.pt"
+    )
+    parser.add_argument("--data", type=Path, default=None, help="an .h5 split")
+    parser.add_argument("--shapes", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--no-png", action="store_true")
+    args = parser.parse_args(argv)
+    flags = ["--no-png"] if args.no_png else []
+    speeds: dict[int, list[float]] = {1: [], 2: []}
+    with tempfile.TemporaryDirectory(prefix="xpoint-bench-workers-") as tmp:
+        folder = Path(tmp)
+        data = args.data
+        if data is None:
+            synth = ["-m", "xpoint", "data", "synth", "--out", str(folder / "synth")]
+            run_in(ROOT, [*synth, "--train", "1", "--val", str(args.shapes), "-q"])
+            data = folder / "synth" / "val.h5"
+        print(f"model {args.model.name}; {args.shapes} shapes; {' '.join(flags) or 'with PNGs'}")
+        print("| round | workers | shapes/s | wall s | CPU s | load |")
+        print("|---:|---:|---:|---:|---:|---:|")
+        for r in range(args.rounds):
+            for workers in (1, 2):
+                out = folder / f"report-{r}-{workers}"
+                load = load_average()
+                command = ["-m", "xpoint", "report", str(args.model.resolve()), "--data",
+                           str(data), "--out", str(out), "--limit", str(args.shapes),
+                           "--workers", str(workers), "-q", *flags]  # fmt: skip
+                wall, proc = run_in(ROOT, command)
+                speeds[workers].append(args.shapes / wall)
+                print(
+                    f"| {r} | {workers} | {args.shapes / wall:.2f} | {wall:.1f} | "
+                    f"{proc.cpu_s:.1f} | {load:.1f} |"
+                )
+    one, two = (statistics.median(speeds[k]) for k in (1, 2))
+    faster = sum(b > a for a, b in zip(speeds[1], speeds[2]))
+    print(
+        f"\nmedian shapes/s: 1 worker {one:.2f}, 2 workers {two:.2f}; "
+        f"2 workers faster in {faster} of {args.rounds} rounds"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
