@@ -384,6 +384,97 @@ def compute_scores(
     return scores
 
 
+@dataclass
+class CalibrationFeatures:
+    """What `calibrate` computes from the model's point features alone (its backbone and add-on,
+    which a projection does not change): the feature bank (K, D), and for the held-out half its
+    chunks' features (b, N, D) and its points' surface and feature statistics. `finish` adds
+    the prototype test with the model's current prototypes, so a projection computes this part
+    on a thread beside its refit (`xpoint.explain.projection`)."""
+
+    bank: Tensor
+    held_features: list[Tensor]
+    surface: np.ndarray
+    feature: np.ndarray
+    held_out: int
+
+    @classmethod
+    def compute(
+        cls,
+        model: Any,
+        shapes: np.ndarray,
+        batch_size: int = 16,
+        features: Callable[[Sequence[int]], Tensor | None] | None = None,
+        indices: Sequence[int] | None = None,
+    ) -> CalibrationFeatures:
+        """The bank from the first half of `shapes` (S, N, 3), the statistics of the second
+        (`calibrate` has the arguments)."""
+        if shapes.ndim != 3 or shapes.shape[0] < 2:
+            raise ValueError(f"calibrate needs at least 2 shapes (S, N, 3), got {shapes.shape}")
+        dtype = next(model.parameters()).dtype
+        device = next(model.parameters()).device
+        model.eval()
+        where = np.arange(len(shapes)) if indices is None else np.asarray(indices)
+        point_features = getattr(model, "point_features", None)
+
+        def forward(group: slice):
+            chunks = max(1, -(-len(shapes[group]) // batch_size))
+            for chunk, ids in zip(
+                np.array_split(shapes[group], chunks), np.array_split(where[group], chunks)
+            ):
+                xyz = torch.as_tensor(chunk, dtype=dtype, device=device)
+                kept = None
+                if features is not None and indices is not None:
+                    kept = features(ids.tolist())
+                if kept is None:
+                    with torch.inference_mode():
+                        kept = (
+                            point_features(xyz)
+                            if point_features is not None
+                            else model(xyz).features
+                        )
+                yield xyz.cpu(), kept
+
+        split = len(shapes) // 2
+        bank = torch.cat([f.cpu().float() for _, f in forward(slice(0, split))])
+        bank = bank.reshape(-1, bank.shape[-1])
+        if bank.shape[0] > MAX_BANK:
+            bank = bank[torch.linspace(0, bank.shape[0] - 1, MAX_BANK).long()]
+        held, surface, feature = [], [], []
+        for xyz, f in forward(slice(split, None)):
+            neighbours = Neighbours.of(xyz)
+            surface.append(surface_statistic(xyz, neighbours).numpy())
+            feature.append(feature_statistic(xyz, f.cpu(), bank, neighbours).numpy())
+            held.append(f)
+        return cls(
+            bank,
+            held,
+            np.concatenate(surface).ravel(),
+            np.concatenate(feature).ravel(),
+            len(shapes) - split,
+        )
+
+    def finish(self, model: Any, source: str) -> FamiliarityCalibration:
+        """The calibration: the prototype test's statistics with `model`'s prototypes as they
+        are now, and the three thresholds."""
+        flat = flat_prototypes(model.prototypes)
+        logqs = []
+        for f in self.held_features:
+            with torch.inference_mode():
+                out = model.from_features(f)
+            logqs.append(best_log_similarity(model.prototypes, out.log_density, flat).cpu().numpy())
+        logq = np.concatenate(logqs).ravel()
+        q = CALIBRATION_QUANTILE
+        cal = FamiliarityCalibration(self.bank, math.inf, math.inf, 0.0, self.held_out, 0, source)
+        cal.surface_threshold = float(np.quantile(self.surface, 1.0 - q))
+        cal.feature_threshold = float(np.quantile(self.feature, 1.0 - q))
+        cal.similarity_threshold = (
+            float(np.exp(np.quantile(logq, q))) if np.isfinite(logq).any() else 0.0
+        )
+        cal.points = int(self.surface.size)
+        return cal
+
+
 def calibrate(
     model: Any,
     shapes: np.ndarray,
@@ -399,43 +490,26 @@ def calibrate(
     `features(chunk_indices)`, with the shapes' dataset `indices`: the backbone features of a
     chunk of them as a forward pass of that chunk gives them, or None (then the chunk runs
     through the model); `KeptFeatures.features_of` when a projection's first pass kept them.
+    It is `CalibrationFeatures.compute(...).finish(model, source)`.
     """
-    if shapes.ndim != 3 or shapes.shape[0] < 2:
-        raise ValueError(f"calibrate needs at least 2 shapes (S, N, 3), got {shapes.shape}")
-    dtype = next(model.parameters()).dtype
-    device = next(model.parameters()).device
-    model.eval()
-    where = np.arange(len(shapes)) if indices is None else np.asarray(indices)
-
-    def forward(group: slice):
-        chunks = max(1, -(-len(shapes[group]) // batch_size))
-        for chunk, ids in zip(
-            np.array_split(shapes[group], chunks), np.array_split(where[group], chunks)
-        ):
-            xyz = torch.as_tensor(chunk, dtype=dtype, device=device)
-            kept = features(ids.tolist()) if features is not None and indices is not None else None
-            with torch.inference_mode():
-                yield xyz.cpu(), model(xyz) if kept is None else model.from_features(kept)
-
-    split = len(shapes) // 2
-    bank = torch.cat([o.features.cpu().float() for _, o in forward(slice(0, split))])
-    bank = bank.reshape(-1, bank.shape[-1])
-    if bank.shape[0] > MAX_BANK:
-        bank = bank[torch.linspace(0, bank.shape[0] - 1, MAX_BANK).long()]
-    held_out = len(shapes) - split
-    cal = FamiliarityCalibration(bank, math.inf, math.inf, 0.0, held_out, 0, source)
-    held = [compute_scores(model, x, o, cal) for x, o in forward(slice(split, None))]
-    surface = np.concatenate([h.surface for h in held]).ravel()
-    feature = np.concatenate([h.feature for h in held]).ravel()
-    logq = np.concatenate([h.log_similarity for h in held]).ravel()
-    q = CALIBRATION_QUANTILE
-    cal.surface_threshold = float(np.quantile(surface, 1.0 - q))
-    cal.feature_threshold = float(np.quantile(feature, 1.0 - q))
-    cal.similarity_threshold = (
-        float(np.exp(np.quantile(logq, q))) if np.isfinite(logq).any() else 0.0
+    return CalibrationFeatures.compute(model, shapes, batch_size, features, indices).finish(
+        model, source
     )
-    cal.points = int(surface.size)
-    return cal
+
+
+def calibration_shapes(
+    dataset: Any, shapes: int = MAX_CALIBRATION_SHAPES
+) -> tuple[np.ndarray, list[int]] | None:
+    """The model inputs (S, N, 3) and dataset indices of the `shapes` training shapes spread
+    evenly over `dataset` that `calibrate_on_dataset` uses, alternately to the bank and to the
+    held-out half; None with fewer than 2 shapes."""
+    n = len(dataset)
+    if n < 2:
+        return None
+    pick = np.unique(np.linspace(0, n - 1, min(shapes, n)).round().astype(int))
+    order = [int(i) for i in list(pick[0::2]) + list(pick[1::2])]
+    coords = np.stack([np.asarray(dataset[i]["points"], dtype=np.float32) for i in order])
+    return coords, order
 
 
 def calibrate_on_dataset(
@@ -444,12 +518,15 @@ def calibrate_on_dataset(
     shapes: int = MAX_CALIBRATION_SHAPES,
     batch_size: int = 16,
     shape_bank: int = MAX_SHAPE_BANK,
+    started: CalibrationFeatures | None = None,
 ) -> FamiliarityCalibration | None:
     """`calibrate` on `shapes` training shapes spread evenly over `dataset` (the projection set:
-    sample dicts whose `points` are model inputs), alternately to the bank and to the held-out
-    half; None with fewer than 2 shapes. A `dataset` with `features_of` (a projection's
-    `KeptFeatures`) gives the features of the chunks it kept as a forward pass would (the same
-    calibration, without running the backbone on those shapes again).
+    sample dicts whose `points` are model inputs; `calibration_shapes`), alternately to the
+    bank and to the held-out half; None with fewer than 2 shapes. A `dataset` with
+    `features_of` (a projection's `KeptFeatures`) gives the features of the chunks it kept as a
+    forward pass would (the same calibration, without running the backbone on those shapes
+    again). `started`: the features part already computed on those shapes with these settings
+    (`CalibrationFeatures.compute`; a projection runs it beside its refit).
 
     The prototypes' own top-k training cases (`recorded_training_shapes`, the fallback) are the
     shapes most like the prototypes, so thresholds set on them are too tight for the rest of the
@@ -460,23 +537,30 @@ def calibrate_on_dataset(
     turned copies of some of them (`TURNED_SHAPES`) and, unless the dataset kept their
     descriptors (`KeptFeatures.descriptors_of`, a projection's first pass), on the shapes too.
     """
-    n = len(dataset)
-    if n < 2:
+    picked = calibration_shapes(dataset, shapes)
+    if picked is None:
         return None
-    pick = np.unique(np.linspace(0, n - 1, min(shapes, n)).round().astype(int))
-    order = list(pick[0::2]) + list(pick[1::2])
-    coords = np.stack([np.asarray(dataset[int(i)]["points"], dtype=np.float32) for i in order])
-    cal = calibrate(
+    coords, order = picked
+    if started is None:
+        started = start_calibration(model, dataset, coords, order, batch_size)
+    cal = started.finish(model, f"{len(order)} shapes spread over the projection set")
+    if shape_bank > 0:
+        cal.shape = calibrate_shapes_on_dataset(model, dataset, batch_size, shape_bank)
+    return cal
+
+
+def start_calibration(
+    model: Any, dataset: Any, coords: np.ndarray, order: Sequence[int], batch_size: int = 16
+) -> CalibrationFeatures:
+    """`CalibrationFeatures.compute` on `calibration_shapes(dataset)` (coords, order), with the
+    features `dataset` kept (`features_of`) when it has them."""
+    return CalibrationFeatures.compute(
         model,
         coords,
-        f"{len(order)} shapes spread over the projection set",
         batch_size,
         features=getattr(dataset, "features_of", None),
         indices=[int(i) for i in order],
     )
-    if shape_bank > 0:
-        cal.shape = calibrate_shapes_on_dataset(model, dataset, batch_size, shape_bank)
-    return cal
 
 
 def recorded_training_shapes(

@@ -75,6 +75,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -85,10 +86,13 @@ from torch import Tensor
 
 from xpoint.errors import UsageError, check_at_least, check_in_range
 from xpoint.explain.familiarity import (
+    CalibrationFeatures,
     add_to_histogram,
     calibrate_on_dataset,
+    calibration_shapes,
     empty_histogram,
     histogram_record,
+    start_calibration,
 )
 from xpoint.explain.shape_familiarity import MAX_SHAPE_BANK, TurnedCopies, watch_descriptors
 from xpoint.metrics import HEADLINE, pick
@@ -535,8 +539,7 @@ def project_prototypes(
     data = _projection_set(dataset, max_kept_bytes, batch_size)  # one pass: module docs
     near, before = _pass_before(model, data, top_k, not push, batch_size, device, progress)
     passes.append("before")
-    if isinstance(data.side, TurnedCopies):  # the copies left run beside the refit (module docs)
-        data.side.finish_in_background(model)
+    beside = _Beside(model, data, batch_size)  # the features-only work, beside the refit
     if push and refit != "keep":  # the fits' SciPy (0.5 s), imported beside the refit's pass
         from xpoint.lazy import preload
 
@@ -599,11 +602,48 @@ def project_prototypes(
     )
     record = _record(model, dataset, settings, records, sources, familiarity, val.metrics)
     record["head_losses"] = head_losses
-    calibration = calibrate_on_dataset(model, data, batch_size=batch_size)  # kept features too
+    calibration = calibrate_on_dataset(model, data, batch_size=batch_size, started=beside.join())
     if calibration is not None:
         record["familiarity_calibration"] = calibration.to_record()
     top = after.top if after is not None else before
     return _result(model, record, top, state_bytes, passes)
+
+
+class _Beside:
+    """The work a projection runs on a thread beside its refit and records (module docstring):
+    the shape test's turned copies that pass 1 left (`TurnedCopies`), then the features part
+    of the familiarity calibration (`CalibrationFeatures`: its bank and the held-out shapes'
+    surface and feature statistics). Both need only the backbone and add-on, which a projection
+    does not change, and the features pass 1 kept; the calibration's shapes are read here,
+    before the thread starts (the set's HDF5 reader is not for two threads at once). Mostly
+    torch operations, which release the GIL, beside a refit that is mostly Python."""
+
+    def __init__(self, model: Any, data: KeptFeatures, batch_size: int) -> None:
+        self.picked = calibration_shapes(data)
+        self.started: CalibrationFeatures | None = None
+        self._error: BaseException | None = None
+        side = data.side if isinstance(data.side, TurnedCopies) else None
+
+        def run() -> None:
+            try:
+                if side is not None:
+                    side.copies(model)
+                if self.picked is not None:
+                    self.started = start_calibration(model, data, *self.picked, batch_size)
+            except BaseException as exc:  # raised again in the caller, by `join`
+                self._error = exc
+
+        self._thread = threading.Thread(target=run, name="xpoint-beside-refit", daemon=True)
+        self._thread.start()
+
+    def join(self) -> CalibrationFeatures | None:
+        """Wait for the thread; its calibration part (None with fewer than 2 shapes). An error
+        on the thread is raised here."""
+        self._thread.join()
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+        return self.started
 
 
 def _projection_set(dataset: Any, max_kept_bytes: int, batch_size: int) -> KeptFeatures:

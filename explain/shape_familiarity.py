@@ -309,8 +309,6 @@ class TurnedCopies:
         self._chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
         self._points: dict[int, np.ndarray] = {}
         self._done: list[dict[str, Tensor]] = []
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
 
     def offer(self, index: Tensor, points: Tensor) -> None:
         """Keep the model inputs (B, N, 3) of the bank shapes among dataset indices (B,)."""
@@ -346,34 +344,10 @@ class TurnedCopies:
         """(S, N, 3) the bank shapes' model inputs, in bank order (after `complete()`)."""
         return np.stack([self._points[r] for r in range(len(self.pick))])
 
-    def finish_in_background(self, model: Any) -> None:
-        """Run the chunks not run yet on a thread, once every bank shape was read, while the
-        caller goes on (a projection's refit and records: mostly Python, so the copies' forward
-        passes, which release the GIL, take the other core). Only the backbone and add-on run
-        (`shape_descriptors`), which a projection does not change; `copies` waits for it."""
-        if self._thread is not None or not self.complete():
-            return
-
-        def finish() -> None:
-            try:
-                while self.step(model):
-                    pass
-            except BaseException as exc:  # raised again in the caller, by `copies`
-                self._error = exc
-
-        self._thread = threading.Thread(target=finish, name="xpoint-turned-copies", daemon=True)
-        self._thread.start()
-
     def copies(self, model: Any) -> dict[str, Tensor] | None:
         """{block: (T * YAW_COPIES, d)} the copies' raw descriptors, the chunks not run yet run
-        now (after the background thread, if one runs them, ends); None without copies or
-        before `complete()`."""
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
+        now; None without copies or before `complete()`. Only the backbone and add-on run
+        (`shape_descriptors`), so a projection runs the rest on a thread beside its refit."""
         while self.step(model):
             pass
         if not self._chunks or len(self._done) < len(self._chunks):

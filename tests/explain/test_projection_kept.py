@@ -295,11 +295,13 @@ def _read_all(side: S.TurnedCopies, shapes: torch.Tensor) -> None:
     assert side.complete()
 
 
-def test_turned_copies_finished_on_a_thread_equal_those_run_here(tmp_path: Path) -> None:
-    """`finish_in_background` runs the chunks left on a thread while the caller runs the model
-    too (a projection's refit): the same descriptors bit for bit, and the caller's own
+def test_turned_copies_run_on_a_thread_equal_those_run_here(tmp_path: Path) -> None:
+    """A projection runs the copies pass 1 left on a thread (`projection._Beside`) while it
+    runs the model too (the refit): the same descriptors bit for bit, and the caller's own
     captures of the global feature do not see the thread's passes (nor the thread the
     caller's)."""
+    import threading
+
     model, _ = load_model(
         make_tiny_checkpoint(tmp_path / "pn2.pt", model={"backbone": "pointnet2_ssg"}), "cpu"
     )  # a backbone with a global feature (`GLOBAL_MODULE`)
@@ -309,29 +311,31 @@ def test_turned_copies_finished_on_a_thread_equal_those_run_here(tmp_path: Path)
     expected = here.copies(model)
     there = S.TurnedCopies(10, batch_size=4, turned=6)
     _read_all(there, shapes)
-    there.finish_in_background(model)
+    thread = threading.Thread(target=there.copies, args=(model,))
+    thread.start()
     with S.capture_global(model) as cap:
         for _ in range(5):  # the caller's own passes, while the thread runs
             with torch.inference_mode():
                 model(shapes[:3])
             assert cap["global"].shape[0] == 3  # this pass's, never a chunk of 4 copies
-    got = there.copies(model)
+    thread.join()
+    got = there.copies(model)  # every chunk ran on the thread: nothing runs again
     assert expected is not None and got is not None and set(got) == set(expected)
     for block in expected:
         assert torch.equal(got[block], expected[block])
 
 
-def test_an_error_on_the_copies_thread_is_raised_by_copies(
-    monkeypatch: pytest.MonkeyPatch,
+def test_an_error_beside_the_refit_is_raised_by_join(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    model = _model()
-    side = S.TurnedCopies(10, batch_size=4, turned=6)
-    _read_all(side, torch.rand(10, 64, 3) * 2 - 1)
+    import xpoint.explain.projection as projection
+
+    data = KeptFeatures(ShapeDataset(toy_split(tmp_path / "six.h5", shapes=6, seed=1)))
 
     def broken(*_args: object, **_kwargs: object) -> None:
-        raise RuntimeError("out of memory on the copies")
+        raise RuntimeError("out of memory beside the refit")
 
-    monkeypatch.setattr(S, "shape_descriptors", broken)
-    side.finish_in_background(model)
-    with pytest.raises(RuntimeError, match="out of memory on the copies"):
-        side.copies(model)
+    monkeypatch.setattr(projection, "start_calibration", broken)
+    beside = projection._Beside(_model(), data, batch_size=4)
+    with pytest.raises(RuntimeError, match="out of memory beside the refit"):
+        beside.join()
