@@ -13,8 +13,10 @@ a larger set is read and run through the model in every pass. The first pass als
 shape test's per-shape descriptors (`shape_familiarity.watch_descriptors`, S x (D + G) numbers
 whatever the set's size), so its calibration runs the model only on turned copies, and those
 run during the first pass too, in the time it waits for its reader (the set is read ahead on a
-thread, `xpoint.data.prefetch`), and those left on a thread beside the refit and the records
-(`shape_familiarity.TurnedCopies`, the same numbers):
+thread, `xpoint.data.prefetch`; `shape_familiarity.TurnedCopies`, the same numbers). What
+needs only the backbone and add-on, which the projection does not change, runs on a thread
+beside the refit and the records (`_Beside`): the copies pass 1 left and the familiarity
+calibration's bank and feature statistics (`familiarity.CalibrationFeatures`):
 
 1. **Candidates.** For prototype j of class c the candidate points are those whose ground truth
    carries c: multi-class, the point's multi-class target (`multiclass_targets`, No Label included)
