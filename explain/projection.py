@@ -217,7 +217,8 @@ def _finetune_head(
     seed: int,
     progress: bool,
 ) -> list[float]:
-    """Train `model.head` alone on CE + Dice for `epochs`; returns the mean loss per epoch."""
+    """Train `model.head` alone on CE + Dice for `epochs` (under torchrun, then rank 0's head on
+    every rank); returns the mean loss per epoch."""
     from xpoint.config import LossConfig
     from xpoint.losses import total_loss
     from xpoint.models.xpointnet import ModelOutput
@@ -256,6 +257,9 @@ def _finetune_head(
         losses.append(total / max(count, 1))
         log.info("head fine-tuning epoch %d/%d: loss %.4f", epoch + 1, epochs, losses[-1])
     model.eval()
+    from xpoint.distributed import broadcast_module
+
+    broadcast_module(model)  # under torchrun every rank trained the same head: rank 0's
     return losses
 
 
@@ -541,11 +545,7 @@ def project_prototypes(
     data = _projection_set(dataset, max_kept_bytes, batch_size)  # one pass: module docs
     near, before = _pass_before(model, data, top_k, not push, batch_size, device, progress)
     passes.append("before")
-    beside = _Beside(model, data, batch_size)  # the features-only work, beside the refit
-    if push and refit != "keep":  # the fits' SciPy (0.5 s), imported beside the refit's pass
-        from xpoint.lazy import preload
-
-        preload("scipy.special", "scipy.optimize")
+    beside = _Beside(model, data, batch_size, fits=push and refit != "keep")
     state_bytes = near.nbytes() + before.nbytes()
     sources = _push(protos, near, before, push)
     fits: dict[int, dict[str, Any]] = {}
@@ -583,9 +583,6 @@ def project_prototypes(
             seed,
             progress,
         )
-        from xpoint.distributed import broadcast_module
-
-        broadcast_module(model)  # under torchrun every rank trained the same head: rank 0's
         val.measure("finetuned", "validation after head fine-tuning: %s")
 
     records = _prototype_records(
@@ -620,7 +617,13 @@ class _Beside:
     before the thread starts (the set's HDF5 reader is not for two threads at once). Mostly
     torch operations, which release the GIL, beside a refit that is mostly Python."""
 
-    def __init__(self, model: Any, data: KeptFeatures, batch_size: int) -> None:
+    def __init__(self, model: Any, data: KeptFeatures, batch_size: int, fits: bool) -> None:
+        """`fits`: the refit will fit (mu, sigma): its SciPy (0.5 s of imports) is imported on
+        another thread meanwhile (`xpoint.lazy.preload`)."""
+        if fits:
+            from xpoint.lazy import preload
+
+            preload("scipy.special", "scipy.optimize")
         self.picked = calibration_shapes(data)
         self.started: CalibrationFeatures | None = None
         self._error: BaseException | None = None

@@ -336,6 +336,6 @@ def test_an_error_beside_the_refit_is_raised_by_join(
         raise RuntimeError("out of memory beside the refit")
 
     monkeypatch.setattr(projection, "start_calibration", broken)
-    beside = projection._Beside(_model(), data, batch_size=4)
+    beside = projection._Beside(_model(), data, batch_size=4, fits=False)
     with pytest.raises(RuntimeError, match="out of memory beside the refit"):
         beside.join()
