@@ -54,6 +54,15 @@ def projected_model(folder: Path, preset: str, seed: int, points: int | None = N
     return path
 
 
+def synth_split(folder: Path, split: str, shapes: int) -> Path:
+    """`xpoint data synth` (seed 0, 2048 points) with `shapes` shapes in `split` ("train" or
+    "val") and one in the other, under `folder/synth`; the path of `split`'s .h5 file."""
+    counts = {"train": "1", "val": "1", split: str(shapes)}
+    synth = ["-m", "xpoint", "data", "synth", "--out", str(folder / "synth")]
+    run_in(ROOT, [*synth, "--train", counts["train"], "--val", counts["val"], "-q"])
+    return folder / "synth" / f"{split}.h5"
+
+
 def checkouts(old: Path | None) -> list[tuple[str, Path]]:
     """[("new", this checkout)] plus ("old", `old`) when given."""
     roots = [("new", ROOT)]

@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from _fixtures import ROOT, checkouts, load_average, run_in, thread_env
+from _fixtures import ROOT, checkouts, load_average, run_in, synth_split, thread_env
 
 
 def _audit_json(folder: Path) -> str:
@@ -49,11 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="xpoint-bench-audit-") as tmp:
         folder = Path(tmp)
-        data = args.data
-        if data is None:
-            synth = ["-m", "xpoint", "data", "synth", "--out", str(folder / "synth")]
-            run_in(ROOT, [*synth, "--train", "1", "--val", str(args.shapes), "-q"])
-            data = folder / "synth" / "val.h5"
+        data = args.data or synth_split(folder, "val", args.shapes)
         for threads in args.threads.split(","):
             outputs = {}
             for name, root in checkouts(args.old):

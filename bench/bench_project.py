@@ -32,7 +32,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from _fixtures import ROOT, checkouts, load_average, run_in, thread_env
+from _fixtures import ROOT, checkouts, load_average, run_in, synth_split, thread_env
 
 _INNER = r"""
 import copy, json, sys, time
@@ -102,11 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     same = None
     with tempfile.TemporaryDirectory(prefix="xpoint-bench-project-") as tmp:
         folder = Path(tmp)
-        data = args.data
-        if data is None:
-            synth = ["-m", "xpoint", "data", "synth", "--out", str(folder / "synth")]
-            run_in(ROOT, [*synth, "--train", str(args.shapes), "--val", "1", "-q"])
-            data = folder / "synth" / "train.h5"
+        data = args.data or synth_split(folder, "train", args.shapes)
         env = thread_env(args.threads)
         batch = str(args.batch_size)
         for r in range(args.rounds):

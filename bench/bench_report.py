@@ -44,6 +44,7 @@ from _fixtures import (
     load_average,
     projected_model,
     run_in,
+    synth_split,
     thread_env,
 )
 
@@ -125,11 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         model = args.model.resolve()
         if args.build_model:
             model = projected_model(folder, args.preset, args.seed, args.points)
-        data = args.data
-        if data is None:
-            synth = ["-m", "xpoint", "data", "synth", "--out", str(folder / "synth")]
-            run_in(ROOT, [*synth, "--train", "1", "--val", str(args.shapes), "-q"])
-            data = folder / "synth" / "val.h5"
+        data = args.data or synth_split(folder, "val", args.shapes)
         base = ["-m", "xpoint", "report", str(model), "--data", str(data)]
         base += ["--limit", str(args.shapes), "-q"]
         configs = [

@@ -21,7 +21,7 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from _fixtures import ROOT, load_average, run_in
+from _fixtures import ROOT, load_average, run_in, synth_split
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,11 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     speeds: dict[int, list[float]] = {1: [], 2: []}
     with tempfile.TemporaryDirectory(prefix="xpoint-bench-workers-") as tmp:
         folder = Path(tmp)
-        data = args.data
-        if data is None:
-            synth = ["-m", "xpoint", "data", "synth", "--out", str(folder / "synth")]
-            run_in(ROOT, [*synth, "--train", "1", "--val", str(args.shapes), "-q"])
-            data = folder / "synth" / "val.h5"
+        data = args.data or synth_split(folder, "val", args.shapes)
         print(f"model {args.model.name}; {args.shapes} shapes; {' '.join(flags) or 'with PNGs'}")
         print("| round | workers | shapes/s | wall s | CPU s | load |")
         print("|---:|---:|---:|---:|---:|---:|")
