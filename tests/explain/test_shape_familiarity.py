@@ -265,3 +265,25 @@ def test_a_version_1_calibration_gets_the_shape_test_lazily(pn2, tmp_path: Path)
     (e,) = explain_shapes(model, ckpt, [_shapes(1, seed=4)[0].astype(np.float64)])
     assert e.familiarity.shape is not None
     assert math.isfinite(e.familiarity.shape["statistic"])
+
+
+def test_a_capture_sees_only_its_own_threads_passes(pn2) -> None:
+    """A projection runs the model on two threads at once (`projection._Beside`): a capture
+    opened on one records none of the other's passes."""
+    import threading
+
+    model, _ = pn2
+    x = torch.as_tensor(_shapes(3), dtype=torch.float32)
+
+    def elsewhere() -> None:
+        with torch.inference_mode():
+            model(x)
+
+    with S.capture_global(model) as cap:
+        thread = threading.Thread(target=elsewhere)
+        thread.start()
+        thread.join()
+        assert "global" not in cap  # the other thread's pass was not recorded
+        with torch.inference_mode():
+            model(x[:2])
+        assert cap["global"].shape[0] == 2  # this thread's pass was
