@@ -97,8 +97,9 @@ def default_render_workers() -> int:
     """`xpoint report`'s rendering processes when `--workers` is not given: 2, or the CPU count
     when it is smaller. Drawing a shape's files costs about twice as much CPU as explaining it
     (bench/bench_report.py: 52 s of 70 CPU s for 200 shapes, 17.5 of them explaining), so two
-    renderers keep up with one model process; on this project's 2-core machine two workers beat
-    one in 7 of the 8 sittings of bench/README.md (with PNGs in all four)."""
+    renderers keep up with one model process. On this project's 2-core machine, interleaved
+    (bench/bench_report_workers.py, 3 rounds each): with PNGs two workers were faster in 3 of 3
+    (median 6.03 against 4.64 shapes/s), without PNGs in 2 of 3 (13.27 against 13.01)."""
     return max(1, min(2, os.cpu_count() or 1))
 
 

@@ -288,10 +288,11 @@ def _renderer(args: argparse.Namespace, outs: list[Path | None]) -> Any:
 
     When a core is left for this process (one shape on two cores) the renderers are spawned
     now, before this process loads torch, so that they import matplotlib on the other cores
-    meanwhile: one shape's files are ready ~0.7 s sooner (bench/bench_explain.py). When they
-    take every core, torch loads first, uncontended, and they start while the model loads and
-    the first batch is explained, which takes longer than their start-up (20 shapes: 7.1 s
-    against 7.5 s spawned first)."""
+    meanwhile: one shape's files were ready 0.1-0.7 s sooner (median 0.3 s) in five sittings
+    against 0.4.1 (bench/README.md, "Issue 12 with xpoint 0.4.2"). When they take every core,
+    torch loads first, uncontended, and they start while the model loads and the first batch
+    is explained, which takes longer than their start-up (20 shapes: 7.1 s against 7.5 s
+    spawned first)."""
     import contextlib
     import os
 
