@@ -1,7 +1,5 @@
 """`python -m xpoint` is the `xpoint` console script."""
 
-import sys
+from xpoint.cli import console
 
-from xpoint.cli import main
-
-sys.exit(main())
+console()

@@ -50,3 +50,42 @@ def test_help_does_not_import_torch() -> None:
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.stdout.strip().splitlines()[-1] == "False", "xpoint --help should stay light"
+
+
+def test_console_exits_with_mains_code_and_freezes_the_collector(monkeypatch) -> None:
+    import gc
+
+    import xpoint.cli as cli
+
+    monkeypatch.setattr(cli, "main", lambda: 3)
+    gc.unfreeze()
+    try:
+        with pytest.raises(SystemExit) as exc:
+            cli.console()
+        assert exc.value.code == 3
+        assert gc.get_freeze_count() > 0, "the shutdown's collections are not skipped"
+    finally:
+        gc.unfreeze()
+
+
+def test_main_leaves_the_collector_alone() -> None:
+    import gc
+
+    gc.unfreeze()
+    assert main(["--version"]) == 0
+    assert gc.get_freeze_count() == 0
+
+
+def test_the_console_script_and_dash_m_go_through_console() -> None:
+    from pathlib import Path
+
+    import tomllib
+
+    root = Path(__file__).resolve().parents[2]
+    scripts = tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts == {"xpoint": "xpoint.cli:console"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "xpoint", "no-such-command"], capture_output=True, text=True,
+        timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == EXIT_USAGE and "invalid choice" in proc.stderr

@@ -18,11 +18,13 @@ input and output files and the exception in one line.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import logging
 import os
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from xpoint import __version__
 from xpoint.errors import UsageError, XPointError, one_line
@@ -244,6 +246,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         progress.set_quiet(quiet)
 
 
+def console() -> NoReturn:
+    """The `xpoint` console script and `python -m xpoint`: `main()`, then exit with its code.
+
+    Before the exit the garbage collector's objects are frozen (`gc.freeze`): the interpreter's
+    shutdown then skips its collections over them. With torch imported that is ~165,000
+    objects, and the collections took 0.5-0.8 s of every command's wall time on the 2-core
+    machine (bench/README.md, "Issue 12 with xpoint 0.4.3"). Everything else about the exit is as usual: atexit
+    handlers run, streams are flushed, modules are torn down. Only the console script does
+    this; `main()` called from Python leaves the collector as it was.
+    """
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    gc.freeze()
+    sys.exit(code)
+
+
 def _main(argv: Sequence[str] | None) -> int:
     verbose = 0
     parser: argparse.ArgumentParser | None = None
@@ -280,4 +299,4 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console()
