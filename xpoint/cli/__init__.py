@@ -251,10 +251,10 @@ def console() -> NoReturn:
 
     Before the exit the garbage collector's objects are frozen (`gc.freeze`): the interpreter's
     shutdown then skips its collections over them. With torch imported that is ~165,000
-    objects, and the collections took 0.5-0.8 s of every command's wall time on the 2-core
-    machine (bench/README.md, "Issue 12 with xpoint 0.4.3"). Everything else about the exit is as usual: atexit
-    handlers run, streams are flushed, modules are torn down. Only the console script does
-    this; `main()` called from Python leaves the collector as it was.
+    objects, and the shutdown took 0.5-0.8 s of every such command's wall time on the 2-core
+    machine (bench/README.md, "Issue 12 with xpoint 0.4.3"). Everything else about the exit is
+    as usual: atexit handlers run, streams are flushed, modules are torn down. Only the console
+    script does this; `main()` called from Python leaves the collector as it was.
     """
     code = main()
     sys.stdout.flush()
