@@ -251,10 +251,6 @@ class TrainConfig:
     of every prototype's most activated points) inside the tie's penalty, which the phase adds
     times `xpoint.prototype_schedule.TIE_SPREAD` (100): the loss gains 100 x (spread + this x
     (1 - soft purity)); 0: off."""
-    last_layer_purity_target: float = 1.0
-    """The soft purity above which `train.last_layer_purity` leaves a prototype alone (a
-    hinge, `xpoint.losses.support_purity_loss`'s `target`); 1: every prototype is pushed
-    towards purity 1 (the plain term)."""
     last_layer_consistency: float = 0.0
     """With the tied add-on: weight of `xpoint.losses.support_consistency_loss` (1 - a soft
     consistency: every shape in which a prototype's class is present counts alike) inside the

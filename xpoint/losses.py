@@ -406,15 +406,9 @@ def _soft_support(
 
 
 def support_purity_loss(
-    cosine: Tensor,
-    class_target: Tensor,
-    prototype_class: Tensor,
-    temperature: float = 0.05,
-    target: float = 1.0,
+    cosine: Tensor, class_target: Tensor, prototype_class: Tensor, temperature: float = 0.05
 ) -> Tensor:
-    """1 - a soft form of the audit's purity, averaged over class-specific prototypes; with
-    `target` < 1 a hinge, max(0, target - purity), so that a prototype pure enough is left
-    alone (1: the plain form, the same numbers).
+    """1 - a soft form of the audit's purity, averaged over class-specific prototypes.
 
     For prototype j in shape b the support is soft: w = softmax over the shape's points of
     cos / temperature, and its purity the weight w puts on points of j's class; shapes are
@@ -435,10 +429,7 @@ def support_purity_loss(
     if not bool(keep.any()):
         return cosine.sum() * 0.0
     shape_weight = torch.softmax(scaled.amax(1), dim=0)  # (B, P)
-    weighted = (shape_weight * purity).sum(0)[keep]
-    if target >= 1.0:
-        return 1.0 - weighted.mean()
-    return (target - weighted).clamp_min(0.0).mean()
+    return 1.0 - (shape_weight * purity).sum(0)[keep].mean()
 
 
 def support_consistency_loss(

@@ -313,7 +313,6 @@ class _TiedAddOn:
             (owners >= 0).sum()
         )  # same-class ordered pairs: the spread term is their sum, not their mean
         self.purity = float(cfg.train.last_layer_purity)
-        self.purity_target = float(cfg.train.last_layer_purity_target)
         self.consistency = float(cfg.train.last_layer_consistency)
         self.lr = cfg.train.last_layer_add_on_lr
 
@@ -341,9 +340,7 @@ class _TiedAddOn:
             target = multiclass_targets(self.labels[idx])
             owners = protos.prototype_class
             if self.purity:
-                spread = spread + self.purity * support_purity_loss(
-                    cos, target, owners, target=self.purity_target
-                )
+                spread = spread + self.purity * support_purity_loss(cos, target, owners)
             if self.consistency:
                 spread = spread + self.consistency * support_consistency_loss(cos, target, owners)
         return torch.exp(protos.log_density(cos)), spread
