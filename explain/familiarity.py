@@ -219,6 +219,10 @@ def surface_statistic(xyz: Tensor, neighbours: Neighbours | None = None) -> Tens
 
 _ROWS = 128
 """Feature rows per distance block in `kth_bank_distance` (a (128, K) block stays in cache)."""
+_MIN_ROWS = 16
+"""A last block of fewer rows joins the block before it: products with so few rows take other
+BLAS kernels (one row: a gemv), whose rounding differs from the gemm `torch.cdist` uses for the
+whole matrix (on this project's machine: last blocks of 2 and 11 rows differed)."""
 _GROUP = 128
 """Bank columns per group of the exact two-stage selection in `kth_bank_distance`."""
 
@@ -231,10 +235,11 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
     `[-2x, |x|^2, 1] @ [y, 1, |y|^2]^T`, then clamp at 0 and square root, both monotone, so
     they are taken after the selection), in blocks of `_ROWS` rows. The k-th smallest of a row
     lies in one of the k column groups of `_GROUP` with the smallest minima: every element
-    outside them is at least the k-th smallest of those minima. A lone last row joins the block
-    before it (BLAS computes a one-row product with gemv, whose rounding differs from the gemm
-    `torch.cdist` uses for the whole matrix). Falls back to `torch.cdist`
-    where that form is not the one it uses (both sides at most 25 rows) or for NaN inputs.
+    outside them is at least the k-th smallest of those minima. A last block of fewer than
+    `_MIN_ROWS` rows joins the block before it (BLAS computes such thin products with other
+    kernels, whose rounding differs from the gemm `torch.cdist` uses for the whole matrix).
+    Falls back to `torch.cdist` where that form is not the one it uses (both sides at most 25
+    rows) or for NaN inputs.
     """
     if (features.shape[0] <= 25 and bank.shape[0] <= 25) or not (
         bool(torch.isfinite(features).all()) and bool(torch.isfinite(bank).all())
@@ -246,8 +251,8 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
     groups = n // _GROUP if n % _GROUP == 0 and n >= 2 * k * _GROUP else 0
     out = []
     row_blocks = list(features.split(_ROWS))
-    if len(row_blocks) > 1 and row_blocks[-1].shape[0] == 1:  # a 1-row product is a BLAS gemv,
-        row_blocks[-2:] = [features[-1 - row_blocks[-2].shape[0] :]]  # rounding unlike a gemm
+    if len(row_blocks) > 1 and row_blocks[-1].shape[0] < _MIN_ROWS:  # thin products round
+        row_blocks[-2:] = [features[-row_blocks[-1].shape[0] - row_blocks[-2].shape[0] :]]
     for rows in row_blocks:
         rn = rows.pow(2).sum(-1, keepdim=True)
         d = torch.cat([rows.mul(-2), rn, torch.ones_like(rn)], -1).matmul(right)  # (r, K)

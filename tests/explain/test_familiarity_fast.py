@@ -37,7 +37,18 @@ def feature_reference(xyz: torch.Tensor, features: torch.Tensor, bank: torch.Ten
 
 @pytest.mark.parametrize(
     "rows,bank_rows,dim",
-    [(700, 16384 // 8, 64), (300, 1000, 32), (20, 20, 8), (40, 20, 8), (129, 256 * 3, 16)],
+    [
+        (700, 16384 // 8, 64),
+        (300, 1000, 32),
+        (20, 20, 8),
+        (40, 20, 8),
+        (129, 256 * 3, 16),
+        # short last blocks and a lone short block, at the shipped model's feature size
+        (128 * 3 + 15, 2048, 64),
+        (128 + 2, 2048, 64),
+        (11, 2048, 64),
+        (128 * 2 + 11, 1000, 64),
+    ],
 )
 def test_kth_bank_distance_is_cdist_topk_bit_for_bit(rows: int, bank_rows: int, dim: int) -> None:
     g = torch.Generator().manual_seed(rows + bank_rows)
@@ -48,6 +59,20 @@ def test_kth_bank_distance_is_cdist_topk_bit_for_bit(rows: int, bank_rows: int, 
     for k in (1, 5):
         want = torch.cdist(feats, bank).topk(k, largest=False).values[:, -1]
         assert torch.equal(F.kth_bank_distance(feats, bank, k), want)
+
+
+def test_kth_bank_distance_is_the_same_with_two_threads() -> None:
+    g = torch.Generator().manual_seed(7)
+    feats = torch.randn(128 * 4 + 20, 64, generator=g)
+    bank = torch.randn(4096, 64, generator=g)
+    want = torch.cdist(feats, bank).topk(5, largest=False).values[:, -1]
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            assert torch.equal(F.kth_bank_distance(feats, bank, 5), want), threads
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_kth_bank_distance_with_nan_falls_back() -> None:
