@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Issue 12's "done when" in one sitting: explain (one shape as a whole process, 20 shapes in one
-# process), report (200 val shapes, with and without PNGs, 1 and 2 workers), audit (200 shapes)
+# process), report (200 val shapes, with and without PNGs, 1 and 2 workers, and the two worker
+# counts interleaved), audit (200 shapes)
 # and projection (1,000 training shapes) against the previous code where it changed. Run on an
 # otherwise idle machine; every step prints the time and the load average.
 #
@@ -20,9 +21,12 @@ run() { echo '`'"$*"'`'; echo; "$@"; }
 stamp "projection, 1,000 training shapes, new and old interleaved"
 run $PY bench/bench_project.py --data "$SET" --old "$BEFORE" --rounds 2
 stamp "explain, one shape as a whole process and 20 shapes in one process"
-run $PY bench/bench_explain.py --old "$BEFORE" --repeat 3 --shapes 20 --threads 1
+run $PY bench/bench_explain.py --old "$BEFORE" --repeat 5 --shapes 20
 stamp "report, 200 val shapes"
 run $PY bench/bench_report.py --shapes 200 --threads default
+stamp "report, 200 val shapes, 1 and 2 workers interleaved"
+run $PY bench/bench_report_workers.py --rounds 3
+run $PY bench/bench_report_workers.py --rounds 3 --no-png
 stamp "audit, 200 val shapes"
 run $PY bench/bench_audit.py --shapes 200
 stamp "end"
