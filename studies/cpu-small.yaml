@@ -14,7 +14,9 @@ description: >
   term; then, from that, the paper's cluster and separation terms at weight 1, and the pure
   push (xpoint 0.3.0's); and the head-only last layer (no tied add-on, so no purity term).
   proto-consistency adds the soft consistency term (xpoint 0.4.1) to the recipe; it was
-  measured on the unseen training shapes first and not adopted there.
+  measured on the unseen training shapes first and not adopted there. proto-pa1 and
+  proto-pa5 (xpoint 0.4.3) are the recipe with 1 and 5 prototypes per class instead of 3,
+  the paper's P_a ablation.
   The ablation cells without the purity term ran before `train.last_layer_purity` existed
   (their recorded commands lack `--set train.last_layer_purity=0`, which was then the default). The recipe was chosen on training shapes the runs never
   saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own
@@ -35,6 +37,9 @@ variants:
   proto-no-tie: {set: {train.last_layer_add_on: false}}
   proto-pure-push: {set: {train.push_select: pure, train.last_layer_purity: 0.0}, seeds: [0]}
   proto-consistency: {set: {train.last_layer_consistency: 1.0}}
+  proto-pa1: {set: {model.prototypes_per_class: 1}}
+  proto-pa5: {set: {model.prototypes_per_class: 5}}
 tables:
   headline: [baseline, proto]
+  pa: [proto-pa1, proto, proto-pa5]
   ablations: [proto, proto-no-purity, proto-paper-losses, proto-no-tie, proto-pure-push, proto-consistency]
