@@ -237,12 +237,6 @@ class TrainConfig:
     feature, recomputed at every step, so the model stays exactly projected while the latent
     space adapts to the anchors the push chose (`xpoint.prototype_schedule.last_layer`). Keeps
     the backbone features of the push set in memory (shapes x points x D floats)."""
-    last_layer_backbone: bool = False
-    """An experiment: with `last_layer_add_on`, train the backbone too in the last-layer phase
-    (`xpoint.prototype_schedule._TiedBackbone`), the anchors tied to their source points
-    through it; off: the backbone's features are frozen (cached) there."""
-    last_layer_backbone_lr: float = 1e-4
-    """Adam learning rate of the backbone in that phase."""
     last_layer_add_on_lr: float | None = None
     """Adam learning rate of the add-on in that phase (None: `last_layer_lr`)."""
     last_layer_cluster: float = 0.0

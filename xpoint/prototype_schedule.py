@@ -249,14 +249,6 @@ def tied_sources(model: Any, features: Tensor) -> tuple[Tensor, Tensor]:
     """Each prototype's source among the cached backbone features: (P, D) the backbone feature
     of the point whose add-on output is most similar to the anchor, and (P,) bool, whether that
     similarity is 1 up to float rounding (the anchor was pushed onto a point of this set)."""
-    where, tied = tied_source_index(model, features)
-    return features.reshape(-1, features.shape[-1])[where], tied
-
-
-@torch.no_grad()
-def tied_source_index(model: Any, features: Tensor) -> tuple[Tensor, Tensor]:
-    """`tied_sources` as indices: (P,) int64 flat index (shape * N + point) into the cached
-    features (S, N, D), and (P,) bool tied."""
     protos = model.prototypes
     flat = features.reshape(-1, features.shape[-1])
     anchors = protos.anchors.detach().float()
@@ -268,7 +260,7 @@ def tied_source_index(model: Any, features: Tensor) -> tuple[Tensor, Tensor]:
         better = value > best
         best = torch.where(better, value, best)
         where = torch.where(better, idx + lo, where)
-    return where, best >= 1.0 - TIE_TOLERANCE
+    return flat[where], best >= 1.0 - TIE_TOLERANCE
 
 
 TIE_MARGIN = 0.85
@@ -340,7 +332,7 @@ class _TiedAddOn:
         )
 
         model, protos = self.model, self.model.prototypes
-        z = torch.nn.functional.normalize(model.add_on(self._features(idx)), dim=-1)
+        z = torch.nn.functional.normalize(model.add_on(self.features[idx]), dim=-1)
         anchors = _tied_anchors(model, self.sources, self.tied)
         cos = (z @ anchors.T).clamp(-1.0, 1.0)
         spread = diversity_loss(anchors, protos.prototype_class, TIE_MARGIN) * self.pairs
@@ -353,10 +345,6 @@ class _TiedAddOn:
                 spread = spread + self.consistency * support_consistency_loss(cos, target, owners)
         return torch.exp(protos.log_density(cos)), spread
 
-    def _features(self, idx: Tensor) -> Tensor:
-        """(B, N, D) backbone features of the push set's shapes `idx`."""
-        return self.features[idx]
-
     @torch.no_grad()
     def finish(self) -> None:
         """Every tied anchor onto its source point's feature under the trained add-on."""
@@ -365,50 +353,6 @@ class _TiedAddOn:
         for j in torch.nonzero(self.tied).flatten().tolist():
             protos.set_anchor(j, anchors[j].to(protos.anchor_param.dtype))
         for p in self.model.add_on.parameters():
-            p.grad = None
-
-
-class _TiedBackbone(_TiedAddOn):
-    """`train.last_layer_backbone` (an experiment): the tied add-on's phase with the backbone
-    trained too, at `train.last_layer_backbone_lr`, its BatchNorm statistics frozen (eval
-    mode). The batch's backbone features are computed live; the tied sources' features are
-    recomputed from their shapes at every step without a gradient (the anchors follow the
-    backbone one step behind), and `finish` ties the anchors to the final backbone, so the
-    model ends exactly projected."""
-
-    def __init__(self, model: Any, dataset: Any, cfg: Any, device: Any) -> None:
-        super().__init__(model, dataset, cfg, device)
-        from torch.utils.data import DataLoader
-
-        points = [
-            b["points"].to(device)
-            for b in DataLoader(dataset, batch_size=cfg.train.eval_batch_size, shuffle=False)
-        ]
-        self.points = torch.cat(points)  # (S, N, 3), the order of the cached features
-        where, _ = tied_source_index(model, self.features)
-        n = self.features.shape[1]
-        self.source_shapes, inverse = torch.unique(where // n, return_inverse=True)
-        self.source_rows, self.source_points = inverse, where % n
-        self.backbone_lr = float(cfg.train.last_layer_backbone_lr)
-        self.features = None  # type: ignore[assignment]  # computed live from here on
-
-    def backbone_group(self) -> dict[str, Any]:
-        return {"params": list(self.model.backbone.parameters()), "lr": self.backbone_lr}
-
-    @torch.no_grad()
-    def _refresh_sources(self) -> None:
-        feats = self.model.backbone_features(self.points[self.source_shapes])
-        self.sources = feats[self.source_rows, self.source_points]
-
-    def _features(self, idx: Tensor) -> Tensor:
-        self._refresh_sources()
-        return self.model.backbone_features(self.points[idx])
-
-    @torch.no_grad()
-    def finish(self) -> None:
-        self._refresh_sources()
-        super().finish()
-        for p in self.model.backbone.parameters():
             p.grad = None
 
 
@@ -445,9 +389,8 @@ def last_layer(
     head, protos = model.head, model.prototypes
     tie = None
     if cfg.train.last_layer_add_on and model.add_on is not None:
-        tied = _TiedBackbone if cfg.train.last_layer_backbone else _TiedAddOn
-        tie = tied(model, dataset, cfg, device)
-        cached_in, labels = tie.labels, tie.labels  # batches index the push set's shapes
+        tie = _TiedAddOn(model, dataset, cfg, device)
+        cached_in, labels = tie.features, tie.labels
     else:
         cached_in, labels = _cached_cosines(model, dataset, cfg.train.eval_batch_size, device)
     train_sigma = bool(cfg.train.last_layer_sigma)
@@ -459,8 +402,6 @@ def last_layer(
     groups: list[dict[str, Any]] = [{"params": params}]
     if tie is not None:
         groups.append(tie.param_group())
-        if isinstance(tie, _TiedBackbone):
-            groups.append(tie.backbone_group())
     elif not train_sigma:  # the densities do not change in this phase: compute them once
         with torch.no_grad():
             cached = torch.exp(protos.log_density(cached_in))

@@ -137,24 +137,3 @@ def test_init_add_on_keep_leaves_the_add_on_alone() -> None:
     before = [p.detach().clone() for p in model.add_on.parameters()]
     init_anchors_from_data(model, toy_samples(), cfg, device=torch.device("cpu"))
     assert all(torch.equal(a, b) for a, b in zip(before, model.add_on.parameters(), strict=True))
-
-
-def test_a_tied_backbone_trains_and_the_anchors_stay_on_their_source_points() -> None:
-    from xpoint.models.push import push_prototypes
-    from xpoint.testing import assert_anchors_on_sources
-
-    data = toy_samples()
-    model, cfg = _model(
-        last_layer_add_on=True,
-        last_layer_purity=1.0,
-        last_layer_backbone=True,
-        last_layer_backbone_lr=1e-3,
-    )
-    sources = push_prototypes(model, data, refit="keep", select="alive", batch_size=4)
-    before = {k: v.clone() for k, v in model.backbone.state_dict().items()}
-    history = last_layer(model, data, cfg, device=torch.device("cpu"), epoch=1)
-    assert len(history) == 3 and history[-1]["task"] < history[0]["task"]
-    after = model.backbone.state_dict()
-    assert any(not torch.equal(before[k], after[k]) for k in before if "running" not in k)
-    assert all(torch.equal(before[k], after[k]) for k in before if "running" in k)  # BN frozen
-    assert_anchors_on_sources(model, data, sources)  # exactly projected through the new backbone
