@@ -218,7 +218,8 @@ def surface_statistic(xyz: Tensor, neighbours: Neighbours | None = None) -> Tens
 
 
 _ROWS = 128
-"""Feature rows per distance block in `kth_bank_distance` (a (128, K) block stays in cache)."""
+"""Feature rows per distance block in `kth_bank_distance` (the size matters little: blocks of
+16-256 rows took 0.27-0.31 s per 8,192 rows against the shipped model's 16,384-row bank)."""
 _MIN_ROWS = 16
 """A last block of fewer rows joins the block before it: products with so few rows take other
 BLAS kernels (one row: a gemv), whose rounding differs from the gemm `torch.cdist` uses for the

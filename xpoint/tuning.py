@@ -98,8 +98,10 @@ def default_render_workers() -> int:
     when it is smaller. Drawing a shape's files costs about twice as much CPU as explaining it
     (bench/bench_report.py: 52 s of 70 CPU s for 200 shapes, 17.5 of them explaining), so two
     renderers keep up with one model process. On this project's 2-core machine, interleaved
-    (bench/bench_report_workers.py, 3 rounds each): with PNGs two workers were faster in 3 of 3
-    (median 6.03 against 4.64 shapes/s), without PNGs in 2 of 3 (13.27 against 13.01)."""
+    (bench/bench_report_workers.py, 3 rounds each, two sittings): with PNGs two workers were
+    faster in 3 of 3 both times (medians 6.03 against 4.64 and 5.39 against 3.60 shapes/s);
+    without PNGs, where the renderers have little to do, in 2 of 3 and 1 of 3 (13.27 against
+    13.01 and 9.56 against 9.88)."""
     return max(1, min(2, os.cpu_count() or 1))
 
 

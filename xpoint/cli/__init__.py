@@ -257,9 +257,7 @@ def console() -> NoReturn:
     script does this; `main()` called from Python leaves the collector as it was.
     """
     code = main()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    gc.freeze()
+    gc.freeze()  # the streams are flushed by the exit itself, as before (a closed pipe included)
     sys.exit(code)
 
 
