@@ -51,8 +51,10 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 import weakref
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -198,10 +200,22 @@ class Neighbours:
 
     @classmethod
     def of(cls, xyz: Tensor) -> Neighbours:
-        """The neighbourhoods of points xyz (B, N, 3): one distance matrix, two top-k."""
+        """The neighbourhoods of points xyz (B, N, 3): one distance matrix, one top-k.
+
+        The surface neighbourhoods are the first `SURFACE_K` of the smooth ones when no two of
+        any point's `SURFACE_K + 1` nearest distances are equal: both top-k then hold the same
+        smallest distances in the same ascending order. With a tie among them (duplicated
+        points, points on a grid) the order of the tied indices is the top-k's own, so the
+        surface neighbourhoods take a top-k of their own, as before.
+        """
         xyz = xyz.double()
         dist = torch.cdist(xyz, xyz)
-        return cls(xyz, _knn_indices(xyz, SURFACE_K, dist), _knn_indices(xyz, SMOOTH_K, dist))
+        values, smooth = dist.topk(min(SMOOTH_K, xyz.shape[1]), dim=-1, largest=False)
+        k = min(SURFACE_K, xyz.shape[1])
+        head = values[..., : k + 1]
+        if k < values.shape[-1] and bool((head[..., 1:] > head[..., :-1]).all()):
+            return cls(xyz, smooth[..., :k], smooth)
+        return cls(xyz, _knn_indices(xyz, SURFACE_K, dist), smooth)
 
 
 def surface_statistic(xyz: Tensor, neighbours: Neighbours | None = None) -> Tensor:
@@ -228,7 +242,7 @@ _GROUP = 128
 """Bank columns per group of the exact two-stage selection in `kth_bank_distance`."""
 
 
-def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
+def kth_bank_distance(features: Tensor, bank: Tensor, k: int, threads: int | None = None) -> Tensor:
     """(R,) each feature row's (R, D) Euclidean distance to its k-th nearest bank row (K, D):
     exactly `torch.cdist(features, bank).topk(k, largest=False).values[:, -1]`, faster.
 
@@ -241,6 +255,10 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
     kernels, whose rounding differs from the gemm `torch.cdist` uses for the whole matrix).
     Falls back to `torch.cdist` where that form is not the one it uses (both sides at most 25
     rows) or for NaN inputs.
+
+    The blocks are independent: with `threads` > 1 (None: `xpoint.tuning.side_threads`, two
+    threads on a 2-core machine where torch runs one) they are handed out to that many threads
+    one at a time, each block computed exactly as on one thread, so the result is the same.
     """
     if (features.shape[0] <= 25 and bank.shape[0] <= 25) or not (
         bool(torch.isfinite(features).all()) and bool(torch.isfinite(bank).all())
@@ -250,19 +268,45 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int) -> Tensor:
     right = torch.cat([bank, torch.ones_like(norm), norm], -1).mT
     n = bank.shape[0]
     groups = n // _GROUP if n % _GROUP == 0 and n >= 2 * k * _GROUP else 0
-    out = []
     row_blocks = list(features.split(_ROWS))
     if len(row_blocks) > 1 and row_blocks[-1].shape[0] < _MIN_ROWS:  # thin products round
         row_blocks[-2:] = [features[-row_blocks[-1].shape[0] - row_blocks[-2].shape[0] :]]
-    for rows in row_blocks:
+
+    def kth(rows: Tensor) -> Tensor:  # (r, D) -> (r,) squared, before the clamp
         rn = rows.pow(2).sum(-1, keepdim=True)
         d = torch.cat([rows.mul(-2), rn, torch.ones_like(rn)], -1).matmul(right)  # (r, K)
         if groups:
             blocks = d.view(d.shape[0], groups, _GROUP)
             pick = blocks.amin(-1).topk(k, largest=False).indices  # (r, k) groups
             d = blocks.gather(1, pick.unsqueeze(-1).expand(-1, -1, _GROUP)).flatten(1)
-        out.append(d.topk(k, largest=False).values[:, -1])
+        return d.topk(k, largest=False).values[:, -1]
+
+    if threads is None:
+        from xpoint.tuning import side_threads
+
+        threads = side_threads()
+    if threads > 1 and len(row_blocks) > 1 and features.device.type == "cpu":
+        out = list(_search_pool(threads).map(kth, row_blocks))
+    else:
+        out = [kth(rows) for rows in row_blocks]
     return torch.cat(out).clamp_min_(0.0).sqrt_()
+
+
+_POOL: tuple[int, int, ThreadPoolExecutor] | None = None
+"""(process id, threads, pool) of `_search_pool`."""
+_POOL_LOCK = threading.Lock()
+
+
+def _search_pool(threads: int) -> ThreadPoolExecutor:
+    """The bank search's thread pool, made on first use and again in a forked child (whose
+    copy of the parent's pool has no threads)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[0] != os.getpid() or _POOL[1] != threads:
+            if _POOL is not None and _POOL[0] == os.getpid():
+                _POOL[2].shutdown(wait=False)
+            _POOL = (os.getpid(), threads, ThreadPoolExecutor(threads, "xpoint-bank"))
+        return _POOL[2]
 
 
 def feature_statistic(

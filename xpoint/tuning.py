@@ -24,6 +24,11 @@ configuration `bench/` measures (`bench/bench_models.py`, `bench/bench_train.py`
   per-command default in `DEFAULT_THREADS` (what the benchmark found fastest on a 2-core
   machine: one shape at a time does not pay for waking a second thread).
 
+* **Side threads** (`side_threads`): where torch runs one thread, work made of many small
+  independent products (the familiarity bank search) is handed out to up to two Python
+  threads instead, each product on one thread as before (so the same numbers). An explicit
+  ``--threads 1`` (or ``OMP_NUM_THREADS=1``) keeps it to one (`thread_limit`).
+
 ``XPOINT_TUNING=0`` in the environment turns all of it off (torch's defaults), which is how
 the benchmark measures the difference.
 """
@@ -42,7 +47,10 @@ __all__ = [
     "apply",
     "default_render_workers",
     "default_threads",
+    "side_threads",
+    "thread_limit",
     "tune_glibc_allocator",
+    "usable_cores",
 ]
 
 #: Threads per command when neither ``--threads`` nor ``OMP_NUM_THREADS`` says otherwise;
@@ -62,6 +70,10 @@ DEFAULT_THREADS: dict[str, int | None] = {
 }
 
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+
+_LIMIT: int | None = None
+"""The thread count the user asked for (``--threads`` or ``OMP_NUM_THREADS`` set before
+`apply`), None when it is a default of `DEFAULT_THREADS` or torch's own."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +117,36 @@ def default_render_workers() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def thread_limit() -> int | None:
+    """The thread count the user set (``--threads N``, or ``OMP_NUM_THREADS`` in the
+    environment before `apply`); None when the count in force is a default."""
+    return _LIMIT
+
+
+def side_threads(most: int = 2) -> int:
+    """Threads for work that torch's intra-op pool would split badly (many small products one
+    after another: `xpoint.explain.familiarity.kth_bank_distance`): up to `most`, the usable
+    cores and the user's `thread_limit`; 1 when torch already runs several threads (its own
+    pool splits every product then).
+
+    The commands that explain a shape at a time run torch with one thread (`DEFAULT_THREADS`),
+    which leaves the second core of a 2-core machine idle while the model's process works
+    through the familiarity bank search; `bench/bench_report_workers.py` measures the gain."""
+    import torch
+
+    if torch.get_num_threads() > 1:
+        return 1
+    return max(1, min(most, usable_cores(), _LIMIT or most))
+
+
 def _disabled() -> bool:
     return os.environ.get("XPOINT_TUNING", "1").strip().lower() in ("0", "false", "no", "off")
 
@@ -119,8 +161,10 @@ def apply(command: str | None, threads: int | None = None) -> Settings:
     Returns:
         The settings applied. With ``XPOINT_TUNING=0`` only an explicit `threads` is applied.
     """
+    global _LIMIT
     if threads is not None and threads < 1:
         raise ValueError(f"--threads must be at least 1, got {threads}")
+    _LIMIT = threads if threads is not None else _env_threads()
     if _disabled():
         if threads is not None:
             _set_threads(threads)
@@ -135,6 +179,14 @@ def apply(command: str | None, threads: int | None = None) -> Settings:
     if "numpy" not in sys.modules and not os.environ.get("OPENBLAS_NUM_THREADS"):
         os.environ["OPENBLAS_NUM_THREADS"] = "1"
     return Settings(threads, policy, tune_glibc_allocator())
+
+
+def _env_threads() -> int | None:
+    try:
+        value = int(os.environ.get("OMP_NUM_THREADS", ""))
+    except ValueError:
+        return None
+    return value if value >= 1 else None
 
 
 def _set_threads(threads: int) -> None:

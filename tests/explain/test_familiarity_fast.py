@@ -75,12 +75,51 @@ def test_kth_bank_distance_is_the_same_with_two_threads() -> None:
         torch.set_num_threads(before)
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_kth_bank_distance_is_the_same_on_search_threads(threads: int) -> None:
+    g = torch.Generator().manual_seed(11)
+    feats = torch.randn(128 * 9 + 40, 64, generator=g)
+    bank = torch.randn(16384 // 4, 64, generator=g)
+    want = torch.cdist(feats, bank).topk(5, largest=False).values[:, -1]
+    assert torch.equal(F.kth_bank_distance(feats, bank, 5, threads=threads), want)
+
+
+def test_search_pool_is_made_again_in_a_forked_child(monkeypatch: pytest.MonkeyPatch) -> None:
+    first = F._search_pool(2)
+    assert F._search_pool(2) is first
+    monkeypatch.setattr(F.os, "getpid", lambda: -1)  # as a forked child sees it
+    child = F._search_pool(2)
+    assert child is not first
+    assert child.submit(lambda: 3).result() == 3
+
+
 def test_kth_bank_distance_with_nan_falls_back() -> None:
     feats = torch.randn(64, 8)
     feats[3, 2] = float("nan")
     bank = torch.randn(512, 8)
     want = torch.cdist(feats, bank).topk(5, largest=False).values[:, -1]
     torch.testing.assert_close(F.kth_bank_distance(feats, bank, 5), want, equal_nan=True)
+
+
+@pytest.mark.parametrize("case", ["distinct", "duplicates", "grid", "few points"])
+def test_neighbourhoods_are_the_plain_top_k(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    g = torch.Generator().manual_seed(3)
+    xyz = torch.randn(2, 300, 3, generator=g)
+    if case == "duplicates":
+        xyz[0, 150:] = xyz[0, :150]
+    elif case == "grid":  # equal distances everywhere
+        axis = torch.arange(7, dtype=torch.float64)
+        grid = torch.cartesian_prod(axis, axis, axis)
+        xyz = grid[torch.randperm(len(grid), generator=g)[:300]].unsqueeze(0)
+    elif case == "few points":
+        xyz = xyz[:, :40]
+    second: list[int] = []  # calls of the surface neighbourhoods' own top-k
+    plain = F._knn_indices
+    monkeypatch.setattr(F, "_knn_indices", lambda *a: second.append(1) or plain(*a))
+    nbrs = F.Neighbours.of(xyz)
+    assert len(second) == (case in ("duplicates", "grid"))  # ties: the top-k of their own
+    assert torch.equal(nbrs.surface, _knn_reference(xyz.double(), F.SURFACE_K))
+    assert torch.equal(nbrs.smooth, _knn_reference(xyz.double(), F.SMOOTH_K))
 
 
 def test_statistics_equal_the_plain_implementations() -> None:

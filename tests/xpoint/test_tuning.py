@@ -94,3 +94,39 @@ def test_report_renders_with_two_workers_unless_there_are_fewer_cores(monkeypatc
     assert tuning.default_render_workers() == 1
     monkeypatch.setattr(tuning.os, "cpu_count", lambda: None)
     assert tuning.default_render_workers() == 1
+
+
+def test_side_threads_follow_torch_the_cores_and_the_users_limit(monkeypatch):
+    import torch
+
+    before = torch.get_num_threads()
+    monkeypatch.setattr(tuning, "usable_cores", lambda: 2)
+    monkeypatch.setattr(tuning, "_LIMIT", None)
+    try:
+        torch.set_num_threads(1)
+        assert tuning.side_threads() == 2  # torch on one thread: the second core is free
+        monkeypatch.setattr(tuning, "usable_cores", lambda: 1)
+        assert tuning.side_threads() == 1
+        monkeypatch.setattr(tuning, "usable_cores", lambda: 16)
+        assert tuning.side_threads() == 2
+        assert tuning.side_threads(most=4) == 4
+        monkeypatch.setattr(tuning, "_LIMIT", 1)  # --threads 1: one thread, as asked
+        assert tuning.side_threads() == 1
+        torch.set_num_threads(2)
+        monkeypatch.setattr(tuning, "_LIMIT", None)
+        assert tuning.side_threads() == 1  # torch splits the products itself
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_users_thread_count_is_the_limit_a_default_is_not(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(tuning, "_LIMIT", None)
+    monkeypatch.setattr(tuning, "_set_threads", lambda n: None)
+    tuning.apply("report")
+    assert tuning.thread_limit() is None  # report's default of one thread
+    tuning.apply("report", 3)
+    assert tuning.thread_limit() == 3
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    tuning.apply("report")
+    assert tuning.thread_limit() == 1
