@@ -80,6 +80,10 @@ class ModelConfig:
     the backbone's ReLU outputs. `ModelOutput.features` are then its outputs."""
     add_on_centre: bool = False
     """A BatchNorm before the add-on's linear map (`xpoint.models.xpointnet.AddOn`)."""
+    add_on_hidden: int = 0
+    """0: the add-on is its linear map. H > 0: a residual block after it, y + W2 relu(W1 y)
+    with W1 (H x D) and W2 (D x H), W2 started at zero, so the add-on starts as the linear map
+    and can bend the latent space where a linear map cannot (`xpoint.models.xpointnet.AddOn`)."""
     learn_mu: bool = False
     """True: every prototype learns its mean cosine mu (HyperPG; the density may peak on a shell
     around the anchor). False: mu stays at 1, the density peaks at the anchor itself, so the

@@ -79,6 +79,25 @@ def test_a_tied_add_on_trains_and_every_anchor_stays_on_its_source_point(purity:
     assert len(after) <= len(pushed), (pushed, after)
 
 
+def test_a_tied_residual_add_on_trains_and_keeps_every_anchor_on_its_source_point() -> None:
+    from xpoint.models.push import push_prototypes
+    from xpoint.testing import assert_anchors_on_sources
+
+    data = toy_samples()
+    cfg = tiny_config(
+        model={"add_on_hidden": 16},
+        train={"last_layer_epochs": 3, "last_layer_lr": 0.05, "last_layer_add_on": True},
+    )
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    sources = push_prototypes(model, data, refit="keep", select="alive", batch_size=4)
+    out = model.add_on.residual[2].weight.detach().clone()
+    assert not out.any()  # the block starts switched off
+    last_layer(model, data, cfg, device=torch.device("cpu"), epoch=1)
+    assert model.add_on.residual[2].weight.detach().abs().sum() > 0  # ... and trains
+    assert_anchors_on_sources(model, data, sources)
+
+
 def test_without_the_tie_the_last_layer_leaves_the_add_on_alone() -> None:
     model, cfg = _model()
     add_on = model.add_on.weight.detach().clone()

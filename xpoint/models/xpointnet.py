@@ -58,29 +58,45 @@ def prototype_classes(cfg: ModelConfig) -> Tensor:
 
 
 class AddOn(nn.Linear):
-    """ProtoPNet's add-on layer, channels-last: (optionally) BatchNorm, then Linear(D, D).
+    """ProtoPNet's add-on layer, channels-last: (optionally) BatchNorm, then Linear(D, D), then
+    (optionally) a residual block.
 
     Backbone features of ReLU networks are >= 0 and, untrained, nearly parallel (cosine ~1
     between any two points), so anchors started on them start as duplicates; centring them per
     channel first (BatchNorm, running statistics in eval mode) spreads them over the sphere.
     The linear map's parameters are this module's own `weight` and `bias` (checkpoint keys
-    `add_on.weight`, `add_on.bias`; the norm's under `add_on.norm.`).
+    `add_on.weight`, `add_on.bias`; the norm's under `add_on.norm.`). With `hidden` H > 0 the
+    output is y + W2 relu(W1 y + b1) + b2 for the linear map's y (keys `add_on.residual.0.*`,
+    `add_on.residual.2.*`); W2 and b2 start at zero, so the module starts as the linear map.
 
     Args:
         dim: D.
         centre: put a BatchNorm1d(D) before the linear map.
+        hidden: H, the residual block's width (0: none).
     """
 
-    def __init__(self, dim: int, centre: bool = False) -> None:
+    def __init__(self, dim: int, centre: bool = False, hidden: int = 0) -> None:
         super().__init__(dim, dim)
+        if hidden < 0:
+            raise ValueError(f"AddOn: hidden must be >= 0, got {hidden}")
         self.norm = nn.BatchNorm1d(dim) if centre else None
+        self.residual: nn.Sequential | None = None
+        if hidden:
+            self.residual = nn.Sequential(
+                nn.Linear(dim, hidden), nn.ReLU(inplace=False), nn.Linear(hidden, dim)
+            )
+            nn.init.zeros_(self.residual[2].weight)
+            nn.init.zeros_(self.residual[2].bias)
 
     def forward(self, features: Tensor) -> Tensor:
-        """(B, N, D) -> (B, N, D)."""
+        """(B, N, D) -> (B, N, D); any leading shape (..., D) alike."""
         if self.norm is not None:
             lead = features.shape[:-1]
             features = self.norm(features.reshape(-1, features.shape[-1])).view(*lead, -1)
-        return super().forward(features)
+        out = super().forward(features)
+        if self.residual is not None:
+            out = out + self.residual(out)
+        return out
 
 
 class XPointNet(nn.Module):
@@ -114,7 +130,9 @@ class XPointNet(nn.Module):
         self.prototypes: HyperPGPrototypes | None
         self.head: PrototypeHead | PlainHead
         self.add_on: AddOn | None = (
-            AddOn(dim, centre=cfg.add_on_centre) if cfg.prototypes and cfg.add_on else None
+            AddOn(dim, centre=cfg.add_on_centre, hidden=cfg.add_on_hidden)
+            if cfg.prototypes and cfg.add_on
+            else None
         )
         if cfg.prototypes:
             owners = prototype_classes(cfg)

@@ -224,6 +224,27 @@ def test_centred_add_on_normalises_before_the_linear_map() -> None:
         torch.testing.assert_close(model(xyz).features, expected)
 
 
+def test_residual_add_on_starts_as_its_linear_map_and_adds_its_block() -> None:
+    torch.manual_seed(0)
+    model = build_model(_cfg("multiclass", True, add_on=True, add_on_hidden=8)).eval()
+    add_on = model.add_on
+    assert add_on is not None and add_on.residual is not None
+    keys = {"add_on.weight", "add_on.residual.0.weight", "add_on.residual.2.bias"}
+    assert keys <= set(model.state_dict())
+    xyz = torch.randn(2, 32, 3)
+    with torch.no_grad():
+        z = model.backbone(xyz)
+        linear = torch.nn.functional.linear(z, add_on.weight, add_on.bias)
+        torch.testing.assert_close(model(xyz).features, linear)  # W2 = 0 at the start
+        add_on.residual[2].weight.normal_()
+        hidden = torch.relu(linear @ add_on.residual[0].weight.T + add_on.residual[0].bias)
+        expected = linear + hidden @ add_on.residual[2].weight.T + add_on.residual[2].bias
+        torch.testing.assert_close(model(xyz).features, expected)
+    assert build_model(_cfg("multiclass", True, add_on=True)).add_on.residual is None
+    with pytest.raises(ValueError, match="hidden"):
+        build_model(_cfg("multiclass", True, add_on=True, add_on_hidden=-1))
+
+
 def test_model_rejects_bad_points() -> None:
     model = build_model(_cfg("multiclass", False))
     with pytest.raises(ValueError, match=r"\(B, N, 3\)"):
