@@ -1,0 +1,122 @@
+"""Where a no-PNG report's model process spends its time, with the bank search on 1 or 2 threads.
+
+    .venv/bin/python bench/bench_report_stages.py                 # 200 synthetic val shapes
+    .venv/bin/python bench/bench_report_stages.py --rounds 3 --search-threads 1,2
+
+In one process tuned as `xpoint report` is, each round runs `build_report(MODEL, VAL.h5, DIR,
+png=False, workers=1)` once per search-thread count (`xpoint.tuning.side_threads` pinned to
+it), alternating, into a fresh folder, with each stage's function wrapped in a wall-clock
+counter: the familiarity bank search (`kth_bank_distance`), the input neighbourhoods
+(`Neighbours.of`), the whole familiarity statistics (`compute_scores`), the batched forward
+pass with them (`_forward_batch`), the per-shape assembly (`_assemble`) and the preparation of
+each shape (`ReportExplainer.prepare`, which runs on the report's read-ahead thread, beside the
+model). Stages on different threads overlap, so the columns do not add up to the wall time;
+the report's own `explain_seconds` is the time the model's thread spent explaining. Without
+`--data`, `xpoint data synth --val S` writes the shapes (seed 0, 2048 points).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import importlib
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from _fixtures import ROOT, load_average, synth_split
+
+STAGES = (  # (module, attribute path, label)
+    ("xpoint.explain.familiarity", "kth_bank_distance", "bank search"),
+    ("xpoint.explain.familiarity", "Neighbours.of", "neighbourhoods"),
+    ("xpoint.explain.familiarity", "compute_scores", "familiarity, all"),
+    ("xpoint.explain.explanation", "_forward_batch", "forward + familiarity"),
+    ("xpoint.explain.explanation", "_assemble", "assembly"),
+    ("xpoint.reports.report_explain", "ReportExplainer.prepare", "prepare (read-ahead thread)"),
+)
+
+
+def _wrap(totals: dict[str, float], module: str, path: str, label: str) -> None:
+    owner: Any = importlib.import_module(module)
+    *parents, name = path.split(".")
+    for parent in parents:
+        owner = getattr(owner, parent)
+    raw = owner.__dict__[name]
+    is_classmethod = isinstance(raw, classmethod)
+    fn = raw.__func__ if is_classmethod else raw
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            totals[label] += time.perf_counter() - t0
+
+    setattr(owner, name, classmethod(timed) if is_classmethod else timed)
+    if module == "xpoint.explain.familiarity" and not parents:  # imported by name elsewhere
+        explanation = importlib.import_module("xpoint.explain.explanation")
+        if getattr(explanation, name, None) is fn:
+            setattr(explanation, name, timed)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--model", type=Path, default=ROOT / "examples/models/xpointnet_pn2_synth.pt"
+    )
+    parser.add_argument("--data", type=Path, default=None, help="an .h5 split")
+    parser.add_argument("--shapes", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--search-threads", default="1,2", help="comma list of thread counts")
+    args = parser.parse_args(argv)
+    counts = [int(n) for n in args.search_threads.split(",")]
+
+    from xpoint.tuning import apply
+
+    apply("report")  # before torch: the report's threads, wait policy and allocator
+    import xpoint.tuning as tuning
+    from xpoint.reports.report import build_report
+
+    totals: dict[str, float] = collections.defaultdict(float)
+    for module, path, label in STAGES:
+        _wrap(totals, module, path, label)
+    labels = [label for _, _, label in STAGES]
+    walls: dict[int, list[float]] = {n: [] for n in counts}
+    print(f"model {args.model.name}; {args.shapes} shapes; --no-png, 1 worker; wall s per stage")
+    print("| round | search threads | wall s | explain s | " + " | ".join(labels) + " | load |")
+    print("|---:|---:|---:|---:|" + "---:|" * len(labels) + "---:|")
+    with tempfile.TemporaryDirectory(prefix="xpoint-bench-stages-") as tmp:
+        folder = Path(tmp)
+        data = args.data or synth_split(folder, "val", args.shapes)
+        for r in range(args.rounds):
+            for n in counts:
+                tuning.side_threads = lambda most=2, n=n: n  # type: ignore[assignment]
+                totals.clear()
+                load = load_average()
+                t0 = time.perf_counter()
+                summary = build_report(
+                    args.model, data, folder / f"report-{r}-{n}", limit=args.shapes, png=False,
+                    workers=1,
+                )  # fmt: skip
+                wall = time.perf_counter() - t0
+                walls[n].append(wall)
+                cells = " | ".join(f"{totals[label]:.2f}" for label in labels)
+                print(
+                    f"| {r} | {n} | {wall:.1f} | {summary.explain_seconds:.2f} | {cells} | "
+                    f"{load:.1f} |",
+                    flush=True,
+                )
+    print()
+    for n in counts:
+        print(f"search threads {n}: median wall {statistics.median(walls[n]):.2f} s")
+    if len(counts) == 2:
+        a, b = counts
+        wins = sum(y < x for x, y in zip(walls[a], walls[b]))
+        print(f"{b} threads faster than {a} in {wins} of {args.rounds} rounds")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
