@@ -104,8 +104,9 @@ def thread_env(threads: str) -> dict[str, str]:
 
 
 def explanation_docs_equal(a: Any, b: Any) -> tuple[bool, bool]:
-    """Two explanation.json documents: (identical apart from timings, creation times and the
-    command line, and identical apart from those and the scene-check warnings). The older
+    """Two explanation.json documents: (identical apart from timings, creation times, the
+    command line and xpoint's version string, and identical apart from those and the
+    scene-check warnings). The older
     code's open3d RANSAC ran on several threads and found a slightly different dominant plane
     from run to run (so its "a single plane holds N%" warning varied between two runs of the
     same code); the second answer compares everything else."""
@@ -116,6 +117,8 @@ def explanation_docs_equal(a: Any, b: Any) -> tuple[bool, bool]:
             for k, v in obj.items():
                 if k in ("timing_s", "created", "command") or (not warnings and k == "warnings"):
                     continue  # "command": provenance's command line names the output folder
+                if k == "versions" and isinstance(v, dict):
+                    v = {name: ver for name, ver in v.items() if name != "xpoint"}
                 if not warnings and k == "summary" and isinstance(v, str):
                     v = "\n".join(x for x in v.splitlines() if not x.startswith("Warning: "))
                 out[k] = strip(v, warnings)

@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_report_stages.py                 # 200 synthetic val shapes
     .venv/bin/python bench/bench_report_stages.py --rounds 3 --search-threads 1,2
+    .venv/bin/python bench/bench_report_stages.py --search-threads 2 --prepare thread,inline
 
 In one process tuned as `xpoint report` is, each round runs `build_report(MODEL, VAL.h5, DIR,
 png=False, workers=1)` once per search-thread count (`xpoint.tuning.side_threads` pinned to
@@ -11,7 +12,10 @@ counter: the familiarity bank search (`kth_bank_distance`), the input neighbourh
 pass with them (`_forward_batch`), the per-shape assembly (`_assemble`) and the preparation of
 each shape (`ReportExplainer.prepare`, which runs on the report's read-ahead thread, beside the
 model). Stages on different threads overlap, so the columns do not add up to the wall time;
-the report's own `explain_seconds` is the time the model's thread spent explaining. Without
+the report's own `explain_seconds` is the time the model's thread spent explaining. With
+`--prepare thread,inline` each setting also runs with the preparation moved onto the model's
+thread (`_Run._explained` patched to read and prepare each batch just before explaining it),
+which shows what the read-ahead thread costs the model's thread and what it saves. Without
 `--data`, `xpoint data synth --val S` writes the shapes (seed 0, 2048 points).
 """
 
@@ -70,51 +74,72 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shapes", type=int, default=200)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--search-threads", default="1,2", help="comma list of thread counts")
+    parser.add_argument("--prepare", default="thread", help="comma list: thread and/or inline")
     args = parser.parse_args(argv)
     counts = [int(n) for n in args.search_threads.split(",")]
+    modes = args.prepare.split(",")
+    if not set(modes) <= {"thread", "inline"}:
+        parser.error(f"--prepare: thread and/or inline, got {args.prepare!r}")
 
     from xpoint.tuning import apply
 
     apply("report")  # before torch: the report's threads, wait policy and allocator
     import xpoint.tuning as tuning
+    from xpoint.reports import report as report_module
     from xpoint.reports.report import build_report
+
+    read_ahead = report_module._Run._explained
+
+    def inline(run: Any, todo: list[Any]) -> Any:  # each batch read just before explaining it
+        size = run.batch_size
+        for batch in (todo[i : i + size] for i in range(0, len(todo), size)):
+            yield from run._explain(batch, run._read(batch))
 
     totals: dict[str, float] = collections.defaultdict(float)
     for module, path, label in STAGES:
         _wrap(totals, module, path, label)
     labels = [label for _, _, label in STAGES]
-    walls: dict[int, list[float]] = {n: [] for n in counts}
+    settings = [(n, mode) for n in counts for mode in modes]
+    walls: dict[tuple[int, str], list[float]] = {key: [] for key in settings}
     print(f"model {args.model.name}; {args.shapes} shapes; --no-png, 1 worker; wall s per stage")
-    print("| round | search threads | wall s | explain s | " + " | ".join(labels) + " | load |")
-    print("|---:|---:|---:|---:|" + "---:|" * len(labels) + "---:|")
+    print(
+        "| round | search threads | prepare | wall s | explain s | "
+        + " | ".join(labels)
+        + " | load |"
+    )
+    print("|---:|---:|---|---:|---:|" + "---:|" * len(labels) + "---:|")
     with tempfile.TemporaryDirectory(prefix="xpoint-bench-stages-") as tmp:
         folder = Path(tmp)
         data = args.data or synth_split(folder, "val", args.shapes)
         for r in range(args.rounds):
-            for n in counts:
+            for n, mode in settings:
                 tuning.side_threads = lambda most=2, n=n: n  # type: ignore[assignment]
+                report_module._Run._explained = read_ahead if mode == "thread" else inline
                 totals.clear()
                 load = load_average()
                 t0 = time.perf_counter()
                 summary = build_report(
-                    args.model, data, folder / f"report-{r}-{n}", limit=args.shapes, png=False,
-                    workers=1,
+                    args.model, data, folder / f"report-{r}-{n}-{mode}", limit=args.shapes,
+                    png=False, workers=1,
                 )  # fmt: skip
                 wall = time.perf_counter() - t0
-                walls[n].append(wall)
+                walls[n, mode].append(wall)
                 cells = " | ".join(f"{totals[label]:.2f}" for label in labels)
                 print(
-                    f"| {r} | {n} | {wall:.1f} | {summary.explain_seconds:.2f} | {cells} | "
-                    f"{load:.1f} |",
+                    f"| {r} | {n} | {mode} | {wall:.1f} | {summary.explain_seconds:.2f} | "
+                    f"{cells} | {load:.1f} |",
                     flush=True,
                 )
     print()
-    for n in counts:
-        print(f"search threads {n}: median wall {statistics.median(walls[n]):.2f} s")
-    if len(counts) == 2:
-        a, b = counts
+    for n, mode in settings:
+        print(
+            f"search threads {n}, prepare {mode}: median wall "
+            f"{statistics.median(walls[n, mode]):.2f} s"
+        )
+    if len(settings) == 2:
+        a, b = settings
         wins = sum(y < x for x, y in zip(walls[a], walls[b]))
-        print(f"{b} threads faster than {a} in {wins} of {args.rounds} rounds")
+        print(f"{b} faster than {a} in {wins} of {args.rounds} rounds")
     return 0
 
 
