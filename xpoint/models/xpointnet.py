@@ -82,11 +82,10 @@ class AddOn(nn.Linear):
         self.norm = nn.BatchNorm1d(dim) if centre else None
         self.residual: nn.Sequential | None = None
         if hidden:
-            self.residual = nn.Sequential(
-                nn.Linear(dim, hidden), nn.ReLU(inplace=False), nn.Linear(hidden, dim)
-            )
-            nn.init.zeros_(self.residual[2].weight)
-            nn.init.zeros_(self.residual[2].bias)
+            first, out = nn.Linear(dim, hidden), nn.Linear(hidden, dim)  # the studies' RNG order
+            nn.init.zeros_(out.weight)
+            nn.init.zeros_(out.bias)
+            self.residual = nn.Sequential(first, nn.ReLU(inplace=False), out)
 
     def forward(self, features: Tensor) -> Tensor:
         """(B, N, D) -> (B, N, D); any leading shape (..., D) alike."""
