@@ -297,6 +297,17 @@ _POOL: tuple[int, int, ThreadPoolExecutor] | None = None
 _POOL_LOCK = threading.Lock()
 
 
+def _forget_pool_in_child() -> None:
+    """After a fork: the child's copies of the pool (no threads) and of the lock (perhaps held by
+    a thread that does not exist there) are dropped."""
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):  # not on Windows, which has no fork
+    os.register_at_fork(after_in_child=_forget_pool_in_child)
+
+
 def _search_pool(threads: int) -> ThreadPoolExecutor:
     """The bank search's thread pool, made on first use and again in a forked child (whose
     copy of the parent's pool has no threads)."""

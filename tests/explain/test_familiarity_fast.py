@@ -91,6 +91,9 @@ def test_search_pool_is_made_again_in_a_forked_child(monkeypatch: pytest.MonkeyP
     child = F._search_pool(2)
     assert child is not first
     assert child.submit(lambda: 3).result() == 3
+    F._forget_pool_in_child()  # what the at-fork handler does in a child
+    assert F._POOL is None and not F._POOL_LOCK.locked()
+    assert F._search_pool(2).submit(lambda: 4).result() == 4
 
 
 def test_kth_bank_distance_with_nan_falls_back() -> None:
