@@ -16,9 +16,8 @@ description: >
   proto-consistency adds the soft consistency term (xpoint 0.4.1) to the recipe; it was
   measured on the unseen training shapes first and not adopted there. proto-pa1 and
   proto-pa5 (xpoint 0.4.3) are the recipe with 1 and 5 prototypes per class instead of 3,
-  the paper's P_a ablation. proto-add-on-mlp (xpoint 0.4.4) is the recipe with a residual
-  block after the add-on's linear map (model.add_on_hidden: 128, started switched off), so the
-  tied last layer can bend the latent space where a linear map cannot.
+  the paper's P_a ablation. The levers measured after it (xpoint 0.4.4) are in
+  studies/cpu-small-levers.yaml, so that this grid still finishes in about an hour.
   The ablation cells without the purity term ran before `train.last_layer_purity` existed
   (their recorded commands lack `--set train.last_layer_purity=0`, which was then the default). The recipe was chosen on training shapes the runs never
   saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own
@@ -41,8 +40,7 @@ variants:
   proto-consistency: {set: {train.last_layer_consistency: 1.0}}
   proto-pa1: {set: {model.prototypes_per_class: 1}}
   proto-pa5: {set: {model.prototypes_per_class: 5}}
-  proto-add-on-mlp: {set: {model.add_on_hidden: 128}}
 tables:
   headline: [baseline, proto]
   pa: [proto-pa1, proto, proto-pa5]
-  ablations: [proto, proto-no-purity, proto-paper-losses, proto-no-tie, proto-pure-push, proto-consistency, proto-add-on-mlp]
+  ablations: [proto, proto-no-purity, proto-paper-losses, proto-no-tie, proto-pure-push, proto-consistency]

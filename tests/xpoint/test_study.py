@@ -116,7 +116,7 @@ def test_a_tiny_grid_runs_resumes_and_tabulates(tmp_path: Path) -> None:
     )
 
 
-@pytest.mark.parametrize("name", ["cpu-small.yaml", "paper.yaml"])
+@pytest.mark.parametrize("name", ["cpu-small.yaml", "cpu-small-levers.yaml", "paper.yaml"])
 def test_the_shipped_studies_resolve(name: str) -> None:
     from xpoint.study import cell_config
 
@@ -124,7 +124,10 @@ def test_the_shipped_studies_resolve(name: str) -> None:
     for variant, seed in spec.cells():
         cfg = cell_config(spec, variant, seed)
         assert cfg.seed == seed
-    assert {"proto", "baseline"} <= {v.name for v in spec.variants}
+    names = {v.name for v in spec.variants}
+    assert "proto" in names  # the recipe, against which every lever is read
+    if name != "cpu-small-levers.yaml":  # the levers are read against the recipe alone
+        assert "baseline" in names
     assert len(spec.seeds) >= 3
 
 

@@ -1,0 +1,26 @@
+description: >
+  Levers for issue 8 measured after the cpu-small study, at its budget (the cpu-small preset,
+  16 epochs on all 800 training shapes, 3 seeds; selection on the 10 % holdout carved from the
+  training split, every table number on val): proto is the recipe, exactly the cells of
+  studies/cpu-small.yaml (the same commands; its finished cells may be copied in rather than
+  trained again); proto-add-on-mlp (xpoint 0.4.4) adds a residual block after the add-on's
+  linear map (model.add_on_hidden: 128, started switched off), so the tied last layer can bend
+  the latent space where a linear map cannot; proto-purity-half (xpoint 0.4.4) weighs the
+  purity term 0.5 instead of 1, a point between the recipe and proto-no-purity on the trade of
+  purity against ranking. Kept apart from studies/cpu-small.yaml so that one still finishes in
+  about an hour on two cores. Run with
+  `OMP_NUM_THREADS=1 xpoint study studies/cpu-small-levers.yaml --out runs/study-cpu-small-levers --jobs 2`.
+data: data/synth
+make_data: {train: 800, val: 200, seed: 0}
+preset: cpu-small
+set:
+  train.val_every: 0          # val is evaluated once, on best.pt (over the annotated points)
+seeds: [0, 1, 2]
+threads: 1
+audit: {shapes: 100, stability: false}
+variants:
+  proto: {}
+  proto-add-on-mlp: {set: {model.add_on_hidden: 128}}
+  proto-purity-half: {set: {train.last_layer_purity: 0.5}}
+tables:
+  ablations: [proto, proto-add-on-mlp, proto-purity-half]
