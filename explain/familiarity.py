@@ -292,14 +292,14 @@ def kth_bank_distance(features: Tensor, bank: Tensor, k: int, threads: int | Non
     return torch.cat(out).clamp_min_(0.0).sqrt_()
 
 
-_POOL: tuple[int, int, ThreadPoolExecutor] | None = None
-"""(process id, threads, pool) of `_search_pool`."""
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+"""(threads, pool) of `_search_pool`."""
 _POOL_LOCK = threading.Lock()
 
 
 def _forget_pool_in_child() -> None:
     """After a fork: the child's copies of the pool (no threads) and of the lock (perhaps held by
-    a thread that does not exist there) are dropped."""
+    a thread that does not exist there) are dropped, so the child makes its own."""
     global _POOL, _POOL_LOCK
     _POOL, _POOL_LOCK = None, threading.Lock()
 
@@ -309,15 +309,15 @@ if hasattr(os, "register_at_fork"):  # not on Windows, which has no fork
 
 
 def _search_pool(threads: int) -> ThreadPoolExecutor:
-    """The bank search's thread pool, made on first use and again in a forked child (whose
-    copy of the parent's pool has no threads)."""
+    """The bank search's thread pool of `threads` threads, made on first use (and again after a
+    fork, `_forget_pool_in_child`, or for another thread count)."""
     global _POOL
     with _POOL_LOCK:
-        if _POOL is None or _POOL[0] != os.getpid() or _POOL[1] != threads:
-            if _POOL is not None and _POOL[0] == os.getpid():
-                _POOL[2].shutdown(wait=False)
-            _POOL = (os.getpid(), threads, ThreadPoolExecutor(threads, "xpoint-bank"))
-        return _POOL[2]
+        if _POOL is None or _POOL[0] != threads:
+            if _POOL is not None:
+                _POOL[1].shutdown(wait=False)
+            _POOL = (threads, ThreadPoolExecutor(threads, "xpoint-bank"))
+        return _POOL[1]
 
 
 def feature_statistic(

@@ -139,7 +139,7 @@ def side_threads(most: int = 2) -> int:
 
     The commands that explain a shape at a time run torch with one thread (`DEFAULT_THREADS`),
     which leaves the second core of a 2-core machine idle while the model's process works
-    through the familiarity bank search; `bench/bench_report_workers.py` measures the gain."""
+    through the familiarity bank search; `bench/bench_report_stages.py` measures the gain."""
     import torch
 
     if torch.get_num_threads() > 1:

@@ -84,16 +84,16 @@ def test_kth_bank_distance_is_the_same_on_search_threads(threads: int) -> None:
     assert torch.equal(F.kth_bank_distance(feats, bank, 5, threads=threads), want)
 
 
-def test_search_pool_is_made_again_in_a_forked_child(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_search_pool_is_made_again_in_a_forked_child() -> None:
     first = F._search_pool(2)
     assert F._search_pool(2) is first
-    monkeypatch.setattr(F.os, "getpid", lambda: -1)  # as a forked child sees it
+    F._forget_pool_in_child()  # what the at-fork handler does in a child
+    assert F._POOL is None and not F._POOL_LOCK.locked()
     child = F._search_pool(2)
     assert child is not first
     assert child.submit(lambda: 3).result() == 3
-    F._forget_pool_in_child()  # what the at-fork handler does in a child
-    assert F._POOL is None and not F._POOL_LOCK.locked()
-    assert F._search_pool(2).submit(lambda: 4).result() == 4
+    other = F._search_pool(3)  # another thread count: a pool of its own
+    assert other is not child and other.submit(lambda: 4).result() == 4
 
 
 def test_kth_bank_distance_with_nan_falls_back() -> None:
