@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
+from _tools import ROOT
 
 
 def projected_model(folder: Path, preset: str, seed: int, points: int | None = None) -> Path:

@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import argparse
 import copy
-import functools
-import importlib
 import sys
 import time
 from pathlib import Path
+
+from _tools import ROOT, wrap_stage
 
 STAGES = (  # (module, attribute path, label)
     ("xpoint.explain.projection", "_pass_before", "pass 1 (before)"),
@@ -35,31 +35,10 @@ STAGES = (  # (module, attribute path, label)
 )
 
 
-def _wrap(totals: dict[str, float], module: str, path: str, label: str) -> None:
-    owner = importlib.import_module(module)
-    *parents, name = path.split(".")
-    for part in parents:
-        owner = getattr(owner, part)
-    if not hasattr(owner, name):
-        return
-    func = getattr(owner, name)
-
-    @functools.wraps(func)
-    def timed(*args, **kwargs):
-        start = time.process_time()
-        try:
-            return func(*args, **kwargs)
-        finally:
-            totals[label] = totals.get(label, 0.0) + time.process_time() - start
-
-    setattr(owner, name, timed)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    root = Path(__file__).resolve().parents[1]
     parser.add_argument(
-        "--model", type=Path, default=root / "examples/models/xpointnet_pn2_synth.pt"
+        "--model", type=Path, default=ROOT / "examples/models/xpointnet_pn2_synth.pt"
     )
     parser.add_argument("--data", type=Path, required=True, help="a labelled .h5 split")
     parser.add_argument("--batch-size", type=int, default=16)
@@ -75,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
 
     totals: dict[str, float] = {}
     for module, path, label in STAGES:
-        _wrap(totals, module, path, label)
+        wrap_stage(totals, module, path, label, clock=time.process_time)
     from xpoint.explain.projection import project_prototypes
 
     model, ckpt = load_model(args.model)

@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib
 import statistics
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from _fixtures import ROOT, load_average, synth_split
+from _tools import add_report_arguments, wrap_stage
 
 STAGES = (  # (module, attribute path, label)
     ("xpoint.explain.familiarity", "kth_bank_distance", "bank search"),
@@ -42,37 +41,9 @@ STAGES = (  # (module, attribute path, label)
 )
 
 
-def _wrap(totals: dict[str, float], module: str, path: str, label: str) -> None:
-    owner: Any = importlib.import_module(module)
-    *parents, name = path.split(".")
-    for parent in parents:
-        owner = getattr(owner, parent)
-    raw = owner.__dict__[name]
-    is_classmethod = isinstance(raw, classmethod)
-    fn = raw.__func__ if is_classmethod else raw
-
-    def timed(*args: Any, **kwargs: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            totals[label] += time.perf_counter() - t0
-
-    setattr(owner, name, classmethod(timed) if is_classmethod else timed)
-    if module == "xpoint.explain.familiarity" and not parents:  # imported by name elsewhere
-        explanation = importlib.import_module("xpoint.explain.explanation")
-        if getattr(explanation, name, None) is fn:
-            setattr(explanation, name, timed)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--model", type=Path, default=ROOT / "examples/models/xpointnet_pn2_synth.pt"
-    )
-    parser.add_argument("--data", type=Path, default=None, help="an .h5 split")
-    parser.add_argument("--shapes", type=int, default=200)
-    parser.add_argument("--rounds", type=int, default=3)
+    add_report_arguments(parser)
     parser.add_argument("--search-threads", default="1,2", help="comma list of thread counts")
     parser.add_argument("--prepare", default="thread", help="comma list: thread and/or inline")
     args = parser.parse_args(argv)
@@ -83,7 +54,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from xpoint.tuning import apply
 
-    apply("report")  # before torch: the report's threads, wait policy and allocator
+    apply("report")  # before torch and NumPy: the report's threads, wait policy and allocator
+    from _fixtures import load_average, synth_split
+
     import xpoint.tuning as tuning
     from xpoint.reports import report as report_module
     from xpoint.reports.report import build_report
@@ -97,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
 
     totals: dict[str, float] = collections.defaultdict(float)
     for module, path, label in STAGES:
-        _wrap(totals, module, path, label)
+        wrap_stage(totals, module, path, label, also=("xpoint.explain.explanation",))
     labels = [label for _, _, label in STAGES]
     settings = [(n, mode) for n in counts for mode in modes]
     walls: dict[tuple[int, str], list[float]] = {key: [] for key in settings}

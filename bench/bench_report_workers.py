@@ -24,17 +24,13 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from _fixtures import ROOT, checkouts, load_average, run_in, synth_split
+from _fixtures import checkouts, load_average, run_in, synth_split
+from _tools import add_report_arguments
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--model", type=Path, default=ROOT / "examples/models/xpointnet_pn2_synth.pt"
-    )
-    parser.add_argument("--data", type=Path, default=None, help="an .h5 split")
-    parser.add_argument("--shapes", type=int, default=200)
-    parser.add_argument("--rounds", type=int, default=3)
+    add_report_arguments(parser)
     parser.add_argument("--no-png", action="store_true")
     parser.add_argument("--old", type=Path, default=None, help="an older checkout to compare")
     args = parser.parse_args(argv)
