@@ -79,14 +79,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from xpoint.checkpoint import load_model
     from xpoint.data.orient import CANDIDATE_UPS, rotation_to_y_up
-    from xpoint.explain.explanation import (
-        ExplainOptions,
-        _forward_batch,
-        _num_points,
-        _oriented,
-        _prepare,
-    )
+    from xpoint.explain.explanation import ExplainOptions, _forward_batch, _oriented
     from xpoint.explain.familiarity import calibration_for
+    from xpoint.explain.preparation import _prepare, model_num_points
     from xpoint.orientation.classify import load_up_classifier
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -106,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     clf = load_up_classifier(args.up_model)
     rng = np.random.default_rng(args.seed)
     opt = ExplainOptions(up="auto")
-    n = _num_points(ckpt)
+    n = model_num_points(ckpt)
     calibration = calibration_for(model, ckpt)
     hits: dict[str, int] = {}
     total = 0

@@ -43,7 +43,6 @@ unfamiliar); when more than half of the points are unfamiliar the sentences are 
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -54,7 +53,7 @@ import numpy as np
 
 from xpoint.affordances import AFFORDANCES, CLASS_NAMES, NO_LABEL_INDEX, NUM_AFFORDANCES
 from xpoint.data.orient import CANDIDATE_UPS, choose_up, rotation_to_y_up
-from xpoint.errors import CheckpointError, UsageError
+from xpoint.errors import UsageError
 from xpoint.explain.familiarity import (
     DEFAULT_FAMILIARITY_THRESHOLD,
     FamiliarityCalibration,
@@ -64,6 +63,13 @@ from xpoint.explain.familiarity import (
     flat_prototypes,
 )
 from xpoint.explain.options import ExplainOptions
+from xpoint.explain.preparation import (
+    Prepared,
+    PreparedShape,
+    model_num_points,
+    prepare_one,
+    prepare_shapes,
+)
 from xpoint.explain.shape_familiarity import capture_global
 from xpoint.explain.types import (
     AffordanceEvidence,
@@ -125,46 +131,10 @@ def _model_record(model: Any, ckpt: Mapping[str, Any]) -> ModelRecord:
         num_prototypes=int(protos.num_prototypes),
         prototypes_per_class=model_cfg.get("prototypes_per_class"),
         shared_prototypes=bool((protos.prototype_class < 0).all()),
-        num_points=_num_points(ckpt),
+        num_points=model_num_points(ckpt),
         class_names=list(model.class_names),
         flat_prototypes=[int(j) for j in np.flatnonzero(flat_prototypes(protos))],
     )
-
-
-def _num_points(ckpt: Mapping[str, Any]) -> int:
-    try:
-        return int(ckpt["config"]["data"]["num_points"])
-    except (KeyError, TypeError, ValueError):
-        raise CheckpointError(
-            f"{ckpt.get('path', 'checkpoint')}: its config has no data.num_points"
-        ) from None
-
-
-def _resolve_shape(
-    shape: Any, index: int | None, sample_points: int
-) -> tuple[Any, str, str | None, int | None]:
-    """(LoadedShape, format, path, h5 index) from a LoadedShape, an array or a path."""
-    from xpoint.data.shapes import LoadedShape, load_shape, split_h5_index
-
-    if isinstance(shape, LoadedShape):
-        return shape, shape.format, str(shape.path), index
-    if isinstance(shape, (str, os.PathLike)):
-        loaded = load_shape(shape, index=index, mesh_samples=sample_points)
-        if loaded.format == "h5" and index is None:
-            index = split_h5_index(shape)[1] or 0
-        return loaded, loaded.format, str(loaded.path), index
-    arr = np.asarray(shape)
-    return LoadedShape(points=arr, path=Path("<array>"), format="array"), "array", None, None
-
-
-def _default_name(loaded: Any, path: str | None) -> str:
-    if loaded.format == "h5" and loaded.category:
-        return str(loaded.category).lower()
-    if path is None:
-        return "shape"
-    from xpoint.data.shapes import split_h5_index
-
-    return split_h5_index(path)[0].stem
 
 
 def _training_examples(record: Mapping[str, Any] | None) -> list[TrainingExample]:
@@ -184,134 +154,6 @@ def _training_examples(record: Mapping[str, Any] | None) -> list[TrainingExample
             )
         )
     return out
-
-
-@dataclass
-class _Prepared:
-    """One shape, loaded, cleaned and resampled, before the forward pass."""
-
-    loaded: Any
-    fmt: str
-    path: str | None
-    index: int | None
-    name: str
-    points: np.ndarray  # (M, 3) in the file's frame
-    prep: Any  # Preprocessed, in the file's frame (rotated per candidate later)
-    removed: dict[str, int]
-    warnings: list[str]
-    timing: dict[str, float]
-
-
-def _prepare(shape: Any, name: str | None, index: int | None, opt: ExplainOptions, n: int):
-    from xpoint.data.preprocess import preprocess
-    from xpoint.data.scans import clean_scan, scene_warnings
-
-    t0 = time.perf_counter()
-    loaded, fmt, path, index = _resolve_shape(shape, index, opt.sample_points)
-    timing = {"load_shape": time.perf_counter() - t0}
-    t0 = time.perf_counter()
-    points = np.asarray(loaded.points)
-    finite = np.isfinite(points).all(axis=1) if points.ndim == 2 and points.shape[-1] == 3 else None
-    removed: dict[str, int] = {}
-    warnings: list[str] = []
-    cleaned = points
-    if finite is not None and finite.sum() >= 16:
-        if opt.remove_plane or opt.largest_cluster:
-            fin_idx = np.flatnonzero(finite)
-            res = clean_scan(
-                points[fin_idx],
-                remove_plane=opt.remove_plane,
-                largest_cluster=opt.largest_cluster,
-                seed=opt.seed,
-                path=path,
-            )
-            cleaned = points.astype(np.float64, copy=True)
-            cleaned[fin_idx[~res.keep]] = np.nan  # dropped before sampling, mapped back below
-            removed.update(res.removed)
-            warnings += res.warnings
-        else:
-            warnings += scene_warnings(points[finite], opt.seed)
-    prep = preprocess(
-        cleaned, num_points=n, remove_outliers=opt.remove_outliers, seed=opt.seed, path=path
-    )
-    if opt.remove_outliers:
-        removed["outliers"] = int((prep.finite & ~prep.kept).sum())
-    if cleaned is not points:  # points dropped by the clean-up still map to a model point
-        prep = _map_all_points(prep, points)
-    timing["preprocess"] = time.perf_counter() - t0
-    return _Prepared(
-        loaded, fmt, path, index, name or _default_name(loaded, path), points, prep, removed,
-        warnings, timing,
-    )  # fmt: skip
-
-
-@dataclass
-class PreparedShape:
-    """A shape loaded, cleaned and resampled for a model (`prepare_shapes`): what
-    `explain_shapes` does before its forward pass, done apart (ahead, in another thread) and
-    handed to it in place of the shape. It is used as it is only with the same preparation
-    settings (`key`); otherwise `explain_shapes` prepares its shape again."""
-
-    prepared: _Prepared
-    key: tuple[Any, ...]
-    source: tuple[Any, str | None, int | None]  # (shape, name, index) as given
-
-
-def _preparation_key(opt: ExplainOptions, n: int) -> tuple[Any, ...]:
-    """The settings a preparation depends on (the orientation is applied later)."""
-    return (n, opt.remove_outliers, opt.remove_plane, opt.largest_cluster, opt.sample_points,
-            opt.seed)  # fmt: skip
-
-
-def _prepared(shape: Any, name: str | None, index: int | None, opt: ExplainOptions, n: int):
-    """`_prepare`, or a `PreparedShape`'s preparation when its settings are these."""
-    if isinstance(shape, PreparedShape):
-        if shape.key == _preparation_key(opt, n):
-            return dataclasses.replace(shape.prepared, timing=dict(shape.prepared.timing))
-        given, given_name, given_index = shape.source
-        shape, name = given, name or given_name
-        index = index if index is not None else given_index
-    return _prepare(shape, name, index, opt, n)
-
-
-def prepare_shapes(
-    ckpt: Mapping[str, Any],
-    shapes: Sequence[Any],
-    *,
-    names: Sequence[str | None] | None = None,
-    indices: Sequence[int | None] | None = None,
-    **options: Any,
-) -> list[PreparedShape]:
-    """Load, clean and resample shapes for the checkpoint's model, as `explain_shapes` does
-    first; pass the results to `explain_shapes` (with the same options) in place of the shapes.
-    Needs no model. Arguments as `explain_shapes`'s; options other than the preparation's
-    (`up`, `top_k`, ...) are checked and otherwise not used here."""
-    opt = ExplainOptions(**options)
-    opt.check()
-    n = _num_points(ckpt)
-    names = list(names) if names is not None else [None] * len(shapes)
-    indices = list(indices) if indices is not None else [None] * len(shapes)
-    key = _preparation_key(opt, n)
-    return [
-        PreparedShape(_prepare(s, nm, ix, opt, n), key, (s, nm, ix))
-        for s, nm, ix in zip(shapes, names, indices)
-    ]
-
-
-def _map_all_points(prep: Any, points: np.ndarray) -> Any:
-    """Re-map every finite original point (also those the clean-up dropped) to its nearest
-    sampled point, so that the whole file gets a result."""
-    from scipy.spatial import cKDTree
-
-    finite = np.isfinite(points).all(axis=1)
-    sampled = prep.points.astype(np.float64) * prep.scale + prep.centroid
-    nearest = np.full(len(points), -1, dtype=np.int64)
-    _, nn = cKDTree(sampled).query(points[finite], k=1)
-    nearest[np.flatnonzero(finite)] = nn
-    _, first = np.unique(prep.indices, return_index=True)
-    nearest[prep.indices[first]] = first
-    kept = prep.kept & np.isfinite(points).all(axis=1)
-    return dataclasses.replace(prep, finite=finite, kept=kept, nearest_sample=nearest)
 
 
 # ------------------------------------------------------------------------------- forward pass
@@ -644,7 +486,7 @@ def _assemble(
     model: Any,
     ckpt: Mapping[str, Any],
     head: _Head,
-    p: _Prepared,
+    p: Prepared,
     prep: Any,
     fw: _Forward,
     orientation: OrientationRecord,
@@ -749,7 +591,7 @@ def _heatmaps(
     return heatmaps, examples
 
 
-def _input_record(p: _Prepared, prep: Any, up: str, has_labels: bool) -> InputRecord:
+def _input_record(p: Prepared, prep: Any, up: str, has_labels: bool) -> InputRecord:
     """The `input` record of a prepared shape."""
     return InputRecord(
         path=p.path,
@@ -817,10 +659,10 @@ def explain_shapes(
     opt.check()
     if getattr(model, "prototypes", None) is None:
         raise UsageError("this model has no prototypes (a baseline): it cannot explain itself")
-    n = _num_points(ckpt)
+    n = model_num_points(ckpt)
     names = list(names) if names is not None else [None] * len(shapes)
     indices = list(indices) if indices is not None else [None] * len(shapes)
-    prepared = [_prepared(s, nm, ix, opt, n) for s, nm, ix in zip(shapes, names, indices)]
+    prepared = [prepare_one(s, nm, ix, opt, n) for s, nm, ix in zip(shapes, names, indices)]
     choices = _up_choices(opt, prepared)
     cands = [
         [c.up] if c is not None else list(CANDIDATE_UPS) if opt.up == "auto" else [opt.up]
@@ -979,6 +821,7 @@ __all__ = [
     "affordance_verb",
     "explain_shape",
     "explain_shapes",
+    "model_num_points",
     "orientation_score",
     "prepare_shapes",
     "summary_text",

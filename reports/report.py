@@ -61,6 +61,8 @@ from xpoint.reports.report_index import (
 )
 from xpoint.reports.report_metrics import aggregate_metrics
 from xpoint.reports.report_pool import RenderPool
+from xpoint.reports.report_prepare import ShapeFailure, read_one
+from xpoint.reports.report_prepare import reason as _reason
 from xpoint.reports.report_render import (
     REPORT_FORMAT,
     SHAPE_MARKER,
@@ -212,13 +214,6 @@ def _write_assets(folder: ReportFolder) -> None:
             folder.write_text(f"assets/{name}", text)
 
 
-def _reason(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    if isinstance(exc, XPointError):
-        return text
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
 def _no_space(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
 
@@ -296,30 +291,20 @@ class _Run:
 
     def _explained(self, todo: list[ShapeSource]) -> Iterator[tuple[ShapeSource, Any, float]]:
         """(source, Explanation or exception, seconds) per shape, a batch at a time; the next
-        batch is read and prepared (`ReportExplainer.prepare`) in a thread meanwhile, while this
+        batch is read and prepared (`report_prepare.read_one`) in a thread meanwhile, while this
         one runs through the model."""
         batches = [todo[i : i + self.batch_size] for i in range(0, len(todo), self.batch_size)]
+        recipe = self.explainer.preparation()
+
+        def read(batch: list[ShapeSource]) -> list[tuple[ShapeSource, Any]]:
+            return [(src, read_one(src, recipe)) for src in batch]
+
         with cf.ThreadPoolExecutor(1, thread_name_prefix="xpoint-read") as ahead:
-            coming = [ahead.submit(self._read, b) for b in batches[:1]]
+            coming = [ahead.submit(read, b) for b in batches[:1]]
             for i, batch in enumerate(batches):
                 ready = coming.pop().result()
-                coming += [ahead.submit(self._read, b) for b in batches[i + 1 : i + 2]]
+                coming += [ahead.submit(read, b) for b in batches[i + 1 : i + 2]]
                 yield from self._explain(batch, ready)
-
-    def _read(self, batch: list[ShapeSource]) -> list[tuple[ShapeSource, Any]]:
-        """Each shape read and prepared for the model, or the exception that stopped it."""
-        out: list[tuple[ShapeSource, Any]] = []
-        for src in batch:
-            try:
-                shape = load_source(src)
-            except Exception as exc:
-                out.append((src, _Stage("reading", exc)))
-                continue
-            try:
-                out.append((src, self.explainer.prepare(src, shape)))
-            except Exception as exc:  # as explaining it would have failed
-                out.append((src, exc))
-        return out
 
     def _explain(
         self, batch: list[ShapeSource], ready: list[tuple[ShapeSource, Any]]
@@ -351,21 +336,17 @@ class _Run:
             yield job.source.key
 
     def _fail(self, src: ShapeSource, stage: str, exc: BaseException) -> None:
-        if isinstance(exc, _Stage):
-            stage, exc = exc.stage, exc.error
-        if _no_space(exc):
-            raise _full_disk(self.folder, exc) from exc
-        reason = f"{stage}: {_reason(exc)}"
+        if isinstance(exc, ShapeFailure):
+            if exc.no_space:
+                raise _full_disk(self.folder, exc) from exc
+            reason = f"{exc.stage}: {exc.reason}"
+            stage = exc.stage
+        else:
+            if _no_space(exc):
+                raise _full_disk(self.folder, exc) from exc
+            reason = f"{stage}: {_reason(exc)}"
         log.warning("report: %s failed (%s)", src.label, reason)
         self.failed.append({"shape": src.label, "key": src.key, "stage": stage, "error": reason})
-
-
-class _Stage(Exception):
-    """An exception raised at a named stage (reading a file)."""
-
-    def __init__(self, stage: str, error: BaseException):
-        super().__init__(str(error))
-        self.stage, self.error = stage, error
 
 
 # ---------------------------------------------------------------------------- the report

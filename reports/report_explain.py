@@ -11,9 +11,9 @@ model and machine the batched *forward* alone is worth little (measured with the
 else of an explanation (preprocessing, the assembly) is per shape either way; the switch is
 this module only.
 
-`prepare` does the part of an explanation that needs no model (cleaning, resampling, the scene
-checks) for one shape, so that the report can prepare the next batch in a thread while this one
-runs through the model.
+`preparation` says what the part of an explanation that needs no model takes (cleaning,
+resampling, the scene checks; `report_prepare`), so that the report can prepare the next shapes
+in a thread or in the rendering processes while this batch runs through the model.
 
 The checkpoint's SHA-256 is computed once per report and written into every explanation's
 `model` record (instead of once per shape by the explain library); the familiarity calibration
@@ -29,6 +29,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from xpoint.errors import UsageError
+from xpoint.reports.report_prepare import Preparation
 
 BATCH_SIZE = 16
 """Shapes explained together (the forward pass of `explain_shapes`)."""
@@ -118,14 +119,16 @@ class ReportExplainer:
                 return [(s, self._stamp(e), dt) for s, e in zip(sources, expls)]
         return [self._one(src, shape) for src, shape in zip(sources, shapes)]
 
-    def prepare(self, src: Any, shape: Any) -> Any:
-        """The loaded shape prepared for the model (`prepare_shapes`: cleaned, resampled), to
-        hand to `explain` in its place; the shape as it is with a custom explain function.
-        Needs no model, so it can run ahead in another thread; raises what preparing raises."""
+    def preparation(self) -> Preparation | None:
+        """What preparing a shape for this model takes (`report_prepare.Preparation`: picklable,
+        so a rendering process can do it), or None with a custom explain function (its shapes
+        go to it as read). Needs no model."""
         if self.preparer is None:
-            return shape
+            return None
+        from xpoint.explain.explanation import model_num_points
+
         options = {k: v for k, v in self.kwargs.items() if k != "device"}
-        return self.preparer(self.ckpt, [shape], indices=[src.index], **options)[0]
+        return Preparation(model_num_points(self.ckpt), options)
 
     def _warm_calibration(self) -> None:
         """The model's familiarity calibration, once per model and process, looked up with the

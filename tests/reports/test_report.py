@@ -262,6 +262,7 @@ def test_an_unreadable_shape_fails_alone(setup, tmp_path):
     assert summary.rendered == 1
     assert [f["shape"] for f in summary.failed] == ["bad.npy"]
     assert summary.failed[0]["stage"] == "reading"
+    assert "bad.npy" in summary.failed[0]["error"]
     assert "bad.npy" in (tmp_path / "rep" / "index.html").read_text()
     assert (
         main(
