@@ -7,7 +7,8 @@ description: >
   linear map (model.add_on_hidden: 128, started switched off), so the tied last layer can bend
   the latent space where a linear map cannot; proto-purity-half (xpoint 0.4.4) weighs the
   purity term 0.5 instead of 1, a point between the recipe and proto-no-purity on the trade of
-  purity against ranking. Kept apart from studies/cpu-small.yaml so that one still finishes in
+  purity against ranking; proto-purity-tenth (xpoint 0.4.5) weighs it 0.1, where the term
+  (times the tie's 100) is of the order of the task loss rather than far above it. Kept apart from studies/cpu-small.yaml so that one still finishes in
   about an hour on two cores. Run with
   `OMP_NUM_THREADS=1 xpoint study studies/cpu-small-levers.yaml --out runs/study-cpu-small-levers --jobs 2`.
 data: data/synth
@@ -22,5 +23,6 @@ variants:
   proto: {}
   proto-add-on-mlp: {set: {model.add_on_hidden: 128}}
   proto-purity-half: {set: {train.last_layer_purity: 0.5}}
+  proto-purity-tenth: {set: {train.last_layer_purity: 0.1}}
 tables:
-  ablations: [proto, proto-add-on-mlp, proto-purity-half]
+  ablations: [proto, proto-add-on-mlp, proto-purity-half, proto-purity-tenth]
