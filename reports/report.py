@@ -292,14 +292,18 @@ class _Run:
     def _explained(self, todo: list[ShapeSource]) -> Iterator[tuple[ShapeSource, Any, float]]:
         """(source, Explanation or exception, seconds) per shape, a batch at a time; the next
         batch is read and prepared (`report_prepare.read_one`) in a thread meanwhile, while this
-        one runs through the model."""
+        one runs through the model. The thread keeps the `.h5` files it reads open (and checked
+        once) until the run ends."""
+        from xpoint.data.shapes import OpenSplits
+
         batches = [todo[i : i + self.batch_size] for i in range(0, len(todo), self.batch_size)]
         recipe = self.explainer.preparation()
+        splits = OpenSplits()  # used by the read-ahead thread alone; closed after it ends
 
         def read(batch: list[ShapeSource]) -> list[tuple[ShapeSource, Any]]:
-            return [(src, read_one(src, recipe)) for src in batch]
+            return [(src, read_one(src, recipe, splits)) for src in batch]
 
-        with cf.ThreadPoolExecutor(1, thread_name_prefix="xpoint-read") as ahead:
+        with splits, cf.ThreadPoolExecutor(1, thread_name_prefix="xpoint-read") as ahead:
             coming = [ahead.submit(read, b) for b in batches[:1]]
             for i, batch in enumerate(batches):
                 ready = coming.pop().result()

@@ -62,11 +62,12 @@ class Preparation:
         return prepare_shapes(ckpt, [shape], indices=[src.index], **self.options)[0]
 
 
-def read_one(src: ShapeSource, preparation: Preparation | None) -> Any:
+def read_one(src: ShapeSource, preparation: Preparation | None, splits: Any = None) -> Any:
     """The shape of `src` read and, with a `preparation`, prepared (None: the `LoadedShape` as
-    read, for an explain function of the caller's); a `ShapeFailure` where either failed."""
+    read, for an explain function of the caller's); a `ShapeFailure` where either failed.
+    `splits`: an `xpoint.data.shapes.OpenSplits` (the `.h5` files kept open between shapes)."""
     try:
-        shape = load_source(src)
+        shape = load_source(src, splits)
     except Exception as exc:
         return ShapeFailure.of("reading", exc)
     if preparation is None:

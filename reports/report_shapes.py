@@ -190,8 +190,9 @@ def list_shapes(
     return scan_shapes(data, limit, recursive).shapes
 
 
-def load_source(src: ShapeSource) -> Any:
-    """The `LoadedShape` of a source (labels, category and shape id for `.h5` shapes)."""
+def load_source(src: ShapeSource, splits: Any = None) -> Any:
+    """The `LoadedShape` of a source (labels, category and shape id for `.h5` shapes);
+    `splits`: an `xpoint.data.shapes.OpenSplits` that keeps `.h5` files open between calls."""
     from xpoint.data.shapes import load_shape
 
-    return load_shape(src.path, index=src.index)
+    return load_shape(src.path, index=src.index, splits=splits)

@@ -113,6 +113,7 @@ def load_shape(
     mesh_samples: int = 10000,
     seed: int = 0,
     up: str = "y",
+    splits: OpenSplits | None = None,
 ) -> LoadedShape:
     """Load one shape (see the module docstring for the formats).
 
@@ -124,6 +125,8 @@ def load_shape(
         seed: seeds the surface sampling.
         up: the file's up axis ("y", "-y", "z", "-z", "x", "-x"); points and vertices are
             turned so that it becomes +y, the models' convention (`xpoint.data.orient`).
+        splits: `.h5` files kept open between calls (`OpenSplits`; None: opened and checked
+            for this shape alone).
 
     Raises:
         DataError: missing file, unsupported extension, unreadable or mislabelled file, wrong
@@ -163,7 +166,7 @@ def load_shape(
     elif ext == ".pcd" or (ext == ".ply" and not _ply_has_faces(path)):
         shape = _load_open3d_cloud(path)
     elif ext in (".h5", ".hdf5"):
-        shape = _load_h5(path, 0 if index is None else index)
+        shape = _load_h5(path, 0 if index is None else index, splits)
     else:
         shape = _load_mesh(path, mesh_samples, seed)
     if shape.points.shape[0] == 0:
@@ -535,19 +538,58 @@ def _load_mesh(path: Path, mesh_samples: int, seed: int) -> LoadedShape:
     )
 
 
-def _load_h5(path: Path, index: int) -> LoadedShape:
-    from xpoint.data.h5 import check_values, open_checked
+class OpenSplits:
+    """`.h5` splits kept open between `load_shape(..., splits=...)` calls, each opened and
+    checked (`xpoint.data.h5.open_checked`) once, for reading many shapes of a split: a report
+    reads its shapes this way on its read-ahead thread. For one thread; close it (or use it in a
+    `with` block) when done."""
+
+    def __init__(self) -> None:
+        self._files: dict[str, Any] = {}
+
+    def file(self, path: Path) -> Any:
+        """The open, checked `h5py.File` of `path`."""
+        key = os.fspath(path)
+        if key not in self._files:
+            from xpoint.data.h5 import open_checked
+
+            self._files[key] = open_checked(path)
+        return self._files[key]
+
+    def close(self) -> None:
+        files, self._files = list(self._files.values()), {}
+        for f in files:
+            f.close()
+
+    def __enter__(self) -> OpenSplits:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _load_h5(path: Path, index: int, splits: OpenSplits | None = None) -> LoadedShape:
+    if splits is not None:
+        return _read_h5(splits.file(path), path, index)
+    from xpoint.data.h5 import open_checked
 
     with open_checked(path) as f:
-        s = f["coords"].shape[0]
-        if not -s <= index < s:
-            raise DataError(f"{path}: shape index {index} out of range (the file holds {s})")
-        index %= s
-        points = np.asarray(f["coords"][index], dtype=np.float32)
-        labels = np.asarray(f["labels"][index], dtype=np.float32)
-        part_id = np.asarray(f["part_id"][index], dtype=np.int64) if "part_id" in f else None
-        shape_id = str(f["shape_id"].asstr()[index])
-        category = str(f["category"].asstr()[index])
+        return _read_h5(f, path, index)
+
+
+def _read_h5(f: Any, path: Path, index: int) -> LoadedShape:
+    """Shape `index` of the checked, open split `f` (`xpoint.data.h5.open_checked`)."""
+    from xpoint.data.h5 import check_values
+
+    s = f["coords"].shape[0]
+    if not -s <= index < s:
+        raise DataError(f"{path}: shape index {index} out of range (the file holds {s})")
+    index %= s
+    points = np.asarray(f["coords"][index], dtype=np.float32)
+    labels = np.asarray(f["labels"][index], dtype=np.float32)
+    part_id = np.asarray(f["part_id"][index], dtype=np.int64) if "part_id" in f else None
+    shape_id = str(f["shape_id"].asstr()[index])
+    category = str(f["category"].asstr()[index])
     check_values(path, points[None], labels[None], [shape_id], [index])
     return LoadedShape(
         points, path, "h5", labels=labels, part_id=part_id, category=category, shape_id=shape_id

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from xpoint.data.h5 import write_dataset
-from xpoint.data.shapes import SUPPORTED_EXTENSIONS, load_shape, split_h5_index
+from xpoint.data.shapes import SUPPORTED_EXTENSIONS, OpenSplits, load_shape, split_h5_index
 from xpoint.errors import DataError
 
 
@@ -245,6 +245,33 @@ def test_h5_by_index_and_hash_syntax(tmp_path: Path) -> None:
         load_shape(path, index=4)
     with pytest.raises(DataError, match="selects #2"):
         load_shape(f"{path}#2", index=1)
+
+
+def test_open_splits_check_each_file_once_and_read_the_same(tmp_path: Path, monkeypatch) -> None:
+    import xpoint.data.h5 as h5
+
+    rng = np.random.default_rng(1)
+    paths = [
+        write_dataset(tmp_path / f"{name}.h5", rng.normal(size=(3, 32, 3)),
+                      rng.uniform(size=(3, 32, 18)), list("abc"), ["Mug", "Bag", "Hat"])
+        for name in ("val", "test")
+    ]  # fmt: skip
+    opened: list[Path] = []
+    real = h5.open_checked
+    monkeypatch.setattr(h5, "open_checked", lambda p: opened.append(Path(p)) or real(p))
+    with OpenSplits() as splits:
+        for path in paths * 2:
+            for i in (0, 2, -1):
+                kept = load_shape(path, index=i, splits=splits, up="z")
+                alone = load_shape(path, index=i, up="z")
+                assert (kept.shape_id, kept.category) == (alone.shape_id, alone.category)
+                np.testing.assert_array_equal(kept.points, alone.points)
+                np.testing.assert_array_equal(kept.labels, alone.labels)
+        with pytest.raises(DataError, match="index 3 out of range"):
+            load_shape(paths[0], index=3, splits=splits)
+        files = list(splits._files.values())
+    assert opened.count(paths[0]) == opened.count(paths[1]) == 1 + 6  # once kept, 6 alone
+    assert len(files) == 2 and not any(f.id.valid for f in files)  # closed by the block
 
 
 # --- general refusals ----------------------------------------------------------------------------
