@@ -8,7 +8,12 @@ description: >
   the latent space where a linear map cannot; proto-purity-half (xpoint 0.4.4) weighs the
   purity term 0.5 instead of 1, a point between the recipe and proto-no-purity on the trade of
   purity against ranking; proto-purity-tenth (xpoint 0.4.5) weighs it 0.1, where the term
-  (times the tie's 100) is of the order of the task loss rather than far above it. Kept apart from studies/cpu-small.yaml so that one still finishes in
+  (times the tie's 100) is of the order of the task loss rather than far above it;
+  proto-distill-10 and proto-distill-100 (xpoint 0.4.5) keep the recipe's purity term and add
+  a self-distillation term to the tied last layer (train.last_layer_distill: the KL divergence
+  of the phase's predictions from the model's own at its start), at 10 and 100 (the tie's
+  weight), so that the add-on can make the prototypes pure while the class scores keep their
+  ranking. Kept apart from studies/cpu-small.yaml so that one still finishes in
   about an hour on two cores. Run with
   `OMP_NUM_THREADS=1 xpoint study studies/cpu-small-levers.yaml --out runs/study-cpu-small-levers --jobs 2`.
 data: data/synth
@@ -24,5 +29,7 @@ variants:
   proto-add-on-mlp: {set: {model.add_on_hidden: 128}}
   proto-purity-half: {set: {train.last_layer_purity: 0.5}}
   proto-purity-tenth: {set: {train.last_layer_purity: 0.1}}
+  proto-distill-10: {set: {train.last_layer_distill: 10.0}}
+  proto-distill-100: {set: {train.last_layer_distill: 100.0}}
 tables:
-  ablations: [proto, proto-add-on-mlp, proto-purity-half, proto-purity-tenth]
+  ablations: [proto, proto-add-on-mlp, proto-purity-half, proto-purity-tenth, proto-distill-10, proto-distill-100]

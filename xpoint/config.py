@@ -259,6 +259,11 @@ class TrainConfig:
     """With the tied add-on: weight of `xpoint.losses.support_consistency_loss` (1 - a soft
     consistency: every shape in which a prototype's class is present counts alike) inside the
     tie's penalty, beside `last_layer_purity`; 0: off."""
+    last_layer_distill: float = 0.0
+    """With the tied add-on: weight of a self-distillation term, the KL divergence of the
+    phase's predictions from the model's own at the phase's start, per point (multi-label:
+    the binary cross-entropy to its own starting probabilities), so that the add-on can make
+    the prototypes pure without moving the class scores' ranking far; 0: off."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

@@ -346,6 +346,16 @@ class _TiedAddOn:
         return torch.exp(protos.log_density(cos)), spread
 
     @torch.no_grad()
+    def logits(self, head: Any, batch_size: int) -> Tensor:
+        """(S, N, C) the head's logits over the push set as the phase starts (the teacher of
+        `train.last_layer_distill`)."""
+        out = []
+        for lo in range(0, len(self.features), batch_size):
+            idx = torch.arange(lo, min(lo + batch_size, len(self.features)))
+            out.append(head(self.activations(idx.to(self.features.device))[0]).float())
+        return torch.cat(out)
+
+    @torch.no_grad()
     def finish(self) -> None:
         """Every tied anchor onto its source point's feature under the trained add-on."""
         protos = self.model.prototypes
@@ -405,6 +415,8 @@ def last_layer(
     elif not train_sigma:  # the densities do not change in this phase: compute them once
         with torch.no_grad():
             cached = torch.exp(protos.log_density(cached_in))
+    distill = float(cfg.train.last_layer_distill) if tie is not None else 0.0
+    teacher = tie.logits(head, cfg.train.eval_batch_size) if tie is not None and distill else None
     optimiser = torch.optim.Adam(groups, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
     history = []
@@ -426,6 +438,8 @@ def last_layer(
             loss = task + cfg.loss.last_layer_l1 * l1
             if spread is not None:
                 loss = loss + TIE_SPREAD * spread
+            if teacher is not None:
+                loss = loss + distill * self_distillation(out.logits, teacher[idx], model.task)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -440,6 +454,22 @@ def last_layer(
         p.grad = None
     model.eval()
     return history
+
+
+def self_distillation(logits: Tensor, teacher: Tensor, task: str) -> Tensor:
+    """Mean over points of KL(softmax(teacher) || softmax(logits)) (multi-class), or of the
+    binary cross-entropy of sigmoid(logits) to sigmoid(teacher) (multi-label).
+
+    Args:
+        logits: (B, N, C) the model's logits now.
+        teacher: (B, N, C) its logits at the phase's start (no gradient).
+    """
+    f = torch.nn.functional
+    if task == "multiclass":
+        target = f.log_softmax(teacher.float(), -1)
+        return f.kl_div(f.log_softmax(logits.float(), -1), target, log_target=True,
+                        reduction="none").sum(-1).mean()  # fmt: skip
+    return f.binary_cross_entropy_with_logits(logits.float(), torch.sigmoid(teacher.float()))
 
 
 class _HeadOnly:

@@ -156,3 +156,39 @@ def test_init_add_on_keep_leaves_the_add_on_alone() -> None:
     before = [p.detach().clone() for p in model.add_on.parameters()]
     init_anchors_from_data(model, toy_samples(), cfg, device=torch.device("cpu"))
     assert all(torch.equal(a, b) for a, b in zip(before, model.add_on.parameters(), strict=True))
+
+
+def test_self_distillation_is_zero_at_the_teacher_and_pulls_towards_it() -> None:
+    from xpoint.prototype_schedule import self_distillation
+
+    torch.manual_seed(0)
+    teacher = torch.randn(2, 5, 4)
+    for task in ("multiclass", "multilabel"):
+        start = self_distillation(teacher.clone(), teacher, task)
+        logits = torch.randn(2, 5, 4, requires_grad=True)
+        loss = self_distillation(logits, teacher, task)
+        assert float(loss.detach()) > float(start) - 1e-6
+        loss.backward()
+        step = logits.detach() - 0.5 * logits.grad
+        assert float(self_distillation(step, teacher, task)) < float(loss.detach())
+    assert float(self_distillation(teacher, teacher, "multiclass")) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_the_distilled_tied_last_layer_moves_its_predictions_less() -> None:
+    """With `last_layer_distill` the phase's predictions on the push set stay nearer its
+    starting ones (KL) than without, the purity term on in both."""
+    from xpoint.models.push import push_prototypes
+    from xpoint.prototype_schedule import _TiedAddOn, self_distillation
+
+    data = toy_samples()
+    moved = {}
+    for distill in (0.0, 10.0):
+        model, cfg = _model(
+            last_layer_add_on=True, last_layer_purity=1.0, last_layer_distill=distill
+        )
+        push_prototypes(model, data, refit="keep", select="alive", batch_size=4)
+        start = _TiedAddOn(model, data, cfg, torch.device("cpu")).logits(model.head, 4)
+        last_layer(model, data, cfg, device=torch.device("cpu"), epoch=1)
+        end = _TiedAddOn(model, data, cfg, torch.device("cpu")).logits(model.head, 4)
+        moved[distill] = float(self_distillation(end, start, model.task))
+    assert moved[10.0] < moved[0.0], moved
