@@ -261,9 +261,10 @@ class TrainConfig:
     tie's penalty, beside `last_layer_purity`; 0: off."""
     last_layer_distill: float = 0.0
     """With the tied add-on: weight of a self-distillation term, the KL divergence of the
-    phase's predictions from the model's own at the phase's start, per point (multi-label:
-    the binary cross-entropy to its own starting probabilities), so that the add-on can make
-    the prototypes pure without moving the class scores' ranking far; 0: off."""
+    phase's predictions from the model's own just before the push, per point (multi-label: the
+    binary cross-entropy to those probabilities; `xpoint.prototype_schedule.self_distillation`),
+    so that the add-on can make the prototypes pure without moving the class scores' ranking
+    far from the joint-trained model's; 0: off."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

@@ -346,13 +346,20 @@ class _TiedAddOn:
         return torch.exp(protos.log_density(cos)), spread
 
     @torch.no_grad()
-    def logits(self, head: Any, batch_size: int) -> Tensor:
-        """(S, N, C) the head's logits over the push set as the phase starts (the teacher of
-        `train.last_layer_distill`)."""
+    def logits(self, snapshot: tuple[Any, Any] | None, batch_size: int) -> Tensor:
+        """(S, N, C) logits over the push set: the model's as it is (its tied anchors), or with
+        `snapshot`'s prototype layer and head (`prediction_snapshot`) on this add-on."""
         out = []
         for lo in range(0, len(self.features), batch_size):
             idx = torch.arange(lo, min(lo + batch_size, len(self.features)))
-            out.append(head(self.activations(idx.to(self.features.device))[0]).float())
+            idx = idx.to(self.features.device)
+            if snapshot is None:
+                out.append(self.model.head(self.activations(idx)[0]).float())
+                continue
+            protos, head = snapshot
+            z = torch.nn.functional.normalize(self.model.add_on(self.features[idx]), dim=-1)
+            cos = (z @ protos.anchors.detach().float().T).clamp(-1.0, 1.0)
+            out.append(head(torch.exp(protos.log_density(cos))).float())
         return torch.cat(out)
 
     @torch.no_grad()
@@ -381,11 +388,26 @@ def _last_layer_weights(cfg: Any, model: Any, moving: bool) -> tuple[Any, Any]:
     return weights, model if any(terms.values()) else cast(Any, _HeadOnly(model))
 
 
+def prediction_snapshot(model: Any) -> tuple[Any, Any]:
+    """Copies of the model's prototype layer and head, taken before a push: the teacher of
+    `train.last_layer_distill` (the joint-trained model's predictions, which the push changes)."""
+    import copy
+
+    return copy.deepcopy(model.prototypes), copy.deepcopy(model.head)
+
+
 def last_layer(
-    model: Any, dataset: Any, cfg: Any, *, device: Any, epoch: int
+    model: Any,
+    dataset: Any,
+    cfg: Any,
+    *,
+    device: Any,
+    epoch: int,
+    teacher: tuple[Any, Any] | None = None,
 ) -> list[dict[str, float]]:
     """`cfg.train.last_layer_epochs` epochs of the head (and sigma, and the tied add-on) alone
-    (module docstring).
+    (module docstring). `teacher`: `prediction_snapshot` before the push, which
+    `train.last_layer_distill` needs (with the tied add-on).
 
     Returns:
         Per epoch the mean `loss`, `task` (CE + Dice) and `l1` over the shapes.
@@ -416,7 +438,13 @@ def last_layer(
         with torch.no_grad():
             cached = torch.exp(protos.log_density(cached_in))
     distill = float(cfg.train.last_layer_distill) if tie is not None else 0.0
-    teacher = tie.logits(head, cfg.train.eval_batch_size) if tie is not None and distill else None
+    if distill and teacher is None:
+        raise ValueError(
+            "train.last_layer_distill: pass the prediction_snapshot from before the push"
+        )
+    targets = (
+        tie.logits(teacher, cfg.train.eval_batch_size) if tie is not None and distill else None
+    )
     optimiser = torch.optim.Adam(groups, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
     history = []
@@ -438,8 +466,8 @@ def last_layer(
             loss = task + cfg.loss.last_layer_l1 * l1
             if spread is not None:
                 loss = loss + TIE_SPREAD * spread
-            if teacher is not None:
-                loss = loss + distill * self_distillation(out.logits, teacher[idx], model.task)
+            if targets is not None:
+                loss = loss + distill * self_distillation(out.logits, targets[idx], model.task)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -486,8 +514,10 @@ __all__ = [
     "init_anchors_from_data",
     "last_layer",
     "phase",
+    "prediction_snapshot",
     "push",
     "pushes_after",
     "reseed_prototypes",
+    "self_distillation",
     "set_head_trainable",
 ]

@@ -844,9 +844,10 @@ def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict
         )
     dataset = _push_dataset(run)
     dead = list(health["dead"]) if health is not None else []
+    teacher = schedule.prediction_snapshot(run.model) if run.cfg.train.last_layer_distill else None
     info = schedule.push(run.model, dataset, run.cfg, device=run.device, dead=dead)
     info["last_layer"] = schedule.last_layer(
-        run.model, dataset, run.cfg, device=run.device, epoch=epoch
+        run.model, dataset, run.cfg, device=run.device, epoch=epoch, teacher=teacher
     )
     # every rank pushed the same model on the same shapes; rank 0's result is made everyone's
     dist.broadcast_module(run.model)

@@ -174,21 +174,26 @@ def test_self_distillation_is_zero_at_the_teacher_and_pulls_towards_it() -> None
     assert float(self_distillation(teacher, teacher, "multiclass")) == pytest.approx(0.0, abs=1e-6)
 
 
-def test_the_distilled_tied_last_layer_moves_its_predictions_less() -> None:
-    """With `last_layer_distill` the phase's predictions on the push set stay nearer its
-    starting ones (KL) than without, the purity term on in both."""
+def test_the_distilled_tied_last_layer_stays_nearer_the_model_before_the_push() -> None:
+    """With `last_layer_distill` the phase ends with predictions on the push set nearer (KL)
+    those of the model before the push than without, the purity term on in both."""
     from xpoint.models.push import push_prototypes
-    from xpoint.prototype_schedule import _TiedAddOn, self_distillation
+    from xpoint.prototype_schedule import _TiedAddOn, prediction_snapshot, self_distillation
 
     data = toy_samples()
+    cpu = torch.device("cpu")
     moved = {}
     for distill in (0.0, 10.0):
         model, cfg = _model(
             last_layer_add_on=True, last_layer_purity=1.0, last_layer_distill=distill
         )
+        snapshot = prediction_snapshot(model)
         push_prototypes(model, data, refit="keep", select="alive", batch_size=4)
-        start = _TiedAddOn(model, data, cfg, torch.device("cpu")).logits(model.head, 4)
-        last_layer(model, data, cfg, device=torch.device("cpu"), epoch=1)
-        end = _TiedAddOn(model, data, cfg, torch.device("cpu")).logits(model.head, 4)
-        moved[distill] = float(self_distillation(end, start, model.task))
+        before = _TiedAddOn(model, data, cfg, cpu).logits(snapshot, 4)  # the add-on unchanged
+        if distill:
+            with pytest.raises(ValueError, match="prediction_snapshot"):
+                last_layer(model, data, cfg, device=cpu, epoch=1)
+        last_layer(model, data, cfg, device=cpu, epoch=1, teacher=snapshot)
+        after = _TiedAddOn(model, data, cfg, cpu).logits(None, 4)
+        moved[distill] = float(self_distillation(after, before, model.task))
     assert moved[10.0] < moved[0.0], moved
