@@ -377,6 +377,7 @@ def explanation_context(
     prefix: str = "v",
     affordance_png: Callable[[int], str | None] | None = None,
     max_example_viewers: int = MAX_EXAMPLE_VIEWERS,
+    text: str | None = None,
 ) -> dict[str, Any]:
     """What the `_explanation.html.j2` macros draw, as plain values and viewer Markup.
 
@@ -385,6 +386,8 @@ def explanation_context(
         prefix: viewer id prefix (unique per page).
         affordance_png: i -> the image src of affordance i's PNG row, or None for none.
         max_example_viewers: interactive training-example viewers per prototype.
+        text: `json_text` of the explanation when the caller has it already (it wrote
+            explanation.json), so that the page does not encode it again.
     """
     data = expl.json_dict()
     inp = dict(data.get("input") or {})
@@ -401,7 +404,7 @@ def explanation_context(
         )
         for i, aff in enumerate(data.get("affordances") or [])
     ]
-    text = json_text(data)
+    text = json_text(data) if text is None else text
     input_rows = _kv_rows(inp, INPUT_ROWS)
     model_rows = _kv_rows(model, MODEL_ROWS) + _kv_rows(fam, FAMILIARITY_ROWS)
     return {
@@ -437,13 +440,16 @@ def explanation_context(
 # ---------------------------------------------------------------------------- the three files
 
 
-def render_explanation_html(expl: Explanation, figure_src: str | None = None) -> str:
+def render_explanation_html(
+    expl: Explanation, figure_src: str | None = None, *, text: str | None = None
+) -> str:
     """The self-contained explanation page.
 
     Args:
         figure_src: the explanation PNG as an image src (a data URI), or None to leave it out.
+        text: the explanation's `json_text`, when the caller has it (`explanation_context`).
     """
-    ex = explanation_context(expl, prefix="v")
+    ex = explanation_context(expl, prefix="v", text=text)
     return render_page(
         "explanation.html.j2", title=f"{ex['name']}: xpoint explanation", ex=ex, figure=figure_src
     )
@@ -466,12 +472,13 @@ def write_explanation_files(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {"json": out / "explanation.json"}
-    write_text(files["json"], json_text(expl.json_dict()) + "\n")
+    text = json_text(expl.json_dict())
+    write_text(files["json"], text + "\n")
     figure = None
     if png:
         files["png"] = out / "explanation.png"
         render_explanation_png(expl, files["png"], dpi=dpi)
         figure = png_data_uri(files["png"])
     files["html"] = out / "explanation.html"
-    write_text(files["html"], render_explanation_html(expl, figure))
+    write_text(files["html"], render_explanation_html(expl, figure, text=text))
     return files

@@ -177,7 +177,8 @@ def _write_pngs(job: ShapeJob, folder: ReportFolder) -> tuple[dict[int, str], li
     return pngs, written
 
 
-def _write_page(job: ShapeJob, folder: ReportFolder, pngs: dict[int, str]) -> str:
+def _write_page(job: ShapeJob, folder: ReportFolder, pngs: dict[int, str], text: str) -> str:
+    """The shape's page; `text`: its explanation.json as written (the page shows it too)."""
     from xpoint.reports.explanation_page import explanation_context, render_page
 
     src = job.source
@@ -185,7 +186,7 @@ def _write_page(job: ShapeJob, folder: ReportFolder, pngs: dict[int, str]) -> st
         "report_shape.html.j2",
         assets_href="../assets",
         title=f"{src.label}: xpoint report",
-        ex=explanation_context(job.expl, prefix="v", affordance_png=pngs.get),
+        ex=explanation_context(job.expl, prefix="v", affordance_png=pngs.get, text=text),
         source=src,
         prediction_png=f"{src.key}/prediction.png" if job.png else None,
         truth_rows=truth_rows(job.expl, job.metrics),
@@ -219,13 +220,14 @@ def render_shape(job: ShapeJob) -> dict[str, Any]:
     folder = ReportFolder(job.out)
     base = job.base
     folder.write_json(f"{base}/{SHAPE_MARKER}", _marker(job, complete=False))
-    folder.write_text(f"{base}/explanation.json", json_text(job.expl.data or {}) + "\n")
+    text = json_text(job.expl.data or {})
+    folder.write_text(f"{base}/explanation.json", text + "\n")
     written = [f"{base}/{SHAPE_MARKER}", f"{base}/explanation.json"]
     pngs: dict[int, str] = {}
     if job.png:
         pngs, files = _write_pngs(job, folder)
         written += files
-    written.append(_write_page(job, folder, pngs))
+    written.append(_write_page(job, folder, pngs, text))
     listed = set(job.previous)
     for stale in sorted(listed - set(written)):  # an earlier render's files, ours by the manifest
         if stale.startswith(f"{base}/"):

@@ -75,6 +75,16 @@ def test_page_embeds_the_data_it_claims(written):
     assert set(np.flatnonzero(patch)) == set(ex.patch.tolist())
 
 
+def test_the_page_shows_explanation_json_as_written(written):
+    import html
+    import re
+
+    _, files, _ = written
+    shown = re.search(r'<pre class="xp-json">(.*?)</pre>', files["html"].read_text(), re.S)
+    assert shown is not None
+    assert html.unescape(shown.group(1)) + "\n" == files["json"].read_text()
+
+
 def test_page_shows_sentences_and_prototype_tables(written):
     expl, files, _ = written
     text = " ".join(se.parse_html(files["html"].read_text()).text)

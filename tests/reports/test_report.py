@@ -5,6 +5,8 @@ The report's survival (kills, links, locks, failures) is tested in test_report_s
 from __future__ import annotations
 
 import json
+import re
+from html import unescape
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +84,9 @@ def test_report_writes_index_pages_and_pngs(built):
         assert '<script src="../assets/viewer.js">' in html
         assert "prediction.png" in html and 'data-points="128"' in html
         assert "Prediction vs ground truth" in html
+        shown = re.search(r'<pre class="xp-json">(.*?)</pre>', html, re.S)
+        assert shown is not None  # the page shows explanation.json as written
+        assert unescape(shown.group(1)) + "\n" == (folder / "explanation.json").read_text()
         assert (folder / "done.json").is_file()
     index = summary.index.read_text()
     se.assert_offline(index)
