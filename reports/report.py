@@ -62,7 +62,6 @@ from xpoint.reports.report_index import (
 from xpoint.reports.report_metrics import aggregate_metrics
 from xpoint.reports.report_pool import RenderPool
 from xpoint.reports.report_prepare import ShapeFailure, read_one
-from xpoint.reports.report_prepare import reason as _reason
 from xpoint.reports.report_render import (
     REPORT_FORMAT,
     SHAPE_MARKER,
@@ -340,15 +339,10 @@ class _Run:
             yield job.source.key
 
     def _fail(self, src: ShapeSource, stage: str, exc: BaseException) -> None:
-        if isinstance(exc, ShapeFailure):
-            if exc.no_space:
-                raise _full_disk(self.folder, exc) from exc
-            reason = f"{exc.stage}: {exc.reason}"
-            stage = exc.stage
-        else:
-            if _no_space(exc):
-                raise _full_disk(self.folder, exc) from exc
-            reason = f"{stage}: {_reason(exc)}"
+        failure = exc if isinstance(exc, ShapeFailure) else ShapeFailure.of(stage, exc)
+        if failure.no_space:
+            raise _full_disk(self.folder, exc) from exc
+        stage, reason = failure.stage, str(failure)
         log.warning("report: %s failed (%s)", src.label, reason)
         self.failed.append({"shape": src.label, "key": src.key, "stage": stage, "error": reason})
 

@@ -11,9 +11,9 @@ model and machine the batched *forward* alone is worth little (measured with the
 else of an explanation (preprocessing, the assembly) is per shape either way; the switch is
 this module only.
 
-`preparation` says what the part of an explanation that needs no model takes (cleaning,
-resampling, the scene checks; `report_prepare`), so that the report can prepare the next shapes
-in a thread or in the rendering processes while this batch runs through the model.
+`preparation` is the part of an explanation that needs no model (cleaning, resampling, the
+scene checks; `report_prepare`), so that the report can prepare the next batch in a thread
+while this one runs through the model.
 
 The checkpoint's SHA-256 is computed once per report and written into every explanation's
 `model` record (instead of once per shape by the explain library); the familiarity calibration
@@ -120,15 +120,12 @@ class ReportExplainer:
         return [self._one(src, shape) for src, shape in zip(sources, shapes)]
 
     def preparation(self) -> Preparation | None:
-        """What preparing a shape for this model takes (`report_prepare.Preparation`: picklable,
-        so a rendering process can do it), or None with a custom explain function (its shapes
-        go to it as read). Needs no model."""
+        """How a shape is prepared for this model (`report_prepare.Preparation`), or None with
+        a custom explain function (its shapes go to it as read). Needs no model."""
         if self.preparer is None:
             return None
-        from xpoint.explain.explanation import model_num_points
-
         options = {k: v for k, v in self.kwargs.items() if k != "device"}
-        return Preparation(model_num_points(self.ckpt), options)
+        return Preparation(self.preparer, self.ckpt, options)
 
     def _warm_calibration(self) -> None:
         """The model's familiarity calibration, once per model and process, looked up with the

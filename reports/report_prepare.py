@@ -12,11 +12,15 @@ as a `ShapeFailure` that names its stage.
 from __future__ import annotations
 
 import errno as _errno
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from xpoint.errors import XPointError
 from xpoint.reports.report_shapes import ShapeSource, load_source
+
+if TYPE_CHECKING:  # pragma: no cover
+    from xpoint.data.shapes import OpenSplits
 
 
 def reason(exc: BaseException) -> str:
@@ -48,24 +52,25 @@ class ShapeFailure(Exception):
 
 @dataclass(frozen=True)
 class Preparation:
-    """What `prepare_shapes` needs of a model (no weights): its point count and the
-    explanation's options (`top_k`, `seed`, `up`, ...; not the device)."""
+    """How a shape is prepared for the model: `prepare` (`prepare_shapes`) with the model's
+    checkpoint (it reads the config) and the explanation's options (`top_k`, `seed`, `up`, ...;
+    not the device)."""
 
-    num_points: int
-    options: dict[str, Any] = field(default_factory=dict)
+    prepare: Callable[..., list[Any]]
+    ckpt: Mapping[str, Any]
+    options: Mapping[str, Any] = field(default_factory=dict)
 
     def __call__(self, src: ShapeSource, shape: Any) -> Any:
         """`shape` (a `LoadedShape`) prepared for the model: a `PreparedShape`."""
-        from xpoint.explain.preparation import prepare_shapes
-
-        ckpt = {"config": {"data": {"num_points": self.num_points}}}
-        return prepare_shapes(ckpt, [shape], indices=[src.index], **self.options)[0]
+        return self.prepare(self.ckpt, [shape], indices=[src.index], **self.options)[0]
 
 
-def read_one(src: ShapeSource, preparation: Preparation | None, splits: Any = None) -> Any:
+def read_one(
+    src: ShapeSource, preparation: Preparation | None, splits: OpenSplits | None = None
+) -> Any:
     """The shape of `src` read and, with a `preparation`, prepared (None: the `LoadedShape` as
     read, for an explain function of the caller's); a `ShapeFailure` where either failed.
-    `splits`: an `xpoint.data.shapes.OpenSplits` (the `.h5` files kept open between shapes)."""
+    `splits`: the `.h5` files kept open between shapes."""
     try:
         shape = load_source(src, splits)
     except Exception as exc:

@@ -13,9 +13,12 @@ import re
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from xpoint.errors import DataError, UsageError, XPointError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from xpoint.data.shapes import OpenSplits
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 _H5 = (".h5", ".hdf5")
@@ -190,9 +193,9 @@ def list_shapes(
     return scan_shapes(data, limit, recursive).shapes
 
 
-def load_source(src: ShapeSource, splits: Any = None) -> Any:
+def load_source(src: ShapeSource, splits: OpenSplits | None = None) -> Any:
     """The `LoadedShape` of a source (labels, category and shape id for `.h5` shapes);
-    `splits`: an `xpoint.data.shapes.OpenSplits` that keeps `.h5` files open between calls."""
+    `splits`: the `.h5` files kept open between calls."""
     from xpoint.data.shapes import load_shape
 
     return load_shape(src.path, index=src.index, splits=splits)

@@ -346,19 +346,15 @@ class _TiedAddOn:
         return torch.exp(protos.log_density(cos)), spread
 
     @torch.no_grad()
-    def logits(self, snapshot: tuple[Any, Any] | None, batch_size: int) -> Tensor:
-        """(S, N, C) logits over the push set: the model's as it is (its tied anchors), or with
-        `snapshot`'s prototype layer and head (`prediction_snapshot`) on this add-on."""
+    def logits(self, snapshot: tuple[Any, Any], batch_size: int) -> Tensor:
+        """(S, N, C) logits over the push set of `snapshot`'s prototype layer and head
+        (`prediction_snapshot`) on this add-on."""
+        protos, head = snapshot
+        anchors = protos.anchors.detach().float()
         out = []
         for lo in range(0, len(self.features), batch_size):
-            idx = torch.arange(lo, min(lo + batch_size, len(self.features)))
-            idx = idx.to(self.features.device)
-            if snapshot is None:
-                out.append(self.model.head(self.activations(idx)[0]).float())
-                continue
-            protos, head = snapshot
-            z = torch.nn.functional.normalize(self.model.add_on(self.features[idx]), dim=-1)
-            cos = (z @ protos.anchors.detach().float().T).clamp(-1.0, 1.0)
+            z = self.model.add_on(self.features[lo : lo + batch_size])
+            cos = (torch.nn.functional.normalize(z, dim=-1) @ anchors.T).clamp(-1.0, 1.0)
             out.append(head(torch.exp(protos.log_density(cos))).float())
         return torch.cat(out)
 
@@ -437,14 +433,14 @@ def last_layer(
     elif not train_sigma:  # the densities do not change in this phase: compute them once
         with torch.no_grad():
             cached = torch.exp(protos.log_density(cached_in))
+    targets = None  # the teacher's logits (`train.last_layer_distill`, with the tied add-on)
     distill = float(cfg.train.last_layer_distill) if tie is not None else 0.0
-    if distill and teacher is None:
-        raise ValueError(
-            "train.last_layer_distill: pass the prediction_snapshot from before the push"
-        )
-    targets = (
-        tie.logits(teacher, cfg.train.eval_batch_size) if tie is not None and distill else None
-    )
+    if tie is not None and distill:
+        if teacher is None:
+            raise ValueError(
+                "train.last_layer_distill: pass the prediction_snapshot from before the push"
+            )
+        targets = tie.logits(teacher, cfg.train.eval_batch_size)
     optimiser = torch.optim.Adam(groups, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
     history = []

@@ -17,6 +17,10 @@ def _source(path, index=None):
     return ShapeSource(key="k", label="label", path=path, index=index)
 
 
+def _recipe(points, **options):
+    return Preparation(prepare_shapes, {"config": {"data": {"num_points": points}}}, options)
+
+
 def test_a_failure_keeps_its_stage_reason_and_errno():
     failure = ShapeFailure.of("reading", OSError(errno.ENOSPC, "No space left on device"))
     assert (failure.stage, failure.errno) == ("reading", errno.ENOSPC)
@@ -34,18 +38,18 @@ def test_reason_names_foreign_errors_by_type_and_xpoint_errors_by_message():
 def test_read_one_returns_failures_with_their_stage(tmp_path):
     bad = tmp_path / "bad.npy"
     bad.write_bytes(b"not numpy")
-    got = read_one(_source(bad), Preparation(64))
+    got = read_one(_source(bad), _recipe(64))
     assert isinstance(got, ShapeFailure) and got.stage == "reading" and "bad.npy" in got.reason
     good = tmp_path / "good.npy"
     np.save(good, se.mug(100, np.random.default_rng(0))[0])
-    got = read_one(_source(good), Preparation(64, {"top_k": 0}))  # explaining it would fail
+    got = read_one(_source(good), _recipe(64, top_k=0))  # explaining it would fail
     assert isinstance(got, ShapeFailure) and got.stage == "explaining" and "top_k" in got.reason
 
 
 def test_a_preparation_prepares_as_prepare_shapes_does(tmp_path):
     path = tmp_path / "mug.npy"
     np.save(path, se.mug(300, np.random.default_rng(3))[0])
-    got = read_one(_source(path), Preparation(64, {"seed": 5, "top_k": 2}))
+    got = read_one(_source(path), _recipe(64, seed=5, top_k=2))
     ckpt = {"config": {"data": {"num_points": 64}}}
     want = prepare_shapes(ckpt, [str(path)], seed=5, top_k=2)[0]
     assert got.key == want.key

@@ -194,6 +194,6 @@ def test_the_distilled_tied_last_layer_stays_nearer_the_model_before_the_push() 
             with pytest.raises(ValueError, match="prediction_snapshot"):
                 last_layer(model, data, cfg, device=cpu, epoch=1)
         last_layer(model, data, cfg, device=cpu, epoch=1, teacher=snapshot)
-        after = _TiedAddOn(model, data, cfg, cpu).logits(None, 4)
+        after = _TiedAddOn(model, data, cfg, cpu).logits(prediction_snapshot(model), 4)
         moved[distill] = float(self_distillation(after, before, model.task))
     assert moved[10.0] < moved[0.0], moved
