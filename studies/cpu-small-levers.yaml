@@ -13,7 +13,10 @@ description: >
   a self-distillation term to the tied last layer (train.last_layer_distill: the KL divergence
   of the phase's predictions from the model's own at its start), at 10 and 100 (the tie's
   weight), so that the add-on can make the prototypes pure while the class scores keep their
-  ranking. Kept apart from studies/cpu-small.yaml so that one still finishes in
+  ranking; proto-tied (xpoint 0.4.6) adds the tied joint phase after the push
+  (train.tied_epochs: 2 epochs of the whole network at lr 2e-4 while every pushed anchor is
+  its source point's feature through the whole network, with the soft support purity at 1,
+  train.tied_purity), then the recipe's tied last layer again. Kept apart from studies/cpu-small.yaml so that one still finishes in
   about an hour on two cores. Run with
   `OMP_NUM_THREADS=1 xpoint study studies/cpu-small-levers.yaml --out runs/study-cpu-small-levers --jobs 2`.
 data: data/synth
@@ -31,5 +34,6 @@ variants:
   proto-purity-tenth: {set: {train.last_layer_purity: 0.1}}
   proto-distill-10: {set: {train.last_layer_distill: 10.0}}
   proto-distill-100: {set: {train.last_layer_distill: 100.0}}
+  proto-tied: {set: {train.tied_epochs: 2, train.tied_purity: 1.0}}
 tables:
-  ablations: [proto, proto-add-on-mlp, proto-purity-half, proto-purity-tenth, proto-distill-10, proto-distill-100]
+  ablations: [proto, proto-add-on-mlp, proto-purity-half, proto-purity-tenth, proto-distill-10, proto-distill-100, proto-tied]

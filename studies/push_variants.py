@@ -32,13 +32,15 @@ from xpoint.data.h5 import ShapeDataset
 from xpoint.evaluate import evaluate_model
 from xpoint.health import prototype_health
 from xpoint.models import pure_anchors
-from xpoint.train import _carve_selection, _resolve_data, push_set
+from xpoint.tied_joint import TiedSources, tied_joint
+from xpoint.train import _carve_selection, _datasets, _resolve_data, push_set
 
 
 def _push_set(cfg, data: Path):
-    """The run's push set, as `xpoint train` builds it, and its training file."""
+    """The run's push set and its augmented training set, as `xpoint train` builds them, and
+    its training file."""
     splits = _carve_selection(_resolve_data(data, cfg), cfg)
-    return push_set(splits, cfg), splits.train_file
+    return push_set(splits, cfg), _datasets(splits, cfg)[0], splits.train_file
 
 
 def consistency(model, dataset) -> tuple[float, int, int]:
@@ -66,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         default="nearest,distinct,pure",
         help="push variants; `pure:OBJECTIVE` sets xpoint.models.pure_anchors.OBJECTIVE, "
         "`+add_on` / `+sigma` turn on train.last_layer_add_on / last_layer_sigma, "
-        "`+KEY=VALUE` sets train.last_layer_KEY (purity, consistency, add_on_lr, epochs, ...)",
+        "`+KEY=VALUE` sets train.last_layer_KEY (purity, consistency, add_on_lr, epochs, ...), "
+        "`+tied_KEY=VALUE` sets train.tied_KEY (the tied joint phase: epochs, lr, purity)",
     )
     ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
     ap.add_argument("--threads", type=int, default=2)
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     source = args.run / "unprojected.pt"
     cfg = checkpoint_config(load_checkpoint(source))
-    push_set, train_file = _push_set(cfg, args.data)
+    push_set, train_set, train_file = _push_set(cfg, args.data)
     lo, hi = (int(v) for v in args.unseen.split(":"))
     if cfg.data.max_train_shapes is None or lo < cfg.data.max_train_shapes:
         raise SystemExit(f"--unseen {args.unseen}: the run trained on these shapes")
@@ -95,12 +98,22 @@ def main(argv: list[str] | None = None) -> int:
         train = replace(cfg.train, push_select=select)
         for extra in extras:  # last-layer options: `+add_on`, `+sigma`, `+add_on_lr=0.001`
             key, _, value = extra.partition("=")
+            if key.startswith("tied_"):  # the tied joint phase: `+tied_epochs=2`, `+tied_lr=..`
+                train = replace(
+                    train, **{key: int(value) if key == "tied_epochs" else float(value)}
+                )
+                continue
             train = replace(train, **{f"last_layer_{key}": float(value) if value else True})
         run_cfg = replace(cfg, train=train)
         tic = time.perf_counter()
         info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])
         seconds = time.perf_counter() - tic
         schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs)
+        if run_cfg.train.tied_epochs > 0:  # as `xpoint train`: tied phase, then the head again
+            tied = TiedSources.from_push(push_set, info)
+            tied_joint(model, push_set, train_set, tied, run_cfg, device="cpu",
+                       epoch=cfg.train.epochs)  # fmt: skip
+            schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs + 1)
         h = prototype_health(model, unseen, batch_size=32, sources=info["duplicate_sources"])
         mean, good, counted = consistency(model, unseen)
         m = evaluate_model(model, unseen, batch_size=32, progress=False)

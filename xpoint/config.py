@@ -265,6 +265,16 @@ class TrainConfig:
     binary cross-entropy to those probabilities; `xpoint.prototype_schedule.self_distillation`),
     so that the add-on can make the prototypes pure without moving the class scores' ranking
     far from the joint-trained model's; 0: off."""
+    tied_epochs: int = 0
+    """Epochs of the tied joint phase after each push, before the last-layer phase: every
+    parameter but the anchors trains on the augmented training shapes while every pushed anchor
+    is its source training point's feature, recomputed through the whole network at each step,
+    so the model stays projected (`xpoint.tied_joint`); 0: off."""
+    tied_lr: float = 2e-4
+    """AdamW learning rate of the tied joint phase."""
+    tied_purity: float = 0.0
+    """Weight of `xpoint.losses.support_purity_loss` in the tied joint phase (times
+    `xpoint.prototype_schedule.TIE_SPREAD`, as `last_layer_purity`); 0: off."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

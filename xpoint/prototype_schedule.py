@@ -202,7 +202,8 @@ def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) ->
 
     Returns:
         JSON-able: `reseeded`, `duplicate_sources` (groups sharing a source point),
-        `unprojected` (prototypes without candidates).
+        `unprojected` (prototypes without candidates), `sources` (`shape` and `point`: each
+        prototype's source, a push-set shape index and a point index of it).
     """
     bs = cfg.train.eval_batch_size
     reseeded = (
@@ -223,6 +224,10 @@ def push(model: Any, dataset: Any, cfg: Any, *, device: Any, dead: list[int]) ->
         "reseeded": reseeded,
         "duplicate_sources": sources["duplicates"],
         "unprojected": [j for j in range(len(has)) if not bool(has[j])],
+        "sources": {
+            "shape": [int(v) for v in sources["shape"].tolist()],
+            "point": [int(v) for v in sources["point"].tolist()],
+        },
     }
 
 

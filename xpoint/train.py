@@ -849,6 +849,16 @@ def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict
     info["last_layer"] = schedule.last_layer(
         run.model, dataset, run.cfg, device=run.device, epoch=epoch, teacher=teacher
     )
+    if run.cfg.train.tied_epochs > 0:  # the whole network on the pushed anchors, then the head
+        from xpoint.tied_joint import TiedSources, tied_joint
+
+        tied = TiedSources.from_push(dataset, info)
+        info["tied_joint"] = tied_joint(
+            run.model, dataset, run.loader.dataset, tied, run.cfg, device=run.device, epoch=epoch
+        )
+        info["last_layer_after_tied"] = schedule.last_layer(
+            run.model, dataset, run.cfg, device=run.device, epoch=epoch + 1
+        )
     # every rank pushed the same model on the same shapes; rank 0's result is made everyone's
     dist.broadcast_module(run.model)
     info["seconds"] = round(time.perf_counter() - tic, 3)

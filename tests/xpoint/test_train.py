@@ -162,6 +162,27 @@ def test_pushed_best_pt_anchors_sit_on_training_points(run3) -> None:
     assert torch.allclose(best[has], torch.ones_like(best[has]), atol=1e-5)
 
 
+def test_a_tied_joint_phase_keeps_best_pt_projected(tmp_path: Path, data: Path) -> None:
+    from xpoint.train import projection_set
+
+    cfg = tiny_config(train={"epochs": 2, "tied_epochs": 1, "tied_purity": 1.0})
+    run = tmp_path / "run"
+    train(cfg, data, run, device="cpu", progress=False, command="xpoint train ...")
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    push = records[-1]["push"]
+    assert len(push["tied_joint"]) == 1 and push["last_layer_after_tied"]
+    model, _ = load_model(run / "best.pt")
+    dataset = projection_set(cfg, data)
+    shapes, points = push["sources"]["shape"], push["sources"]["point"]
+    with torch.no_grad():
+        for j in range(len(shapes)):
+            if j in push["unprojected"]:
+                continue
+            z = model(dataset[shapes[j]]["points"][None]).features[0, points[j]]
+            cos = torch.nn.functional.normalize(z, dim=0) @ model.prototypes.anchors[j]
+            assert float(cos) > 1 - 1e-5, j  # every anchor on the source the push named
+
+
 def test_warm_up_keeps_the_head_at_its_initialisation(tmp_path: Path, data: Path) -> None:
     cfg = tiny_config(train={"epochs": 1, "warmup_epochs": 1, "push_at_end": False})
     train(cfg, data, tmp_path / "run", device="cpu", progress=False)
