@@ -276,6 +276,13 @@ pairs of relu(cosine - `TIE_MARGIN`)^2 (`xpoint.losses.diversity_loss` times the
 zero while a class's anchors keep cosine <= 0.85 to each other)."""
 
 
+def same_class_pairs(owners: Tensor) -> int:
+    """How many ordered pairs (j != k) of class-specific prototypes share a class: the tie's
+    spread term is `xpoint.losses.diversity_loss` (their mean) times this, their sum."""
+    same = (owners.unsqueeze(0) == owners.unsqueeze(1)) & (owners >= 0)
+    return int(same.sum()) - int((owners >= 0).sum())
+
+
 def _tied_anchors(model: Any, sources: Tensor, tied: Tensor) -> Tensor:
     """(P, D) unit anchors: the add-on's outputs at the tied sources, the others as they are."""
     fixed = model.prototypes.anchors.detach().float()
@@ -311,12 +318,7 @@ class _TiedAddOn:
             model, dataset, cfg.train.eval_batch_size, device
         )
         self.sources, self.tied = tied_sources(model, self.features)
-        owners = model.prototypes.prototype_class
-        self.pairs = int(
-            ((owners.unsqueeze(0) == owners.unsqueeze(1)) & (owners >= 0)).sum()
-        ) - int(
-            (owners >= 0).sum()
-        )  # same-class ordered pairs: the spread term is their sum, not their mean
+        self.pairs = same_class_pairs(model.prototypes.prototype_class)
         self.purity = float(cfg.train.last_layer_purity)
         self.consistency = float(cfg.train.last_layer_consistency)
         self.lr = cfg.train.last_layer_add_on_lr
@@ -519,6 +521,7 @@ __all__ = [
     "push",
     "pushes_after",
     "reseed_prototypes",
+    "same_class_pairs",
     "self_distillation",
     "set_head_trainable",
 ]

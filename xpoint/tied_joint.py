@@ -104,16 +104,14 @@ def tied_joint(
 
     from xpoint.data.transforms import multiclass_targets
     from xpoint.losses import diversity_loss, support_purity_loss, total_loss
-    from xpoint.prototype_schedule import TIE_MARGIN, TIE_SPREAD
+    from xpoint.prototype_schedule import TIE_MARGIN, TIE_SPREAD, same_class_pairs
 
     epochs = int(cfg.train.tied_epochs)
     protos = model.prototypes
     if epochs <= 0 or protos is None:
         return []
     owners = protos.prototype_class
-    pairs = int(((owners.unsqueeze(0) == owners.unsqueeze(1)) & (owners >= 0)).sum()) - int(
-        (owners >= 0).sum()
-    )
+    pairs = same_class_pairs(owners)
     purity = float(cfg.train.tied_purity)
     params = [
         p
