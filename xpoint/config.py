@@ -265,8 +265,6 @@ class TrainConfig:
     binary cross-entropy to those probabilities; `xpoint.prototype_schedule.self_distillation`),
     so that the add-on can make the prototypes pure without moving the class scores' ranking
     far from the joint-trained model's; 0: off."""
-    last_layer_rank: float = 0.0
-    """Weight of `xpoint.losses.pooled_rank_loss` in the last-layer phase (multi-class)."""
     tied_epochs: int = 0
     """Epochs of the tied joint phase after each push, before the last-layer phase: every
     parameter but the anchors trains on the augmented training shapes while every pushed anchor

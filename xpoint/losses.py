@@ -474,44 +474,6 @@ SEPARATION_FORMS = {"paper": separation_loss, "per_point": per_point_separation_
 """`loss.separation_form` -> the separation loss it names."""
 
 
-def pooled_rank_loss(
-    logits: Tensor,
-    class_target: Tensor,
-    classes: int,
-    samples: int = 256,
-    generator: torch.Generator | None = None,
-) -> Tensor:
-    """A pairwise ranking term over the whole batch: for each of the first `classes` classes
-    present, the mean over `samples` x `samples` (point of the class, point of another class)
-    pairs, drawn from all the batch's shapes together, of softplus(s_neg - s_pos), with s the
-    class's log-softmax score; averaged over the classes.
-
-    Args:
-        logits: (B, N, C) multi-class logits.
-        class_target: (B, N) int64 multi-class target.
-        classes: how many classes from 0 are ranked (18: the affordances, No Label left out).
-        samples: points drawn per side and class (with replacement).
-        generator: for the draws (None: torch's global generator).
-    """
-    score = torch.log_softmax(logits.float(), dim=-1).reshape(-1, logits.shape[-1])
-    target = class_target.reshape(-1).to(score.device)
-    terms = []
-    for c in range(classes):
-        own = torch.nonzero(target == c).flatten()
-        other = torch.nonzero(target != c).flatten()
-        if own.numel() == 0 or other.numel() == 0:
-            continue
-        pick_own = own[torch.randint(own.numel(), (samples,), generator=generator).to(own.device)]
-        pick_other = other[
-            torch.randint(other.numel(), (samples,), generator=generator).to(other.device)
-        ]
-        pos, neg = score[pick_own, c], score[pick_other, c]
-        terms.append(F.softplus(neg.unsqueeze(0) - pos.unsqueeze(1)).mean())
-    if not terms:
-        return logits.sum() * 0.0
-    return torch.stack(terms).mean()
-
-
 def resolve_dice_form(form: str, task: str) -> str:
     """`auto` -> stable for the multi-class head, the benchmark's form for multi-label."""
     if form == "auto":

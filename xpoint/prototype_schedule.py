@@ -415,9 +415,7 @@ def last_layer(
     Returns:
         Per epoch the mean `loss`, `task` (CE + Dice) and `l1` over the shapes.
     """
-    from xpoint.affordances import NUM_AFFORDANCES
-    from xpoint.data.transforms import multiclass_targets
-    from xpoint.losses import off_class_l1, pooled_rank_loss, total_loss
+    from xpoint.losses import off_class_l1, total_loss
     from xpoint.models.xpointnet import ModelOutput
 
     epochs = int(cfg.train.last_layer_epochs)
@@ -452,7 +450,6 @@ def last_layer(
         targets = tie.logits(teacher, cfg.train.eval_batch_size)
     optimiser = torch.optim.Adam(groups, lr=cfg.train.last_layer_lr)
     generator = torch.Generator().manual_seed(cfg.seed * 1_000 + epoch)
-    rank = float(cfg.train.last_layer_rank)
     history = []
     for _ in range(epochs):
         order = torch.randperm(len(cached_in), generator=generator)
@@ -474,11 +471,6 @@ def last_layer(
                 loss = loss + TIE_SPREAD * spread
             if targets is not None:
                 loss = loss + distill * self_distillation(out.logits, targets[idx], model.task)
-            if rank:
-                cls = multiclass_targets(labels[idx])
-                loss = loss + rank * pooled_rank_loss(
-                    out.logits, cls, NUM_AFFORDANCES, generator=generator
-                )
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
