@@ -265,10 +265,6 @@ class TrainConfig:
     binary cross-entropy to those probabilities; `xpoint.prototype_schedule.self_distillation`),
     so that the add-on can make the prototypes pure without moving the class scores' ranking
     far from the joint-trained model's; 0: off."""
-    last_layer_purity_temperature: float = 0.05
-    """The soft support's temperature in the tied last layer's purity term
-    (`xpoint.losses.support_purity_loss`): smaller, the few most activated points of a shape;
-    larger, more of its points."""
     tied_epochs: int = 0
     """Epochs of the tied joint phase after each push, before the last-layer phase: every
     parameter but the anchors trains on the augmented training shapes while every pushed anchor

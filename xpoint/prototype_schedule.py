@@ -320,7 +320,6 @@ class _TiedAddOn:
         self.sources, self.tied = tied_sources(model, self.features)
         self.pairs = same_class_pairs(model.prototypes.prototype_class)
         self.purity = float(cfg.train.last_layer_purity)
-        self.temperature = float(cfg.train.last_layer_purity_temperature)
         self.consistency = float(cfg.train.last_layer_consistency)
         self.lr = cfg.train.last_layer_add_on_lr
 
@@ -348,9 +347,7 @@ class _TiedAddOn:
             target = multiclass_targets(self.labels[idx])
             owners = protos.prototype_class
             if self.purity:
-                spread = spread + self.purity * support_purity_loss(
-                    cos, target, owners, temperature=self.temperature
-                )
+                spread = spread + self.purity * support_purity_loss(cos, target, owners)
             if self.consistency:
                 spread = spread + self.consistency * support_consistency_loss(cos, target, owners)
         return torch.exp(protos.log_density(cos)), spread
