@@ -110,8 +110,12 @@ def __getattr__(name: str) -> Any:
     return _lazy_attribute("xpoint", _LAZY, globals(), name)
 
 
+_NOT_PUBLIC = {"Any", "TYPE_CHECKING", "annotations"}
+"""Names this file binds for itself (typing, the __future__ import), left out of `dir(xpoint)`."""
+
+
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY) | set(_CALLABLE_MODULES))
+    return sorted((set(globals()) - _NOT_PUBLIC) | set(_LAZY) | set(_CALLABLE_MODULES))
 
 
 __all__ = [

@@ -64,6 +64,9 @@ def test_the_front_door_is_lazy_and_complete() -> None:
     import xpoint.train as train_module  # still the module
 
     assert hasattr(train_module, "holdout_split")
+    listed = dir(xpoint)
+    assert set(xpoint.__all__) <= set(listed)
+    assert not {"Any", "TYPE_CHECKING", "annotations"} & set(listed)  # its own typing names
 
 
 def test_checkpoint(setup: dict[str, Path], tmp_path: Path) -> None:
