@@ -69,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
         help="push variants; `pure:OBJECTIVE` sets xpoint.models.pure_anchors.OBJECTIVE, "
         "`+add_on` / `+sigma` turn on train.last_layer_add_on / last_layer_sigma, "
         "`+KEY=VALUE` sets train.last_layer_KEY (purity, consistency, add_on_lr, epochs, ...), "
-        "`+tied_KEY=VALUE` sets train.tied_KEY (the tied joint phase: epochs, lr, purity)",
+        "`+tied_KEY=VALUE` sets train.tied_KEY (the tied joint phase: epochs, lr, purity), "
+        "`+repush` pushes again after the last layer and trains the head alone",
     )
     ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
     ap.add_argument("--threads", type=int, default=2)
@@ -96,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         pure_anchors.OBJECTIVE = objective or "purity"
         model = copy.deepcopy(base)
         train = replace(cfg.train, push_select=select)
+        repush = "repush" in extras  # a second push after the last layer, then the head alone
+        extras = [e for e in extras if e != "repush"]
         for extra in extras:  # last-layer options: `+add_on`, `+sigma`, `+add_on_lr=0.001`
             key, _, value = extra.partition("=")
             if key.startswith("tied_"):  # the tied joint phase: `+tied_epochs=2`, `+tied_lr=..`
@@ -114,6 +117,11 @@ def main(argv: list[str] | None = None) -> int:
             tied_joint(model, push_set, train_set, tied, run_cfg, device="cpu",
                        epoch=cfg.train.epochs)  # fmt: skip
             schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs + 1)
+        if repush:
+            info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])
+            head_only = replace(run_cfg, train=replace(run_cfg.train, last_layer_add_on=False))
+            epoch = cfg.train.epochs + 2
+            schedule.last_layer(model, push_set, head_only, device="cpu", epoch=epoch)
         h = prototype_health(model, unseen, batch_size=32, sources=info["duplicate_sources"])
         mean, good, counted = consistency(model, unseen)
         m = evaluate_model(model, unseen, batch_size=32, progress=False)
