@@ -275,8 +275,6 @@ class TrainConfig:
     tied_purity: float = 0.0
     """Weight of `xpoint.losses.support_purity_loss` in the tied joint phase (times
     `xpoint.prototype_schedule.TIE_SPREAD`, as `last_layer_purity`); 0: off."""
-    tied_consistency: float = 0.0
-    """Weight of `xpoint.losses.support_consistency_loss` in the tied joint phase."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover

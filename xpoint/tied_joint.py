@@ -103,12 +103,7 @@ def tied_joint(
     from torch.utils.data import DataLoader
 
     from xpoint.data.transforms import multiclass_targets
-    from xpoint.losses import (
-        diversity_loss,
-        support_consistency_loss,
-        support_purity_loss,
-        total_loss,
-    )
+    from xpoint.losses import diversity_loss, support_purity_loss, total_loss
     from xpoint.prototype_schedule import TIE_MARGIN, TIE_SPREAD, same_class_pairs
 
     epochs = int(cfg.train.tied_epochs)
@@ -118,7 +113,6 @@ def tied_joint(
     owners = protos.prototype_class
     pairs = same_class_pairs(owners)
     purity = float(cfg.train.tied_purity)
-    consistency = float(cfg.train.tied_consistency)
     params = [
         p
         for name, p in model.named_parameters()
@@ -144,14 +138,9 @@ def tied_joint(
             out, anchors = _tied_output(model, xyz, sources)
             task = total_loss(out, labels, model, cfg.loss)["loss"]
             penalty = diversity_loss(anchors, owners, TIE_MARGIN) * pairs
-            if purity or consistency:
-                target = multiclass_targets(labels)
             if purity:
+                target = multiclass_targets(labels)
                 penalty = penalty + purity * support_purity_loss(out.cosine, target, owners)
-            if consistency:
-                penalty = penalty + consistency * support_consistency_loss(
-                    out.cosine, target, owners
-                )
             loss = task + TIE_SPREAD * penalty
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
