@@ -28,18 +28,18 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.utils.data import Subset
 
 from xpoint import prototype_schedule as schedule
 from xpoint.checkpoint import checkpoint_config, load_checkpoint, load_model
 from xpoint.config import replace
-from xpoint.data.h5 import ShapeDataset
 from xpoint.data.transforms import multiclass_targets
 from xpoint.evaluate import evaluate_model
 from xpoint.health import prototype_health
 from xpoint.losses import diversity_loss, off_class_l1, support_purity_loss, total_loss
 from xpoint.models.xpointnet import ModelOutput
-from xpoint.train import _carve_selection, _resolve_data, push_set
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other studies scripts
+from push_variants import run_sets  # noqa: E402
 
 
 class PerClassModel(nn.Module):
@@ -143,12 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = checkpoint_config(load_checkpoint(source))
     cfg = replace(cfg, train=replace(cfg.train, push_select="alive", last_layer_add_on=True,
                                      last_layer_purity=args.purity))  # fmt: skip
-    splits = _carve_selection(_resolve_data(args.data, cfg), cfg)
-    pushed = push_set(splits, cfg)
-    lo, hi = (int(v) for v in args.unseen.split(":"))
-    if cfg.data.max_train_shapes is None or lo < cfg.data.max_train_shapes:
-        raise SystemExit(f"--unseen {args.unseen}: the run trained on these shapes")
-    unseen = Subset(ShapeDataset(splits.train_file, num_points=cfg.data.num_points), range(lo, hi))
+    pushed, _, unseen, (lo, hi) = run_sets(cfg, args.data, args.unseen)
     print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
     print(f"{args.run}: pushed onto {len(pushed)} shapes; scored on shapes {lo}-{hi - 1}\n")
     print("| last layer | mIoU | mAP | mAUC | purity | dead | duplicate clusters |")

@@ -21,6 +21,7 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch.utils.data import Subset
@@ -36,11 +37,16 @@ from xpoint.tied_joint import TiedSources, tied_joint
 from xpoint.train import _carve_selection, _datasets, _resolve_data, push_set
 
 
-def _push_set(cfg, data: Path):
-    """The run's push set and its augmented training set, as `xpoint train` builds them, and
-    its training file."""
+def run_sets(cfg, data: Path, unseen: str) -> tuple[Any, Any, Any, tuple[int, int]]:
+    """The run's push set and augmented training set, as `xpoint train` builds them, and the
+    shapes START:STOP (`unseen`) of its training file, which must lie past the shapes it
+    trained on; also (START, STOP)."""
     splits = _carve_selection(_resolve_data(data, cfg), cfg)
-    return push_set(splits, cfg), _datasets(splits, cfg)[0], splits.train_file
+    lo, hi = (int(v) for v in unseen.split(":"))
+    if cfg.data.max_train_shapes is None or lo < cfg.data.max_train_shapes:
+        raise SystemExit(f"--unseen {unseen}: the run trained on these shapes")
+    held = Subset(ShapeDataset(splits.train_file, num_points=cfg.data.num_points), range(lo, hi))
+    return push_set(splits, cfg), _datasets(splits, cfg)[0], held, (lo, hi)
 
 
 def consistency(model, dataset) -> tuple[float, int, int]:
@@ -78,11 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     source = args.run / "unprojected.pt"
     cfg = checkpoint_config(load_checkpoint(source))
-    push_set, train_set, train_file = _push_set(cfg, args.data)
-    lo, hi = (int(v) for v in args.unseen.split(":"))
-    if cfg.data.max_train_shapes is None or lo < cfg.data.max_train_shapes:
-        raise SystemExit(f"--unseen {args.unseen}: the run trained on these shapes")
-    unseen = Subset(ShapeDataset(train_file, num_points=cfg.data.num_points), range(lo, hi))
+    push_set, train_set, unseen, (lo, hi) = run_sets(cfg, args.data, args.unseen)
     base, _ = load_model(source)
     print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
     print(f"{args.run}: pushed onto {len(push_set)} shapes; health on shapes {lo}-{hi - 1}\n")
@@ -114,8 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs)
         if run_cfg.train.tied_epochs > 0:  # as `xpoint train`: tied phase, then the head again
             tied = TiedSources.from_push(push_set, info)
-            tied_joint(model, push_set, train_set, tied, run_cfg, device="cpu",
-                       epoch=cfg.train.epochs)  # fmt: skip
+            tied_joint(model, train_set, tied, run_cfg, device="cpu", epoch=cfg.train.epochs)
             schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs + 1)
         if repush:
             info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])

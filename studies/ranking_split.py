@@ -33,6 +33,8 @@ def ranking_split(checkpoint: Path, data: Path, batch_size: int = 32) -> tuple[f
     """(pooled AP, per-shape AP, holdout shapes) of one checkpoint, in %."""
     cfg = checkpoint_config(load_checkpoint(checkpoint))
     splits = _carve_selection(_resolve_data(data, cfg), cfg)
+    if splits.select_indices is None:
+        raise SystemExit(f"{checkpoint}: its run selected on val (no holdout to score on)")
     holdout = _selection_dataset(splits, cfg, None)
     model, _ = load_model(checkpoint)
     model.eval()

@@ -266,10 +266,10 @@ class TrainConfig:
     so that the add-on can make the prototypes pure without moving the class scores' ranking
     far from the joint-trained model's; 0: off."""
     tied_epochs: int = 0
-    """Epochs of the tied joint phase after each push, before the last-layer phase: every
-    parameter but the anchors trains on the augmented training shapes while every pushed anchor
-    is its source training point's feature, recomputed through the whole network at each step,
-    so the model stays projected (`xpoint.tied_joint`); 0: off."""
+    """Epochs of the tied joint phase after each push's last-layer phase (which then runs once
+    more): every parameter but the anchors trains on the augmented training shapes while every
+    pushed anchor is its source training point's feature, recomputed through the whole network
+    at each step, so the model stays projected (`xpoint.tied_joint`); 0: off."""
     tied_lr: float = 2e-4
     """AdamW learning rate of the tied joint phase."""
     tied_purity: float = 0.0

@@ -2,7 +2,8 @@
 on its source training point (`train.tied_epochs`).
 
 After a push each anchor is the feature of one training point (its *source*: a shape of the
-push set and a point of it). The last-layer phase (`xpoint.prototype_schedule.last_layer`) can
+push set and a point of it). `xpoint train` runs this phase between the push's last-layer
+phase and a second one. The last-layer phase (`xpoint.prototype_schedule.last_layer`) can
 only move the head and the add-on on frozen backbone features. This phase moves the backbone
 too, and keeps the model projected by construction: at every step the source shapes run through
 the network beside the batch (one forward pass over both, so BatchNorm sees them as training
@@ -11,7 +12,8 @@ the gradient reaches the backbone from both sides of every cosine. At the end th
 set to their source points' features in eval mode, so the model that is saved explains with
 exactly those training points.
 
-    history = tied_joint(model, push_set, train_set, sources, cfg, device="cpu", epoch=16)
+    sources = TiedSources.from_push(push_set, info)   # info: prototype_schedule.push's result
+    history = tied_joint(model, train_set, sources, cfg, device="cpu", epoch=16)
 
 Cost: a step runs B + S shapes instead of B, with S the distinct source shapes (at most the
 prototype count).
@@ -83,7 +85,6 @@ def _tied_output(model: Any, xyz: Tensor, sources: TiedSources) -> tuple[Any, Te
 
 def tied_joint(
     model: Any,
-    push_set: Any,
     train_set: Any,
     sources: TiedSources,
     cfg: Any,

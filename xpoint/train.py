@@ -854,7 +854,7 @@ def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict
 
         tied = TiedSources.from_push(dataset, info)
         info["tied_joint"] = tied_joint(
-            run.model, dataset, run.loader.dataset, tied, run.cfg, device=run.device, epoch=epoch
+            run.model, run.loader.dataset, tied, run.cfg, device=run.device, epoch=epoch
         )
         info["last_layer_after_tied"] = schedule.last_layer(
             run.model, dataset, run.cfg, device=run.device, epoch=epoch + 1

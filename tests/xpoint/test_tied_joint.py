@@ -47,7 +47,7 @@ def test_the_phase_trains_the_backbone_and_keeps_every_anchor_on_its_source_poin
     model, cfg, data, sources, tied = _pushed()
     backbone = [p.detach().clone() for p in model.backbone.parameters()]
     head = model.head.weight.detach().clone()
-    history = tied_joint(model, data, data, tied, cfg, device=CPU, epoch=1)
+    history = tied_joint(model, data, tied, cfg, device=CPU, epoch=1)
     assert len(history) == 2 and all(torch.isfinite(torch.tensor(h["loss"])) for h in history)
     moved = [not torch.equal(a, b) for a, b in zip(backbone, model.backbone.parameters())]
     assert any(moved)  # the backbone trained ...
@@ -60,7 +60,7 @@ def test_the_purity_term_changes_what_the_phase_learns() -> None:
     results = []
     for purity in (0.0, 1.0):
         model, cfg, data, _, tied = _pushed(tied_purity=purity)
-        history = tied_joint(model, data, data, tied, cfg, device=CPU, epoch=1)
+        history = tied_joint(model, data, tied, cfg, device=CPU, epoch=1)
         results.append((history[-1]["loss"] - history[-1]["task"], model.add_on.weight.clone()))
     assert results[1][0] > results[0][0]  # the penalty holds the purity term
     assert not torch.equal(results[0][1], results[1][1])
@@ -70,7 +70,7 @@ def test_the_phase_off_is_a_no_op_and_retie_is_idempotent() -> None:
     model, cfg, data, sources, tied = _pushed()
     off = replace(cfg, train=replace(cfg.train, tied_epochs=0))
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    assert tied_joint(model, data, data, tied, off, device=CPU, epoch=1) == []
+    assert tied_joint(model, data, tied, off, device=CPU, epoch=1) == []
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     retie(model, tied, CPU)  # a freshly pushed model is already tied
     unit = torch.nn.functional.normalize(before["prototypes.anchor_param"], dim=-1)
