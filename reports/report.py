@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import errno
 import logging
 import os
 import time
@@ -61,7 +60,7 @@ from xpoint.reports.report_index import (
 )
 from xpoint.reports.report_metrics import aggregate_metrics
 from xpoint.reports.report_pool import RenderPool
-from xpoint.reports.report_prepare import ShapeFailure, read_one
+from xpoint.reports.report_prepare import ShapeFailure, is_no_space, read_one
 from xpoint.reports.report_render import (
     REPORT_FORMAT,
     SHAPE_MARKER,
@@ -213,10 +212,6 @@ def _write_assets(folder: ReportFolder) -> None:
             folder.write_text(f"assets/{name}", text)
 
 
-def _no_space(exc: BaseException) -> bool:
-    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
-
-
 def _full_disk(folder: ReportFolder, exc: BaseException) -> XPointError:
     return XPointError(
         f"{folder.root}: no space left on the device ({exc}); free some space and run the same "
@@ -230,7 +225,7 @@ def _disk_full_is_one_line(folder: ReportFolder) -> Iterator[None]:
     try:
         yield
     except OSError as exc:
-        if _no_space(exc):
+        if is_no_space(exc):
             raise _full_disk(folder, exc) from exc
         raise
 

@@ -23,6 +23,15 @@ if TYPE_CHECKING:  # pragma: no cover
     from xpoint.data.shapes import OpenSplits
 
 
+NO_SPACE = (_errno.ENOSPC, _errno.EDQUOT)
+"""The errno values of a full disk (or quota)."""
+
+
+def is_no_space(exc: BaseException) -> bool:
+    """Whether `exc` says the disk (or the quota) is full."""
+    return isinstance(exc, OSError) and exc.errno in NO_SPACE
+
+
 def reason(exc: BaseException) -> str:
     """One line for a failure: xpoint's own errors as their message, others with their type."""
     text = " ".join(str(exc).split())
@@ -42,7 +51,7 @@ class ShapeFailure(Exception):
     @property
     def no_space(self) -> bool:
         """The disk (or the quota) was full."""
-        return self.errno in (_errno.ENOSPC, _errno.EDQUOT)
+        return self.errno in NO_SPACE
 
     @classmethod
     def of(cls, stage: str, exc: BaseException) -> ShapeFailure:
@@ -83,4 +92,4 @@ def read_one(
         return ShapeFailure.of("explaining", exc)
 
 
-__all__ = ["Preparation", "ShapeFailure", "read_one", "reason"]
+__all__ = ["NO_SPACE", "Preparation", "ShapeFailure", "is_no_space", "read_one", "reason"]
