@@ -49,6 +49,24 @@ def run_sets(cfg, data: Path, unseen: str) -> tuple[Any, Any, Any, tuple[int, in
     return push_set(splits, cfg), _datasets(splits, cfg)[0], held, (lo, hi)
 
 
+def variant_config(cfg, variant: str):
+    """The run's config with a variant's settings (`--select`'s syntax: the push, then
+    `+KEY[=VALUE]` each; `+repush` is the caller's). Sets `pure_anchors.OBJECTIVE`."""
+    select, *extras = variant.split("+")
+    select, _, objective = select.partition(":")
+    pure_anchors.OBJECTIVE = objective or "purity"
+    train = replace(cfg.train, push_select=select)
+    for extra in extras:  # last-layer options: `+add_on`, `+sigma`, `+add_on_lr=0.001`
+        key, _, value = extra.partition("=")
+        if key == "repush":
+            continue
+        if key.startswith("tied_"):  # the tied joint phase: `+tied_epochs=2`, `+tied_lr=..`
+            train = replace(train, **{key: int(value) if key == "tied_epochs" else float(value)})
+            continue
+        train = replace(train, **{f"last_layer_{key}": float(value) if value else True})
+    return replace(cfg, train=train)
+
+
 def consistency(model, dataset) -> tuple[float, int, int]:
     """The audit's consistency on `dataset` (`xpoint.explain.audit`, its other measures off):
     (mean consistency, consistent prototypes, prototypes with eligible shapes)."""
@@ -94,22 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("|---|---:|---:|---:|---:|---:|---:|---|---|---|---|")
     for variant in args.select.split(","):
-        select, *extras = variant.split("+")
-        select, _, objective = select.partition(":")
-        pure_anchors.OBJECTIVE = objective or "purity"
         model = copy.deepcopy(base)
-        train = replace(cfg.train, push_select=select)
-        repush = "repush" in extras  # a second push after the last layer, then the head alone
-        extras = [e for e in extras if e != "repush"]
-        for extra in extras:  # last-layer options: `+add_on`, `+sigma`, `+add_on_lr=0.001`
-            key, _, value = extra.partition("=")
-            if key.startswith("tied_"):  # the tied joint phase: `+tied_epochs=2`, `+tied_lr=..`
-                train = replace(
-                    train, **{key: int(value) if key == "tied_epochs" else float(value)}
-                )
-                continue
-            train = replace(train, **{f"last_layer_{key}": float(value) if value else True})
-        run_cfg = replace(cfg, train=train)
+        repush = "repush" in variant.split("+")  # a second push after the last layer, then
+        run_cfg = variant_config(cfg, variant)  # the head alone
         tic = time.perf_counter()
         info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])
         seconds = time.perf_counter() - tic
