@@ -3,7 +3,8 @@ description: >
   training points, mu fixed at 1, the head initialised at +8/-4, CE + Dice (the paper's cluster
   and separation terms at weight 0 in this preset), the alive push at the end and a last layer
   in which the add-on trains with every anchor tied to its source point, with a soft support
-  purity term at weight 1) against its baseline
+  purity term at weight 1, then since xpoint 0.4.7 20 epochs of the head alone on the final
+  activations, train.head_epochs) against its baseline
   twin on the synthetic benchmark, 3 seeds, at the budget of the shipped example model: the
   cpu-small preset (16 epochs) on all 800 training shapes (713 train + 87 selection holdout),
   val = all 200 val shapes over their 2048 annotated points. Run with
@@ -18,6 +19,9 @@ description: >
   proto-pa5 (xpoint 0.4.3) are the recipe with 1 and 5 prototypes per class instead of 3,
   the paper's P_a ablation. The levers measured after it (xpoint 0.4.4) are in
   studies/cpu-small-levers.yaml, so that this grid still finishes in about an hour.
+  Every prototypical cell was trained again with xpoint 0.4.7 (the head phase in the preset;
+  the 0.4.6 cells are the `proto` rows of docs/study-cpu-small-levers.md); the baseline cells
+  are unchanged (no prototypes, no push, so no head phase).
   The ablation cells without the purity term ran before `train.last_layer_purity` existed
   (their recorded commands lack `--set train.last_layer_purity=0`, which was then the default). The recipe was chosen on training shapes the runs never
   saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own

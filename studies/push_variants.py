@@ -63,6 +63,9 @@ def variant_config(cfg, variant: str):
         if key.startswith("tied_"):  # the tied joint phase: `+tied_epochs=2`, `+tied_lr=..`
             train = replace(train, **{key: int(value) if key == "tied_epochs" else float(value)})
             continue
+        if key == "head_epochs":  # the head alone at the end: `+head_epochs=20`
+            train = replace(train, head_epochs=int(value))
+            continue
         train = replace(train, **{f"last_layer_{key}": float(value) if value else True})
     return replace(cfg, train=train)
 
@@ -94,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         "`+add_on` / `+sigma` turn on train.last_layer_add_on / last_layer_sigma, "
         "`+KEY=VALUE` sets train.last_layer_KEY (purity, consistency, add_on_lr, epochs, ...), "
         "`+tied_KEY=VALUE` sets train.tied_KEY (the tied joint phase: epochs, lr, purity), "
-        "`+repush` pushes again after the last layer and trains the head alone",
+        "`+repush` pushes again after the last layer and trains the head alone, "
+        "`+head_epochs=N` sets train.head_epochs (the head alone after the other phases)",
     )
     ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
     ap.add_argument("--threads", type=int, default=2)
@@ -128,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
             head_only = replace(run_cfg, train=replace(run_cfg.train, last_layer_add_on=False))
             epoch = cfg.train.epochs + 2
             schedule.last_layer(model, push_set, head_only, device="cpu", epoch=epoch)
+        if run_cfg.train.head_epochs > 0:  # as `xpoint train`: the head alone, last
+            schedule.head_only(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs + 2)
         h = prototype_health(model, unseen, batch_size=32, sources=info["duplicate_sources"])
         mean, good, counted = consistency(model, unseen)
         m = evaluate_model(model, unseen, batch_size=32, progress=False)

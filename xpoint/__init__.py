@@ -40,7 +40,7 @@ if (_ROOT / "pyproject.toml").is_file() and (_ROOT / "explain" / "__init__.py").
     # A source checkout: `xpoint.explain` and `xpoint.reports` are the folders beside this one.
     __path__.append(str(_ROOT))  # noqa: F821 (the package's own __path__)
 
-__version__ = "0.4.6"
+__version__ = "0.4.7"
 
 #: name -> the module it lives in; imported on first access (PEP 562).
 _LAZY = {

@@ -275,6 +275,11 @@ class TrainConfig:
     tied_purity: float = 0.0
     """Weight of `xpoint.losses.support_purity_loss` in the tied joint phase (times
     `xpoint.prototype_schedule.TIE_SPREAD`, as `last_layer_purity`); 0: off."""
+    head_epochs: int = 0
+    """Epochs of the head alone after each push's last-layer phase (and the tied joint phase's):
+    CE + Dice + L1 `loss.last_layer_l1` on the push set's densities at `last_layer_lr`, with
+    the add-on, anchors, mu and sigma fixed, so the prototypes' activations, and with them
+    their purity, consistency and health, do not move (`prototype_schedule.head_only`); 0: off."""
     reseed_dead: bool = False
     """At a push, move prototypes that are dead on the selection holdout (see
     `xpoint.health`) onto the training points of their class their class's prototypes cover
@@ -323,11 +328,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # soft support purity at weight 1: on training shapes three 8-epoch runs never saw (seeds
     # 0-2, docs/recipe-search.md) mIoU / mAP / mAUC 36.6 / 61.5 / 83.2, purity 0.69, 24 of 54
     # prototypes consistent, against 27.1 / 58.1 / 80.6, 0.61, 13 for the paper's terms with a
-    # head-only last layer (baseline 25.9 / 62.6 / 83.0). On the synthetic benchmark (800 train
-    # / 200 val shapes) one epoch takes ~10-20 s on one core.
+    # head-only last layer (baseline 25.9 / 62.6 / 83.0). Then (xpoint 0.4.7) 20 epochs of the
+    # head alone on the final activations (`train.head_epochs`): the same prototypes, mAP +1.3
+    # and mAUC +0.9 on those shapes, holdout selection 55.9 against 55.6 at the study's budget
+    # (docs/study-cpu-small-levers.md, `proto-head`). On the synthetic benchmark (800 train /
+    # 200 val shapes) one epoch takes ~10-20 s on one core.
     "cpu-small": {
         "model": {"backbone": "pointnet2_ssg", "width": 0.5, "feature_dim": 64},
-        **_cpu_schedule(last_layer_add_on=True, last_layer_purity=1.0),
+        **_cpu_schedule(last_layer_add_on=True, last_layer_purity=1.0, head_epochs=20),
         "loss": {"cluster": 0.0, "separation": 0.0},
     },
     # PointTransformerV3 at the size Pointcept defines it, with the paper's training settings.

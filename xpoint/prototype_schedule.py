@@ -21,6 +21,8 @@
   layer trains too, on backbone features computed once; every anchor is then *tied* to its
   source point (the add-on's output at that point's backbone feature, recomputed each step and
   written back at the end), so the model still explains with exactly its training points.
+- **head only** (`train.head_epochs`, after the other phases of a push): the head alone again,
+  on the final activations (`head_only`).
 
 Everything is seeded by (seed, epoch), so a resumed run repeats it exactly.
 """
@@ -487,6 +489,29 @@ def last_layer(
     return history
 
 
+def head_only(
+    model: Any, dataset: Any, cfg: Any, *, device: Any, epoch: int
+) -> list[dict[str, float]]:
+    """`cfg.train.head_epochs` epochs of `last_layer` with the head alone (no tied add-on, no
+    sigma, no distillation), after the push's other phases: the head fitted to the final
+    activations, which this phase cannot move (so neither the model's projection nor its
+    prototypes' purity, consistency or health change).
+
+    Returns:
+        Per epoch the mean `loss`, `task` and `l1`, as `last_layer`.
+    """
+    from xpoint.config import replace
+
+    train = replace(
+        cfg.train,
+        last_layer_epochs=int(cfg.train.head_epochs),
+        last_layer_add_on=False,
+        last_layer_sigma=False,
+        last_layer_distill=0.0,
+    )
+    return last_layer(model, dataset, replace(cfg, train=train), device=device, epoch=epoch)
+
+
 def self_distillation(logits: Tensor, teacher: Tensor, task: str) -> Tensor:
     """Mean over points of KL(softmax(teacher) || softmax(logits)) (multi-class), or of the
     binary cross-entropy of sigmoid(logits) to sigmoid(teacher) (multi-label).
@@ -514,6 +539,7 @@ class _HeadOnly:
 
 __all__ = [
     "has_pushes",
+    "head_only",
     "init_anchors_from_data",
     "last_layer",
     "phase",

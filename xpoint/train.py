@@ -859,6 +859,10 @@ def _push_phase(run: _Run, epoch: int, health: Mapping[str, Any] | None) -> dict
         info["last_layer_after_tied"] = schedule.last_layer(
             run.model, dataset, run.cfg, device=run.device, epoch=epoch + 1
         )
+    if run.cfg.train.head_epochs > 0:  # the head alone on the final activations
+        info["head_only"] = schedule.head_only(
+            run.model, dataset, run.cfg, device=run.device, epoch=epoch + 2
+        )
     # every rank pushed the same model on the same shapes; rank 0's result is made everyone's
     dist.broadcast_module(run.model)
     info["seconds"] = round(time.perf_counter() - tic, 3)

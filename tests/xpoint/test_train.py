@@ -11,7 +11,7 @@ import torch
 import yaml
 
 from xpoint.checkpoint import load_checkpoint, load_model
-from xpoint.config import from_dict, to_dict
+from xpoint.config import from_dict, replace, to_dict
 from xpoint.data.h5 import ShapeDataset
 from xpoint.errors import DataError, UsageError
 from xpoint.losses import total_loss
@@ -181,6 +181,28 @@ def test_a_tied_joint_phase_keeps_best_pt_projected(tmp_path: Path, data: Path) 
             z = model(dataset[shapes[j]]["points"][None]).features[0, points[j]]
             cos = torch.nn.functional.normalize(z, dim=0) @ model.prototypes.anchors[j]
             assert float(cos) > 1 - 1e-5, j  # every anchor on the source the push named
+
+
+def test_a_head_only_phase_moves_the_head_and_nothing_else(tmp_path: Path, data: Path) -> None:
+    cfg = tiny_config(train={"epochs": 2})
+    train(cfg, data, tmp_path / "plain", device="cpu", progress=False)
+    more = replace(cfg, train=replace(cfg.train, head_epochs=2))
+    train(more, data, tmp_path / "head", device="cpu", progress=False)
+    records = [
+        json.loads(line) for line in (tmp_path / "head" / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert len(records[-1]["push"]["head_only"]) == 2
+    assert (
+        "head_only"
+        not in json.loads((tmp_path / "plain" / "metrics.jsonl").read_text().splitlines()[-1])[
+            "push"
+        ]
+    )
+    a, _ = load_model(tmp_path / "plain" / "best.pt")
+    b, _ = load_model(tmp_path / "head" / "best.pt")
+    sa, sb = a.state_dict(), b.state_dict()
+    moved = {k for k in sa if not torch.equal(sa[k], sb[k])}
+    assert moved and moved <= {"head.weight", "head.bias"}, moved
 
 
 def test_warm_up_keeps_the_head_at_its_initialisation(tmp_path: Path, data: Path) -> None:
