@@ -150,3 +150,32 @@ def test_a_variant_may_bring_its_own_preset(tmp_path: Path) -> None:
     spec_file.write_text("variants: {a: {preset: nope}}\n")
     with pytest.raises(UsageError, match="nope"):
         load_study(spec_file)
+
+
+def test_parallel_workers_start_after_the_data_exists(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--jobs N: the parent generates missing data once; N workers that each did raced on it."""
+    import xpoint.cli.study as cli_study
+    from xpoint.cli import main
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.format(data=tmp_path / "data"))
+    seen: list[bool] = []
+
+    class Worker:
+        def wait(self) -> int:
+            return 3  # no cells run, so the runner stops before its tables
+
+    real_popen = cli_study.subprocess.Popen
+
+    def popen(argv: list[str], **kwargs: object) -> object:
+        if "--worker" not in argv:  # anything else (git for provenance) runs for real
+            return real_popen(argv, **kwargs)  # type: ignore[call-overload]
+        seen.append((tmp_path / "data" / "train.h5").is_file())
+        seen.append((tmp_path / "data" / "val.h5").is_file())
+        return Worker()
+
+    monkeypatch.setattr(cli_study.subprocess, "Popen", popen)
+    code = main(["study", str(path), "--out", str(tmp_path / "study"), "--jobs", "2"])
+    assert code == 1 and seen == [True] * 4

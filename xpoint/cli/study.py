@@ -68,7 +68,7 @@ def audit(best: Path, val_file: Path, shapes: int, stability: bool = True) -> di
 
 def _study(args: argparse.Namespace) -> int:
     from xpoint.errors import UsageError
-    from xpoint.study import StudyHooks, load_study, run_study, write_tables
+    from xpoint.study import StudyHooks, ensure_data, load_study, run_study, write_tables
 
     spec = load_study(args.config)
     if args.jobs < 1:
@@ -78,6 +78,7 @@ def _study(args: argparse.Namespace) -> int:
     )
     if not args.tables_only:
         if args.jobs > 1 and not args.worker:
+            ensure_data(spec)  # once, here: workers that each generate it race on the same files
             base = [sys.executable, "-m", "xpoint", "study", args.config, "--out", args.out]
             workers = [subprocess.Popen([*base, "--worker"]) for _ in range(args.jobs)]
             codes = [w.wait() for w in workers]
