@@ -19,12 +19,11 @@ description: >
   proto-pa5 (xpoint 0.4.3) are the recipe with 1 and 5 prototypes per class instead of 3,
   the paper's P_a ablation. The levers measured after it (xpoint 0.4.4) are in
   studies/cpu-small-levers.yaml, so that this grid still finishes in about an hour.
-  Every prototypical cell was trained again with xpoint 0.4.7 (the head phase in the preset;
-  the 0.4.6 cells are the `proto` rows of docs/study-cpu-small-levers.md); the baseline cells
-  are unchanged (no prototypes, no push, so no head phase).
-  The ablation cells without the purity term ran before `train.last_layer_purity` existed
-  (their recorded commands lack `--set train.last_layer_purity=0`, which was then the default). The recipe was chosen on training shapes the runs never
-  saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own
+  Every cell was run again with xpoint 0.4.7 on a fresh machine (the head phase in the
+  preset; 0.4.6's tables are docs/study-cpu-small.md as of commit 04d7484, its recipe cells
+  also the `proto` rows of docs/study-cpu-small-levers.md); the baseline cells, which have
+  no push and so no head phase, reproduced 0.4.6's val metrics bit for bit. The recipe was
+  chosen on training shapes the runs never saw (docs/recipe-search.md), not on these numbers; xpoint 0.3.0's study, with its own
   ablations at 8 epochs on 400 shapes, is docs/study-cpu-small-v4.md.
 data: data/synth
 make_data: {train: 800, val: 200, seed: 0}
