@@ -116,7 +116,9 @@ def test_a_tiny_grid_runs_resumes_and_tabulates(tmp_path: Path) -> None:
     )
 
 
-@pytest.mark.parametrize("name", ["cpu-small.yaml", "cpu-small-levers.yaml", "paper.yaml"])
+@pytest.mark.parametrize(
+    "name", ["cpu-small.yaml", "cpu-small-levers.yaml", "cpu-small-head-levers.yaml", "paper.yaml"]
+)
 def test_the_shipped_studies_resolve(name: str) -> None:
     from xpoint.study import cell_config
 
@@ -126,7 +128,7 @@ def test_the_shipped_studies_resolve(name: str) -> None:
         assert cfg.seed == seed
     names = {v.name for v in spec.variants}
     assert "proto" in names  # the recipe, against which every lever is read
-    if name != "cpu-small-levers.yaml":  # the levers are read against the recipe alone
+    if "levers" not in name:  # the levers are read against the recipe alone
         assert "baseline" in names
     assert len(spec.seeds) >= 3
 
