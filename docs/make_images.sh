@@ -29,4 +29,21 @@ first = sorted((out / "report" / "shapes").glob("*.html"))[0]
 screenshot(first, "docs/images/report_shape.png", size=(1280, 1800))
 screenshot(out / "audit" / "audit.html", "docs/images/audit.png", size=(1280, 2200))
 PY
+# the numbers the README's mug caption quotes (the check of tests/explain/test_explanation.py)
+OMP_NUM_THREADS=1 $PY - "$MODEL" <<'PY'
+import sys
+
+from xpoint.affordances import AFFORDANCES
+from xpoint.checkpoint import load_model
+from xpoint.data.synth import generate_shape
+from xpoint.explain import explain_shape
+
+model, ckpt = load_model(sys.argv[1])
+mug = generate_shape("Mug", 9001, num_points=2048)  # examples/make_shapes.py's mug
+expl = explain_shape(model, ckpt, mug.points, name="mug")
+handle = mug.part_id == 1
+grasp = expl.predicted == AFFORDANCES.index("grasp")
+print(f"mug: {100 * handle[grasp].mean():.1f} % of the grasp points on the handle, "
+      f"{100 * grasp[handle].mean():.1f} % of the handle grasp")
+PY
 echo "README pictures written to docs/images/"
