@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import shlex
 import sys
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from xpoint import prototype_schedule as schedule
-from xpoint.checkpoint import checkpoint_config, load_checkpoint, load_model
 from xpoint.config import replace
 from xpoint.data.transforms import multiclass_targets
 from xpoint.evaluate import evaluate_model
@@ -39,7 +37,7 @@ from xpoint.losses import diversity_loss, off_class_l1, support_purity_loss, tot
 from xpoint.models.xpointnet import ModelOutput
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other studies scripts
-from push_variants import run_sets  # noqa: E402
+from push_variants import open_run  # noqa: E402
 
 
 class PerClassModel(nn.Module):
@@ -138,17 +136,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    source = args.run / "unprojected.pt"
-    cfg = checkpoint_config(load_checkpoint(source))
+    cfg, base, pushed, _, unseen, (lo, hi) = open_run(
+        args.run, args.data, args.unseen, args.threads
+    )  # the sets read cfg.data and cfg.seed only, so the settings below leave them as they are
     cfg = replace(cfg, train=replace(cfg.train, push_select="alive", last_layer_add_on=True,
                                      last_layer_purity=args.purity))  # fmt: skip
-    pushed, _, unseen, (lo, hi) = run_sets(cfg, args.data, args.unseen)
-    print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
     print(f"{args.run}: pushed onto {len(pushed)} shapes; scored on shapes {lo}-{hi - 1}\n")
     print("| last layer | mIoU | mAP | mAUC | purity | dead | duplicate clusters |")
     print("|---|---:|---:|---:|---:|---|---|")
-    base, _ = load_model(source)
     schedule.push(base, pushed, cfg, device="cpu", dead=[])
     shared = copy.deepcopy(base)
     schedule.last_layer(shared, pushed, cfg, device="cpu", epoch=cfg.train.epochs)

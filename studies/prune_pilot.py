@@ -17,16 +17,13 @@ from __future__ import annotations
 
 import argparse
 import copy
-import shlex
-import sys
 from pathlib import Path
 from typing import Any
 
 import torch
-from push_variants import consistency, run_sets, variant_config
+from push_variants import consistency, open_run, variant_config
 
 from xpoint import prototype_schedule as schedule
-from xpoint.checkpoint import checkpoint_config, load_checkpoint, load_model
 from xpoint.config import replace
 from xpoint.evaluate import evaluate_model
 from xpoint.health import prototype_health
@@ -95,12 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--unseen", default="400:800")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    source = args.run / "unprojected.pt"
-    cfg = checkpoint_config(load_checkpoint(source))
-    push_set, _, unseen, (lo, hi) = run_sets(cfg, args.data, args.unseen)
-    model, _ = load_model(source)
-    print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
+    cfg, model, push_set, _, unseen, (lo, hi) = open_run(
+        args.run, args.data, args.unseen, args.threads
+    )
     print(f"{args.run}: pushed onto {len(push_set)} shapes; health on shapes {lo}-{hi - 1}\n")
     print(
         "| model | prototypes | mIoU | mAP | mAUC | purity | consistency | consistent | dead | "

@@ -49,6 +49,25 @@ def run_sets(cfg, data: Path, unseen: str) -> tuple[Any, Any, Any, tuple[int, in
     return push_set(splits, cfg), _datasets(splits, cfg)[0], held, (lo, hi)
 
 
+def open_run(
+    run: Path, data: Path, unseen: str, threads: int
+) -> tuple[Any, Any, Any, Any, Any, tuple[int, int]]:
+    """A pilot's start: torch on `threads` threads, RUN/unprojected.pt's config and model, the
+    sets `run_sets` builds from that config, and the command line printed (the tables quote it).
+
+    Returns:
+        (config, unprojected model, push set, augmented training set, unseen shapes, (START,
+        STOP)).
+    """
+    torch.set_num_threads(threads)
+    source = run / "unprojected.pt"
+    cfg = checkpoint_config(load_checkpoint(source))
+    push, train_set, held, span = run_sets(cfg, data, unseen)
+    model, _ = load_model(source)
+    print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
+    return cfg, model, push, train_set, held, span
+
+
 def variant_config(cfg, variant: str):
     """The run's config with a variant's settings (`--select`'s syntax: the push, then
     `+KEY[=VALUE]` each; `+repush` is the caller's). Sets `pure_anchors.OBJECTIVE`."""
@@ -103,12 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--unseen", default="400:800", help="START:STOP shapes of the training file")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    source = args.run / "unprojected.pt"
-    cfg = checkpoint_config(load_checkpoint(source))
-    push_set, train_set, unseen, (lo, hi) = run_sets(cfg, args.data, args.unseen)
-    base, _ = load_model(source)
-    print(f"`python {' '.join(shlex.quote(a) for a in sys.argv)}`\n")
+    cfg, base, push_set, train_set, unseen, (lo, hi) = open_run(
+        args.run, args.data, args.unseen, args.threads
+    )
     print(f"{args.run}: pushed onto {len(push_set)} shapes; health on shapes {lo}-{hi - 1}\n")
     print(
         "| push | push s | mIoU | mAP | mAUC | purity | consistency | consistent | dead | "
@@ -127,11 +143,11 @@ def main(argv: list[str] | None = None) -> int:
             tied = TiedSources.from_push(push_set, info)
             tied_joint(model, train_set, tied, run_cfg, device="cpu", epoch=cfg.train.epochs)
             schedule.last_layer(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs + 1)
-        if repush:
+        if repush:  # the head alone for as many epochs as the last layer had
             info = schedule.push(model, push_set, run_cfg, device="cpu", dead=[])
-            head_only = replace(run_cfg, train=replace(run_cfg.train, last_layer_add_on=False))
-            epoch = cfg.train.epochs + 2
-            schedule.last_layer(model, push_set, head_only, device="cpu", epoch=epoch)
+            epochs = replace(run_cfg.train, head_epochs=run_cfg.train.last_layer_epochs)
+            again = replace(run_cfg, train=epochs)
+            schedule.head_only(model, push_set, again, device="cpu", epoch=cfg.train.epochs + 2)
         if run_cfg.train.head_epochs > 0:  # as `xpoint train`: the head alone, last
             schedule.head_only(model, push_set, run_cfg, device="cpu", epoch=cfg.train.epochs + 2)
         h = prototype_health(model, unseen, batch_size=32, sources=info["duplicate_sources"])

@@ -188,16 +188,13 @@ def test_a_head_only_phase_moves_the_head_and_nothing_else(tmp_path: Path, data:
     train(cfg, data, tmp_path / "plain", device="cpu", progress=False)
     more = replace(cfg, train=replace(cfg.train, head_epochs=2))
     train(more, data, tmp_path / "head", device="cpu", progress=False)
-    records = [
-        json.loads(line) for line in (tmp_path / "head" / "metrics.jsonl").read_text().splitlines()
-    ]
-    assert len(records[-1]["push"]["head_only"]) == 2
-    assert (
-        "head_only"
-        not in json.loads((tmp_path / "plain" / "metrics.jsonl").read_text().splitlines()[-1])[
-            "push"
-        ]
-    )
+
+    def last_push(run: str) -> dict:
+        lines = (tmp_path / run / "metrics.jsonl").read_text().splitlines()
+        return json.loads(lines[-1])["push"]
+
+    assert len(last_push("head")["head_only"]) == 2
+    assert "head_only" not in last_push("plain")
     a, _ = load_model(tmp_path / "plain" / "best.pt")
     b, _ = load_model(tmp_path / "head" / "best.pt")
     sa, sb = a.state_dict(), b.state_dict()
